@@ -1,0 +1,32 @@
+"""The shared core: scenario, demand, observation, the Plant and Controller protocols."""
+
+from perimeter_dual.core.demand import (
+    ENDOGENOUS,
+    EXOGENOUS,
+    OD_CLASSES,
+    DemandProfile,
+    Trips,
+    interval_weights,
+    replication_rng,
+    sample_trips,
+)
+from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
+from perimeter_dual.core.types import Controller, Observation, Plant, PlantSummary, validate_action
+
+__all__ = [
+    "DEFAULT_SCENARIO",
+    "ENDOGENOUS",
+    "EXOGENOUS",
+    "OD_CLASSES",
+    "Controller",
+    "DemandProfile",
+    "Observation",
+    "Plant",
+    "PlantSummary",
+    "Scenario",
+    "Trips",
+    "interval_weights",
+    "replication_rng",
+    "sample_trips",
+    "validate_action",
+]

@@ -1,0 +1,153 @@
+"""The Observation, the Plant and Controller protocols and the plant's episode summary.
+
+Both plants (micro: SUMO, macro: MFD/NTM) return the same :class:`Observation` once per
+control cycle; controllers see nothing else.
+
+Actions are metering rates [veh/h], one per feeder meter (shape ``(n_feeders,)``), or ``None``
+for "no perimeter control" (meters never restrict). A rate must be finite (NaN and infinity
+are refused with a :class:`ValueError`); a finite rate outside
+``[min_rate_veh_h, max_rate_veh_h]`` is clipped to the bounds and counted in
+``PlantSummary.clipped_actions``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from perimeter_dual.core.scenario import Scenario
+
+__all__ = [
+    "Observation",
+    "PlantSummary",
+    "Plant",
+    "Controller",
+    "validate_action",
+]
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a controller sees at the start of a control cycle.
+
+    ``time_s``: simulated time [s]. ``accumulation_veh``: vehicles inside the region (N).
+    ``inner_density_veh_km``: D_p, vehicles per km of inner grid link. ``feeder_density_veh_km``:
+    D_f, vehicles on the feeder links incl. the virtual queue (insertion backlog) per km of
+    feeder link. ``feeder_queue_veh``: vehicles waiting at each meter incl. its virtual queue,
+    shape (n_feeders,). ``trips_completed_veh``: trips that ended in the last cycle.
+    ``production_veh_km_h``: vehicle-km travelled inside per hour, averaged over the last cycle.
+    ``future_demand_veh``: n_ij over the next cycle in :data:`~perimeter_dual.core.demand.OD_CLASSES`
+    order ("11", "12", "21", "22"). ``trips_generated_veh`` / ``trips_finished_veh``: cumulative
+    counts since reset. ``done``: every trip generated and completed.
+    """
+
+    time_s: float
+    accumulation_veh: float
+    inner_density_veh_km: float
+    feeder_density_veh_km: float
+    feeder_queue_veh: np.ndarray
+    trips_completed_veh: float
+    production_veh_km_h: float
+    future_demand_veh: np.ndarray
+    trips_generated_veh: float
+    trips_finished_veh: float
+    done: bool
+
+    @property
+    def feeder_queue_total_veh(self) -> float:
+        return float(np.sum(self.feeder_queue_veh))
+
+
+@dataclass(frozen=True)
+class PlantSummary:
+    """A plant's own accounting of a finished (or truncated) episode.
+
+    TTS counts every trip from generation to exit, including waiting to enter (virtual queue);
+    ``tts_inside_h`` is time inside the region, ``tts_outside_h`` time on feeders and in the
+    virtual queues. ``teleports`` counts SUMO teleports by kind (empty on macro).
+    """
+
+    tts_h: float
+    tts_inside_h: float
+    tts_outside_h: float
+    trips_generated: float
+    trips_completed: float
+    simulated_s: float
+    clipped_actions: int
+    teleports: dict[str, int] = field(default_factory=dict)
+    status: str = "ok"
+    message: str = ""
+    extra: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def teleports_total(self) -> int:
+        return int(sum(self.teleports.values()))
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """A simulation of the protected region advanced one control cycle per step."""
+
+    scenario: Scenario
+    fidelity: str
+
+    def reset(self, seed: int) -> Observation:
+        """Start a new episode of replication ``seed``; returns the first observation."""
+        ...
+
+    def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation:
+        """Apply the rates for one control cycle (``None`` = meters never restrict)."""
+        ...
+
+    def summary(self) -> PlantSummary:
+        """The episode's accounting so far (TTS, trips, teleports)."""
+        ...
+
+    def close(self) -> None:
+        """Release what the plant holds (a SUMO process, files)."""
+        ...
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """Maps observations to metering rates; sees nothing but observations."""
+
+    name: str
+
+    def reset(self, scenario: Scenario) -> None:
+        """Forget the last episode; called before each episode."""
+        ...
+
+    def act(self, observation: Observation) -> np.ndarray | None:
+        """Metering rate per meter [veh/h], shape (n_feeders,), or None for no restriction."""
+        ...
+
+
+def validate_action(
+    metering_rate_veh_h: np.ndarray | float | None, scenario: Scenario
+) -> tuple[np.ndarray | None, int]:
+    """Check an action and clip it to the bounds.
+
+    Returns the per-meter rates (or None) and how many meters were clipped. Raises
+    ValueError naming the problem for NaN/infinite rates or a wrong shape.
+    """
+    if metering_rate_veh_h is None:
+        return None, 0
+    rate = np.asarray(metering_rate_veh_h, dtype=float)
+    if rate.ndim == 0:
+        rate = np.full(scenario.n_feeders, float(rate))
+    if rate.shape[-1] != scenario.n_feeders:
+        raise ValueError(
+            f"metering_rate_veh_h must have one rate per meter (last axis {scenario.n_feeders}); "
+            f"got shape {rate.shape}"
+        )
+    if not np.all(np.isfinite(rate)):
+        raise ValueError(
+            "metering_rate_veh_h must be finite (use None for no perimeter control); "
+            f"got {rate[~np.isfinite(rate)][:3].tolist()}"
+        )
+    low, high = scenario.min_rate_veh_h, scenario.max_rate_veh_h
+    outside = (rate < low - 1e-9) | (rate > high + 1e-9)
+    return np.clip(rate, low, high), int(np.count_nonzero(outside))
