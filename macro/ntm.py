@@ -1,0 +1,208 @@
+"""The network transmission model (NTM) of one protected region with metered feeders.
+
+The transition :func:`ntm_substep` is written once, in operations that numpy and CasADi both
+evaluate (see :mod:`macro.ops`): the macro plant steps it batched over many episodes, the MPC
+optimises over it.
+
+State: accumulation inside N [veh], the queue at each meter Q_m [veh] (vehicles waiting on
+the feeder link or not yet able to enter it: the virtual queue) and the backlog of endogenous
+trips B [veh] that could not yet enter the network at their inner origin. In one sub-step of dt:
+
+- the region accepts a fraction f(N) = clip((N_jam - N) / (N_jam - N_onset), 0, 1) of each
+  entry's capacity: full until N_onset, none at jam accumulation N_jam;
+- endogenous trips enter from the inner origins: e = min(B + arrivals, f(N) E_inner dt);
+- exogenous trips join the queue of their feeder; each meter lets through
+  u_m = min(Q_m + arrivals_m, r_m dt, f(N) E_feeder dt), what is queued, the meter's rate r_m
+  (the caller passes the feeder's entry capacity for an unmetered feeder) and the feeder's
+  share of what the region accepts;
+- trips complete at G(N) dt, never more than are inside.
+
+Vehicle-hours inside count N and B (endogenous trips are trips of the region); vehicle-hours
+outside count the feeder queues.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Any
+
+from macro.mfd import GEROLIMINIS_2013, MFD, CubicMFD, mfd_from_dict
+from macro.ops import NUMPY_OPS, ArrayOps
+
+__all__ = ["RegionModel", "NTMStep", "ntm_substep", "default_region_model"]
+
+
+@dataclass(frozen=True)
+class RegionModel:
+    """The macroscopic model of the protected region.
+
+    ``mfd``: trip completion G(N). ``trip_length_km``: average trip length inside [km]
+    (production = G(N) * trip_length_km). ``jam_accumulation_veh``: N at which the region
+    accepts no more inflow. ``receiving_onset_veh``: N past which the receiving capacity
+    starts to fall. ``entry_capacity_veh_h``: what one unmetered feeder can pass into the
+    region [veh/h]. ``provenance``: where the numbers come from.
+    """
+
+    mfd: MFD
+    trip_length_km: float
+    jam_accumulation_veh: float
+    receiving_onset_veh: float
+    entry_capacity_veh_h: float
+    inner_entry_capacity_veh_h: float = 60000.0
+    provenance: str = ""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "trip_length_km",
+            "jam_accumulation_veh",
+            "receiving_onset_veh",
+            "entry_capacity_veh_h",
+            "inner_entry_capacity_veh_h",
+        ):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"RegionModel.{name} must be a finite number > 0; got {value!r}")
+        if not self.receiving_onset_veh < self.jam_accumulation_veh:
+            raise ValueError(
+                f"RegionModel.receiving_onset_veh ({self.receiving_onset_veh}) must be below "
+                f"jam_accumulation_veh ({self.jam_accumulation_veh})"
+            )
+
+    @property
+    def critical_accumulation_veh(self) -> float:
+        return self.mfd.critical_accumulation_veh
+
+    def trip_completion_veh_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        return self.mfd.trip_completion_veh_h(accumulation_veh, ops)
+
+    def production_veh_km_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        return self.trip_length_km * self.mfd.trip_completion_veh_h(accumulation_veh, ops)
+
+    def receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        """f(N): the fraction of each entry's capacity the region accepts at accumulation N."""
+        span = self.jam_accumulation_veh - self.receiving_onset_veh
+        return ops.minimum(ops.maximum((self.jam_accumulation_veh - accumulation_veh) / span, 0.0), 1.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mfd": self.mfd.to_dict(),
+            "trip_length_km": self.trip_length_km,
+            "jam_accumulation_veh": self.jam_accumulation_veh,
+            "receiving_onset_veh": self.receiving_onset_veh,
+            "entry_capacity_veh_h": self.entry_capacity_veh_h,
+            "inner_entry_capacity_veh_h": self.inner_entry_capacity_veh_h,
+            "provenance": self.provenance,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RegionModel:
+        if not isinstance(data, dict):
+            raise ValueError("a region model must be a JSON object")
+        required = {"mfd", "trip_length_km", "jam_accumulation_veh", "receiving_onset_veh", "entry_capacity_veh_h"}
+        missing = sorted(required - set(data))
+        if missing:
+            raise ValueError(f"region model is missing field(s) {missing}")
+        unknown = sorted(set(data) - required - {"provenance", "inner_entry_capacity_veh_h"})
+        if unknown:
+            raise ValueError(f"region model has unknown field(s) {unknown}")
+        return cls(
+            mfd=mfd_from_dict(data["mfd"]),
+            trip_length_km=data["trip_length_km"],
+            jam_accumulation_veh=data["jam_accumulation_veh"],
+            receiving_onset_veh=data["receiving_onset_veh"],
+            entry_capacity_veh_h=data["entry_capacity_veh_h"],
+            inner_entry_capacity_veh_h=data.get("inner_entry_capacity_veh_h", 60000.0),
+            provenance=str(data.get("provenance", "")),
+        )
+
+    def with_mfd(self, mfd: MFD) -> RegionModel:
+        return replace(self, mfd=mfd)
+
+
+@dataclass(frozen=True)
+class NTMStep:
+    """The result of one sub-step; every count is in vehicles over the sub-step."""
+
+    accumulation_veh: Any
+    feeder_queue_veh: Any
+    inner_backlog_veh: Any
+    inflow_veh: Any  # per meter
+    completed_veh: Any
+    vehicle_hours_inside: Any
+    vehicle_hours_outside: Any
+
+
+def ntm_substep(
+    accumulation_veh: Any,
+    feeder_queue_veh: Any,
+    inner_backlog_veh: Any,
+    endogenous_arrivals_veh: Any,
+    exogenous_arrivals_veh: Any,
+    meter_rate_veh_h: Any,
+    dt_s: float,
+    model: RegionModel,
+    ops: ArrayOps = NUMPY_OPS,
+    completion_factor: Any = 1.0,
+) -> NTMStep:
+    """Advance the region by one sub-step of ``dt_s`` seconds.
+
+    Shapes with numpy: accumulation, inner backlog and endogenous arrivals (...,); queues,
+    exogenous arrivals and meter rates (..., n_feeders). ``meter_rate_veh_h`` is the effective
+    rate of each meter (the caller passes the entry capacity for an unmetered feeder).
+    ``completion_factor`` multiplies G(N) (MFD scatter; 1 = the deterministic MFD).
+    """
+    dt_h = dt_s / 3600.0
+    n = accumulation_veh
+    accepted = model.receiving_fraction(n, ops)
+    backlog = inner_backlog_veh + endogenous_arrivals_veh
+    entered = ops.minimum(backlog, accepted * (model.inner_entry_capacity_veh_h * dt_h))
+    waiting = feeder_queue_veh + exogenous_arrivals_veh
+    feeder_share = ops.per_meter(accepted * (model.entry_capacity_veh_h * dt_h))
+    inflow = ops.minimum(waiting, ops.minimum(meter_rate_veh_h * dt_h, feeder_share))
+    completed = ops.minimum(model.trip_completion_veh_h(n, ops) * completion_factor * dt_h, n)
+    n_next = n + entered + ops.sum_meters(inflow) - completed
+    queue_next = waiting - inflow
+    backlog_next = backlog - entered
+    # trapezoidal vehicle-hours over the sub-step
+    inside_h = 0.5 * (n + inner_backlog_veh + n_next + backlog_next) * dt_h
+    outside_h = 0.5 * (ops.sum_meters(feeder_queue_veh) + ops.sum_meters(queue_next)) * dt_h
+    return NTMStep(
+        accumulation_veh=n_next,
+        feeder_queue_veh=queue_next,
+        inner_backlog_veh=backlog_next,
+        inflow_veh=inflow,
+        completed_veh=completed,
+        vehicle_hours_inside=inside_h,
+        vehicle_hours_outside=outside_h,
+    )
+
+
+def default_region_model() -> RegionModel:
+    """The placeholder model used until a calibration file for the scenario exists.
+
+    Shape: the cubic of Geroliminis et al. (2013) rescaled so that its critical accumulation is
+    1,200 veh (about 59 veh per km of inner link, 29 veh per lane-km, for the study's 20.4 km
+    of two-lane inner links) and its capacity 14,000 trips/h (3.9 veh/s: the study reports
+    about 3 veh/s without control and more under control; a probe of the SUMO grid completed up
+    to 13,500 trips/h), floored at a third of capacity (the study's lowest production under
+    congestion). Jam accumulation 5,400 veh (20.4 km x 2 lanes at
+    7.5 m per vehicle), receiving capacity falling from 2,500 veh on, 900 veh/h per unmetered
+    feeder (two lanes at about 25% effective green of 1,800 veh/h/lane), 60,000 veh/h for all
+    100 inner origins together, average trip length 0.8 km. Replace it with
+    ``perimeter-dual calibrate`` output.
+    """
+    g = GEROLIMINIS_2013
+    shape = g.scaled(
+        accumulation_factor=1200.0 / g.critical_accumulation_veh,
+        completion_factor=14000.0 / g.capacity_veh_h,
+    )
+    mfd = CubicMFD(a1=shape.a1, a2=shape.a2, a3=shape.a3, floor_veh_h=14000.0 / 3.0)
+    return RegionModel(
+        mfd=mfd,
+        trip_length_km=0.8,
+        jam_accumulation_veh=5400.0,
+        receiving_onset_veh=2500.0,
+        entry_capacity_veh_h=900.0,
+        provenance="default: Geroliminis et al. (2013) cubic rescaled to the study's 5x5 grid (not calibrated)",
+    )

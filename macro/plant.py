@@ -1,0 +1,264 @@
+"""The macroscopic plant: the NTM stepped in sub-steps inside each control cycle.
+
+:class:`BatchMacroPlant` steps many independent episodes at once (one numpy evaluation of the
+NTM per sub-step for the whole batch); :class:`MacroPlant` is a batch of one behind the core's
+Plant protocol.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from macro.ntm import RegionModel, default_region_model, ntm_substep
+from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rng, sample_trips
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.types import Observation, PlantSummary, validate_action
+
+__all__ = ["MacroOptions", "BatchMacroPlant", "MacroPlant"]
+
+#: Vehicles left in the macro plant below which an episode counts as finished (the fluid model
+#: keeps fractions of vehicles; half a vehicle rounds to none).
+REMAINING_TOLERANCE_VEH = 0.5
+_DEMAND_SOURCES = ("trips", "expected")
+
+
+@dataclass(frozen=True)
+class MacroOptions:
+    """Options of the macro plant.
+
+    ``substep_s``: integration step [s]; the control cycle must be a whole number of sub-steps.
+    ``demand``: "trips" bins the replication's sampled trips (the same trips the micro plant
+    inserts, so totals vary by seed); "expected" uses the demand profile's mean rates.
+    ``scatter_sigma``: standard deviation of a multiplicative lognormal factor on G(N), drawn
+    once per control cycle from the replication's seed (0 = the deterministic MFD).
+    """
+
+    substep_s: float = 12.0
+    demand: str = "trips"
+    scatter_sigma: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.substep_s) and self.substep_s > 0):
+            raise ValueError(f"MacroOptions.substep_s must be > 0 s; got {self.substep_s!r}")
+        if self.demand not in _DEMAND_SOURCES:
+            raise ValueError(f"MacroOptions.demand must be one of {_DEMAND_SOURCES}; got {self.demand!r}")
+        if not (math.isfinite(self.scatter_sigma) and 0 <= self.scatter_sigma < 2):
+            raise ValueError(f"MacroOptions.scatter_sigma must be in [0, 2); got {self.scatter_sigma!r}")
+
+
+class BatchMacroPlant:
+    """B independent macro episodes stepped together.
+
+    Arrays have a leading batch axis: accumulation (B,), feeder queues (B, M).
+    """
+
+    fidelity = "macro"
+
+    def __init__(self, scenario: Scenario, model: RegionModel | None = None, options: MacroOptions | None = None):
+        self.scenario = scenario
+        self.model = model if model is not None else default_region_model()
+        self.options = options if options is not None else MacroOptions()
+        ratio = scenario.control_cycle_s / self.options.substep_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"MacroOptions.substep_s ({self.options.substep_s} s) must divide the control cycle "
+                f"({scenario.control_cycle_s} s) into a whole number of sub-steps"
+            )
+        self.substeps_per_cycle = round(ratio)
+        self.profile = DemandProfile(scenario)
+        self._seeds: np.ndarray | None = None
+
+    # -- episode ----------------------------------------------------------------------------
+    def reset(self, seeds: np.ndarray | list[int]) -> Observation:
+        seeds = np.asarray(seeds)
+        if seeds.ndim != 1 or seeds.size == 0:
+            raise ValueError(f"seeds must be a non-empty 1-D list of integers; got shape {seeds.shape}")
+        s, b, m = self.scenario, seeds.size, self.scenario.n_feeders
+        dt = self.options.substep_s
+        self.n_substeps = s.n_control_cycles * self.substeps_per_cycle
+        self._endo = np.zeros((b, self.n_substeps))
+        self._exo = np.zeros((b, self.n_substeps, m))
+        if self.options.demand == "trips":
+            for i, seed in enumerate(seeds.tolist()):
+                self._endo[i], self._exo[i] = sample_trips(s, int(seed)).counts_per_bin(dt, self.n_substeps, m)
+        else:
+            t = np.arange(self.n_substeps) * dt
+            expected = self.profile.cumulative(t + dt) - self.profile.cumulative(t)
+            self._endo[:] = expected[:, OD_CLASSES.index("22")]
+            self._exo[:] = (expected[:, OD_CLASSES.index("12")] / m)[:, None]  # split evenly over the feeders
+        self._last_arrival_substep = np.array(
+            [np.max(np.nonzero(self._endo[i] + self._exo[i].sum(axis=1))[0], initial=0) for i in range(b)]
+        )
+        if self.options.scatter_sigma > 0:
+            sigma = self.options.scatter_sigma
+            self._scatter = np.stack(
+                [
+                    replication_rng(s, int(seed), "macro-scatter").lognormal(-0.5 * sigma**2, sigma, s.n_control_cycles)
+                    for seed in seeds.tolist()
+                ]
+            )
+        else:
+            self._scatter = None
+        self._seeds = seeds
+        self.cycle = 0
+        self.accumulation = np.zeros(b)
+        self.queue = np.zeros((b, m))
+        self.inner_backlog = np.zeros(b)
+        self.generated = np.zeros(b)
+        self.completed = np.zeros(b)
+        self.tts_inside_h = np.zeros(b)
+        self.tts_outside_h = np.zeros(b)
+        self.finished = np.zeros(b, dtype=bool)
+        self.finish_time_s = np.full(b, np.nan)
+        self.clipped_actions = np.zeros(b, dtype=int)
+        return self._observe(np.zeros(b), np.zeros(b))
+
+    @property
+    def batch_size(self) -> int:
+        if self._seeds is None:
+            raise RuntimeError("reset() the plant before use")
+        return int(self._seeds.size)
+
+    @property
+    def time_s(self) -> float:
+        return self.cycle * self.scenario.control_cycle_s
+
+    @property
+    def remaining_veh(self) -> np.ndarray:
+        """Vehicles generated and not yet completed: inside, queued at meters, in the inner backlog."""
+        return self.accumulation + self.queue.sum(axis=1) + self.inner_backlog
+
+    @property
+    def truncated(self) -> bool:
+        return self.cycle >= self.scenario.n_control_cycles
+
+    def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation:
+        if self._seeds is None:
+            raise RuntimeError("reset() the plant before step()")
+        if self.truncated:
+            raise RuntimeError(f"the episode reached its cap ({self.scenario.episode_cap_s} s); reset() first")
+        s, b = self.scenario, self.batch_size
+        if metering_rate_veh_h is None:
+            effective = np.full((b, s.n_feeders), self.model.entry_capacity_veh_h)
+        else:
+            raw = np.broadcast_to(np.asarray(metering_rate_veh_h, dtype=float), (b, s.n_feeders))
+            rate, _ = validate_action(raw, s)
+            self.clipped_actions += np.count_nonzero(
+                (raw < s.min_rate_veh_h - 1e-9) | (raw > s.max_rate_veh_h + 1e-9), axis=1
+            )
+            effective = np.minimum(rate, self.model.entry_capacity_veh_h)
+        factor = 1.0 if self._scatter is None else self._scatter[:, self.cycle]
+        dt = self.options.substep_s
+        completed_cycle = np.zeros(b)
+        production_cycle = np.zeros(b)
+        for k in range(self.cycle * self.substeps_per_cycle, (self.cycle + 1) * self.substeps_per_cycle):
+            endo, exo = self._endo[:, k], self._exo[:, k]
+            production_cycle += self.model.production_veh_km_h(self.accumulation) * factor
+            out = ntm_substep(
+                self.accumulation, self.queue, self.inner_backlog, endo, exo, effective, dt, self.model,
+                completion_factor=factor,
+            )
+            self.accumulation = np.maximum(out.accumulation_veh, 0.0)
+            self.queue = np.maximum(out.feeder_queue_veh, 0.0)
+            self.inner_backlog = np.maximum(out.inner_backlog_veh, 0.0)
+            self.generated += endo + exo.sum(axis=1)
+            self.completed += out.completed_veh
+            completed_cycle += out.completed_veh
+            self.tts_inside_h += out.vehicle_hours_inside
+            self.tts_outside_h += out.vehicle_hours_outside
+        self.cycle += 1
+        remaining = self.remaining_veh
+        newly = (~self.finished) & (self.cycle * self.substeps_per_cycle > self._last_arrival_substep) & (
+            remaining < REMAINING_TOLERANCE_VEH
+        )
+        self.finish_time_s[newly] = self.time_s
+        self.finished |= newly
+        return self._observe(completed_cycle, production_cycle / self.substeps_per_cycle)
+
+    def _observe(self, completed_cycle: np.ndarray, production: np.ndarray) -> Observation:
+        s = self.scenario
+        b = self.batch_size
+        return Observation(
+            time_s=self.time_s,
+            accumulation_veh=self.accumulation.copy(),
+            inner_density_veh_km=self.accumulation / s.inner_link_length_km,
+            feeder_density_veh_km=self.queue.sum(axis=1) / s.feeder_link_length_km,
+            feeder_queue_veh=self.queue.copy(),
+            trips_completed_veh=completed_cycle,
+            production_veh_km_h=production,
+            future_demand_veh=np.broadcast_to(self.profile.future_demand(self.time_s), (b, 4)).copy(),
+            trips_generated_veh=self.generated.copy(),
+            trips_finished_veh=self.completed.copy(),
+            done=self.finished.copy(),
+        )
+
+    def summaries(self) -> list[PlantSummary]:
+        """One summary per episode of the batch."""
+        out = []
+        for i in range(self.batch_size):
+            status = "ok" if self.finished[i] else ("truncated" if self.truncated else "running")
+            out.append(
+                PlantSummary(
+                    tts_h=float(self.tts_inside_h[i] + self.tts_outside_h[i]),
+                    tts_inside_h=float(self.tts_inside_h[i]),
+                    tts_outside_h=float(self.tts_outside_h[i]),
+                    trips_generated=float(self.generated[i]),
+                    trips_completed=float(self.completed[i]),
+                    simulated_s=float(self.finish_time_s[i]) if self.finished[i] else self.time_s,
+                    clipped_actions=int(self.clipped_actions[i]),
+                    teleports={},
+                    status=status,
+                    extra={"remaining_veh": float(self.remaining_veh[i]), "inner_backlog_veh": float(self.inner_backlog[i])},
+                )
+            )
+        return out
+
+    def close(self) -> None:
+        self._seeds = None
+
+
+class MacroPlant:
+    """The macro plant behind the Plant protocol (a batch of one)."""
+
+    fidelity = "macro"
+
+    def __init__(self, scenario: Scenario, model: RegionModel | None = None, options: MacroOptions | None = None):
+        self.scenario = scenario
+        self._batch = BatchMacroPlant(scenario, model, options)
+
+    @property
+    def model(self) -> RegionModel:
+        return self._batch.model
+
+    def reset(self, seed: int) -> Observation:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer; got {seed!r}")
+        return _unbatch(self._batch.reset([seed]))
+
+    def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation:
+        return _unbatch(self._batch.step(metering_rate_veh_h))
+
+    def summary(self) -> PlantSummary:
+        return self._batch.summaries()[0]
+
+    def close(self) -> None:
+        self._batch.close()
+
+
+def _unbatch(obs: Observation) -> Observation:
+    return Observation(
+        time_s=obs.time_s,
+        accumulation_veh=float(obs.accumulation_veh[0]),
+        inner_density_veh_km=float(obs.inner_density_veh_km[0]),
+        feeder_density_veh_km=float(obs.feeder_density_veh_km[0]),
+        feeder_queue_veh=obs.feeder_queue_veh[0],
+        trips_completed_veh=float(obs.trips_completed_veh[0]),
+        production_veh_km_h=float(obs.production_veh_km_h[0]),
+        future_demand_veh=obs.future_demand_veh[0],
+        trips_generated_veh=float(obs.trips_generated_veh[0]),
+        trips_finished_veh=float(obs.trips_finished_veh[0]),
+        done=bool(obs.done[0]),
+    )
