@@ -1,0 +1,189 @@
+"""The `perimeter-dual` command line.
+
+Progress goes to stderr; tables (or, with --json, one JSON object per episode) go to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.core.scenario import Scenario
+
+__all__ = ["main", "build_parser"]
+
+
+def _positive_float(name: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be a number; got {text!r}") from None
+        if not (math.isfinite(value) and value > 0):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0; got {text!r}")
+        return value
+
+    return parse
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a seed must be a non-negative integer; got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a seed must be a non-negative integer; got {text!r}")
+    return value
+
+
+def _workers(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--workers must be an integer >= 1; got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--workers must be an integer >= 1; got {text!r}")
+    return value
+
+
+def _add_scenario_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scenario")
+    g.add_argument("--demand-scale", type=_positive_float("--demand-scale"), default=None, help="multiplies both demand totals (default: the scenario's)")
+    g.add_argument("--peakedness", type=_positive_float("--peakedness"), default=None, help="r of the weights r^[0..4..0] (default 2)")
+    g.add_argument("--grid-blocks", type=int, default=None, help="blocks per side of the region (default 5)")
+    g.add_argument("--calibration", type=str, default=None, help="calibration file for the macro model and PI set-point")
+
+
+def _scenario_from(args: argparse.Namespace) -> Scenario:
+    changes: dict[str, Any] = {}
+    if args.demand_scale is not None:
+        changes["demand_scale"] = args.demand_scale
+    if args.peakedness is not None:
+        changes["peakedness"] = args.peakedness
+    if args.grid_blocks is not None:
+        changes["grid_blocks"] = args.grid_blocks
+    return Scenario().replace(**changes)
+
+
+def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    opts: dict[str, dict[str, Any]] = {}
+    if getattr(args, "rate", None) is not None:
+        opts["fixed"] = {"rate_veh_h": args.rate}
+    return opts
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
+
+    parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    ev = sub.add_parser("evaluate", help="run controllers on a plant for some seeds")
+    ev.add_argument("--plant", choices=PLANTS, default="macro")
+    ev.add_argument("--controller", choices=CONTROLLERS, nargs="+", default=["pi"], help="one or more controllers")
+    ev.add_argument("--seeds", type=_seed, nargs="+", default=[1, 2, 3])
+    ev.add_argument("--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]")
+    ev.add_argument("--workers", type=_workers, default=1, help="parallel worker processes")
+    ev.add_argument("--json", action="store_true", help="one JSON object per episode on stdout")
+    ev.add_argument("--series", action="store_true", help="with --json: include the time series")
+    _add_scenario_options(ev)
+
+    cmp_ = sub.add_parser("compare", help="every controller on every plant: tables and figures in one folder")
+    cmp_.add_argument("--out", type=Path, default=Path("results/compare"))
+    cmp_.add_argument("--profile", choices=("quick", "full"), default="quick")
+    cmp_.add_argument("--plants", choices=PLANTS, nargs="+", default=None, help="default: every plant installed")
+    cmp_.add_argument("--controllers", choices=CONTROLLERS, nargs="+", default=list(CONTROLLERS))
+    cmp_.add_argument("--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]")
+    cmp_.add_argument("--workers", type=_workers, default=2)
+    _add_scenario_options(cmp_)
+
+    rep = sub.add_parser("report", help="rewrite the tables and figures of a comparison folder from its stored results")
+    rep.add_argument("folder", type=Path)
+    return parser
+
+
+def _print_table(records: Sequence[dict[str, Any]]) -> None:
+    cols = ["plant", "controller", "seed", "tts_h", "tts_inside_h", "tts_outside_h", "trips_generated", "trips_completed", "teleports", "status"]
+    print(" ".join(f"{c:>15s}" for c in cols))
+    for r in records:
+        cells = []
+        for c in cols:
+            v = r.get(c, "")
+            cells.append(f"{v:15.1f}" if isinstance(v, float) else f"{v!s:>15s}")
+        print(" ".join(cells))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return _dispatch(args)
+    except ValueError as exc:
+        print(f"perimeter-dual: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, write_report
+    from perimeter_dual.experiments.executor import run_specs
+    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS, RunSpec
+    from perimeter_dual.experiments.store import ResultStore
+
+    if args.command == "evaluate":
+        scenario = _scenario_from(args)
+        opts = _controller_options(args)
+        specs = [
+            RunSpec(args.plant, c, seed, scenario.to_dict(), args.calibration, opts.get(c, {}))
+            for c in args.controller
+            for seed in args.seeds
+        ]
+
+        def progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+            print(f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.get('tts_h', float('nan')):.0f} h", file=sys.stderr, flush=True)
+
+        records = run_specs(specs, workers=args.workers, on_done=progress)
+        if args.json:
+            for r in records:
+                if not args.series:
+                    r = {k: v for k, v in r.items() if k != "series"}
+                print(json.dumps(r, sort_keys=True))
+        else:
+            _print_table(records)
+        return 0 if all(r.get("status") != "failed" for r in records) else 1
+
+    if args.command == "compare":
+        scenario = _scenario_from(args)
+        plants = args.plants or available_plants()
+        result = compare(
+            args.out,
+            scenario=scenario,
+            plants=plants,
+            controllers=args.controllers,
+            profile=PROFILES[args.profile],
+            workers=args.workers,
+            calibration=args.calibration,
+            controller_options=_controller_options(args),
+        )
+        print(result["summary"])
+        print(f"tables and figures in {args.out}", file=sys.stderr)
+        return 0
+
+    if args.command == "report":
+        store = ResultStore(args.folder / "store")
+        records = store.records()
+        if not records:
+            raise ValueError(f"no stored results under {args.folder / 'store'}; run `perimeter-dual compare --out {args.folder}` first")
+        plants = [p for p in PLANTS if any(r["plant"] == p for r in records)]
+        result = write_report(args.folder, records, plants=plants, controllers=list(CONTROLLERS), profile="stored")
+        print(result["summary"])
+        return 0
+    raise AssertionError(f"unhandled command {args.command}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Experiments: the composition root (factory), executor, results store, tables, figures, compare."""

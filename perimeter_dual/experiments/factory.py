@@ -1,0 +1,107 @@
+"""The composition root: the only place that builds plants and controllers from names."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.types import Controller, Plant
+
+__all__ = ["PLANTS", "CONTROLLERS", "RunSpec", "build_plant", "build_controller", "region_model_for"]
+
+PLANTS = ("macro", "micro", "meso")
+CONTROLLERS = ("npc", "fixed", "pi")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One episode, fully described: what a worker process needs to run it, and its key.
+
+    ``scenario``: the scenario's fields. ``calibration``: path of a calibration file (macro
+    model, PI set-point) or None for the package default. ``controller_options``: e.g.
+    ``{"rate_veh_h": 150}`` for "fixed".
+    """
+
+    plant: str
+    controller: str
+    seed: int
+    scenario: dict[str, Any]
+    calibration: str | None = None
+    controller_options: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.plant not in PLANTS:
+            raise ValueError(f"plant must be one of {PLANTS}; got {self.plant!r}")
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {CONTROLLERS}; got {self.controller!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer; got {self.seed!r}")
+        Scenario.from_dict(self.scenario)  # validates
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @property
+    def scenario_spec(self) -> Scenario:
+        return Scenario.from_dict(self.scenario)
+
+
+def region_model_for(scenario: Scenario, calibration: str | Path | None):
+    """The macro region model: from a calibration file, or the package's default."""
+    from macro.calibration_file import load_region_model
+    from macro.ntm import default_region_model
+
+    if calibration is None:
+        return default_region_model()
+    return load_region_model(calibration, scenario)
+
+
+def build_plant(name: str, scenario: Scenario, *, calibration: str | Path | None = None) -> Plant:
+    if name == "macro":
+        from macro.plant import MacroPlant
+
+        return MacroPlant(scenario, region_model_for(scenario, calibration))
+    if name in ("micro", "meso"):
+        from micro import MicroPlant
+
+        return MicroPlant(scenario, mode=name)
+    raise ValueError(f"unknown plant {name!r}; allowed: {', '.join(PLANTS)}")
+
+
+def build_controller(
+    name: str,
+    scenario: Scenario,
+    *,
+    calibration: str | Path | None = None,
+    options: dict[str, Any] | None = None,
+) -> Controller:
+    options = dict(options or {})
+    if name == "npc":
+        _no_options(name, options)
+        return NoControl()
+    if name == "fixed":
+        rate = options.pop("rate_veh_h", 0.5 * (scenario.min_rate_veh_h + scenario.max_rate_veh_h))
+        _no_options(name, options)
+        return FixedRate(rate)
+    if name == "pi":
+        fraction = options.pop("setpoint_fraction", 1.0)
+        pole = options.pop("closed_loop_pole", 0.8)
+        _no_options(name, options)
+        model = region_model_for(scenario, calibration)
+        gains = pi_gains_from_mfd(
+            model.critical_accumulation_veh,
+            scenario.control_cycle_s,
+            setpoint_fraction=fraction,
+            closed_loop_pole=pole,
+        )
+        return PIController(gains)
+    raise ValueError(f"unknown controller {name!r}; allowed: {', '.join(CONTROLLERS)}")
+
+
+def _no_options(name: str, options: dict[str, Any]) -> None:
+    if options:
+        raise ValueError(f"controller {name!r} takes no option(s) {sorted(options)}")
+

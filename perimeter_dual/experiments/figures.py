@@ -1,0 +1,136 @@
+"""The study's figures from episode records (matplotlib, headless); each function returns its path."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["plot_time_series", "plot_mfd", "plot_tts_per_seed", "plot_generalisation"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[str, dict[str, Any]]:
+    return {
+        r["controller"]: r["series"]
+        for r in records
+        if r.get("plant") == plant and int(r.get("seed", -1)) == seed and "series" in r
+    }
+
+
+def plot_time_series(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str | Path) -> Path:
+    """Inner density, feeder density, completion rate and metering rate over time, per controller."""
+    plt = _pyplot()
+    by = _series(records, plant, seed)
+    panels = [
+        ("inner_density_veh_km", "inner density D_p [veh/km]"),
+        ("feeder_density_veh_km", "feeder density D_f [veh/km]"),
+        ("completion_rate_veh_s", "trip completion rate [veh/s]"),
+        ("metering_rate_veh_h", "metering rate [veh/h per meter]"),
+    ]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+    for ax, (key, label) in zip(axes.flat, panels):
+        for controller, s in sorted(by.items()):
+            ax.plot(np.asarray(s["time_s"]) / 3600.0, s[key], label=controller, lw=1.2)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("time [h]")
+    axes[0, 0].legend()
+    fig.suptitle(f"{plant} plant, seed {seed}")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_mfd(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str | Path) -> Path:
+    """Production vs inner density: NPC loading/unloading coloured by time, and every controller."""
+    plt = _pyplot()
+    by = _series(records, plant, seed)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
+    if "npc" in by:
+        s = by["npc"]
+        d = np.asarray(s["inner_density_veh_km"])
+        p = np.asarray(s["production_veh_km_h"])
+        peak = int(np.argmax(d)) if d.size else 0
+        ax1.scatter(d[: peak + 1], p[: peak + 1], c=np.arange(peak + 1), cmap="winter", s=12, label="loading")
+        ax1.scatter(d[peak:], p[peak:], c=np.arange(d.size - peak), cmap="autumn", s=12, label="unloading")
+        ax1.legend()
+    ax1.set_title("no perimeter control: loading and unloading")
+    for controller, s in sorted(by.items()):
+        ax2.plot(s["inner_density_veh_km"], s["production_veh_km_h"], ".-", ms=3, lw=0.6, label=controller)
+    ax2.set_title("MFD with and without perimeter control")
+    ax2.legend()
+    for ax in (ax1, ax2):
+        ax.set_xlabel("inner density D_p [veh/km]")
+        ax.set_ylabel("production [veh km/h]")
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{plant} plant, seed {seed}")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_tts_per_seed(records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str], path: str | Path) -> Path:
+    """Per-seed TTS scatter with a box per controller, one panel per plant."""
+    plt = _pyplot()
+    present = [p for p in plants if any(r.get("plant") == p for r in records)]
+    fig, axes = plt.subplots(1, max(len(present), 1), figsize=(5 * max(len(present), 1), 4), squeeze=False)
+    for ax, plant in zip(axes[0], present):
+        data, labels = [], []
+        for c in controllers:
+            values = [r["tts_h"] for r in records if r.get("plant") == plant and r.get("controller") == c and r.get("status") != "failed"]
+            if values:
+                data.append(values)
+                labels.append(c)
+        if data:
+            ax.boxplot(data, tick_labels=labels)
+            for i, values in enumerate(data):
+                ax.scatter(np.full(len(values), i + 1) + np.linspace(-0.1, 0.1, len(values)), values, s=14, zorder=3)
+        ax.set_title(f"{plant} plant")
+        ax.set_ylabel("TTS [veh h]")
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_generalisation(
+    points: dict[str, list[tuple[float, float]]], xlabel: str, title: str, path: str | Path
+) -> Path:
+    """Mean TTS vs a scenario parameter (demand scale, peakedness), one line per controller."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for controller, xy in sorted(points.items()):
+        xy = sorted(xy)
+        ax.plot([x for x, _ in xy], [y for _, y in xy], "o-", label=controller)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("mean TTS [veh h]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

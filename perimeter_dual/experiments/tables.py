@@ -1,0 +1,116 @@
+"""The study's tables from episode records, as Markdown and CSV."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+__all__ = ["tts_table", "inside_outside_table", "fidelity_table", "to_markdown", "to_csv", "group_tts"]
+
+Table = tuple[list[str], list[list[Any]]]
+
+
+def group_tts(records: Iterable[dict[str, Any]], key: str = "tts_h") -> dict[tuple[str, str], dict[int, float]]:
+    """{(plant, controller): {seed: value}} over the records that did not fail."""
+    out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
+    for r in records:
+        if r.get("status") == "failed":
+            continue
+        out[(r["plant"], r["controller"])][int(r["seed"])] = float(r[key])
+    return out
+
+
+def _mean(values: Sequence[float]) -> float:
+    return sum(values) / len(values) if values else math.nan
+
+
+def tts_table(records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str]) -> Table:
+    """Table II: TTS [h] per seed and mean, with the improvement against NPC."""
+    by = group_tts(records)
+    seeds = sorted({s for (p, _), v in by.items() if p == plant for s in v})
+    header = ["controller", *[str(s) for s in seeds], "mean"]
+    rows = []
+    base = by.get((plant, "npc"), {})
+    for c in controllers:
+        values = by.get((plant, c))
+        if not values:
+            continue
+        row: list[Any] = [c]
+        for s in seeds:
+            v = values.get(s, math.nan)
+            if c != "npc" and s in base and math.isfinite(v):
+                row.append(f"{v:.0f} ({100 * (1 - v / base[s]):.1f}%)")
+            else:
+                row.append(f"{v:.0f}")
+        mean = _mean([values[s] for s in seeds if s in values])
+        base_mean = _mean([base[s] for s in seeds if s in base])
+        if c != "npc" and math.isfinite(base_mean):
+            row.append(f"{mean:.0f} ({100 * (1 - mean / base_mean):.1f}%)")
+        else:
+            row.append(f"{mean:.0f}")
+        rows.append(row)
+    return header, rows
+
+
+def inside_outside_table(records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str]) -> Table:
+    """Table III: mean TTS inside, outside and total [h] per controller."""
+    inside, outside, total = (group_tts(records, k) for k in ("tts_inside_h", "tts_outside_h", "tts_h"))
+    header = ["controller", "TTS inside [h]", "TTS outside [h]", "TTS [h]"]
+    rows = []
+    for c in controllers:
+        if (plant, c) not in total:
+            continue
+        rows.append(
+            [c]
+            + [f"{_mean(list(d[(plant, c)].values())):.0f}" for d in (inside, outside, total)]
+        )
+    return header, rows
+
+
+def fidelity_table(records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str]) -> Table:
+    """Macro vs micro: mean TTS per controller and plant, each plant's ranking, and agreement."""
+    by = group_tts(records)
+    present = [p for p in plants if any((p, c) in by for c in controllers)]
+    means = {(p, c): _mean(list(by[(p, c)].values())) for p in present for c in controllers if (p, c) in by}
+    ranks: dict[str, dict[str, int]] = {}
+    for p in present:
+        ordered = sorted((c for c in controllers if (p, c) in means), key=lambda c: means[(p, c)])
+        ranks[p] = {c: i + 1 for i, c in enumerate(ordered)}
+    header = ["controller", *[f"{p} TTS [h]" for p in present], *[f"{p} rank" for p in present]]
+    rows = []
+    for c in controllers:
+        if not any((p, c) in means for p in present):
+            continue
+        rows.append(
+            [c]
+            + [f"{means[(p, c)]:.0f}" if (p, c) in means else "-" for p in present]
+            + [str(ranks[p].get(c, "-")) for p in present]
+        )
+    if len(present) >= 2:
+        common = [c for c in controllers if all(c in ranks[p] for p in present)]
+        orders = {p: sorted(common, key=lambda c, p=p: ranks[p][c]) for p in present}
+        agree = len({tuple(o) for o in orders.values()}) == 1
+        rows.append(["ranking agrees", *[""] * len(present), *[("yes" if agree else "no")] * len(present)])
+    return header, rows
+
+
+def to_markdown(table: Table, title: str | None = None) -> str:
+    header, rows = table
+    lines = [f"**{title}**", ""] if title else []
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "|".join("---" for _ in header) + "|")
+    lines += ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(table: Table) -> str:
+    header, rows = table
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buf.getvalue()
