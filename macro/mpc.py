@@ -1,0 +1,511 @@
+"""A CasADi MPC reference controller on the NTM, and a bang-bang baseline.
+
+The prediction model is the macro plant's own transition, :func:`macro.ntm.ntm_substep`,
+evaluated through :func:`macro.ops.casadi_ops` (smoothed min/max so IPOPT sees a
+differentiable problem): one source of truth for the simulator and the controller.
+
+Aggregation. The action is homogeneous (one rate for every meter per cycle), so the
+prediction lumps the meters into one: one feeder queue Q = sum of the meter queues, a total
+metering rate M r (M meters at r veh/h each) and a total entry capacity M E
+(:func:`aggregate_region_model`). This is exact as long as every meter has a queue at least
+as long as what it may release in a sub-step (then sum_m min(Q_m, r dt) = min(sum Q_m, M r dt));
+it over-predicts the inflow when some queues are empty and others are not (the plant's trip
+draws put slightly different arrivals on each feeder). The prediction state is three numbers:
+accumulation N, total feeder queue Q and inner backlog B [veh].
+
+State estimation (:func:`estimate_state`) uses only the shared :class:`Observation`, so the
+same controller runs on the micro plant: N = ``accumulation_veh``, Q = the sum of
+``feeder_queue_veh`` (incl. the virtual queue), and the inner backlog, which no plant
+observes, from conservation of vehicles, B = max(0, generated - finished - N - Q). On the
+macro plant that is exact; on the micro plant it holds the endogenous trips that wait to be
+inserted (and any counting mismatch of the plant, clipped at zero).
+
+Forecast. The controller knows the scenario's demand *definition* (:class:`DemandProfile`):
+the expected endogenous (q22) and exogenous (q12) arrivals in every prediction sub-step. It
+does not know the replication's sampled trips. ``forecast="noisy"`` multiplies the expected
+arrivals of each future control cycle and OD class by a lognormal factor with mean 1, drawn
+once per episode from ``replication_rng(scenario, forecast_seed, "mpc-forecast")``: the
+forecaster's error about a given cycle stays the same from one solve to the next.
+
+Optimal control problem, built once per scenario as one :class:`casadi.Opti` (multiple
+shooting over control cycles; each shooting interval integrates the cycle's sub-steps of the
+NTM): minimise the vehicle-hours (inside, incl. the inner backlog, plus outside) over the
+horizon plus ``rate_change_penalty_veh_h`` times the sum of squared rate changes, each as a
+fraction of the range [min, max]; subject to the NTM and min <= r <= max. Solved each cycle
+with a warm start from the previous plan shifted by one cycle. A failed or timed-out solve
+never stops an episode: the controller applies the previous plan's next move, and once no
+plan is left a PI law that runs in the shadow from the start of the episode; both fallbacks
+are counted in :meth:`MPCController.info`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from macro.ntm import RegionModel, default_region_model, ntm_substep
+from macro.ops import NUMPY_OPS, ArrayOps, casadi_ops
+from perimeter_dual.controllers.basic import PIController, pi_gains_from_mfd
+from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rng
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.types import Observation
+
+__all__ = [
+    "AggregateState",
+    "BangBangController",
+    "MPCController",
+    "MPCOptions",
+    "MPCPlan",
+    "aggregate_region_model",
+    "cycle_transition",
+    "estimate_state",
+    "forecast_arrivals",
+    "horizon_cost",
+]
+
+_FORECASTS = ("perfect", "noisy")
+#: IPOPT return statuses that count as a usable solution.
+_SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: Vehicles per unit of the scaled state variables (IPOPT converges better on O(1) numbers).
+_STATE_SCALE_VEH = 1000.0
+
+
+@dataclass(frozen=True)
+class MPCOptions:
+    """Options of :class:`MPCController`.
+
+    ``horizon_cycles``: prediction horizon [control cycles]. ``substep_s``: prediction
+    sub-step [s] (must divide the control cycle; the macro plant's default is 12 s).
+    ``rate_change_penalty_veh_h``: vehicle-hours charged for a change of the rate across the
+    whole range [min, max] (quadratic; the first move is compared with the rate applied in
+    the previous cycle). ``forecast``: "perfect" (the demand profile's expected arrivals) or
+    "noisy". ``forecast_noise_sigma``: standard deviation of the lognormal forecast factor.
+    ``forecast_seed``: seed of the forecast noise. ``smoothing``: width of the smoothed
+    min/max of :func:`macro.ops.casadi_ops` (in the units of the compared quantities: veh per
+    sub-step for the flows, 1 for the receiving fraction, veh/h for the MFD).
+    ``max_iter``: IPOPT iteration limit. ``tolerance``: IPOPT ``tol``.
+    ``max_wall_time_s``: IPOPT wall-clock limit per solve [s]. ``warm_start``: start each
+    solve from the previous plan shifted by a cycle (else from a constant mid-range rate).
+    """
+
+    horizon_cycles: int = 20
+    substep_s: float = 12.0
+    rate_change_penalty_veh_h: float = 5.0
+    forecast: str = "perfect"
+    forecast_noise_sigma: float = 0.2
+    forecast_seed: int = 0
+    smoothing: float = 0.1
+    max_iter: int = 200
+    tolerance: float = 1e-6
+    max_wall_time_s: float = 2.0
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.horizon_cycles, bool) or not isinstance(self.horizon_cycles, int) or self.horizon_cycles < 1:
+            raise ValueError(f"MPCOptions.horizon_cycles must be an integer >= 1; got {self.horizon_cycles!r}")
+        for name in ("substep_s", "smoothing", "tolerance", "max_wall_time_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"MPCOptions.{name} must be a finite number > 0; got {value!r}")
+        for name in ("rate_change_penalty_veh_h", "forecast_noise_sigma"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"MPCOptions.{name} must be a finite number >= 0; got {value!r}")
+        if self.forecast not in _FORECASTS:
+            raise ValueError(f"MPCOptions.forecast must be one of {_FORECASTS}; got {self.forecast!r}")
+        if isinstance(self.max_iter, bool) or not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise ValueError(f"MPCOptions.max_iter must be an integer >= 1; got {self.max_iter!r}")
+        if isinstance(self.forecast_seed, bool) or not isinstance(self.forecast_seed, int) or self.forecast_seed < 0:
+            raise ValueError(f"MPCOptions.forecast_seed must be an integer >= 0; got {self.forecast_seed!r}")
+        if not isinstance(self.warm_start, bool):
+            raise ValueError(f"MPCOptions.warm_start must be a bool; got {self.warm_start!r}")
+
+
+@dataclass(frozen=True)
+class AggregateState:
+    """The prediction state [veh]: accumulation N, total feeder queue Q, inner backlog B."""
+
+    accumulation_veh: float
+    feeder_queue_veh: float
+    inner_backlog_veh: float
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.accumulation_veh, self.feeder_queue_veh, self.inner_backlog_veh])
+
+
+@dataclass(frozen=True)
+class MPCPlan:
+    """One solve: the planned rate per meter for each cycle of the horizon [veh/h].
+
+    ``predicted_cost_veh_h``: the optimiser's objective (vehicle-hours + rate-change penalty)
+    under the smoothed model. ``status``: IPOPT's return status (or the exception text).
+    ``solve_s``: wall time of the solve incl. setting parameters [s].
+    """
+
+    rates_veh_h: np.ndarray
+    predicted_cost_veh_h: float
+    status: str
+    success: bool
+    iterations: int
+    solve_s: float
+
+
+def aggregate_region_model(model: RegionModel, n_feeders: int) -> RegionModel:
+    """The region with its ``n_feeders`` meters lumped into one (total entry capacity M E)."""
+    if n_feeders < 1:
+        raise ValueError(f"n_feeders must be >= 1; got {n_feeders}")
+    return replace(model, entry_capacity_veh_h=model.entry_capacity_veh_h * n_feeders)
+
+
+def estimate_state(observation: Observation) -> AggregateState:
+    """Map an observation to the aggregate NTM state (see the module docstring)."""
+    n = max(float(np.sum(observation.accumulation_veh)), 0.0)
+    q = max(float(np.sum(observation.feeder_queue_veh)), 0.0)
+    present = float(observation.trips_generated_veh) - float(observation.trips_finished_veh)
+    b = max(present - n - q, 0.0)
+    return AggregateState(accumulation_veh=n, feeder_queue_veh=q, inner_backlog_veh=b)
+
+
+def forecast_arrivals(
+    profile: DemandProfile, time_s: float, horizon_cycles: int, substep_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Expected arrivals per prediction sub-step from ``time_s`` on [veh].
+
+    Returns (endogenous (H, S), exogenous summed over the feeders (H, S)) with H cycles of S
+    sub-steps each.
+    """
+    s = profile.scenario
+    per_cycle = round(s.control_cycle_s / substep_s)
+    edges = time_s + np.arange(horizon_cycles * per_cycle + 1) * substep_s
+    cumulative = profile.cumulative(edges)
+    arrivals = np.diff(cumulative, axis=0)
+    endo = arrivals[:, OD_CLASSES.index("22")].reshape(horizon_cycles, per_cycle)
+    exo = arrivals[:, OD_CLASSES.index("12")].reshape(horizon_cycles, per_cycle)
+    return endo, exo
+
+
+def cycle_transition(
+    state: tuple[Any, Any, Any],
+    total_rate_veh_h: Any,
+    endogenous_arrivals_veh: Any,
+    exogenous_arrivals_veh: Any,
+    substep_s: float,
+    aggregate_model: RegionModel,
+    ops: ArrayOps = NUMPY_OPS,
+) -> tuple[tuple[Any, Any, Any], Any]:
+    """One control cycle of the aggregate NTM: ``ntm_substep`` once per sub-step.
+
+    ``state`` = (N, Q, B) [veh]; ``total_rate_veh_h`` = M r [veh/h]; the arrivals are indexable
+    by sub-step (length S). Returns the next state and the vehicle-hours of the cycle [veh h].
+    Works with numpy floats (``NUMPY_OPS``) and CasADi symbols (``casadi_ops``).
+    """
+    n, q, b = state
+    vehicle_hours: Any = 0.0
+    for k in range(int(endogenous_arrivals_veh.shape[0])):
+        out = ntm_substep(
+            n,
+            q,
+            b,
+            endogenous_arrivals_veh[k],
+            exogenous_arrivals_veh[k],
+            total_rate_veh_h,
+            substep_s,
+            aggregate_model,
+            ops,
+        )
+        n, q, b = out.accumulation_veh, out.feeder_queue_veh, out.inner_backlog_veh
+        vehicle_hours = vehicle_hours + out.vehicle_hours_inside + out.vehicle_hours_outside
+    return (n, q, b), vehicle_hours
+
+
+def horizon_cost(
+    state: AggregateState,
+    rates_veh_h: np.ndarray,
+    endogenous_arrivals_veh: np.ndarray,
+    exogenous_arrivals_veh: np.ndarray,
+    *,
+    scenario: Scenario,
+    model: RegionModel,
+    options: MPCOptions,
+    previous_rate_veh_h: float,
+    ops: ArrayOps = NUMPY_OPS,
+) -> float:
+    """The MPC objective of a rate sequence (one per-meter rate [veh/h] per cycle), in numpy.
+
+    The same objective the optimiser minimises, evaluated exactly (``NUMPY_OPS``): used to
+    check a plan against brute force and to compare plans.
+    """
+    rates = np.asarray(rates_veh_h, dtype=float)
+    agg = aggregate_region_model(model, scenario.n_feeders)
+    x: tuple[Any, Any, Any] = (state.accumulation_veh, state.feeder_queue_veh, state.inner_backlog_veh)
+    total = 0.0
+    for k, rate in enumerate(rates):
+        x, vh = cycle_transition(
+            x,
+            scenario.n_feeders * float(rate),
+            endogenous_arrivals_veh[k],
+            exogenous_arrivals_veh[k],
+            options.substep_s,
+            agg,
+            ops,
+        )
+        total += float(vh)
+    span = scenario.max_rate_veh_h - scenario.min_rate_veh_h
+    changes = np.diff(np.concatenate([[previous_rate_veh_h], rates])) / span
+    return total + options.rate_change_penalty_veh_h * float(np.sum(changes**2))
+
+
+class MPCController:
+    """Receding-horizon MPC on the aggregate NTM (Controller protocol; name "mpc").
+
+    ``model``: the region model the prediction uses (the default placeholder model when
+    None; pass the calibrated one, or a mismatched one, on purpose). ``options``: see
+    :class:`MPCOptions`. The optimisation problem is built in :meth:`reset` (once per
+    scenario; a later reset with the same scenario reuses it).
+    """
+
+    name = "mpc"
+
+    def __init__(self, *, model: RegionModel | None = None, options: MPCOptions | None = None):
+        self.model = model if model is not None else default_region_model()
+        self.options = options if options is not None else MPCOptions()
+        self._built_for: Scenario | None = None
+        self.scenario: Scenario | None = None
+
+    # -- episode ----------------------------------------------------------------------------
+    def reset(self, scenario: Scenario) -> None:
+        o = self.options
+        ratio = scenario.control_cycle_s / o.substep_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"MPCOptions.substep_s ({o.substep_s} s) must divide the control cycle ({scenario.control_cycle_s} s)"
+            )
+        self.scenario = scenario
+        self.substeps_per_cycle = round(ratio)
+        self.profile = DemandProfile(scenario)
+        if self._built_for != scenario:
+            self._build(scenario)
+            self._built_for = scenario
+        if o.forecast == "noisy" and o.forecast_noise_sigma > 0:
+            rng = replication_rng(scenario, o.forecast_seed, "mpc-forecast")
+            sigma = o.forecast_noise_sigma
+            self._forecast_factor = rng.lognormal(
+                -0.5 * sigma**2, sigma, (scenario.n_control_cycles + o.horizon_cycles, 2)
+            )
+        else:
+            self._forecast_factor = None
+        self._pi = PIController(pi_gains_from_mfd(self.model.critical_accumulation_veh, scenario.control_cycle_s))
+        self._pi.reset(scenario)
+        self._previous_rate_veh_h = scenario.max_rate_veh_h
+        self._plan: np.ndarray | None = None  # the last successful plan [veh/h per meter]
+        self._plan_age = 0  # cycles since that plan was computed
+        self._warm_x: np.ndarray | None = None
+        self._warm_u: np.ndarray | None = None
+        self.solve_times_s: list[float] = []
+        self.iterations: list[int] = []
+        self.statuses: dict[str, int] = {}
+        self.fallback_previous_plan = 0
+        self.fallback_pi = 0
+        self.last_plan: MPCPlan | None = None
+
+    # -- the optimal control problem, built once ----------------------------------------
+    def _build(self, scenario: Scenario) -> None:
+        import casadi as ca
+
+        o = self.options
+        h, s_per = o.horizon_cycles, self.substeps_per_cycle
+        m = scenario.n_feeders
+        low, high = scenario.min_rate_veh_h, scenario.max_rate_veh_h
+        agg = aggregate_region_model(self.model, m)
+        ops = casadi_ops(o.smoothing)
+
+        # ---- one shooting interval: a control cycle of the NTM as a CasADi function ----
+        x_sym = ca.SX.sym("x", 3)  # N, Q, B [veh]
+        rate_sym = ca.SX.sym("rate_veh_h")  # per meter
+        endo_sym = ca.SX.sym("endo_veh", s_per)
+        exo_sym = ca.SX.sym("exo_veh", s_per)
+        x_next, vehicle_hours = cycle_transition(
+            (x_sym[0], x_sym[1], x_sym[2]), m * rate_sym, endo_sym, exo_sym, o.substep_s, agg, ops
+        )
+        cycle = ca.Function(
+            "ntm_cycle",
+            [x_sym, rate_sym, endo_sym, exo_sym],
+            [ca.vertcat(*x_next), vehicle_hours],
+            ["x", "rate_veh_h", "endo_veh", "exo_veh"],
+            ["x_next", "vehicle_hours"],
+        )
+
+        opti = ca.Opti()
+        # ---- decision variables (scaled: state in kveh, rate as a fraction of [min, max]) ----
+        x_scaled = opti.variable(3, h + 1)
+        u = opti.variable(1, h)
+        rate = low + (high - low) * u
+
+        # ---- parameters: current state, demand forecast, last applied rate ----
+        p_x0 = opti.parameter(3)
+        p_endo = opti.parameter(s_per, h)
+        p_exo = opti.parameter(s_per, h)
+        p_u_prev = opti.parameter()
+
+        # ---- dynamics (multiple shooting over control cycles) and objective ----
+        tts: Any = 0
+        for k in range(h):
+            step = cycle(
+                x=_STATE_SCALE_VEH * x_scaled[:, k], rate_veh_h=rate[k], endo_veh=p_endo[:, k], exo_veh=p_exo[:, k]
+            )
+            opti.subject_to(x_scaled[:, k + 1] == step["x_next"] / _STATE_SCALE_VEH)
+            tts = tts + step["vehicle_hours"]
+        rate_changes = ca.diff(ca.horzcat(p_u_prev, u), 1, 1)
+        objective = tts + o.rate_change_penalty_veh_h * ca.sumsqr(rate_changes)
+        opti.minimize(objective / _STATE_SCALE_VEH)
+
+        # ---- constraints: initial state, rate bounds ----
+        opti.subject_to(x_scaled[:, 0] == p_x0 / _STATE_SCALE_VEH)
+        opti.subject_to(opti.bounded(0.0, u, 1.0))
+
+        # ---- solver ----
+        opti.solver(
+            "ipopt",
+            {"print_time": False, "error_on_fail": False},
+            {
+                "print_level": 0,
+                "sb": "yes",
+                "max_iter": o.max_iter,
+                "tol": o.tolerance,
+                "max_wall_time": o.max_wall_time_s,
+            },
+        )
+        self._opti = opti
+        self._x_scaled, self._u = x_scaled, u
+        self._p_x0, self._p_endo, self._p_exo, self._p_u_prev = p_x0, p_endo, p_exo, p_u_prev
+        self._objective = objective
+        self._cycle = cycle
+
+    # -- control ----------------------------------------------------------------------------
+    def plan(self, observation: Observation) -> MPCPlan:
+        """Solve the optimal control problem from this observation (does not advance the episode)."""
+        if self.scenario is None:
+            raise RuntimeError("reset() the controller before use")
+        s, o = self.scenario, self.options
+        low, high = s.min_rate_veh_h, s.max_rate_veh_h
+        start = time.perf_counter()
+        state = estimate_state(observation)
+        endo, exo = forecast_arrivals(self.profile, float(observation.time_s), o.horizon_cycles, o.substep_s)
+        if self._forecast_factor is not None:
+            cycle0 = round(float(observation.time_s) / s.control_cycle_s)
+            factor = self._forecast_factor[cycle0 : cycle0 + o.horizon_cycles]
+            endo, exo = endo * factor[:, :1], exo * factor[:, 1:]
+        opti = self._opti
+        opti.set_value(self._p_x0, state.as_array())
+        opti.set_value(self._p_endo, endo.T)
+        opti.set_value(self._p_exo, exo.T)
+        opti.set_value(self._p_u_prev, (self._previous_rate_veh_h - low) / (high - low))
+        x0 = state.as_array()[:, None] / _STATE_SCALE_VEH
+        if o.warm_start and self._warm_x is not None and self._warm_u is not None:
+            x_init = np.hstack([x0, self._warm_x[:, 2:], self._warm_x[:, -1:]])
+            u_init = np.hstack([self._warm_u[1:], self._warm_u[-1:]])
+        else:
+            x_init = np.repeat(x0, o.horizon_cycles + 1, axis=1)
+            u_init = np.full(o.horizon_cycles, 0.5)
+        opti.set_initial(self._x_scaled, x_init)
+        opti.set_initial(self._u, u_init)
+        try:
+            sol = opti.solve_limited()
+            stats = opti.stats()
+            status = str(stats.get("return_status", "unknown"))
+            iterations = int(stats.get("iter_count", -1))
+            u_opt = np.atleast_1d(np.asarray(sol.value(self._u), dtype=float)).ravel()
+            x_opt = np.asarray(sol.value(self._x_scaled), dtype=float).reshape(3, o.horizon_cycles + 1)
+            cost = float(sol.value(self._objective))
+            success = status in _SUCCESS and bool(np.all(np.isfinite(u_opt)))
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN, ...)
+            status, iterations, success = f"error: {exc}".splitlines()[0][:200], -1, False
+            u_opt = np.full(o.horizon_cycles, np.nan)
+            x_opt, cost = None, math.nan
+        elapsed = time.perf_counter() - start
+        if success:
+            self._warm_x, self._warm_u = x_opt, u_opt
+        rates = low + (high - low) * np.clip(u_opt, 0.0, 1.0)
+        return MPCPlan(
+            rates_veh_h=rates,
+            predicted_cost_veh_h=cost,
+            status=status,
+            success=success,
+            iterations=iterations,
+            solve_s=elapsed,
+        )
+
+    def act(self, observation: Observation) -> np.ndarray:
+        if self.scenario is None:
+            raise RuntimeError("reset() the controller before act()")
+        s = self.scenario
+        pi_rates = self._pi.act(observation)  # the shadow PI keeps its state current every cycle
+        result = self.plan(observation)
+        self.last_plan = result
+        self.solve_times_s.append(result.solve_s)
+        self.iterations.append(result.iterations)
+        self.statuses[result.status] = self.statuses.get(result.status, 0) + 1
+        if result.success:
+            self._plan, self._plan_age = result.rates_veh_h, 0
+            rate = float(result.rates_veh_h[0])
+        elif self._plan is not None and self._plan_age + 1 < len(self._plan):
+            self._plan_age += 1
+            self.fallback_previous_plan += 1
+            rate = float(self._plan[self._plan_age])
+        else:
+            self._plan = None
+            self.fallback_pi += 1
+            rate = float(np.mean(pi_rates))
+        rate = float(np.clip(rate, s.min_rate_veh_h, s.max_rate_veh_h))
+        self._previous_rate_veh_h = rate
+        return np.full(s.n_feeders, rate)
+
+    def info(self) -> dict[str, Any]:
+        """Solve statistics and fallback counts of the episode (collected by the runner)."""
+        times_ms = np.asarray(self.solve_times_s) * 1000.0 if self.solve_times_s else np.zeros(0)
+        iters = [i for i in self.iterations if i >= 0]
+        return {
+            "horizon_cycles": self.options.horizon_cycles,
+            "forecast": self.options.forecast,
+            "solves": len(self.solve_times_s),
+            "solver_failures": self.fallback_previous_plan + self.fallback_pi,
+            "fallback_previous_plan": self.fallback_previous_plan,
+            "fallback_pi": self.fallback_pi,
+            "solve_ms_median": float(np.median(times_ms)) if times_ms.size else math.nan,
+            "solve_ms_p95": float(np.percentile(times_ms, 95)) if times_ms.size else math.nan,
+            "solve_ms_max": float(np.max(times_ms)) if times_ms.size else math.nan,
+            "iterations_mean": float(np.mean(iters)) if iters else math.nan,
+            "statuses": dict(self.statuses),
+        }
+
+
+class BangBangController:
+    """Greedy bang-bang gating: the upper rate bound while N is below a threshold, the lower above.
+
+    ``threshold_veh``: the accumulation at which the meters switch [veh] (None = the model's
+    critical accumulation, the MFD's peak). ``model``: where that default comes from.
+    """
+
+    name = "bang-bang"
+
+    def __init__(self, *, threshold_veh: float | None = None, model: RegionModel | None = None):
+        if threshold_veh is not None and not (
+            isinstance(threshold_veh, (int, float)) and math.isfinite(threshold_veh) and threshold_veh > 0
+        ):
+            raise ValueError(f"BangBangController.threshold_veh must be a finite number > 0 veh; got {threshold_veh!r}")
+        if threshold_veh is None:
+            threshold_veh = (model if model is not None else default_region_model()).critical_accumulation_veh
+        self.threshold_veh = float(threshold_veh)
+
+    def reset(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+
+    def act(self, observation: Observation) -> np.ndarray:
+        s = self.scenario
+        n = np.asarray(observation.accumulation_veh, dtype=float)
+        rate = np.where(n < self.threshold_veh, s.max_rate_veh_h, s.min_rate_veh_h)
+        return np.repeat(np.asarray(rate)[..., None], s.n_feeders, axis=-1)
