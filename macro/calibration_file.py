@@ -23,7 +23,13 @@ from typing import Any
 from macro.ntm import RegionModel
 from perimeter_dual.core.scenario import Scenario
 
-__all__ = ["CALIBRATION_FORMAT", "CALIBRATION_FORMAT_VERSION", "read_calibration", "write_calibration", "load_region_model"]
+__all__ = [
+    "CALIBRATION_FORMAT",
+    "CALIBRATION_FORMAT_VERSION",
+    "load_region_model",
+    "read_calibration",
+    "write_calibration",
+]
 
 CALIBRATION_FORMAT = "perimeter-dual-calibration"
 CALIBRATION_FORMAT_VERSION = 1

@@ -7,6 +7,7 @@ G(N) times the average trip length, which the region model holds.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar, Protocol, runtime_checkable
@@ -16,12 +17,12 @@ import numpy as np
 from macro.ops import NUMPY_OPS, ArrayOps
 
 __all__ = [
+    "GEROLIMINIS_2013",
     "MFD",
     "CubicMFD",
-    "TrapezoidMFD",
     "PiecewiseLinearMFD",
+    "TrapezoidMFD",
     "mfd_from_dict",
-    "GEROLIMINIS_2013",
 ]
 
 
@@ -103,7 +104,9 @@ class CubicMFD:
     def scaled(self, accumulation_factor: float, completion_factor: float) -> CubicMFD:
         """The same shape with N stretched by one factor and G by another."""
         s, g = accumulation_factor, completion_factor
-        return CubicMFD(a1=self.a1 * g / s, a2=self.a2 * g / s**2, a3=self.a3 * g / s**3, floor_veh_h=self.floor_veh_h * g)
+        return CubicMFD(
+            a1=self.a1 * g / s, a2=self.a2 * g / s**2, a3=self.a3 * g / s**3, floor_veh_h=self.floor_veh_h * g
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return {"form": self.form, **asdict(self)}
@@ -128,11 +131,20 @@ class TrapezoidMFD:
     floor_veh_h: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("free_flow_slope_per_h", "capacity", "jam_accumulation_veh", "congested_slope_per_h", "smoothing_veh_h"):
+        for name in (
+            "free_flow_slope_per_h",
+            "capacity",
+            "jam_accumulation_veh",
+            "congested_slope_per_h",
+            "smoothing_veh_h",
+        ):
             _positive(f"TrapezoidMFD.{name}", getattr(self, name))
         if not (math.isfinite(self.floor_veh_h) and 0 <= self.floor_veh_h < self.capacity):
             raise ValueError(f"TrapezoidMFD.floor_veh_h must be in [0, capacity); got {self.floor_veh_h!r}")
-        if self.capacity / self.free_flow_slope_per_h >= self.jam_accumulation_veh - self.capacity / self.congested_slope_per_h:
+        if (
+            self.capacity / self.free_flow_slope_per_h
+            >= self.jam_accumulation_veh - self.capacity / self.congested_slope_per_h
+        ):
             raise ValueError("TrapezoidMFD: the free-flow and congested branches overlap (capacity too high)")
 
     def _smin(self, a: Any, b: Any, ops: ArrayOps) -> Any:
@@ -180,7 +192,7 @@ class PiecewiseLinearMFD:
             raise ValueError("PiecewiseLinearMFD needs >= 2 knots with as many N as G values")
         if n[0] != 0.0 or g[0] != 0.0:
             raise ValueError("PiecewiseLinearMFD must start at (0, 0)")
-        if any(b <= a for a, b in zip(n, n[1:])):
+        if any(b <= a for a, b in itertools.pairwise(n)):
             raise ValueError("PiecewiseLinearMFD.accumulation_knots_veh must increase strictly")
         if any((not math.isfinite(x)) or x < 0 for x in g):
             raise ValueError("PiecewiseLinearMFD.completion_knots_veh_h must be finite and >= 0")

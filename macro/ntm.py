@@ -30,7 +30,7 @@ from typing import Any
 from macro.mfd import GEROLIMINIS_2013, MFD, CubicMFD, mfd_from_dict
 from macro.ops import NUMPY_OPS, ArrayOps
 
-__all__ = ["RegionModel", "NTMStep", "ntm_substep", "default_region_model"]
+__all__ = ["NTMStep", "RegionModel", "default_region_model", "ntm_substep"]
 
 
 @dataclass(frozen=True)

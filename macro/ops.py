@@ -8,12 +8,13 @@ sees a differentiable problem.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ArrayOps", "NUMPY_OPS", "casadi_ops"]
+__all__ = ["NUMPY_OPS", "ArrayOps", "casadi_ops"]
 
 
 @dataclass(frozen=True)

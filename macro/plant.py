@@ -17,7 +17,7 @@ from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rn
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation, PlantSummary, validate_action
 
-__all__ = ["MacroOptions", "BatchMacroPlant", "MacroPlant"]
+__all__ = ["BatchMacroPlant", "MacroOptions", "MacroPlant"]
 
 #: Vehicles left in the macro plant below which an episode counts as finished (the fluid model
 #: keeps fractions of vehicles; half a vehicle rounds to none).
@@ -144,8 +144,13 @@ class BatchMacroPlant:
         if metering_rate_veh_h is None:
             effective = np.full((b, s.n_feeders), self.model.entry_capacity_veh_h)
         else:
+            rate, _ = validate_action(metering_rate_veh_h, s)
+            if rate.ndim > 2 or (rate.ndim == 2 and rate.shape[0] not in (1, b)):
+                raise ValueError(
+                    f"metering_rate_veh_h must have shape ({s.n_feeders},) or ({b}, {s.n_feeders}); got {rate.shape}"
+                )
             raw = np.broadcast_to(np.asarray(metering_rate_veh_h, dtype=float), (b, s.n_feeders))
-            rate, _ = validate_action(raw, s)
+            rate = np.broadcast_to(rate, (b, s.n_feeders))
             self.clipped_actions += np.count_nonzero(
                 (raw < s.min_rate_veh_h - 1e-9) | (raw > s.max_rate_veh_h + 1e-9), axis=1
             )
@@ -158,7 +163,14 @@ class BatchMacroPlant:
             endo, exo = self._endo[:, k], self._exo[:, k]
             production_cycle += self.model.production_veh_km_h(self.accumulation) * factor
             out = ntm_substep(
-                self.accumulation, self.queue, self.inner_backlog, endo, exo, effective, dt, self.model,
+                self.accumulation,
+                self.queue,
+                self.inner_backlog,
+                endo,
+                exo,
+                effective,
+                dt,
+                self.model,
                 completion_factor=factor,
             )
             self.accumulation = np.maximum(out.accumulation_veh, 0.0)
@@ -171,8 +183,10 @@ class BatchMacroPlant:
             self.tts_outside_h += out.vehicle_hours_outside
         self.cycle += 1
         remaining = self.remaining_veh
-        newly = (~self.finished) & (self.cycle * self.substeps_per_cycle > self._last_arrival_substep) & (
-            remaining < REMAINING_TOLERANCE_VEH
+        newly = (
+            (~self.finished)
+            & (self.cycle * self.substeps_per_cycle > self._last_arrival_substep)
+            & (remaining < REMAINING_TOLERANCE_VEH)
         )
         self.finish_time_s[newly] = self.time_s
         self.finished |= newly
@@ -211,7 +225,10 @@ class BatchMacroPlant:
                     clipped_actions=int(self.clipped_actions[i]),
                     teleports={},
                     status=status,
-                    extra={"remaining_veh": float(self.remaining_veh[i]), "inner_backlog_veh": float(self.inner_backlog[i])},
+                    extra={
+                        "remaining_veh": float(self.remaining_veh[i]),
+                        "inner_backlog_veh": float(self.inner_backlog[i]),
+                    },
                 )
             )
         return out

@@ -15,7 +15,7 @@ from typing import Any
 
 from perimeter_dual.core.scenario import Scenario
 
-__all__ = ["main", "build_parser"]
+__all__ = ["build_parser", "main"]
 
 
 def _positive_float(name: str):
@@ -53,10 +53,22 @@ def _workers(text: str) -> int:
 
 def _add_scenario_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario")
-    g.add_argument("--demand-scale", type=_positive_float("--demand-scale"), default=None, help="multiplies both demand totals (default: the scenario's)")
-    g.add_argument("--peakedness", type=_positive_float("--peakedness"), default=None, help="r of the weights r^[0..4..0] (default 2)")
+    g.add_argument(
+        "--demand-scale",
+        type=_positive_float("--demand-scale"),
+        default=None,
+        help="multiplies both demand totals (default: the scenario's)",
+    )
+    g.add_argument(
+        "--peakedness",
+        type=_positive_float("--peakedness"),
+        default=None,
+        help="r of the weights r^[0..4..0] (default 2)",
+    )
     g.add_argument("--grid-blocks", type=int, default=None, help="blocks per side of the region (default 5)")
-    g.add_argument("--calibration", type=str, default=None, help="calibration file for the macro model and PI set-point")
+    g.add_argument(
+        "--calibration", type=str, default=None, help="calibration file for the macro model and PI set-point"
+    )
 
 
 def _scenario_from(args: argparse.Namespace) -> Scenario:
@@ -87,7 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--plant", choices=PLANTS, default="macro")
     ev.add_argument("--controller", choices=CONTROLLERS, nargs="+", default=["pi"], help="one or more controllers")
     ev.add_argument("--seeds", type=_seed, nargs="+", default=[1, 2, 3])
-    ev.add_argument("--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]")
+    ev.add_argument(
+        "--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]"
+    )
     ev.add_argument("--workers", type=_workers, default=1, help="parallel worker processes")
     ev.add_argument("--json", action="store_true", help="one JSON object per episode on stdout")
     ev.add_argument("--series", action="store_true", help="with --json: include the time series")
@@ -98,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--profile", choices=("quick", "full"), default="quick")
     cmp_.add_argument("--plants", choices=PLANTS, nargs="+", default=None, help="default: every plant installed")
     cmp_.add_argument("--controllers", choices=CONTROLLERS, nargs="+", default=list(CONTROLLERS))
-    cmp_.add_argument("--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]")
+    cmp_.add_argument(
+        "--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]"
+    )
     cmp_.add_argument("--workers", type=_workers, default=2)
     _add_scenario_options(cmp_)
 
@@ -108,7 +124,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _print_table(records: Sequence[dict[str, Any]]) -> None:
-    cols = ["plant", "controller", "seed", "tts_h", "tts_inside_h", "tts_outside_h", "trips_generated", "trips_completed", "teleports", "status"]
+    cols = [
+        "plant",
+        "controller",
+        "seed",
+        "tts_h",
+        "tts_inside_h",
+        "tts_outside_h",
+        "trips_generated",
+        "trips_completed",
+        "teleports",
+        "status",
+    ]
     print(" ".join(f"{c:>15s}" for c in cols))
     for r in records:
         cells = []
@@ -144,7 +171,11 @@ def _dispatch(args: argparse.Namespace) -> int:
         ]
 
         def progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
-            print(f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.get('tts_h', float('nan')):.0f} h", file=sys.stderr, flush=True)
+            print(
+                f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.get('tts_h', float('nan')):.0f} h",
+                file=sys.stderr,
+                flush=True,
+            )
 
         records = run_specs(specs, workers=args.workers, on_done=progress)
         if args.json:
@@ -177,7 +208,10 @@ def _dispatch(args: argparse.Namespace) -> int:
         store = ResultStore(args.folder / "store")
         records = store.records()
         if not records:
-            raise ValueError(f"no stored results under {args.folder / 'store'}; run `perimeter-dual compare --out {args.folder}` first")
+            raise ValueError(
+                f"no stored results under {args.folder / 'store'}; "
+                f"run `perimeter-dual compare --out {args.folder}` first"
+            )
         plants = [p for p in PLANTS if any(r["plant"] == p for r in records)]
         result = write_report(args.folder, records, plants=plants, controllers=list(CONTROLLERS), profile="stored")
         print(result["summary"])

@@ -15,7 +15,7 @@ import numpy as np
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 
-__all__ = ["NoControl", "FixedRate", "PIGains", "PIController", "pi_gains_from_mfd"]
+__all__ = ["FixedRate", "NoControl", "PIController", "PIGains", "pi_gains_from_mfd"]
 
 
 class NoControl:

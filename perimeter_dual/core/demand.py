@@ -18,14 +18,14 @@ import numpy as np
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
-    "OD_CLASSES",
     "ENDOGENOUS",
     "EXOGENOUS",
-    "interval_weights",
+    "OD_CLASSES",
     "DemandProfile",
     "Trips",
-    "sample_trips",
+    "interval_weights",
     "replication_rng",
+    "sample_trips",
 ]
 
 OD_CLASSES: tuple[str, ...] = ("11", "12", "21", "22")

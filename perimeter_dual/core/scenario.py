@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["Scenario", "DEFAULT_SCENARIO"]
+__all__ = ["DEFAULT_SCENARIO", "Scenario"]
 
 
 def _require(condition: bool, field: str, allowed: str, value: object) -> None:
@@ -74,7 +74,13 @@ class Scenario:
                 "a finite number",
                 value,
             )
-        for int_field in ("grid_blocks", "lanes_per_link", "connector_lanes", "n_inner_od_points", "n_demand_intervals"):
+        for int_field in (
+            "grid_blocks",
+            "lanes_per_link",
+            "connector_lanes",
+            "n_inner_od_points",
+            "n_demand_intervals",
+        ):
             value = getattr(self, int_field)
             _require(float(value).is_integer(), int_field, "an integer", value)
             object.__setattr__(self, int_field, int(value))
@@ -163,7 +169,7 @@ class Scenario:
     @property
     def n_control_cycles(self) -> int:
         """Control cycles until the episode cap."""
-        return int(math.ceil(self.episode_cap_s / self.control_cycle_s - 1e-9))
+        return math.ceil(self.episode_cap_s / self.control_cycle_s - 1e-9)
 
     # -- identity ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

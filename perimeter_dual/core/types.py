@@ -20,10 +20,10 @@ import numpy as np
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
-    "Observation",
-    "PlantSummary",
-    "Plant",
     "Controller",
+    "Observation",
+    "Plant",
+    "PlantSummary",
     "validate_action",
 ]
 
@@ -140,8 +140,7 @@ def validate_action(
         rate = np.full(scenario.n_feeders, float(rate))
     if rate.shape[-1] != scenario.n_feeders:
         raise ValueError(
-            f"metering_rate_veh_h must have one rate per meter (last axis {scenario.n_feeders}); "
-            f"got shape {rate.shape}"
+            f"metering_rate_veh_h must have one rate per meter (last axis {scenario.n_feeders}); got shape {rate.shape}"
         )
     if not np.all(np.isfinite(rate)):
         raise ValueError(

@@ -17,7 +17,7 @@ from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_
 from perimeter_dual.experiments.store import ResultStore, atomic_write_json
 from perimeter_dual.experiments.tables import fidelity_table, inside_outside_table, to_csv, to_markdown, tts_table
 
-__all__ = ["Profile", "PROFILES", "available_plants", "compare", "write_report"]
+__all__ = ["PROFILES", "Profile", "available_plants", "compare", "write_report"]
 
 
 @dataclass(frozen=True)
@@ -97,8 +97,16 @@ def write_report(
         if not any(r.get("plant") == plant for r in records):
             continue
         for name, table, title in (
-            (f"tts_{plant}", tts_table(records, plant, controllers), f"TTS [h] per seed, {plant} plant (improvement vs NPC)"),
-            (f"inside_outside_{plant}", inside_outside_table(records, plant, controllers), f"TTS inside and outside, {plant} plant"),
+            (
+                f"tts_{plant}",
+                tts_table(records, plant, controllers),
+                f"TTS [h] per seed, {plant} plant (improvement vs NPC)",
+            ),
+            (
+                f"inside_outside_{plant}",
+                inside_outside_table(records, plant, controllers),
+                f"TTS inside and outside, {plant} plant",
+            ),
         ):
             md = to_markdown(table, title)
             (tables_dir / f"{name}.md").write_text(md)
@@ -106,7 +114,9 @@ def write_report(
             sections.append(md)
             written[name] = str(tables_dir / f"{name}.md")
         seed = min(int(r["seed"]) for r in records if r.get("plant") == plant)
-        written[f"time_series_{plant}"] = str(plot_time_series(records, plant, seed, figures_dir / f"time_series_{plant}.png"))
+        written[f"time_series_{plant}"] = str(
+            plot_time_series(records, plant, seed, figures_dir / f"time_series_{plant}.png")
+        )
         written[f"mfd_{plant}"] = str(plot_mfd(records, plant, seed, figures_dir / f"mfd_{plant}.png"))
     fid = fidelity_table(records, plants, controllers)
     md = to_markdown(fid, "Macro vs micro: mean TTS [h] and ranking of controllers")
@@ -116,9 +126,12 @@ def write_report(
     written["tts_per_seed"] = str(plot_tts_per_seed(records, plants, controllers, figures_dir / "tts_per_seed.png"))
     failed = [r for r in records if r.get("status") == "failed"]
     if failed:
-        sections.append(f"**{len(failed)} episode(s) failed**: " + "; ".join(
-            f"{r['plant']}/{r['controller']}/seed {r['seed']}: {str(r.get('message', ''))[:200]}" for r in failed
-        ))
+        sections.append(
+            f"**{len(failed)} episode(s) failed**: "
+            + "; ".join(
+                f"{r['plant']}/{r['controller']}/seed {r['seed']}: {str(r.get('message', ''))[:200]}" for r in failed
+            )
+        )
     summary = "\n".join(sections)
     (out / "summary.md").write_text(summary)
     atomic_write_json(

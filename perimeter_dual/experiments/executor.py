@@ -19,7 +19,7 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
 from perimeter_dual.experiments.store import ResultStore
 
-__all__ = ["run_spec", "run_specs", "failed_record"]
+__all__ = ["failed_record", "run_spec", "run_specs"]
 
 
 def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
@@ -144,7 +144,10 @@ def run_specs(
             else:
                 continue
             if message:
-                print(f"episode {specs[i].plant}/{specs[i].controller}/seed {specs[i].seed} failed: {message}", file=sys.stderr)
+                print(
+                    f"episode {specs[i].plant}/{specs[i].controller}/seed {specs[i].seed} failed: {message}",
+                    file=sys.stderr,
+                )
             del running[i]
             finish(i, record)
         time.sleep(0.05)

@@ -10,7 +10,7 @@ from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_ga
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Controller, Plant
 
-__all__ = ["PLANTS", "CONTROLLERS", "RunSpec", "build_plant", "build_controller", "region_model_for"]
+__all__ = ["CONTROLLERS", "PLANTS", "RunSpec", "build_controller", "build_plant", "region_model_for"]
 
 PLANTS = ("macro", "micro", "meso")
 CONTROLLERS = ("npc", "fixed", "pi")
@@ -104,4 +104,3 @@ def build_controller(
 def _no_options(name: str, options: dict[str, Any]) -> None:
     if options:
         raise ValueError(f"controller {name!r} takes no option(s) {sorted(options)}")
-

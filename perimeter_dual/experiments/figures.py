@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["plot_time_series", "plot_mfd", "plot_tts_per_seed", "plot_generalisation"]
+__all__ = ["plot_generalisation", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
 
 
 def _pyplot():
@@ -87,7 +87,9 @@ def plot_mfd(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str
     return path
 
 
-def plot_tts_per_seed(records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str], path: str | Path) -> Path:
+def plot_tts_per_seed(
+    records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str], path: str | Path
+) -> Path:
     """Per-seed TTS scatter with a box per controller, one panel per plant."""
     plt = _pyplot()
     present = [p for p in plants if any(r.get("plant") == p for r in records)]
@@ -95,7 +97,11 @@ def plot_tts_per_seed(records: Sequence[dict[str, Any]], plants: Sequence[str], 
     for ax, plant in zip(axes[0], present):
         data, labels = [], []
         for c in controllers:
-            values = [r["tts_h"] for r in records if r.get("plant") == plant and r.get("controller") == c and r.get("status") != "failed"]
+            values = [
+                r["tts_h"]
+                for r in records
+                if r.get("plant") == plant and r.get("controller") == c and r.get("status") != "failed"
+            ]
             if values:
                 data.append(values)
                 labels.append(c)

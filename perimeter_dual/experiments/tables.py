@@ -9,7 +9,7 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-__all__ = ["tts_table", "inside_outside_table", "fidelity_table", "to_markdown", "to_csv", "group_tts"]
+__all__ = ["fidelity_table", "group_tts", "inside_outside_table", "to_csv", "to_markdown", "tts_table"]
 
 Table = tuple[list[str], list[list[Any]]]
 
@@ -64,10 +64,7 @@ def inside_outside_table(records: Sequence[dict[str, Any]], plant: str, controll
     for c in controllers:
         if (plant, c) not in total:
             continue
-        rows.append(
-            [c]
-            + [f"{_mean(list(d[(plant, c)].values())):.0f}" for d in (inside, outside, total)]
-        )
+        rows.append([c] + [f"{_mean(list(d[(plant, c)].values())):.0f}" for d in (inside, outside, total)])
     return header, rows
 
 

@@ -1,0 +1,130 @@
+"""The gymnasium environment: a thin adapter over any Plant (state design, scaling, action mapping).
+
+One step is one control cycle. The action a in [-1, 1] sets the same metering rate for every
+meter (see :mod:`perimeter_dual.rl.spaces`); the reward is the trips completed in the cycle,
+scaled to [0, 1]. An episode terminates when every trip is generated and completed and is
+truncated at the scenario's episode cap (``Scenario.n_control_cycles``).
+
+Seeding: ``reset(seed=s)`` seeds the env's generator, which draws the replication seed of the
+plant (from ``replication_seeds`` when given, otherwise from [0, 2**31 - 1)); the same seed
+gives the same episode. ``reset(options={"replication_seed": k})`` runs replication k itself
+(the plant's trips are those of ``run_episode(plant, controller, k)``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from perimeter_dual.core.types import Plant
+from perimeter_dual.rl.spaces import (
+    ObservationScales,
+    action_to_rate_veh_h,
+    reward_from_completed,
+    state_dimension,
+    state_vector,
+)
+
+__all__ = ["MAX_REPLICATION_SEED", "PerimeterEnv", "validate_replication_seeds"]
+
+#: Replication seeds drawn without a pool lie in [0, MAX_REPLICATION_SEED).
+MAX_REPLICATION_SEED = 2**31 - 1
+_RESET_OPTIONS = ("replication_seed",)
+
+
+def validate_replication_seeds(seeds: Sequence[int] | None) -> tuple[int, ...] | None:
+    """A non-empty tuple of non-negative integer seeds (or None); anything else raises ValueError."""
+    if seeds is None:
+        return None
+    out = tuple(seeds)
+    if not out or any(isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0 for s in out):
+        raise ValueError(f"replication_seeds must be a non-empty sequence of integers >= 0; got {seeds!r}")
+    return tuple(int(s) for s in out)
+
+
+class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
+    """Perimeter control of one plant as a gymnasium env.
+
+    ``plant_factory`` builds the plant (called once, here; a plant constructor starts no
+    simulation). ``state``: "1d", "2d" or "6d". ``replication_seeds``: the pool the replication
+    seed of each episode is drawn from (None: any seed in [0, 2**31 - 1)). ``scales``: the
+    state and reward scales (default: :meth:`ObservationScales.for_scenario`).
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's class attribute)
+
+    def __init__(
+        self,
+        plant_factory: Callable[[], Plant],
+        *,
+        state: str = "6d",
+        replication_seeds: Sequence[int] | None = None,
+        scales: ObservationScales | None = None,
+        render_mode: str | None = None,
+    ):
+        if render_mode is not None:
+            raise ValueError(f"PerimeterEnv renders nothing; render_mode must be None, got {render_mode!r}")
+        self.render_mode = None
+        self.state_design = state
+        dim = state_dimension(state)
+        self.plant = plant_factory()
+        self.scenario = self.plant.scenario
+        self.scales = scales if scales is not None else ObservationScales.for_scenario(self.scenario)
+        self.replication_seeds = validate_replication_seeds(replication_seeds)
+        self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.replication_seed: int | None = None
+        self._cycle = 0
+        self._episode_over = True
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        options = {} if options is None else dict(options)
+        unknown = sorted(set(options) - set(_RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; allowed: {list(_RESET_OPTIONS)}")
+        if "replication_seed" in options:
+            replication = validate_replication_seeds([options["replication_seed"]])
+            assert replication is not None
+            self.replication_seed = replication[0]
+        elif self.replication_seeds is not None:
+            self.replication_seed = int(self.np_random.choice(np.asarray(self.replication_seeds)))
+        else:
+            self.replication_seed = int(self.np_random.integers(0, MAX_REPLICATION_SEED))
+        observation = self.plant.reset(self.replication_seed)
+        self._cycle = 0
+        self._episode_over = False
+        info = {"replication_seed": self.replication_seed, "time_s": float(observation.time_s)}
+        return state_vector(observation, self.state_design, self.scales), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._episode_over:
+            raise RuntimeError("the episode is over (or never started): call reset() first")
+        a = np.asarray(action, dtype=float).reshape(-1)
+        if a.shape != (1,) or not np.isfinite(a[0]):
+            raise ValueError(f"action must be one finite number in [-1, 1]; got {action!r}")
+        rate_veh_h = float(action_to_rate_veh_h(a[0], self.scenario))
+        observation = self.plant.step(np.full(self.scenario.n_feeders, rate_veh_h))
+        self._cycle += 1
+        terminated = bool(observation.done)
+        truncated = (not terminated) and self._cycle >= self.scenario.n_control_cycles
+        info: dict[str, Any] = {
+            "replication_seed": self.replication_seed,
+            "time_s": float(observation.time_s),
+            "metering_rate_veh_h": rate_veh_h,
+            "trips_completed_veh": float(observation.trips_completed_veh),
+        }
+        if terminated or truncated:
+            self._episode_over = True
+            info["tts_h"] = self.plant.summary().tts_h
+        reward = float(reward_from_completed(observation.trips_completed_veh, self.scales))
+        return state_vector(observation, self.state_design, self.scales), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        self.plant.close()
+        super().close()

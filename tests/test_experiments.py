@@ -1,0 +1,139 @@
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from perimeter_dual.cli import main
+from perimeter_dual.core import Scenario
+from perimeter_dual.experiments.compare import PROFILES, compare
+from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.factory import RunSpec, build_controller
+from perimeter_dual.experiments.store import ResultStore
+
+SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
+
+
+def _specs(seeds):
+    return [RunSpec("macro", c, s, SMALL.to_dict()) for c in ("npc", "pi") for s in seeds]
+
+
+def test_interrupted_sweep_resumes_without_rerunning(tmp_path):
+    store = ResultStore(tmp_path)
+    specs = _specs([1, 2, 3])
+    seen = []
+
+    def stop_after_two(spec, record, done, total):
+        seen.append(spec)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_specs(specs, store=store, on_done=stop_after_two)
+    assert len(store.records()) == 2
+    ran = []
+    records = run_specs(specs, store=store, on_done=lambda spec, r, d, t: ran.append(spec))
+    assert len(ran) == len(specs) - 2  # nothing run twice
+    assert len(records) == len(specs) and len(store.records()) == len(specs)
+    assert all(math.isfinite(r["tts_h"]) for r in records)
+
+
+def test_parallel_workers_agree_with_serial(tmp_path):
+    specs = _specs([1, 2])
+    serial = run_specs(specs, workers=1)
+    parallel = run_specs(specs, workers=2, in_process=False)
+    for a, b in zip(serial, parallel):
+        assert a["tts_h"] == b["tts_h"]
+        assert json.dumps(a["series"]) == json.dumps(b["series"])  # NaN-aware: NPC has no rate
+
+
+def test_worker_failure_and_timeout_are_reported_not_hung():
+    bad = RunSpec("macro", "pi", 1, SMALL.to_dict(), calibration="/nonexistent/cal.json")
+    [record] = run_specs([bad], workers=1, in_process=False)
+    assert record["status"] == "failed" and "cannot be read" in record["message"]
+    [slow] = run_specs([RunSpec("macro", "npc", 1, Scenario().to_dict())], in_process=False, timeout_s=0.01)
+    assert slow["status"] == "failed" and "time limit" in slow["message"]
+
+
+def test_run_spec_and_factory_validation():
+    with pytest.raises(ValueError, match="controller must be one of"):
+        RunSpec("macro", "ppo2", 1, SMALL.to_dict())
+    with pytest.raises(ValueError, match="plant must be one of"):
+        RunSpec("aimsun", "pi", 1, SMALL.to_dict())
+    with pytest.raises(ValueError, match="takes no option"):
+        build_controller("npc", SMALL, options={"rate_veh_h": 1})
+
+
+def test_every_record_carries_versions_and_keys():
+    [record] = run_specs([RunSpec("macro", "pi", 2, SMALL.to_dict())])
+    for key in (
+        "plant",
+        "controller",
+        "seed",
+        "tts_h",
+        "tts_inside_h",
+        "tts_outside_h",
+        "trips_generated",
+        "trips_completed",
+        "teleports",
+        "versions",
+    ):
+        assert key in record
+    assert record["tts_h"] == pytest.approx(record["tts_inside_h"] + record["tts_outside_h"])
+    assert {"perimeter-dual", "numpy", "eclipse-sumo", "casadi", "stable-baselines3", "torch"} <= set(
+        record["versions"]
+    )
+
+
+def test_compare_writes_tables_and_figures(tmp_path):
+    profile = PROFILES["quick"].__class__("test", macro_seeds=(1, 2), sumo_seeds=())
+    result = compare(tmp_path, scenario=SMALL, plants=["macro"], controllers=["npc", "pi", "fixed"], profile=profile)
+    for name in (
+        "tables/tts_macro.md",
+        "tables/tts_macro.csv",
+        "tables/inside_outside_macro.md",
+        "tables/fidelity.md",
+        "figures/time_series_macro.png",
+        "figures/mfd_macro.png",
+        "figures/tts_per_seed.png",
+        "summary.md",
+        "results.json",
+    ):
+        assert (tmp_path / name).stat().st_size > 0, name
+    assert "| pi |" in result["summary"]
+    assert main(["report", str(tmp_path)]) == 0
+
+
+def test_cli_evaluate_json(capsys):
+    code = main(["evaluate", "--plant", "macro", "--controller", "npc", "pi", "--seeds", "1", "--json"])
+    assert code == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.strip().splitlines()]
+    assert [x["controller"] for x in lines] == ["npc", "pi"]
+    assert lines[0]["teleports"] == 0 and lines[0]["plant"] == "macro"
+    assert lines[1]["tts_h"] < lines[0]["tts_h"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["evaluate", "--controller", "bogus"], "invalid choice"),
+        (["evaluate", "--peakedness", "0"], "--peakedness must be a finite number > 0"),
+        (["evaluate", "--demand-scale", "-2"], "--demand-scale must be a finite number > 0"),
+        (["evaluate", "--seeds", "x"], "seed must be a non-negative integer"),
+        (["evaluate", "--workers", "0"], "--workers must be an integer >= 1"),
+    ],
+)
+def test_cli_bad_arguments_name_the_option(argv, needle, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_cli_value_errors_are_clean(capsys):
+    assert main(["evaluate", "--controller", "fixed", "--rate", "500", "--seeds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "rate_veh_h must be in [50.0, 300.0]" in err and "Traceback" not in err
+    assert main(["evaluate", "--grid-blocks", "0"]) == 2
+    assert "grid_blocks" in capsys.readouterr().err
