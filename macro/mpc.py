@@ -201,7 +201,8 @@ def cycle_transition(
 
     ``state`` = (N, Q, B) [veh]; ``total_rate_veh_h`` = M r [veh/h]; the arrivals are indexable
     by sub-step (length S). Returns the next state and the vehicle-hours of the cycle [veh h].
-    Works with numpy floats (``NUMPY_OPS``) and CasADi symbols (``casadi_ops``).
+    Works with numpy (``NUMPY_OPS``; pass Q as an array of one meter, shape (1,)) and CasADi
+    symbols (``casadi_ops``).
     """
     n, q, b = state
     vehicle_hours: Any = 0.0
@@ -241,7 +242,8 @@ def horizon_cost(
     """
     rates = np.asarray(rates_veh_h, dtype=float)
     agg = aggregate_region_model(model, scenario.n_feeders)
-    x: tuple[Any, Any, Any] = (state.accumulation_veh, state.feeder_queue_veh, state.inner_backlog_veh)
+    # numpy: the lumped queue keeps a meter axis of length 1, as the NTM's per-meter arrays do
+    x: tuple[Any, Any, Any] = (state.accumulation_veh, np.array([state.feeder_queue_veh]), state.inner_backlog_veh)
     total = 0.0
     for k, rate in enumerate(rates):
         x, vh = cycle_transition(
