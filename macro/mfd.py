@@ -7,6 +7,7 @@ G(N) times the average trip length, which the region model holds.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import asdict, dataclass
@@ -81,7 +82,7 @@ class CubicMFD:
     def critical_accumulation_veh(self) -> float:
         return self._stationary_points()[0]
 
-    @property
+    @functools.cached_property
     def hold_accumulation_veh(self) -> float:
         """N past which G is held constant (second stationary point or first positive root)."""
         candidates = self._stationary_points()[1:]

@@ -78,20 +78,24 @@ class BatchMacroPlant:
             raise ValueError(f"seeds must be a non-empty 1-D list of integers; got shape {seeds.shape}")
         s, b, m = self.scenario, seeds.size, self.scenario.n_feeders
         dt = self.options.substep_s
-        self.n_substeps = s.n_control_cycles * self.substeps_per_cycle
-        self._endo = np.zeros((b, self.n_substeps))
-        self._exo = np.zeros((b, self.n_substeps, m))
+        # Arrivals are binned per control cycle and spread evenly over its sub-steps, and only
+        # over the cycles that have demand (memory stays small for large batches).
+        self.n_demand_cycles = min(
+            s.n_control_cycles, int(np.ceil(s.demand_duration_s / s.control_cycle_s - 1e-9))
+        )
+        cycle_s = s.control_cycle_s
+        self._endo = np.zeros((b, self.n_demand_cycles))
+        self._exo = np.zeros((b, self.n_demand_cycles, m))
         if self.options.demand == "trips":
             for i, seed in enumerate(seeds.tolist()):
-                self._endo[i], self._exo[i] = sample_trips(s, int(seed)).counts_per_bin(dt, self.n_substeps, m)
+                self._endo[i], self._exo[i] = sample_trips(s, int(seed), sort=False).counts_per_bin(cycle_s, self.n_demand_cycles, m)
         else:
-            t = np.arange(self.n_substeps) * dt
-            expected = self.profile.cumulative(t + dt) - self.profile.cumulative(t)
+            t = np.arange(self.n_demand_cycles) * cycle_s
+            expected = self.profile.cumulative(t + cycle_s) - self.profile.cumulative(t)
             self._endo[:] = expected[:, OD_CLASSES.index("22")]
             self._exo[:] = (expected[:, OD_CLASSES.index("12")] / m)[:, None]  # split evenly over the feeders
-        self._last_arrival_substep = np.array(
-            [np.max(np.nonzero(self._endo[i] + self._exo[i].sum(axis=1))[0], initial=0) for i in range(b)]
-        )
+        self._endo /= self.substeps_per_cycle
+        self._exo /= self.substeps_per_cycle
         if self.options.scatter_sigma > 0:
             sigma = self.options.scatter_sigma
             self._scatter = np.stack(
@@ -102,6 +106,7 @@ class BatchMacroPlant:
             )
         else:
             self._scatter = None
+        self._no_endo, self._no_exo = np.zeros(b), np.zeros((b, m))
         self._seeds = seeds
         self.cycle = 0
         self.accumulation = np.zeros(b)
@@ -159,8 +164,11 @@ class BatchMacroPlant:
         dt = self.options.substep_s
         completed_cycle = np.zeros(b)
         production_cycle = np.zeros(b)
-        for k in range(self.cycle * self.substeps_per_cycle, (self.cycle + 1) * self.substeps_per_cycle):
-            endo, exo = self._endo[:, k], self._exo[:, k]
+        if self.cycle < self.n_demand_cycles:
+            endo, exo = self._endo[:, self.cycle], self._exo[:, self.cycle]
+        else:
+            endo, exo = self._no_endo, self._no_exo
+        for _ in range(self.substeps_per_cycle):
             production_cycle += self.model.production_veh_km_h(self.accumulation) * factor
             out = ntm_substep(
                 self.accumulation,
@@ -183,11 +191,7 @@ class BatchMacroPlant:
             self.tts_outside_h += out.vehicle_hours_outside
         self.cycle += 1
         remaining = self.remaining_veh
-        newly = (
-            (~self.finished)
-            & (self.cycle * self.substeps_per_cycle > self._last_arrival_substep)
-            & (remaining < REMAINING_TOLERANCE_VEH)
-        )
+        newly = (~self.finished) & (self.cycle >= self.n_demand_cycles) & (remaining < REMAINING_TOLERANCE_VEH)
         self.finish_time_s[newly] = self.time_s
         self.finished |= newly
         return self._observe(completed_cycle, production_cycle / self.substeps_per_cycle)

@@ -118,7 +118,7 @@ class DemandProfile:
 
 @dataclass(frozen=True)
 class Trips:
-    """Sampled trips of one replication, sorted by departure time.
+    """Sampled trips of one replication (sorted by departure time unless drawn with sort=False).
 
     ``depart_s``: generation time [s]. ``kind``: :data:`EXOGENOUS` or :data:`ENDOGENOUS`.
     ``origin``: feeder index (exogenous) or inner OD point index (endogenous).
@@ -151,13 +151,14 @@ class Trips:
         return endogenous, exogenous
 
 
-def sample_trips(scenario: Scenario, seed: int) -> Trips:
+def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:
     """Draw the trips of one replication from the demand definition.
 
     The number of trips of each interval and OD class is Poisson with the profile's mean (so
     totals vary by about 1% across seeds at the study's demand, as in the study); departure
     times are uniform inside the interval; origins and destinations are uniform over the OD
-    points (an endogenous trip never ends where it starts).
+    points (an endogenous trip never ends where it starts). ``sort=False`` skips sorting by
+    departure time (the same trips, in draw order: enough for binning).
     """
     rng = replication_rng(scenario, seed, "trips")
     profile = DemandProfile(scenario)
@@ -181,6 +182,8 @@ def sample_trips(scenario: Scenario, seed: int) -> Trips:
     raw = rng.integers(0, n_inner - 1, size=kinds.shape[0])
     endogenous_destination = raw + (raw >= origin)
     destination = np.where(kinds == ENDOGENOUS, endogenous_destination, rng.integers(0, n_inner, size=kinds.shape[0]))
+    if not sort:
+        return Trips(depart_s=depart_s, kind=kinds, origin=origin.astype(np.int32), destination=destination.astype(np.int32))
     order = np.argsort(depart_s, kind="stable")
     return Trips(
         depart_s=depart_s[order],
