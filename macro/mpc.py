@@ -372,7 +372,8 @@ class MPCController:
         # ---- solver ----
         opti.solver(
             "ipopt",
-            {"print_time": False, "error_on_fail": False},
+            # expand: inline the cycle function into one SX graph (about 2x faster derivatives)
+            {"print_time": False, "error_on_fail": False, "expand": True},
             {
                 "print_level": 0,
                 "sb": "yes",
