@@ -74,18 +74,18 @@ class CubicMFD:
         if not (math.isfinite(self.floor_veh_h) and self.floor_veh_h >= 0):
             raise ValueError(f"CubicMFD.floor_veh_h must be finite and >= 0; got {self.floor_veh_h!r}")
 
-    def _stationary_points(self) -> list[float]:
+    def stationary_points(self) -> list[float]:
         roots = np.roots([3 * self.a3, 2 * self.a2, self.a1]) if self.a3 != 0 else np.array([-self.a1 / (2 * self.a2)])
         return sorted(float(r.real) for r in np.atleast_1d(roots) if abs(r.imag) < 1e-12 and r.real > 0)
 
     @property
     def critical_accumulation_veh(self) -> float:
-        return self._stationary_points()[0]
+        return self.stationary_points()[0]
 
     @functools.cached_property
     def hold_accumulation_veh(self) -> float:
         """N past which G is held constant (second stationary point or first positive root)."""
-        candidates = self._stationary_points()[1:]
+        candidates = self.stationary_points()[1:]
         roots = np.roots([self.a3, self.a2, self.a1]) if self.a3 != 0 else np.array([-self.a1 / self.a2])
         candidates += [float(r.real) for r in np.atleast_1d(roots) if abs(r.imag) < 1e-12 and r.real > 0]
         return min(candidates) if candidates else math.inf

@@ -183,7 +183,9 @@ def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:
     endogenous_destination = raw + (raw >= origin)
     destination = np.where(kinds == ENDOGENOUS, endogenous_destination, rng.integers(0, n_inner, size=kinds.shape[0]))
     if not sort:
-        return Trips(depart_s=depart_s, kind=kinds, origin=origin.astype(np.int32), destination=destination.astype(np.int32))
+        return Trips(
+            depart_s=depart_s, kind=kinds, origin=origin.astype(np.int32), destination=destination.astype(np.int32)
+        )
     order = np.argsort(depart_s, kind="stable")
     return Trips(
         depart_s=depart_s[order],

@@ -10,11 +10,11 @@ from pathlib import Path
 from typing import Any
 
 from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_tts_per_seed
-from perimeter_dual.experiments.store import ResultStore, atomic_write_json
 from perimeter_dual.experiments.tables import fidelity_table, inside_outside_table, to_csv, to_markdown, tts_table
 
 __all__ = ["PROFILES", "Profile", "available_plants", "compare", "write_report"]

@@ -1,23 +1,20 @@
 """Run episodes: in this process, or each in its own worker process.
 
-libsumo runs one simulation per process and parallel SUMO runs crash now and then, so every
-micro/meso episode runs in a fresh worker process (spawned, not forked). A worker that dies
-is reported as a failed episode with its exit code and message; it never hangs the sweep.
+Every micro/meso episode runs in a fresh worker process (see :mod:`perimeter_dual.core.parallel`);
+a worker that dies is reported as a failed episode with its message, never hangs the sweep.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import sys
-import time
-import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.core.store import ResultStore
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
-from perimeter_dual.experiments.store import ResultStore
 
 __all__ = ["failed_record", "run_spec", "run_specs"]
 
@@ -59,14 +56,8 @@ def failed_record(spec: RunSpec, message: str) -> dict[str, Any]:
     }
 
 
-def _worker(spec_dict: dict[str, Any], conn: Any) -> None:
-    try:
-        record = run_spec(RunSpec(**spec_dict))
-        conn.send(("ok", record))
-    except BaseException as exc:  # report everything, including SUMO's own errors
-        conn.send(("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=5)}"))
-    finally:
-        conn.close()
+def _run_spec_job(spec_dict: dict[str, Any]) -> dict[str, Any]:
+    return run_spec(RunSpec(**spec_dict))
 
 
 def run_specs(
@@ -113,42 +104,13 @@ def run_specs(
             finish(i, run_spec(specs[i]))
         return [results[i] for i in range(total)]
 
-    ctx = mp.get_context("spawn")
-    pending = list(todo)
-    running: dict[int, tuple[Any, Any, float]] = {}
-    while pending or running:
-        while pending and len(running) < workers:
-            i = pending.pop(0)
-            parent, child = ctx.Pipe(duplex=False)
-            proc = ctx.Process(target=_worker, args=(specs[i].to_dict(), child), daemon=True)
-            proc.start()
-            child.close()
-            running[i] = (proc, parent, time.monotonic())
-        for i, (proc, conn, started) in list(running.items()):
-            message = None
-            if conn.poll():
-                try:
-                    status, payload = conn.recv()
-                except EOFError:
-                    status, payload = "error", "worker closed its pipe without a result"
-                proc.join(timeout=30)
-                message = None if status == "ok" else payload
-                record = payload if status == "ok" else failed_record(specs[i], payload)
-            elif not proc.is_alive():
-                proc.join()
-                record = failed_record(specs[i], f"worker process died with exit code {proc.exitcode}")
-            elif timeout_s is not None and time.monotonic() - started > timeout_s:
-                proc.kill()
-                proc.join()
-                record = failed_record(specs[i], f"episode exceeded the time limit of {timeout_s} s")
-            else:
-                continue
-            if message:
-                print(
-                    f"episode {specs[i].plant}/{specs[i].controller}/seed {specs[i].seed} failed: {message}",
-                    file=sys.stderr,
-                )
-            del running[i]
-            finish(i, record)
-        time.sleep(0.05)
+    def worker_done(j: int, status: str, payload: Any) -> None:
+        spec = specs[todo[j]]
+        if status != "ok":
+            print(f"episode {spec.plant}/{spec.controller}/seed {spec.seed} failed: {payload}", file=sys.stderr)
+        finish(todo[j], payload if status == "ok" else failed_record(spec, payload))
+
+    run_in_processes(
+        _run_spec_job, [specs[i].to_dict() for i in todo], workers=workers, timeout_s=timeout_s, on_done=worker_done
+    )
     return [results[i] for i in range(total)]
