@@ -1,8 +1,20 @@
 """A CasADi MPC reference controller on the NTM, and a bang-bang baseline.
 
 The prediction model is the macro plant's own transition, :func:`macro.ntm.ntm_substep`,
-evaluated through :func:`macro.ops.casadi_ops` (smoothed min/max so IPOPT sees a
-differentiable problem): one source of truth for the simulator and the controller.
+evaluated with CasADi symbols through an :class:`~macro.ops.ArrayOps` backend whose min/max
+are smoothed so IPOPT sees a differentiable problem: one source of truth for the simulator and
+the controller.
+
+Smoothing. The NTM's min/max compare quantities of very different scales: vehicles per
+sub-step (a queue against what a meter may release, about 0 to 100), the receiving fraction
+(0 to 1) and trip completion in veh/h (about 10^4). One absolute width, as in
+:func:`macro.ops.casadi_ops`, is either too sharp for the flows (IPOPT then needs 100+
+iterations, or fails, when a queue is about to empty) or far too wide for the fraction (a width
+of 1 halves the receiving capacity at the onset). :func:`scaled_casadi_ops` therefore widens
+the corner with the size of the compared values: min(a, b) ~ (a + b - sqrt((a - b)^2 + w^2)) / 2
+with w^2 = r^2 (a^2 + b^2) + s^2 (``smoothing_relative`` r, ``smoothing_absolute`` s). The
+smoothed min never exceeds either argument, so predicted queues, backlog and accumulation
+never go negative; its error is at most w / 2.
 
 Aggregation. The action is homogeneous (one rate for every meter per cycle), so the
 prediction lumps the meters into one: one feeder queue Q = sum of the meter queues, a total
@@ -48,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from macro.ntm import RegionModel, default_region_model, ntm_substep
-from macro.ops import NUMPY_OPS, ArrayOps, casadi_ops
+from macro.ops import NUMPY_OPS, ArrayOps
 from perimeter_dual.controllers.basic import PIController, pi_gains_from_mfd
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rng
 from perimeter_dual.core.scenario import Scenario
@@ -65,6 +77,7 @@ __all__ = [
     "estimate_state",
     "forecast_arrivals",
     "horizon_cost",
+    "scaled_casadi_ops",
 ]
 
 _FORECASTS = ("perfect", "noisy")
@@ -84,12 +97,14 @@ class MPCOptions:
     whole range [min, max] (quadratic; the first move is compared with the rate applied in
     the previous cycle). ``forecast``: "perfect" (the demand profile's expected arrivals) or
     "noisy". ``forecast_noise_sigma``: standard deviation of the lognormal forecast factor.
-    ``forecast_seed``: seed of the forecast noise. ``smoothing``: width of the smoothed
-    min/max of :func:`macro.ops.casadi_ops` (in the units of the compared quantities: veh per
-    sub-step for the flows, 1 for the receiving fraction, veh/h for the MFD).
+    ``forecast_seed``: seed of the forecast noise. ``smoothing_relative`` (dimensionless) and
+    ``smoothing_absolute`` (in the units of the compared quantities): the corner width of the
+    smoothed min/max, see :func:`scaled_casadi_ops`.
     ``max_iter``: IPOPT iteration limit. ``tolerance``: IPOPT ``tol``.
     ``max_wall_time_s``: IPOPT wall-clock limit per solve [s]. ``warm_start``: start each
     solve from the previous plan shifted by a cycle (else from a constant mid-range rate).
+    ``shooting_substeps``: sub-steps per multiple-shooting interval (None = one interval per
+    control cycle); it must divide the sub-steps of a cycle.
     """
 
     horizon_cycles: int = 20
@@ -98,16 +113,18 @@ class MPCOptions:
     forecast: str = "perfect"
     forecast_noise_sigma: float = 0.2
     forecast_seed: int = 0
-    smoothing: float = 0.1
+    smoothing_relative: float = 0.03
+    smoothing_absolute: float = 0.01
     max_iter: int = 200
     tolerance: float = 1e-6
     max_wall_time_s: float = 2.0
     warm_start: bool = True
+    shooting_substeps: int | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_cycles, bool) or not isinstance(self.horizon_cycles, int) or self.horizon_cycles < 1:
             raise ValueError(f"MPCOptions.horizon_cycles must be an integer >= 1; got {self.horizon_cycles!r}")
-        for name in ("substep_s", "smoothing", "tolerance", "max_wall_time_s"):
+        for name in ("substep_s", "smoothing_relative", "smoothing_absolute", "tolerance", "max_wall_time_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"MPCOptions.{name} must be a finite number > 0; got {value!r}")
@@ -121,6 +138,14 @@ class MPCOptions:
             raise ValueError(f"MPCOptions.max_iter must be an integer >= 1; got {self.max_iter!r}")
         if isinstance(self.forecast_seed, bool) or not isinstance(self.forecast_seed, int) or self.forecast_seed < 0:
             raise ValueError(f"MPCOptions.forecast_seed must be an integer >= 0; got {self.forecast_seed!r}")
+        if self.shooting_substeps is not None and (
+            isinstance(self.shooting_substeps, bool)
+            or not isinstance(self.shooting_substeps, int)
+            or self.shooting_substeps < 1
+        ):
+            raise ValueError(
+                f"MPCOptions.shooting_substeps must be None or an integer >= 1; got {self.shooting_substeps!r}"
+            )
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"MPCOptions.warm_start must be a bool; got {self.warm_start!r}")
 
@@ -143,7 +168,8 @@ class MPCPlan:
 
     ``predicted_cost_veh_h``: the optimiser's objective (vehicle-hours + rate-change penalty)
     under the smoothed model. ``status``: IPOPT's return status (or the exception text).
-    ``solve_s``: wall time of the solve incl. setting parameters [s].
+    ``solve_s``: wall time of the solve incl. setting parameters [s]; ``solve_cpu_s``: the CPU
+    time of this process over the same span [s] (what the solve costs on an idle machine).
     """
 
     rates_veh_h: np.ndarray
@@ -152,6 +178,40 @@ class MPCPlan:
     success: bool
     iterations: int
     solve_s: float
+    solve_cpu_s: float = math.nan
+
+
+def scaled_casadi_ops(relative: float, absolute: float) -> ArrayOps:
+    """CasADi operations whose smoothed min/max widen with the size of the compared values.
+
+    min(a, b) ~ (a + b - sqrt((a - b)^2 + w^2)) / 2 and max(a, b) ~ (a + b + sqrt(...)) / 2 with
+    w^2 = relative^2 (a^2 + b^2) + absolute^2; the error is at most w / 2 and the smoothed min
+    never exceeds either argument (the smoothed max never falls below either).
+    """
+    import casadi as ca
+
+    for name, value in (("relative", relative), ("absolute", absolute)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"smoothing {name} width must be a finite number > 0; got {value!r}")
+    r2, s2 = float(relative) ** 2, float(absolute) ** 2
+
+    def width(a: Any, b: Any) -> Any:
+        return ca.sqrt((a - b) ** 2 + r2 * (a * a + b * b) + s2)
+
+    def smooth_min(a: Any, b: Any) -> Any:
+        return 0.5 * (a + b - width(a, b))
+
+    def smooth_max(a: Any, b: Any) -> Any:
+        return 0.5 * (a + b + width(a, b))
+
+    return ArrayOps(
+        name="casadi-scaled",
+        minimum=smooth_min,
+        maximum=smooth_max,
+        sqrt=ca.sqrt,
+        sum_meters=ca.sum1,
+        per_meter=lambda x: x,
+    )
 
 
 def aggregate_region_model(model: RegionModel, n_feeders: int) -> RegionModel:
@@ -288,6 +348,13 @@ class MPCController:
             )
         self.scenario = scenario
         self.substeps_per_cycle = round(ratio)
+        per_node = o.shooting_substeps if o.shooting_substeps is not None else self.substeps_per_cycle
+        if self.substeps_per_cycle % per_node:
+            raise ValueError(
+                f"MPCOptions.shooting_substeps ({per_node}) must divide the {self.substeps_per_cycle} sub-steps "
+                "of a control cycle"
+            )
+        self.substeps_per_node = per_node
         self.profile = DemandProfile(scenario)
         if self._built_for != scenario:
             self._build(scenario)
@@ -308,6 +375,7 @@ class MPCController:
         self._warm_x: np.ndarray | None = None
         self._warm_u: np.ndarray | None = None
         self.solve_times_s: list[float] = []
+        self.solve_cpu_times_s: list[float] = []
         self.iterations: list[int] = []
         self.statuses: dict[str, int] = {}
         self.fallback_previous_plan = 0
@@ -323,13 +391,15 @@ class MPCController:
         m = scenario.n_feeders
         low, high = scenario.min_rate_veh_h, scenario.max_rate_veh_h
         agg = aggregate_region_model(self.model, m)
-        ops = casadi_ops(o.smoothing)
+        ops = scaled_casadi_ops(o.smoothing_relative, o.smoothing_absolute)
 
-        # ---- one shooting interval: a control cycle of the NTM as a CasADi function ----
+        # ---- one shooting interval: `per_node` sub-steps of the NTM as a CasADi function ----
+        per_node = self.substeps_per_node
+        nodes_per_cycle = s_per // per_node
         x_sym = ca.SX.sym("x", 3)  # N, Q, B [veh]
         rate_sym = ca.SX.sym("rate_veh_h")  # per meter
-        endo_sym = ca.SX.sym("endo_veh", s_per)
-        exo_sym = ca.SX.sym("exo_veh", s_per)
+        endo_sym = ca.SX.sym("endo_veh", per_node)
+        exo_sym = ca.SX.sym("exo_veh", per_node)
         x_next, vehicle_hours = cycle_transition(
             (x_sym[0], x_sym[1], x_sym[2]), m * rate_sym, endo_sym, exo_sym, o.substep_s, agg, ops
         )
@@ -343,7 +413,7 @@ class MPCController:
 
         opti = ca.Opti()
         # ---- decision variables (scaled: state in kveh, rate as a fraction of [min, max]) ----
-        x_scaled = opti.variable(3, h + 1)
+        x_scaled = opti.variable(3, h * nodes_per_cycle + 1)
         u = opti.variable(1, h)
         rate = low + (high - low) * u
 
@@ -353,14 +423,20 @@ class MPCController:
         p_exo = opti.parameter(s_per, h)
         p_u_prev = opti.parameter()
 
-        # ---- dynamics (multiple shooting over control cycles) and objective ----
+        # ---- dynamics (multiple shooting, nodes every `per_node` sub-steps) and objective ----
         tts: Any = 0
         for k in range(h):
-            step = cycle(
-                x=_STATE_SCALE_VEH * x_scaled[:, k], rate_veh_h=rate[k], endo_veh=p_endo[:, k], exo_veh=p_exo[:, k]
-            )
-            opti.subject_to(x_scaled[:, k + 1] == step["x_next"] / _STATE_SCALE_VEH)
-            tts = tts + step["vehicle_hours"]
+            for j in range(nodes_per_cycle):
+                node = k * nodes_per_cycle + j
+                rows = slice(j * per_node, (j + 1) * per_node)
+                step = cycle(
+                    x=_STATE_SCALE_VEH * x_scaled[:, node],
+                    rate_veh_h=rate[k],
+                    endo_veh=p_endo[rows, k],
+                    exo_veh=p_exo[rows, k],
+                )
+                opti.subject_to(x_scaled[:, node + 1] == step["x_next"] / _STATE_SCALE_VEH)
+                tts = tts + step["vehicle_hours"]
         rate_changes = ca.diff(ca.horzcat(p_u_prev, u), 1, 1)
         objective = tts + o.rate_change_penalty_veh_h * ca.sumsqr(rate_changes)
         opti.minimize(objective / _STATE_SCALE_VEH)
@@ -395,7 +471,7 @@ class MPCController:
             raise RuntimeError("reset() the controller before use")
         s, o = self.scenario, self.options
         low, high = s.min_rate_veh_h, s.max_rate_veh_h
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         state = estimate_state(observation)
         endo, exo = forecast_arrivals(self.profile, float(observation.time_s), o.horizon_cycles, o.substep_s)
         if self._forecast_factor is not None:
@@ -408,11 +484,14 @@ class MPCController:
         opti.set_value(self._p_exo, exo.T)
         opti.set_value(self._p_u_prev, (self._previous_rate_veh_h - low) / (high - low))
         x0 = state.as_array()[:, None] / _STATE_SCALE_VEH
+        shift = self.substeps_per_cycle // self.substeps_per_node  # shooting nodes per cycle
+        n_nodes = o.horizon_cycles * shift + 1
         if o.warm_start and self._warm_x is not None and self._warm_u is not None:
-            x_init = np.hstack([x0, self._warm_x[:, 2:], self._warm_x[:, -1:]])
+            # the previous plan one cycle on: drop its first cycle, hold its last state
+            x_init = np.hstack([x0, self._warm_x[:, shift + 1 :], np.repeat(self._warm_x[:, -1:], shift, axis=1)])
             u_init = np.hstack([self._warm_u[1:], self._warm_u[-1:]])
         else:
-            x_init = np.repeat(x0, o.horizon_cycles + 1, axis=1)
+            x_init = np.repeat(x0, n_nodes, axis=1)
             u_init = np.full(o.horizon_cycles, 0.5)
         opti.set_initial(self._x_scaled, x_init)
         opti.set_initial(self._u, u_init)
@@ -422,14 +501,14 @@ class MPCController:
             status = str(stats.get("return_status", "unknown"))
             iterations = int(stats.get("iter_count", -1))
             u_opt = np.atleast_1d(np.asarray(sol.value(self._u), dtype=float)).ravel()
-            x_opt = np.asarray(sol.value(self._x_scaled), dtype=float).reshape(3, o.horizon_cycles + 1)
+            x_opt = np.asarray(sol.value(self._x_scaled), dtype=float).reshape(3, n_nodes)
             cost = float(sol.value(self._objective))
             success = status in _SUCCESS and bool(np.all(np.isfinite(u_opt)))
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN, ...)
             status, iterations, success = f"error: {exc}".splitlines()[0][:200], -1, False
             u_opt = np.full(o.horizon_cycles, np.nan)
             x_opt, cost = None, math.nan
-        elapsed = time.perf_counter() - start
+        elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
         if success:
             self._warm_x, self._warm_u = x_opt, u_opt
         rates = low + (high - low) * np.clip(u_opt, 0.0, 1.0)
@@ -440,6 +519,7 @@ class MPCController:
             success=success,
             iterations=iterations,
             solve_s=elapsed,
+            solve_cpu_s=elapsed_cpu,
         )
 
     def act(self, observation: Observation) -> np.ndarray:
@@ -450,6 +530,7 @@ class MPCController:
         result = self.plan(observation)
         self.last_plan = result
         self.solve_times_s.append(result.solve_s)
+        self.solve_cpu_times_s.append(result.solve_cpu_s)
         self.iterations.append(result.iterations)
         self.statuses[result.status] = self.statuses.get(result.status, 0) + 1
         if result.success:
@@ -470,6 +551,7 @@ class MPCController:
     def info(self) -> dict[str, Any]:
         """Solve statistics and fallback counts of the episode (collected by the runner)."""
         times_ms = np.asarray(self.solve_times_s) * 1000.0 if self.solve_times_s else np.zeros(0)
+        cpu_ms = np.asarray(self.solve_cpu_times_s) * 1000.0 if self.solve_cpu_times_s else np.zeros(0)
         iters = [i for i in self.iterations if i >= 0]
         return {
             "horizon_cycles": self.options.horizon_cycles,
@@ -481,6 +563,8 @@ class MPCController:
             "solve_ms_median": float(np.median(times_ms)) if times_ms.size else math.nan,
             "solve_ms_p95": float(np.percentile(times_ms, 95)) if times_ms.size else math.nan,
             "solve_ms_max": float(np.max(times_ms)) if times_ms.size else math.nan,
+            "solve_cpu_ms_median": float(np.median(cpu_ms)) if cpu_ms.size else math.nan,
+            "solve_cpu_ms_p95": float(np.percentile(cpu_ms, 95)) if cpu_ms.size else math.nan,
             "iterations_mean": float(np.mean(iters)) if iters else math.nan,
             "statuses": dict(self.statuses),
         }

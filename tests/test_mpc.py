@@ -19,6 +19,7 @@ from macro.mpc import (
     estimate_state,
     forecast_arrivals,
     horizon_cost,
+    scaled_casadi_ops,
 )
 from macro.ntm import default_region_model, ntm_substep
 from macro.ops import NUMPY_OPS, casadi_ops
@@ -55,7 +56,8 @@ def _observation(
 
 
 @pytest.mark.parametrize("accumulation_veh", [0.0, 300.0, 1200.0, 2600.0, 3600.0, 5000.0, 5600.0])
-def test_ntm_through_casadi_ops_with_tiny_smoothing_matches_numpy(accumulation_veh: float) -> None:
+@pytest.mark.parametrize("backend", ["casadi_ops", "scaled_casadi_ops"])
+def test_ntm_through_casadi_ops_with_tiny_smoothing_matches_numpy(accumulation_veh: float, backend: str) -> None:
     rng = np.random.default_rng(7)
     m, dt = 24, 12.0
     queue = rng.uniform(0.0, 60.0, m)
@@ -66,7 +68,8 @@ def test_ntm_through_casadi_ops_with_tiny_smoothing_matches_numpy(accumulation_v
     ref = ntm_substep(accumulation_veh, queue, backlog, endo, exo, rate, dt, MODEL, NUMPY_OPS)
 
     n_sym, q_sym, b_sym = ca.SX.sym("n"), ca.SX.sym("q", m), ca.SX.sym("b")
-    out = ntm_substep(n_sym, q_sym, b_sym, endo, ca.DM(exo), ca.DM(rate), dt, MODEL, casadi_ops(1e-7))
+    ops = casadi_ops(1e-7) if backend == "casadi_ops" else scaled_casadi_ops(1e-9, 1e-7)
+    out = ntm_substep(n_sym, q_sym, b_sym, endo, ca.DM(exo), ca.DM(rate), dt, MODEL, ops)
     f = ca.Function(
         "step",
         [n_sym, q_sym, b_sym],
@@ -97,7 +100,13 @@ def test_default_smoothing_stays_close_to_the_exact_ntm_over_a_cycle() -> None:
     endo, exo = forecast_arrivals(DemandProfile(Scenario()), 3600.0, 1, 12.0)
     x_sym, r_sym = ca.SX.sym("x", 3), ca.SX.sym("r")
     x_next, vh = cycle_transition(
-        (x_sym[0], x_sym[1], x_sym[2]), r_sym, endo[0], exo[0], 12.0, agg, casadi_ops(MPCOptions().smoothing)
+        (x_sym[0], x_sym[1], x_sym[2]),
+        r_sym,
+        endo[0],
+        exo[0],
+        12.0,
+        agg,
+        scaled_casadi_ops(MPCOptions().smoothing_relative, MPCOptions().smoothing_absolute),
     )
     f = ca.Function("cycle", [x_sym, r_sym], [ca.vertcat(*x_next), vh])
     for state, total_rate in [((1100.0, 900.0, 0.0), 24 * 200.0), ((2800.0, 30.0, 5.0), 24 * 300.0)]:
@@ -149,6 +158,35 @@ def test_state_estimate_recovers_the_unobserved_inner_backlog_on_the_macro_plant
     assert state.inner_backlog_veh == pytest.approx(backlog, abs=1e-6)
 
 
+def test_scaled_smoothing_bounds_the_exact_min_and_max() -> None:
+    ops = scaled_casadi_ops(0.03, 0.01)
+    a, b = ca.SX.sym("a"), ca.SX.sym("b")
+    f = ca.Function("minmax", [a, b], [ops.minimum(a, b), ops.maximum(a, b)])
+    for x, y in [(0.0, 24.0), (1.448, 1.0), (14000.0, 4667.0), (5.0, 5.0), (0.0, 0.0)]:
+        lo, hi = (float(v) for v in f(x, y))
+        width = np.sqrt((x - y) ** 2 + 0.03**2 * (x * x + y * y) + 0.01**2)
+        assert min(x, y) - width / 2 - 1e-12 <= lo <= min(x, y)
+        assert max(x, y) <= hi <= max(x, y) + width / 2 + 1e-12
+    # the receiving fraction in free flow stays within 2% of 1 (an absolute width of 1 would give 0.68)
+    lo, _ = f(1.448, 1.0)
+    assert float(lo) > 0.98
+
+
+@pytest.mark.parametrize(
+    ("time_s", "state_veh"),
+    [(0.0, (0.0, 0.0, 0.0)), (576.0, (298.0, 84.0, 4.0)), (1056.0, (1373.0, 727.0, 71.0))],
+)
+def test_cold_solves_converge_quickly_on_states_seen_on_sumo(time_s: float, state_veh: tuple[float, ...]) -> None:
+    # states logged from a SUMO (meso) episode where an absolute smoothing width of 0.1 veh
+    # needed 100 to 200 IPOPT iterations (or failed): queues about to empty
+    s = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, demand_scale=0.3)
+    controller = MPCController(model=MODEL, options=MPCOptions(horizon_cycles=10, warm_start=False))
+    controller.reset(s)
+    plan = controller.plan(_observation(s, time_s, state_veh[0], state_veh[1], state_veh[2]))
+    assert plan.success, plan.status
+    assert plan.iterations <= 40
+
+
 # -- optimality against brute force -------------------------------------------------------
 
 
@@ -165,7 +203,7 @@ def test_mpc_is_within_one_percent_of_brute_force_on_a_coarse_rate_grid(
     time_s: float, accumulation_veh: float, queue_veh: float, penalty_veh_h: float
 ) -> None:
     s = Scenario()
-    options = MPCOptions(horizon_cycles=3, rate_change_penalty_veh_h=penalty_veh_h, smoothing=0.01)
+    options = MPCOptions(horizon_cycles=3, rate_change_penalty_veh_h=penalty_veh_h)
     controller = MPCController(model=MODEL, options=options)
     controller.reset(s)
     obs = _observation(s, time_s, accumulation_veh, queue_veh)
@@ -200,6 +238,21 @@ def test_short_episode_runs_with_successful_solves_and_reports_its_statistics() 
     rates = np.asarray(result.series.metering_rate_veh_h)
     assert np.all((rates >= SHORT.min_rate_veh_h - 1e-9) & (rates <= SHORT.max_rate_veh_h + 1e-9))
     assert result.summary.clipped_actions == 0
+
+
+def test_shooting_over_sub_steps_gives_the_same_plan_as_over_cycles() -> None:
+    s = Scenario()
+    obs = _observation(s, 4000.0, 900.0, 2000.0)
+    plans = []
+    for per_node in (None, 2):
+        controller = MPCController(model=MODEL, options=MPCOptions(horizon_cycles=4, shooting_substeps=per_node))
+        controller.reset(s)
+        plans.append(controller.plan(obs))
+    assert plans[0].success and plans[1].success
+    np.testing.assert_allclose(plans[0].rates_veh_h, plans[1].rates_veh_h, atol=0.5)
+    assert plans[0].predicted_cost_veh_h == pytest.approx(plans[1].predicted_cost_veh_h, rel=1e-6)
+    with pytest.raises(ValueError, match="shooting_substeps"):
+        MPCController(options=MPCOptions(shooting_substeps=3)).reset(s)
 
 
 def test_solver_forced_to_fail_falls_back_to_pi_and_the_episode_completes() -> None:
@@ -275,12 +328,14 @@ def test_reset_reuses_the_problem_for_the_same_scenario_and_rebuilds_for_another
     [
         {"horizon_cycles": 0},
         {"horizon_cycles": 2.5},
-        {"smoothing": 0.0},
+        {"smoothing_relative": 0.0},
+        {"smoothing_absolute": -1.0},
         {"forecast": "oracle"},
         {"max_iter": 0},
         {"max_wall_time_s": float("nan")},
         {"rate_change_penalty_veh_h": -1.0},
         {"forecast_seed": -1},
+        {"shooting_substeps": 0},
     ],
 )
 def test_options_refuse_bad_values(bad: dict[str, object]) -> None:
