@@ -222,7 +222,15 @@ def aggregate_region_model(model: RegionModel, n_feeders: int) -> RegionModel:
 
 
 def estimate_state(observation: Observation) -> AggregateState:
-    """Map an observation to the aggregate NTM state (see the module docstring)."""
+    """Map an observation of one episode to the aggregate NTM state (see the module docstring).
+
+    Raises ValueError for a batched observation (the MPC plans one episode at a time).
+    """
+    if np.ndim(observation.accumulation_veh) != 0:
+        raise ValueError(
+            "the MPC plans one episode at a time; got a batched observation with accumulation of shape "
+            f"{np.shape(observation.accumulation_veh)}"
+        )
     n = max(float(np.sum(observation.accumulation_veh)), 0.0)
     q = max(float(np.sum(observation.feeder_queue_veh)), 0.0)
     present = float(observation.trips_generated_veh) - float(observation.trips_finished_veh)
@@ -478,6 +486,17 @@ class MPCController:
             cycle0 = round(float(observation.time_s) / s.control_cycle_s)
             factor = self._forecast_factor[cycle0 : cycle0 + o.horizon_cycles]
             endo, exo = endo * factor[:, :1], exo * factor[:, 1:]
+        if not (np.all(np.isfinite(state.as_array())) and np.all(np.isfinite(endo)) and np.all(np.isfinite(exo))):
+            elapsed = time.perf_counter() - start
+            return MPCPlan(
+                rates_veh_h=np.full(o.horizon_cycles, np.nan),
+                predicted_cost_veh_h=math.nan,
+                status="non-finite observation",
+                success=False,
+                iterations=-1,
+                solve_s=elapsed,
+                solve_cpu_s=time.process_time() - start_cpu,
+            )
         opti = self._opti
         opti.set_value(self._p_x0, state.as_array())
         opti.set_value(self._p_endo, endo.T)
@@ -544,6 +563,8 @@ class MPCController:
             self._plan = None
             self.fallback_pi += 1
             rate = float(np.mean(pi_rates))
+            if not math.isfinite(rate):  # a non-finite observation: hold the last rate
+                rate = self._previous_rate_veh_h
         rate = float(np.clip(rate, s.min_rate_veh_h, s.max_rate_veh_h))
         self._previous_rate_veh_h = rate
         return np.full(s.n_feeders, rate)

@@ -304,6 +304,19 @@ def test_failed_solve_applies_the_previous_plan_then_pi(monkeypatch: pytest.Monk
     assert controller.info()["solver_failures"] == 3
 
 
+def test_non_finite_or_batched_observations_are_handled() -> None:
+    s = SHORT
+    controller = MPCController(model=MODEL, options=MPCOptions(horizon_cycles=3))
+    controller.reset(s)
+    bad = dataclasses.replace(_observation(s, 600.0, 1100.0, 800.0), accumulation_veh=float("nan"))
+    rates = controller.act(bad)
+    assert np.all(np.isfinite(rates)) and controller.fallback_pi == 1
+    assert controller.statuses == {"non-finite observation": 1}
+    batched = dataclasses.replace(_observation(s, 600.0, 1100.0, 800.0), accumulation_veh=np.array([1.0, 2.0]))
+    with pytest.raises(ValueError, match="one episode at a time"):
+        controller.plan(batched)
+
+
 def test_noisy_forecast_is_seeded() -> None:
     def tts(options: MPCOptions) -> float:
         return run_episode(MacroPlant(SHORT), MPCController(model=MODEL, options=options), 1).tts_h
