@@ -55,8 +55,13 @@ class MFDSamples:
 
     @property
     def trip_length_km(self) -> float:
-        """Average trip length: total production over total completion."""
-        return float(np.sum(self.production_veh_km_h) / max(np.sum(self.completion_veh_h), 1e-9))
+        """Average trip length [km]: production over completion, on samples with valid production.
+
+        NaN when no sample has a positive, finite production (the plant did not measure it).
+        """
+        ok = np.isfinite(self.production_veh_km_h) & (self.production_veh_km_h > 0)
+        total_g = float(np.sum(self.completion_veh_h[ok]))
+        return float(np.sum(self.production_veh_km_h[ok]) / total_g) if total_g > 0 else math.nan
 
 
 @dataclass(frozen=True)
@@ -83,17 +88,50 @@ class FitResult:
         }
 
 
+def _robust_fit(make, x0: np.ndarray, n: np.ndarray, g: np.ndarray, lower, upper) -> np.ndarray:
+    """Least squares of an MFD family ``make(params)``; invalid parameter sets cost a large residual."""
+    scale = max(float(np.max(np.abs(g))), 1.0)
+
+    def residual(p: np.ndarray) -> np.ndarray:
+        try:
+            return (make(p).trip_completion_veh_h(n) - g) / scale
+        except ValueError:
+            return np.full(n.shape, 10.0)
+
+    x0 = np.clip(x0, np.asarray(lower) + 1e-12, np.asarray(upper) - 1e-12)
+    return least_squares(residual, x0, bounds=(lower, upper), x_scale="jac").x
+
+
 def fit_cubic(n: np.ndarray, g: np.ndarray) -> CubicMFD:
-    """Least squares of G = a1 N + a2 N^2 + a3 N^3 (through the origin), in scaled units."""
-    scale = max(float(np.max(n)), 1.0)
-    x = n / scale
-    design = np.column_stack([x, x**2, x**3])
-    coef, *_ = np.linalg.lstsq(design, g, rcond=None)
-    a1, a2, a3 = coef[0] / scale, coef[1] / scale**2, coef[2] / scale**3
+    """G = max(a1 N + a2 N^2 + a3 N^3, min(floor, a1 N)): a cubic through the origin with a floor.
+
+    Starts from the linear least-squares cubic of the samples up to where G falls to its lower
+    plateau, then refines all four parameters (floor included) by nonlinear least squares.
+    """
     message = "the samples do not show a rising then falling MFD (no congested branch reached?)"
+    g_peak = float(np.quantile(g, 0.98))
+    n_peak = float(np.median(n[g >= 0.95 * g_peak])) if np.any(g >= 0.95 * g_peak) else float(np.max(n))
+    floor0 = float(np.quantile(g[n > n_peak], 0.1)) if np.count_nonzero(n > n_peak) >= 3 else 0.0
+    head = (n <= n_peak) | (g > floor0 * 1.05)
+    scale = max(float(np.max(n[head])), 1.0)
+    x = n[head] / scale
+    coef, *_ = np.linalg.lstsq(np.column_stack([x, x**2, x**3]), g[head], rcond=None)
+    a1, a2, a3 = coef[0] / scale, coef[1] / scale**2, coef[2] / scale**3
     if a1 <= 0 or (a2 >= 0 and a3 >= 0):
         raise ValueError(message)
-    mfd = CubicMFD(a1=float(a1), a2=float(a2), a3=float(a3))
+
+    def make(p: np.ndarray) -> CubicMFD:
+        return CubicMFD(
+            a1=float(p[0]) / scale, a2=float(p[1]) / scale**2, a3=float(p[2]) / scale**3, floor_veh_h=float(p[3])
+        )
+
+    x0 = np.array([a1 * scale, a2 * scale**2, a3 * scale**3, max(floor0, 0.0)])
+    big = 100 * g_peak + 1.0
+    p = _robust_fit(make, x0, n, g, [1e-9, -big, -big, 0.0], [big, big, big, g_peak])
+    try:
+        mfd = make(p)
+    except ValueError:
+        raise ValueError(message) from None
     peaks = mfd.stationary_points()
     if not peaks or peaks[0] > float(np.max(n)):
         raise ValueError(message)
@@ -101,51 +139,52 @@ def fit_cubic(n: np.ndarray, g: np.ndarray) -> CubicMFD:
 
 
 def fit_trapezoid(n: np.ndarray, g: np.ndarray) -> TrapezoidMFD:
-    """Nonlinear least squares of the smoothed trapezoid (scipy least_squares, bounded)."""
+    """Nonlinear least squares of the smoothed trapezoid with a floor (bounded, multi-start)."""
     n_top = float(np.max(n))
     g_top = float(np.max(g))
     low_n = n < np.quantile(n, 0.2)
     v0 = float(np.median(g[low_n] / np.maximum(n[low_n], 1e-9))) if low_n.any() else g_top / max(n_top, 1.0)
 
-    def model(p: np.ndarray, x: np.ndarray) -> np.ndarray:
-        v, cap, jam, w = p
-        s = 0.02 * cap
+    def make(p: np.ndarray) -> TrapezoidMFD:
+        v, cap, jam, w, floor = (float(x) for x in p)
+        return TrapezoidMFD(
+            free_flow_slope_per_h=v,
+            capacity=cap,
+            jam_accumulation_veh=jam,
+            congested_slope_per_h=w,
+            smoothing_veh_h=0.02 * cap,
+            floor_veh_h=min(floor, 0.99 * cap),
+        )
 
-        def smin(a, b):
-            return 0.5 * (a + b - np.sqrt((a - b) ** 2 + s * s))
-
-        return np.maximum(smin(smin(v * x, cap), w * (jam - x)), 0.0)
-
-    lower = np.array([1e-6, 1.0, n_top * 0.5, 1e-6])
-    upper = np.array([1e4, 10 * g_top + 1.0, 20 * n_top + 1.0, 1e4])
-    best = None
+    lower = [1e-6, 1.0, n_top * 0.5, 1e-6, 0.0]
+    upper = [1e4, 10 * g_top + 1.0, 20 * n_top + 1.0, 1e4, g_top]
+    best, best_cost = None, np.inf
     # multi-start: the plateau makes the problem non-convex
     for cap0 in (np.quantile(g, 0.9), np.quantile(g, 0.97)):
         for jam_factor in (1.05, 1.5, 3.0):
             jam0 = jam_factor * n_top
             for w_frac in (0.5, 1.0):
                 w0 = w_frac * cap0 / max(jam0 - cap0 / max(v0, 1e-9), 1.0)
-                x0 = np.clip(np.array([v0, cap0, jam0, w0]), lower * 1.0001, upper * 0.9999)
-                res = least_squares(lambda p: model(p, n) - g, x0, bounds=(lower, upper), x_scale="jac")
-                if best is None or res.cost < best.cost:
-                    best = res
-    res = best
-    v, cap, jam, w = (float(p) for p in res.x)
-    # keep the branches apart (the dataclass refuses overlapping branches)
-    cap = min(cap, 0.999 * jam / (1.0 / v + 1.0 / w))
-    return TrapezoidMFD(
-        free_flow_slope_per_h=v,
-        capacity=cap,
-        jam_accumulation_veh=jam,
-        congested_slope_per_h=w,
-        smoothing_veh_h=0.02 * cap,
-    )
+                for floor0 in (0.0, float(np.quantile(g[n > np.median(n)], 0.1)) if np.any(n > np.median(n)) else 0.0):
+                    p = _robust_fit(make, np.array([v0, cap0, jam0, w0, floor0]), n, g, lower, upper)
+                    try:
+                        cost = float(np.sum((make(p).trip_completion_veh_h(n) - g) ** 2))
+                    except ValueError:
+                        continue
+                    if cost < best_cost:
+                        best, best_cost = p, cost
+    if best is None:
+        raise ValueError("the smoothed trapezoid could not be fitted to the samples")
+    return make(best)
 
 
-def fit_piecewise(n: np.ndarray, g: np.ndarray, n_knots: int = 6) -> PiecewiseLinearMFD:
-    """Continuous piecewise-linear G through the origin with knots at accumulation quantiles."""
-    inner = np.unique(np.quantile(n[n > 0], np.linspace(0, 1, n_knots + 1)[1:]))
-    knots = np.concatenate([[0.0], inner])
+def fit_piecewise(n: np.ndarray, g: np.ndarray, n_knots: int = 10) -> PiecewiseLinearMFD:
+    """Continuous piecewise-linear G through the origin with knots evenly spaced in N."""
+    top = float(np.max(n))
+    knots = np.linspace(0.0, top, n_knots + 1)
+    # keep only knots with samples around them, so every segment is identified
+    counts = np.histogram(n, bins=knots)[0]
+    knots = np.concatenate([[0.0], knots[1:][counts > 0]])
     # hat-function basis: G(N) = sum_k g_k phi_k(N), g_0 = 0
     basis = np.column_stack([np.interp(n, knots, np.eye(len(knots))[k]) for k in range(1, len(knots))])
     coef, *_ = np.linalg.lstsq(basis, g, rcond=None)

@@ -1,0 +1,192 @@
+"""From loading runs to the calibration file the macro plant, the MPC and PI read."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.fit import FitResult, MFDSamples, choose_model, fit_all
+from calibration.loading import LoadingPlan, inflow_samples, run_loading, samples_from_runs
+from macro.calibration_file import write_calibration
+from macro.ntm import RegionModel, default_region_model
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.versions import versions
+
+__all__ = ["build_region_model", "calibrate", "fit_receiving", "plot_calibration"]
+
+
+def fit_receiving(
+    accumulation_veh: np.ndarray,
+    inflow_per_feeder_veh_h: np.ndarray,
+    queued_per_feeder_veh: np.ndarray,
+    critical_accumulation_veh: float,
+) -> dict[str, Any]:
+    """The region's receiving capacity from unmetered runs.
+
+    Only cycles with vehicles queued at the feeders are supply-limited, so only they say what
+    the region accepts. Below the critical accumulation: the entry capacity per feeder (90th
+    percentile of the inflow); above it: a line inflow = a - b N whose root is the jam
+    accumulation and whose crossing with the entry capacity is the onset. Falls back to the
+    default model's values (and says so) when the runs did not identify them.
+    """
+    default = default_region_model()
+    out: dict[str, Any] = {
+        "entry_capacity_veh_h": default.entry_capacity_veh_h,
+        "jam_accumulation_veh": default.jam_accumulation_veh,
+        "receiving_onset_veh": default.receiving_onset_veh,
+        "identified": [],
+    }
+    queued = queued_per_feeder_veh > 1.0
+    free = queued & (accumulation_veh < critical_accumulation_veh)
+    if np.count_nonzero(free) >= 5:
+        out["entry_capacity_veh_h"] = float(np.quantile(inflow_per_feeder_veh_h[free], 0.9))
+        out["identified"].append("entry_capacity_veh_h")
+    congested = queued & (accumulation_veh >= critical_accumulation_veh)
+    if np.count_nonzero(congested) >= 8:
+        slope, intercept = np.polyfit(accumulation_veh[congested], inflow_per_feeder_veh_h[congested], 1)
+        if slope < 0 and intercept > 0:
+            jam = -intercept / slope
+            onset = (intercept - out["entry_capacity_veh_h"]) / -slope
+            if critical_accumulation_veh <= onset < jam and math.isfinite(jam):
+                out["jam_accumulation_veh"] = float(jam)
+                out["receiving_onset_veh"] = float(onset)
+                out["identified"] += ["jam_accumulation_veh", "receiving_onset_veh"]
+    if out["receiving_onset_veh"] >= out["jam_accumulation_veh"]:
+        out["receiving_onset_veh"] = 0.5 * out["jam_accumulation_veh"]
+    return out
+
+
+def build_region_model(best: FitResult, samples: MFDSamples, receiving: dict[str, Any], provenance: str) -> RegionModel:
+    trip_length = samples.trip_length_km
+    if not (math.isfinite(trip_length) and trip_length > 0):
+        raise ValueError("the loading runs measured no positive production: cannot estimate the trip length")
+    return RegionModel(
+        mfd=best.mfd,
+        trip_length_km=trip_length,
+        jam_accumulation_veh=receiving["jam_accumulation_veh"],
+        receiving_onset_veh=receiving["receiving_onset_veh"],
+        entry_capacity_veh_h=receiving["entry_capacity_veh_h"],
+        provenance=provenance,
+    )
+
+
+def calibrate(
+    scenario: Scenario,
+    plan: LoadingPlan,
+    *,
+    out: str | Path,
+    cache_dir: str | Path,
+    workers: int = 2,
+    timeout_s: float | None = None,
+    figures_dir: str | Path | None = None,
+) -> dict[str, Any]:
+    """Run (or reuse) the loading runs, fit, choose, and write the calibration file ``out``."""
+    runs = run_loading(scenario, plan, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
+    samples = samples_from_runs(runs, scenario.control_cycle_s)
+    heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
+    results = fit_all(samples, heldout)
+    best = choose_model(results)
+    train = samples.select(~np.isin(samples.group, heldout))
+    receiving = fit_receiving(
+        *inflow_samples(runs, scenario.control_cycle_s, scenario.n_feeders), best.critical_accumulation_veh
+    )
+    model = build_region_model(
+        best,
+        train,
+        receiving,
+        provenance=(
+            f"calibrated from {len(runs)} {plan.mode} loading runs (scales {list(plan.scales)}, "
+            f"seeds {list(plan.seeds)}, held out {list(plan.heldout_seeds)}); form chosen by held-out RMSE"
+        ),
+    )
+    peak_production = _peak_production_accumulation(samples)
+    fit = {
+        "chosen_form": best.form,
+        "forms": [r.to_dict() for r in results],
+        "critical_accumulation_veh": best.critical_accumulation_veh,
+        "capacity_veh_h": best.capacity_veh_h,
+        "trip_length_km": model.trip_length_km,
+        "receiving": receiving,
+        "peak_production_accumulation_veh": peak_production,
+        "scatter_sigma": _scatter_sigma(best, train),
+        "hysteresis": _hysteresis(best, samples),
+        "plan": asdict(plan),
+        "n_samples": int(samples.accumulation_veh.size),
+        "loading_runs": [
+            {"job": job, "tts_h": rec["tts_h"], "status": rec["status"], "teleports": rec["teleports"]}
+            for job, rec in runs
+        ],
+    }
+    path = write_calibration(out, scenario, model, fit=fit, versions=versions())
+    figure = None
+    if figures_dir is not None:
+        figure = plot_calibration(samples, results, best, Path(figures_dir) / "calibration_mfd.png")
+    return {"path": str(path), "model": model, "fit": fit, "figure": None if figure is None else str(figure)}
+
+
+def _peak_production_accumulation(samples: MFDSamples, bins: int = 30) -> float:
+    """The accumulation bin of highest mean production in the samples (micro's own peak)."""
+    n, p = samples.accumulation_veh, samples.production_veh_km_h
+    edges = np.linspace(0, np.quantile(n, 0.99), bins + 1)
+    idx = np.clip(np.digitize(n, edges) - 1, 0, bins - 1)
+    counts = np.bincount(idx, minlength=bins)
+    means = np.bincount(idx, weights=p, minlength=bins) / np.maximum(counts, 1)
+    means[counts < 3] = -np.inf
+    k = int(np.argmax(means))
+    return float(0.5 * (edges[k] + edges[k + 1]))
+
+
+def _scatter_sigma(best: FitResult, samples: MFDSamples) -> float:
+    """Std of log(observed / fitted) completion where the fit is well above zero: the noise model."""
+    fitted = best.mfd.trip_completion_veh_h(samples.accumulation_veh)
+    ok = (fitted > 0.1 * best.capacity_veh_h) & (samples.completion_veh_h > 0)
+    return float(np.std(np.log(samples.completion_veh_h[ok] / fitted[ok]))) if ok.any() else 0.0
+
+
+def _hysteresis(best: FitResult, samples: MFDSamples) -> dict[str, float]:
+    """Mean residual of the loading and the unloading branch [veh/h] (capacity drop shows as a gap)."""
+    resid = samples.completion_veh_h - best.mfd.trip_completion_veh_h(samples.accumulation_veh)
+    out = {}
+    for name, mask in (("loading", ~samples.unloading), ("unloading", samples.unloading)):
+        out[f"{name}_mean_residual_veh_h"] = float(resid[mask].mean()) if mask.any() else float("nan")
+    return out
+
+
+def plot_calibration(samples: MFDSamples, results: list[FitResult], best: FitResult, path: str | Path) -> Path:
+    """The samples (loading and unloading coloured) with every fitted form; the chosen one bold."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    load = ~samples.unloading
+    ax.scatter(
+        samples.accumulation_veh[load], samples.completion_veh_h[load], s=6, c="tab:blue", alpha=0.5, label="loading"
+    )
+    ax.scatter(
+        samples.accumulation_veh[~load], samples.completion_veh_h[~load], s=6, c="tab:red", alpha=0.5, label="unloading"
+    )
+    grid = np.linspace(0, samples.accumulation_veh.max() * 1.05, 400)
+    for r in results:
+        ax.plot(
+            grid,
+            r.mfd.trip_completion_veh_h(grid),
+            lw=2.5 if r is best else 1.0,
+            label=f"{r.form}: held-out RMSE {r.heldout_rmse_veh_h:.0f} veh/h" + (" (chosen)" if r is best else ""),
+        )
+    ax.axvline(best.critical_accumulation_veh, color="k", ls=":", lw=1)
+    ax.set_xlabel("accumulation N [veh]")
+    ax.set_ylabel("trip completion G(N) [veh/h]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

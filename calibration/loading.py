@@ -1,0 +1,209 @@
+"""Loading runs on the SUMO plant and the samples they give.
+
+A loading run is one SUMO episode under no control or a fixed metering rate, at one demand
+scale and seed. Every run is cached on disk (one JSON file per run, keyed by its full
+configuration), so a rerun only simulates what is missing. Runs execute in worker processes
+(libsumo: one simulation per process).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.fit import MFDSamples
+from perimeter_dual.controllers import FixedRate, NoControl
+from perimeter_dual.core.demand import sample_trips
+from perimeter_dual.core.parallel import run_in_processes
+from perimeter_dual.core.runner import run_episode
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import ResultStore
+
+__all__ = ["LoadingPlan", "inflow_samples", "loading_jobs", "run_loading", "samples_from_runs"]
+
+#: "micro" and "meso" are the SUMO plant; "macro" runs the loading plan on the macro plant with
+#: the default region model: a self-check of the pipeline, which must recover that model.
+_MODES = ("micro", "meso", "macro")
+
+
+@dataclass(frozen=True)
+class LoadingPlan:
+    """Which loading runs to simulate.
+
+    ``scales``: demand scales; ``seeds``: replication seeds; ``fixed_rates_veh_h``: metering
+    rates of the fixed-rate runs (NPC runs always happen); ``heldout_seeds``: seeds whose runs
+    are kept out of the fit to choose the model and validate it; ``mode``: "micro" or "meso".
+    """
+
+    scales: tuple[float, ...] = (0.6, 0.8, 1.0)
+    seeds: tuple[int, ...] = (1, 2, 3)
+    fixed_rates_veh_h: tuple[float, ...] = (150.0,)
+    heldout_seeds: tuple[int, ...] = (3,)
+    mode: str = "micro"
+
+    def __post_init__(self) -> None:
+        if not self.scales or any(not (s > 0) for s in self.scales):
+            raise ValueError(f"LoadingPlan.scales must be non-empty and > 0; got {self.scales}")
+        if not self.seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in self.seeds):
+            raise ValueError(f"LoadingPlan.seeds must be non-negative integers; got {self.seeds}")
+        if not set(self.heldout_seeds) < set(self.seeds):
+            raise ValueError(
+                f"LoadingPlan.heldout_seeds {self.heldout_seeds} must be a proper subset of seeds {self.seeds}"
+            )
+        if self.mode not in _MODES:
+            raise ValueError(f"LoadingPlan.mode must be one of {_MODES}; got {self.mode!r}")
+
+
+def loading_jobs(scenario: Scenario, plan: LoadingPlan) -> list[dict[str, Any]]:
+    """One job per (scale, seed, controller); each job is a JSON-ready dict (its cache key)."""
+    jobs = []
+    for scale in plan.scales:
+        variant = scenario.replace(demand_scale=scenario.demand_scale * scale).to_dict()
+        for seed in plan.seeds:
+            for rate in (None, *plan.fixed_rates_veh_h):
+                jobs.append(
+                    {
+                        "kind": "loading-run",
+                        "mode": plan.mode,
+                        "scenario": variant,
+                        "seed": int(seed),
+                        "controller": "npc" if rate is None else "fixed",
+                        "rate_veh_h": rate,
+                    }
+                )
+    return jobs
+
+
+def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
+    """Run one loading job in this process (a worker) and return its record with series."""
+    scenario = Scenario.from_dict(job["scenario"])
+    controller = NoControl() if job["controller"] == "npc" else FixedRate(float(job["rate_veh_h"]))
+    if job["mode"] == "macro":
+        from macro.plant import MacroPlant
+
+        plant = MacroPlant(scenario)
+    else:
+        from micro import MicroPlant
+
+        plant = MicroPlant(scenario, mode=job["mode"])
+    try:
+        result = run_episode(plant, controller, int(job["seed"]))
+    finally:
+        plant.close()
+    record = result.record(with_series=True)
+    n_cycles = len(result.series.time_s)
+    _, exogenous = sample_trips(scenario, int(job["seed"]), sort=False).counts_per_bin(
+        scenario.control_cycle_s, max(n_cycles, 1), scenario.n_feeders
+    )
+    record["exogenous_arrivals_per_cycle"] = exogenous.sum(axis=1).tolist()
+    return record
+
+
+def run_loading(
+    scenario: Scenario,
+    plan: LoadingPlan,
+    *,
+    cache_dir: str | Path,
+    workers: int = 2,
+    timeout_s: float | None = None,
+    episode: Callable[[dict[str, Any]], dict[str, Any]] = loading_episode,
+) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """Run the plan's loading runs not yet cached; returns (job, record) for every job.
+
+    Raises RuntimeError naming the failed runs if any failed (the others stay cached).
+    """
+    store = ResultStore(cache_dir)
+    jobs = loading_jobs(scenario, plan)
+    records: dict[int, dict[str, Any]] = {}
+    todo = []
+    for i, job in enumerate(jobs):
+        cached = store.get(job)
+        if cached is not None:
+            records[i] = cached
+        else:
+            todo.append(i)
+    failures: list[str] = []
+    print(f"loading runs: {len(jobs)} in the plan, {len(todo)} to simulate", file=sys.stderr, flush=True)
+
+    def done(j: int, status: str, payload: Any) -> None:
+        job = jobs[todo[j]]
+        rate = job["rate_veh_h"] or ""
+        label = f"scale {job['scenario']['demand_scale']:.2f} seed {job['seed']} {job['controller']} {rate}"
+        if status == "ok":
+            store.put(job, payload)
+            records[todo[j]] = payload
+            print(
+                f"[{len(records)}/{len(jobs)}] {label}: TTS {payload['tts_h']:.0f} h, "
+                f"{payload['trips_completed']:.0f} trips, {payload['status']}, {payload['wall_s']:.0f} s",
+                file=sys.stderr,
+                flush=True,
+            )
+        else:
+            failures.append(f"{label}: {payload.splitlines()[0]}")
+
+    run_in_processes(episode, [jobs[i] for i in todo], workers=workers, timeout_s=timeout_s, on_done=done)
+    if failures:
+        raise RuntimeError("loading runs failed (the rest are cached; rerun to retry):\n" + "\n".join(failures))
+    return [(jobs[i], records[i]) for i in range(len(jobs))]
+
+
+def _group(job: dict[str, Any]) -> str:
+    return f"{job['scenario']['demand_scale']:.3f}/{job['seed']}/{job['controller']}/{job['rate_veh_h']}"
+
+
+def samples_from_runs(runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], cycle_s: float) -> MFDSamples:
+    """Per-cycle samples of every run: accumulation at mid-cycle, completion, production.
+
+    The group of a sample is its run; samples after the run's peak accumulation are marked as
+    the unloading branch.
+    """
+    n_all, g_all, p_all, groups, unloading = [], [], [], [], []
+    for job, record in runs:
+        s = record["series"]
+        n_end = np.asarray(s["accumulation_veh"], dtype=float)
+        if n_end.size < 2:
+            continue
+        n_mid = 0.5 * (np.concatenate([[0.0], n_end[:-1]]) + n_end)
+        n_all.append(n_mid)
+        g_all.append(np.asarray(s["completion_rate_veh_s"], dtype=float) * 3600.0)
+        p_all.append(np.asarray(s["production_veh_km_h"], dtype=float))
+        groups.append(np.full(n_end.size, _group(job), dtype=object))
+        unloading.append(np.arange(n_end.size) > int(np.argmax(n_end)))
+    if not n_all:
+        raise ValueError("no loading run produced samples")
+    return MFDSamples(
+        np.concatenate(n_all),
+        np.concatenate(g_all),
+        np.concatenate(p_all),
+        np.concatenate(groups).astype(str),
+        np.concatenate(unloading),
+    )
+
+
+def inflow_samples(
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], cycle_s: float, n_feeders: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """From NPC runs: (accumulation [veh], inflow per feeder [veh/h], queued per feeder [veh]).
+
+    Inflow through the meters in a cycle = exogenous arrivals - growth of the feeder queues.
+    """
+    n_out, q_out, queue_out = [], [], []
+    for job, record in runs:
+        if job["controller"] != "npc":
+            continue
+        s = record["series"]
+        queue = np.asarray(s["feeder_queue_veh"], dtype=float)
+        arrivals = np.asarray(record["exogenous_arrivals_per_cycle"], dtype=float)[: queue.size]
+        growth = np.diff(np.concatenate([[0.0], queue]))
+        inflow = (arrivals - growth[: arrivals.size]) / n_feeders * 3600.0 / cycle_s
+        n_out.append(np.asarray(s["accumulation_veh"], dtype=float)[: arrivals.size])
+        q_out.append(inflow)
+        queue_out.append(queue[: arrivals.size] / n_feeders)
+    if not n_out:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    return np.concatenate(n_out), np.concatenate(q_out), np.concatenate(queue_out)

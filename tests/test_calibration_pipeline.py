@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from calibration.calibrate import calibrate
+from calibration.loading import LoadingPlan, loading_jobs
+from macro import MacroPlant, default_region_model
+from macro.calibration_file import load_region_model
+from perimeter_dual.controllers import NoControl
+from perimeter_dual.core import Scenario
+from perimeter_dual.core.runner import run_episode
+
+
+def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
+    """The whole pipeline (runs in workers, cache, fits, choice, file) on a plant whose MFD is known."""
+    s = Scenario()
+    plan = LoadingPlan(
+        scales=(0.7, 1.0, 1.2), seeds=(1, 2, 3), fixed_rates_veh_h=(100.0,), heldout_seeds=(3,), mode="macro"
+    )
+    result = calibrate(
+        s, plan, out=tmp_path / "cal.json", cache_dir=tmp_path / "cache", workers=2, figures_dir=tmp_path
+    )
+    truth = default_region_model()
+    fit = result["fit"]
+    assert fit["critical_accumulation_veh"] == pytest.approx(truth.critical_accumulation_veh, rel=0.10)
+    assert fit["capacity_veh_h"] == pytest.approx(truth.mfd.capacity_veh_h, rel=0.05)
+    assert result["model"].trip_length_km == pytest.approx(truth.trip_length_km, rel=0.02)
+    assert (tmp_path / "calibration_mfd.png").stat().st_size > 0
+    model = load_region_model(tmp_path / "cal.json", s)
+    # the calibrated macro plant predicts the original's TTS under no control
+    original = run_episode(MacroPlant(s, truth), NoControl(), 3).tts_h
+    calibrated = run_episode(MacroPlant(s, model), NoControl(), 3).tts_h
+    assert calibrated == pytest.approx(original, rel=0.15)
+    # the cache holds every run: a rerun simulates nothing
+    doc = json.loads((tmp_path / "cal.json").read_text())
+    assert len(doc["fit"]["loading_runs"]) == len(loading_jobs(s, plan))
+    again = calibrate(s, plan, out=tmp_path / "cal2.json", cache_dir=tmp_path / "cache", workers=2)
+    assert again["fit"]["critical_accumulation_veh"] == fit["critical_accumulation_veh"]
+
+
+def test_loading_plan_validation():
+    with pytest.raises(ValueError, match="heldout_seeds"):
+        LoadingPlan(seeds=(1, 2), heldout_seeds=(1, 2))
+    with pytest.raises(ValueError, match="mode"):
+        LoadingPlan(mode="aimsun")
+    with pytest.raises(ValueError, match="scales"):
+        LoadingPlan(scales=(0.0,))
