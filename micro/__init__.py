@@ -1,0 +1,22 @@
+"""The microscopic plant: the study's testbed in SUMO through libsumo (and SUMO's meso mode).
+
+Public API: :class:`MicroPlant` (the Plant), :class:`MicroOptions`, :func:`build_network`,
+:func:`write_episode_files` (a .sumocfg for sumo / sumo-gui). Nothing starts at import.
+"""
+
+from micro.network import NetworkFiles, NetworkLayout, SignalTiming, build_network, layout
+from micro.plant import EpisodeFiles, MicroOptions, MicroPlant, write_episode_files
+from micro.sumo_tools import SumoNotFoundError
+
+__all__ = [
+    "EpisodeFiles",
+    "MicroOptions",
+    "MicroPlant",
+    "NetworkFiles",
+    "NetworkLayout",
+    "SignalTiming",
+    "SumoNotFoundError",
+    "build_network",
+    "layout",
+    "write_episode_files",
+]

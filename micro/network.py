@@ -1,0 +1,428 @@
+"""The study's testbed as a SUMO network, generated from a :class:`Scenario` and cached.
+
+Layout (right-hand traffic, x east, y north)
+    * ``J{i}_{j}``: the (grid_blocks + 1)^2 signalised intersections, ``link_length_m`` apart.
+    * Grid links: both directions of every block side, ``lanes_per_link`` lanes. A street that
+      hosts inner OD points is split by priority nodes ``M...`` where the connectors attach, so
+      one 170 m grid link is made of several SUMO edges (``g{a}to{b}_{k}``).
+    * Inner OD points ``O{p}``: a dead-end node beside a grid link, joined by two
+      ``connector_lanes`` connector edges ``o{p}in`` (origin side) and ``o{p}out`` (destination
+      side). A connector is right-in / right-out: it is reached from the right lane of the grid
+      link it sits on and merges into that lane, yielding to the grid traffic. That merge is what
+      throttles inner trip entry when the grid is congested (as the study's 1-lane connector
+      links do in Aimsun); trips that cannot enter wait in SUMO's insertion backlog.
+    * Feeders: one inbound 2-lane stub per boundary intersection side (corners have two), from a
+      dead-end origin ``F{f}`` through the meter node ``G{f}`` (a traffic light; ``f{f}up`` is the
+      queue storage upstream of it, ``f{f}dn`` the storage between meter and region).
+      Outgoing traffic does not exist in the study (q11 = q21 = 0), so feeders are one-way.
+
+Signals (see micro/README.md for why)
+    Inner intersections run a fixed-time split-phase plan ("incoming" layout): every approach
+    gets its own green, so no movement ever yields to another inside a junction. The probe
+    found half of all teleports of the naive net were permissive left turners stuck yielding
+    inside junctions; split phasing removes that failure by construction.
+
+Everything is cached under :func:`micro.sumo_tools.cache_root` by a content hash of the
+inputs (scenario network fields, layout version, SUMO version).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from micro.sumo_tools import cache_root, run_tool, sumo_version
+from perimeter_dual.core.scenario import Scenario
+
+__all__ = ["NetworkFiles", "NetworkLayout", "SignalTiming", "build_network", "layout"]
+
+#: Bumped whenever the generated network changes for the same scenario.
+LAYOUT_VERSION = "8"
+
+GRID_SPEED_M_S = 13.89  # 50 km/h urban links
+CONNECTOR_SPEED_M_S = 8.33  # 30 km/h access roads
+CONNECTOR_LENGTH_M = 40.0
+#: Share of the feeder link upstream of the meter (queue storage); the rest lies between
+#: meter and region so released vehicles do not block the meter.
+METER_POSITION = 0.6
+
+
+@dataclass(frozen=True)
+class SignalTiming:
+    """The fixed-time split-phase plan of the inner intersections.
+
+    ``yellow_s`` and ``all_red_s`` follow every green; the green of each approach is the cycle's
+    remaining time shared equally over the approaches [s].
+    """
+
+    yellow_s: float = 3.0
+    all_red_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class NetworkLayout:
+    """The ids the plant needs, derived from the scenario without touching SUMO.
+
+    ``grid_edges``: every edge inside the region (grid pieces and connectors).
+    ``feeder_up_edges`` / ``feeder_dn_edges``: the feeder edges upstream / downstream of the
+    meters, in feeder index order. ``meter_tls``: the meter traffic light ids (feeder order).
+    ``od_in_edges`` / ``od_out_edges``: connector edges of the inner OD points (origin /
+    destination side), in OD point order.
+    """
+
+    grid_edges: tuple[str, ...]
+    connector_edges: tuple[str, ...]
+    feeder_up_edges: tuple[str, ...]
+    feeder_dn_edges: tuple[str, ...]
+    meter_tls: tuple[str, ...]
+    od_in_edges: tuple[str, ...]
+    od_out_edges: tuple[str, ...]
+    intersections: tuple[str, ...]
+    split_phase_junctions: tuple[str, ...]
+    approach_axis: dict[str, str]
+    nodes_xml: str
+    edges_xml: str
+    connections_xml: str
+
+
+@dataclass(frozen=True)
+class NetworkFiles:
+    """Paths of a built network (all inside one cache directory)."""
+
+    directory: Path
+    net: Path
+    signals: Path
+    layout: NetworkLayout
+
+
+def _spread_order(n: int) -> list[int]:
+    """A deterministic order of 0..n-1 that spreads any prefix evenly (golden-ratio sequence)."""
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    return sorted(range(n), key=lambda k: ((k + 1) * golden) % 1.0)
+
+
+def layout(scenario: Scenario) -> NetworkLayout:
+    """The plain-XML network of a scenario; ValueError if the scenario cannot be represented."""
+    n = scenario.intersections_per_side
+    length = float(scenario.link_length_m)
+    lanes = scenario.lanes_per_link
+    n_od = scenario.n_inner_od_points
+    if n < 2:
+        raise ValueError(f"Scenario.grid_blocks must be >= 1 for a grid; got {scenario.grid_blocks}")
+    # Directed grid links: (from node, to node) as grid coordinates.
+    links: list[tuple[tuple[int, int], tuple[int, int]]] = []
+    for j in range(n):
+        for i in range(n - 1):
+            links += [((i, j), (i + 1, j)), ((i + 1, j), (i, j))]
+    for i in range(n):
+        for j in range(n - 1):
+            links += [((i, j), (i, j + 1)), ((i, j + 1), (i, j))]
+    per_link_max = 2
+    if n_od > per_link_max * len(links):
+        raise ValueError(
+            f"Scenario.n_inner_od_points = {n_od} cannot be represented: a {n}x{n} grid has {len(links)} "
+            f"directed links and hosts at most {per_link_max} OD connectors per link ({per_link_max * len(links)})"
+        )
+    min_piece_m = 20.0
+    if length / (per_link_max + 1) < min_piece_m and n_od > len(links):
+        raise ValueError(f"Scenario.link_length_m = {length} is too short for two connectors per link")
+    # OD point p sits on link order[p % L], slot p // L (0: first, 1: second connector).
+    order = _spread_order(len(links))
+    hosted: dict[int, list[int]] = {}
+    for p in range(n_od):
+        hosted.setdefault(order[p % len(links)], []).append(p)
+
+    def node(c: tuple[int, int]) -> str:
+        return f"J{c[0]}_{c[1]}"
+
+    def street_key(a: tuple[int, int], b: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+        return (a, b) if a <= b else (b, a)
+
+    # Split points per street: as many as the busier direction needs; shared by both directions.
+    splits: dict[tuple[tuple[int, int], tuple[int, int]], int] = {}
+    for li, (a, b) in enumerate(links):
+        k = len(hosted.get(li, []))
+        key = street_key(a, b)
+        splits[key] = max(splits.get(key, 0), k)
+
+    nodes: list[str] = []
+    for i in range(n):
+        for j in range(n):
+            nodes.append(f'<node id="{node((i, j))}" x="{i * length:.2f}" y="{j * length:.2f}" type="traffic_light"/>')
+    mid_nodes: dict[tuple[tuple[tuple[int, int], tuple[int, int]], int], str] = {}
+    for (a, b), k in sorted(splits.items()):
+        for s in range(k):
+            frac = (s + 1) / (k + 1)
+            x = (a[0] + frac * (b[0] - a[0])) * length
+            y = (a[1] + frac * (b[1] - a[1])) * length
+            nid = f"M{a[0]}_{a[1]}x{b[0]}_{b[1]}_{s}"
+            mid_nodes[((a, b), s)] = nid
+            nodes.append(f'<node id="{nid}" x="{x:.2f}" y="{y:.2f}" type="priority"/>')
+
+    edges: list[str] = []
+    connections: list[str] = []
+    grid_edges: list[str] = []
+    od_in: dict[int, str] = {}
+    od_out: dict[int, str] = {}
+    approaches: dict[str, list[tuple[str, tuple[int, int]]]] = {}
+    exits: dict[str, list[tuple[str, tuple[int, int]]]] = {}
+    for li, (a, b) in enumerate(links):
+        key = street_key(a, b)
+        k = splits[key]
+        # Nodes along this direction: a, split points in travel order, b.
+        forward = key == (a, b)
+        mids = [mid_nodes[(key, s)] for s in range(k)]
+        if not forward:
+            mids = mids[::-1]
+        chain = [node(a), *mids, node(b)]
+        base = f"g{a[0]}_{a[1]}to{b[0]}_{b[1]}"
+        pieces = [f"{base}_{m}" for m in range(len(chain) - 1)]
+        for m, eid in enumerate(pieces):
+            edges.append(
+                f'<edge id="{eid}" from="{chain[m]}" to="{chain[m + 1]}" numLanes="{lanes}" '
+                f'speed="{GRID_SPEED_M_S}" priority="3"/>'
+            )
+        grid_edges += pieces
+        approaches.setdefault(node(b), []).append((pieces[-1], (b[0] - a[0], b[1] - a[1])))
+        exits.setdefault(node(a), []).append((pieces[0], (b[0] - a[0], b[1] - a[1])))
+        # Through connections at each split point, lane by lane (no turnarounds, no weaving).
+        for m in range(1, len(chain) - 1):
+            for lane in range(lanes):
+                connections.append(
+                    f'<connection from="{pieces[m - 1]}" to="{pieces[m]}" fromLane="{lane}" toLane="{lane}"/>'
+                )
+        # Connectors of the OD points hosted on this link, on its right-hand side.
+        dx, dy = b[0] - a[0], b[1] - a[1]
+        rx, ry = dy, -dx  # right-hand normal
+        for slot, p in enumerate(hosted.get(li, [])):
+            # Slot s of this direction uses split point s in travel order.
+            mid = chain[1 + slot] if k > 1 else chain[1]
+            s_index = (slot if forward else k - 1 - slot) if k > 1 else 0
+            frac = (s_index + 1) / (k + 1)
+            mx = (key[0][0] + frac * (key[1][0] - key[0][0])) * length
+            my = (key[0][1] + frac * (key[1][1] - key[0][1])) * length
+            ox, oy = mx + rx * CONNECTOR_LENGTH_M, my + ry * CONNECTOR_LENGTH_M
+            nodes.append(f'<node id="O{p}" x="{ox:.2f}" y="{oy:.2f}" type="dead_end"/>')
+            ein, eout = f"o{p}in", f"o{p}out"
+            od_in[p], od_out[p] = ein, eout
+            for eid, frm, to in ((ein, f"O{p}", mid), (eout, mid, f"O{p}")):
+                edges.append(
+                    f'<edge id="{eid}" from="{frm}" to="{to}" numLanes="{scenario.connector_lanes}" '
+                    f'speed="{CONNECTOR_SPEED_M_S}" priority="1"/>'
+                )
+            m_index = chain.index(mid)
+            upstream, downstream = pieces[m_index - 1], pieces[m_index]
+            connections.append(f'<connection from="{upstream}" to="{eout}" fromLane="0" toLane="0"/>')
+            connections.append(f'<connection from="{ein}" to="{downstream}" fromLane="0" toLane="0"/>')
+
+    # Feeders: side order south, east, north, west; index along the side.
+    feeder_up: list[str] = []
+    feeder_dn: list[str] = []
+    meters: list[str] = []
+    sides = [
+        (lambda t: (t, 0), (0, -1)),  # south boundary, feeder comes from the south
+        (lambda t: (n - 1, t), (1, 0)),  # east
+        (lambda t: (n - 1 - t, n - 1), (0, 1)),  # north
+        (lambda t: (0, n - 1 - t), (-1, 0)),  # west
+    ]
+    f = 0
+    for at, (ox_, oy_) in sides:
+        for t in range(n):
+            c = at(t)
+            jx, jy = c[0] * length, c[1] * length
+            fx, fy = jx + ox_ * length, jy + oy_ * length
+            gx, gy = fx + (jx - fx) * METER_POSITION, fy + (jy - fy) * METER_POSITION
+            nodes.append(f'<node id="F{f}" x="{fx:.2f}" y="{fy:.2f}" type="dead_end"/>')
+            nodes.append(f'<node id="G{f}" x="{gx:.2f}" y="{gy:.2f}" type="traffic_light" tl="G{f}"/>')
+            up, dn = f"f{f}up", f"f{f}dn"
+            edges.append(
+                f'<edge id="{up}" from="F{f}" to="G{f}" numLanes="{lanes}" speed="{GRID_SPEED_M_S}" priority="3"/>'
+            )
+            edges.append(
+                f'<edge id="{dn}" from="G{f}" to="{node(c)}" numLanes="{lanes}" speed="{GRID_SPEED_M_S}" priority="3"/>'
+            )
+            for lane in range(lanes):
+                connections.append(f'<connection from="{up}" to="{dn}" fromLane="{lane}" toLane="{lane}"/>')
+            approaches.setdefault(node(c), []).append((dn, (-ox_, -oy_)))
+            feeder_up.append(up)
+            feeder_dn.append(dn)
+            meters.append(f"G{f}")
+            f += 1
+    assert f == scenario.n_feeders
+
+    # Turning movements: inside, straight and right only (no left turns, so the two-phase plan
+    # has no conflicting movements); the boundary intersections keep their lefts and run split
+    # phases (one green per approach), again without conflicting movements.
+    boundary = {node((i, j)) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1)}
+    split_junctions: list[str] = []
+    axis: dict[str, str] = {}
+    for jid, incoming in sorted(approaches.items()):
+        outgoing = exits.get(jid, [])
+        has_left = False
+        for in_edge, d in incoming:
+            axis[in_edge] = "ns" if d[0] == 0 else "ew"
+            moves = {}
+            for out_edge, e in outgoing:
+                if e == d:
+                    moves["s"] = out_edge
+                elif e == (d[1], -d[0]):
+                    moves["r"] = out_edge
+                elif e == (-d[1], d[0]):
+                    moves["l"] = out_edge
+            # Lefts only at the boundary intersections (split phases there): without them the
+            # perimeter ring, whose one direction has the outside on its right, is a trap.
+            allowed = {k: v for k, v in moves.items() if k != "l" or jid in boundary}
+            if "l" in allowed:
+                has_left = True
+            only = len(allowed) == 1
+            for kind, out_edge in allowed.items():
+                if only or kind == "s":
+                    pairs = [(lane, lane) for lane in range(lanes)]
+                elif kind == "r":  # a right turn from the rightmost lane
+                    pairs = [(0, 0)]
+                else:  # a left turn from the leftmost lane
+                    pairs = [(lanes - 1, lanes - 1)]
+                for fl, tl in pairs:
+                    connections.append(f'<connection from="{in_edge}" to="{out_edge}" fromLane="{fl}" toLane="{tl}"/>')
+        if has_left:
+            split_junctions.append(jid)
+
+    def wrap(tag: str, items: list[str]) -> str:
+        return f'<?xml version="1.0" encoding="UTF-8"?>\n<{tag}>\n  ' + "\n  ".join(items) + f"\n</{tag}>\n"
+
+    connector_edges = tuple(e for p in range(n_od) for e in (od_in[p], od_out[p]))
+    return NetworkLayout(
+        grid_edges=tuple(grid_edges),
+        connector_edges=connector_edges,
+        feeder_up_edges=tuple(feeder_up),
+        feeder_dn_edges=tuple(feeder_dn),
+        meter_tls=tuple(meters),
+        od_in_edges=tuple(od_in[p] for p in range(n_od)),
+        od_out_edges=tuple(od_out[p] for p in range(n_od)),
+        intersections=tuple(node((i, j)) for i in range(n) for j in range(n)),
+        split_phase_junctions=tuple(split_junctions),
+        approach_axis=axis,
+        nodes_xml=wrap("nodes", nodes),
+        edges_xml=wrap("edges", edges),
+        connections_xml=wrap("connections", connections),
+    )
+
+
+def _signal_programmes(net_path: Path, scenario: Scenario, lay: NetworkLayout, timing: SignalTiming) -> str:
+    """Split-phase fixed-time plans for the intersections and never-red plans for the meters."""
+    import sumolib
+
+    net = sumolib.net.readNet(str(net_path), withPrograms=False)
+    cycle = float(scenario.signal_cycle_s)
+    out: list[str] = []
+    for tls_id in lay.intersections:
+        tls = net.getTLS(tls_id)
+        # linkIndex -> incoming edge id
+        link_edge: dict[int, str] = {}
+        for in_lane, _out_lane, index in tls.getConnections():
+            link_edge[index] = in_lane.getEdge().getID()
+        n_links = max(link_edge) + 1
+        if tls_id in lay.split_phase_junctions:
+            groups = {e: e for e in set(link_edge.values())}  # one phase per approach
+        else:
+            groups = {e: lay.approach_axis[e] for e in set(link_edge.values())}  # N-S, then E-W
+        names = sorted(set(groups.values()))
+        n_app = len(names)
+        green = cycle / n_app - timing.yellow_s - timing.all_red_s
+        if green < 5.0:
+            raise ValueError(
+                f"signal_cycle_s = {cycle} s is too short for a plan with {n_app} phases (green {green:.1f} s < 5 s)"
+            )
+        phases: list[str] = []
+        for app in names:
+            g = "".join("G" if groups.get(link_edge.get(i, ""), None) == app else "r" for i in range(n_links))
+            y = "".join("y" if groups.get(link_edge.get(i, ""), None) == app else "r" for i in range(n_links))
+            r = "r" * n_links
+            phases.append(f'<phase duration="{green:g}" state="{g}"/>')
+            phases.append(f'<phase duration="{timing.yellow_s:g}" state="{y}"/>')
+            if timing.all_red_s > 0:
+                phases.append(f'<phase duration="{timing.all_red_s:g}" state="{r}"/>')
+        out.append(
+            f'<tlLogic id="{tls_id}" type="static" programID="fixed" offset="0">\n    '
+            + "\n    ".join(phases)
+            + "\n  </tlLogic>"
+        )
+    for tls_id in lay.meter_tls:
+        n_links = len(net.getTLS(tls_id).getConnections())
+        out.append(
+            f'<tlLogic id="{tls_id}" type="static" programID="npc" offset="0">\n'
+            f'    <phase duration="{cycle:g}" state="{"G" * n_links}"/>\n  </tlLogic>'
+        )
+    return '<?xml version="1.0" encoding="UTF-8"?>\n<additional>\n  ' + "\n  ".join(out) + "\n</additional>\n"
+
+
+def _content_hash(scenario: Scenario, timing: SignalTiming, lay: NetworkLayout) -> str:
+    payload = json.dumps(
+        {
+            "layout_version": LAYOUT_VERSION,
+            "network": scenario.network_fingerprint(),
+            "timing": [timing.yellow_s, timing.all_red_s],
+            "sumo": sumo_version(),
+            "xml": hashlib.sha256((lay.nodes_xml + lay.edges_xml + lay.connections_xml).encode()).hexdigest(),
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def build_network(
+    scenario: Scenario, *, timing: SignalTiming | None = None, cache_dir: Path | None = None
+) -> NetworkFiles:
+    """Generate (or reuse from the cache) the SUMO network of a scenario.
+
+    The network is written by ``netconvert`` from plain node/edge/connection XML into
+    ``cache_dir/net-<hash>/`` (default :func:`micro.sumo_tools.cache_root`), atomically, so
+    concurrent workers never see a half-written network.
+    """
+    timing = timing or SignalTiming()
+    lay = layout(scenario)
+    root = Path(cache_dir) if cache_dir is not None else cache_root()
+    directory = root / f"net-{_content_hash(scenario, timing, lay)}"
+    net_path, signals_path = directory / "region.net.xml", directory / "signals.add.xml"
+    if net_path.is_file() and signals_path.is_file():
+        return NetworkFiles(directory=directory, net=net_path, signals=signals_path, layout=lay)
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="build-", dir=root))
+    try:
+        (tmp / "region.nod.xml").write_text(lay.nodes_xml)
+        (tmp / "region.edg.xml").write_text(lay.edges_xml)
+        (tmp / "region.con.xml").write_text(lay.connections_xml)
+        run_tool(
+            "netconvert",
+            [
+                "--node-files", "region.nod.xml",
+                "--edge-files", "region.edg.xml",
+                "--connection-files", "region.con.xml",
+                "--output-file", "region.net.xml",
+                "--no-turnarounds", "true",
+                "--no-internal-links", "true",
+                "--tls.guess", "false",
+                "--default.junctions.keep-clear", "true",
+                "--junctions.corner-detail", "5",
+                "--offset.disable-normalization", "true",
+                "--no-warnings", "true",
+            ],
+            cwd=tmp,
+        )  # fmt: skip
+        (tmp / "signals.add.xml").write_text(_signal_programmes(tmp / "region.net.xml", scenario, lay, timing))
+        (tmp / "scenario.json").write_text(json.dumps(scenario.to_dict(), indent=2, sort_keys=True))
+        try:
+            os.replace(tmp, directory)
+        except OSError:
+            # Another process built the same network first: use theirs.
+            shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return NetworkFiles(directory=directory, net=net_path, signals=signals_path, layout=lay)

@@ -1,0 +1,597 @@
+"""The microscopic plant: the study's testbed in SUMO (libsumo), behind the core's Plant protocol.
+
+One ``simulationStep(t + T)`` per control cycle; sensing reads aggregated counts once per cycle
+(vehicle counts per feeder edge, insertion backlog per feeder, induction-loop interval counts,
+SUMO's cumulative ``stats.*`` parameters); there is no Python loop over vehicles on the hot path.
+
+TTS comes from SUMO's own trip accounting (``tripinfo`` with ``departDelay`` and unfinished trips)
+and the feeder share from SUMO's edge data (vehicle-seconds on the feeder edges); both are
+cross-checked against the integral of vehicles present (``extra["tts_integral_h"]``).
+
+libsumo runs one simulation per process: one MicroPlant per process at a time (a second
+``reset`` in the same process while another plant runs raises RuntimeError).
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from micro.meters import meter_phases, npc_phases, release_counts
+from micro.network import NetworkFiles, SignalTiming, build_network
+from micro.sumo_tools import sumo_binary
+from perimeter_dual.core.demand import ENDOGENOUS, EXOGENOUS, DemandProfile, Trips, replication_rng, sample_trips
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.types import Observation, PlantSummary, validate_action
+
+__all__ = ["EpisodeFiles", "MicroOptions", "MicroPlant", "write_episode_files"]
+
+_MODES = ("micro", "meso")
+_TELEPORT_KINDS = ("jam", "yield", "wrongLane")
+_ACTIVE: list[str] = []  # the plant that holds this process's libsumo simulation
+
+
+@dataclass(frozen=True)
+class MicroOptions:
+    """Options of the SUMO plant (everything that is not the scenario).
+
+    Routing: every trip is routed by SUMO at insertion on travel times disturbed by a random
+    factor drawn per edge from [1, ``routing_random_factor``) (stochastic route choice, seeded
+    per replication); with ``rerouting_period_s`` > 0 every vehicle also re-plans its route that
+    often on smoothed current travel times (SUMO's rerouting device), as drivers do in
+    congestion.
+
+    ``time_to_teleport_s``: a vehicle stuck that long is teleported (counted, never hidden);
+    <= 0 disables teleports. ``meter_green_s``: green per release slot [s] (one vehicle per
+    lane). ``stall_cycles``: the episode ends with status "stalled" after that many control
+    cycles without any arrival while vehicles are present. ``cache_dir``: network cache (default
+    ``~/.cache/perimeter-dual`` or ``$PERIMETER_DUAL_CACHE``). ``keep_files``: keep the episode's
+    run directory (trips, tripinfo, a .sumocfg) after close, for inspection in sumo-gui.
+    ``time_to_impatience_s``: SUMO's junction impatience (minor-road vehicles that waited this
+    long start to force their way in).
+    """
+
+    routing_random_factor: float = 2.0
+    rerouting_period_s: float = 120.0
+    time_to_teleport_s: float = 300.0
+    time_to_impatience_s: float = 180.0
+    meter_green_s: float = 1.0
+    stall_cycles: int = 6
+    step_length_s: float = 1.0
+    cache_dir: Path | None = None
+    keep_files: bool = False
+    signal_timing: SignalTiming = field(default_factory=SignalTiming)
+
+    def __post_init__(self) -> None:
+        if not self.routing_random_factor >= 1.0:
+            raise ValueError(f"routing_random_factor must be >= 1; got {self.routing_random_factor}")
+        if not self.rerouting_period_s >= 0:
+            raise ValueError(f"rerouting_period_s must be >= 0 s; got {self.rerouting_period_s}")
+        if not self.meter_green_s >= 1.0:
+            raise ValueError(f"meter_green_s must be >= 1 s; got {self.meter_green_s}")
+        if not (isinstance(self.stall_cycles, int) and self.stall_cycles >= 1):
+            raise ValueError(f"stall_cycles must be an integer >= 1; got {self.stall_cycles!r}")
+        if not self.step_length_s > 0:
+            raise ValueError(f"step_length_s must be > 0 s; got {self.step_length_s}")
+
+
+@dataclass(frozen=True)
+class EpisodeFiles:
+    """The files of one episode: a .sumocfg the bare ``sumo`` binary or sumo-gui can run."""
+
+    directory: Path
+    sumocfg: Path
+    routes: Path
+    detectors: Path
+    tripinfo: Path
+    edgedata: Path
+    summary: Path
+    sumo_args: tuple[str, ...]
+
+
+def _routing_seed(scenario: Scenario, seed: int) -> int:
+    return int(replication_rng(scenario, seed, "routing").integers(0, 2**31 - 1))
+
+
+def _write_routes(path: Path, trips: Trips, network: NetworkFiles) -> None:
+    lay = network.layout
+    lines = [
+        '<?xml version="1.0" encoding="UTF-8"?>',
+        "<routes>",
+        # Same car for both kinds; the type name only labels the trip kind in SUMO's outputs.
+        '  <vType id="exo" vClass="passenger" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5" tau="1"/>',
+        '  <vType id="endo" vClass="passenger" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5" tau="1"/>',
+    ]
+    for k in range(len(trips)):
+        o, d = int(trips.origin[k]), int(trips.destination[k])
+        if trips.kind[k] == EXOGENOUS:
+            vtype, frm = "exo", lay.feeder_up_edges[o]
+        else:
+            vtype, frm = "endo", lay.od_in_edges[o]
+        lines.append(
+            f'  <trip id="{k}" type="{vtype}" depart="{trips.depart_s[k]:.2f}" from="{frm}" '
+            f'to="{lay.od_out_edges[d]}" departLane="best" departSpeed="max" arrivalPos="max"/>'
+        )
+    lines.append("</routes>")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _write_detectors(path: Path, network: NetworkFiles, lanes: int, cycle_s: float, edgedata: Path) -> None:
+    lay = network.layout
+    lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<additional>"]
+    for f, edge in enumerate(lay.feeder_dn_edges):
+        for lane in range(lanes):
+            lines.append(
+                f'  <inductionLoop id="m{f}_{lane}" lane="{edge}_{lane}" pos="0.5" period="{cycle_s:g}" file="NUL"/>'
+            )
+    for edge in lay.grid_edges:
+        for lane in range(lanes):
+            lines.append(
+                f'  <inductionLoop id="p_{edge}_{lane}" lane="{edge}_{lane}" pos="0.5" '
+                f'period="{cycle_s:g}" file="NUL"/>'
+            )
+    # Vehicle-seconds on the feeder edges over the whole episode, sampled by SUMO every step.
+    feeders = " ".join(lay.feeder_up_edges + lay.feeder_dn_edges)
+    lines.append(f'  <edgeData id="feeders" file="{edgedata.name}" edges="{feeders}" excludeEmpty="true"/>')
+    lines.append("</additional>")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _sumo_args(
+    scenario: Scenario, options: MicroOptions, mode: str, network: NetworkFiles, directory: Path, seed: int
+) -> list[str]:
+    args = [
+        "--net-file", str(network.net),
+        "--route-files", str(directory / "routes.rou.xml"),
+        "--additional-files", f"{network.signals},{directory / 'detectors.add.xml'}",
+        "--begin", "0",
+        "--step-length", f"{options.step_length_s:g}",
+        "--seed", str(_routing_seed(scenario, seed)),
+        "--weights.random-factor", f"{options.routing_random_factor:g}",
+        "--time-to-teleport", f"{options.time_to_teleport_s:g}" if options.time_to_teleport_s > 0 else "-1",
+        "--time-to-impatience", f"{options.time_to_impatience_s:g}",
+        "--tripinfo-output", str(directory / "tripinfo.xml"),
+        "--tripinfo-output.write-unfinished", "true",
+        "--summary-output", str(directory / "summary.xml"),
+        "--no-step-log", "true",
+        "--no-warnings", "true",
+        "--duration-log.disable", "true",
+    ]  # fmt: skip
+    if options.rerouting_period_s > 0:
+        args += [
+            "--device.rerouting.probability", "1",
+            "--device.rerouting.period", f"{options.rerouting_period_s:g}",
+            "--device.rerouting.pre-period", "0",
+            "--device.rerouting.adaptation-interval", "10",
+            "--device.rerouting.adaptation-steps", "18",
+        ]  # fmt: skip
+    if mode == "meso":
+        args += ["--mesosim", "true", "--meso-junction-control", "true"]
+    return args
+
+
+def write_episode_files(
+    scenario: Scenario,
+    seed: int,
+    *,
+    mode: str = "micro",
+    options: MicroOptions | None = None,
+    directory: Path,
+    end_s: float | None = None,
+    meter_programmes: Path | None = None,
+) -> EpisodeFiles:
+    """Write the routes, detectors and a ``.sumocfg`` of one episode into ``directory``.
+
+    ``meter_programmes``: an additional file of meter ``tlLogic`` loaded after the network's
+    own (as the plant's recorded programmes, for a bare-binary rerun); ``end_s`` ends the run.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
+    options = options or MicroOptions()
+    network = build_network(scenario, timing=options.signal_timing, cache_dir=options.cache_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    routes, detectors = directory / "routes.rou.xml", directory / "detectors.add.xml"
+    tripinfo, edgedata = directory / "tripinfo.xml", directory / "feeders.edgedata.xml"
+    _write_routes(routes, sample_trips(scenario, seed), network)
+    _write_detectors(detectors, network, scenario.lanes_per_link, scenario.control_cycle_s, edgedata)
+    args = _sumo_args(scenario, options, mode, network, directory, seed)
+    if meter_programmes is not None:
+        i = args.index("--additional-files")
+        args[i + 1] += f",{meter_programmes}"
+    if end_s is not None:
+        args += ["--end", f"{end_s:g}"]
+    sumocfg = directory / "episode.sumocfg"
+    _write_sumocfg(sumocfg, args)
+    return EpisodeFiles(
+        directory=directory,
+        sumocfg=sumocfg,
+        routes=routes,
+        detectors=detectors,
+        tripinfo=tripinfo,
+        edgedata=edgedata,
+        summary=directory / "summary.xml",
+        sumo_args=tuple(args),
+    )
+
+
+def _write_sumocfg(path: Path, args: list[str]) -> None:
+    entries = []
+    it = iter(args)
+    for key, value in zip(it, it):
+        entries.append(f'    <{key.lstrip("-")} value="{value}"/>')
+    path.write_text(
+        '<?xml version="1.0" encoding="UTF-8"?>\n<configuration>\n  <options>\n'
+        + "\n".join(entries)
+        + "\n  </options>\n</configuration>\n"
+    )
+
+
+class MicroPlant:
+    """The study's testbed in SUMO, stepped one control cycle at a time.
+
+    >>> plant = MicroPlant(scenario, mode="micro")         # nothing starts yet
+    >>> obs = plant.reset(seed=1)                           # builds/reuses the net, starts SUMO
+    >>> while not obs.done and obs.time_s < scenario.episode_cap_s:
+    ...     obs = plant.step(None)                          # None = no perimeter control
+    >>> plant.summary(); plant.close()
+
+    ``mode``: "micro" (car following, lane changing) or "meso" (SUMO's mesoscopic queues with
+    ``--meso-junction-control`` so signals and meters act). ``options``: :class:`MicroOptions`.
+    After each step, ``status`` is "running", "done" (every trip completed), "truncated" (the
+    episode cap was reached) or "stalled" (no arrivals for ``stall_cycles`` cycles).
+    """
+
+    def __init__(self, scenario: Scenario, *, mode: str = "micro", options: MicroOptions | None = None) -> None:
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}; got {mode!r}")
+        if not isinstance(scenario, Scenario):
+            raise TypeError(f"scenario must be a Scenario; got {type(scenario).__name__}")
+        self.scenario = scenario
+        self.mode = mode
+        self.fidelity = mode
+        self.options = options or MicroOptions()
+        if (
+            self.options.meter_green_s
+            * math.ceil(scenario.max_rate_veh_h * scenario.control_cycle_s / 3600.0 / scenario.lanes_per_link + 1)
+            > scenario.control_cycle_s
+        ):
+            raise ValueError("meter_green_s is too long for max_rate_veh_h within one control cycle")
+        self._profile = DemandProfile(scenario)
+        self._running = False
+        self._files: EpisodeFiles | None = None
+        self._final: PlantSummary | None = None
+        self.status = "new"
+
+    # -- lifecycle ------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        """Start replication ``seed``: sample trips, write the episode's files, start SUMO."""
+        import libsumo
+
+        self.close()
+        if _ACTIVE:
+            raise RuntimeError(
+                "libsumo runs one simulation per process and another MicroPlant holds it; close it first "
+                "or run episodes in worker processes"
+            )
+        sumo_binary("sumo")  # a clear error if the wheel is broken
+        s = self.scenario
+        self._seed = seed
+        self._trips = sample_trips(s, seed)
+        self._dir = Path(tempfile.mkdtemp(prefix=f"perimeter-dual-{self.mode}-"))
+        self._files = write_episode_files(s, seed, mode=self.mode, options=self.options, directory=self._dir)
+        self._network = build_network(s, timing=self.options.signal_timing, cache_dir=self.options.cache_dir)
+        lay = self._network.layout
+        try:
+            libsumo.start([str(sumo_binary("sumo")), *self._files.sumo_args])
+        except Exception as exc:  # libsumo raises its own error type on a bad config
+            raise RuntimeError(f"SUMO could not start: {exc}") from exc
+        _ACTIVE.append(self._dir.name)
+        self._running = True
+        self._final = None
+        self.status = "running"
+        self._wall_start = time.perf_counter()
+        self._t = 0.0
+        lanes = s.lanes_per_link
+        self._meter_det = [[f"m{f}_{lane}" for lane in range(lanes)] for f in range(s.n_feeders)]
+        self._prod_det: list[str] = []
+        self._prod_len_km: list[float] = []
+        for edge in lay.grid_edges:
+            length_km = libsumo.lane.getLength(f"{edge}_0") / 1000.0
+            for lane in range(lanes):
+                self._prod_det.append(f"p_{edge}_{lane}")
+                self._prod_len_km.append(length_km)
+        self._prod_len = np.asarray(self._prod_len_km)
+        self._feeder_edges = lay.feeder_up_edges + lay.feeder_dn_edges
+        self._remainder = np.zeros(s.n_feeders)
+        self._lane_rotation = 0
+        self._commanded_veh = np.zeros(s.n_feeders)
+        self._released_veh = np.zeros(s.n_feeders)
+        self._metered_cycles = 0
+        self._clipped = 0
+        self._arrived = 0
+        self._cycles_without_arrival = 0
+        self._tts_integral_s = 0.0
+        self._present_prev = 0.0
+        self._npc_state: bool | None = None
+        self._max_accumulation = 0.0
+        self._max_backlog = 0.0
+        self._meter_log: list[np.ndarray] = []
+        return self._observe(trips_completed=0.0, production=0.0)
+
+    def close(self) -> None:
+        """End the simulation (flushing SUMO's outputs) and remove the episode's files."""
+        if self._running:
+            self._finish("truncated" if self.status == "running" else self.status)
+        if self._files is not None and not self.options.keep_files:
+            shutil.rmtree(self._files.directory, ignore_errors=True)
+            self._files = None
+
+    def __enter__(self) -> MicroPlant:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- stepping -------------------------------------------------------------------------
+    def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation:
+        """Apply the metering rates [veh/h] for one control cycle (None: no perimeter control)."""
+        import libsumo
+
+        if not self._running:
+            raise RuntimeError(f"step() needs a running episode (status {self.status!r}); call reset(seed) first")
+        s = self.scenario
+        rate, clipped = validate_action(metering_rate_veh_h, s)
+        self._clipped += clipped
+        cycle = s.control_cycle_s
+        lanes = s.lanes_per_link
+        lay = self._network.layout
+        if rate is None:
+            if self._npc_state is not True:
+                for tls in lay.meter_tls:
+                    self._set_programme(tls, npc_phases(cycle, lanes))
+                self._npc_state = True
+            counts = None
+        else:
+            counts, self._remainder = release_counts(rate, cycle, self._remainder)
+            for f, tls in enumerate(lay.meter_tls):
+                self._set_programme(
+                    tls, meter_phases(int(counts[f]), cycle, lanes, self.options.meter_green_s, self._lane_rotation)
+                )
+            self._lane_rotation = (self._lane_rotation + 1) % lanes
+            self._npc_state = False
+            self._commanded_veh += counts
+            self._metered_cycles += 1
+        t_end = self._t + cycle
+        libsumo.simulationStep(t_end)
+        self._t = t_end
+        # -- sensing, once per cycle --
+        released = np.array(
+            [sum(libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in dets) for dets in self._meter_det],
+            dtype=float,
+        )
+        if counts is not None:
+            self._released_veh += released
+        self._meter_log.append(released)
+        entries = np.fromiter(
+            (libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in self._prod_det),
+            dtype=float,
+            count=len(self._prod_det),
+        )
+        production = float(entries @ self._prod_len) * 3600.0 / cycle
+        # Cumulative arrivals: inserted minus running (teleporting vehicles still run).
+        arrived = int(libsumo.simulation.getParameter("", "stats.vehicles.inserted")) - int(
+            libsumo.simulation.getParameter("", "stats.vehicles.running")
+        )
+        completed = arrived - self._arrived
+        self._arrived = arrived
+        obs = self._observe(trips_completed=float(completed), production=production)
+        # -- TTS cross-check: integral of vehicles present (generated and not arrived) --
+        present = obs.trips_generated_veh - obs.trips_finished_veh
+        self._tts_integral_s += 0.5 * (self._present_prev + present) * cycle
+        self._present_prev = present
+        # -- episode end --
+        vehicles_present = present > 0
+        self._cycles_without_arrival = self._cycles_without_arrival + 1 if (completed == 0 and vehicles_present) else 0
+        if obs.done:
+            self._finish("done")
+        elif self._cycles_without_arrival >= self.options.stall_cycles:
+            self._finish("stalled")
+        elif self._t >= s.episode_cap_s - 1e-9:
+            self._finish("truncated")
+        return obs
+
+    def _set_programme(self, tls: str, phases: list[tuple[float, str]]) -> None:
+        import libsumo
+
+        logic = libsumo.trafficlight.Logic("ctl", 0, 0, [libsumo.trafficlight.Phase(d, st) for d, st in phases])
+        libsumo.trafficlight.setProgramLogic(tls, logic)
+
+    def _observe(self, *, trips_completed: float, production: float) -> Observation:
+        import libsumo
+
+        s = self.scenario
+        t = self._t
+        running = int(libsumo.simulation.getParameter("", "stats.vehicles.running"))
+        on_feeders = sum(libsumo.edge.getLastStepVehicleNumber(e) for e in self._feeder_edges)
+        lay = self._network.layout
+        feeder_queue = np.array(
+            [
+                libsumo.edge.getLastStepVehicleNumber(up)
+                + libsumo.edge.getLastStepVehicleNumber(dn)
+                + len(libsumo.edge.getPendingVehicles(up))
+                for up, dn in zip(lay.feeder_up_edges, lay.feeder_dn_edges)
+            ],
+            dtype=float,
+        )
+        accumulation = float(running - on_feeders)
+        generated = float(np.searchsorted(self._trips.depart_s, t, side="right"))
+        finished = float(self._arrived)
+        self._max_accumulation = max(self._max_accumulation, accumulation)
+        backlog = generated - finished - running
+        self._max_backlog = max(self._max_backlog, backlog)
+        done = generated >= len(self._trips) and finished >= len(self._trips)
+        return Observation(
+            time_s=t,
+            accumulation_veh=accumulation,
+            inner_density_veh_km=accumulation / s.inner_link_length_km,
+            feeder_density_veh_km=float(feeder_queue.sum()) / s.feeder_link_length_km,
+            feeder_queue_veh=feeder_queue,
+            trips_completed_veh=trips_completed,
+            production_veh_km_h=production,
+            future_demand_veh=self._profile.future_demand(t),
+            trips_generated_veh=generated,
+            trips_finished_veh=finished,
+            done=bool(done),
+        )
+
+    # -- accounting -----------------------------------------------------------------------
+    def _teleports(self) -> dict[str, int]:
+        import libsumo
+
+        return {
+            kind: int(float(libsumo.simulation.getParameter("", f"stats.teleports.{kind}") or 0))
+            for kind in _TELEPORT_KINDS
+        }
+
+    def _finish(self, status: str) -> None:
+        import libsumo
+
+        teleports = self._teleports()
+        t_end = self._t
+        libsumo.close()
+        self._running = False
+        _ACTIVE.clear()
+        self.status = status
+        wall = time.perf_counter() - self._wall_start
+        tts_s, outside_delay_s, per_kind = self._tripinfo_tts(t_end)
+        feeder_s, network_s = self._vehicle_seconds()
+        outside_s = outside_delay_s + feeder_s
+        commanded = self._commanded_veh.sum()
+        cycles_h = self._metered_cycles * self.scenario.control_cycle_s / 3600.0
+        n_feeders = self.scenario.n_feeders
+        extra = {
+            # Independent of tripinfo: the integral of vehicles present (running + waiting to
+            # enter) over SUMO's per-step summary.
+            "tts_integral_h": network_s / 3600.0,
+            # The same from one snapshot per cycle (aliased with the signal cycle; indicative).
+            "tts_snapshot_integral_h": self._tts_integral_s / 3600.0,
+            "tts_exogenous_h": per_kind[EXOGENOUS] / 3600.0,
+            "tts_endogenous_h": per_kind[ENDOGENOUS] / 3600.0,
+            "max_accumulation_veh": self._max_accumulation,
+            "max_insertion_backlog_veh": self._max_backlog,
+            "wall_s": wall,
+            "simulated_s_per_wall_s": t_end / wall if wall > 0 else float("nan"),
+            "metered_cycles": float(self._metered_cycles),
+            "meter_commanded_veh": float(commanded),
+            "meter_released_veh": float(self._released_veh.sum()),
+            "commanded_rate_mean_veh_h": float(commanded / cycles_h / n_feeders) if cycles_h else float("nan"),
+            "realised_rate_mean_veh_h": float(self._released_veh.sum() / cycles_h / n_feeders)
+            if cycles_h
+            else float("nan"),
+        }
+        message = ""
+        if status == "stalled":
+            message = (
+                f"no trip completed for {self.options.stall_cycles} control cycles with vehicles present "
+                f"(t = {t_end:.0f} s)"
+            )
+        self._final = PlantSummary(
+            tts_h=tts_s / 3600.0,
+            tts_inside_h=(tts_s - outside_s) / 3600.0,
+            tts_outside_h=outside_s / 3600.0,
+            trips_generated=float(np.searchsorted(self._trips.depart_s, t_end, side="right")),
+            trips_completed=float(self._arrived),
+            simulated_s=t_end,
+            clipped_actions=self._clipped,
+            teleports=teleports,
+            status=status,
+            message=message,
+            extra=extra,
+        )
+
+    def _tripinfo_tts(self, t_end: float) -> tuple[float, float, dict[int, float]]:
+        """TTS [s] of every generated trip, the waiting-to-enter share [s], TTS per kind [s]."""
+        assert self._files is not None
+        tts = 0.0
+        delay = 0.0
+        per_kind = {EXOGENOUS: 0.0, ENDOGENOUS: 0.0}
+        seen = np.zeros(len(self._trips), dtype=bool)
+        for _, elem in ET.iterparse(self._files.tripinfo):
+            if elem.tag != "tripinfo":
+                continue
+            k = int(elem.get("id", "-1"))
+            depart_delay = float(elem.get("departDelay", "0"))
+            duration = float(elem.get("duration", "0"))
+            depart = float(elem.get("depart", "-1"))
+            if depart < 0:  # never inserted: waited from generation to the end
+                depart_delay, duration = t_end - float(self._trips.depart_s[k]), 0.0
+            seen[k] = True
+            total = depart_delay + duration
+            tts += total
+            delay += depart_delay
+            per_kind[int(self._trips.kind[k])] += total
+            elem.clear()
+        # Trips generated but absent from tripinfo (not yet loaded by SUMO): waited to enter.
+        missing = (~seen) & (self._trips.depart_s <= t_end)
+        wait = float(np.sum(t_end - self._trips.depart_s[missing]))
+        tts += wait
+        delay += wait
+        for kind in (EXOGENOUS, ENDOGENOUS):
+            sel = missing & (self._trips.kind == kind)
+            per_kind[kind] += float(np.sum(t_end - self._trips.depart_s[sel]))
+        return tts, delay, per_kind
+
+    def _vehicle_seconds(self) -> tuple[float, float]:
+        """Vehicle-seconds on the feeder edges, and of all vehicles present (in the network or
+        waiting to enter) from SUMO's per-step summary [s]."""
+        assert self._files is not None
+        feeder = 0.0
+        for _, elem in ET.iterparse(self._files.edgedata):
+            if elem.tag == "edge":
+                feeder += float(elem.get("sampledSeconds", "0"))
+        present = 0.0
+        dt = self.options.step_length_s
+        for _, elem in ET.iterparse(self._files.summary):
+            if elem.tag == "step":
+                present += (float(elem.get("running", "0")) + float(elem.get("waiting", "0"))) * dt
+                elem.clear()
+        return feeder, present
+
+    def summary(self) -> PlantSummary:
+        """The episode's accounting; exact from SUMO's outputs once the episode has ended.
+
+        While the episode runs, TTS is the integral of vehicles present (trips and teleports so
+        far); after the end (done, stalled, truncated or close()), it is SUMO's tripinfo.
+        """
+        if self._final is not None:
+            return self._final
+        if not self._running:
+            raise RuntimeError("summary() needs an episode; call reset(seed) first")
+        return PlantSummary(
+            tts_h=self._tts_integral_s / 3600.0,
+            tts_inside_h=float("nan"),
+            tts_outside_h=float("nan"),
+            trips_generated=float(np.searchsorted(self._trips.depart_s, self._t, side="right")),
+            trips_completed=float(self._arrived),
+            simulated_s=self._t,
+            clipped_actions=self._clipped,
+            teleports=self._teleports(),
+            status="running",
+        )
+
+    # -- meters -----------------------------------------------------------------------------
+    @property
+    def meter_released_veh(self) -> np.ndarray:
+        """Vehicles each meter released in every cycle so far, shape (cycles, n_feeders)."""
+        return np.array(self._meter_log).reshape(-1, self.scenario.n_feeders)
+
+    @property
+    def episode_files(self) -> EpisodeFiles | None:
+        return self._files
