@@ -118,6 +118,21 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--workers", type=_workers, default=2)
     _add_scenario_options(cmp_)
 
+    cal = sub.add_parser("calibrate", help="loading runs on SUMO -> fitted MFD/NTM -> a calibration file")
+    cal.add_argument("--mode", choices=("micro", "meso", "macro"), default="micro", help="plant of the loading runs")
+    cal.add_argument("--scales", type=_positive_float("--scales"), nargs="+", default=[0.6, 0.8, 1.0])
+    cal.add_argument("--seeds", type=_seed, nargs="+", default=[1, 2, 3])
+    cal.add_argument("--heldout-seeds", type=_seed, nargs="+", default=[3], help="seeds kept out of the fit")
+    cal.add_argument(
+        "--rates", type=_positive_float("--rates"), nargs="*", default=[150.0], help="fixed-rate runs [veh/h]"
+    )
+    cal.add_argument("--workers", type=_workers, default=2)
+    cal.add_argument("--out", type=Path, required=True, help="the calibration file to write (JSON)")
+    cal.add_argument("--cache", type=Path, default=None, help="loading-run cache (default: next to --out)")
+    cal.add_argument("--figures", type=Path, default=None, help="folder for the calibration figure")
+    cal.add_argument("--timeout", type=_positive_float("--timeout"), default=None, help="wall-time limit per run [s]")
+    _add_scenario_options(cal)
+
     rep = sub.add_parser("report", help="rewrite the tables and figures of a comparison folder from its stored results")
     rep.add_argument("folder", type=Path)
     return parser
@@ -150,16 +165,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return _dispatch(args)
-    except ValueError as exc:
+    except (ValueError, RuntimeError) as exc:
         print(f"perimeter-dual: error: {exc}", file=sys.stderr)
         return 2
 
 
 def _dispatch(args: argparse.Namespace) -> int:
+    from perimeter_dual.core.store import ResultStore
     from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, write_report
     from perimeter_dual.experiments.executor import run_specs
     from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS, RunSpec
-    from perimeter_dual.experiments.store import ResultStore
 
     if args.command == "evaluate":
         scenario = _scenario_from(args)
@@ -202,6 +217,44 @@ def _dispatch(args: argparse.Namespace) -> int:
         )
         print(result["summary"])
         print(f"tables and figures in {args.out}", file=sys.stderr)
+        return 0
+
+    if args.command == "calibrate":
+        from calibration.calibrate import calibrate
+        from calibration.loading import LoadingPlan
+
+        scenario = _scenario_from(args)
+        plan = LoadingPlan(
+            scales=tuple(args.scales),
+            seeds=tuple(args.seeds),
+            fixed_rates_veh_h=tuple(args.rates),
+            heldout_seeds=tuple(args.heldout_seeds),
+            mode=args.mode,
+        )
+        cache = args.cache or args.out.with_name(args.out.stem + "-runs")
+        result = calibrate(
+            scenario,
+            plan,
+            out=args.out,
+            cache_dir=cache,
+            workers=args.workers,
+            timeout_s=args.timeout,
+            figures_dir=args.figures or args.out.parent,
+        )
+        fit = result["fit"]
+        print(f"calibration written to {result['path']} (figure {result['figure']})")
+        print("| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |")
+        print("|---|---|---|---|---|---|")
+        for f in fit["forms"]:
+            chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
+            print(
+                f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
+                f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
+            )
+        print(
+            f"{args.mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
+            f"trip length {fit['trip_length_km']:.3f} km"
+        )
         return 0
 
     if args.command == "report":
