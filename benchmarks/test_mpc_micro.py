@@ -5,7 +5,7 @@ study's totals), seeds 1..3 (seconds per episode). ``--profile full``: the car-f
 ("micro") mode on the default scenario, seeds 1..3 (many minutes per episode). Writes
 ``mpc_micro_table.json``. The MPC predicts with the model it is given (the default placeholder
 NTM until a calibration exists), so it is not asserted to beat PI or NPC here: that is the
-number this benchmark reports. (Quick profile, 2026-12: in meso the short scenario does not
+number this benchmark reports. (Quick profile when written: in meso the short scenario does not
 gridlock, NPC has the lowest TTS and the MPC sits between NPC and PI.)
 """
 
