@@ -1,0 +1,197 @@
+"""Saved policies: an SB3 ``.zip`` with the package's metadata inside, written atomically.
+
+The archive is the one ``PPO.save`` writes plus one member, ``perimeter_dual.json``: the state
+design, the observation scales, the action bounds, the VecNormalize statistics (as numbers,
+not a pickle) and what the policy was trained on. ``PPO.load`` ignores the extra member, so
+the file stays a plain SB3 model.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3 import PPO
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.vec_env import VecNormalize
+
+from perimeter_dual.rl.spaces import ObservationScales, state_dimension
+
+__all__ = [
+    "METADATA_MEMBER",
+    "ObservationNormaliser",
+    "PolicyMetadata",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "read_metadata",
+    "save_policy",
+]
+
+METADATA_MEMBER = "perimeter_dual.json"
+FORMAT_VERSION = 1
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+
+
+@dataclass(frozen=True)
+class ObservationNormaliser:
+    """VecNormalize's observation statistics: x -> clip((x - mean) / sqrt(var + epsilon), +-clip)."""
+
+    mean: tuple[float, ...]
+    var: tuple[float, ...]
+    count: float
+    clip_obs: float
+    epsilon: float
+
+    def apply(self, states: np.ndarray) -> np.ndarray:
+        mean, var = np.asarray(self.mean), np.asarray(self.var)
+        out = np.clip((states - mean) / np.sqrt(var + self.epsilon), -self.clip_obs, self.clip_obs)
+        return out.astype(np.float32)
+
+    @classmethod
+    def from_vec_normalize(cls, venv: VecNormalize) -> ObservationNormaliser:
+        rms = venv.obs_rms
+        assert isinstance(rms, RunningMeanStd)
+        return cls(
+            mean=tuple(float(v) for v in np.asarray(rms.mean).ravel()),
+            var=tuple(float(v) for v in np.asarray(rms.var).ravel()),
+            count=float(rms.count),
+            clip_obs=float(venv.clip_obs),
+            epsilon=float(venv.epsilon),
+        )
+
+    @classmethod
+    def identity(cls, dim: int) -> ObservationNormaliser:
+        return cls(mean=(0.0,) * dim, var=(1.0,) * dim, count=0.0, clip_obs=np.inf, epsilon=0.0)
+
+    def load_into(self, venv: VecNormalize) -> None:
+        """Copy these statistics into a VecNormalize (to resume, or to fine-tune from them)."""
+        rms = venv.obs_rms
+        assert isinstance(rms, RunningMeanStd)
+        if np.asarray(rms.mean).shape != (len(self.mean),):
+            raise ValueError(f"normaliser has {len(self.mean)} state variables; the env has {np.shape(rms.mean)}")
+        rms.mean = np.asarray(self.mean, dtype=np.float64)
+        rms.var = np.asarray(self.var, dtype=np.float64)
+        rms.count = self.count
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean": list(self.mean),
+            "var": list(self.var),
+            "count": self.count,
+            "clip_obs": self.clip_obs,
+            "epsilon": self.epsilon,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ObservationNormaliser:
+        return cls(
+            mean=tuple(float(v) for v in data["mean"]),
+            var=tuple(float(v) for v in data["var"]),
+            count=float(data["count"]),
+            clip_obs=float(data["clip_obs"]),
+            epsilon=float(data["epsilon"]),
+        )
+
+
+@dataclass(frozen=True)
+class PolicyMetadata:
+    """What a saved policy needs to act, and where it came from.
+
+    ``state``: state design. ``scales``: the training scenario's state scales (kept when the
+    policy runs on another scenario, so the states mean what they meant in training).
+    ``min_rate_veh_h`` / ``max_rate_veh_h``: the action mapping's bounds [veh/h].
+    ``normaliser``: VecNormalize's observation statistics. ``return_normaliser``: its reward
+    statistics (mean, var, count), needed only to resume training. ``training``: plant,
+    scenario, episodes, seeds and hyperparameters (JSON-ready).
+    """
+
+    state: str
+    scales: ObservationScales
+    min_rate_veh_h: float
+    max_rate_veh_h: float
+    normaliser: ObservationNormaliser
+    return_normaliser: tuple[float, float, float]
+    training: dict[str, Any]
+
+    def __post_init__(self) -> None:
+        dim = state_dimension(self.state)
+        if len(self.normaliser.mean) != dim:
+            raise ValueError(
+                f"normaliser has {len(self.normaliser.mean)} state variables; state {self.state!r} has {dim}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": FORMAT_VERSION,
+            "state": self.state,
+            "scales": self.scales.to_dict(),
+            "min_rate_veh_h": self.min_rate_veh_h,
+            "max_rate_veh_h": self.max_rate_veh_h,
+            "normaliser": self.normaliser.to_dict(),
+            "return_normaliser": list(self.return_normaliser),
+            "training": self.training,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyMetadata:
+        if data.get("format") != FORMAT_VERSION:
+            raise ValueError(f"unsupported policy metadata format {data.get('format')!r}; expected {FORMAT_VERSION}")
+        rn = [float(v) for v in data["return_normaliser"]]
+        return cls(
+            state=str(data["state"]),
+            scales=ObservationScales.from_dict(data["scales"]),
+            min_rate_veh_h=float(data["min_rate_veh_h"]),
+            max_rate_veh_h=float(data["max_rate_veh_h"]),
+            normaliser=ObservationNormaliser.from_dict(data["normaliser"]),
+            return_normaliser=(rn[0], rn[1], rn[2]),
+            training=dict(data["training"]),
+        )
+
+
+def save_policy(path: Path, model: PPO, metadata: PolicyMetadata) -> Path:
+    """Write the model and its metadata to ``path`` (a ``.zip``) atomically; returns the path."""
+    path = Path(path)
+    if path.suffix != ".zip":
+        raise ValueError(f"a policy file must end in .zip; got {path}")
+    buffer = io.BytesIO()
+    model.save(buffer)
+    with zipfile.ZipFile(buffer, mode="a") as archive:
+        archive.writestr(METADATA_MEMBER, json.dumps(metadata.to_dict(), indent=2, sort_keys=True))
+    atomic_write_bytes(path, buffer.getvalue())
+    return path
+
+
+def read_metadata(path: Path | str) -> PolicyMetadata:
+    """The package metadata of a saved policy (ValueError if the file has none)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy file at {path}")
+    with zipfile.ZipFile(path) as archive:
+        if METADATA_MEMBER not in archive.namelist():
+            raise ValueError(f"{path} is an SB3 archive without {METADATA_MEMBER}: not saved by perimeter_dual.rl")
+        return PolicyMetadata.from_dict(json.loads(archive.read(METADATA_MEMBER)))

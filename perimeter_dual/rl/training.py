@@ -1,0 +1,591 @@
+"""Training PPO (stable-baselines3) on either plant, with checkpoints, resume and fine-tuning.
+
+Defaults are the study's (Li et al., ITSC 2023, Table I): actor and critic [256, 256] tanh,
+learning rate 5e-4, entropy coefficient 0.01, gamma 0.95, batches of 25 whole episodes,
+1,200 episodes.
+
+A batch of 25 episodes: ``episodes_per_batch`` envs, each collecting
+``rollout_cycles_per_env`` cycles per update (default: half the episode cap, 94 cycles for the
+study; a controlled episode ends in about 90-120 cycles), so one update sees about 25
+episodes' worth of transitions. The budget counts completed episodes; training stops when it
+is reached.
+
+Replication seeds (a choice, not the study's): the study trains on seed 1 only. By default
+each training episode draws its replication seed from :data:`DEFAULT_TRAINING_SEEDS`
+(1001..2000), disjoint from the evaluation seeds 1..10, so the evaluation on 1..10 measures
+generalisation to unseen trips; pass ``training_seeds=(1,)`` for the study's setting.
+
+Output folder ``out_dir``: ``policy.zip`` (the final policy; SB3 archive with the scales and
+VecNormalize statistics inside, see :mod:`perimeter_dual.rl.policy_io`),
+``checkpoint.zip`` + ``checkpoint.json`` (written atomically after every
+``checkpoint_every_updates`` updates: model, optimiser, normaliser, episode count, the
+seed generator's state), ``evaluations.json`` (deterministic evaluations on ``eval_seeds``, macro
+only), ``tensorboard/``. Calling :func:`train` again with ``resume=True`` continues from the
+checkpoint: the step and episode counts go on; episodes that were running when the checkpoint
+was written are lost (the envs start new ones).
+
+Vectorisation: ``"batch"`` steps all envs in one :class:`BatchPlantVecEnv` (macro only; the
+default there); ``"subprocess"`` runs one ``PerimeterEnv`` per worker process (the default for
+micro: libsumo runs one simulation per process); ``"serial"`` runs them in this process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
+
+from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
+from perimeter_dual.core.versions import versions
+from perimeter_dual.rl.controller import PPOController
+from perimeter_dual.rl.env import PerimeterEnv, validate_replication_seeds
+from perimeter_dual.rl.plants import PLANTS, batch_macro_plant_factory, plant_factory
+from perimeter_dual.rl.policy_io import (
+    ObservationNormaliser,
+    PolicyMetadata,
+    atomic_write_json,
+    read_metadata,
+    save_policy,
+)
+from perimeter_dual.rl.spaces import ObservationScales, state_dimension
+from perimeter_dual.rl.vec_env import BatchPlantVecEnv
+
+__all__ = [
+    "DEFAULT_TRAINING_SEEDS",
+    "VECTORISATIONS",
+    "TrainResult",
+    "batch_tts_h",
+    "fine_tune",
+    "train",
+]
+
+DEFAULT_TRAINING_SEEDS: tuple[int, ...] = tuple(range(1001, 2001))
+VECTORISATIONS: tuple[str, ...] = ("auto", "batch", "subprocess", "serial")
+POLICY_FILE = "policy.zip"
+CHECKPOINT_FILE = "checkpoint.zip"
+CHECKPOINT_STATE_FILE = "checkpoint.json"
+EVALUATIONS_FILE = "evaluations.json"
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """What one :func:`train` call did.
+
+    ``episodes``: completed training episodes in total (resumed ones included).
+    ``timesteps``: environment steps (control cycles) in total. ``updates``: PPO updates in
+    total. ``wall_s``: wall time of this call [s] (``wall_s_total``: over all resumed calls).
+    ``evaluations``: every evaluation on ``eval_seeds`` (wall time, episodes, TTS per seed [h]).
+    """
+
+    policy_path: Path
+    out_dir: Path
+    episodes: int
+    timesteps: int
+    updates: int
+    wall_s: float
+    wall_s_total: float
+    resumed: bool
+    evaluations: list[dict[str, Any]] = field(default_factory=list)
+
+
+def batch_tts_h(controller: PPOController, scenario: Scenario, seeds: Sequence[int]) -> np.ndarray:
+    """TTS [h] per replication seed of one deterministic run of ``controller`` on the batched macro plant.
+
+    All seeds run in one batch; an episode that ends early is stepped on, empty (its TTS stays
+    within 0.5 veh x the remaining cycles of the exact value), until every episode is over.
+    """
+    plant = batch_macro_plant_factory(scenario)()
+    observation = plant.reset([int(s) for s in seeds])
+    controller.reset(scenario)
+    for _ in range(scenario.n_control_cycles):
+        if bool(np.all(plant.finished)):
+            break
+        observation = plant.step(controller.act(observation))
+    out = np.array([s.tts_h for s in plant.summaries()])
+    plant.close()
+    return out
+
+
+def _policy_metadata(
+    model: PPO,
+    venv: VecNormalize,
+    *,
+    state: str,
+    scales: ObservationScales,
+    scenario: Scenario,
+    training: dict[str, Any],
+) -> PolicyMetadata:
+    ret = venv.ret_rms
+    return PolicyMetadata(
+        state=state,
+        scales=scales,
+        min_rate_veh_h=scenario.min_rate_veh_h,
+        max_rate_veh_h=scenario.max_rate_veh_h,
+        normaliser=ObservationNormaliser.from_vec_normalize(venv),
+        return_normaliser=(float(ret.mean), float(ret.var), float(ret.count)),
+        training=training,
+    )
+
+
+class _TrainingCallback(BaseCallback):
+    """Counts episodes, stops at the budget, checkpoints, evaluates and drives the progress bar."""
+
+    def __init__(
+        self,
+        *,
+        out_dir: Path,
+        budget_episodes: int,
+        episodes_done: int,
+        wall_s_before: float,
+        checkpoint_every_updates: int,
+        eval_every_updates: int,
+        eval_seeds: tuple[int, ...],
+        scenario: Scenario,
+        state: str,
+        scales: ObservationScales,
+        training: dict[str, Any],
+        evaluations: list[dict[str, Any]],
+        progress_bar: bool,
+    ):
+        super().__init__(verbose=0)
+        self.out_dir = out_dir
+        self.budget_episodes = budget_episodes
+        self.episodes_done = episodes_done
+        self.wall_s_before = wall_s_before
+        self.checkpoint_every_updates = checkpoint_every_updates
+        self.eval_every_updates = eval_every_updates
+        self.eval_seeds = eval_seeds
+        self.scenario = scenario
+        self.state = state
+        self.scales = scales
+        self.training = training
+        self.evaluations = evaluations
+        self.progress_bar = progress_bar
+        self.updates_this_call = 0
+        self._rollouts = 0
+        self.start = time.perf_counter()
+        self._bar: Any = None
+
+    @property
+    def wall_s_total(self) -> float:
+        return self.wall_s_before + time.perf_counter() - self.start
+
+    def _normalizer(self) -> VecNormalize:
+        venv = self.model.get_vec_normalize_env()
+        assert venv is not None
+        return venv
+
+    def _on_training_start(self) -> None:
+        if self.progress_bar:
+            from tqdm.rich import tqdm
+
+            self._bar = tqdm(total=self.budget_episodes, initial=self.episodes_done, unit="episode")
+
+    def _on_rollout_start(self) -> None:
+        # Every rollout after this call's first follows an update: evaluate and checkpoint it.
+        self._rollouts += 1
+        if self._rollouts == 1:
+            return
+        self.updates_this_call += 1
+        updates = self.model._n_updates // max(self.model.n_epochs, 1)
+        if self.eval_seeds and self.updates_this_call % self.eval_every_updates == 0:
+            self.evaluate()
+        if self.updates_this_call % self.checkpoint_every_updates == 0:
+            self.checkpoint(updates)
+
+    def evaluate(self) -> dict[str, Any]:
+        controller = PPOController(
+            self.model.policy,
+            state=self.state,
+            scales=self.scales,
+            normaliser=ObservationNormaliser.from_vec_normalize(self._normalizer()),
+            min_rate_veh_h=self.scenario.min_rate_veh_h,
+            max_rate_veh_h=self.scenario.max_rate_veh_h,
+        )
+        tts = batch_tts_h(controller, self.scenario, self.eval_seeds)
+        record = {
+            "wall_s_total": self.wall_s_total,
+            "episodes": self.episodes_done,
+            "timesteps": int(self.model.num_timesteps),
+            "seeds": list(self.eval_seeds),
+            "tts_h": tts.tolist(),
+            "mean_tts_h": float(tts.mean()),
+        }
+        self.evaluations.append(record)
+        self.logger.record("eval/mean_tts_h", record["mean_tts_h"])
+        atomic_write_json(self.out_dir / EVALUATIONS_FILE, self.evaluations)
+        return record
+
+    def checkpoint(self, updates: int) -> None:
+        metadata = _policy_metadata(
+            self.model,
+            self._normalizer(),
+            state=self.state,
+            scales=self.scales,
+            scenario=self.scenario,
+            training=self.training,
+        )
+        save_policy(self.out_dir / CHECKPOINT_FILE, self.model, metadata)
+        env = self.model.get_env()
+        rng_state = None
+        if env is not None and isinstance(env.unwrapped, BatchPlantVecEnv):
+            rng_state = env.unwrapped.rng_state()
+        atomic_write_json(
+            self.out_dir / CHECKPOINT_STATE_FILE,
+            {
+                "episodes": self.episodes_done,
+                "timesteps": int(self.model.num_timesteps),
+                "updates": updates,
+                "wall_s_total": self.wall_s_total,
+                "seed_generator_state": rng_state,
+                "training": self.training,
+            },
+        )
+
+    def _on_step(self) -> bool:
+        dones = self.locals["dones"]
+        finished = int(np.count_nonzero(dones))
+        if finished:
+            self.episodes_done += finished
+            for info in self.locals["infos"]:
+                if "tts_h" in info:
+                    self.logger.record_mean("rollout/tts_h", info["tts_h"])
+            if self._bar is not None:
+                self._bar.update(finished)
+        return self.episodes_done < self.budget_episodes
+
+    def _on_training_end(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+def _make_venv(
+    *,
+    plant: str,
+    scenario: Scenario,
+    state: str,
+    n_envs: int,
+    vectorisation: str,
+    training_seeds: tuple[int, ...] | None,
+    seed: int,
+) -> VecEnv:
+    if vectorisation == "batch":
+        if plant != "macro":
+            raise ValueError(f"vectorisation 'batch' needs a batch plant: only 'macro' has one; got plant {plant!r}")
+        batch = BatchPlantVecEnv(
+            batch_macro_plant_factory(scenario), n_envs, state=state, replication_seeds=training_seeds, seed=seed
+        )
+        return VecMonitor(batch)
+    factory = plant_factory(plant, scenario)
+    env_fns = [
+        _EnvFactory(factory_plant=plant, scenario=scenario, state=state, training_seeds=training_seeds)
+        for _ in range(n_envs)
+    ]
+    if vectorisation == "subprocess":
+        return SubprocVecEnv(env_fns, start_method="spawn")
+    del factory
+    return DummyVecEnv(env_fns)
+
+
+@dataclass(frozen=True)
+class _EnvFactory:
+    """Picklable env constructor for worker processes."""
+
+    factory_plant: str
+    scenario: Scenario
+    state: str
+    training_seeds: tuple[int, ...] | None
+
+    def __call__(self) -> Monitor:
+        env = PerimeterEnv(
+            plant_factory(self.factory_plant, self.scenario), state=self.state, replication_seeds=self.training_seeds
+        )
+        return Monitor(env, info_keywords=("tts_h",))
+
+
+def _check_positive_int(name: str, value: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+
+
+def train(
+    *,
+    out_dir: str | Path,
+    plant: str = "macro",
+    state: str = "6d",
+    scenario: Scenario = DEFAULT_SCENARIO,
+    episodes: int = 1200,
+    episodes_per_batch: int = 25,
+    n_envs: int | None = None,
+    rollout_cycles_per_env: int | None = None,
+    gamma: float = 0.95,
+    learning_rate: float = 5e-4,
+    ent_coef: float = 0.01,
+    net_arch: tuple[int, ...] = (256, 256),
+    n_epochs: int = 10,
+    minibatch_size: int = 256,
+    log_std_init: float = -0.5,
+    training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
+    seed: int = 1,
+    init_policy: str | Path | None = None,
+    resume: bool = True,
+    checkpoint_every_updates: int = 1,
+    eval_seeds: Sequence[int] = (),
+    eval_every_updates: int = 2,
+    vectorisation: str = "auto",
+    tensorboard: bool = True,
+    progress_bar: bool = True,
+    torch_threads: int | None = 1,
+) -> TrainResult:
+    """Train a PPO policy on ``plant`` and save it as ``out_dir/policy.zip`` (see the module docstring).
+
+    ``episodes``: budget of completed training episodes (in total, when resuming).
+    ``episodes_per_batch``: whole episodes per PPO update (the study's batch of 25).
+    ``n_envs``: parallel envs (default: ``episodes_per_batch`` with the batch VecEnv, 2 worker
+    processes otherwise); the rollout per env is then sized so one update sees about
+    ``episodes_per_batch`` episodes. ``rollout_cycles_per_env``: override that size [cycles].
+    ``gamma``, ``learning_rate``, ``ent_coef``, ``net_arch`` (actor and critic, tanh),
+    ``n_epochs``, ``minibatch_size`` [transitions], ``log_std_init`` (initial log standard
+    deviation of the Gaussian in action units): PPO's hyperparameters.
+    ``training_seeds``: pool of replication seeds (None: any seed). ``seed``: seed of PPO and of
+    the replication-seed draws. ``init_policy``: a saved policy to start from (fine-tuning;
+    same state design); its normaliser statistics seed this run's. ``resume``: continue from
+    ``out_dir/checkpoint.zip`` when it exists. ``eval_seeds`` / ``eval_every_updates``:
+    deterministic evaluation on the batched macro plant during training (macro only; it
+    only observes, no model selection). ``torch_threads``: torch's thread count for the run
+    (None leaves it as it is).
+    """
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
+    state_dimension(state)
+    for name, value in (
+        ("episodes", episodes),
+        ("episodes_per_batch", episodes_per_batch),
+        ("n_epochs", n_epochs),
+        ("minibatch_size", minibatch_size),
+        ("checkpoint_every_updates", checkpoint_every_updates),
+        ("eval_every_updates", eval_every_updates),
+    ):
+        _check_positive_int(name, value)
+    if vectorisation not in VECTORISATIONS:
+        raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {vectorisation!r}")
+    if vectorisation == "auto":
+        vectorisation = "batch" if plant == "macro" else "subprocess"
+    if n_envs is None:
+        n_envs = episodes_per_batch if vectorisation == "batch" else 2
+    _check_positive_int("n_envs", n_envs)
+    if rollout_cycles_per_env is None:
+        rollout_cycles_per_env = math.ceil(episodes_per_batch * math.ceil(scenario.n_control_cycles / 2) / n_envs)
+    _check_positive_int("rollout_cycles_per_env", rollout_cycles_per_env)
+    if not (0 < gamma <= 1 and learning_rate > 0 and ent_coef >= 0):
+        raise ValueError(
+            f"need 0 < gamma <= 1, learning_rate > 0, ent_coef >= 0; got {gamma}, {learning_rate}, {ent_coef}"
+        )
+    if not net_arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in net_arch):
+        raise ValueError(f"net_arch must be a non-empty tuple of layer widths >= 1; got {net_arch!r}")
+    seeds_pool = validate_replication_seeds(training_seeds)
+    eval_pool = validate_replication_seeds(eval_seeds) if eval_seeds else ()
+    assert eval_pool is not None
+    if eval_pool and plant != "macro":
+        raise ValueError("eval_seeds run on the batched macro plant: use them with plant 'macro' only")
+    if torch_threads is not None:
+        _check_positive_int("torch_threads", torch_threads)
+        torch.set_num_threads(torch_threads)
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scales = ObservationScales.for_scenario(scenario)
+    training: dict[str, Any] = {
+        "plant": plant,
+        "state": state,
+        "scenario": scenario.to_dict(),
+        "scenario_fingerprint": scenario.fingerprint(),
+        "episodes_budget": episodes,
+        "episodes_per_batch": episodes_per_batch,
+        "n_envs": n_envs,
+        "rollout_cycles_per_env": rollout_cycles_per_env,
+        "gamma": gamma,
+        "learning_rate": learning_rate,
+        "ent_coef": ent_coef,
+        "net_arch": list(net_arch),
+        "n_epochs": n_epochs,
+        "minibatch_size": minibatch_size,
+        "log_std_init": log_std_init,
+        "training_seeds": None if seeds_pool is None else [min(seeds_pool), max(seeds_pool), len(seeds_pool)],
+        "seed": seed,
+        "init_policy": None if init_policy is None else str(init_policy),
+        "vectorisation": vectorisation,
+        "versions": versions(),
+    }
+
+    venv = VecNormalize(
+        _make_venv(
+            plant=plant,
+            scenario=scenario,
+            state=state,
+            n_envs=n_envs,
+            vectorisation=vectorisation,
+            training_seeds=seeds_pool,
+            seed=seed,
+        ),
+        norm_obs=True,
+        norm_reward=True,
+        gamma=gamma,
+    )
+    tb_dir = out / "tensorboard" if tensorboard else None
+    checkpoint = out / CHECKPOINT_FILE
+    resumed = resume and checkpoint.is_file() and (out / CHECKPOINT_STATE_FILE).is_file()
+    episodes_done, wall_s_before = 0, 0.0
+    evaluations: list[dict[str, Any]] = []
+    if resumed:
+        saved = json.loads((out / CHECKPOINT_STATE_FILE).read_text())
+        for key in ("plant", "state", "scenario_fingerprint", "n_envs", "rollout_cycles_per_env"):
+            if saved["training"][key] != training[key]:
+                raise ValueError(
+                    f"cannot resume {checkpoint}: it was trained with {key}={saved['training'][key]!r}, "
+                    f"this call asks for {training[key]!r} (use another out_dir or resume=False)"
+                )
+        metadata = read_metadata(checkpoint)
+        metadata.normaliser.load_into(venv)
+        venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
+            np.float64(metadata.return_normaliser[0]),
+            np.float64(metadata.return_normaliser[1]),
+            metadata.return_normaliser[2],
+        )
+        model = PPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=None if tb_dir is None else str(tb_dir))
+        if saved["seed_generator_state"] is not None and isinstance(venv.unwrapped, BatchPlantVecEnv):
+            venv.unwrapped.set_rng_state(saved["seed_generator_state"])
+        episodes_done = int(saved["episodes"])
+        wall_s_before = float(saved["wall_s_total"])
+        if (out / EVALUATIONS_FILE).is_file():
+            evaluations = list(json.loads((out / EVALUATIONS_FILE).read_text()))
+    else:
+        model = PPO(
+            "MlpPolicy",
+            venv,
+            learning_rate=learning_rate,
+            n_steps=rollout_cycles_per_env,
+            batch_size=minibatch_size,
+            n_epochs=n_epochs,
+            gamma=gamma,
+            ent_coef=ent_coef,
+            policy_kwargs={
+                "net_arch": {"pi": list(net_arch), "vf": list(net_arch)},
+                "activation_fn": torch.nn.Tanh,
+                "log_std_init": log_std_init,
+            },
+            tensorboard_log=None if tb_dir is None else str(tb_dir),
+            seed=seed,
+            device="cpu",
+            verbose=0,
+        )
+        if init_policy is not None:
+            init_metadata = read_metadata(init_policy)
+            if init_metadata.state != state:
+                raise ValueError(
+                    f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}"
+                )
+            source = PPO.load(Path(init_policy), device="cpu")
+            model.policy.load_state_dict(source.policy.state_dict())
+            init_metadata.normaliser.load_into(venv)
+            # Reward statistics are kept too so the critic's scale matches.
+            venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
+                np.float64(init_metadata.return_normaliser[0]),
+                np.float64(init_metadata.return_normaliser[1]),
+                init_metadata.return_normaliser[2],
+            )
+
+    callback = _TrainingCallback(
+        out_dir=out,
+        budget_episodes=episodes,
+        episodes_done=episodes_done,
+        wall_s_before=wall_s_before,
+        checkpoint_every_updates=checkpoint_every_updates,
+        eval_every_updates=eval_every_updates,
+        eval_seeds=tuple(eval_pool),
+        scenario=scenario,
+        state=state,
+        scales=scales,
+        training=training,
+        evaluations=evaluations,
+        progress_bar=progress_bar,
+    )
+    start = time.perf_counter()
+    if episodes_done < episodes:
+        remaining = episodes - episodes_done
+        # An upper bound: the callback stops at the episode budget.
+        model.learn(
+            total_timesteps=remaining * scenario.n_control_cycles + n_envs * rollout_cycles_per_env,
+            callback=callback,
+            reset_num_timesteps=not resumed,
+            tb_log_name="ppo",
+        )
+    updates = model._n_updates // max(model.n_epochs, 1)
+    if eval_pool and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
+        callback.evaluate()
+    callback.checkpoint(updates)
+    training["episodes"] = callback.episodes_done
+    training["timesteps"] = int(model.num_timesteps)
+    metadata = _policy_metadata(model, venv, state=state, scales=scales, scenario=scenario, training=training)
+    policy_path = save_policy(out / POLICY_FILE, model, metadata)
+    venv.close()
+    return TrainResult(
+        policy_path=policy_path,
+        out_dir=out,
+        episodes=callback.episodes_done,
+        timesteps=int(model.num_timesteps),
+        updates=updates,
+        wall_s=time.perf_counter() - start,
+        wall_s_total=callback.wall_s_total,
+        resumed=resumed,
+        evaluations=list(evaluations),
+    )
+
+
+def fine_tune(
+    *,
+    init_policy: str | Path,
+    out_dir: str | Path,
+    plant: str = "micro",
+    episodes: int = 100,
+    scenario: Scenario = DEFAULT_SCENARIO,
+    training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
+    learning_rate: float = 5e-4,
+    n_envs: int | None = None,
+    seed: int = 1,
+    resume: bool = True,
+    progress_bar: bool = True,
+    torch_threads: int | None = 1,
+) -> TrainResult:
+    """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant``.
+
+    The state design and the normaliser statistics come from ``init_policy``; the other
+    hyperparameters are the study's defaults of :func:`train`.
+    """
+    metadata = read_metadata(init_policy)
+    return train(
+        out_dir=out_dir,
+        plant=plant,
+        state=metadata.state,
+        scenario=scenario,
+        episodes=episodes,
+        n_envs=n_envs,
+        learning_rate=learning_rate,
+        training_seeds=training_seeds,
+        seed=seed,
+        init_policy=init_policy,
+        resume=resume,
+        progress_bar=progress_bar,
+        torch_threads=torch_threads,
+    )

@@ -1,0 +1,157 @@
+"""Training, saving, loading, resuming and fine-tuning PPO on a small macro scenario; policy figures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+from macro.plant import MacroPlant
+from perimeter_dual.core import Scenario
+from perimeter_dual.core.runner import run_episode
+from perimeter_dual.rl import (
+    PPOController,
+    TrainResult,
+    check_1d_shape,
+    plot_policy,
+    policy_rates_veh_h,
+    read_metadata,
+    state_vector,
+    train,
+)
+
+SMALL = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, endogenous_trips=2500.0, exogenous_trips=1500.0)
+TINY = {
+    "scenario": SMALL,
+    "episodes_per_batch": 4,
+    "n_envs": 4,
+    "rollout_cycles_per_env": 16,
+    "net_arch": (16, 16),
+    "n_epochs": 2,
+    "minibatch_size": 32,
+    "training_seeds": range(1001, 1050),
+    "progress_bar": False,
+}
+
+
+def _train(out: Path, episodes: int, **changes: object) -> TrainResult:
+    kwargs = {**TINY, **changes}
+    return train(out_dir=out, episodes=episodes, **kwargs)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> TrainResult:
+    return _train(tmp_path_factory.mktemp("ppo") / "run", 12, state="6d", eval_seeds=(1, 2), eval_every_updates=2)
+
+
+def test_training_writes_policy_checkpoint_logs_and_evaluations(trained: TrainResult) -> None:
+    out = trained.out_dir
+    assert trained.policy_path == out / "policy.zip" and trained.policy_path.is_file()
+    assert trained.episodes >= 12 and trained.timesteps > 0 and trained.updates >= 1 and not trained.resumed
+    assert (out / "checkpoint.zip").is_file()
+    state = json.loads((out / "checkpoint.json").read_text())
+    assert state["timesteps"] == trained.timesteps and state["episodes"] == trained.episodes
+    assert any((out / "tensorboard").rglob("events.out.tfevents.*"))
+    evaluations = json.loads((out / "evaluations.json").read_text())
+    assert evaluations and evaluations[-1]["seeds"] == [1, 2] and evaluations[-1]["timesteps"] == trained.timesteps
+    assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
+    metadata = read_metadata(trained.policy_path)
+    assert metadata.state == "6d" and metadata.training["plant"] == "macro"
+    assert metadata.normaliser.count > 0 and len(metadata.normaliser.mean) == 6
+
+
+def test_ppo_controller_runs_an_episode_deterministically(trained: TrainResult) -> None:
+    controller = PPOController.from_file(trained.policy_path)
+    first = run_episode(MacroPlant(SMALL), controller, 1)
+    second = run_episode(MacroPlant(SMALL), controller, 1)
+    assert first.controller == "ppo" and first.summary.trips_completed > 0
+    rates = np.array(first.series.metering_rate_veh_h)
+    assert np.all((rates >= SMALL.min_rate_veh_h) & (rates <= SMALL.max_rate_veh_h))
+    assert first.tts_h == second.tts_h and first.summary.clipped_actions == 0
+    # The controller applies the saved normaliser and the policy's mean action.
+    from stable_baselines3 import PPO
+
+    model = PPO.load(trained.policy_path, device="cpu")
+    metadata = read_metadata(trained.policy_path)
+    plant = MacroPlant(SMALL)
+    obs = plant.reset(1)
+    for _ in range(5):
+        obs = plant.step(np.full(SMALL.n_feeders, 100.0))
+    x = metadata.normaliser.apply(state_vector(obs, "6d", metadata.scales)[None])
+    with torch.no_grad():
+        mean_action = model.policy.get_distribution(torch.as_tensor(x)).distribution.mean.numpy()[0, 0]
+    controller.reset(SMALL)
+    expected = 50.0 + 0.5 * (np.clip(mean_action, -1, 1) + 1.0) * 250.0
+    np.testing.assert_allclose(controller.act(obs), np.full(SMALL.n_feeders, expected), rtol=1e-5)
+
+
+def test_resume_continues_the_step_and_episode_counts(tmp_path: Path) -> None:
+    first = _train(tmp_path / "run", 6, state="1d", tensorboard=False)
+    second = _train(tmp_path / "run", 14, state="1d", tensorboard=False)
+    assert second.resumed and second.episodes >= 14
+    assert second.timesteps > first.timesteps and second.updates > first.updates
+    # The resumed call only collected what the first had not: fewer steps than the total.
+    steps_per_update = TINY["n_envs"] * TINY["rollout_cycles_per_env"]  # type: ignore[operator]
+    assert second.timesteps - first.timesteps <= (second.updates - first.updates + 1) * steps_per_update
+    assert second.wall_s_total > first.wall_s_total
+    with pytest.raises(ValueError, match="cannot resume"):
+        _train(tmp_path / "run", 20, state="2d", tensorboard=False)
+
+
+def test_fine_tuning_starts_from_the_saved_policy(trained: TrainResult, tmp_path: Path) -> None:
+    source = read_metadata(trained.policy_path)
+    tuned = _train(tmp_path / "tuned", 4, state="6d", init_policy=trained.policy_path, tensorboard=False)
+    metadata = read_metadata(tuned.policy_path)
+    # The normaliser went on from the source's statistics instead of starting at zero.
+    assert metadata.normaliser.count > source.normaliser.count
+    assert metadata.training["init_policy"] == str(trained.policy_path)
+    with pytest.raises(ValueError, match="state"):
+        _train(tmp_path / "bad", 4, state="1d", init_policy=trained.policy_path, tensorboard=False)
+
+
+def test_policy_figures_for_every_state_design(trained: TrainResult, tmp_path: Path) -> None:
+    controller = PPOController.from_file(trained.policy_path)
+    path = plot_policy(controller, tmp_path / "fig" / "policy_6d.png", scenario=SMALL)
+    assert path.is_file() and path.stat().st_size > 1000
+    rates = policy_rates_veh_h(controller, np.linspace(0, 100, 11), feeder_density_veh_km=50.0)
+    assert rates.shape == (11,) and np.all((rates >= 50) & (rates <= 300))
+    for design in ("1d", "2d"):
+        small = PPOController(
+            _untrained_policy(int(design[0])),
+            state=design,
+            scales=controller.scales,
+            normaliser=controller.normaliser.identity(int(design[0])),
+            min_rate_veh_h=50.0,
+            max_rate_veh_h=300.0,
+        )
+        out = plot_policy(small, tmp_path / f"policy_{design}.png", scenario=SMALL)
+        assert out.is_file() and out.stat().st_size > 1000
+
+
+def _untrained_policy(dim: int) -> ActorCriticPolicy:
+    return ActorCriticPolicy(
+        gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32),
+        gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32),
+        lambda _: 1e-3,
+        net_arch=[8],
+    )
+
+
+def test_1d_shape_check_accepts_the_study_shape_and_rejects_others() -> None:
+    d = np.linspace(0.0, 120.0, 121)
+    study = np.clip(300.0 - (d - 20.0) / 40.0 * 250.0, 50.0, 300.0)
+    shape = check_1d_shape(d, study, min_rate_veh_h=50.0, max_rate_veh_h=300.0)
+    assert shape.is_study_shape
+    assert shape.threshold_low_veh_km == pytest.approx(20.0, abs=1.0)
+    assert shape.threshold_high_veh_km == pytest.approx(60.0, abs=1.0)
+    bump = study.copy()
+    bump[70:80] += 30.0
+    assert not check_1d_shape(d, bump, min_rate_veh_h=50.0, max_rate_veh_h=300.0).is_study_shape
+    never_min = np.clip(study, 120.0, None)
+    assert not check_1d_shape(d, never_min, min_rate_veh_h=50.0, max_rate_veh_h=300.0).is_study_shape
+    assert not check_1d_shape(d, study[::-1], min_rate_veh_h=50.0, max_rate_veh_h=300.0).is_study_shape
