@@ -14,7 +14,7 @@ import matplotlib
 import pytest
 
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.store import atomic_write_json
+from perimeter_dual.core.store import atomic_write_json
 
 matplotlib.use("Agg")
 

@@ -84,16 +84,18 @@ class BatchMacroPlant:
             s.n_control_cycles, int(np.ceil(s.demand_duration_s / s.control_cycle_s - 1e-9))
         )
         cycle_s = s.control_cycle_s
-        self._endo = np.zeros((b, self.n_demand_cycles))
-        self._exo = np.zeros((b, self.n_demand_cycles, m))
+        # cycle-major, so each cycle's slice is contiguous (same sums for any batch size)
+        self._endo = np.zeros((self.n_demand_cycles, b))
+        self._exo = np.zeros((self.n_demand_cycles, b, m))
         if self.options.demand == "trips":
             for i, seed in enumerate(seeds.tolist()):
-                self._endo[i], self._exo[i] = sample_trips(s, int(seed), sort=False).counts_per_bin(cycle_s, self.n_demand_cycles, m)
+                trips = sample_trips(s, int(seed), sort=False)
+                self._endo[:, i], self._exo[:, i] = trips.counts_per_bin(cycle_s, self.n_demand_cycles, m)
         else:
             t = np.arange(self.n_demand_cycles) * cycle_s
             expected = self.profile.cumulative(t + cycle_s) - self.profile.cumulative(t)
-            self._endo[:] = expected[:, OD_CLASSES.index("22")]
-            self._exo[:] = (expected[:, OD_CLASSES.index("12")] / m)[:, None]  # split evenly over the feeders
+            self._endo[:] = expected[:, OD_CLASSES.index("22"), None]
+            self._exo[:] = (expected[:, OD_CLASSES.index("12")] / m)[:, None, None]  # split evenly over the feeders
         self._endo /= self.substeps_per_cycle
         self._exo /= self.substeps_per_cycle
         if self.options.scatter_sigma > 0:
@@ -165,9 +167,12 @@ class BatchMacroPlant:
         completed_cycle = np.zeros(b)
         production_cycle = np.zeros(b)
         if self.cycle < self.n_demand_cycles:
-            endo, exo = self._endo[:, self.cycle], self._exo[:, self.cycle]
+            endo, exo = self._endo[self.cycle], self._exo[self.cycle]
         else:
             endo, exo = self._no_endo, self._no_exo
+        # a finished episode stays as it finished while the rest of the batch runs on
+        active = ~self.finished
+        factor = factor * active
         for _ in range(self.substeps_per_cycle):
             production_cycle += self.model.production_veh_km_h(self.accumulation) * factor
             out = ntm_substep(
@@ -181,14 +186,14 @@ class BatchMacroPlant:
                 self.model,
                 completion_factor=factor,
             )
-            self.accumulation = np.maximum(out.accumulation_veh, 0.0)
-            self.queue = np.maximum(out.feeder_queue_veh, 0.0)
-            self.inner_backlog = np.maximum(out.inner_backlog_veh, 0.0)
+            self.accumulation = np.where(active, np.maximum(out.accumulation_veh, 0.0), self.accumulation)
+            self.queue = np.where(active[:, None], np.maximum(out.feeder_queue_veh, 0.0), self.queue)
+            self.inner_backlog = np.where(active, np.maximum(out.inner_backlog_veh, 0.0), self.inner_backlog)
             self.generated += endo + exo.sum(axis=1)
             self.completed += out.completed_veh
             completed_cycle += out.completed_veh
-            self.tts_inside_h += out.vehicle_hours_inside
-            self.tts_outside_h += out.vehicle_hours_outside
+            self.tts_inside_h += np.where(active, out.vehicle_hours_inside, 0.0)
+            self.tts_outside_h += np.where(active, out.vehicle_hours_outside, 0.0)
         self.cycle += 1
         remaining = self.remaining_veh
         newly = (~self.finished) & (self.cycle >= self.n_demand_cycles) & (remaining < REMAINING_TOLERANCE_VEH)

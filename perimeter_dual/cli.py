@@ -82,6 +82,12 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
     return Scenario().replace(**changes)
 
 
+def _add_executor_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=_workers, default=2, help="parallel worker processes (or local Ray CPUs)")
+    p.add_argument("--executor", choices=("local", "ray"), default="local", help="local worker processes or Ray")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
+
+
 def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     opts: dict[str, dict[str, Any]] = {}
     if getattr(args, "rate", None) is not None:
@@ -102,7 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]"
     )
-    ev.add_argument("--workers", type=_workers, default=1, help="parallel worker processes")
+    _add_executor_options(ev)
     ev.add_argument("--json", action="store_true", help="one JSON object per episode on stdout")
     ev.add_argument("--series", action="store_true", help="with --json: include the time series")
     _add_scenario_options(ev)
@@ -115,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument(
         "--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]"
     )
-    cmp_.add_argument("--workers", type=_workers, default=2)
+    _add_executor_options(cmp_)
     _add_scenario_options(cmp_)
 
     cal = sub.add_parser("calibrate", help="loading runs on SUMO -> fitted MFD/NTM -> a calibration file")
@@ -132,6 +138,16 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--figures", type=Path, default=None, help="folder for the calibration figure")
     cal.add_argument("--timeout", type=_positive_float("--timeout"), default=None, help="wall-time limit per run [s]")
     _add_scenario_options(cal)
+
+    sw = sub.add_parser("sweep", help="generalisation test: mean TTS vs demand scale or peakedness")
+    sw.add_argument("parameter", choices=("demand_scale", "peakedness"))
+    sw.add_argument("--values", type=_positive_float("--values"), nargs="+", default=None, help="default: the study's")
+    sw.add_argument("--plant", choices=PLANTS, default="macro")
+    sw.add_argument("--controllers", choices=CONTROLLERS, nargs="+", default=["npc", "pi"])
+    sw.add_argument("--seeds", type=_seed, nargs="+", default=list(range(1, 11)))
+    sw.add_argument("--out", type=Path, default=Path("results/sweeps"))
+    _add_executor_options(sw)
+    _add_scenario_options(sw)
 
     rep = sub.add_parser("report", help="rewrite the tables and figures of a comparison folder from its stored results")
     rep.add_argument("folder", type=Path)
@@ -192,7 +208,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 flush=True,
             )
 
-        records = run_specs(specs, workers=args.workers, on_done=progress)
+        records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
         if args.json:
             for r in records:
                 if not args.series:
@@ -214,6 +230,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             workers=args.workers,
             calibration=args.calibration,
             controller_options=_controller_options(args),
+            executor=args.executor,
+            address=args.address,
         )
         print(result["summary"])
         print(f"tables and figures in {args.out}", file=sys.stderr)
@@ -255,6 +273,26 @@ def _dispatch(args: argparse.Namespace) -> int:
             f"{args.mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
             f"trip length {fit['trip_length_km']:.3f} km"
         )
+        return 0
+
+    if args.command == "sweep":
+        from perimeter_dual.experiments.sweeps import sweep
+
+        result = sweep(
+            args.out,
+            scenario=_scenario_from(args),
+            plant=args.plant,
+            parameter=args.parameter,
+            values=args.values,
+            controllers=args.controllers,
+            seeds=args.seeds,
+            workers=args.workers,
+            calibration=args.calibration,
+            executor=args.executor,
+            address=args.address,
+        )
+        print(result["markdown"])
+        print(f"figure: {result['figure']}", file=sys.stderr)
         return 0
 
     if args.command == "report":

@@ -49,11 +49,17 @@ def test_parallel_workers_agree_with_serial(tmp_path):
 
 
 def test_worker_failure_and_timeout_are_reported_not_hung():
-    bad = RunSpec("macro", "pi", 1, SMALL.to_dict(), calibration="/nonexistent/cal.json")
+    # the controller builds (NPC reads no calibration), the plant fails inside the worker
+    bad = RunSpec("macro", "npc", 1, SMALL.to_dict(), calibration="/nonexistent/cal.json")
     [record] = run_specs([bad], workers=1, in_process=False)
     assert record["status"] == "failed" and "cannot be read" in record["message"]
     [slow] = run_specs([RunSpec("macro", "npc", 1, Scenario().to_dict())], in_process=False, timeout_s=0.01)
     assert slow["status"] == "failed" and "time limit" in slow["message"]
+
+
+def test_bad_controller_options_fail_before_any_worker_starts():
+    with pytest.raises(ValueError, match="cannot be read"):
+        run_specs([RunSpec("micro", "pi", 1, SMALL.to_dict(), calibration="/nonexistent/cal.json")], workers=2)
 
 
 def test_run_spec_and_factory_validation():
@@ -137,3 +143,36 @@ def test_cli_value_errors_are_clean(capsys):
     assert "rate_veh_h must be in [50.0, 300.0]" in err and "Traceback" not in err
     assert main(["evaluate", "--grid-blocks", "0"]) == 2
     assert "grid_blocks" in capsys.readouterr().err
+
+
+def test_ray_executor_gives_the_same_results_as_local(tmp_path):
+    specs = _specs([1, 2])
+    local = run_specs(specs, workers=1)
+    on_ray = run_specs(specs, workers=2, executor="ray", store=ResultStore(tmp_path))
+    assert [r["tts_h"] for r in on_ray] == [r["tts_h"] for r in local]
+    assert len(ResultStore(tmp_path).records()) == len(specs)
+
+
+def test_sweep_writes_generalisation_table_and_figure(tmp_path):
+    from perimeter_dual.experiments.sweeps import sweep
+
+    result = sweep(
+        tmp_path,
+        scenario=Scenario(),
+        plant="macro",
+        parameter="demand_scale",
+        values=[0.8, 1.2],
+        controllers=["npc", "pi"],
+        seeds=[1, 2],
+    )
+    points = result["points"]
+    assert [x for x, _ in points["npc"]] == [0.8, 1.2]
+    # more demand, more TTS; perimeter control matters more in heavier congestion (the study's finding)
+    npc, pi = dict(points["npc"]), dict(points["pi"])
+    assert npc[1.2] > npc[0.8] and pi[1.2] > pi[0.8]
+    assert npc[1.2] - pi[1.2] > npc[0.8] - pi[0.8]
+    assert (tmp_path / "sweep_demand_scale_macro.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="parameter must be one of"):
+        sweep(
+            tmp_path, scenario=Scenario(), plant="macro", parameter="lanes", values=None, controllers=["pi"], seeds=[1]
+        )

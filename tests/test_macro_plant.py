@@ -44,9 +44,11 @@ def test_unmetered_and_metered_rates_respect_the_bound():
     s = SMALL
     plant = MacroPlant(s)
     plant.reset(1)
-    before = plant._batch.queue.sum() + plant._batch._exo[0, : plant._batch.substeps_per_cycle].sum()
     obs = plant.step(np.full(s.n_feeders, 50.0))
-    entered = before - obs.feeder_queue_veh.sum()
+    # exogenous trips generated in the cycle minus those still queued = those that entered
+    exogenous = obs.trips_generated_veh - plant._batch._endo[0].sum() * plant._batch.substeps_per_cycle
+    entered = exogenous - obs.feeder_queue_veh.sum()
+    assert entered > 0
     assert entered <= s.n_feeders * 50.0 * s.control_cycle_s / 3600.0 + 1e-9
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +11,7 @@ from typing import Any
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.executor import print_progress, run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_tts_per_seed
 from perimeter_dual.experiments.tables import fidelity_table, inside_outside_table, to_csv, to_markdown, tts_table
@@ -43,16 +42,6 @@ def available_plants() -> list[str]:
     return plants
 
 
-def _progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
-    tts = record.get("tts_h", float("nan"))
-    print(
-        f"[{done}/{total}] {spec.plant:5s} {spec.controller:5s} seed {spec.seed:2d}: "
-        f"TTS {tts:8.0f} h  ({record.get('status')}, {record.get('wall_s', 0.0):.1f} s)",
-        file=sys.stderr,
-        flush=True,
-    )
-
-
 def compare(
     out_dir: str | Path,
     *,
@@ -63,6 +52,8 @@ def compare(
     workers: int = 1,
     calibration: str | None = None,
     controller_options: dict[str, dict[str, Any]] | None = None,
+    executor: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the comparison into ``out_dir`` and write its tables and figures."""
     out = Path(out_dir)
@@ -81,7 +72,7 @@ def compare(
         for c in controllers
         for seed in (profile.macro_seeds if p == "macro" else profile.sumo_seeds)
     ]
-    records = run_specs(specs, workers=workers, store=store, on_done=_progress)
+    records = run_specs(specs, workers=workers, store=store, on_done=print_progress, executor=executor, address=address)
     return write_report(out, records, plants=plants, controllers=controllers, profile=profile.name)
 
 

@@ -16,7 +16,20 @@ from perimeter_dual.core.store import ResultStore
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
 
-__all__ = ["failed_record", "run_spec", "run_specs"]
+__all__ = ["EXECUTORS", "failed_record", "print_progress", "run_spec", "run_specs"]
+
+EXECUTORS = ("local", "ray")
+
+
+def print_progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+    """One line per finished episode on stderr."""
+    tts = record.get("tts_h", float("nan"))
+    print(
+        f"[{done}/{total}] {spec.plant:5s} {spec.controller:5s} seed {spec.seed:2d}: "
+        f"TTS {tts:8.0f} h  ({record.get('status')}, {record.get('wall_s', 0.0):.1f} s)",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
@@ -68,14 +81,23 @@ def run_specs(
     in_process: bool | None = None,
     timeout_s: float | None = None,
     on_done: Callable[[RunSpec, dict[str, Any], int, int], None] | None = None,
+    executor: str = "local",
+    address: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run every spec not yet in ``store``; returns the records in the order of ``specs``.
 
-    ``in_process`` (default: only when every spec is macro and workers == 1) runs episodes in
-    this process; otherwise each episode gets a fresh worker process, at most ``workers`` at
-    once. ``timeout_s`` bounds one episode's wall time in a worker. ``on_done(spec, record,
-    done, total)`` is called after each episode (progress).
+    ``in_process`` (default: when every spec is macro, whose episodes take a fraction of a
+    second) runs episodes in this process; otherwise each episode gets a fresh worker process,
+    at most ``workers`` at once. ``timeout_s`` bounds one episode's wall time in a worker.
+    ``on_done(spec, record, done, total)`` is called after each episode (progress).
+    ``executor="ray"`` runs the episodes as Ray tasks on the cluster at ``address`` (None: a
+    local Ray instance with ``workers`` CPUs); the results are the same either way.
+
+    Every spec's controller is built here first, so a bad option fails at once with a
+    ValueError instead of in every worker.
     """
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {EXECUTORS}; got {executor!r}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
     results: dict[int, dict[str, Any]] = {}
@@ -87,8 +109,11 @@ def run_specs(
         else:
             todo.append(i)
     total, done = len(specs), len(results)
+    for i in todo:
+        spec = specs[i]
+        build_controller(spec.controller, spec.scenario_spec, calibration=spec.calibration, options=spec.controller_options)
     if in_process is None:
-        in_process = workers == 1 and all(specs[i].plant == "macro" for i in todo)
+        in_process = all(specs[i].plant == "macro" for i in todo)
 
     def finish(i: int, record: dict[str, Any]) -> None:
         nonlocal done
@@ -98,6 +123,16 @@ def run_specs(
             store.put(specs[i].to_dict(), record)
         if on_done is not None:
             on_done(specs[i], record, done, total)
+
+    if executor == "ray":
+        from perimeter_dual.experiments.ray_executor import run_on_ray
+
+        for j, (status, payload) in run_on_ray(
+            _run_spec_job, [specs[i].to_dict() for i in todo], address=address, workers=workers
+        ):
+            spec = specs[todo[j]]
+            finish(todo[j], payload if status == "ok" else failed_record(spec, payload))
+        return [results[i] for i in range(total)]
 
     if in_process:
         for i in todo:

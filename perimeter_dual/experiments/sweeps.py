@@ -1,0 +1,91 @@
+"""Generalisation sweeps (the study's scalability and peakedness tests): TTS vs a scenario parameter."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import ResultStore, atomic_write_json
+from perimeter_dual.experiments.executor import print_progress, run_specs
+from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.figures import plot_generalisation
+from perimeter_dual.experiments.tables import to_csv, to_markdown
+
+__all__ = ["SWEEP_PARAMETERS", "sweep"]
+
+#: The study's generalisation tests: demand scale 0.8..1.2 step 0.1, peakedness 1.0..3.0 step 0.5.
+SWEEP_PARAMETERS: dict[str, tuple[float, ...]] = {
+    "demand_scale": (0.8, 0.9, 1.0, 1.1, 1.2),
+    "peakedness": (1.0, 1.5, 2.0, 2.5, 3.0),
+}
+_LABELS = {"demand_scale": "demand scale factor", "peakedness": "demand peakedness r"}
+
+
+def sweep(
+    out_dir: str | Path,
+    *,
+    scenario: Scenario,
+    plant: str,
+    parameter: str,
+    values: Sequence[float] | None,
+    controllers: Sequence[str],
+    seeds: Sequence[int],
+    workers: int = 1,
+    calibration: str | None = None,
+    executor: str = "local",
+    address: str | None = None,
+) -> dict[str, Any]:
+    """Run every controller at every value of ``parameter`` (resumable) and write table and figure.
+
+    Controllers keep the settings they have at the base scenario (e.g. PI's set-point from the
+    calibration): the sweep tests generalisation, as in the study, not retuning.
+    """
+    if parameter not in SWEEP_PARAMETERS:
+        raise ValueError(f"parameter must be one of {sorted(SWEEP_PARAMETERS)}; got {parameter!r}")
+    values = tuple(SWEEP_PARAMETERS[parameter] if values is None else values)
+    out = Path(out_dir)
+    specs, where = [], []
+    for value in values:
+        variant = scenario.replace(**{parameter: value})
+        for c in controllers:
+            for seed in seeds:
+                specs.append(RunSpec(plant, c, int(seed), variant.to_dict(), calibration))
+                where.append(value)
+    records = run_specs(
+        specs,
+        workers=workers,
+        store=ResultStore(out / "store"),
+        on_done=print_progress,
+        executor=executor,
+        address=address,
+    )
+    points: dict[str, list[tuple[float, float]]] = {}
+    for c in controllers:
+        for value in values:
+            tts = [
+                r["tts_h"]
+                for r, v, spec in zip(records, where, specs)
+                if v == value and spec.controller == c and r.get("status") != "failed"
+            ]
+            if tts:
+                points.setdefault(c, []).append((value, sum(tts) / len(tts)))
+    header = [_LABELS[parameter], *controllers]
+    rows = []
+    for value in values:
+        row: list[Any] = [f"{value:g}"]
+        for c in controllers:
+            y = dict(points.get(c, [])).get(value, math.nan)
+            row.append(f"{y:.0f}")
+        rows.append(row)
+    table = (header, rows)
+    name = f"sweep_{parameter}_{plant}"
+    out.mkdir(parents=True, exist_ok=True)
+    md = to_markdown(table, f"Mean TTS [h] vs {_LABELS[parameter]}, {plant} plant, seeds {list(seeds)}")
+    (out / f"{name}.md").write_text(md)
+    (out / f"{name}.csv").write_text(to_csv(table))
+    figure = plot_generalisation(points, _LABELS[parameter], f"{plant} plant", out / f"{name}.png")
+    atomic_write_json(out / f"{name}.json", {"parameter": parameter, "plant": plant, "points": points})
+    return {"markdown": md, "figure": str(figure), "points": points, "records": records}
