@@ -92,7 +92,18 @@ def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     opts: dict[str, dict[str, Any]] = {}
     if getattr(args, "rate", None) is not None:
         opts["fixed"] = {"rate_veh_h": args.rate}
+    if getattr(args, "horizon", None) is not None:
+        opts["mpc"] = {"horizon_cycles": args.horizon}
+    if getattr(args, "policy", None) is not None:
+        opts["ppo"] = {"policy": str(args.policy)}
     return opts
+
+
+def _add_controller_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("controller options")
+    g.add_argument("--rate", type=_positive_float("--rate"), default=None, help="fixed: rate [veh/h per meter]")
+    g.add_argument("--horizon", type=int, default=None, help="mpc: prediction horizon [control cycles] (default 20)")
+    g.add_argument("--policy", type=Path, default=None, help="ppo: a policy .zip saved by `perimeter-dual train`")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,9 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--plant", choices=PLANTS, default="macro")
     ev.add_argument("--controller", choices=CONTROLLERS, nargs="+", default=["pi"], help="one or more controllers")
     ev.add_argument("--seeds", type=_seed, nargs="+", default=[1, 2, 3])
-    ev.add_argument(
-        "--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]"
-    )
+    _add_controller_options(ev)
     _add_executor_options(ev)
     ev.add_argument("--json", action="store_true", help="one JSON object per episode on stdout")
     ev.add_argument("--series", action="store_true", help="with --json: include the time series")
@@ -117,10 +126,14 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", type=Path, default=Path("results/compare"))
     cmp_.add_argument("--profile", choices=("quick", "full"), default="quick")
     cmp_.add_argument("--plants", choices=PLANTS, nargs="+", default=None, help="default: every plant installed")
-    cmp_.add_argument("--controllers", choices=CONTROLLERS, nargs="+", default=list(CONTROLLERS))
     cmp_.add_argument(
-        "--rate", type=_positive_float("--rate"), default=None, help="rate of the fixed controller [veh/h per meter]"
+        "--controllers",
+        choices=CONTROLLERS,
+        nargs="+",
+        default=None,
+        help="default: npc fixed pi bang-bang mpc, and ppo (with --policy, or trained on macro first)",
     )
+    _add_controller_options(cmp_)
     _add_executor_options(cmp_)
     _add_scenario_options(cmp_)
 
@@ -144,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--values", type=_positive_float("--values"), nargs="+", default=None, help="default: the study's")
     sw.add_argument("--plant", choices=PLANTS, default="macro")
     sw.add_argument("--controllers", choices=CONTROLLERS, nargs="+", default=["npc", "pi"])
+    _add_controller_options(sw)
     sw.add_argument("--seeds", type=_seed, nargs="+", default=list(range(1, 11)))
     sw.add_argument("--out", type=Path, default=Path("results/sweeps"))
     _add_executor_options(sw)
@@ -221,15 +235,19 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "compare":
         scenario = _scenario_from(args)
         plants = args.plants or available_plants()
+        options = _controller_options(args)
+        controllers = args.controllers or ["npc", "fixed", "pi", "bang-bang", "mpc"] + (
+            ["ppo"] if "ppo" in options else []
+        )
         result = compare(
             args.out,
             scenario=scenario,
             plants=plants,
-            controllers=args.controllers,
+            controllers=controllers,
             profile=PROFILES[args.profile],
             workers=args.workers,
             calibration=args.calibration,
-            controller_options=_controller_options(args),
+            controller_options=options,
             executor=args.executor,
             address=args.address,
         )
@@ -288,6 +306,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             seeds=args.seeds,
             workers=args.workers,
             calibration=args.calibration,
+            controller_options=_controller_options(args),
             executor=args.executor,
             address=args.address,
         )

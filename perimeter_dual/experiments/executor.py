@@ -111,7 +111,9 @@ def run_specs(
     total, done = len(specs), len(results)
     for i in todo:
         spec = specs[i]
-        build_controller(spec.controller, spec.scenario_spec, calibration=spec.calibration, options=spec.controller_options)
+        build_controller(
+            spec.controller, spec.scenario_spec, calibration=spec.calibration, options=spec.controller_options
+        )
     if in_process is None:
         in_process = all(specs[i].plant == "macro" for i in todo)
 

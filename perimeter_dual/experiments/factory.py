@@ -13,7 +13,7 @@ from perimeter_dual.core.types import Controller, Plant
 __all__ = ["CONTROLLERS", "PLANTS", "RunSpec", "build_controller", "build_plant", "region_model_for"]
 
 PLANTS = ("macro", "micro", "meso")
-CONTROLLERS = ("npc", "fixed", "pi")
+CONTROLLERS = ("npc", "fixed", "pi", "bang-bang", "mpc", "ppo")
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,8 @@ class RunSpec:
 
     ``scenario``: the scenario's fields. ``calibration``: path of a calibration file (macro
     model, PI set-point) or None for the package default. ``controller_options``: e.g.
-    ``{"rate_veh_h": 150}`` for "fixed".
+    ``{"rate_veh_h": 150}`` for "fixed", ``{"horizon_cycles": 20}`` for "mpc",
+    ``{"policy": "path/to/policy.zip"}`` for "ppo".
     """
 
     plant: str
@@ -98,6 +99,27 @@ def build_controller(
             closed_loop_pole=pole,
         )
         return PIController(gains)
+    if name == "bang-bang":
+        _no_options(name, options)
+        from macro.mpc import BangBangController
+
+        return BangBangController(model=region_model_for(scenario, calibration))
+    if name == "mpc":
+        from macro.mpc import MPCController, MPCOptions
+
+        horizon = options.pop("horizon_cycles", MPCOptions().horizon_cycles)
+        _no_options(name, options)
+        return MPCController(model=region_model_for(scenario, calibration), options=MPCOptions(horizon_cycles=horizon))
+    if name == "ppo":
+        policy = options.pop("policy", None)
+        _no_options(name, options)
+        if policy is None:
+            raise ValueError("controller 'ppo' needs a policy file: --policy FILE (made by `perimeter-dual train`)")
+        if not Path(policy).is_file():
+            raise ValueError(f"--policy {policy}: no such file")
+        from perimeter_dual.rl.controller import PPOController
+
+        return PPOController.from_file(policy)
     raise ValueError(f"unknown controller {name!r}; allowed: {', '.join(CONTROLLERS)}")
 
 

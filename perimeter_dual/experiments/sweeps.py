@@ -35,6 +35,7 @@ def sweep(
     seeds: Sequence[int],
     workers: int = 1,
     calibration: str | None = None,
+    controller_options: dict[str, dict[str, Any]] | None = None,
     executor: str = "local",
     address: str | None = None,
 ) -> dict[str, Any]:
@@ -52,7 +53,8 @@ def sweep(
         variant = scenario.replace(**{parameter: value})
         for c in controllers:
             for seed in seeds:
-                specs.append(RunSpec(plant, c, int(seed), variant.to_dict(), calibration))
+                options = dict((controller_options or {}).get(c, {}))
+                specs.append(RunSpec(plant, c, int(seed), variant.to_dict(), calibration, options))
                 where.append(value)
     records = run_specs(
         specs,
