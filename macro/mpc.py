@@ -116,9 +116,9 @@ class MPCOptions:
     forecast_seed: int = 0
     smoothing_relative: float = 0.03
     smoothing_absolute: float = 0.01
-    max_iter: int = 200
+    max_iter: int = 100
     tolerance: float = 1e-6
-    max_wall_time_s: float = 2.0
+    max_wall_time_s: float = 1.0
     warm_start: bool = True
     shooting_substeps: int | None = None
 

@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from macro.mfd import TrapezoidMFD
 from macro.mpc import (
     BangBangController,
     MPCController,
@@ -253,6 +254,25 @@ def test_shooting_over_sub_steps_gives_the_same_plan_as_over_cycles() -> None:
     assert plans[0].predicted_cost_veh_h == pytest.approx(plans[1].predicted_cost_veh_h, rel=1e-6)
     with pytest.raises(ValueError, match="shooting_substeps"):
         MPCController(options=MPCOptions(shooting_substeps=3)).reset(s)
+
+
+def test_mpc_solves_with_a_trapezoid_mfd_and_beats_pi() -> None:
+    trapezoid = TrapezoidMFD(
+        free_flow_slope_per_h=14.0,
+        capacity=14000.0,
+        jam_accumulation_veh=5400.0,
+        congested_slope_per_h=5.6,
+        smoothing_veh_h=200.0,
+        floor_veh_h=4667.0,
+    )
+    model = MODEL.with_mfd(trapezoid)
+    s = SHORT.replace(demand_scale=0.35)
+    mpc = run_episode(MacroPlant(s, model), MPCController(model=model, options=MPCOptions(horizon_cycles=10)), 1)
+    pi = run_episode(
+        MacroPlant(s, model), PIController(pi_gains_from_mfd(model.critical_accumulation_veh, s.control_cycle_s)), 1
+    )
+    assert mpc.controller_info["solver_failures"] == 0
+    assert mpc.tts_h < pi.tts_h
 
 
 def test_solver_forced_to_fail_falls_back_to_pi_and_the_episode_completes() -> None:
