@@ -149,7 +149,7 @@ def test_state_estimate_recovers_the_unobserved_inner_backlog_on_the_macro_plant
     backlog = 0.0
     for _ in range(120):  # no control: the region jams and endogenous trips back up at their origins
         obs = plant.step(None)
-        backlog = float(plant._batch.inner_backlog[0])
+        backlog = plant.summary().extra["inner_backlog_veh"]
         if backlog > 50.0:
             break
     assert backlog > 50.0
@@ -165,7 +165,7 @@ def test_scaled_smoothing_bounds_the_exact_min_and_max() -> None:
     f = ca.Function("minmax", [a, b], [ops.minimum(a, b), ops.maximum(a, b)])
     for x, y in [(0.0, 24.0), (1.448, 1.0), (14000.0, 4667.0), (5.0, 5.0), (0.0, 0.0)]:
         lo, hi = (float(v) for v in f(x, y))
-        width = np.sqrt((x - y) ** 2 + 0.03**2 * (x * x + y * y) + 0.01**2)
+        width = np.sqrt(0.03**2 * (x * x + y * y) + 0.01**2)
         assert min(x, y) - width / 2 - 1e-12 <= lo <= min(x, y)
         assert max(x, y) <= hi <= max(x, y) + width / 2 + 1e-12
     # the receiving fraction in free flow stays within 2% of 1 (an absolute width of 1 would give 0.68)
