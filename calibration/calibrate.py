@@ -13,6 +13,7 @@ from calibration.fit import FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, inflow_samples, run_loading, samples_from_runs
 from macro.calibration_file import write_calibration
 from macro.ntm import RegionModel, default_region_model
+from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 
@@ -158,12 +159,7 @@ def _hysteresis(best: FitResult, samples: MFDSamples) -> dict[str, float]:
 
 def plot_calibration(samples: MFDSamples, results: list[FitResult], best: FitResult, path: str | Path) -> Path:
     """The samples (loading and unloading coloured) with every fitted form; the chosen one bold."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = pyplot().subplots(figsize=(7, 4.5))
     load = ~samples.unloading
     ax.scatter(
         samples.accumulation_veh[load], samples.completion_veh_h[load], s=6, c="tab:blue", alpha=0.5, label="loading"
@@ -184,9 +180,4 @@ def plot_calibration(samples: MFDSamples, results: list[FitResult], best: FitRes
     ax.set_ylabel("trip completion G(N) [veh/h]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -137,6 +137,13 @@ def test_cli_bad_arguments_name_the_option(argv, needle, capsys):
     assert needle in capsys.readouterr().err
 
 
+def test_cli_ppo_needs_an_existing_policy(capsys, tmp_path):
+    assert main(["evaluate", "--controller", "ppo", "--seeds", "1"]) == 2
+    assert "needs a policy file" in capsys.readouterr().err
+    assert main(["evaluate", "--controller", "ppo", "--policy", str(tmp_path / "none.zip")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
 def test_cli_value_errors_are_clean(capsys):
     assert main(["evaluate", "--controller", "fixed", "--rate", "500", "--seeds", "1"]) == 2
     err = capsys.readouterr().err

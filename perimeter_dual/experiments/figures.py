@@ -8,16 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from perimeter_dual.core.plotting import pyplot, save_figure
+
 __all__ = ["plot_generalisation", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
-
-
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[str, dict[str, Any]]:
@@ -30,7 +23,7 @@ def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[st
 
 def plot_time_series(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str | Path) -> Path:
     """Inner density, feeder density, completion rate and metering rate over time, per controller."""
-    plt = _pyplot()
+    plt = pyplot()
     by = _series(records, plant, seed)
     panels = [
         ("inner_density_veh_km", "inner density D_p [veh/km]"),
@@ -48,17 +41,12 @@ def plot_time_series(records: Sequence[dict[str, Any]], plant: str, seed: int, p
         ax.set_xlabel("time [h]")
     axes[0, 0].legend()
     fig.suptitle(f"{plant} plant, seed {seed}")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_mfd(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str | Path) -> Path:
     """Production vs inner density: NPC loading/unloading coloured by time, and every controller."""
-    plt = _pyplot()
+    plt = pyplot()
     by = _series(records, plant, seed)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.5))
     if "npc" in by:
@@ -79,19 +67,14 @@ def plot_mfd(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str
         ax.set_ylabel("production [veh km/h]")
         ax.grid(alpha=0.3)
     fig.suptitle(f"{plant} plant, seed {seed}")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_tts_per_seed(
     records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str], path: str | Path
 ) -> Path:
     """Per-seed TTS scatter with a box per controller, one panel per plant."""
-    plt = _pyplot()
+    plt = pyplot()
     present = [p for p in plants if any(r.get("plant") == p for r in records)]
     fig, axes = plt.subplots(1, max(len(present), 1), figsize=(5 * max(len(present), 1), 4), squeeze=False)
     for ax, plant in zip(axes[0], present):
@@ -112,19 +95,14 @@ def plot_tts_per_seed(
         ax.set_title(f"{plant} plant")
         ax.set_ylabel("TTS [veh h]")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_generalisation(
     points: dict[str, list[tuple[float, float]]], xlabel: str, title: str, path: str | Path
 ) -> Path:
     """Mean TTS vs a scenario parameter (demand scale, peakedness), one line per controller."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for controller, xy in sorted(points.items()):
         xy = sorted(xy)
@@ -134,9 +112,4 @@ def plot_generalisation(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -1,0 +1,82 @@
+"""The study's tables on the macro plant (and SUMO's meso plant): Table II, Table III, the fidelity table.
+
+Quick profile: macro seeds 1..10, meso seeds 1..3 with NPC and PI. Full profile: micro
+seeds 1..10 as well. Claims asserted (each can fail): PI and MPC lower TTS than NPC on every
+seed; MPC, the model-based reference, is the best controller on the macro plant; perimeter
+control moves time from inside the region to the feeders (Table III's shape).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import statistics
+
+import pytest
+
+from perimeter_dual.core import Scenario
+from perimeter_dual.experiments.compare import Profile, compare
+from perimeter_dual.experiments.tables import group_tts
+
+MACRO_CONTROLLERS = ["npc", "fixed", "pi", "bang-bang", "mpc"]
+
+
+@pytest.fixture(scope="module")
+def comparison(tmp_path_factory, profile):
+    out = tmp_path_factory.mktemp("compare")
+    plants = ["macro"]
+    sumo = importlib.util.find_spec("libsumo") is not None
+    if sumo:
+        plants.append("meso")
+        if profile == "full":
+            plants.append("micro")
+    seeds = Profile(profile, macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3) if profile == "quick" else tuple(range(1, 11)))
+    result = compare(out, scenario=Scenario(), plants=plants, controllers=MACRO_CONTROLLERS, profile=seeds, workers=2)
+    return out, plants, result
+
+
+def test_table_ii_on_macro(comparison, write_result):
+    out, plants, result = comparison
+    records = result["records"]
+    by = group_tts(records)
+    npc, pi, mpc = by[("macro", "npc")], by[("macro", "pi")], by[("macro", "mpc")]
+    means = {c: statistics.mean(by[("macro", c)].values()) for c in MACRO_CONTROLLERS}
+    write_result(
+        "study_tables_macro",
+        {
+            "mean_tts_h": means,
+            "per_seed_tts_h": {c: by[("macro", c)] for c in MACRO_CONTROLLERS},
+            "improvement_vs_npc": {c: 1 - means[c] / means["npc"] for c in MACRO_CONTROLLERS},
+            "tables": result["files"],
+        },
+    )
+    assert all(pi[s] < npc[s] for s in npc), "PI must lower TTS against NPC on every seed"
+    assert all(mpc[s] < npc[s] for s in npc)
+    assert min(means, key=means.get) == "mpc", f"MPC (perfect model) must be the reference on macro: {means}"
+    assert (out / "tables" / "tts_macro.md").read_text().count("|") > 20
+
+
+def test_table_iii_inside_outside(comparison):
+    _, _, result = comparison
+    inside = group_tts(result["records"], "tts_inside_h")
+    outside = group_tts(result["records"], "tts_outside_h")
+    for plant in ("macro",):
+        npc_in = statistics.mean(inside[(plant, "npc")].values())
+        pi_in = statistics.mean(inside[(plant, "pi")].values())
+        npc_out = statistics.mean(outside[(plant, "npc")].values())
+        pi_out = statistics.mean(outside[(plant, "pi")].values())
+        # gating trades feeder time for a larger saving inside (the study: -9318 h inside, +2088 h outside)
+        assert pi_in < npc_in and pi_out > npc_out
+        assert npc_in - pi_in > pi_out - npc_out
+
+
+def test_fidelity_table_on_sumo(comparison, write_result):
+    out, plants, result = comparison
+    if len(plants) == 1:
+        pytest.fail("the SUMO wheels are part of the project's install; libsumo must import")
+    by = group_tts(result["records"])
+    numbers = {
+        p: {c: statistics.mean(by[(p, c)].values()) for c in MACRO_CONTROLLERS if (p, c) in by} for p in plants
+    }
+    write_result("study_tables_fidelity", {"mean_tts_h": numbers, "table": (out / "tables" / "fidelity.md").read_text()})
+    for p in plants[1:]:
+        assert numbers[p]["pi"] < numbers[p]["npc"], f"PI must lower TTS against NPC on the {p} plant: {numbers[p]}"
