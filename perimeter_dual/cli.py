@@ -163,6 +163,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_executor_options(sw)
     _add_scenario_options(sw)
 
+    tr = sub.add_parser("train", help="train PPO (stable-baselines3) on a plant; saves DIR/policy.zip")
+    tr.add_argument("--plant", choices=PLANTS, default="macro")
+    tr.add_argument("--state", choices=("1d", "2d", "6d"), default="6d", help="state design of the study")
+    tr.add_argument("--episodes", type=int, default=1200, help="training episodes in total (default: the study's 1200)")
+    tr.add_argument("--init", type=Path, default=None, help="start from a saved policy (fine-tuning / transfer)")
+    tr.add_argument("--out", type=Path, required=True, help="output folder (checkpoints, logs, policy.zip)")
+    tr.add_argument("--seed", type=_seed, default=1, help="seed of PPO and of the training replications")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_scenario_options(tr)
+
     rep = sub.add_parser("report", help="rewrite the tables and figures of a comparison folder from its stored results")
     rep.add_argument("folder", type=Path)
     return parser
@@ -312,6 +322,29 @@ def _dispatch(args: argparse.Namespace) -> int:
         )
         print(result["markdown"])
         print(f"figure: {result['figure']}", file=sys.stderr)
+        return 0
+
+    if args.command == "train":
+        from perimeter_dual.rl.training import train
+
+        if args.episodes < 1:
+            raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
+        if args.init is not None and not args.init.is_file():
+            raise ValueError(f"--init {args.init}: no such file")
+        result = train(
+            out_dir=args.out,
+            plant=args.plant,
+            state=args.state,
+            scenario=_scenario_from(args),
+            episodes=args.episodes,
+            init_policy=args.init,
+            seed=args.seed,
+            progress_bar=not args.no_progress,
+        )
+        print(
+            f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
+            f"{result.wall_s_total:.0f} s of training)"
+        )
         return 0
 
     if args.command == "report":
