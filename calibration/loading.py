@@ -9,7 +9,7 @@ configuration), so a rerun only simulates what is missing. Runs execute in worke
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from calibration.fit import MFDSamples
-from perimeter_dual.controllers import FixedRate, NoControl
+from macro.calibration_file import load_region_model
+from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core.demand import sample_trips
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_episode
@@ -80,13 +81,27 @@ def loading_jobs(scenario: Scenario, plan: LoadingPlan) -> list[dict[str, Any]]:
 
 
 def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
-    """Run one loading job in this process (a worker) and return its record with series."""
+    """Run one loading job in this process (a worker) and return its record with series.
+
+    ``job["calibration"]`` (optional) gives the controller's model (PI's set-point);
+    ``job["plant_calibration"]`` (optional, macro mode) the macro plant's region model.
+    """
     scenario = Scenario.from_dict(job["scenario"])
-    controller = NoControl() if job["controller"] == "npc" else FixedRate(float(job["rate_veh_h"]))
+    model = load_region_model(job["calibration"], scenario) if job.get("calibration") else None
+    if job["controller"] == "npc":
+        controller = NoControl()
+    elif job["controller"] == "fixed":
+        controller = FixedRate(float(job["rate_veh_h"]))
+    elif job["controller"] == "pi" and model is not None:
+        controller = PIController(pi_gains_from_mfd(model.critical_accumulation_veh, scenario.control_cycle_s))
+    else:
+        raise ValueError(f"loading job: controller {job['controller']!r} (pi needs a calibration)")
     if job["mode"] == "macro":
         from macro.plant import MacroPlant
 
-        plant = MacroPlant(scenario)
+        # the macro plant runs the package default unless the job names a calibration for it
+        plant_model = load_region_model(job["plant_calibration"], scenario) if job.get("plant_calibration") else None
+        plant = MacroPlant(scenario, plant_model)
     else:
         from micro import MicroPlant
 
@@ -106,19 +121,21 @@ def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
 
 def run_loading(
     scenario: Scenario,
-    plan: LoadingPlan,
+    plan: LoadingPlan | None,
     *,
     cache_dir: str | Path,
     workers: int = 2,
     timeout_s: float | None = None,
-    episode: Callable[[dict[str, Any]], dict[str, Any]] = loading_episode,
+    jobs: Sequence[dict[str, Any]] | None = None,
 ) -> list[tuple[dict[str, Any], dict[str, Any]]]:
-    """Run the plan's loading runs not yet cached; returns (job, record) for every job.
+    """Run the plan's loading runs (or the given ``jobs``) not yet cached; returns (job, record) for every job.
 
     Raises RuntimeError naming the failed runs if any failed (the others stay cached).
     """
     store = ResultStore(cache_dir)
-    jobs = loading_jobs(scenario, plan)
+    if (plan is None) == (jobs is None):
+        raise ValueError("run_loading needs either a plan or jobs")
+    jobs = list(loading_jobs(scenario, plan) if jobs is None else jobs)
     records: dict[int, dict[str, Any]] = {}
     todo = []
     for i, job in enumerate(jobs):
@@ -146,7 +163,7 @@ def run_loading(
         else:
             failures.append(f"{label}: {payload.splitlines()[0]}")
 
-    run_in_processes(episode, [jobs[i] for i in todo], workers=workers, timeout_s=timeout_s, on_done=done)
+    run_in_processes(loading_episode, [jobs[i] for i in todo], workers=workers, timeout_s=timeout_s, on_done=done)
     if failures:
         raise RuntimeError("loading runs failed (the rest are cached; rerun to retry):\n" + "\n".join(failures))
     return [(jobs[i], records[i]) for i in range(len(jobs))]

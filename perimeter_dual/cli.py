@@ -150,6 +150,9 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--cache", type=Path, default=None, help="loading-run cache (default: next to --out)")
     cal.add_argument("--figures", type=Path, default=None, help="folder for the calibration figure")
     cal.add_argument("--timeout", type=_positive_float("--timeout"), default=None, help="wall-time limit per run [s]")
+    cal.add_argument(
+        "--no-validate", action="store_true", help="skip the macro-vs-SUMO validation on the held-out seeds"
+    )
     _add_scenario_options(cal)
 
     sw = sub.add_parser("sweep", help="generalisation test: mean TTS vs demand scale or peakedness")
@@ -301,6 +304,22 @@ def _dispatch(args: argparse.Namespace) -> int:
             f"{args.mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
             f"trip length {fit['trip_length_km']:.3f} km"
         )
+        if not args.no_validate:
+            from calibration.validate import validate, validation_markdown
+            from perimeter_dual.core.store import atomic_write_json
+
+            validation = validate(
+                scenario,
+                result["path"],
+                seeds=args.heldout_seeds,
+                mode=args.mode,
+                cache_dir=cache,
+                workers=args.workers,
+                timeout_s=args.timeout,
+            )
+            atomic_write_json(args.out.with_name(args.out.stem + "-validation.json"), validation)
+            print("\nValidation on the held-out seeds (the sim-to-sim gap):\n")
+            print(validation_markdown(validation))
         return 0
 
     if args.command == "sweep":

@@ -33,6 +33,11 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     original = run_episode(MacroPlant(s, truth), NoControl(), 3).tts_h
     calibrated = run_episode(MacroPlant(s, model), NoControl(), 3).tts_h
     assert calibrated == pytest.approx(original, rel=0.15)
+    # validation across fidelity on the held-out seed (here the "SUMO" side is the original macro plant)
+    from calibration.validate import validate
+
+    validation = validate(s, tmp_path / "cal.json", seeds=[3], mode="macro", cache_dir=tmp_path / "cache")
+    assert all(e < 0.10 for e in validation["mean_abs_relative_error"].values()), validation
     # the cache holds every run: a rerun simulates nothing
     doc = json.loads((tmp_path / "cal.json").read_text())
     assert len(doc["fit"]["loading_runs"]) == len(loading_jobs(s, plan))

@@ -1,0 +1,94 @@
+"""Validation across fidelity: does the calibrated macro plant predict the SUMO plant?
+
+On seeds not used for fitting, the same controllers (NPC, and PI with the calibration's
+set-point) run on the SUMO plant and on the calibrated macro plant; the relative TTS error
+per controller is the package's headline sim-to-sim gap.
+"""
+
+from __future__ import annotations
+
+import statistics
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from calibration.loading import loading_episode, run_loading
+from macro.calibration_file import read_calibration
+from perimeter_dual.core.scenario import Scenario
+
+__all__ = ["validate", "validation_markdown"]
+
+
+def validate(
+    scenario: Scenario,
+    calibration: str | Path,
+    *,
+    seeds: Sequence[int],
+    mode: str = "micro",
+    controllers: Sequence[str] = ("npc", "pi"),
+    cache_dir: str | Path,
+    workers: int = 2,
+    timeout_s: float | None = None,
+) -> dict[str, Any]:
+    """TTS on the SUMO plant (``mode``) and the calibrated macro plant, per controller and seed."""
+    calibration = str(Path(calibration).resolve())
+    doc = read_calibration(calibration)
+    jobs = [
+        {
+            "kind": "validation-run",
+            "mode": mode,
+            "scenario": scenario.to_dict(),
+            "seed": int(seed),
+            "controller": c,
+            "rate_veh_h": None,
+            "calibration": calibration,
+        }
+        for c in controllers
+        for seed in seeds
+    ]
+    sumo = run_loading(scenario, None, jobs=jobs, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
+    rows = []
+    for job, record in sumo:
+        macro = loading_episode({**job, "mode": "macro", "plant_calibration": calibration})
+        rows.append(
+            {
+                "controller": job["controller"],
+                "seed": job["seed"],
+                f"{mode}_tts_h": record["tts_h"],
+                "macro_tts_h": macro["tts_h"],
+                "relative_error": macro["tts_h"] / record["tts_h"] - 1.0,
+                f"{mode}_status": record["status"],
+            }
+        )
+    per_controller = {
+        c: statistics.mean(abs(r["relative_error"]) for r in rows if r["controller"] == c) for c in controllers
+    }
+    fit = doc.get("fit", {})
+    return {
+        "mode": mode,
+        "rows": rows,
+        "mean_abs_relative_error": per_controller,
+        "critical_accumulation_veh": fit.get("critical_accumulation_veh"),
+        "peak_production_accumulation_veh": fit.get("peak_production_accumulation_veh"),
+    }
+
+
+def validation_markdown(result: dict[str, Any]) -> str:
+    mode = result["mode"]
+    lines = [
+        f"| controller | seed | {mode} TTS [h] | calibrated macro TTS [h] | error |",
+        "|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['controller']} | {r['seed']} | {r[f'{mode}_tts_h']:.0f} | {r['macro_tts_h']:.0f} "
+            f"| {100 * r['relative_error']:+.1f}% |"
+        )
+    for c, e in result["mean_abs_relative_error"].items():
+        lines.append(f"| {c} | mean abs | | | {100 * e:.1f}% |")
+    lines.append("")
+    lines.append(
+        f"critical accumulation of the calibration: {result['critical_accumulation_veh']:.0f} veh; "
+        f"{mode} production peaks at {result['peak_production_accumulation_veh']:.0f} veh"
+    )
+    return "\n".join(lines) + "\n"
