@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CONTROLLERS,
         nargs="+",
         default=None,
-        help="default: npc fixed pi bang-bang mpc, and ppo (with --policy, or trained on macro first)",
+        help="default: all; ppo uses --policy, or trains a policy on macro first (resumable)",
     )
     _add_controller_options(cmp_)
     _add_executor_options(cmp_)
@@ -215,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     from perimeter_dual.core.store import ResultStore
-    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, write_report
+    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, ensure_ppo_policy, write_report
     from perimeter_dual.experiments.executor import run_specs
     from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS, RunSpec
 
@@ -247,17 +247,21 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     if args.command == "compare":
         scenario = _scenario_from(args)
-        plants = args.plants or available_plants()
+        profile = PROFILES[args.profile]
+        plants = args.plants or available_plants(profile)
         options = _controller_options(args)
-        controllers = args.controllers or ["npc", "fixed", "pi", "bang-bang", "mpc"] + (
-            ["ppo"] if "ppo" in options else []
-        )
+        controllers = args.controllers or ["npc", "fixed", "pi", "bang-bang", "mpc", "ppo"]
+        if "ppo" in controllers and "ppo" not in options:
+            print(
+                f"training PPO (6D) on macro, {profile.ppo_episodes} episodes, into {args.out / 'ppo'}", file=sys.stderr
+            )
+            options["ppo"] = {"policy": str(ensure_ppo_policy(args.out, scenario, profile.ppo_episodes))}
         result = compare(
             args.out,
             scenario=scenario,
             plants=plants,
             controllers=controllers,
-            profile=PROFILES[args.profile],
+            profile=profile,
             workers=args.workers,
             calibration=args.calibration,
             controller_options=options,

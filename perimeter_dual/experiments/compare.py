@@ -21,25 +21,48 @@ __all__ = ["PROFILES", "Profile", "available_plants", "compare", "write_report"]
 
 @dataclass(frozen=True)
 class Profile:
-    """How much a comparison runs: seeds per plant."""
+    """How much a comparison runs.
+
+    ``macro_seeds`` / ``sumo_seeds``: replication seeds on the macro plant and on each SUMO
+    plant; ``sumo_plants``: the SUMO fidelity levels run; ``ppo_episodes``: the training
+    budget of the PPO policy trained on macro when no policy is given.
+    """
 
     name: str
     macro_seeds: tuple[int, ...]
     sumo_seeds: tuple[int, ...]
+    sumo_plants: tuple[str, ...] = ("meso", "micro")
+    ppo_episodes: int = 1200
 
 
 PROFILES = {
-    "quick": Profile("quick", macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3)),
+    "quick": Profile(
+        "quick", macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3), sumo_plants=("meso",), ppo_episodes=600
+    ),
     "full": Profile("full", macro_seeds=tuple(range(1, 11)), sumo_seeds=tuple(range(1, 11))),
 }
 
 
-def available_plants() -> list[str]:
-    """macro always; meso and micro when the micro package and the SUMO wheels are installed."""
+def available_plants(profile: Profile | None = None) -> list[str]:
+    """macro always; the profile's SUMO plants when the SUMO wheels are installed."""
     plants = ["macro"]
     if importlib.util.find_spec("libsumo") is not None and importlib.util.find_spec("micro.plant") is not None:
-        plants += ["meso", "micro"]
+        plants += list(profile.sumo_plants if profile is not None else ("meso", "micro"))
     return plants
+
+
+def ensure_ppo_policy(out_dir: str | Path, scenario: Scenario, episodes: int) -> Path:
+    """A PPO (6D) policy trained on the macro plant under ``out_dir/ppo`` (resumed if interrupted)."""
+    from perimeter_dual.rl.training import train
+
+    folder = Path(out_dir) / "ppo"
+    policy = folder / "policy.zip"
+    done_marker = folder / "trained.json"
+    if policy.is_file() and done_marker.is_file():
+        return policy
+    result = train(out_dir=folder, plant="macro", state="6d", scenario=scenario, episodes=episodes)
+    atomic_write_json(done_marker, {"episodes": result.episodes, "wall_s_total": result.wall_s_total})
+    return result.policy_path
 
 
 def compare(
