@@ -105,11 +105,16 @@ def test_resume_continues_the_step_and_episode_counts(tmp_path: Path) -> None:
 
 def test_fine_tuning_starts_from_the_saved_policy(trained: TrainResult, tmp_path: Path) -> None:
     source = read_metadata(trained.policy_path)
-    tuned = _train(tmp_path / "tuned", 4, state="6d", init_policy=trained.policy_path, tensorboard=False)
+    other = SMALL.replace(demand_scale=1.3)  # the states keep the source's scales on another scenario
+    tuned = _train(
+        tmp_path / "tuned", 4, state="6d", scenario=other, init_policy=trained.policy_path, tensorboard=False
+    )
     metadata = read_metadata(tuned.policy_path)
     # The normaliser went on from the source's statistics instead of starting at zero.
     assert metadata.normaliser.count > source.normaliser.count
+    assert metadata.scales == source.scales
     assert metadata.training["init_policy"] == str(trained.policy_path)
+    assert metadata.training["scenario"]["demand_scale"] == 1.3
     with pytest.raises(ValueError, match="state"):
         _train(tmp_path / "bad", 4, state="1d", init_policy=trained.policy_path, tensorboard=False)
 

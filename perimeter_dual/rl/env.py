@@ -3,7 +3,9 @@
 One step is one control cycle. The action a in [-1, 1] sets the same metering rate for every
 meter (see :mod:`perimeter_dual.rl.spaces`); the reward is the trips completed in the cycle,
 scaled to [0, 1]. An episode terminates when every trip is generated and completed and is
-truncated at the scenario's episode cap (``Scenario.n_control_cycles``).
+truncated at the scenario's episode cap (``Scenario.n_control_cycles``) or when the plant
+ends the episode itself (a ``status`` attribute of "stalled" or "truncated", as the micro
+plant has).
 
 Seeding: ``reset(seed=s)`` seeds the env's generator, which draws the replication seed of the
 plant (from ``replication_seeds`` when given, otherwise from [0, 2**31 - 1)); the same seed
@@ -33,6 +35,8 @@ __all__ = ["MAX_REPLICATION_SEED", "PerimeterEnv", "validate_replication_seeds"]
 #: Replication seeds drawn without a pool lie in [0, MAX_REPLICATION_SEED).
 MAX_REPLICATION_SEED = 2**31 - 1
 _RESET_OPTIONS = ("replication_seed",)
+#: Values of a plant's optional ``status`` attribute that end an episode early (truncation).
+_PLANT_END_STATUSES = ("stalled", "truncated")
 
 
 def validate_replication_seeds(seeds: Sequence[int] | None) -> tuple[int, ...] | None:
@@ -112,7 +116,11 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         observation = self.plant.step(np.full(self.scenario.n_feeders, rate_veh_h))
         self._cycle += 1
         terminated = bool(observation.done)
-        truncated = (not terminated) and self._cycle >= self.scenario.n_control_cycles
+        # A plant may end an episode itself (the micro plant's "stalled" or "truncated" status).
+        plant_status = getattr(self.plant, "status", None)
+        truncated = (not terminated) and (
+            self._cycle >= self.scenario.n_control_cycles or plant_status in _PLANT_END_STATUSES
+        )
         info: dict[str, Any] = {
             "replication_seed": self.replication_seed,
             "time_s": float(observation.time_s),

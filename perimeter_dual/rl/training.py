@@ -1,8 +1,11 @@
 """Training PPO (stable-baselines3) on either plant, with checkpoints, resume and fine-tuning.
 
 Defaults are the study's (Li et al., ITSC 2023, Table I): actor and critic [256, 256] tanh,
-learning rate 5e-4, entropy coefficient 0.01, gamma 0.95, batches of 25 whole episodes,
-1,200 episodes.
+learning rate 5e-4, entropy coefficient 0.01, gamma 0.95 (the study lists 0.95, 0.9 and
+0.85), batches of 25 whole episodes, 1,200 episodes. What the study leaves open: minibatches
+of 64 transitions and 10 epochs per update, initial log standard deviation 0 (SB3's
+defaults; on macro, minibatches of 256 or log std -0.5 / -1 learned more slowly), GAE
+lambda 0.95, clip range 0.2, VecNormalize on states and rewards.
 
 A batch of 25 episodes: ``episodes_per_batch`` envs, each collecting
 ``rollout_cycles_per_env`` cycles per update (default: half the episode cap, 94 cycles for the
@@ -34,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -279,22 +283,26 @@ def _make_venv(
     vectorisation: str,
     training_seeds: tuple[int, ...] | None,
     seed: int,
+    scales: ObservationScales,
 ) -> VecEnv:
     if vectorisation == "batch":
         if plant != "macro":
             raise ValueError(f"vectorisation 'batch' needs a batch plant: only 'macro' has one; got plant {plant!r}")
         batch = BatchPlantVecEnv(
-            batch_macro_plant_factory(scenario), n_envs, state=state, replication_seeds=training_seeds, seed=seed
+            batch_macro_plant_factory(scenario),
+            n_envs,
+            state=state,
+            replication_seeds=training_seeds,
+            seed=seed,
+            scales=scales,
         )
         return VecMonitor(batch)
-    factory = plant_factory(plant, scenario)
     env_fns = [
-        _EnvFactory(factory_plant=plant, scenario=scenario, state=state, training_seeds=training_seeds)
+        _EnvFactory(factory_plant=plant, scenario=scenario, state=state, training_seeds=training_seeds, scales=scales)
         for _ in range(n_envs)
     ]
     if vectorisation == "subprocess":
         return SubprocVecEnv(env_fns, start_method="spawn")
-    del factory
     return DummyVecEnv(env_fns)
 
 
@@ -306,10 +314,14 @@ class _EnvFactory:
     scenario: Scenario
     state: str
     training_seeds: tuple[int, ...] | None
+    scales: ObservationScales
 
     def __call__(self) -> Monitor:
         env = PerimeterEnv(
-            plant_factory(self.factory_plant, self.scenario), state=self.state, replication_seeds=self.training_seeds
+            plant_factory(self.factory_plant, self.scenario),
+            state=self.state,
+            replication_seeds=self.training_seeds,
+            scales=self.scales,
         )
         return Monitor(env, info_keywords=("tts_h",))
 
@@ -334,8 +346,8 @@ def train(
     ent_coef: float = 0.01,
     net_arch: tuple[int, ...] = (256, 256),
     n_epochs: int = 10,
-    minibatch_size: int = 256,
-    log_std_init: float = -0.5,
+    minibatch_size: int = 64,
+    log_std_init: float = 0.0,
     training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
     seed: int = 1,
     init_policy: str | Path | None = None,
@@ -405,7 +417,19 @@ def train(
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    scales = ObservationScales.for_scenario(scenario)
+    checkpoint = out / CHECKPOINT_FILE
+    resumed = resume and checkpoint.is_file() and (out / CHECKPOINT_STATE_FILE).is_file()
+    init_metadata = read_metadata(init_policy) if init_policy is not None else None
+    if init_metadata is not None and init_metadata.state != state:
+        raise ValueError(f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}")
+    # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
+    # source's scales, a resumed one its checkpoint's.
+    if resumed:
+        scales = read_metadata(checkpoint).scales
+    elif init_metadata is not None:
+        scales = init_metadata.scales
+    else:
+        scales = ObservationScales.for_scenario(scenario)
     training: dict[str, Any] = {
         "plant": plant,
         "state": state,
@@ -438,14 +462,13 @@ def train(
             vectorisation=vectorisation,
             training_seeds=seeds_pool,
             seed=seed,
+            scales=scales,
         ),
         norm_obs=True,
         norm_reward=True,
         gamma=gamma,
     )
     tb_dir = out / "tensorboard" if tensorboard else None
-    checkpoint = out / CHECKPOINT_FILE
-    resumed = resume and checkpoint.is_file() and (out / CHECKPOINT_STATE_FILE).is_file()
     episodes_done, wall_s_before = 0, 0.0
     evaluations: list[dict[str, Any]] = []
     if resumed:
@@ -471,32 +494,30 @@ def train(
         if (out / EVALUATIONS_FILE).is_file():
             evaluations = list(json.loads((out / EVALUATIONS_FILE).read_text()))
     else:
-        model = PPO(
-            "MlpPolicy",
-            venv,
-            learning_rate=learning_rate,
-            n_steps=rollout_cycles_per_env,
-            batch_size=minibatch_size,
-            n_epochs=n_epochs,
-            gamma=gamma,
-            ent_coef=ent_coef,
-            policy_kwargs={
-                "net_arch": {"pi": list(net_arch), "vf": list(net_arch)},
-                "activation_fn": torch.nn.Tanh,
-                "log_std_init": log_std_init,
-            },
-            tensorboard_log=None if tb_dir is None else str(tb_dir),
-            seed=seed,
-            device="cpu",
-            verbose=0,
-        )
-        if init_policy is not None:
-            init_metadata = read_metadata(init_policy)
-            if init_metadata.state != state:
-                raise ValueError(
-                    f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}"
-                )
-            source = PPO.load(Path(init_policy), device="cpu")
+        with warnings.catch_warnings():
+            # A last, shorter minibatch per epoch is fine (SB3 warns when the rollout is not a multiple).
+            warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
+            model = PPO(
+                "MlpPolicy",
+                venv,
+                learning_rate=learning_rate,
+                n_steps=rollout_cycles_per_env,
+                batch_size=minibatch_size,
+                n_epochs=n_epochs,
+                gamma=gamma,
+                ent_coef=ent_coef,
+                policy_kwargs={
+                    "net_arch": {"pi": list(net_arch), "vf": list(net_arch)},
+                    "activation_fn": torch.nn.Tanh,
+                    "log_std_init": log_std_init,
+                },
+                tensorboard_log=None if tb_dir is None else str(tb_dir),
+                seed=seed,
+                device="cpu",
+                verbose=0,
+            )
+        if init_metadata is not None:
+            source = PPO.load(Path(str(init_policy)), device="cpu")
             model.policy.load_state_dict(source.policy.state_dict())
             init_metadata.normaliser.load_into(venv)
             # Reward statistics are kept too so the critic's scale matches.
