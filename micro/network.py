@@ -43,11 +43,15 @@ from perimeter_dual.core.scenario import Scenario
 __all__ = ["NetworkFiles", "NetworkLayout", "SignalTiming", "build_network", "layout"]
 
 #: Bumped whenever the generated network changes for the same scenario.
-LAYOUT_VERSION = "8"
+LAYOUT_VERSION = "9"
 
 GRID_SPEED_M_S = 13.89  # 50 km/h urban links
 CONNECTOR_SPEED_M_S = 8.33  # 30 km/h access roads
 CONNECTOR_LENGTH_M = 40.0
+#: Where the connectors of a link attach, as a share of its length from its upstream end
+#: (several connectors share this upstream part evenly). Near the upstream end, exiting and
+#: entering traffic is clear of the queue of the downstream signal ("corner clearance").
+CONNECTOR_POSITION = 0.25
 #: Share of the feeder link upstream of the meter (queue storage); the rest lies between
 #: meter and region so released vehicles do not block the meter.
 METER_POSITION = 0.6
@@ -73,7 +77,8 @@ class NetworkLayout:
     ``feeder_up_edges`` / ``feeder_dn_edges``: the feeder edges upstream / downstream of the
     meters, in feeder index order. ``meter_tls``: the meter traffic light ids (feeder order).
     ``od_in_edges`` / ``od_out_edges``: connector edges of the inner OD points (origin /
-    destination side), in OD point order.
+    destination side), in OD point order. ``od_entry_edges``: the grid edge each origin connector
+    merges into.
     """
 
     grid_edges: tuple[str, ...]
@@ -83,6 +88,7 @@ class NetworkLayout:
     meter_tls: tuple[str, ...]
     od_in_edges: tuple[str, ...]
     od_out_edges: tuple[str, ...]
+    od_entry_edges: tuple[str, ...]
     intersections: tuple[str, ...]
     split_phase_junctions: tuple[str, ...]
     approach_axis: dict[str, str]
@@ -129,59 +135,52 @@ def layout(scenario: Scenario) -> NetworkLayout:
             f"Scenario.n_inner_od_points = {n_od} cannot be represented: a {n}x{n} grid has {len(links)} "
             f"directed links and hosts at most {per_link_max} OD connectors per link ({per_link_max * len(links)})"
         )
-    min_piece_m = 20.0
-    if length / (per_link_max + 1) < min_piece_m and n_od > len(links):
-        raise ValueError(f"Scenario.link_length_m = {length} is too short for two connectors per link")
     # OD point p sits on link order[p % L], slot p // L (0: first, 1: second connector).
     order = _spread_order(len(links))
     hosted: dict[int, list[int]] = {}
     for p in range(n_od):
         hosted.setdefault(order[p % len(links)], []).append(p)
+    k_max = max(len(v) for v in hosted.values())
+    min_piece_m = 20.0
+    if length * CONNECTOR_POSITION / k_max < min_piece_m:
+        raise ValueError(
+            f"Scenario.link_length_m = {length} m is too short for {k_max} connector(s) per link "
+            f"(pieces under {min_piece_m} m)"
+        )
 
     def node(c: tuple[int, int]) -> str:
         return f"J{c[0]}_{c[1]}"
-
-    def street_key(a: tuple[int, int], b: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
-        return (a, b) if a <= b else (b, a)
-
-    # Split points per street: as many as the busier direction needs; shared by both directions.
-    splits: dict[tuple[tuple[int, int], tuple[int, int]], int] = {}
-    for li, (a, b) in enumerate(links):
-        k = len(hosted.get(li, []))
-        key = street_key(a, b)
-        splits[key] = max(splits.get(key, 0), k)
 
     nodes: list[str] = []
     for i in range(n):
         for j in range(n):
             nodes.append(f'<node id="{node((i, j))}" x="{i * length:.2f}" y="{j * length:.2f}" type="traffic_light"/>')
-    mid_nodes: dict[tuple[tuple[tuple[int, int], tuple[int, int]], int], str] = {}
-    for (a, b), k in sorted(splits.items()):
-        for s in range(k):
-            frac = (s + 1) / (k + 1)
-            x = (a[0] + frac * (b[0] - a[0])) * length
-            y = (a[1] + frac * (b[1] - a[1])) * length
-            nid = f"M{a[0]}_{a[1]}x{b[0]}_{b[1]}_{s}"
-            mid_nodes[((a, b), s)] = nid
-            nodes.append(f'<node id="{nid}" x="{x:.2f}" y="{y:.2f}" type="priority"/>')
 
     edges: list[str] = []
     connections: list[str] = []
     grid_edges: list[str] = []
     od_in: dict[int, str] = {}
     od_out: dict[int, str] = {}
+    od_entry: dict[int, str] = {}
     approaches: dict[str, list[tuple[str, tuple[int, int]]]] = {}
     exits: dict[str, list[tuple[str, tuple[int, int]]]] = {}
     for li, (a, b) in enumerate(links):
-        key = street_key(a, b)
-        k = splits[key]
-        # Nodes along this direction: a, split points in travel order, b.
-        forward = key == (a, b)
-        mids = [mid_nodes[(key, s)] for s in range(k)]
-        if not forward:
-            mids = mids[::-1]
-        chain = [node(a), *mids, node(b)]
+        dx, dy = b[0] - a[0], b[1] - a[1]
+        rx, ry = dy, -dx  # right-hand normal
+        here = hosted.get(li, [])
+        k = len(here)
         base = f"g{a[0]}_{a[1]}to{b[0]}_{b[1]}"
+        # Split nodes of this direction only, in its upstream part (see CONNECTOR_POSITION).
+        mids: list[str] = []
+        mid_xy: list[tuple[float, float]] = []
+        for s_ in range(k):
+            frac = CONNECTOR_POSITION * (s_ + 1) / k
+            x, y = (a[0] + frac * dx) * length, (a[1] + frac * dy) * length
+            nid = f"M{base[1:]}_{s_}"
+            mids.append(nid)
+            mid_xy.append((x, y))
+            nodes.append(f'<node id="{nid}" x="{x:.2f}" y="{y:.2f}" type="priority"/>')
+        chain = [node(a), *mids, node(b)]
         pieces = [f"{base}_{m}" for m in range(len(chain) - 1)]
         for m, eid in enumerate(pieces):
             edges.append(
@@ -189,8 +188,8 @@ def layout(scenario: Scenario) -> NetworkLayout:
                 f'speed="{GRID_SPEED_M_S}" priority="3"/>'
             )
         grid_edges += pieces
-        approaches.setdefault(node(b), []).append((pieces[-1], (b[0] - a[0], b[1] - a[1])))
-        exits.setdefault(node(a), []).append((pieces[0], (b[0] - a[0], b[1] - a[1])))
+        approaches.setdefault(node(b), []).append((pieces[-1], (dx, dy)))
+        exits.setdefault(node(a), []).append((pieces[0], (dx, dy)))
         # Through connections at each split point, lane by lane (no turnarounds, no weaving).
         for m in range(1, len(chain) - 1):
             for lane in range(lanes):
@@ -198,15 +197,9 @@ def layout(scenario: Scenario) -> NetworkLayout:
                     f'<connection from="{pieces[m - 1]}" to="{pieces[m]}" fromLane="{lane}" toLane="{lane}"/>'
                 )
         # Connectors of the OD points hosted on this link, on its right-hand side.
-        dx, dy = b[0] - a[0], b[1] - a[1]
-        rx, ry = dy, -dx  # right-hand normal
-        for slot, p in enumerate(hosted.get(li, [])):
-            # Slot s of this direction uses split point s in travel order.
-            mid = chain[1 + slot] if k > 1 else chain[1]
-            s_index = (slot if forward else k - 1 - slot) if k > 1 else 0
-            frac = (s_index + 1) / (k + 1)
-            mx = (key[0][0] + frac * (key[1][0] - key[0][0])) * length
-            my = (key[0][1] + frac * (key[1][1] - key[0][1])) * length
+        for slot, p in enumerate(here):
+            mid = mids[slot]
+            mx, my = mid_xy[slot]
             ox, oy = mx + rx * CONNECTOR_LENGTH_M, my + ry * CONNECTOR_LENGTH_M
             nodes.append(f'<node id="O{p}" x="{ox:.2f}" y="{oy:.2f}" type="dead_end"/>')
             ein, eout = f"o{p}in", f"o{p}out"
@@ -216,8 +209,8 @@ def layout(scenario: Scenario) -> NetworkLayout:
                     f'<edge id="{eid}" from="{frm}" to="{to}" numLanes="{scenario.connector_lanes}" '
                     f'speed="{CONNECTOR_SPEED_M_S}" priority="1"/>'
                 )
-            m_index = chain.index(mid)
-            upstream, downstream = pieces[m_index - 1], pieces[m_index]
+            upstream, downstream = pieces[slot], pieces[slot + 1]
+            od_entry[p] = downstream
             connections.append(f'<connection from="{upstream}" to="{eout}" fromLane="0" toLane="0"/>')
             connections.append(f'<connection from="{ein}" to="{downstream}" fromLane="0" toLane="0"/>')
 
@@ -305,6 +298,7 @@ def layout(scenario: Scenario) -> NetworkLayout:
         meter_tls=tuple(meters),
         od_in_edges=tuple(od_in[p] for p in range(n_od)),
         od_out_edges=tuple(od_out[p] for p in range(n_od)),
+        od_entry_edges=tuple(od_entry[p] for p in range(n_od)),
         intersections=tuple(node((i, j)) for i in range(n) for j in range(n)),
         split_phase_junctions=tuple(split_junctions),
         approach_axis=axis,

@@ -14,6 +14,7 @@ libsumo runs one simulation per process: one MicroPlant per process at a time (a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import tempfile
@@ -35,7 +36,13 @@ __all__ = ["EpisodeFiles", "MicroOptions", "MicroPlant", "write_episode_files"]
 
 _MODES = ("micro", "meso")
 _TELEPORT_KINDS = ("jam", "yield", "wrongLane")
-_ACTIVE: list[str] = []  # the plant that holds this process's libsumo simulation
+_ACTIVE: list[str] = []
+#: SUMO's default passenger car, except lcKeepRight = 0: in town there is no keep-right rule,
+#: drivers use both lanes (with the default 1 the right lane carries most queues; see README).
+_CAR = (
+    'vClass="passenger" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5" tau="1" '
+    'lcKeepRight="0"'
+)  # the plant that holds this process's libsumo simulation
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,9 @@ class MicroOptions:
     ``~/.cache/perimeter-dual`` or ``$PERIMETER_DUAL_CACHE``). ``keep_files``: keep the episode's
     run directory (trips, tripinfo, a .sumocfg) after close, for inspection in sumo-gui.
     ``time_to_impatience_s``: SUMO's junction impatience (minor-road vehicles that waited this
-    long start to force their way in).
+    long start to force their way in). ``inner_origin``: where inner trips enter, "connector"
+    (on their 1-lane connector, merging into the grid; the study's layout) or "link" (inserted
+    straight onto the grid edge the connector joins, when there is room, as Aimsun's centroids do).
     """
 
     routing_random_factor: float = 2.0
@@ -68,6 +77,7 @@ class MicroOptions:
     cache_dir: Path | None = None
     keep_files: bool = False
     signal_timing: SignalTiming = field(default_factory=SignalTiming)
+    inner_origin: str = "link"
 
     def __post_init__(self) -> None:
         if not self.routing_random_factor >= 1.0:
@@ -78,6 +88,8 @@ class MicroOptions:
             raise ValueError(f"meter_green_s must be >= 1 s; got {self.meter_green_s}")
         if not (isinstance(self.stall_cycles, int) and self.stall_cycles >= 1):
             raise ValueError(f"stall_cycles must be an integer >= 1; got {self.stall_cycles!r}")
+        if self.inner_origin not in ("connector", "link"):
+            raise ValueError(f"inner_origin must be 'connector' or 'link'; got {self.inner_origin!r}")
         if not self.step_length_s > 0:
             raise ValueError(f"step_length_s must be > 0 s; got {self.step_length_s}")
 
@@ -100,38 +112,45 @@ def _routing_seed(scenario: Scenario, seed: int) -> int:
     return int(replication_rng(scenario, seed, "routing").integers(0, 2**31 - 1))
 
 
-def _write_routes(path: Path, trips: Trips, network: NetworkFiles) -> None:
+def _write_routes(path: Path, trips: Trips, network: NetworkFiles, inner_origin: str) -> None:
     lay = network.layout
     lines = [
         '<?xml version="1.0" encoding="UTF-8"?>',
         "<routes>",
         # Same car for both kinds; the type name only labels the trip kind in SUMO's outputs.
-        '  <vType id="exo" vClass="passenger" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5" tau="1"/>',
-        '  <vType id="endo" vClass="passenger" length="5" minGap="2.5" accel="2.6" decel="4.5" sigma="0.5" tau="1"/>',
+        f'  <vType id="exo" {_CAR}/>',
+        f'  <vType id="endo" {_CAR}/>',
     ]
     for k in range(len(trips)):
         o, d = int(trips.origin[k]), int(trips.destination[k])
+        speed = "max"
         if trips.kind[k] == EXOGENOUS:
             vtype, frm = "exo", lay.feeder_up_edges[o]
-        else:
+        elif inner_origin == "connector":
             vtype, frm = "endo", lay.od_in_edges[o]
+        else:
+            # Straight onto the grid edge, only where the vehicle can enter at its desired
+            # speed: no entry into a congested link; the trip waits in the virtual queue.
+            vtype, frm, speed = "endo", lay.od_entry_edges[o], "desired"
         lines.append(
             f'  <trip id="{k}" type="{vtype}" depart="{trips.depart_s[k]:.2f}" from="{frm}" '
-            f'to="{lay.od_out_edges[d]}" departLane="best" departSpeed="max" arrivalPos="max"/>'
+            f'to="{lay.od_out_edges[d]}" departLane="best" departSpeed="{speed}" arrivalPos="max"/>'
         )
     lines.append("</routes>")
     path.write_text("\n".join(lines) + "\n")
 
 
-def _write_detectors(path: Path, network: NetworkFiles, lanes: int, cycle_s: float, edgedata: Path) -> None:
+def _write_detectors(
+    path: Path, network: NetworkFiles, lanes: int, cycle_s: float, edgedata: Path, induction_loops: bool
+) -> None:
     lay = network.layout
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', "<additional>"]
-    for f, edge in enumerate(lay.feeder_dn_edges):
+    for f, edge in enumerate(lay.feeder_dn_edges if induction_loops else ()):
         for lane in range(lanes):
             lines.append(
                 f'  <inductionLoop id="m{f}_{lane}" lane="{edge}_{lane}" pos="0.5" period="{cycle_s:g}" file="NUL"/>'
             )
-    for edge in lay.grid_edges:
+    for edge in lay.grid_edges if induction_loops else ():
         for lane in range(lanes):
             lines.append(
                 f'  <inductionLoop id="p_{edge}_{lane}" lane="{edge}_{lane}" pos="0.5" '
@@ -199,8 +218,10 @@ def write_episode_files(
     directory.mkdir(parents=True, exist_ok=True)
     routes, detectors = directory / "routes.rou.xml", directory / "detectors.add.xml"
     tripinfo, edgedata = directory / "tripinfo.xml", directory / "feeders.edgedata.xml"
-    _write_routes(routes, sample_trips(scenario, seed), network)
-    _write_detectors(detectors, network, scenario.lanes_per_link, scenario.control_cycle_s, edgedata)
+    _write_routes(routes, sample_trips(scenario, seed), network, options.inner_origin)
+    _write_detectors(
+        detectors, network, scenario.lanes_per_link, scenario.control_cycle_s, edgedata, induction_loops=mode == "micro"
+    )
     args = _sumo_args(scenario, options, mode, network, directory, seed)
     if meter_programmes is not None:
         i = args.index("--additional-files")
@@ -245,7 +266,8 @@ class MicroPlant:
     ``mode``: "micro" (car following, lane changing) or "meso" (SUMO's mesoscopic queues with
     ``--meso-junction-control`` so signals and meters act). ``options``: :class:`MicroOptions`.
     After each step, ``status`` is "running", "done" (every trip completed), "truncated" (the
-    episode cap was reached) or "stalled" (no arrivals for ``stall_cycles`` cycles).
+    episode cap was reached) or "stalled" (no arrivals for ``stall_cycles`` cycles; that step's
+    observation has ``done=True`` so that a runner stops, and ``summary().status`` says why).
     """
 
     def __init__(self, scenario: Scenario, *, mode: str = "micro", options: MicroOptions | None = None) -> None:
@@ -323,6 +345,10 @@ class MicroPlant:
         self._max_accumulation = 0.0
         self._max_backlog = 0.0
         self._meter_log: list[np.ndarray] = []
+        self._programmes: list[list[tuple[float, str]]] = [[] for _ in range(s.n_feeders)]
+        exo = self._trips.kind == EXOGENOUS
+        self._feeder_departs = [self._trips.depart_s[exo & (self._trips.origin == f)] for f in range(s.n_feeders)]
+        self._passed_prev = np.zeros(s.n_feeders)
         return self._observe(trips_completed=0.0, production=0.0)
 
     def close(self) -> None:
@@ -358,12 +384,14 @@ class MicroPlant:
                     self._set_programme(tls, npc_phases(cycle, lanes))
                 self._npc_state = True
             counts = None
+            for f in range(s.n_feeders):
+                self._programmes[f].extend(npc_phases(cycle, lanes))
         else:
             counts, self._remainder = release_counts(rate, cycle, self._remainder)
             for f, tls in enumerate(lay.meter_tls):
-                self._set_programme(
-                    tls, meter_phases(int(counts[f]), cycle, lanes, self.options.meter_green_s, self._lane_rotation)
-                )
+                phases = meter_phases(int(counts[f]), cycle, lanes, self.options.meter_green_s, self._lane_rotation)
+                self._set_programme(tls, phases)
+                self._programmes[f].extend(phases)
             self._lane_rotation = (self._lane_rotation + 1) % lanes
             self._npc_state = False
             self._commanded_veh += counts
@@ -372,19 +400,37 @@ class MicroPlant:
         libsumo.simulationStep(t_end)
         self._t = t_end
         # -- sensing, once per cycle --
-        released = np.array(
-            [sum(libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in dets) for dets in self._meter_det],
-            dtype=float,
-        )
+        if self.mode == "micro":
+            released = np.array(
+                [sum(libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in dets) for dets in self._meter_det],
+                dtype=float,
+            )
+            entries = np.fromiter(
+                (libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in self._prod_det),
+                dtype=float,
+                count=len(self._prod_det),
+            )
+            # Every vehicle that enters a grid edge drives all of it: entries x length = distance.
+            production = float(entries @ self._prod_len) * 3600.0 / cycle
+        else:
+            # Meso has no induction-loop intervals: released = generated - waiting - upstream of
+            # the meter, per feeder. Production is not measured in meso (NaN): querying edge
+            # speeds there changes meso's own dynamics (SUMO 1.28: same seed, other result).
+            generated = np.array([np.searchsorted(d, t_end, side="right") for d in self._feeder_departs], dtype=float)
+            upstream = np.array(
+                [
+                    libsumo.edge.getLastStepVehicleNumber(up) + len(libsumo.edge.getPendingVehicles(up))
+                    for up in lay.feeder_up_edges
+                ],
+                dtype=float,
+            )
+            passed = generated - upstream
+            released = passed - self._passed_prev
+            self._passed_prev = passed
+            production = float("nan")
         if counts is not None:
             self._released_veh += released
         self._meter_log.append(released)
-        entries = np.fromiter(
-            (libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in self._prod_det),
-            dtype=float,
-            count=len(self._prod_det),
-        )
-        production = float(entries @ self._prod_len) * 3600.0 / cycle
         # Cumulative arrivals: inserted minus running (teleporting vehicles still run).
         arrived = int(libsumo.simulation.getParameter("", "stats.vehicles.inserted")) - int(
             libsumo.simulation.getParameter("", "stats.vehicles.running")
@@ -403,6 +449,8 @@ class MicroPlant:
             self._finish("done")
         elif self._cycles_without_arrival >= self.options.stall_cycles:
             self._finish("stalled")
+            # The episode is over: tell the runner (summary().status says why).
+            obs = dataclasses.replace(obs, done=True)
         elif self._t >= s.episode_cap_s - 1e-9:
             self._finish("truncated")
         return obs
@@ -591,6 +639,19 @@ class MicroPlant:
     def meter_released_veh(self) -> np.ndarray:
         """Vehicles each meter released in every cycle so far, shape (cycles, n_feeders)."""
         return np.array(self._meter_log).reshape(-1, self.scenario.n_feeders)
+
+    def write_meter_programmes(self, path: Path) -> Path:
+        """The meter programmes applied so far as one static ``tlLogic`` per meter (an additional
+        file), so that the bare ``sumo`` binary can replay the same episode."""
+        lay = self._network.layout
+        out = ['<?xml version="1.0" encoding="UTF-8"?>', "<additional>"]
+        for tls, phases in zip(lay.meter_tls, self._programmes):
+            out.append(f'  <tlLogic id="{tls}" type="static" programID="replay" offset="0">')
+            out += [f'    <phase duration="{d:g}" state="{st}"/>' for d, st in phases]
+            out.append("  </tlLogic>")
+        out.append("</additional>")
+        path.write_text("\n".join(out) + "\n")
+        return path
 
     @property
     def episode_files(self) -> EpisodeFiles | None:

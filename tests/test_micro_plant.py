@@ -204,3 +204,26 @@ def test_full_size_episode_congests_and_recovers() -> None:
     assert completion[peak:].min() < 0.8 * completion[peak]  # completion drops after the peak...
     assert s.extra["max_accumulation_veh"] > 0.25 * DEFAULT_SCENARIO.inner_link_length_km * 35 * 2
     assert math.isfinite(s.tts_h) and s.tts_h == pytest.approx(s.extra["tts_integral_h"], rel=0.01)
+
+
+def test_stall_ends_the_episode() -> None:
+    # The first cycle has vehicles present and no arrival yet: with stall_cycles=1 it stalls.
+    plant = MicroPlant(SMALL, options=MicroOptions(stall_cycles=1))
+    obs = run(plant, seed=1)
+    s = plant.summary()
+    plant.close()
+    assert s.status == "stalled" and obs[-1].done and "no trip completed" in s.message
+    assert 0 < s.trips_generated and s.trips_completed < s.trips_generated
+    assert len(obs) < 10
+
+
+def test_connector_origins_enter_through_their_connectors() -> None:
+    plant = MicroPlant(SMALL, options=MicroOptions(inner_origin="connector"))
+    run(plant, seed=3)
+    s = plant.summary()
+    files = plant.episode_files
+    assert files is not None
+    routes = files.routes.read_text()  # the episode's files live until close()
+    plant.close()
+    assert plant.episode_files is None and not files.directory.exists()
+    assert 'from="o' in routes and s.status == "done" and s.trips_completed == s.trips_generated
