@@ -24,8 +24,9 @@ VecNormalize statistics inside, see :mod:`perimeter_dual.rl.policy_io`),
 ``checkpoint_every_updates`` updates: model, optimiser, normaliser, episode count, the
 seed generator's state), ``evaluations.json`` (deterministic evaluations on ``eval_seeds``, macro
 only), ``tensorboard/``. Calling :func:`train` again with ``resume=True`` continues from the
-checkpoint: the step and episode counts go on; episodes that were running when the checkpoint
-was written are lost (the envs start new ones).
+checkpoint (its hyperparameters, normaliser and seed generator; this call's budget): the step
+and episode counts go on; episodes that were running when the checkpoint was written are lost
+(the envs start new ones).
 
 Vectorisation: ``"batch"`` steps all envs in one :class:`BatchPlantVecEnv` (macro only; the
 default there); ``"subprocess"`` runs one ``PerimeterEnv`` per worker process (the default for
@@ -232,30 +233,28 @@ class _TrainingCallback(BaseCallback):
         return record
 
     def checkpoint(self, updates: int) -> None:
+        """Write ``checkpoint.zip`` atomically, with the run's state inside (``checkpoint.json`` is a copy to read)."""
+        env = self.model.get_env()
+        rng_state = None
+        if env is not None and isinstance(env.unwrapped, BatchPlantVecEnv):
+            rng_state = env.unwrapped.rng_state()
+        state = {
+            "episodes": self.episodes_done,
+            "timesteps": int(self.model.num_timesteps),
+            "updates": updates,
+            "wall_s_total": self.wall_s_total,
+            "seed_generator_state": rng_state,
+        }
         metadata = _policy_metadata(
             self.model,
             self._normalizer(),
             state=self.state,
             scales=self.scales,
             scenario=self.scenario,
-            training=self.training,
+            training={**self.training, "checkpoint": state},
         )
         save_policy(self.out_dir / CHECKPOINT_FILE, self.model, metadata)
-        env = self.model.get_env()
-        rng_state = None
-        if env is not None and isinstance(env.unwrapped, BatchPlantVecEnv):
-            rng_state = env.unwrapped.rng_state()
-        atomic_write_json(
-            self.out_dir / CHECKPOINT_STATE_FILE,
-            {
-                "episodes": self.episodes_done,
-                "timesteps": int(self.model.num_timesteps),
-                "updates": updates,
-                "wall_s_total": self.wall_s_total,
-                "seed_generator_state": rng_state,
-                "training": self.training,
-            },
-        )
+        atomic_write_json(self.out_dir / CHECKPOINT_STATE_FILE, {**state, "training": self.training})
 
     def _on_step(self) -> bool:
         dones = self.locals["dones"]
@@ -418,7 +417,7 @@ def train(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
-    resumed = resume and checkpoint.is_file() and (out / CHECKPOINT_STATE_FILE).is_file()
+    resumed = resume and checkpoint.is_file()
     init_metadata = read_metadata(init_policy) if init_policy is not None else None
     if init_metadata is not None and init_metadata.state != state:
         raise ValueError(f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}")
@@ -472,14 +471,14 @@ def train(
     episodes_done, wall_s_before = 0, 0.0
     evaluations: list[dict[str, Any]] = []
     if resumed:
-        saved = json.loads((out / CHECKPOINT_STATE_FILE).read_text())
+        metadata = read_metadata(checkpoint)
+        saved = {**metadata.training["checkpoint"], "training": metadata.training}
         for key in ("plant", "state", "scenario_fingerprint", "n_envs", "rollout_cycles_per_env"):
             if saved["training"][key] != training[key]:
                 raise ValueError(
                     f"cannot resume {checkpoint}: it was trained with {key}={saved['training'][key]!r}, "
                     f"this call asks for {training[key]!r} (use another out_dir or resume=False)"
                 )
-        metadata = read_metadata(checkpoint)
         metadata.normaliser.load_into(venv)
         venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
             np.float64(metadata.return_normaliser[0]),
@@ -492,7 +491,10 @@ def train(
         episodes_done = int(saved["episodes"])
         wall_s_before = float(saved["wall_s_total"])
         if (out / EVALUATIONS_FILE).is_file():
-            evaluations = list(json.loads((out / EVALUATIONS_FILE).read_text()))
+            # Only what the checkpoint had seen (an evaluation may have been written after it).
+            evaluations = [
+                e for e in json.loads((out / EVALUATIONS_FILE).read_text()) if e["timesteps"] <= int(saved["timesteps"])
+            ]
     else:
         with warnings.catch_warnings():
             # A last, shorter minibatch per epoch is fine (SB3 warns when the rollout is not a multiple).
