@@ -75,7 +75,7 @@ __all__ = [
     "train",
 ]
 
-DEFAULT_TRAINING_SEEDS: tuple[int, ...] = tuple(range(1001, 2001))
+DEFAULT_TRAINING_SEEDS: range = range(1001, 2001)
 VECTORISATIONS: tuple[str, ...] = ("auto", "batch", "subprocess", "serial")
 POLICY_FILE = "policy.zip"
 CHECKPOINT_FILE = "checkpoint.zip"
