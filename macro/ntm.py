@@ -17,8 +17,9 @@ trips B [veh] that could not yet enter the network at their inner origin. In one
   share of what the region accepts;
 - trips complete at G(N) dt, never more than are inside.
 
-Vehicle-hours inside count N and B (endogenous trips are trips of the region); vehicle-hours
-outside count the feeder queues.
+Vehicle-hours inside count N; vehicle-hours outside count what waits to enter: the feeder
+queues and the endogenous backlog B (as the micro plant counts SUMO's insertion backlog and
+departDelay outside).
 """
 
 from __future__ import annotations
@@ -165,8 +166,10 @@ def ntm_substep(
     queue_next = waiting - inflow
     backlog_next = backlog - entered
     # trapezoidal vehicle-hours over the sub-step
-    inside_h = 0.5 * (n + inner_backlog_veh + n_next + backlog_next) * dt_h
-    outside_h = 0.5 * (ops.sum_meters(feeder_queue_veh) + ops.sum_meters(queue_next)) * dt_h
+    inside_h = 0.5 * (n + n_next) * dt_h
+    outside_h = (
+        0.5 * (ops.sum_meters(feeder_queue_veh) + inner_backlog_veh + ops.sum_meters(queue_next) + backlog_next) * dt_h
+    )
     return NTMStep(
         accumulation_veh=n_next,
         feeder_queue_veh=queue_next,
