@@ -173,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--init", type=Path, default=None, help="start from a saved policy (fine-tuning / transfer)")
     tr.add_argument("--out", type=Path, required=True, help="output folder (checkpoints, logs, policy.zip)")
     tr.add_argument("--seed", type=_seed, default=1, help="seed of PPO and of the training replications")
+    tr.add_argument(
+        "--gamma", type=_positive_float("--gamma"), default=0.9, help="discount (the study: 0.95, 0.9, 0.85)"
+    )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)
 
@@ -362,6 +365,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             episodes=args.episodes,
             init_policy=args.init,
             seed=args.seed,
+            gamma=args.gamma,
             progress_bar=not args.no_progress,
         )
         print(

@@ -1,8 +1,9 @@
 """Training PPO (stable-baselines3) on either plant, with checkpoints, resume and fine-tuning.
 
 Defaults are the study's (Li et al., ITSC 2023, Table I): actor and critic [256, 256] tanh,
-learning rate 5e-4, entropy coefficient 0.01, gamma 0.95 (the study lists 0.95, 0.9 and
-0.85), batches of 25 whole episodes, 1,200 episodes. What the study leaves open: minibatches
+learning rate 5e-4, entropy coefficient 0.01, gamma 0.9 (the study lists 0.95, 0.9 and
+0.85; on the macro plant 0.9 beat PI on every seed 1..10 with the default budget, 0.95 on the
+mean but missed seed 4 by 6 h), batches of 25 whole episodes, 1,200 episodes. What the study leaves open: minibatches
 of 64 transitions and 10 epochs per update, initial log standard deviation 0 (SB3's
 defaults; on macro, minibatches of 256 or log std -0.5 / -1 learned more slowly), GAE
 lambda 0.95, clip range 0.2, VecNormalize on states and rewards.
@@ -340,7 +341,7 @@ def train(
     episodes_per_batch: int = 25,
     n_envs: int | None = None,
     rollout_cycles_per_env: int | None = None,
-    gamma: float = 0.95,
+    gamma: float = 0.9,
     learning_rate: float = 5e-4,
     ent_coef: float = 0.01,
     net_arch: tuple[int, ...] = (256, 256),
