@@ -9,8 +9,8 @@ critical density, never rising in between (within 5 veh/h). The trainings run tw
 in worker processes (one per core); their wall times are measured that way.
 
 ``--profile quick`` (default): the 6D and the 1D policy (about 6 minutes on 2 cores).
-``--profile full``: also PPO seeds 2 and 3 (held to every seed) and gamma 0.95 (train's
-default; held to the mean only).
+``--profile full``: also PPO seeds 2 and 3 (held to every seed) and gamma 0.95 (the study's
+first value; held to the mean only).
 
 Writes ``rl_macro.json`` (TTS per seed of PPO, PI and NPC, training wall time, episodes, wall
 time and episodes until the in-training evaluation on seeds 1..10 first beat PI's mean, the 1D
@@ -37,7 +37,7 @@ from perimeter_dual.rl import PPOController, TrainResult, check_1d_shape, plot_p
 
 EVAL_SEEDS = tuple(range(1, 11))
 #: gamma of the runs held to "beats PI on every seed": 0.9, one of the study's three values
-#: (0.95, 0.9, 0.85). With 0.95 (train's default) PPO beats PI's mean but, in our runs, not
+#: (0.95, 0.9, 0.85) and train's default. With 0.95 PPO beats PI's mean but, in our runs, not
 #: seed 4 (PI's best seed) by a few hours; the full profile records it.
 GAMMA = 0.9
 #: (state, PPO seed, gamma, held to every seed) per profile.
