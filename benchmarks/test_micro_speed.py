@@ -4,9 +4,10 @@ The overhead is the plant's wall time over that of the bare ``sumo`` binary runn
 episode (same network, trips, seed, detectors and the meter programmes the plant applied,
 replayed from a ``.sumocfg``), measured in the same run on the same machine.
 
-``--profile quick`` (default): the default network at a reduced demand for a shortened
-episode under a fixed-rate-then-NPC schedule (a few seconds). ``--profile full``: the default
-scenario, a whole episode under PI.
+``--profile quick`` (default): the default network at demand scale 0.3 for the 135-min demand
+period, a quarter of the cycles at a fixed rate then no control, twice (about 25 s in all).
+``--profile full``: the default network at ``micro.RECOVERING_DEMAND_SCALE``, a whole episode
+with PI for the first quarter of the cycles, then no control.
 """
 
 from __future__ import annotations
@@ -25,8 +26,10 @@ pytestmark = [pytest.mark.micro, pytest.mark.slow]
 
 
 def _scenario(profile: str) -> Scenario:
+    from micro import RECOVERING_DEMAND_SCALE
+
     if profile == "full":
-        return DEFAULT_SCENARIO
+        return DEFAULT_SCENARIO.replace(demand_scale=RECOVERING_DEMAND_SCALE)
     return DEFAULT_SCENARIO.replace(demand_scale=0.3, episode_cap_s=DEFAULT_SCENARIO.demand_duration_s)
 
 
@@ -34,56 +37,80 @@ def _controller(profile: str, scenario: Scenario):
     from perimeter_dual.controllers.basic import FixedRate, PIController, pi_gains_from_mfd
 
     if profile == "full":
-        return PIController(pi_gains_from_mfd(1800.0, scenario.control_cycle_s))
+        # Critical accumulation of the micro plant: about 1,200 veh at peak completion (README).
+        return PIController(pi_gains_from_mfd(1200.0, scenario.control_cycle_s))
     return FixedRate(150.0)
 
 
-@pytest.mark.parametrize("mode", ["micro", "meso"])
-def test_plant_speed_and_overhead_vs_bare_sumo(mode: str, profile: str, write_result) -> None:
-    from micro import MicroPlant, write_episode_files
-    from micro.sumo_tools import sumo_binary
+def _plant_episode(scenario: Scenario, mode: str, profile: str, seed: int, programmes: Path):
+    """One timed plant episode (reset included: it starts SUMO); returns wall [s] and summary."""
+    from micro import MicroPlant
 
-    scenario = _scenario(profile)
     controller = _controller(profile, scenario)
-    seed = 1
-    # -- the plant, timed over the episode (reset included: it starts SUMO) --
     plant = MicroPlant(scenario, mode=mode)
     controller.reset(scenario)
     start = time.perf_counter()
     obs = plant.reset(seed)
     cycles = 0
     while plant.status == "running":
-        # Half the episode metered, the rest unrestricted: both programme kinds are replayed.
+        # A quarter of the cycles metered, the rest unrestricted: both programme kinds replayed.
         action = controller.act(obs) if cycles < scenario.n_control_cycles // 4 else None
         obs = plant.step(action)
         cycles += 1
-    plant_wall = time.perf_counter() - start
-    simulated = plant.summary().simulated_s
+    wall = time.perf_counter() - start
+    plant.write_meter_programmes(programmes)
+    plant.close()
+    return wall, plant.summary(), controller.name
+
+
+def _bare_episode(scenario: Scenario, mode: str, seed: int, end_s: float, programmes: Path, directory: Path):
+    from micro import write_episode_files
+    from micro.sumo_tools import sumo_binary
+
+    files = write_episode_files(
+        scenario, seed, mode=mode, directory=directory, end_s=end_s, meter_programmes=programmes
+    )
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [str(sumo_binary("sumo")), "-c", str(files.sumocfg)], capture_output=True, text=True, check=False
+    )
+    wall = time.perf_counter() - start
+    assert proc.returncode == 0, proc.stderr
+    arrived = sum(
+        1 for line in files.tripinfo.read_text().splitlines() if 'arrival="' in line and 'arrival="-1' not in line
+    )
+    return wall, arrived
+
+
+@pytest.mark.parametrize("mode", ["micro", "meso"])
+def test_plant_speed_and_overhead_vs_bare_sumo(mode: str, profile: str, write_result) -> None:
+    import libsumo  # noqa: F401  (imported outside the timed part: setup, not plant work)
+
+    scenario = _scenario(profile)
+    seed = 1
+    repeats = 2 if profile == "quick" else 1  # min over repeats: the machine may be shared
+    plant_walls, bare_walls = [], []
     with tempfile.TemporaryDirectory(prefix="bench-micro-") as tmp:
-        programmes = plant.write_meter_programmes(Path(tmp) / "meters.add.xml")
-        plant.close()
-        summary = plant.summary()
-        # -- the bare binary on the same episode --
-        files = write_episode_files(
-            scenario, seed, mode=mode, directory=Path(tmp) / "bare", end_s=simulated, meter_programmes=programmes
-        )
-        start = time.perf_counter()
-        proc = subprocess.run(
-            [str(sumo_binary("sumo")), "-c", str(files.sumocfg)], capture_output=True, text=True, check=False
-        )
-        bare_wall = time.perf_counter() - start
-        assert proc.returncode == 0, proc.stderr
-        bare_arrived = sum(
-            1 for line in files.tripinfo.read_text().splitlines() if 'arrival="' in line and 'arrival="-1' not in line
-        )
+        programmes = Path(tmp) / "meters.add.xml"
+        for r in range(repeats):
+            wall, summary, controller_name = _plant_episode(scenario, mode, profile, seed, programmes)
+            plant_walls.append(wall)
+            wall, bare_arrived = _bare_episode(
+                scenario, mode, seed, summary.simulated_s, programmes, Path(tmp) / f"bare{r}"
+            )
+            bare_walls.append(wall)
+    plant_wall, bare_wall = min(plant_walls), min(bare_walls)
+    simulated = summary.simulated_s
     overhead = plant_wall / bare_wall
     numbers = {
         "mode": mode,
         "scenario": scenario.to_dict(),
-        "controller": controller.name,
+        "controller": controller_name,
         "simulated_s": simulated,
         "plant_wall_s": plant_wall,
         "bare_sumo_wall_s": bare_wall,
+        "plant_wall_s_all": plant_walls,
+        "bare_sumo_wall_s_all": bare_walls,
         "simulated_s_per_wall_s": simulated / plant_wall,
         "overhead_ratio": overhead,
         "trips_completed_plant": summary.trips_completed,
@@ -93,10 +120,9 @@ def test_plant_speed_and_overhead_vs_bare_sumo(mode: str, profile: str, write_re
     path = write_result(f"micro_speed_{mode}", numbers)
     assert path.is_file()
     assert simulated / plant_wall > 1.0
-    # Same episode: the replay completes (nearly) the same trips (SUMO replays bit-identically
-    # only where libsumo and the binary take the same code path; meters must match).
+    # Same episode: the replay by the binary completes the same trips.
     assert abs(bare_arrived - summary.trips_completed) <= 0.02 * max(1.0, summary.trips_completed)
-    # The plant's own Python work must stay small next to SUMO's (target <= 1.10 on a quiet machine;
-    # the bound here leaves room for a shared CI machine).
+    # The plant's own Python work must stay small next to SUMO's (target <= 1.10 on a quiet
+    # machine; the bound leaves room for a shared one).
     assert overhead < 1.5, numbers
     assert np.isfinite(overhead)

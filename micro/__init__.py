@@ -5,10 +5,11 @@ Public API: :class:`MicroPlant` (the Plant), :class:`MicroOptions`, :func:`build
 """
 
 from micro.network import NetworkFiles, NetworkLayout, SignalTiming, build_network, layout
-from micro.plant import EpisodeFiles, MicroOptions, MicroPlant, write_episode_files
+from micro.plant import RECOVERING_DEMAND_SCALE, EpisodeFiles, MicroOptions, MicroPlant, write_episode_files
 from micro.sumo_tools import SumoNotFoundError
 
 __all__ = [
+    "RECOVERING_DEMAND_SCALE",
     "EpisodeFiles",
     "MicroOptions",
     "MicroPlant",

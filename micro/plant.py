@@ -32,7 +32,12 @@ from perimeter_dual.core.demand import ENDOGENOUS, EXOGENOUS, DemandProfile, Tri
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation, PlantSummary, validate_action
 
-__all__ = ["EpisodeFiles", "MicroOptions", "MicroPlant", "write_episode_files"]
+__all__ = ["RECOVERING_DEMAND_SCALE", "EpisodeFiles", "MicroOptions", "MicroPlant", "write_episode_files"]
+
+#: The largest demand scale (of the study's 11,000 + 6,000 trips) at which the micro plant,
+#: without control, congests well past critical and still recovers with at most 1 % teleports
+#: (measured on seeds 1-3 with SUMO 1.28; 0.85 and 0.9 exceed 1 % teleports; see README).
+RECOVERING_DEMAND_SCALE = 0.8
 
 _MODES = ("micro", "meso")
 _TELEPORT_KINDS = ("jam", "yield", "wrongLane")

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from micro import MicroOptions, MicroPlant, build_network, layout
+from micro import RECOVERING_DEMAND_SCALE, MicroOptions, MicroPlant, build_network, layout
 from micro.meters import meter_phases, release_counts
 from perimeter_dual.core import DEFAULT_SCENARIO, Observation, Plant, Scenario
 
@@ -191,18 +191,24 @@ def test_missing_sumo_binary_names_it(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.mark.slow
 def test_full_size_episode_congests_and_recovers() -> None:
-    """The default scenario without control: past critical, capacity drop, recovery, few teleports."""
-    plant = MicroPlant(DEFAULT_SCENARIO, mode="meso")
+    """The default network at the documented demand, no control: past critical, capacity drop,
+    recovery, every trip completed within the cap, teleports at most 1 % of trips (micro)."""
+    scenario = DEFAULT_SCENARIO.replace(demand_scale=RECOVERING_DEMAND_SCALE)
+    plant = MicroPlant(scenario, mode="micro")
     obs = run(plant, seed=1)
     s = plant.summary()
     plant.close()
     assert s.status == "done", s.message
-    assert s.trips_completed == s.trips_generated
-    assert s.teleports_total <= 0.01 * s.trips_completed
-    completion = np.array([o.trips_completed_veh for o in obs])
+    assert s.trips_completed == s.trips_generated > 0.95 * scenario.total_trips
+    assert s.simulated_s <= scenario.episode_cap_s
+    assert s.teleports_total <= 0.01 * s.trips_completed, s.teleports
+    completion = np.array([o.trips_completed_veh for o in obs[1:]])
+    accumulation = np.array([o.accumulation_veh for o in obs[1:]])
     peak = int(np.argmax(completion))
-    assert completion[peak:].min() < 0.8 * completion[peak]  # completion drops after the peak...
-    assert s.extra["max_accumulation_veh"] > 0.25 * DEFAULT_SCENARIO.inner_link_length_km * 35 * 2
+    most = int(np.argmax(accumulation))
+    assert most > peak  # accumulation keeps rising after completion has peaked...
+    assert accumulation[most] > 1.5 * accumulation[peak]  # ...well past the critical one
+    assert completion[peak : most + 1].min() < 0.7 * completion[peak]  # capacity drop
     assert math.isfinite(s.tts_h) and s.tts_h == pytest.approx(s.extra["tts_integral_h"], rel=0.01)
 
 
