@@ -15,13 +15,12 @@ says what is wrong: a corrupted or truncated file never becomes a wrong plant.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 from macro.ntm import RegionModel
 from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import atomic_write_bytes
 
 __all__ = [
     "CALIBRATION_FORMAT",
@@ -54,16 +53,7 @@ def write_calibration(
         "fit": fit,
         "versions": versions,
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=2, sort_keys=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
     return path
 
 

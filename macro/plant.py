@@ -77,7 +77,6 @@ class BatchMacroPlant:
         if seeds.ndim != 1 or seeds.size == 0:
             raise ValueError(f"seeds must be a non-empty 1-D list of integers; got shape {seeds.shape}")
         s, b, m = self.scenario, seeds.size, self.scenario.n_feeders
-        dt = self.options.substep_s
         # Arrivals are binned per control cycle and spread evenly over its sub-steps, and only
         # over the cycles that have demand (memory stays small for large batches).
         self.n_demand_cycles = min(

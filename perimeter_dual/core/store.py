@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ResultStore", "atomic_write_json", "run_key"]
+__all__ = ["ResultStore", "atomic_write_bytes", "atomic_write_json", "run_key"]
 
 
 def run_key(spec: dict[str, Any]) -> str:
@@ -22,14 +22,14 @@ def run_key(spec: dict[str, Any]) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()[:20]
 
 
-def atomic_write_json(path: str | Path, doc: Any) -> Path:
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same folder, fsync and rename."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(doc, fh, indent=1, sort_keys=True, allow_nan=True)
-            fh.write("\n")
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
@@ -37,6 +37,11 @@ def atomic_write_json(path: str | Path, doc: Any) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_write_json(path: str | Path, doc: Any) -> Path:
+    """Write ``doc`` as indented, key-sorted JSON, atomically."""
+    return atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True, allow_nan=True) + "\n").encode())
 
 
 class ResultStore:
