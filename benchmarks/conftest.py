@@ -13,8 +13,8 @@ from pathlib import Path
 import matplotlib
 import pytest
 
-from perimeter_dual.core.versions import versions
 from perimeter_dual.core.store import atomic_write_json
+from perimeter_dual.core.versions import versions
 
 matplotlib.use("Agg")
 

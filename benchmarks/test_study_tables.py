@@ -29,13 +29,15 @@ def comparison(tmp_path_factory, profile):
         plants.append("meso")
         if profile == "full":
             plants.append("micro")
-    seeds = Profile(profile, macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3) if profile == "quick" else tuple(range(1, 11)))
+    seeds = Profile(
+        profile, macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3) if profile == "quick" else tuple(range(1, 11))
+    )
     result = compare(out, scenario=Scenario(), plants=plants, controllers=MACRO_CONTROLLERS, profile=seeds, workers=2)
     return out, plants, result
 
 
 def test_table_ii_on_macro(comparison, write_result):
-    out, plants, result = comparison
+    out, _, result = comparison
     records = result["records"]
     by = group_tts(records)
     npc, pi, mpc = by[("macro", "npc")], by[("macro", "pi")], by[("macro", "mpc")]
@@ -74,9 +76,9 @@ def test_fidelity_table_on_sumo(comparison, write_result):
     if len(plants) == 1:
         pytest.fail("the SUMO wheels are part of the project's install; libsumo must import")
     by = group_tts(result["records"])
-    numbers = {
-        p: {c: statistics.mean(by[(p, c)].values()) for c in MACRO_CONTROLLERS if (p, c) in by} for p in plants
-    }
-    write_result("study_tables_fidelity", {"mean_tts_h": numbers, "table": (out / "tables" / "fidelity.md").read_text()})
+    numbers = {p: {c: statistics.mean(by[(p, c)].values()) for c in MACRO_CONTROLLERS if (p, c) in by} for p in plants}
+    write_result(
+        "study_tables_fidelity", {"mean_tts_h": numbers, "table": (out / "tables" / "fidelity.md").read_text()}
+    )
     for p in plants[1:]:
         assert numbers[p]["pi"] < numbers[p]["npc"], f"PI must lower TTS against NPC on the {p} plant: {numbers[p]}"

@@ -7,10 +7,10 @@ import pytest
 
 from perimeter_dual.cli import main
 from perimeter_dual.core import Scenario
+from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.compare import PROFILES, compare
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec, build_controller
-from perimeter_dual.core.store import ResultStore
 
 SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
 
