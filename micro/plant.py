@@ -272,7 +272,9 @@ class MicroPlant:
     ``--meso-junction-control`` so signals and meters act). ``options``: :class:`MicroOptions`.
     After each step, ``status`` is "running", "done" (every trip completed), "truncated" (the
     episode cap was reached) or "stalled" (no arrivals for ``stall_cycles`` cycles; that step's
-    observation has ``done=True`` so that a runner stops, and ``summary().status`` says why).
+    observation has ``done=True`` so that a runner stops, and ``summary().status`` says why) or
+    "failed" (SUMO raised an error: step() raises RuntimeError with SUMO's message, the summary
+    keeps it, and the process's libsumo simulation is released).
     """
 
     def __init__(self, scenario: Scenario, *, mode: str = "micro", options: MicroOptions | None = None) -> None:
@@ -298,7 +300,11 @@ class MicroPlant:
 
     # -- lifecycle ------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
-        """Start replication ``seed``: sample trips, write the episode's files, start SUMO."""
+        """Start replication ``seed``: sample trips, write the episode's files, start SUMO.
+
+        SUMO reads its trips and writes tripinfo/summary into files: they live in a private
+        temporary directory that close() removes (unless ``options.keep_files``).
+        """
         import libsumo
 
         self.close()
@@ -318,6 +324,8 @@ class MicroPlant:
         try:
             libsumo.start([str(sumo_binary("sumo")), *self._files.sumo_args])
         except Exception as exc:  # libsumo raises its own error type on a bad config
+            shutil.rmtree(self._dir, ignore_errors=True)
+            self._files = None
             raise RuntimeError(f"SUMO could not start: {exc}") from exc
         _ACTIVE.append(self._dir.name)
         self._running = True
@@ -402,7 +410,11 @@ class MicroPlant:
             self._commanded_veh += counts
             self._metered_cycles += 1
         t_end = self._t + cycle
-        libsumo.simulationStep(t_end)
+        try:
+            libsumo.simulationStep(t_end)
+        except Exception as exc:  # SUMO's own error (libsumo.TraCIException or a fatal error)
+            self._fail(exc)
+            raise RuntimeError(f"SUMO failed in the cycle ending at t = {t_end:.0f} s: {exc}") from exc
         self._t = t_end
         # -- sensing, once per cycle --
         if self.mode == "micro":
@@ -513,14 +525,40 @@ class MicroPlant:
             for kind in _TELEPORT_KINDS
         }
 
+    def _fail(self, exc: BaseException) -> None:
+        """SUMO failed: release it and record the failure (summary status "failed")."""
+        import libsumo
+
+        self._running = False
+        try:
+            libsumo.close()
+        except Exception:  # already gone; the original error is what matters
+            pass
+        finally:
+            _ACTIVE.clear()
+        self.status = "failed"
+        self._final = PlantSummary(
+            tts_h=float("nan"),
+            tts_inside_h=float("nan"),
+            tts_outside_h=float("nan"),
+            trips_generated=float(np.searchsorted(self._trips.depart_s, self._t, side="right")),
+            trips_completed=float(self._arrived),
+            simulated_s=self._t,
+            clipped_actions=self._clipped,
+            status="failed",
+            message=f"SUMO failed: {exc}",
+        )
+
     def _finish(self, status: str) -> None:
         import libsumo
 
         teleports = self._teleports()
         t_end = self._t
-        libsumo.close()
-        self._running = False
-        _ACTIVE.clear()
+        try:
+            libsumo.close()
+        finally:
+            self._running = False
+            _ACTIVE.clear()
         self.status = status
         wall = time.perf_counter() - self._wall_start
         tts_s, outside_delay_s, per_kind = self._tripinfo_tts(t_end)

@@ -233,3 +233,25 @@ def test_connector_origins_enter_through_their_connectors() -> None:
     plant.close()
     assert plant.episode_files is None and not files.directory.exists()
     assert 'from="o' in routes and s.status == "done" and s.trips_completed == s.trips_generated
+
+
+def test_a_sumo_failure_is_reported_and_releases_the_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
+    import libsumo
+
+    plant = MicroPlant(SMALL)
+    plant.reset(1)
+    plant.step(None)
+
+    def broken(step: float = 0.0) -> None:
+        raise libsumo.TraCIException("simulated SUMO error")
+
+    with monkeypatch.context() as m:
+        m.setattr(libsumo, "simulationStep", broken)
+        with pytest.raises(RuntimeError, match="simulated SUMO error"):
+            plant.step(None)
+    s = plant.summary()
+    assert s.status == "failed" and "simulated SUMO error" in s.message
+    plant.close()
+    again = MicroPlant(SMALL)  # the process's simulation was released
+    assert again.reset(1).time_s == 0.0
+    again.close()
