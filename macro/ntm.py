@@ -186,10 +186,10 @@ def default_region_model() -> RegionModel:
 
     Shape: the cubic of Geroliminis et al. (2013) rescaled so that its critical accumulation is
     1,200 veh (about 59 veh per km of inner link, 29 veh per lane-km, for the study's 20.4 km
-    of two-lane inner links) and its capacity 14,000 trips/h (3.9 veh/s: the study reports
-    about 3 veh/s without control and more under control; a probe of the SUMO grid completed up
-    to 13,500 trips/h), floored at a third of capacity (the study's lowest production under
-    congestion). Jam accumulation 5,400 veh (20.4 km x 2 lanes at
+    of two-lane inner links) and its capacity 11,250 trips/h (3.1 veh/s): the SUMO testbed's
+    accumulation at peak completion and its peak completion of about 300 trips per 96 s cycle
+    (micro/README.md; the study reports about 3 veh/s). Floored at a third of capacity (the
+    study's lowest production under congestion). Jam accumulation 5,400 veh (20.4 km x 2 lanes at
     7.5 m per vehicle), receiving capacity falling from 2,500 veh on, 900 veh/h per unmetered
     feeder (two lanes at about 25% effective green of 1,800 veh/h/lane), 60,000 veh/h for all
     100 inner origins together, average trip length 0.8 km. Replace it with
@@ -198,9 +198,9 @@ def default_region_model() -> RegionModel:
     g = GEROLIMINIS_2013
     shape = g.scaled(
         accumulation_factor=1200.0 / g.critical_accumulation_veh,
-        completion_factor=14000.0 / g.capacity_veh_h,
+        completion_factor=11250.0 / g.capacity_veh_h,
     )
-    mfd = CubicMFD(a1=shape.a1, a2=shape.a2, a3=shape.a3, floor_veh_h=14000.0 / 3.0)
+    mfd = CubicMFD(a1=shape.a1, a2=shape.a2, a3=shape.a3, floor_veh_h=11250.0 / 3.0)
     return RegionModel(
         mfd=mfd,
         trip_length_km=0.8,

@@ -46,7 +46,7 @@ def test_rates_vanish_outside_profile():
 
 
 def test_sampled_trips_follow_the_profile_and_vary_by_seed():
-    s = Scenario()
+    s = Scenario(demand_scale=1.0)
     totals = []
     for seed in range(1, 6):
         trips = sample_trips(s, seed)

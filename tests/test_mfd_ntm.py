@@ -26,11 +26,11 @@ def test_geroliminis_cubic_numbers():
 def test_default_model_is_the_rescaled_cubic():
     m = default_region_model()
     assert m.critical_accumulation_veh == pytest.approx(1200.0)
-    assert m.mfd.capacity_veh_h == pytest.approx(14000.0)
+    assert m.mfd.capacity_veh_h == pytest.approx(11250.0)
     n = np.linspace(0, 6000, 601)
     g = m.trip_completion_veh_h(n)
     assert g[0] == 0 and np.all(g >= 0)
-    assert np.all(g[n > 2 * 1200] >= 14000 / 3 - 1e-6)
+    assert np.all(g[n > 2 * 1200] >= 11250 / 3 - 1e-6)
     # non-increasing past critical
     assert np.all(np.diff(g[n >= 1200]) <= 1e-9)
 

@@ -144,7 +144,7 @@ def test_forecast_arrivals_sum_to_the_profile() -> None:
 
 
 def test_state_estimate_recovers_the_unobserved_inner_backlog_on_the_macro_plant() -> None:
-    plant = MacroPlant(Scenario())
+    plant = MacroPlant(Scenario(demand_scale=1.0))  # the study's demand jams the default model
     obs = plant.reset(1)
     backlog = 0.0
     for _ in range(120):  # no control: the region jams and endogenous trips back up at their origins

@@ -68,7 +68,7 @@ def test_state_vector_order_and_scales() -> None:
     s = DEFAULT_SCENARIO
     scales = ObservationScales.for_scenario(s)
     assert scales.inner_density_veh_km == pytest.approx(2 * 1000 / 7.5)
-    assert scales.feeder_density_veh_km == pytest.approx(6000 / s.feeder_link_length_km)
+    assert scales.feeder_density_veh_km == pytest.approx(6000 * s.demand_scale / s.feeder_link_length_km)
     peak = DemandProfile(s).peak_future_demand()
     obs = Observation(
         time_s=0.0,

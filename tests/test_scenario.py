@@ -14,7 +14,8 @@ def test_default_scenario_is_the_study_testbed():
     assert s.n_feeders == 24
     assert s.n_inner_links == 120
     assert s.inner_link_length_km == pytest.approx(20.4)
-    assert s.total_trips == pytest.approx(17000)
+    assert s.total_trips == pytest.approx(0.8 * 17000)  # the SUMO testbed's recovering demand
+    assert s.replace(demand_scale=1.0).total_trips == pytest.approx(17000)  # the study's
     assert s.control_cycle_s == 96
     assert s.demand_interval_s == 900
 

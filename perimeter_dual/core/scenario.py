@@ -39,7 +39,11 @@ class Scenario:
         ``demand_duration_s``: length of the demand profile [s], split into
         ``n_demand_intervals`` equal intervals with weights ``peakedness`` ** [0, 1, .., 4, .., 0].
         ``endogenous_trips`` (inside -> inside) and ``exogenous_trips`` (feeder -> inside) are the
-        totals [veh] at ``demand_scale`` = 1; ``demand_scale`` multiplies both.
+        study's totals [veh] at ``demand_scale`` = 1; ``demand_scale`` multiplies both. The
+        default scale is 0.8: the largest at which the SUMO testbed, without control, congests
+        well past critical and still recovers with at most 1 % teleports (measured on seeds 1-3;
+        at 0.85 and above it gridlocks: see micro/README.md). The study's demand is
+        ``demand_scale=1.0``.
     Episode
         ``episode_cap_s``: simulated time after which an episode is truncated [s].
     """
@@ -59,7 +63,7 @@ class Scenario:
     peakedness: float = 2.0
     endogenous_trips: float = 11000.0
     exogenous_trips: float = 6000.0
-    demand_scale: float = 1.0
+    demand_scale: float = 0.8
     episode_cap_s: float = 5 * 3600.0
 
     def __post_init__(self) -> None:

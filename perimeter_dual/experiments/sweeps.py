@@ -16,12 +16,13 @@ from perimeter_dual.experiments.tables import to_csv, to_markdown
 
 __all__ = ["SWEEP_PARAMETERS", "sweep"]
 
-#: The study's generalisation tests: demand scale 0.8..1.2 step 0.1, peakedness 1.0..3.0 step 0.5.
+#: The study's generalisation tests: demand factor 0.8..1.2 step 0.1 (times the scenario's own
+#: demand scale: 1.0 = the base scenario), peakedness 1.0..3.0 step 0.5.
 SWEEP_PARAMETERS: dict[str, tuple[float, ...]] = {
     "demand_scale": (0.8, 0.9, 1.0, 1.1, 1.2),
     "peakedness": (1.0, 1.5, 2.0, 2.5, 3.0),
 }
-_LABELS = {"demand_scale": "demand scale factor", "peakedness": "demand peakedness r"}
+_LABELS = {"demand_scale": "demand factor (x the base scenario's)", "peakedness": "demand peakedness r"}
 
 
 def sweep(
@@ -50,7 +51,10 @@ def sweep(
     out = Path(out_dir)
     specs, where = [], []
     for value in values:
-        variant = scenario.replace(**{parameter: value})
+        if parameter == "demand_scale":
+            variant = scenario.replace(demand_scale=scenario.demand_scale * value)
+        else:
+            variant = scenario.replace(peakedness=value)
         for c in controllers:
             for seed in seeds:
                 options = dict((controller_options or {}).get(c, {}))
