@@ -42,7 +42,7 @@ forecaster's error about a given cycle stays the same from one solve to the next
 Optimal control problem, built once per scenario as one :class:`casadi.Opti` (multiple
 shooting over control cycles, each shooting interval integrating the cycle's sub-steps of the
 NTM, or every ``shooting_substeps`` sub-steps; the NLP is expanded to one SX graph): minimise
-the vehicle-hours (inside, incl. the inner backlog, plus outside) over the horizon plus
+the vehicle-hours (inside plus outside, the inner backlog included) over the horizon plus
 ``rate_change_penalty_veh_h`` times the sum of squared rate changes, each as a fraction of the
 range [min, max]; subject to the NTM and min <= r <= max. Solved each cycle
 with a warm start from the previous plan shifted by one cycle. A failed or timed-out solve
