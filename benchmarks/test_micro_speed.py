@@ -7,11 +7,12 @@ replayed from a ``.sumocfg``), measured in the same run on the same machine.
 ``--profile quick`` (default): the default network at demand scale 0.3 for the 135-min demand
 period, a quarter of the cycles at a fixed rate then no control, twice (about 25 s in all).
 ``--profile full``: the default network at ``micro.RECOVERING_DEMAND_SCALE``, a whole episode
-with PI for the first quarter of the cycles, then no control.
+under PI.
 """
 
 from __future__ import annotations
 
+import resource
 import subprocess
 import tempfile
 import time
@@ -49,18 +50,20 @@ def _plant_episode(scenario: Scenario, mode: str, profile: str, seed: int, progr
     controller = _controller(profile, scenario)
     plant = MicroPlant(scenario, mode=mode)
     controller.reset(scenario)
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     obs = plant.reset(seed)
     cycles = 0
     while plant.status == "running":
-        # A quarter of the cycles metered, the rest unrestricted: both programme kinds replayed.
-        action = controller.act(obs) if cycles < scenario.n_control_cycles // 4 else None
+        # quick: a quarter of the cycles metered, then none (both programme kinds replayed);
+        # full: the controller (PI) throughout.
+        metered = profile == "full" or cycles < scenario.n_control_cycles // 4
+        action = controller.act(obs) if metered else None
         obs = plant.step(action)
         cycles += 1
-    wall = time.perf_counter() - start
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu_start
     plant.write_meter_programmes(programmes)
     plant.close()
-    return wall, plant.summary(), controller.name
+    return wall, cpu, plant.summary(), controller.name
 
 
 def _bare_episode(scenario: Scenario, mode: str, seed: int, end_s: float, programmes: Path, directory: Path):
@@ -70,16 +73,19 @@ def _bare_episode(scenario: Scenario, mode: str, seed: int, end_s: float, progra
     files = write_episode_files(
         scenario, seed, mode=mode, directory=directory, end_s=end_s, meter_programmes=programmes
     )
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.run(
         [str(sumo_binary("sumo")), "-c", str(files.sumocfg)], capture_output=True, text=True, check=False
     )
     wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     assert proc.returncode == 0, proc.stderr
     arrived = sum(
         1 for line in files.tripinfo.read_text().splitlines() if 'arrival="' in line and 'arrival="-1' not in line
     )
-    return wall, arrived
+    return wall, cpu, arrived
 
 
 @pytest.mark.parametrize("mode", ["micro", "meso"])
@@ -89,16 +95,18 @@ def test_plant_speed_and_overhead_vs_bare_sumo(mode: str, profile: str, write_re
     scenario = _scenario(profile)
     seed = 1
     repeats = 2 if profile == "quick" else 1  # min over repeats: the machine may be shared
-    plant_walls, bare_walls = [], []
+    plant_walls, bare_walls, plant_cpus, bare_cpus = [], [], [], []
     with tempfile.TemporaryDirectory(prefix="bench-micro-") as tmp:
         programmes = Path(tmp) / "meters.add.xml"
         for r in range(repeats):
-            wall, summary, controller_name = _plant_episode(scenario, mode, profile, seed, programmes)
+            wall, cpu, summary, controller_name = _plant_episode(scenario, mode, profile, seed, programmes)
             plant_walls.append(wall)
-            wall, bare_arrived = _bare_episode(
+            plant_cpus.append(cpu)
+            wall, cpu, bare_arrived = _bare_episode(
                 scenario, mode, seed, summary.simulated_s, programmes, Path(tmp) / f"bare{r}"
             )
             bare_walls.append(wall)
+            bare_cpus.append(cpu)
     plant_wall, bare_wall = min(plant_walls), min(bare_walls)
     simulated = summary.simulated_s
     overhead = plant_wall / bare_wall
@@ -113,6 +121,10 @@ def test_plant_speed_and_overhead_vs_bare_sumo(mode: str, profile: str, write_re
         "bare_sumo_wall_s_all": bare_walls,
         "simulated_s_per_wall_s": simulated / plant_wall,
         "overhead_ratio": overhead,
+        # CPU seconds (process vs child) are less sensitive to other jobs on a shared machine.
+        "plant_cpu_s": min(plant_cpus),
+        "bare_sumo_cpu_s": min(bare_cpus),
+        "cpu_overhead_ratio": min(plant_cpus) / min(bare_cpus),
         "trips_completed_plant": summary.trips_completed,
         "trips_completed_bare": bare_arrived,
         "teleports": summary.teleports,
