@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from calibration.loading import loading_episode, run_loading
-from macro.calibration_file import read_calibration
+from macro.calibration_file import read_calibration, resolve_calibration
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = ["validate", "validation_markdown"]
@@ -31,7 +31,7 @@ def validate(
     timeout_s: float | None = None,
 ) -> dict[str, Any]:
     """TTS on the SUMO plant (``mode``) and the calibrated macro plant, per controller and seed."""
-    calibration = str(Path(calibration).resolve())
+    calibration = str(resolve_calibration(calibration).resolve())
     doc = read_calibration(calibration)
     jobs = [
         {

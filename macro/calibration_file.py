@@ -30,6 +30,10 @@ __all__ = [
     "write_calibration",
 ]
 
+#: The default scenario's calibration, produced by `perimeter-dual calibrate --mode micro` and
+#: shipped with the package (see README); ``--calibration shipped`` names it.
+SHIPPED_CALIBRATION = Path(__file__).parent / "data" / "calibration_default.json"
+
 CALIBRATION_FORMAT = "perimeter-dual-calibration"
 CALIBRATION_FORMAT_VERSION = 1
 
@@ -57,9 +61,18 @@ def write_calibration(
     return path
 
 
+def resolve_calibration(name: str | Path) -> Path:
+    """A calibration path; the name "shipped" is the calibration that ships with the package."""
+    if str(name) == "shipped":
+        if not SHIPPED_CALIBRATION.is_file():
+            raise ValueError(f"this installation ships no calibration file ({SHIPPED_CALIBRATION} is missing)")
+        return SHIPPED_CALIBRATION
+    return Path(name)
+
+
 def read_calibration(path: str | Path) -> dict[str, Any]:
     """Read and check a calibration file's structure; raises ValueError naming the problem."""
-    path = Path(path)
+    path = resolve_calibration(path)
     try:
         text = path.read_text()
     except OSError as exc:

@@ -67,7 +67,10 @@ def _add_scenario_options(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--grid-blocks", type=int, default=None, help="blocks per side of the region (default 5)")
     g.add_argument(
-        "--calibration", type=str, default=None, help="calibration file for the macro model and PI set-point"
+        "--calibration",
+        type=str,
+        default=None,
+        help='calibration file for the macro model, MPC and PI set-point ("shipped": the one that ships)',
     )
 
 
