@@ -70,7 +70,10 @@ def _add_scenario_options(p: argparse.ArgumentParser) -> None:
         "--calibration",
         type=str,
         default=None,
-        help='calibration file for the macro model, MPC and PI set-point ("shipped": the one that ships)',
+        help=(
+            "calibration file for the macro model, MPC and PI set-point (default: the shipped calibration "
+            'when it fits the network; "placeholder": the uncalibrated default model)'
+        ),
     )
 
 
@@ -89,6 +92,15 @@ def _add_executor_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_workers, default=2, help="parallel worker processes (or local Ray CPUs)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="local worker processes or Ray")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
+
+
+def _calibration_from(args: argparse.Namespace, scenario: Scenario) -> str | None:
+    """--calibration, else the shipped calibration when it fits the scenario's network."""
+    from perimeter_dual.experiments.factory import default_calibration
+
+    if args.calibration == "placeholder":
+        return None
+    return args.calibration if args.calibration is not None else default_calibration(scenario)
 
 
 def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
@@ -229,7 +241,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         scenario = _scenario_from(args)
         opts = _controller_options(args)
         specs = [
-            RunSpec(args.plant, c, seed, scenario.to_dict(), args.calibration, opts.get(c, {}))
+            RunSpec(args.plant, c, seed, scenario.to_dict(), _calibration_from(args, scenario), opts.get(c, {}))
             for c in args.controller
             for seed in args.seeds
         ]
@@ -269,7 +281,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             controllers=controllers,
             profile=profile,
             workers=args.workers,
-            calibration=args.calibration,
+            calibration=_calibration_from(args, scenario),
             controller_options=options,
             executor=args.executor,
             address=args.address,
@@ -335,16 +347,17 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "sweep":
         from perimeter_dual.experiments.sweeps import sweep
 
+        scenario = _scenario_from(args)
         result = sweep(
             args.out,
-            scenario=_scenario_from(args),
+            scenario=scenario,
             plant=args.plant,
             parameter=args.parameter,
             values=args.values,
             controllers=args.controllers,
             seeds=args.seeds,
             workers=args.workers,
-            calibration=args.calibration,
+            calibration=_calibration_from(args, scenario),
             controller_options=_controller_options(args),
             executor=args.executor,
             address=args.address,

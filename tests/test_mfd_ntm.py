@@ -95,3 +95,18 @@ def test_calibration_file_round_trip_and_refusals(tmp_path):
         load_region_model(tmp_path / "v.json", s)
     with pytest.raises(ValueError, match="cannot be read"):
         load_region_model(tmp_path / "missing.json", s)
+
+
+def test_the_shipped_calibration_fits_the_default_network():
+    from macro.calibration_file import SHIPPED_CALIBRATION, read_calibration
+
+    doc = read_calibration("shipped")
+    assert doc["network_fingerprint"] == Scenario().network_fingerprint()
+    assert "micro" in doc["region_model"]["provenance"]
+    model = load_region_model(SHIPPED_CALIBRATION, Scenario())
+    fit = doc["fit"]
+    assert {f["form"] for f in fit["forms"]} == {"cubic", "trapezoid", "piecewise"}
+    chosen = next(f for f in fit["forms"] if f["form"] == fit["chosen_form"])
+    assert chosen["heldout_rmse_veh_h"] == min(f["heldout_rmse_veh_h"] for f in fit["forms"])
+    # the calibrated peak lies where SUMO's production peaks, within a fifth
+    assert model.critical_accumulation_veh == pytest.approx(fit["peak_production_accumulation_veh"], rel=0.2)

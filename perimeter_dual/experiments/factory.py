@@ -50,8 +50,19 @@ class RunSpec:
         return Scenario.from_dict(self.scenario)
 
 
+def default_calibration(scenario: Scenario) -> str | None:
+    """The calibration the CLI uses when none is named: the shipped one, if it fits the network."""
+    from macro.calibration_file import SHIPPED_CALIBRATION, read_calibration
+
+    if not SHIPPED_CALIBRATION.is_file():
+        return None
+    if read_calibration(SHIPPED_CALIBRATION)["network_fingerprint"] != scenario.network_fingerprint():
+        return None
+    return "shipped"
+
+
 def region_model_for(scenario: Scenario, calibration: str | Path | None):
-    """The macro region model: from a calibration file, or the package's default."""
+    """The macro region model: from a calibration file, or the package's placeholder model."""
     from macro.calibration_file import load_region_model
     from macro.ntm import default_region_model
 
