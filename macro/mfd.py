@@ -178,11 +178,17 @@ class TrapezoidMFD:
 
 @dataclass(frozen=True)
 class PiecewiseLinearMFD:
-    """G(N) linear between knots (N_k, G_k), starting at (0, 0), held at the last value."""
+    """G(N) linear between knots (N_k, G_k), starting at (0, 0), held at the last value.
+
+    ``smoothing_veh`` rounds each corner over about that many vehicles (a ramp max(x, 0)
+    becomes (x + sqrt(x^2 + s^2)) / 2), so gradient-based optimisers (the MPC) see a smooth
+    curve; 0 (the default) is the exact piecewise-linear curve.
+    """
 
     form: ClassVar[str] = "piecewise"
     accumulation_knots_veh: tuple[float, ...]
     completion_knots_veh_h: tuple[float, ...]
+    smoothing_veh: float = 0.0
 
     def __post_init__(self) -> None:
         n = tuple(float(x) for x in self.accumulation_knots_veh)
@@ -197,6 +203,8 @@ class PiecewiseLinearMFD:
             raise ValueError("PiecewiseLinearMFD.accumulation_knots_veh must increase strictly")
         if any((not math.isfinite(x)) or x < 0 for x in g):
             raise ValueError("PiecewiseLinearMFD.completion_knots_veh_h must be finite and >= 0")
+        if not (math.isfinite(self.smoothing_veh) and self.smoothing_veh >= 0):
+            raise ValueError(f"PiecewiseLinearMFD.smoothing_veh must be finite and >= 0; got {self.smoothing_veh!r}")
 
     @property
     def critical_accumulation_veh(self) -> float:
@@ -211,9 +219,14 @@ class PiecewiseLinearMFD:
         n_k, g_k = self.accumulation_knots_veh, self.completion_knots_veh_h
         slopes = [(g_k[i + 1] - g_k[i]) / (n_k[i + 1] - n_k[i]) for i in range(len(n_k) - 1)] + [0.0]
         n = accumulation_veh
-        g: Any = slopes[0] * ops.maximum(n, 0.0)
+        s = self.smoothing_veh
+
+        def ramp(x: Any) -> Any:
+            return ops.maximum(x, 0.0) if s == 0 else 0.5 * (x + ops.sqrt(x * x + s * s))
+
+        g: Any = slopes[0] * ops.maximum(n, 0.0)  # the first corner (the origin) stays exact
         for i in range(1, len(n_k)):
-            g = g + (slopes[i] - slopes[i - 1]) * ops.maximum(n - n_k[i], 0.0)
+            g = g + (slopes[i] - slopes[i - 1]) * ramp(n - n_k[i])
         return ops.maximum(g, 0.0)
 
     def to_dict(self) -> dict[str, Any]:

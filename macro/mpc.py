@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from macro.mfd import PiecewiseLinearMFD
 from macro.ntm import RegionModel, default_region_model, ntm_substep
 from macro.ops import NUMPY_OPS, ArrayOps
 from perimeter_dual.controllers.basic import PIController, pi_gains_from_mfd
@@ -330,6 +331,19 @@ def horizon_cost(
     return total + options.rate_change_penalty_veh_h * float(np.sum(changes**2))
 
 
+def _smooth_for_ipopt(model: RegionModel) -> RegionModel:
+    """The prediction model with a piecewise-linear MFD's corners rounded (2 % of the knot spacing).
+
+    IPOPT fails on the unsmoothed corners (about a third of the solves hit max_iter); the
+    rounding changes G by at most slope change x width / 4, a small, deliberate mismatch.
+    """
+    mfd = model.mfd
+    if isinstance(mfd, PiecewiseLinearMFD) and mfd.smoothing_veh == 0:
+        spacing = float(np.min(np.diff(mfd.accumulation_knots_veh)))
+        return model.with_mfd(replace(mfd, smoothing_veh=0.02 * spacing))
+    return model
+
+
 class MPCController:
     """Receding-horizon MPC on the aggregate NTM (Controller protocol; name "mpc").
 
@@ -342,7 +356,7 @@ class MPCController:
     name = "mpc"
 
     def __init__(self, *, model: RegionModel | None = None, options: MPCOptions | None = None):
-        self.model = model if model is not None else default_region_model()
+        self.model = _smooth_for_ipopt(model if model is not None else default_region_model())
         self.options = options if options is not None else MPCOptions()
         self._built_for: Scenario | None = None
         self.scenario: Scenario | None = None

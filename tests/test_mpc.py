@@ -425,3 +425,31 @@ def test_mpc_reaches_a_lower_tts_than_pi_on_the_macro_plant() -> None:
     assert mpc.summary.status == "ok"
     assert mpc.controller_info["fallback_pi"] == 0
     assert mpc.tts_h < pi.tts_h < npc.tts_h
+
+
+def test_mpc_converges_on_a_piecewise_linear_mfd() -> None:
+    """The shipped calibration's form: the prediction rounds its corners so IPOPT converges."""
+    from macro.mfd import PiecewiseLinearMFD
+
+    mfd = PiecewiseLinearMFD((0.0, 500.0, 1000.0, 1500.0, 2500.0), (0.0, 7000.0, 11000.0, 9000.0, 4000.0))
+    model = MODEL.with_mfd(mfd)
+    s = Scenario()
+    controller = MPCController(model=model, options=MPCOptions(horizon_cycles=10))
+    result = run_episode(MacroPlant(s, model), controller, 1)
+    info = result.controller_info
+    assert result.summary.status == "ok"
+    assert info["solver_failures"] <= 0.05 * info["solves"], info
+    pi = run_episode(MacroPlant(s, model), PIController(pi_gains_from_mfd(mfd.critical_accumulation_veh, 96.0)), 1)
+    assert result.tts_h < pi.tts_h
+
+
+def test_piecewise_smoothing_stays_close_to_the_exact_curve() -> None:
+    from macro.mfd import PiecewiseLinearMFD
+
+    exact = PiecewiseLinearMFD((0.0, 500.0, 1000.0), (0.0, 7000.0, 3000.0))
+    smooth = PiecewiseLinearMFD((0.0, 500.0, 1000.0), (0.0, 7000.0, 3000.0), smoothing_veh=10.0)
+    n = np.linspace(0, 1500, 301)
+    slope_change = 7000 / 500 + 4000 / 500
+    assert (
+        np.max(np.abs(smooth.trip_completion_veh_h(n) - exact.trip_completion_veh_h(n))) <= slope_change * 10 / 2 + 1e-9
+    )
