@@ -17,7 +17,11 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 
-__all__ = ["build_region_model", "calibrate", "fit_receiving", "plot_calibration"]
+__all__ = ["QUEUED_PER_FEEDER_VEH", "build_region_model", "calibrate", "fit_receiving", "plot_calibration"]
+
+#: Vehicles per feeder above which its inflow counts as supply-limited (a 170 m two-lane feeder
+#: carries about 5 moving vehicles at free flow; more than twice that is a standing queue).
+QUEUED_PER_FEEDER_VEH = 10.0
 
 
 def fit_receiving(
@@ -41,7 +45,8 @@ def fit_receiving(
         "receiving_onset_veh": default.receiving_onset_veh,
         "identified": [],
     }
-    queued = queued_per_feeder_veh > 1.0
+    # a feeder whose queue exceeds what drives on it at free flow is supply-limited
+    queued = queued_per_feeder_veh > QUEUED_PER_FEEDER_VEH
     free = queued & (accumulation_veh < critical_accumulation_veh)
     if np.count_nonzero(free) >= 5:
         out["entry_capacity_veh_h"] = float(np.quantile(inflow_per_feeder_veh_h[free], 0.9))
