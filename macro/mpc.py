@@ -62,7 +62,7 @@ import numpy as np
 
 from macro.mfd import PiecewiseLinearMFD
 from macro.ntm import RegionModel, default_region_model, ntm_substep
-from macro.ops import NUMPY_OPS, ArrayOps
+from macro.ops import NUMPY_OPS, ArrayOps, casadi_ops
 from perimeter_dual.controllers.basic import PIController, pi_gains_from_mfd
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rng
 from perimeter_dual.core.scenario import Scenario
@@ -186,34 +186,13 @@ class MPCPlan:
 def scaled_casadi_ops(relative: float, absolute: float) -> ArrayOps:
     """CasADi operations whose smoothed min/max widen with the size of the compared values.
 
-    min(a, b) ~ (a + b - sqrt((a - b)^2 + w^2)) / 2 and max(a, b) ~ (a + b + sqrt(...)) / 2 with
-    w^2 = relative^2 (a^2 + b^2) + absolute^2; the error is at most w / 2 and the smoothed min
-    never exceeds either argument (the smoothed max never falls below either).
+    w^2 = relative^2 (a^2 + b^2) + absolute^2 (see :func:`macro.ops.casadi_ops`); one absolute
+    width cannot suit both flows (thousands of veh/h) and fractions near 1.
     """
-    import casadi as ca
-
     for name, value in (("relative", relative), ("absolute", absolute)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ValueError(f"smoothing {name} width must be a finite number > 0; got {value!r}")
-    r2, s2 = float(relative) ** 2, float(absolute) ** 2
-
-    def width(a: Any, b: Any) -> Any:
-        return ca.sqrt((a - b) ** 2 + r2 * (a * a + b * b) + s2)
-
-    def smooth_min(a: Any, b: Any) -> Any:
-        return 0.5 * (a + b - width(a, b))
-
-    def smooth_max(a: Any, b: Any) -> Any:
-        return 0.5 * (a + b + width(a, b))
-
-    return ArrayOps(
-        name="casadi-scaled",
-        minimum=smooth_min,
-        maximum=smooth_max,
-        sqrt=ca.sqrt,
-        sum_meters=ca.sum1,
-        per_meter=lambda x: x,
-    )
+    return casadi_ops(absolute, relative=relative)
 
 
 def aggregate_region_model(model: RegionModel, n_feeders: int) -> RegionModel:

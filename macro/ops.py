@@ -43,28 +43,29 @@ NUMPY_OPS = ArrayOps(
 )
 
 
-def casadi_ops(smoothing: float) -> ArrayOps:
-    """CasADi operations with min/max smoothed: min(a, b) ~ (a + b - sqrt((a - b)^2 + s^2)) / 2.
+def casadi_ops(smoothing: float, relative: float = 0.0) -> ArrayOps:
+    """CasADi operations with min/max smoothed: min(a, b) ~ (a + b - sqrt((a - b)^2 + w^2)) / 2.
 
-    ``smoothing`` is in the units of the compared quantities (vehicles per sub-step in the
-    NTM); the error of the smoothed min is at most smoothing / 2.
+    w^2 = smoothing^2 + relative^2 (a^2 + b^2): ``smoothing`` is an absolute width in the units
+    of the compared quantities (vehicles per sub-step in the NTM), ``relative`` widens it with
+    their size. The error is at most w / 2; the smoothed min never exceeds either argument and
+    the smoothed max never falls below either.
     """
     import casadi as ca
 
     if not smoothing > 0:
         raise ValueError(f"smoothing must be > 0; got {smoothing}")
-    s2 = float(smoothing) ** 2
+    if not relative >= 0:
+        raise ValueError(f"relative smoothing must be >= 0; got {relative}")
+    s2, r2 = float(smoothing) ** 2, float(relative) ** 2
 
-    def smooth_min(a: Any, b: Any) -> Any:
-        return 0.5 * (a + b - ca.sqrt((a - b) ** 2 + s2))
-
-    def smooth_max(a: Any, b: Any) -> Any:
-        return 0.5 * (a + b + ca.sqrt((a - b) ** 2 + s2))
+    def width(a: Any, b: Any) -> Any:
+        return ca.sqrt((a - b) ** 2 + r2 * (a * a + b * b) + s2) if r2 > 0 else ca.sqrt((a - b) ** 2 + s2)
 
     return ArrayOps(
-        name="casadi",
-        minimum=smooth_min,
-        maximum=smooth_max,
+        name="casadi" if r2 == 0 else "casadi-scaled",
+        minimum=lambda a, b: 0.5 * (a + b - width(a, b)),
+        maximum=lambda a, b: 0.5 * (a + b + width(a, b)),
         sqrt=ca.sqrt,
         sum_meters=ca.sum1,
         per_meter=lambda x: x,

@@ -31,24 +31,21 @@ def _positive_float(name: str):
     return parse
 
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"a seed must be a non-negative integer; got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"a seed must be a non-negative integer; got {text!r}")
-    return value
+def _integer_at_least(low: int, message: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{message}; got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{message}; got {text!r}")
+        return value
+
+    return parse
 
 
-def _workers(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--workers must be an integer >= 1; got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"--workers must be an integer >= 1; got {text!r}")
-    return value
+_seed = _integer_at_least(0, "a seed must be a non-negative integer")
+_workers = _integer_at_least(1, "--workers must be an integer >= 1")
 
 
 def _add_scenario_options(p: argparse.ArgumentParser) -> None:
