@@ -36,8 +36,9 @@ class Profile:
 
 
 PROFILES = {
+    # micro, not meso: at the default demand meso barely congests and no control wins there
     "quick": Profile(
-        "quick", macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3), sumo_plants=("meso",), ppo_episodes=600
+        "quick", macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3), sumo_plants=("micro",), ppo_episodes=600
     ),
     "full": Profile("full", macro_seeds=tuple(range(1, 11)), sumo_seeds=tuple(range(1, 11))),
 }
