@@ -79,9 +79,7 @@ class BatchMacroPlant:
         s, b, m = self.scenario, seeds.size, self.scenario.n_feeders
         # Arrivals are binned per control cycle and spread evenly over its sub-steps, and only
         # over the cycles that have demand (memory stays small for large batches).
-        self.n_demand_cycles = min(
-            s.n_control_cycles, int(np.ceil(s.demand_duration_s / s.control_cycle_s - 1e-9))
-        )
+        self.n_demand_cycles = min(s.n_control_cycles, int(np.ceil(s.demand_duration_s / s.control_cycle_s - 1e-9)))
         cycle_s = s.control_cycle_s
         # cycle-major, so each cycle's slice is contiguous (same sums for any batch size)
         self._endo = np.zeros((self.n_demand_cycles, b))
