@@ -130,6 +130,7 @@ class NTMStep:
     inner_backlog_veh: Any
     inflow_veh: Any  # per meter
     completed_veh: Any
+    trip_completion_veh_h: Any  # G(N) x completion_factor at the start of the sub-step
     vehicle_hours_inside: Any
     vehicle_hours_outside: Any
 
@@ -161,7 +162,8 @@ def ntm_substep(
     waiting = feeder_queue_veh + exogenous_arrivals_veh
     feeder_share = ops.per_meter(accepted * (model.entry_capacity_veh_h * dt_h))
     inflow = ops.minimum(waiting, ops.minimum(meter_rate_veh_h * dt_h, feeder_share))
-    completed = ops.minimum(model.trip_completion_veh_h(n, ops) * completion_factor * dt_h, n)
+    completion_rate = model.trip_completion_veh_h(n, ops) * completion_factor
+    completed = ops.minimum(completion_rate * dt_h, n)
     n_next = n + entered + ops.sum_meters(inflow) - completed
     queue_next = waiting - inflow
     backlog_next = backlog - entered
@@ -176,6 +178,7 @@ def ntm_substep(
         inner_backlog_veh=backlog_next,
         inflow_veh=inflow,
         completed_veh=completed,
+        trip_completion_veh_h=completion_rate,
         vehicle_hours_inside=inside_h,
         vehicle_hours_outside=outside_h,
     )

@@ -171,7 +171,6 @@ class BatchMacroPlant:
         active = ~self.finished
         factor = factor * active
         for _ in range(self.substeps_per_cycle):
-            production_cycle += self.model.production_veh_km_h(self.accumulation) * factor
             out = ntm_substep(
                 self.accumulation,
                 self.queue,
@@ -189,6 +188,8 @@ class BatchMacroPlant:
             self.generated += endo + exo.sum(axis=1)
             self.completed += out.completed_veh
             completed_cycle += out.completed_veh
+            # G(N) from the transition itself: the MFD is evaluated once per sub-step
+            production_cycle += out.trip_completion_veh_h * self.model.trip_length_km
             self.tts_inside_h += np.where(active, out.vehicle_hours_inside, 0.0)
             self.tts_outside_h += np.where(active, out.vehicle_hours_outside, 0.0)
         self.cycle += 1
