@@ -3,81 +3,30 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.fit import FitResult, MFDSamples, choose_model, fit_all
-from calibration.loading import LoadingPlan, inflow_samples, run_loading, samples_from_runs
+from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
+from calibration.receiving import fit_receiving_by_simulation
 from macro.calibration_file import write_calibration
 from macro.ntm import RegionModel, default_region_model
 from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 
-__all__ = ["QUEUED_PER_FEEDER_VEH", "build_region_model", "calibrate", "fit_receiving", "plot_calibration"]
-
-#: Vehicles per feeder above which its inflow counts as supply-limited (a 170 m two-lane feeder
-#: carries about 5 moving vehicles at free flow; more than twice that is a standing queue).
-QUEUED_PER_FEEDER_VEH = 10.0
+__all__ = ["build_region_model", "calibrate", "plot_calibration"]
 
 
-def fit_receiving(
-    accumulation_veh: np.ndarray,
-    inflow_per_feeder_veh_h: np.ndarray,
-    queued_per_feeder_veh: np.ndarray,
-    critical_accumulation_veh: float,
-) -> dict[str, Any]:
-    """The region's receiving capacity from unmetered runs.
-
-    Only cycles with vehicles queued at the feeders are supply-limited, so only they say what
-    the region accepts. Below the critical accumulation: the entry capacity per feeder (90th
-    percentile of the inflow); above it: a line inflow = a - b N whose root is the jam
-    accumulation and whose crossing with the entry capacity is the onset. Falls back to the
-    default model's values (and says so) when the runs did not identify them.
-    """
-    default = default_region_model()
-    out: dict[str, Any] = {
-        "entry_capacity_veh_h": default.entry_capacity_veh_h,
-        "jam_accumulation_veh": default.jam_accumulation_veh,
-        "receiving_onset_veh": default.receiving_onset_veh,
-        "identified": [],
-    }
-    # a feeder whose queue exceeds what drives on it at free flow is supply-limited
-    queued = queued_per_feeder_veh > QUEUED_PER_FEEDER_VEH
-    free = queued & (accumulation_veh < critical_accumulation_veh)
-    if np.count_nonzero(free) >= 5:
-        out["entry_capacity_veh_h"] = float(np.quantile(inflow_per_feeder_veh_h[free], 0.9))
-        out["identified"].append("entry_capacity_veh_h")
-    congested = queued & (accumulation_veh >= critical_accumulation_veh)
-    if np.count_nonzero(congested) >= 8:
-        slope, intercept = np.polyfit(accumulation_veh[congested], inflow_per_feeder_veh_h[congested], 1)
-        if slope < 0 and intercept > 0:
-            jam = -intercept / slope
-            onset = (intercept - out["entry_capacity_veh_h"]) / -slope
-            if critical_accumulation_veh <= onset < jam and math.isfinite(jam):
-                out["jam_accumulation_veh"] = float(jam)
-                out["receiving_onset_veh"] = float(onset)
-                out["identified"] += ["jam_accumulation_veh", "receiving_onset_veh"]
-    if out["receiving_onset_veh"] >= out["jam_accumulation_veh"]:
-        out["receiving_onset_veh"] = 0.5 * out["jam_accumulation_veh"]
-    return out
-
-
-def build_region_model(best: FitResult, samples: MFDSamples, receiving: dict[str, Any], provenance: str) -> RegionModel:
+def build_region_model(best: FitResult, samples: MFDSamples, provenance: str) -> RegionModel:
+    """The fitted MFD and trip length, with the default model's receiving parameters (fitted next)."""
     trip_length = samples.trip_length_km
     if not (math.isfinite(trip_length) and trip_length > 0):
         raise ValueError("the loading runs measured no positive production: cannot estimate the trip length")
-    return RegionModel(
-        mfd=best.mfd,
-        trip_length_km=trip_length,
-        jam_accumulation_veh=receiving["jam_accumulation_veh"],
-        receiving_onset_veh=receiving["receiving_onset_veh"],
-        entry_capacity_veh_h=receiving["entry_capacity_veh_h"],
-        provenance=provenance,
-    )
+    return replace(default_region_model(), mfd=best.mfd, trip_length_km=trip_length, provenance=provenance)
 
 
 def calibrate(
@@ -89,24 +38,38 @@ def calibrate(
     workers: int = 2,
     timeout_s: float | None = None,
     figures_dir: str | Path | None = None,
+    receiving_evaluations: int = 300,
 ) -> dict[str, Any]:
-    """Run (or reuse) the loading runs, fit, choose, and write the calibration file ``out``."""
+    """Run (or reuse) the loading runs, fit, choose, and write the calibration file ``out``.
+
+    Stage 1: NPC and fixed-rate loading runs -> the MFD (form chosen by held-out error) and the
+    trip length. Stage 2: PI runs at the fitted critical accumulation; then the receiving
+    parameters and the MFD's level by replaying the fitting seeds' runs on the macro plant
+    (at most ``receiving_evaluations`` replays of all of them).
+    """
     runs = run_loading(scenario, plan, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
     samples = samples_from_runs(runs, scenario.control_cycle_s)
     heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
     results = fit_all(samples, heldout)
     best = choose_model(results)
     train = samples.select(~np.isin(samples.group, heldout))
-    receiving = fit_receiving(
-        *inflow_samples(runs, scenario.control_cycle_s, scenario.n_feeders), best.critical_accumulation_veh
+    pi_runs = run_loading(
+        scenario,
+        None,
+        jobs=pi_loading_jobs(scenario, plan, best.critical_accumulation_veh),
+        cache_dir=cache_dir,
+        workers=workers,
+        timeout_s=timeout_s,
     )
-    model = build_region_model(
-        best,
-        train,
-        receiving,
+    fit_seeds = [s for s in plan.seeds if s not in plan.heldout_seeds]
+    shape = build_region_model(best, train, provenance="")
+    receiving = fit_receiving_by_simulation(shape, [*runs, *pi_runs], fit_seeds, max_evaluations=receiving_evaluations)
+    model = replace(
+        receiving.model,
         provenance=(
-            f"calibrated from {len(runs)} {plan.mode} loading runs (scales {list(plan.scales)}, "
-            f"seeds {list(plan.seeds)}, held out {list(plan.heldout_seeds)}); form chosen by held-out RMSE"
+            f"calibrated from {len(runs) + len(pi_runs)} {plan.mode} loading runs (scales {list(plan.scales)}, "
+            f"seeds {list(plan.seeds)}, held out {list(plan.heldout_seeds)}); MFD form chosen by held-out RMSE, "
+            f"receiving capacity and MFD level by macro replay of the fitting seeds"
         ),
     )
     peak_production = _peak_production_accumulation(samples)
@@ -114,9 +77,10 @@ def calibrate(
         "chosen_form": best.form,
         "forms": [r.to_dict() for r in results],
         "critical_accumulation_veh": best.critical_accumulation_veh,
-        "capacity_veh_h": best.capacity_veh_h,
+        "capacity_veh_h": model.mfd.capacity_veh_h,
+        "sample_fit_capacity_veh_h": best.capacity_veh_h,
         "trip_length_km": model.trip_length_km,
-        "receiving": receiving,
+        "receiving": receiving.to_dict(),
         "peak_production_accumulation_veh": peak_production,
         "scatter_sigma": _scatter_sigma(best, train),
         "hysteresis": _hysteresis(best, samples),
@@ -124,7 +88,7 @@ def calibrate(
         "n_samples": int(samples.accumulation_veh.size),
         "loading_runs": [
             {"job": job, "tts_h": rec["tts_h"], "status": rec["status"], "teleports": rec["teleports"]}
-            for job, rec in runs
+            for job, rec in [*runs, *pi_runs]
         ],
     }
     path = write_calibration(out, scenario, model, fit=fit, versions=versions())

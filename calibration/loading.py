@@ -25,7 +25,16 @@ from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore
 
-__all__ = ["LoadingPlan", "inflow_samples", "loading_jobs", "run_loading", "samples_from_runs"]
+__all__ = [
+    "LoadingPlan",
+    "inflow_samples",
+    "loading_controller",
+    "loading_episode",
+    "loading_jobs",
+    "pi_loading_jobs",
+    "run_loading",
+    "samples_from_runs",
+]
 
 #: "micro" and "meso" are the SUMO plant; "macro" runs the loading plan on the macro plant with
 #: the default region model: a self-check of the pipeline, which must recover that model.
@@ -80,6 +89,50 @@ def loading_jobs(scenario: Scenario, plan: LoadingPlan) -> list[dict[str, Any]]:
     return jobs
 
 
+def pi_loading_jobs(scenario: Scenario, plan: LoadingPlan, setpoint_veh: float) -> list[dict[str, Any]]:
+    """PI runs at the fitted set-point, one per seed, at the scenario's own demand.
+
+    They follow the MFD fit (the set-point is its critical accumulation, rounded to 0.1 veh so
+    the cache key is stable) and enter the receiving fit (fitting seeds) and the validation
+    (held-out seeds).
+    """
+    return [
+        {
+            "kind": "loading-run",
+            "mode": plan.mode,
+            "scenario": scenario.to_dict(),
+            "seed": int(seed),
+            "controller": "pi",
+            "rate_veh_h": None,
+            "pi_setpoint_veh": round(float(setpoint_veh), 1),
+        }
+        for seed in plan.seeds
+    ]
+
+
+def loading_controller(job: dict[str, Any]) -> NoControl | FixedRate | PIController:
+    """The controller of a loading job: NPC, a fixed rate, or PI.
+
+    PI's set-point is ``job["pi_setpoint_veh"]`` (the fitted critical accumulation, so the job's
+    cache key changes with it) or, for a validation job, the critical accumulation of
+    ``job["calibration"]``.
+    """
+    controller = job["controller"]
+    if controller == "npc":
+        return NoControl()
+    if controller == "fixed":
+        return FixedRate(float(job["rate_veh_h"]))
+    if controller == "pi":
+        cycle_s = float(job["scenario"]["control_cycle_s"])
+        if job.get("pi_setpoint_veh") is not None:
+            return PIController(pi_gains_from_mfd(float(job["pi_setpoint_veh"]), cycle_s))
+        if job.get("calibration"):
+            model = load_region_model(job["calibration"], Scenario.from_dict(job["scenario"]))
+            return PIController(pi_gains_from_mfd(model.critical_accumulation_veh, cycle_s))
+        raise ValueError("loading job: controller 'pi' needs pi_setpoint_veh or a calibration")
+    raise ValueError(f"loading job: unknown controller {controller!r}; allowed: npc, fixed, pi")
+
+
 def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
     """Run one loading job in this process (a worker) and return its record with series.
 
@@ -87,15 +140,7 @@ def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
     ``job["plant_calibration"]`` (optional, macro mode) the macro plant's region model.
     """
     scenario = Scenario.from_dict(job["scenario"])
-    model = load_region_model(job["calibration"], scenario) if job.get("calibration") else None
-    if job["controller"] == "npc":
-        controller = NoControl()
-    elif job["controller"] == "fixed":
-        controller = FixedRate(float(job["rate_veh_h"]))
-    elif job["controller"] == "pi" and model is not None:
-        controller = PIController(pi_gains_from_mfd(model.critical_accumulation_veh, scenario.control_cycle_s))
-    else:
-        raise ValueError(f"loading job: controller {job['controller']!r} (pi needs a calibration)")
+    controller = loading_controller(job)
     if job["mode"] == "macro":
         from macro.plant import MacroPlant
 

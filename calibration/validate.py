@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from calibration.loading import loading_episode, run_loading
-from macro.calibration_file import read_calibration, resolve_calibration
+from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs, run_loading
+from macro.calibration_file import load_region_model, read_calibration, resolve_calibration
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = ["validate", "validation_markdown"]
@@ -33,19 +33,14 @@ def validate(
     """TTS on the SUMO plant (``mode``) and the calibrated macro plant, per controller and seed."""
     calibration = str(resolve_calibration(calibration).resolve())
     doc = read_calibration(calibration)
-    jobs = [
-        {
-            "kind": "validation-run",
-            "mode": mode,
-            "scenario": scenario.to_dict(),
-            "seed": int(seed),
-            "controller": c,
-            "rate_veh_h": None,
-            "calibration": calibration,
-        }
-        for c in controllers
-        for seed in seeds
-    ]
+    setpoint = load_region_model(calibration, scenario).critical_accumulation_veh
+    plan = LoadingPlan(scales=(1.0,), seeds=tuple(seeds), fixed_rates_veh_h=(), heldout_seeds=(), mode=mode)
+    # the same jobs as the calibration's own loading runs at the scenario's demand: shared cache
+    by_controller = {"npc": loading_jobs(scenario, plan), "pi": pi_loading_jobs(scenario, plan, setpoint)}
+    unknown = sorted(set(controllers) - set(by_controller))
+    if unknown:
+        raise ValueError(f"validate: controllers {unknown} not supported; allowed: {sorted(by_controller)}")
+    jobs = [job for c in controllers for job in by_controller[c]]
     sumo = run_loading(scenario, None, jobs=jobs, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
     rows = []
     for job, record in sumo:
@@ -63,11 +58,19 @@ def validate(
     per_controller = {
         c: statistics.mean(abs(r["relative_error"]) for r in rows if r["controller"] == c) for c in controllers
     }
+    # the error of the mean TTS over the held-out seeds: what a deterministic fluid model predicts
+    mean_error = {
+        c: statistics.mean(r["macro_tts_h"] for r in rows if r["controller"] == c)
+        / statistics.mean(r[f"{mode}_tts_h"] for r in rows if r["controller"] == c)
+        - 1.0
+        for c in controllers
+    }
     fit = doc.get("fit", {})
     return {
         "mode": mode,
         "rows": rows,
         "mean_abs_relative_error": per_controller,
+        "relative_error_of_mean": mean_error,
         "critical_accumulation_veh": fit.get("critical_accumulation_veh"),
         "peak_production_accumulation_veh": fit.get("peak_production_accumulation_veh"),
     }
@@ -86,6 +89,11 @@ def validation_markdown(result: dict[str, Any]) -> str:
         )
     for c, e in result["mean_abs_relative_error"].items():
         lines.append(f"| {c} | mean abs | | | {100 * e:.1f}% |")
+    for c, e in result.get("relative_error_of_mean", {}).items():
+        rows = [r for r in result["rows"] if r["controller"] == c]
+        sumo = statistics.mean(r[f"{mode}_tts_h"] for r in rows)
+        macro = statistics.mean(r["macro_tts_h"] for r in rows)
+        lines.append(f"| {c} | mean TTS | {sumo:.0f} | {macro:.0f} | {100 * e:+.1f}% |")
     lines.append("")
     lines.append(
         f"critical accumulation of the calibration: {result['critical_accumulation_veh']:.0f} veh; "

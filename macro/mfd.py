@@ -10,7 +10,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -38,6 +38,8 @@ class MFD(Protocol):
 
     @property
     def capacity_veh_h(self) -> float: ...
+
+    def completion_scaled(self, factor: float) -> MFD: ...
 
     def to_dict(self) -> dict[str, Any]: ...
 
@@ -109,6 +111,11 @@ class CubicMFD:
             a1=self.a1 * g / s, a2=self.a2 * g / s**2, a3=self.a3 * g / s**3, floor_veh_h=self.floor_veh_h * g
         )
 
+    def completion_scaled(self, factor: float) -> CubicMFD:
+        """The same curve with G multiplied by ``factor`` (the critical accumulation stays)."""
+        _positive("completion factor", factor)
+        return self.scaled(1.0, factor)
+
     def to_dict(self) -> dict[str, Any]:
         return {"form": self.form, **asdict(self)}
 
@@ -172,6 +179,18 @@ class TrapezoidMFD:
             g = ops.maximum(g, ops.minimum(self.floor_veh_h, self.free_flow_slope_per_h * n))
         return g
 
+    def completion_scaled(self, factor: float) -> TrapezoidMFD:
+        """The same curve with G multiplied by ``factor`` (the critical accumulation stays)."""
+        _positive("completion factor", factor)
+        return replace(
+            self,
+            free_flow_slope_per_h=self.free_flow_slope_per_h * factor,
+            capacity=self.capacity * factor,
+            congested_slope_per_h=self.congested_slope_per_h * factor,
+            smoothing_veh_h=self.smoothing_veh_h * factor,
+            floor_veh_h=self.floor_veh_h * factor,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {"form": self.form, **asdict(self)}
 
@@ -228,6 +247,11 @@ class PiecewiseLinearMFD:
         for i in range(1, len(n_k)):
             g = g + (slopes[i] - slopes[i - 1]) * ramp(n - n_k[i])
         return ops.maximum(g, 0.0)
+
+    def completion_scaled(self, factor: float) -> PiecewiseLinearMFD:
+        """The same curve with G multiplied by ``factor`` (the critical accumulation stays)."""
+        _positive("completion factor", factor)
+        return replace(self, completion_knots_veh_h=tuple(g * factor for g in self.completion_knots_veh_h))
 
     def to_dict(self) -> dict[str, Any]:
         return {"form": self.form, **asdict(self)}

@@ -20,7 +20,13 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         scales=(0.7, 1.0, 1.2), seeds=(1, 2, 3), fixed_rates_veh_h=(100.0,), heldout_seeds=(3,), mode="macro"
     )
     result = calibrate(
-        s, plan, out=tmp_path / "cal.json", cache_dir=tmp_path / "cache", workers=2, figures_dir=tmp_path
+        s,
+        plan,
+        out=tmp_path / "cal.json",
+        cache_dir=tmp_path / "cache",
+        workers=2,
+        figures_dir=tmp_path,
+        receiving_evaluations=120,
     )
     truth = default_region_model()
     fit = result["fit"]
@@ -40,8 +46,12 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     assert all(e < 0.10 for e in validation["mean_abs_relative_error"].values()), validation
     # the cache holds every run: a rerun simulates nothing
     doc = json.loads((tmp_path / "cal.json").read_text())
-    assert len(doc["fit"]["loading_runs"]) == len(loading_jobs(s, plan))
-    again = calibrate(s, plan, out=tmp_path / "cal2.json", cache_dir=tmp_path / "cache", workers=2)
+    assert len(doc["fit"]["loading_runs"]) == len(loading_jobs(s, plan)) + len(plan.seeds)  # + the PI runs
+    # replaying its own runs, the receiving fit nearly reproduces them
+    assert doc["fit"]["receiving"]["loss"] < 0.01
+    again = calibrate(
+        s, plan, out=tmp_path / "cal2.json", cache_dir=tmp_path / "cache", workers=2, receiving_evaluations=40
+    )
     assert again["fit"]["critical_accumulation_veh"] == fit["critical_accumulation_veh"]
 
 

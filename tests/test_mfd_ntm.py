@@ -55,6 +55,12 @@ def test_mfd_forms_round_trip_and_shape(mfd):
     n_c = mfd.critical_accumulation_veh
     assert 0 < n_c < 4000
     assert mfd.capacity_veh_h == pytest.approx(g.max(), rel=0.02)
+    # the calibration's level factor scales G and keeps the shape
+    lower = mfd.completion_scaled(0.9)
+    np.testing.assert_allclose(lower.trip_completion_veh_h(n), 0.9 * g, rtol=1e-9, atol=1e-6)
+    assert lower.critical_accumulation_veh == pytest.approx(n_c)
+    with pytest.raises(ValueError, match="factor"):
+        mfd.completion_scaled(0.0)
 
 
 def test_bad_mfd_parameters():
