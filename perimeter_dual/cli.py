@@ -178,7 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_executor_options(sw)
     _add_scenario_options(sw)
 
-    tr = sub.add_parser("train", help="train PPO (stable-baselines3) on a plant; saves DIR/policy.zip")
+    tr = sub.add_parser(
+        "train",
+        help="train PPO (stable-baselines3) on a plant (macro: the calibrated model by default); saves DIR/policy.zip",
+    )
     tr.add_argument("--plant", choices=PLANTS, default="macro")
     tr.add_argument("--state", choices=("1d", "2d", "6d"), default="6d", help="state design of the study")
     tr.add_argument("--episodes", type=int, default=1200, help="training episodes in total (default: the study's 1200)")
@@ -266,11 +269,15 @@ def _dispatch(args: argparse.Namespace) -> int:
         plants = args.plants or available_plants(profile)
         options = _controller_options(args)
         controllers = args.controllers or ["npc", "fixed", "pi", "bang-bang", "mpc", "ppo"]
+        calibration = _calibration_from(args, scenario)
         if "ppo" in controllers and "ppo" not in options:
             print(
-                f"training PPO (6D) on macro, {profile.ppo_episodes} episodes, into {args.out / 'ppo'}", file=sys.stderr
+                f"training PPO (6D) on macro ({calibration or 'placeholder model'}), {profile.ppo_episodes} episodes, "
+                f"into {args.out / 'ppo'}",
+                file=sys.stderr,
             )
-            options["ppo"] = {"policy": str(ensure_ppo_policy(args.out, scenario, profile.ppo_episodes))}
+            policy = ensure_ppo_policy(args.out, scenario, profile.ppo_episodes, calibration)
+            options["ppo"] = {"policy": str(policy)}
         result = compare(
             args.out,
             scenario=scenario,
@@ -278,7 +285,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             controllers=controllers,
             profile=profile,
             workers=args.workers,
-            calibration=_calibration_from(args, scenario),
+            calibration=calibration,
             controller_options=options,
             executor=args.executor,
             address=args.address,
@@ -366,6 +373,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "train":
         from perimeter_dual.rl.training import train
 
+        scenario = _scenario_from(args)
         if args.episodes < 1:
             raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
         if args.init is not None and not args.init.is_file():
@@ -374,12 +382,13 @@ def _dispatch(args: argparse.Namespace) -> int:
             out_dir=args.out,
             plant=args.plant,
             state=args.state,
-            scenario=_scenario_from(args),
+            scenario=scenario,
             episodes=args.episodes,
             init_policy=args.init,
             seed=args.seed,
             gamma=args.gamma,
             progress_bar=not args.no_progress,
+            calibration=_calibration_from(args, scenario) if args.plant == "macro" else None,
         )
         print(
             f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "

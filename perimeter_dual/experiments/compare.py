@@ -52,8 +52,9 @@ def available_plants(profile: Profile | None = None) -> list[str]:
     return plants
 
 
-def ensure_ppo_policy(out_dir: str | Path, scenario: Scenario, episodes: int) -> Path:
-    """A PPO (6D) policy trained on the macro plant under ``out_dir/ppo`` (resumed if interrupted)."""
+def ensure_ppo_policy(out_dir: str | Path, scenario: Scenario, episodes: int, calibration: str | None = None) -> Path:
+    """A PPO (6D) policy trained on the macro plant (with ``calibration``; None: the placeholder
+    model) under ``out_dir/ppo`` (resumed if interrupted)."""
     from perimeter_dual.rl.training import train
 
     folder = Path(out_dir) / "ppo"
@@ -61,7 +62,9 @@ def ensure_ppo_policy(out_dir: str | Path, scenario: Scenario, episodes: int) ->
     done_marker = folder / "trained.json"
     if policy.is_file() and done_marker.is_file():
         return policy
-    result = train(out_dir=folder, plant="macro", state="6d", scenario=scenario, episodes=episodes)
+    result = train(
+        out_dir=folder, plant="macro", state="6d", scenario=scenario, episodes=episodes, calibration=calibration
+    )
     atomic_write_json(done_marker, {"episodes": result.episodes, "wall_s_total": result.wall_s_total})
     return result.policy_path
 

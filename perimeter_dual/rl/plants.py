@@ -8,6 +8,8 @@ macro model. ``PLANTS`` names the plants ``train`` and the CLI accept.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 
@@ -24,6 +26,7 @@ __all__ = [
     "make_macro_env",
     "make_micro_env",
     "plant_factory",
+    "region_model_from",
     "register_envs",
 ]
 
@@ -32,15 +35,26 @@ MICRO_ENV_ID = "perimeter_dual/Micro-v0"
 PLANTS: tuple[str, ...] = ("macro", "micro")
 
 
-def plant_factory(plant: str, scenario: Scenario) -> Callable[[], Plant]:
-    """A function that builds a fresh plant ("macro": MacroPlant with the default region model;
-    "micro": MicroPlant in mode "micro") for ``scenario``; the plant packages load on first call."""
+def region_model_from(calibration: str | Path | None, scenario: Scenario) -> Any:
+    """The macro plant's region model: from a calibration file (checked against ``scenario``), or
+    None for the package's placeholder model."""
+    if calibration is None:
+        return None
+    from macro.calibration_file import load_region_model, resolve_calibration
+
+    return load_region_model(resolve_calibration(calibration), scenario)
+
+
+def plant_factory(plant: str, scenario: Scenario, region_model: Any = None) -> Callable[[], Plant]:
+    """A function that builds a fresh plant ("macro": MacroPlant with ``region_model``, a
+    :class:`macro.ntm.RegionModel`, or the placeholder when None; "micro": MicroPlant in mode
+    "micro") for ``scenario``; the plant packages load on first call."""
     if plant == "macro":
 
         def build_macro() -> Plant:
             from macro.plant import MacroPlant
 
-            return MacroPlant(scenario)
+            return MacroPlant(scenario, region_model)
 
         return build_macro
     if plant == "micro":
@@ -54,13 +68,14 @@ def plant_factory(plant: str, scenario: Scenario) -> Callable[[], Plant]:
     raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
 
 
-def batch_macro_plant_factory(scenario: Scenario) -> Callable[[], BatchPlant]:
-    """A function that builds an empty :class:`macro.plant.BatchMacroPlant` for ``scenario``."""
+def batch_macro_plant_factory(scenario: Scenario, region_model: Any = None) -> Callable[[], BatchPlant]:
+    """A function that builds an empty :class:`macro.plant.BatchMacroPlant` for ``scenario``
+    (with ``region_model``, or the placeholder when None)."""
 
     def build() -> BatchPlant:
         from macro.plant import BatchMacroPlant
 
-        return BatchMacroPlant(scenario)
+        return BatchMacroPlant(scenario, region_model)
 
     return build
 
@@ -71,10 +86,15 @@ def make_macro_env(
     state: str = "6d",
     replication_seeds: Sequence[int] | None = None,
     render_mode: str | None = None,
+    calibration: str | Path | None = None,
 ) -> PerimeterEnv:
-    """Entry point of ``perimeter_dual/Macro-v0``: the env over the macro plant."""
+    """Entry point of ``perimeter_dual/Macro-v0``: the env over the macro plant (``calibration``:
+    a calibration file or "shipped"; None: the placeholder model)."""
     return PerimeterEnv(
-        plant_factory("macro", scenario), state=state, replication_seeds=replication_seeds, render_mode=render_mode
+        plant_factory("macro", scenario, region_model_from(calibration, scenario)),
+        state=state,
+        replication_seeds=replication_seeds,
+        render_mode=render_mode,
     )
 
 

@@ -36,6 +36,7 @@ micro: libsumo runs one simulation per process); ``"serial"`` runs them in this 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import time
@@ -56,7 +57,7 @@ from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.versions import versions
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.env import PerimeterEnv, validate_replication_seeds
-from perimeter_dual.rl.plants import PLANTS, batch_macro_plant_factory, plant_factory
+from perimeter_dual.rl.plants import PLANTS, batch_macro_plant_factory, plant_factory, region_model_from
 from perimeter_dual.rl.policy_io import (
     ObservationNormaliser,
     PolicyMetadata,
@@ -105,13 +106,16 @@ class TrainResult:
     evaluations: list[dict[str, Any]] = field(default_factory=list)
 
 
-def batch_tts_h(controller: PPOController, scenario: Scenario, seeds: Sequence[int]) -> np.ndarray:
-    """TTS [h] per replication seed of one deterministic run of ``controller`` on the batched macro plant.
+def batch_tts_h(
+    controller: PPOController, scenario: Scenario, seeds: Sequence[int], region_model: Any = None
+) -> np.ndarray:
+    """TTS [h] per replication seed of one deterministic run of ``controller`` on the batched macro plant
+    (with ``region_model``, or the placeholder when None).
 
     All seeds run in one batch; an episode that ends early is stepped on, empty (its TTS stays
     within 0.5 veh x the remaining cycles of the exact value), until every episode is over.
     """
-    plant = batch_macro_plant_factory(scenario)()
+    plant = batch_macro_plant_factory(scenario, region_model)()
     observation = plant.reset([int(s) for s in seeds])
     controller.reset(scenario)
     for _ in range(scenario.n_control_cycles):
@@ -163,6 +167,7 @@ class _TrainingCallback(BaseCallback):
         training: dict[str, Any],
         evaluations: list[dict[str, Any]],
         progress_bar: bool,
+        region_model: Any = None,
     ):
         super().__init__(verbose=0)
         self.out_dir = out_dir
@@ -178,6 +183,7 @@ class _TrainingCallback(BaseCallback):
         self.training = training
         self.evaluations = evaluations
         self.progress_bar = progress_bar
+        self.region_model = region_model
         self.updates_this_call = 0
         self._rollouts = 0
         self.start = time.perf_counter()
@@ -219,7 +225,7 @@ class _TrainingCallback(BaseCallback):
             min_rate_veh_h=self.scenario.min_rate_veh_h,
             max_rate_veh_h=self.scenario.max_rate_veh_h,
         )
-        tts = batch_tts_h(controller, self.scenario, self.eval_seeds)
+        tts = batch_tts_h(controller, self.scenario, self.eval_seeds, self.region_model)
         record = {
             "wall_s_total": self.wall_s_total,
             "episodes": self.episodes_done,
@@ -284,12 +290,13 @@ def _make_venv(
     training_seeds: tuple[int, ...] | None,
     seed: int,
     scales: ObservationScales,
+    region_model: Any = None,
 ) -> VecEnv:
     if vectorisation == "batch":
         if plant != "macro":
             raise ValueError(f"vectorisation 'batch' needs a batch plant: only 'macro' has one; got plant {plant!r}")
         batch = BatchPlantVecEnv(
-            batch_macro_plant_factory(scenario),
+            batch_macro_plant_factory(scenario, region_model),
             n_envs,
             state=state,
             replication_seeds=training_seeds,
@@ -298,7 +305,14 @@ def _make_venv(
         )
         return VecMonitor(batch)
     env_fns = [
-        _EnvFactory(factory_plant=plant, scenario=scenario, state=state, training_seeds=training_seeds, scales=scales)
+        _EnvFactory(
+            factory_plant=plant,
+            scenario=scenario,
+            state=state,
+            training_seeds=training_seeds,
+            scales=scales,
+            region_model=region_model,
+        )
         for _ in range(n_envs)
     ]
     if vectorisation == "subprocess":
@@ -315,15 +329,24 @@ class _EnvFactory:
     state: str
     training_seeds: tuple[int, ...] | None
     scales: ObservationScales
+    region_model: Any = None
 
     def __call__(self) -> Monitor:
         env = PerimeterEnv(
-            plant_factory(self.factory_plant, self.scenario),
+            plant_factory(self.factory_plant, self.scenario, self.region_model),
             state=self.state,
             replication_seeds=self.training_seeds,
             scales=self.scales,
         )
         return Monitor(env, info_keywords=("tts_h",))
+
+
+def _region_model_fingerprint(region_model: Any) -> str | None:
+    """A short hash of the region model's parameters (None: the placeholder model)."""
+    if region_model is None:
+        return None
+    text = json.dumps(region_model.to_dict(), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _check_positive_int(name: str, value: int) -> None:
@@ -359,6 +382,7 @@ def train(
     tensorboard: bool = True,
     progress_bar: bool = True,
     torch_threads: int | None = 1,
+    calibration: str | Path | None = None,
 ) -> TrainResult:
     """Train a PPO policy on ``plant`` and save it as ``out_dir/policy.zip`` (see the module docstring).
 
@@ -376,7 +400,8 @@ def train(
     ``out_dir/checkpoint.zip`` when it exists. ``eval_seeds`` / ``eval_every_updates``:
     deterministic evaluation on the batched macro plant during training (macro only; it
     only observes, no model selection). ``torch_threads``: torch's thread count for the run
-    (None leaves it as it is).
+    (None leaves it as it is). ``calibration``: the macro plant's calibration file (or
+    "shipped"); None trains on the placeholder model. The micro plant ignores it.
     """
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
@@ -415,6 +440,7 @@ def train(
         _check_positive_int("torch_threads", torch_threads)
         torch.set_num_threads(torch_threads)
 
+    region_model = region_model_from(calibration, scenario) if plant == "macro" else None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
@@ -450,6 +476,8 @@ def train(
         "seed": seed,
         "init_policy": None if init_policy is None else str(init_policy),
         "vectorisation": vectorisation,
+        "calibration": None if calibration is None else str(calibration),
+        "region_model_fingerprint": _region_model_fingerprint(region_model),
         "versions": versions(),
     }
 
@@ -463,6 +491,7 @@ def train(
             training_seeds=seeds_pool,
             seed=seed,
             scales=scales,
+            region_model=region_model,
         ),
         norm_obs=True,
         norm_reward=True,
@@ -474,8 +503,15 @@ def train(
     if resumed:
         metadata = read_metadata(checkpoint)
         saved = {**metadata.training["checkpoint"], "training": metadata.training}
-        for key in ("plant", "state", "scenario_fingerprint", "n_envs", "rollout_cycles_per_env"):
-            if saved["training"][key] != training[key]:
+        for key in (
+            "plant",
+            "state",
+            "scenario_fingerprint",
+            "n_envs",
+            "rollout_cycles_per_env",
+            "region_model_fingerprint",
+        ):
+            if saved["training"].get(key) != training[key]:
                 raise ValueError(
                     f"cannot resume {checkpoint}: it was trained with {key}={saved['training'][key]!r}, "
                     f"this call asks for {training[key]!r} (use another out_dir or resume=False)"
@@ -544,6 +580,7 @@ def train(
         training=training,
         evaluations=evaluations,
         progress_bar=progress_bar,
+        region_model=region_model,
     )
     start = time.perf_counter()
     if episodes_done < episodes:
@@ -591,11 +628,14 @@ def fine_tune(
     resume: bool = True,
     progress_bar: bool = True,
     torch_threads: int | None = 1,
+    episodes_per_batch: int = 25,
+    calibration: str | Path | None = None,
 ) -> TrainResult:
     """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant``.
 
     The state design and the normaliser statistics come from ``init_policy``; the other
-    hyperparameters are the study's defaults of :func:`train`.
+    hyperparameters are the study's defaults of :func:`train`. A small micro budget calls for
+    smaller batches (``episodes_per_batch``) so it makes more than one update.
     """
     metadata = read_metadata(init_policy)
     return train(
@@ -612,4 +652,6 @@ def fine_tune(
         resume=resume,
         progress_bar=progress_bar,
         torch_threads=torch_threads,
+        episodes_per_batch=episodes_per_batch,
+        calibration=calibration,
     )
