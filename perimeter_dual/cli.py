@@ -119,6 +119,7 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from perimeter_dual.experiments.compare import STATE_DESIGNS
     from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
 
     parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
@@ -143,7 +144,18 @@ def build_parser() -> argparse.ArgumentParser:
         choices=CONTROLLERS,
         nargs="+",
         default=None,
-        help="default: all; ppo uses --policy, or trains a policy on macro first (resumable)",
+        help="default: all; ppo uses --policy (a 6D policy), or trains a 6D policy on macro first (resumable)",
+    )
+    cmp_.add_argument(
+        "--state-designs",
+        choices=STATE_DESIGNS,
+        nargs="*",
+        default=None,
+        help=(
+            "PPO state designs of Table I, each a policy trained on macro with the profile's budget into OUT/ppo "
+            "(6D), OUT/ppo-1d, OUT/ppo-2d and run on the profile's state-design plants (default: the profile's; "
+            "quick: 1d 6d on macro, full: 1d 2d 6d on macro and micro); the option alone: no Table I"
+        ),
     )
     _add_controller_options(cmp_)
     _add_executor_options(cmp_)
@@ -233,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _dispatch(args: argparse.Namespace) -> int:
     from perimeter_dual.core.store import ResultStore
-    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, ensure_ppo_policy, write_report
+    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, write_report
     from perimeter_dual.experiments.executor import run_specs
     from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS, RunSpec
 
@@ -269,15 +281,6 @@ def _dispatch(args: argparse.Namespace) -> int:
         plants = args.plants or available_plants(profile)
         options = _controller_options(args)
         controllers = args.controllers or ["npc", "fixed", "pi", "bang-bang", "mpc", "ppo"]
-        calibration = _calibration_from(args, scenario)
-        if "ppo" in controllers and "ppo" not in options:
-            print(
-                f"training PPO (6D) on macro ({calibration or 'placeholder model'}), {profile.ppo_episodes} episodes, "
-                f"into {args.out / 'ppo'}",
-                file=sys.stderr,
-            )
-            policy = ensure_ppo_policy(args.out, scenario, profile.ppo_episodes, calibration)
-            options["ppo"] = {"policy": str(policy)}
         result = compare(
             args.out,
             scenario=scenario,
@@ -285,10 +288,11 @@ def _dispatch(args: argparse.Namespace) -> int:
             controllers=controllers,
             profile=profile,
             workers=args.workers,
-            calibration=calibration,
+            calibration=_calibration_from(args, scenario),
             controller_options=options,
             executor=args.executor,
             address=args.address,
+            state_designs=args.state_designs,
         )
         print(result["summary"])
         print(f"tables and figures in {args.out}", file=sys.stderr)

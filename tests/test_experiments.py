@@ -1,16 +1,19 @@
 from __future__ import annotations
 
+import csv
 import json
 import math
+import statistics
 
 import pytest
 
 from perimeter_dual.cli import main
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.store import ResultStore
-from perimeter_dual.experiments.compare import PROFILES, compare
+from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, Profile, compare
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec, build_controller
+from perimeter_dual.experiments.tables import controller_label, group_tts
 
 SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
 
@@ -111,6 +114,92 @@ def test_compare_writes_tables_and_figures(tmp_path):
     assert main(["report", str(tmp_path)]) == 0
 
 
+def test_compare_table_i_state_designs(tmp_path):
+    """Table I: a policy per state design (tiny budget), distinct stored runs, a rerun runs nothing."""
+    profile = Profile("test", macro_seeds=(1, 2), sumo_seeds=(), ppo_episodes=25, state_designs=("1d", "6d"))
+    kwargs = {"scenario": SMALL, "plants": ["macro"], "controllers": ["npc", "ppo"], "profile": profile}
+    first = compare(tmp_path, **kwargs)
+    assert first["trained"] == ["1d", "6d"]
+    assert first["policies"] == {
+        "1d": str(tmp_path / "ppo-1d" / "policy.zip"),
+        "6d": str(tmp_path / "ppo" / "policy.zip"),
+    }
+    # npc, 1D and 6D on two seeds: Table II's "ppo" runs are the 6D design's, stored once
+    stored = ResultStore(tmp_path / "store").records()
+    assert first["simulated"] == len(stored) == 6
+    assert sorted((controller_label(r), r.get("state_design"), r["seed"]) for r in stored) == [
+        ("npc", None, 1),
+        ("npc", None, 2),
+        ("ppo", "6d", 1),
+        ("ppo", "6d", 2),
+        ("ppo-1d", "1d", 1),
+        ("ppo-1d", "1d", 2),
+    ]
+    assert {r["controller_options"]["policy"] for r in stored if r["controller"] == "ppo"} == set(
+        first["policies"].values()
+    )
+    with open(tmp_path / "tables" / "state_designs_macro.csv", newline="") as fh:
+        header, *rows = list(csv.reader(fh))
+    assert header == ["state design", "1", "2", "mean TTS [h]", "std [h]", "vs NPC [%]"]
+    assert [row[0] for row in rows] == ["1d", "6d"]
+    by = group_tts(stored)
+    for row, label in zip(rows, ("ppo-1d", "ppo")):
+        tts = by[("macro", label)]
+        assert row[1:4] == [f"{tts[1]:.0f}", f"{tts[2]:.0f}", f"{statistics.mean(tts.values()):.0f}"]
+        assert row[4] == f"{statistics.stdev(tts.values()):.0f}"
+        npc = statistics.mean(by[("macro", "npc")].values())
+        assert row[5] == f"{100 * (1 - statistics.mean(tts.values()) / npc):.1f}"
+    assert "Table I: PPO state designs" in first["summary"] and "| 1d |" in first["summary"]
+    assert "| ppo |" in (tmp_path / "tables" / "tts_macro.md").read_text()  # Table II: the 6D policy only
+    assert "ppo-1d" not in (tmp_path / "tables" / "tts_macro.md").read_text()
+
+    table = (tmp_path / "tables" / "state_designs_macro.md").read_text()
+    second = compare(tmp_path, **kwargs)
+    assert second["simulated"] == 0 and second["trained"] == []
+    assert (tmp_path / "tables" / "state_designs_macro.md").read_text() == table
+    # `perimeter-dual report` regenerates Table I from the store (older records: the state from controller_info)
+    (tmp_path / "tables" / "state_designs_macro.md").unlink()
+    assert main(["report", str(tmp_path)]) == 0
+    assert (tmp_path / "tables" / "state_designs_macro.md").read_text() == table
+    old = {k: v for k, v in stored[-1].items() if k != "state_design"}
+    assert controller_label(old) == controller_label(stored[-1])
+
+    # a finished policy of another budget is not reused silently; a 1D policy is not Table II's "ppo"
+    with pytest.raises(ValueError, match="episodes_budget=25"):
+        compare(tmp_path, **{**kwargs, "profile": Profile("test", (1, 2), (), ppo_episodes=50, state_designs=("1d",))})
+    with pytest.raises(ValueError, match="has state design '1d'"):
+        compare(
+            tmp_path / "other",
+            **{**kwargs, "profile": Profile("test", (1,), ())},
+            controller_options={"ppo": {"policy": first["policies"]["1d"]}},
+        )
+
+
+def test_state_design_fields_are_checked():
+    from perimeter_dual.rl.spaces import STATE_DESIGNS as RL_STATE_DESIGNS
+
+    assert STATE_DESIGNS == RL_STATE_DESIGNS
+    assert PROFILES["quick"].state_designs == ("1d", "6d") and PROFILES["quick"].state_design_plants == ("macro",)
+    assert PROFILES["full"].state_designs == ("1d", "2d", "6d")
+    with pytest.raises(ValueError, match=r"Profile.state_designs: unknown state design '3d'"):
+        Profile("x", (1,), (), state_designs=("1d", "3d"))
+    with pytest.raises(ValueError, match=r"Profile.state_designs must be a sequence"):
+        Profile("x", (1,), (), state_designs="6d")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"Profile.state_design_plants: unknown plant 'aimsun'"):
+        Profile("x", (1,), (), state_design_plants=("aimsun",))
+    with pytest.raises(ValueError, match=r"Profile.ppo_episodes must be an integer >= 1"):
+        Profile("x", (1,), (), ppo_episodes=0)
+    with pytest.raises(ValueError, match=r"^state_designs: unknown state design '4d'"):
+        compare(
+            "unused",
+            scenario=SMALL,
+            plants=["macro"],
+            controllers=["npc"],
+            profile=Profile("x", (1,), ()),
+            state_designs=["4d"],
+        )
+
+
 def test_cli_evaluate_json(capsys):
     code = main(["evaluate", "--plant", "macro", "--controller", "npc", "pi", "--seeds", "1", "--json"])
     assert code == 0
@@ -128,6 +217,7 @@ def test_cli_evaluate_json(capsys):
         (["evaluate", "--demand-scale", "-2"], "--demand-scale must be a finite number > 0"),
         (["evaluate", "--seeds", "x"], "seed must be a non-negative integer"),
         (["evaluate", "--workers", "0"], "--workers must be an integer >= 1"),
+        (["compare", "--state-designs", "3d"], "--state-designs: invalid choice: '3d'"),
     ],
 )
 def test_cli_bad_arguments_name_the_option(argv, needle, capsys):

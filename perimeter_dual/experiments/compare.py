@@ -3,20 +3,54 @@
 from __future__ import annotations
 
 import importlib.util
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.store import ResultStore, atomic_write_json
+from perimeter_dual.core.store import ResultStore, atomic_write_json, run_key
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import print_progress, run_specs
-from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.factory import PLANTS, RunSpec
 from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_tts_per_seed
-from perimeter_dual.experiments.tables import fidelity_table, inside_outside_table, to_csv, to_markdown, tts_table
+from perimeter_dual.experiments.tables import (
+    STUDY_STATE_DESIGN,
+    controller_label,
+    fidelity_table,
+    group_state_designs,
+    inside_outside_table,
+    state_design_table,
+    to_csv,
+    to_markdown,
+    tts_table,
+)
 
-__all__ = ["PROFILES", "Profile", "available_plants", "compare", "write_report"]
+__all__ = [
+    "PROFILES",
+    "STATE_DESIGNS",
+    "Profile",
+    "available_plants",
+    "compare",
+    "ensure_ppo_policy",
+    "ppo_folder",
+    "write_report",
+]
+
+#: PPO's state designs (Table I), as in :data:`perimeter_dual.rl.spaces.STATE_DESIGNS`; named
+#: here so that reading a profile does not import torch.
+STATE_DESIGNS: tuple[str, ...] = ("1d", "2d", "6d")
+
+
+def _check_state_designs(field_name: str, designs: Sequence[str]) -> None:
+    if isinstance(designs, str):
+        raise ValueError(f"{field_name} must be a sequence of state designs, e.g. ('1d', '6d'); got {designs!r}")
+    for design in designs:
+        if design not in STATE_DESIGNS:
+            raise ValueError(f"{field_name}: unknown state design {design!r}; allowed: {', '.join(STATE_DESIGNS)}")
+    if len(set(designs)) != len(designs):
+        raise ValueError(f"{field_name}: a state design is named twice; got {tuple(designs)!r}")
 
 
 @dataclass(frozen=True)
@@ -25,7 +59,10 @@ class Profile:
 
     ``macro_seeds`` / ``sumo_seeds``: replication seeds on the macro plant and on each SUMO
     plant; ``sumo_plants``: the SUMO fidelity levels run; ``ppo_episodes``: the training
-    budget of the PPO policy trained on macro when no policy is given.
+    budget of every PPO policy trained on macro (the 6D one of Table II when no policy is
+    given, and one per state design). ``state_designs``: the PPO state designs of Table I
+    (each a policy trained on macro with that budget; empty: no Table I);
+    ``state_design_plants``: the plants their runs go on (those of the comparison's plants).
     """
 
     name: str
@@ -33,14 +70,41 @@ class Profile:
     sumo_seeds: tuple[int, ...]
     sumo_plants: tuple[str, ...] = ("meso", "micro")
     ppo_episodes: int = 1200
+    state_designs: tuple[str, ...] = ()
+    state_design_plants: tuple[str, ...] = ("macro",)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.ppo_episodes, bool) or not isinstance(self.ppo_episodes, int) or self.ppo_episodes < 1:
+            raise ValueError(f"Profile.ppo_episodes must be an integer >= 1; got {self.ppo_episodes!r}")
+        _check_state_designs("Profile.state_designs", self.state_designs)
+        if isinstance(self.state_design_plants, str):
+            raise ValueError(
+                f"Profile.state_design_plants must be a sequence of plants; got {self.state_design_plants!r}"
+            )
+        for plant in self.state_design_plants:
+            if plant not in PLANTS:
+                raise ValueError(f"Profile.state_design_plants: unknown plant {plant!r}; allowed: {', '.join(PLANTS)}")
 
 
 PROFILES = {
-    # micro, not meso: at the default demand meso barely congests and no control wins there
+    # micro, not meso: at the default demand meso barely congests and no control wins there.
+    # Table I on macro only: two more macro trainings keep the quick compare cheap.
     "quick": Profile(
-        "quick", macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3), sumo_plants=("micro",), ppo_episodes=600
+        "quick",
+        macro_seeds=tuple(range(1, 11)),
+        sumo_seeds=(1, 2, 3),
+        sumo_plants=("micro",),
+        ppo_episodes=600,
+        state_designs=("1d", "6d"),
+        state_design_plants=("macro",),
     ),
-    "full": Profile("full", macro_seeds=tuple(range(1, 11)), sumo_seeds=tuple(range(1, 11))),
+    "full": Profile(
+        "full",
+        macro_seeds=tuple(range(1, 11)),
+        sumo_seeds=tuple(range(1, 11)),
+        state_designs=STATE_DESIGNS,
+        state_design_plants=("macro", "micro"),
+    ),
 }
 
 
@@ -52,21 +116,82 @@ def available_plants(profile: Profile | None = None) -> list[str]:
     return plants
 
 
-def ensure_ppo_policy(out_dir: str | Path, scenario: Scenario, episodes: int, calibration: str | None = None) -> Path:
-    """A PPO (6D) policy trained on the macro plant (with ``calibration``; None: the placeholder
-    model) under ``out_dir/ppo`` (resumed if interrupted)."""
+def ppo_folder(out_dir: str | Path, state: str = STUDY_STATE_DESIGN) -> Path:
+    """Where a comparison keeps its PPO policy of ``state``: ``out_dir/ppo`` (6D), ``out_dir/ppo-1d`` or
+    ``out_dir/ppo-2d``."""
+    _check_state_designs("state", (state,))
+    return Path(out_dir) / ("ppo" if state == STUDY_STATE_DESIGN else f"ppo-{state}")
+
+
+def _policy_done(folder: Path) -> bool:
+    return (folder / "policy.zip").is_file() and (folder / "trained.json").is_file()
+
+
+def ensure_ppo_policy(
+    out_dir: str | Path,
+    scenario: Scenario,
+    episodes: int,
+    calibration: str | None = None,
+    *,
+    state: str = STUDY_STATE_DESIGN,
+) -> Path:
+    """A PPO policy of state design ``state`` trained on the macro plant (with ``calibration``;
+    None: the placeholder model) under :func:`ppo_folder` (resumed if interrupted).
+
+    A finished policy is reused only when it was trained for this scenario, state design,
+    budget and calibration; otherwise a ValueError names what differs (the comparison's
+    stored runs are keyed by the policy's path, so a silently different policy would mix).
+    """
+    from perimeter_dual.rl.policy_io import read_metadata
     from perimeter_dual.rl.training import train
 
-    folder = Path(out_dir) / "ppo"
+    folder = ppo_folder(out_dir, state)
     policy = folder / "policy.zip"
-    done_marker = folder / "trained.json"
-    if policy.is_file() and done_marker.is_file():
+    if _policy_done(folder):
+        training = read_metadata(policy).training
+        wanted = {
+            "plant": "macro",
+            "state": state,
+            "scenario_fingerprint": scenario.fingerprint(),
+            "episodes_budget": episodes,
+            "calibration": None if calibration is None else str(calibration),
+        }
+        for key, value in wanted.items():
+            if training.get(key) != value:
+                raise ValueError(
+                    f"{policy} was trained with {key}={training.get(key)!r}; this comparison asks for {value!r} "
+                    f"(use another output folder, or delete {folder} to train it again)"
+                )
         return policy
-    result = train(
-        out_dir=folder, plant="macro", state="6d", scenario=scenario, episodes=episodes, calibration=calibration
+    print(
+        f"training PPO ({state.upper()}) on macro ({calibration or 'placeholder model'}), {episodes} episodes, "
+        f"into {folder}",
+        file=sys.stderr,
+        flush=True,
     )
-    atomic_write_json(done_marker, {"episodes": result.episodes, "wall_s_total": result.wall_s_total})
-    return result.policy_path
+    result = train(
+        out_dir=folder, plant="macro", state=state, scenario=scenario, episodes=episodes, calibration=calibration
+    )
+    atomic_write_json(
+        folder / "trained.json",
+        {"state": state, "episodes": result.episodes, "episodes_budget": episodes, "wall_s_total": result.wall_s_total},
+    )
+    return policy
+
+
+def _given_policy_state(options: dict[str, Any]) -> None:
+    """A given PPO policy is Table II's "ppo": it must be a 6D one."""
+    path = options.get("policy")
+    if path is None or not Path(path).is_file():
+        return  # the factory reports a missing policy
+    from perimeter_dual.rl.policy_io import read_metadata
+
+    state = read_metadata(path).state
+    if state != STUDY_STATE_DESIGN:
+        raise ValueError(
+            f"--policy {path} (controller_options['ppo']['policy']) has state design {state!r}: the comparison's "
+            f"'ppo' is the study's {STUDY_STATE_DESIGN.upper()} policy (the other designs are trained for Table I)"
+        )
 
 
 def compare(
@@ -81,51 +206,133 @@ def compare(
     controller_options: dict[str, dict[str, Any]] | None = None,
     executor: str = "local",
     address: str | None = None,
+    state_designs: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the comparison into ``out_dir`` and write its tables and figures."""
+    """Run (or resume) the comparison into ``out_dir`` and write its tables and figures.
+
+    PPO: the "ppo" controller runs ``controller_options["ppo"]["policy"]`` (a 6D policy) or,
+    when none is given, a 6D policy trained on macro into ``out_dir/ppo``. Table I: for each of
+    ``state_designs`` (None: the profile's) a policy trained on macro into
+    :func:`ppo_folder` (the 6D one is the "ppo" policy), run as controller "ppo" on the
+    comparison's plants that are in ``profile.state_design_plants``. Every policy is trained
+    with the profile's budget and with ``calibration``. Each run is stored under its full
+    configuration (the policy's path included), so a rerun only runs what is missing.
+
+    Returns the summary, the files written, the records, ``policies`` ({state design: path}),
+    ``trained`` (the designs trained or resumed by this call) and ``simulated`` (episodes
+    run by this call).
+    """
     out = Path(out_dir)
     store = ResultStore(out / "store")
-    options = controller_options or {}
-    specs = [
-        RunSpec(
-            plant=p,
-            controller=c,
+    options = {c: dict(v) for c, v in (controller_options or {}).items()}
+    designs = tuple(profile.state_designs if state_designs is None else state_designs)
+    _check_state_designs("state_designs", designs)
+    design_plants = [p for p in plants if p in profile.state_design_plants] if designs else []
+    if not design_plants:
+        designs = ()
+
+    if "ppo" in options:
+        _given_policy_state(options["ppo"])
+    needed = list(designs)
+    if "ppo" in controllers and STUDY_STATE_DESIGN not in needed:
+        needed.append(STUDY_STATE_DESIGN)
+    policies: dict[str, str] = {}
+    trained: list[str] = []
+    for design in needed:
+        if design == STUDY_STATE_DESIGN and "ppo" in options and "policy" in options["ppo"]:
+            policies[design] = str(options["ppo"]["policy"])
+            continue
+        if not _policy_done(ppo_folder(out, design)):
+            trained.append(design)
+        policies[design] = str(ensure_ppo_policy(out, scenario, profile.ppo_episodes, calibration, state=design))
+    if STUDY_STATE_DESIGN in policies:
+        options["ppo"] = {**options.get("ppo", {}), "policy": policies[STUDY_STATE_DESIGN]}
+
+    def seeds_of(plant: str) -> tuple[int, ...]:
+        return profile.macro_seeds if plant == "macro" else profile.sumo_seeds
+
+    def spec(plant: str, controller: str, seed: int, controller_opts: dict[str, Any]) -> RunSpec:
+        return RunSpec(
+            plant=plant,
+            controller=controller,
             seed=seed,
             scenario=scenario.to_dict(),
             calibration=calibration,
-            controller_options=dict(options.get(c, {})),
+            controller_options=dict(controller_opts),
         )
-        for p in plants
-        for c in controllers
-        for seed in (profile.macro_seeds if p == "macro" else profile.sumo_seeds)
+
+    specs = [spec(p, c, seed, options.get(c, {})) for p in plants for c in controllers for seed in seeds_of(p)]
+    specs += [
+        spec(p, "ppo", seed, {"policy": policies[d]}) for p in design_plants for d in designs for seed in seeds_of(p)
     ]
-    records = run_specs(specs, workers=workers, store=store, on_done=print_progress, executor=executor, address=address)
-    return write_report(out, records, plants=plants, controllers=controllers, profile=profile.name)
+    # The 6D design's runs are Table II's "ppo" runs when both are asked for: run them once.
+    specs = list({run_key(s.to_dict()): s for s in specs}.values())
+    simulated = 0
+
+    def progress(s: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+        nonlocal simulated
+        simulated += 1
+        print_progress(s, record, done, total)
+
+    records = run_specs(specs, workers=workers, store=store, on_done=progress, executor=executor, address=address)
+    result = write_report(
+        out,
+        records,
+        plants=plants,
+        controllers=controllers,
+        profile=profile.name,
+        state_designs=designs or STATE_DESIGNS,
+    )
+    return {**result, "policies": policies, "trained": trained, "simulated": simulated}
 
 
 def write_report(
-    out: Path, records: Sequence[dict[str, Any]], *, plants: Sequence[str], controllers: Sequence[str], profile: str
+    out: Path,
+    records: Sequence[dict[str, Any]],
+    *,
+    plants: Sequence[str],
+    controllers: Sequence[str],
+    profile: str,
+    state_designs: Sequence[str] = STATE_DESIGNS,
 ) -> dict[str, Any]:
-    """Write tables (Markdown, CSV), figures and a summary for the given records."""
+    """Write tables (Markdown, CSV), figures and a summary for the given records.
+
+    Per plant: Table II (``tts_<plant>``), Table I (``state_designs_<plant>``, the PPO state
+    designs among ``state_designs``; written where the records hold PPO runs of at least two
+    of them), Table III (``inside_outside_<plant>``); then the fidelity table.
+    """
+    _check_state_designs("state_designs", state_designs)
     tables_dir, figures_dir = out / "tables", out / "figures"
     tables_dir.mkdir(parents=True, exist_ok=True)
     sections = [f"# perimeter-dual comparison ({profile} profile)\n"]
     written: dict[str, str] = {}
+    by_design = group_state_designs(records)
     for plant in plants:
         if not any(r.get("plant") == plant for r in records):
             continue
-        for name, table, title in (
+        tables = [
             (
                 f"tts_{plant}",
                 tts_table(records, plant, controllers),
-                f"TTS [h] per seed, {plant} plant (improvement vs NPC)",
-            ),
+                f"Table II: TTS [h] per seed, {plant} plant (improvement vs NPC)",
+            )
+        ]
+        if sum((plant, d) in by_design for d in state_designs) >= 2:
+            tables.append(
+                (
+                    f"state_designs_{plant}",
+                    state_design_table(records, plant, state_designs),
+                    f"Table I: PPO state designs, TTS [h] per seed, {plant} plant (improvement of the mean vs NPC)",
+                )
+            )
+        tables.append(
             (
                 f"inside_outside_{plant}",
                 inside_outside_table(records, plant, controllers),
-                f"TTS inside and outside, {plant} plant",
-            ),
-        ):
+                f"Table III: TTS inside and outside, {plant} plant",
+            )
+        )
+        for name, table, title in tables:
             md = to_markdown(table, title)
             (tables_dir / f"{name}.md").write_text(md)
             (tables_dir / f"{name}.csv").write_text(to_csv(table))
@@ -147,7 +354,8 @@ def write_report(
         sections.append(
             f"**{len(failed)} episode(s) failed**: "
             + "; ".join(
-                f"{r['plant']}/{r['controller']}/seed {r['seed']}: {str(r.get('message', ''))[:200]}" for r in failed
+                f"{r['plant']}/{controller_label(r)}/seed {r['seed']}: {str(r.get('message', ''))[:200]}"
+                for r in failed
             )
         )
     summary = "\n".join(sections)

@@ -15,6 +15,7 @@ from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
+from perimeter_dual.experiments.tables import controller_label
 
 __all__ = ["EXECUTORS", "failed_record", "print_progress", "run_spec", "run_specs"]
 
@@ -25,15 +26,30 @@ def print_progress(spec: RunSpec, record: dict[str, Any], done: int, total: int)
     """One line per finished episode on stderr."""
     tts = record.get("tts_h", float("nan"))
     print(
-        f"[{done}/{total}] {spec.plant:5s} {spec.controller:5s} seed {spec.seed:2d}: "
+        f"[{done}/{total}] {spec.plant:5s} {controller_label(record):9s} seed {spec.seed:2d}: "
         f"TTS {tts:8.0f} h  ({record.get('status')}, {record.get('wall_s', 0.0):.1f} s)",
         file=sys.stderr,
         flush=True,
     )
 
 
+def _state_design(spec: RunSpec) -> str | None:
+    """The state design of a PPO spec's policy (None: another controller, or no readable policy)."""
+    if spec.controller != "ppo" or "policy" not in spec.controller_options:
+        return None
+    from perimeter_dual.rl.policy_io import read_metadata
+
+    try:
+        return read_metadata(spec.controller_options["policy"]).state
+    except (OSError, ValueError, KeyError):
+        return None
+
+
 def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
-    """Run one episode in this process and return its record."""
+    """Run one episode in this process and return its record.
+
+    A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
+    """
     scenario = spec.scenario_spec
     plant = build_plant(spec.plant, scenario, calibration=spec.calibration)
     try:
@@ -46,11 +62,13 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
     record = result.record(with_series=with_series)
     record["controller_options"] = dict(spec.controller_options)
     record["calibration"] = spec.calibration
+    if spec.controller == "ppo":
+        record["state_design"] = getattr(controller, "state_design", None)
     return record
 
 
 def failed_record(spec: RunSpec, message: str) -> dict[str, Any]:
-    return {
+    record: dict[str, Any] = {
         "plant": spec.plant,
         "controller": spec.controller,
         "seed": spec.seed,
@@ -67,6 +85,9 @@ def failed_record(spec: RunSpec, message: str) -> dict[str, Any]:
         "calibration": spec.calibration,
         "versions": versions(),
     }
+    if spec.controller == "ppo":
+        record["state_design"] = _state_design(spec)
+    return record
 
 
 def _run_spec_job(spec_dict: dict[str, Any]) -> dict[str, Any]:

@@ -9,13 +9,14 @@ from typing import Any
 import numpy as np
 
 from perimeter_dual.core.plotting import pyplot, save_figure
+from perimeter_dual.experiments.tables import controller_label
 
 __all__ = ["plot_generalisation", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
 
 
 def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[str, dict[str, Any]]:
     return {
-        r["controller"]: r["series"]
+        controller_label(r): r["series"]
         for r in records
         if r.get("plant") == plant and int(r.get("seed", -1)) == seed and "series" in r
     }
@@ -83,7 +84,7 @@ def plot_tts_per_seed(
             values = [
                 r["tts_h"]
                 for r in records
-                if r.get("plant") == plant and r.get("controller") == c and r.get("status") != "failed"
+                if r.get("plant") == plant and controller_label(r) == c and r.get("status") != "failed"
             ]
             if values:
                 data.append(values)

@@ -5,22 +5,70 @@ from __future__ import annotations
 import csv
 import io
 import math
+import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-__all__ = ["fidelity_table", "group_tts", "inside_outside_table", "to_csv", "to_markdown", "tts_table"]
+__all__ = [
+    "STUDY_STATE_DESIGN",
+    "controller_label",
+    "fidelity_table",
+    "group_state_designs",
+    "group_tts",
+    "inside_outside_table",
+    "state_design_of",
+    "state_design_table",
+    "to_csv",
+    "to_markdown",
+    "tts_table",
+]
 
 Table = tuple[list[str], list[list[Any]]]
 
+#: The state design of the study's PPO controller: the "ppo" of Tables II and III.
+STUDY_STATE_DESIGN = "6d"
+
+
+def state_design_of(record: dict[str, Any]) -> str | None:
+    """A PPO record's state design ("1d", "2d", "6d"); None for the other controllers.
+
+    From the record's ``state_design`` field, or (stores written before it existed) the
+    policy's state in ``controller_info``.
+    """
+    if record.get("controller") != "ppo":
+        return None
+    design = record.get("state_design") or (record.get("controller_info") or {}).get("state")
+    return str(design) if design else None
+
+
+def controller_label(record: dict[str, Any]) -> str:
+    """The controller's name in the tables: its name, except a PPO policy of another state design
+    than the study's 6D, which is "ppo-1d" / "ppo-2d" (so Table II's "ppo" is always the 6D policy)."""
+    design = state_design_of(record)
+    if design is not None and design != STUDY_STATE_DESIGN:
+        return f"ppo-{design}"
+    return str(record["controller"])
+
 
 def group_tts(records: Iterable[dict[str, Any]], key: str = "tts_h") -> dict[tuple[str, str], dict[int, float]]:
-    """{(plant, controller): {seed: value}} over the records that did not fail."""
+    """{(plant, controller label): {seed: value}} over the records that did not fail (see :func:`controller_label`)."""
     out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
     for r in records:
         if r.get("status") == "failed":
             continue
-        out[(r["plant"], r["controller"])][int(r["seed"])] = float(r[key])
+        out[(r["plant"], controller_label(r))][int(r["seed"])] = float(r[key])
+    return out
+
+
+def group_state_designs(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], dict[int, float]]:
+    """{(plant, state design): {seed: TTS [h]}} over the PPO records that did not fail."""
+    out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
+    for r in records:
+        design = state_design_of(r)
+        if design is None or r.get("status") == "failed":
+            continue
+        out[(r["plant"], design)][int(r["seed"])] = float(r["tts_h"])
     return out
 
 
@@ -52,6 +100,34 @@ def tts_table(records: Sequence[dict[str, Any]], plant: str, controllers: Sequen
             row.append(f"{mean:.0f} ({100 * (1 - mean / base_mean):.1f}%)")
         else:
             row.append(f"{mean:.0f}")
+        rows.append(row)
+    return header, rows
+
+
+def state_design_table(records: Sequence[dict[str, Any]], plant: str, designs: Sequence[str]) -> Table:
+    """Table I: the PPO state designs on ``plant``: TTS [h] per seed, mean, standard deviation
+    (sample, over the seeds) and the improvement of the mean against NPC's mean on the same seeds [%].
+
+    One row per design in ``designs`` that has runs on ``plant``, in that order.
+    """
+    by = group_state_designs(records)
+    seeds = sorted({s for (p, _), v in by.items() if p == plant for s in v})
+    header = ["state design", *[str(s) for s in seeds], "mean TTS [h]", "std [h]", "vs NPC [%]"]
+    base = group_tts(records).get((plant, "npc"), {})
+    rows = []
+    for design in designs:
+        values = by.get((plant, design))
+        if not values:
+            continue
+        ran = [s for s in seeds if s in values]
+        mean = _mean([values[s] for s in ran])
+        std = statistics.stdev([values[s] for s in ran]) if len(ran) >= 2 else math.nan
+        row: list[Any] = [design, *[f"{values[s]:.0f}" if s in values else "-" for s in seeds], f"{mean:.0f}"]
+        row.append(f"{std:.0f}" if math.isfinite(std) else "-")
+        if all(s in base for s in ran):
+            row.append(f"{100 * (1 - mean / _mean([base[s] for s in ran])):.1f}")
+        else:
+            row.append("-")
         rows.append(row)
     return header, rows
 
