@@ -1,9 +1,13 @@
-"""The study's tables on the macro plant (and SUMO's meso plant): Table II, Table III, the fidelity table.
+"""The study's tables on the macro plant (and SUMO's micro plant): Table I, Table II, Table III, the fidelity table.
 
-Quick profile: macro seeds 1..10, micro seeds 1..3 (about 12 minutes on 2 cores). Full
-profile: micro seeds 1..10. Claims asserted (each can fail): PI and MPC lower TTS than NPC on every
-seed; MPC, the model-based reference, is the best controller on the macro plant; perimeter
-control moves time from inside the region to the feeders (Table III's shape).
+One comparison (:func:`compare` with the profile of ``--profile``) serves every test here. Quick
+profile: macro seeds 1..10, micro seeds 1..3, plus two PPO policies (1D, 6D) trained on macro
+with 600 episodes each for Table I, run on macro only (about 12 minutes on 2 cores, and 2-4
+minutes of training). Full profile: micro seeds 1..10, the three state designs (1D, 2D, 6D) with
+1,200 episodes each, run on macro and micro. Claims asserted (each can fail): PI and MPC lower
+TTS than NPC on every seed; MPC, the model-based reference, is the best controller on the macro
+plant; perimeter control moves time from inside the region to the feeders (Table III's shape);
+PPO with the 6D state has a lower mean TTS than with the 1D state on macro (Table I).
 """
 
 from __future__ import annotations
@@ -14,8 +18,8 @@ import statistics
 import pytest
 
 from perimeter_dual.core import Scenario
-from perimeter_dual.experiments.compare import Profile, compare
-from perimeter_dual.experiments.tables import group_tts
+from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, compare
+from perimeter_dual.experiments.tables import group_state_designs, group_tts
 
 MACRO_CONTROLLERS = ["npc", "fixed", "pi", "bang-bang", "mpc"]
 
@@ -27,10 +31,10 @@ def comparison(tmp_path_factory, profile):
     sumo = importlib.util.find_spec("libsumo") is not None
     if sumo:
         plants.append("micro")  # meso at the default demand barely congests: no control wins there
-    seeds = Profile(
-        profile, macro_seeds=tuple(range(1, 11)), sumo_seeds=(1, 2, 3) if profile == "quick" else tuple(range(1, 11))
+    # Table I's PPO policies are trained (profile's budget) and run on the profile's state-design plants
+    result = compare(
+        out, scenario=Scenario(), plants=plants, controllers=MACRO_CONTROLLERS, profile=PROFILES[profile], workers=2
     )
-    result = compare(out, scenario=Scenario(), plants=plants, controllers=MACRO_CONTROLLERS, profile=seeds, workers=2)
     return out, plants, result
 
 
@@ -53,6 +57,35 @@ def test_table_ii_on_macro(comparison, write_result):
     assert all(mpc[s] < npc[s] for s in npc)
     assert min(means, key=means.get) == "mpc", f"MPC (perfect model) must be the reference on macro: {means}"
     assert (out / "tables" / "tts_macro.md").read_text().count("|") > 20
+
+
+def test_table_i_state_designs_on_macro(comparison, profile, write_result):
+    """The study's Table I: the 6D state (with future demand) beats the 1D state on the mean TTS."""
+    out, _, result = comparison
+    records = result["records"]
+    by = group_state_designs(records)
+    npc = group_tts(records)
+    numbers = {}
+    for plant in sorted({p for p, _ in by}):
+        designs = [d for d in STATE_DESIGNS if (plant, d) in by]
+        means = {d: statistics.mean(by[(plant, d)].values()) for d in designs}
+        npc_mean = statistics.mean(npc[(plant, "npc")].values())
+        numbers[plant] = {
+            "mean_tts_h": means,
+            "std_tts_h": {d: statistics.stdev(by[(plant, d)].values()) for d in designs},
+            "per_seed_tts_h": {d: by[(plant, d)] for d in designs},
+            "improvement_vs_npc": {d: 1 - means[d] / npc_mean for d in designs},
+            "table": (out / "tables" / f"state_designs_{plant}.md").read_text(),
+        }
+    write_result(
+        "study_table_i",
+        {"ppo_episodes": PROFILES[profile].ppo_episodes, "policies": result["policies"], "plants": numbers},
+    )
+    macro = numbers["macro"]["per_seed_tts_h"]
+    seeds = set(PROFILES[profile].macro_seeds)
+    assert set(macro["1d"]) == set(macro["6d"]) == seeds, "every macro seed must have run with both designs"
+    means = numbers["macro"]["mean_tts_h"]
+    assert means["6d"] < means["1d"], f"PPO 6D must have a lower mean TTS than PPO 1D on macro (the study): {means}"
 
 
 def test_table_iii_inside_outside(comparison):
