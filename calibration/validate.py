@@ -2,7 +2,9 @@
 
 On seeds not used for fitting, the same controllers (NPC, and PI with the calibration's
 set-point) run on the SUMO plant and on the calibrated macro plant; the relative TTS error
-per controller is the package's headline sim-to-sim gap.
+per controller is the package's headline sim-to-sim gap. Each row holds the reference plant's
+TTS (``reference_tts_h``, the plant named by ``mode``) and the calibrated macro plant's
+(``macro_tts_h``).
 """
 
 from __future__ import annotations
@@ -49,10 +51,10 @@ def validate(
             {
                 "controller": job["controller"],
                 "seed": job["seed"],
-                f"{mode}_tts_h": record["tts_h"],
+                "reference_tts_h": record["tts_h"],
                 "macro_tts_h": macro["tts_h"],
                 "relative_error": macro["tts_h"] / record["tts_h"] - 1.0,
-                f"{mode}_status": record["status"],
+                "reference_status": record["status"],
             }
         )
     per_controller = {
@@ -61,7 +63,7 @@ def validate(
     # the error of the mean TTS over the held-out seeds: what a deterministic fluid model predicts
     mean_error = {
         c: statistics.mean(r["macro_tts_h"] for r in rows if r["controller"] == c)
-        / statistics.mean(r[f"{mode}_tts_h"] for r in rows if r["controller"] == c)
+        / statistics.mean(r["reference_tts_h"] for r in rows if r["controller"] == c)
         - 1.0
         for c in controllers
     }
@@ -84,14 +86,14 @@ def validation_markdown(result: dict[str, Any]) -> str:
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['controller']} | {r['seed']} | {r[f'{mode}_tts_h']:.0f} | {r['macro_tts_h']:.0f} "
+            f"| {r['controller']} | {r['seed']} | {r['reference_tts_h']:.0f} | {r['macro_tts_h']:.0f} "
             f"| {100 * r['relative_error']:+.1f}% |"
         )
     for c, e in result["mean_abs_relative_error"].items():
         lines.append(f"| {c} | mean abs | | | {100 * e:.1f}% |")
     for c, e in result.get("relative_error_of_mean", {}).items():
         rows = [r for r in result["rows"] if r["controller"] == c]
-        sumo = statistics.mean(r[f"{mode}_tts_h"] for r in rows)
+        sumo = statistics.mean(r["reference_tts_h"] for r in rows)
         macro = statistics.mean(r["macro_tts_h"] for r in rows)
         lines.append(f"| {c} | mean TTS | {sumo:.0f} | {macro:.0f} | {100 * e:+.1f}% |")
     lines.append("")
