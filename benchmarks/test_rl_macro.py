@@ -1,12 +1,14 @@
 """PPO on the macro plant: the study's controller against PI and NPC, the 1D policy's shape, training speed.
 
 Trains PPO (6D state, the study's hyperparameters with gamma 0.9, default budget of 1,200
-episodes) on the default scenario, evaluates it deterministically with ``run_episode`` on
-replication seeds 1..10 (never used in training: training draws seeds 1001..2000) and
-asserts that it beats PI on the mean and on every seed. Trains a 1D policy with the same
-budget and asserts the study's shape: the maximum rate at D_p = 0, the minimum at twice the
-critical density, never rising in between (within 5 veh/h). The trainings run two at a time
-in worker processes (one per core); their wall times are measured that way.
+episodes) on the default scenario's calibrated macro plant (the shipped calibration, which
+the CLI uses by default; PI's set-point is its critical accumulation), evaluates it
+deterministically with ``run_episode`` on replication seeds 1..10 (never used in training:
+training draws seeds 1001..2000) and asserts that it beats PI on the mean and on every seed.
+Trains a 1D policy with the same budget and asserts the study's shape: the maximum rate at
+D_p = 0, the minimum at twice the critical density, never rising in between (within 5 veh/h).
+The trainings run two at a time in worker processes (one per core); their wall times are
+measured that way.
 
 ``--profile quick`` (default): the 6D and the 1D policy (about 6 minutes on 2 cores).
 ``--profile full``: also PPO seeds 2 and 3 (held to every seed) and gamma 0.95 (the study's
@@ -19,6 +21,7 @@ shape) and the policies and figures under ``rl_macro/`` in the results folder.
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import shutil
 from concurrent.futures import ProcessPoolExecutor
@@ -28,7 +31,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from macro.ntm import default_region_model
+from macro.calibration_file import SHIPPED_CALIBRATION, load_region_model
+from macro.ntm import RegionModel
 from macro.plant import MacroPlant
 from perimeter_dual.controllers import NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core import DEFAULT_SCENARIO
@@ -55,8 +59,13 @@ JOBS = {
 BEAT_PI_TARGET_S = 300.0
 
 
+@functools.cache
+def _model() -> RegionModel:
+    return load_region_model(SHIPPED_CALIBRATION, DEFAULT_SCENARIO)
+
+
 def _tts(controller: Any) -> list[float]:
-    return [run_episode(MacroPlant(DEFAULT_SCENARIO), controller, seed).tts_h for seed in EVAL_SEEDS]
+    return [run_episode(MacroPlant(DEFAULT_SCENARIO, _model()), controller, seed).tts_h for seed in EVAL_SEEDS]
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +78,7 @@ def run_dir(results_dir: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def baselines() -> dict[str, list[float]]:
-    model = default_region_model()
+    model = _model()
     pi = PIController(pi_gains_from_mfd(model.critical_accumulation_veh, DEFAULT_SCENARIO.control_cycle_s))
     return {"pi": _tts(pi), "npc": _tts(NoControl())}
 
@@ -99,6 +108,7 @@ def trained(profile: str, run_dir: Path) -> dict[Job, TrainResult]:
                 gamma=job[2],
                 eval_seeds=EVAL_SEEDS,
                 eval_every_updates=2,
+                calibration=SHIPPED_CALIBRATION,
                 resume=False,
                 progress_bar=False,
                 torch_threads=1,
@@ -112,6 +122,7 @@ def trained(profile: str, run_dir: Path) -> dict[Job, TrainResult]:
 def record(profile: str) -> dict[str, Any]:
     return {
         "scenario": DEFAULT_SCENARIO.to_dict(),
+        "calibration": str(SHIPPED_CALIBRATION),
         "eval_seeds": list(EVAL_SEEDS),
         "jobs": [list(job) for job in JOBS[profile]],
     }
@@ -173,7 +184,7 @@ def test_ppo_1d_policy_has_the_study_shape(
     s = DEFAULT_SCENARIO
     result = trained[next(j for j in JOBS["quick"] if j[0] == "1d")]
     controller = PPOController.from_file(result.policy_path)
-    critical_density = default_region_model().critical_accumulation_veh / s.inner_link_length_km
+    critical_density = _model().critical_accumulation_veh / s.inner_link_length_km
     densities = np.linspace(0.0, 2.0 * critical_density, 241)
     rates = policy_rates_veh_h(controller, densities)
     shape = check_1d_shape(densities, rates, min_rate_veh_h=s.min_rate_veh_h, max_rate_veh_h=s.max_rate_veh_h)
