@@ -4,8 +4,9 @@ One comparison (:func:`compare` with the profile of ``--profile``) serves every 
 profile: macro seeds 1..10, micro seeds 1..3, plus two PPO policies (1D, 6D) trained on macro
 with 600 episodes each for Table I, run on macro only (about 12 minutes on 2 cores, and 2-4
 minutes of training). Full profile: micro seeds 1..10, the three state designs (1D, 2D, 6D) with
-1,200 episodes each, run on macro and micro. Claims asserted (each can fail): PI and MPC lower
-TTS than NPC on every seed; MPC, the model-based reference, is the best controller on the macro
+1,200 episodes each, run on macro and micro. Both plants use the shipped calibration, as the
+CLI does. Claims asserted (each can fail): PI, MPC and PPO lower TTS than NPC on every macro
+seed and on the mean on micro; MPC, the model-based reference, is the best controller on the macro
 plant; perimeter control moves time from inside the region to the feeders (Table III's shape);
 PPO with the 6D state has a lower mean TTS than with the 1D state on macro (Table I).
 """
@@ -19,9 +20,10 @@ import pytest
 
 from perimeter_dual.core import Scenario
 from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, compare
+from perimeter_dual.experiments.factory import default_calibration
 from perimeter_dual.experiments.tables import group_state_designs, group_tts
 
-MACRO_CONTROLLERS = ["npc", "fixed", "pi", "bang-bang", "mpc"]
+MACRO_CONTROLLERS = ["npc", "fixed", "pi", "bang-bang", "mpc", "ppo"]
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +34,16 @@ def comparison(tmp_path_factory, profile):
     if sumo:
         plants.append("micro")  # meso at the default demand barely congests: no control wins there
     # Table I's PPO policies are trained (profile's budget) and run on the profile's state-design plants
+    # both plants with the shipped calibration, as the CLI's compare (the macro model, PI's set-point, PPO's training)
+    scenario = Scenario()
     result = compare(
-        out, scenario=Scenario(), plants=plants, controllers=MACRO_CONTROLLERS, profile=PROFILES[profile], workers=2
+        out,
+        scenario=scenario,
+        plants=plants,
+        controllers=MACRO_CONTROLLERS,
+        profile=PROFILES[profile],
+        workers=2,
+        calibration=default_calibration(scenario),
     )
     return out, plants, result
 
@@ -42,7 +52,7 @@ def test_table_ii_on_macro(comparison, write_result):
     out, _, result = comparison
     records = result["records"]
     by = group_tts(records)
-    npc, pi, mpc = by[("macro", "npc")], by[("macro", "pi")], by[("macro", "mpc")]
+    npc, pi, mpc, ppo = (by[("macro", c)] for c in ("npc", "pi", "mpc", "ppo"))
     means = {c: statistics.mean(by[("macro", c)].values()) for c in MACRO_CONTROLLERS}
     write_result(
         "study_tables_macro",
@@ -55,6 +65,7 @@ def test_table_ii_on_macro(comparison, write_result):
     )
     assert all(pi[s] < npc[s] for s in npc), "PI must lower TTS against NPC on every seed"
     assert all(mpc[s] < npc[s] for s in npc)
+    assert all(ppo[s] < npc[s] for s in npc), "PPO must lower TTS against NPC on every seed (the study)"
     assert min(means, key=means.get) == "mpc", f"MPC (perfect model) must be the reference on macro: {means}"
     assert (out / "tables" / "tts_macro.md").read_text().count("|") > 20
 
@@ -112,4 +123,5 @@ def test_fidelity_table_on_sumo(comparison, write_result):
         "study_tables_fidelity", {"mean_tts_h": numbers, "table": (out / "tables" / "fidelity.md").read_text()}
     )
     for p in plants[1:]:
-        assert numbers[p]["pi"] < numbers[p]["npc"], f"PI must lower TTS against NPC on the {p} plant: {numbers[p]}"
+        for c in ("pi", "mpc", "ppo"):
+            assert numbers[p][c] < numbers[p]["npc"], f"{c} must lower TTS against NPC on the {p} plant: {numbers[p]}"
