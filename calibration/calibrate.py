@@ -9,10 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from calibration.fit import FitResult, MFDSamples, choose_model, fit_all
+from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
 from calibration.receiving import fit_receiving_by_simulation
 from macro.calibration_file import write_calibration
+from macro.mfd import mfd_from_dict
 from macro.ntm import RegionModel, default_region_model
 from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
@@ -94,7 +95,9 @@ def calibrate(
     path = write_calibration(out, scenario, model, fit=fit, versions=versions())
     figure = None
     if figures_dir is not None:
-        figure = plot_calibration(samples, results, best, Path(figures_dir) / "calibration_mfd.png")
+        figure = plot_calibration(
+            samples, results, best, Path(figures_dir) / "calibration_mfd.png", hysteresis=fit["hysteresis"]
+        )
     return {"path": str(path), "model": model, "fit": fit, "figure": None if figure is None else str(figure)}
 
 
@@ -117,17 +120,37 @@ def _scatter_sigma(best: FitResult, samples: MFDSamples) -> float:
     return float(np.std(np.log(samples.completion_veh_h[ok] / fitted[ok]))) if ok.any() else 0.0
 
 
-def _hysteresis(best: FitResult, samples: MFDSamples) -> dict[str, float]:
-    """Mean residual of the loading and the unloading branch [veh/h] (capacity drop shows as a gap)."""
+def _hysteresis(best: FitResult, samples: MFDSamples) -> dict[str, Any]:
+    """The loading and the unloading branch: each fitted on its own with the chosen form, and the
+    mean residual of each against the chosen fit [veh/h] (a capacity drop shows as a gap)."""
     resid = samples.completion_veh_h - best.mfd.trip_completion_veh_h(samples.accumulation_veh)
-    out = {}
+    out: dict[str, Any] = {}
     for name, mask in (("loading", ~samples.unloading), ("unloading", samples.unloading)):
         out[f"{name}_mean_residual_veh_h"] = float(resid[mask].mean()) if mask.any() else float("nan")
+        if np.count_nonzero(mask) < 20:
+            continue
+        try:
+            mfd = FORMS[best.form](samples.accumulation_veh[mask], samples.completion_veh_h[mask])
+        except ValueError:
+            continue
+        out[name] = {
+            "mfd": mfd.to_dict(),
+            "critical_accumulation_veh": float(mfd.critical_accumulation_veh),
+            "capacity_veh_h": float(mfd.capacity_veh_h),
+            "samples": int(np.count_nonzero(mask)),
+        }
     return out
 
 
-def plot_calibration(samples: MFDSamples, results: list[FitResult], best: FitResult, path: str | Path) -> Path:
-    """The samples (loading and unloading coloured) with every fitted form; the chosen one bold."""
+def plot_calibration(
+    samples: MFDSamples,
+    results: list[FitResult],
+    best: FitResult,
+    path: str | Path,
+    hysteresis: dict[str, Any] | None = None,
+) -> Path:
+    """The samples (loading and unloading coloured) with every fitted form, the chosen one bold,
+    and the chosen form fitted to each branch on its own (dashed, from ``hysteresis``)."""
     fig, ax = pyplot().subplots(figsize=(7, 4.5))
     load = ~samples.unloading
     ax.scatter(
@@ -144,6 +167,11 @@ def plot_calibration(samples: MFDSamples, results: list[FitResult], best: FitRes
             lw=2.5 if r is best else 1.0,
             label=f"{r.form}: held-out RMSE {r.heldout_rmse_veh_h:.0f} veh/h" + (" (chosen)" if r is best else ""),
         )
+    for name, colour in (("loading", "tab:blue"), ("unloading", "tab:red")):
+        branch = (hysteresis or {}).get(name)
+        if branch is not None:
+            mfd = mfd_from_dict(branch["mfd"])
+            ax.plot(grid, mfd.trip_completion_veh_h(grid), ls="--", color=colour, lw=1.5, label=f"{name} branch fit")
     ax.axvline(best.critical_accumulation_veh, color="k", ls=":", lw=1)
     ax.set_xlabel("accumulation N [veh]")
     ax.set_ylabel("trip completion G(N) [veh/h]")

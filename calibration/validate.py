@@ -16,9 +16,10 @@ from typing import Any
 
 from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs, run_loading
 from macro.calibration_file import load_region_model, read_calibration, resolve_calibration
+from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 
-__all__ = ["validate", "validation_markdown"]
+__all__ = ["plot_validation", "validate", "validation_markdown"]
 
 
 def validate(
@@ -31,8 +32,13 @@ def validate(
     cache_dir: str | Path,
     workers: int = 2,
     timeout_s: float | None = None,
+    figures_dir: str | Path | None = None,
 ) -> dict[str, Any]:
-    """TTS on the SUMO plant (``mode``) and the calibrated macro plant, per controller and seed."""
+    """TTS on the SUMO plant (``mode``) and the calibrated macro plant, per controller and seed.
+
+    With ``figures_dir``: ``validation_accumulation.png``, the accumulation over time of both
+    plants under the same controller and trips, one panel per controller.
+    """
     calibration = str(resolve_calibration(calibration).resolve())
     doc = read_calibration(calibration)
     setpoint = load_region_model(calibration, scenario).critical_accumulation_veh
@@ -45,8 +51,10 @@ def validate(
     jobs = [job for c in controllers for job in by_controller[c]]
     sumo = run_loading(scenario, None, jobs=jobs, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
     rows = []
+    pairs = []
     for job, record in sumo:
         macro = loading_episode({**job, "mode": "macro", "plant_calibration": calibration})
+        pairs.append((job, record, macro))
         rows.append(
             {
                 "controller": job["controller"],
@@ -68,7 +76,11 @@ def validate(
         for c in controllers
     }
     fit = doc.get("fit", {})
+    figure = None
+    if figures_dir is not None:
+        figure = str(plot_validation(pairs, list(controllers), mode, Path(figures_dir) / "validation_accumulation.png"))
     return {
+        "figure": figure,
         "mode": mode,
         "rows": rows,
         "mean_abs_relative_error": per_controller,
@@ -76,6 +88,30 @@ def validate(
         "critical_accumulation_veh": fit.get("critical_accumulation_veh"),
         "peak_production_accumulation_veh": fit.get("peak_production_accumulation_veh"),
     }
+
+
+def plot_validation(
+    pairs: Sequence[tuple[dict[str, Any], dict[str, Any], dict[str, Any]]],
+    controllers: Sequence[str],
+    mode: str,
+    path: Path,
+) -> Path:
+    """Accumulation over time, reference plant (solid) and calibrated macro plant (dashed), per controller."""
+    fig, axes = pyplot().subplots(1, len(controllers), figsize=(5.5 * len(controllers), 4), squeeze=False)
+    colours = pyplot().rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, controller in zip(axes[0], controllers, strict=True):
+        for k, (job, reference, macro) in enumerate(p for p in pairs if p[0]["controller"] == controller):
+            colour = colours[k % len(colours)]
+            for record, style, label in ((reference, "-", mode), (macro, "--", "calibrated macro")):
+                series = record["series"]
+                hours = [t / 3600.0 for t in series["time_s"]]
+                ax.plot(hours, series["accumulation_veh"], ls=style, color=colour, label=f"{label}, seed {job['seed']}")
+        ax.set_title(f"{controller}: {mode} vs calibrated macro")
+        ax.set_xlabel("time [h]")
+        ax.set_ylabel("accumulation N [veh]")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    return save_figure(fig, path)
 
 
 def validation_markdown(result: dict[str, Any]) -> str:

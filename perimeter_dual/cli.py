@@ -346,6 +346,7 @@ def _dispatch(args: argparse.Namespace) -> int:
                 cache_dir=cache,
                 workers=args.workers,
                 timeout_s=args.timeout,
+                figures_dir=args.figures or args.out.parent,
             )
             atomic_write_json(args.out.with_name(args.out.stem + "-validation.json"), validation)
             print("\nValidation on the held-out seeds (the sim-to-sim gap):\n")

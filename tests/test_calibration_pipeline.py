@@ -34,6 +34,11 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     assert fit["capacity_veh_h"] == pytest.approx(truth.mfd.capacity_veh_h, rel=0.05)
     assert result["model"].trip_length_km == pytest.approx(truth.trip_length_km, rel=0.02)
     assert (tmp_path / "calibration_mfd.png").stat().st_size > 0
+    # each branch fitted on its own: the fluid plant has no hysteresis, so both find the same peak
+    branches = fit["hysteresis"]
+    assert branches["loading"]["critical_accumulation_veh"] == pytest.approx(
+        branches["unloading"]["critical_accumulation_veh"], rel=0.25
+    )
     model = load_region_model(tmp_path / "cal.json", s)
     # the calibrated macro plant predicts the original's TTS under no control
     original = run_episode(MacroPlant(s, truth), NoControl(), 3).tts_h
@@ -42,7 +47,10 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     # validation across fidelity on the held-out seed (here the "SUMO" side is the original macro plant)
     from calibration.validate import validate
 
-    validation = validate(s, tmp_path / "cal.json", seeds=[3], mode="macro", cache_dir=tmp_path / "cache")
+    validation = validate(
+        s, tmp_path / "cal.json", seeds=[3], mode="macro", cache_dir=tmp_path / "cache", figures_dir=tmp_path
+    )
+    assert (tmp_path / "validation_accumulation.png").stat().st_size > 0
     assert all(e < 0.10 for e in validation["mean_abs_relative_error"].values()), validation
     # the cache holds every run: a rerun simulates nothing
     doc = json.loads((tmp_path / "cal.json").read_text())
