@@ -2,11 +2,13 @@
 
 Defaults are the study's (Li et al., ITSC 2023, Table I): actor and critic [256, 256] tanh,
 learning rate 5e-4, entropy coefficient 0.01, gamma 0.9 (the study lists 0.95, 0.9 and
-0.85; on the macro plant 0.9 beat PI on every seed 1..10 with the default budget, 0.95 on the
-mean but missed seed 4 by 6 h), batches of 25 whole episodes, 1,200 episodes. What the study leaves open: minibatches
-of 64 transitions and 10 epochs per update, initial log standard deviation 0 (SB3's
-defaults; on macro, minibatches of 256 or log std -0.5 / -1 learned more slowly), GAE
-lambda 0.95, clip range 0.2, VecNormalize on states and rewards.
+0.85; on the placeholder macro model at the study's demand 0.9 beat PI on every seed 1..10
+with the default budget, 0.95 on the mean but missed seed 4 by 6 h; on the calibrated default
+scenario 0.9 came within 1.7 % of PI and 0.95 did worse), batches of 25 whole episodes, 1,200
+episodes. What the study leaves open: minibatches of 64 transitions and 10 epochs per
+update, initial log standard deviation 0 (SB3's defaults; on macro, minibatches of 256 or
+log std -0.5 / -1 learned more slowly), GAE lambda 0.95, clip range 0.2, VecNormalize on
+states and rewards.
 
 A batch of 25 episodes: ``episodes_per_batch`` envs, each collecting
 ``rollout_cycles_per_env`` cycles per update (default: half the episode cap, 94 cycles for the
