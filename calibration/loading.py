@@ -27,7 +27,6 @@ from perimeter_dual.core.store import ResultStore
 
 __all__ = [
     "LoadingPlan",
-    "inflow_samples",
     "loading_controller",
     "loading_episode",
     "loading_jobs",
@@ -114,8 +113,7 @@ def loading_controller(job: dict[str, Any]) -> NoControl | FixedRate | PIControl
     """The controller of a loading job: NPC, a fixed rate, or PI.
 
     PI's set-point is ``job["pi_setpoint_veh"]`` (the fitted critical accumulation, so the job's
-    cache key changes with it) or, for a validation job, the critical accumulation of
-    ``job["calibration"]``.
+    cache key changes with it).
     """
     controller = job["controller"]
     if controller == "npc":
@@ -123,21 +121,17 @@ def loading_controller(job: dict[str, Any]) -> NoControl | FixedRate | PIControl
     if controller == "fixed":
         return FixedRate(float(job["rate_veh_h"]))
     if controller == "pi":
+        if job.get("pi_setpoint_veh") is None:
+            raise ValueError("loading job: controller 'pi' needs pi_setpoint_veh")
         cycle_s = float(job["scenario"]["control_cycle_s"])
-        if job.get("pi_setpoint_veh") is not None:
-            return PIController(pi_gains_from_mfd(float(job["pi_setpoint_veh"]), cycle_s))
-        if job.get("calibration"):
-            model = load_region_model(job["calibration"], Scenario.from_dict(job["scenario"]))
-            return PIController(pi_gains_from_mfd(model.critical_accumulation_veh, cycle_s))
-        raise ValueError("loading job: controller 'pi' needs pi_setpoint_veh or a calibration")
+        return PIController(pi_gains_from_mfd(float(job["pi_setpoint_veh"]), cycle_s))
     raise ValueError(f"loading job: unknown controller {controller!r}; allowed: npc, fixed, pi")
 
 
 def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
     """Run one loading job in this process (a worker) and return its record with series.
 
-    ``job["calibration"]`` (optional) gives the controller's model (PI's set-point);
-    ``job["plant_calibration"]`` (optional, macro mode) the macro plant's region model.
+    ``job["plant_calibration"]`` (optional, macro mode) gives the macro plant's region model.
     """
     scenario = Scenario.from_dict(job["scenario"])
     controller = loading_controller(job)
@@ -245,27 +239,3 @@ def samples_from_runs(runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], cyc
         np.concatenate(groups).astype(str),
         np.concatenate(unloading),
     )
-
-
-def inflow_samples(
-    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], cycle_s: float, n_feeders: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """From NPC runs: (accumulation [veh], inflow per feeder [veh/h], queued per feeder [veh]).
-
-    Inflow through the meters in a cycle = exogenous arrivals - growth of the feeder queues.
-    """
-    n_out, q_out, queue_out = [], [], []
-    for job, record in runs:
-        if job["controller"] != "npc":
-            continue
-        s = record["series"]
-        queue = np.asarray(s["feeder_queue_veh"], dtype=float)
-        arrivals = np.asarray(record["exogenous_arrivals_per_cycle"], dtype=float)[: queue.size]
-        growth = np.diff(np.concatenate([[0.0], queue]))
-        inflow = (arrivals - growth[: arrivals.size]) / n_feeders * 3600.0 / cycle_s
-        n_out.append(np.asarray(s["accumulation_veh"], dtype=float)[: arrivals.size])
-        q_out.append(inflow)
-        queue_out.append(queue[: arrivals.size] / n_feeders)
-    if not n_out:
-        return np.zeros(0), np.zeros(0), np.zeros(0)
-    return np.concatenate(n_out), np.concatenate(q_out), np.concatenate(queue_out)

@@ -108,8 +108,8 @@ def fit_receiving_by_simulation(
 ) -> ReceivingFit:
     """Choose the receiving parameters of ``model`` so the macro plant replays the fitting runs.
 
-    ``runs``: (job, record) of SUMO loading runs (NPC and fixed rate; others are ignored);
-    only those of ``fit_seeds`` enter the fit. The loss is the mean squared log ratio of macro
+    ``runs``: (job, record) of SUMO loading runs (NPC, fixed rate and PI at a set-point; others
+    are ignored); only those of ``fit_seeds`` enter the fit. The loss is the mean squared log ratio of macro
     to SUMO TTS, inside and outside the region separately (vehicle-hours outside get a floor
     of 5% of the run's TTS, so a run that hardly queues does not dominate).
     """
@@ -129,7 +129,7 @@ def fit_receiving_by_simulation(
         g["inside"].append(float(record["tts_inside_h"]))
         g["outside"].append(float(record["tts_outside_h"]))
     if not groups:
-        raise ValueError(f"no NPC or fixed-rate loading runs of the fitting seeds {list(fit_seeds)}")
+        raise ValueError(f"no NPC, fixed-rate or PI loading runs of the fitting seeds {list(fit_seeds)}")
     low = np.array([b[1] for b in RECEIVING_BOUNDS])
     high = np.array([b[2] for b in RECEIVING_BOUNDS])
 

@@ -40,9 +40,9 @@ def region_model_from(calibration: str | Path | None, scenario: Scenario) -> Any
     None for the package's placeholder model."""
     if calibration is None:
         return None
-    from macro.calibration_file import load_region_model, resolve_calibration
+    from macro.calibration_file import load_region_model  # resolves "shipped"
 
-    return load_region_model(resolve_calibration(calibration), scenario)
+    return load_region_model(calibration, scenario)
 
 
 def plant_factory(plant: str, scenario: Scenario, region_model: Any = None) -> Callable[[], Plant]:
