@@ -13,8 +13,8 @@ and it needs fewer micro episodes than training from scratch to reach PI's mean 
 scratch reaching it within the budget would fail this). Writes ``rl_transfer.json``: TTS per
 seed of each, the micro episodes each policy used, wall times.
 
-``--profile quick`` (default): 600 macro episodes, 8 micro episodes each (about 25 min on 2
-cores). ``--profile full``: 1,200 macro episodes, 24 micro episodes each.
+``--profile quick`` (default): train's default budget on macro (2,400 episodes), 8 micro
+episodes each (about 25 min on 2 cores). ``--profile full``: 24 micro episodes each.
 """
 
 from __future__ import annotations
@@ -31,9 +31,11 @@ from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.rl import train
+from perimeter_dual.rl.training import DEFAULT_EPISODES
 
 EVAL_SEEDS = (1, 2, 3)
-MACRO_EPISODES = {"quick": 600, "full": 1200}
+#: The macro policy: train's default budget in both profiles (it costs minutes; the micro episodes cost most).
+MACRO_EPISODES = {"quick": DEFAULT_EPISODES, "full": DEFAULT_EPISODES}
 MICRO_EPISODES = {"quick": 8, "full": 24}
 EPISODES_PER_BATCH = 4
 

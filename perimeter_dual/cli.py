@@ -196,7 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tr.add_argument("--plant", choices=PLANTS, default="macro")
     tr.add_argument("--state", choices=("1d", "2d", "6d"), default="6d", help="state design of the study")
-    tr.add_argument("--episodes", type=int, default=1200, help="training episodes in total (default: the study's 1200)")
+    tr.add_argument(
+        "--episodes", type=int, default=None, help="training episodes in total (default: 2400, twice the study's 1200)"
+    )
     tr.add_argument("--init", type=Path, default=None, help="start from a saved policy (fine-tuning / transfer)")
     tr.add_argument("--out", type=Path, required=True, help="output folder (checkpoints, logs, policy.zip)")
     tr.add_argument("--seed", type=_seed, default=1, help="seed of PPO and of the training replications")
@@ -379,7 +381,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         from perimeter_dual.rl.training import train
 
         scenario = _scenario_from(args)
-        if args.episodes < 1:
+        if args.episodes is not None and args.episodes < 1:
             raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
         if args.init is not None and not args.init.is_file():
             raise ValueError(f"--init {args.init}: no such file")
@@ -388,7 +390,7 @@ def _dispatch(args: argparse.Namespace) -> int:
             plant=args.plant,
             state=args.state,
             scenario=scenario,
-            episodes=args.episodes,
+            **({} if args.episodes is None else {"episodes": args.episodes}),
             init_policy=args.init,
             seed=args.seed,
             gamma=args.gamma,

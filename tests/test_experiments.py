@@ -273,3 +273,18 @@ def test_sweep_writes_generalisation_table_and_figure(tmp_path):
         sweep(
             tmp_path, scenario=Scenario(), plant="macro", parameter="lanes", values=None, controllers=["pi"], seeds=[1]
         )
+
+
+def test_a_policy_or_calibration_rewritten_in_place_is_a_new_run(tmp_path):
+    policy, calibration = tmp_path / "policy.zip", tmp_path / "cal.json"
+    policy.write_bytes(b"first")
+    calibration.write_text("{}")
+    spec = RunSpec("macro", "ppo", 1, SMALL.to_dict(), str(calibration), {"policy": str(policy)})
+    first = spec.store_spec()
+    assert spec.store_spec() == first  # same files, same key
+    policy.write_bytes(b"second")
+    assert spec.store_spec() != first
+    changed = spec.store_spec()
+    calibration.write_text('{"other": 1}')
+    assert spec.store_spec() != changed
+    assert RunSpec("macro", "pi", 1, SMALL.to_dict()).store_spec()["file_sha256"] == {}

@@ -48,6 +48,13 @@ def test_check_env_passes_on_macro_without_warnings(state: str) -> None:
         check_env(env.unwrapped, skip_render_check=True)
     assert env.observation_space.shape == (int(state[0]),)
     env.close()
+    # The training input: the state followed by the critic-only features, all in [0, 1].
+    env = gym.make(MACRO_ENV_ID, state=state, critic_state=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped, skip_render_check=True)
+    assert env.observation_space.shape == (int(state[0]) + 3,)
+    env.close()
 
 
 def test_action_mapping_covers_the_bounds_and_clips() -> None:

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from macro.plant import MacroPlant
@@ -21,9 +22,10 @@ from perimeter_dual.rl import (
     plot_policy,
     policy_rates_veh_h,
     read_metadata,
-    state_vector,
     train,
 )
+from perimeter_dual.rl.policy import PrivilegedCriticPolicy
+from perimeter_dual.rl.spaces import policy_input
 
 SMALL = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, endogenous_trips=2500.0, exogenous_trips=1500.0)
 TINY = {
@@ -62,7 +64,8 @@ def test_training_writes_policy_checkpoint_logs_and_evaluations(trained: TrainRe
     assert not list(out.glob(".*.tmp"))  # atomic writes leave no temporaries
     metadata = read_metadata(trained.policy_path)
     assert metadata.state == "6d" and metadata.training["plant"] == "macro"
-    assert metadata.normaliser.count > 0 and len(metadata.normaliser.mean) == 6
+    assert metadata.normaliser.count > 0 and len(metadata.normaliser.mean) == 6 + 3
+    assert metadata.critic_features == ("time", "inner_backlog", "feeder_queue")
 
 
 def test_ppo_controller_runs_an_episode_deterministically(trained: TrainResult) -> None:
@@ -82,7 +85,8 @@ def test_ppo_controller_runs_an_episode_deterministically(trained: TrainResult) 
     obs = plant.reset(1)
     for _ in range(5):
         obs = plant.step(np.full(SMALL.n_feeders, 100.0))
-    x = metadata.normaliser.apply(state_vector(obs, "6d", metadata.scales)[None])
+    # With the observation's own critic features (the controller pads zeros: the actor ignores them).
+    x = metadata.normaliser.apply(policy_input(obs, "6d", metadata.scales, SMALL, critic_state=True)[None])
     with torch.no_grad():
         mean_action = model.policy.get_distribution(torch.as_tensor(x)).distribution.mean.numpy()[0, 0]
     controller.reset(SMALL)
@@ -135,6 +139,46 @@ def test_fine_tuning_starts_from_the_saved_policy(trained: TrainResult, tmp_path
     assert metadata.training["scenario"]["demand_scale"] == 1.3
     with pytest.raises(ValueError, match="state"):
         _train(tmp_path / "bad", 4, state="1d", init_policy=trained.policy_path, tensorboard=False)
+    # Fine-tuning explores as much as the source did at the end of its training, at a fixed noise.
+    source_log_std = PPO.load(trained.policy_path, device="cpu").policy.log_std.item()
+    tuned_policy = PPO.load(tuned.policy_path, device="cpu").policy
+    assert tuned_policy.log_std.item() == pytest.approx(source_log_std)
+    assert metadata.training["log_std_init"] == metadata.training["log_std_final"] == pytest.approx(source_log_std)
+
+
+def test_the_actor_reads_the_state_and_the_critic_also_the_critic_features(trained: TrainResult) -> None:
+    policy = PPO.load(trained.policy_path, device="cpu").policy
+    assert isinstance(policy, PrivilegedCriticPolicy) and policy.actor_state_dim == 6
+    rng = np.random.default_rng(0)
+    x = torch.as_tensor(rng.uniform(-1, 1, size=(5, 9)), dtype=torch.float32)
+    y = x.clone()
+    y[:, 6:] = torch.as_tensor(rng.uniform(-1, 1, size=(5, 3)), dtype=torch.float32)
+    with torch.no_grad():
+        same_actions = torch.equal(policy.get_distribution(x).mode(), policy.get_distribution(y).mode())
+        values_differ = not torch.allclose(policy.predict_values(x), policy.predict_values(y))
+    assert same_actions and values_differ
+    # Without the privileged critic the input is the study's state.
+    plain = _train(trained.out_dir.parent / "plain", 4, state="2d", tensorboard=False, privileged_critic=False)
+    assert read_metadata(plain.policy_path).critic_features == ()
+    assert PPOController.from_file(plain.policy_path).rate_for_states(np.array([0.1, 0.0])).shape == ()
+
+
+def test_exploration_noise_and_learning_rate_follow_their_schedules(trained: TrainResult, tmp_path: Path) -> None:
+    # The default run anneals the log standard deviation from 0 to -2 and the learning rate
+    # from 5e-4 to 2.5e-5 over its budget: the saved policy sits near the ends of both.
+    model = PPO.load(trained.policy_path, device="cpu")
+    training = read_metadata(trained.policy_path).training
+    fraction = (trained.episodes - TINY["episodes_per_batch"]) / 12  # the last update's share of the budget
+    assert training["log_std_init"] == 0.0 and training["log_std_final"] == -2.0
+    assert -2.0 <= model.policy.log_std.item() <= -2.0 * min(fraction, 1.0) + 1e-6
+    assert model.learning_rate < 5e-4
+    # Learned noise (None) is SB3's: it starts at log_std_init and moves with the gradient.
+    learned = _train(tmp_path / "learned", 8, state="1d", tensorboard=False, log_std_final=None)
+    assert PPO.load(learned.policy_path, device="cpu").policy.log_std.item() != pytest.approx(-2.0, abs=0.5)
+    with pytest.raises(ValueError, match="learning_rate_final"):
+        _train(tmp_path / "bad", 4, state="1d", learning_rate_final=1e-3)
+    with pytest.raises(ValueError, match="log_std_final"):
+        _train(tmp_path / "bad", 4, state="1d", log_std_final=float("nan"))
 
 
 def test_policy_figures_for_every_state_design(trained: TrainResult, tmp_path: Path) -> None:
@@ -178,3 +222,8 @@ def test_1d_shape_check_accepts_the_study_shape_and_rejects_others() -> None:
     never_min = np.clip(study, 120.0, None)
     assert not check_1d_shape(d, never_min, min_rate_veh_h=50.0, max_rate_veh_h=300.0).is_study_shape
     assert not check_1d_shape(d, study[::-1], min_rate_veh_h=50.0, max_rate_veh_h=300.0).is_study_shape
+    # A slow climb (1 veh/h per grid point) from 240 to 300 veh/h is a rise of 60, not of 1.
+    climb = study.copy()
+    climb[:61] = np.minimum(240.0 + d[:61], 300.0)
+    slow = check_1d_shape(d, climb, min_rate_veh_h=50.0, max_rate_veh_h=300.0)
+    assert slow.max_increase_veh_h == pytest.approx(60.0) and not slow.is_study_shape

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -69,7 +70,8 @@ class Profile:
     macro_seeds: tuple[int, ...]
     sumo_seeds: tuple[int, ...]
     sumo_plants: tuple[str, ...] = ("meso", "micro")
-    ppo_episodes: int = 1200
+    #: train's default budget (kept here so reading a profile does not import torch).
+    ppo_episodes: int = 2400
     state_designs: tuple[str, ...] = ()
     state_design_plants: tuple[str, ...] = ("macro",)
 
@@ -94,7 +96,7 @@ PROFILES = {
         macro_seeds=tuple(range(1, 11)),
         sumo_seeds=(1, 2, 3),
         sumo_plants=("micro",),
-        ppo_episodes=600,
+        ppo_episodes=1200,
         state_designs=("1d", "6d"),
         state_design_plants=("macro",),
     ),
@@ -127,6 +129,10 @@ def _policy_done(folder: Path) -> bool:
     return (folder / "policy.zip").is_file() and (folder / "trained.json").is_file()
 
 
+#: Training settings a reused policy must share with train's defaults (older policies lack them).
+_RECIPE_KEYS = ("privileged_critic", "log_std_final", "learning_rate_final")
+
+
 def ensure_ppo_policy(
     out_dir: str | Path,
     scenario: Scenario,
@@ -139,7 +145,7 @@ def ensure_ppo_policy(
     None: the placeholder model) under :func:`ppo_folder` (resumed if interrupted).
 
     A finished policy is reused only when it was trained for this scenario, state design,
-    budget and calibration; otherwise a ValueError names what differs (the comparison's
+    budget and calibration, with train's default recipe; otherwise a ValueError names what differs (the comparison's
     stored runs are keyed by the policy's path, so a silently different policy would mix).
     """
     from perimeter_dual.rl.policy_io import read_metadata
@@ -156,6 +162,9 @@ def ensure_ppo_policy(
             "episodes_budget": episodes,
             "calibration": None if calibration is None else str(calibration),
         }
+        # ...and with this version's training recipe (train's defaults, which compare uses).
+        defaults = inspect.signature(train).parameters
+        wanted.update({key: defaults[key].default for key in _RECIPE_KEYS})
         for key, value in wanted.items():
             if training.get(key) != value:
                 raise ValueError(

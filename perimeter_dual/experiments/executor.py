@@ -124,7 +124,7 @@ def run_specs(
     results: dict[int, dict[str, Any]] = {}
     todo: list[int] = []
     for i, spec in enumerate(specs):
-        cached = store.get(spec.to_dict()) if store is not None else None
+        cached = store.get(spec.store_spec()) if store is not None else None
         if cached is not None:
             results[i] = cached
         else:
@@ -143,7 +143,7 @@ def run_specs(
         results[i] = record
         done += 1
         if store is not None and record.get("status") != "failed":
-            store.put(specs[i].to_dict(), record)
+            store.put(specs[i].store_spec(), record)
         if on_done is not None:
             on_done(specs[i], record, done, total)
 

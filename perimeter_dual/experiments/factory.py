@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,9 +46,23 @@ class RunSpec:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def store_spec(self) -> dict[str, Any]:
+        """What the results store keys this run by: :meth:`to_dict` plus the SHA-256 of the files
+        it names (the calibration, a PPO policy), so a file rewritten in place makes a new run."""
+        files = {"calibration": self.calibration, "policy": self.controller_options.get("policy")}
+        return {**self.to_dict(), "file_sha256": {k: _file_sha256(v) for k, v in files.items() if v is not None}}
+
     @property
     def scenario_spec(self) -> Scenario:
         return Scenario.from_dict(self.scenario)
+
+
+def _file_sha256(path: str) -> str:
+    """Hex SHA-256 of a file's bytes ("missing" when there is none: the run will say so)."""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return "missing"
 
 
 def default_calibration(scenario: Scenario) -> str | None:

@@ -18,11 +18,15 @@ from perimeter_dual.rl.plants import (
     plant_factory,
     register_envs,
 )
+from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.policy_io import ObservationNormaliser, PolicyMetadata, read_metadata, save_policy
 from perimeter_dual.rl.spaces import (
+    CRITIC_FEATURES,
     STATE_DESIGNS,
     ObservationScales,
     action_to_rate_veh_h,
+    critic_features,
+    policy_input,
     rate_to_action,
     reward_from_completed,
     state_dimension,
@@ -34,6 +38,7 @@ from perimeter_dual.rl.vec_env import BatchPlant, BatchPlantVecEnv
 register_envs()
 
 __all__ = [
+    "CRITIC_FEATURES",
     "DEFAULT_TRAINING_SEEDS",
     "MACRO_ENV_ID",
     "MICRO_ENV_ID",
@@ -47,16 +52,19 @@ __all__ = [
     "PerimeterEnv",
     "PolicyMetadata",
     "PolicyShape",
+    "PrivilegedCriticPolicy",
     "TrainResult",
     "action_to_rate_veh_h",
     "batch_macro_plant_factory",
     "batch_tts_h",
     "check_1d_shape",
+    "critic_features",
     "fine_tune",
     "make_macro_env",
     "make_micro_env",
     "plant_factory",
     "plot_policy",
+    "policy_input",
     "policy_rates_veh_h",
     "rate_to_action",
     "read_metadata",

@@ -23,7 +23,9 @@ class PPOController:
     Works on one observation and, elementwise, on a batch (the arrays of a batch plant's
     observation). The state is scaled with the *training* scales and normalised with the
     saved VecNormalize statistics; the action maps to [min_rate, max_rate] of the training
-    scenario, one rate for every meter of the scenario it runs on.
+    scenario, one rate for every meter of the scenario it runs on. A policy trained with a
+    privileged critic (see :mod:`perimeter_dual.rl.policy`) gets zeros for the critic-only
+    inputs, which its actor never reads.
     Build it with :meth:`from_file` (a saved ``.zip``) or from an in-memory policy.
     """
 
@@ -77,7 +79,11 @@ class PPOController:
         """Metering rate per meter [veh/h] for scaled states of shape (d,) or (n, d)."""
         x = np.asarray(states, dtype=np.float32)
         single = x.ndim == 1
-        batch = self.normaliser.apply(np.atleast_2d(x))
+        x = np.atleast_2d(x)
+        padding = len(self.normaliser.mean) - x.shape[1]
+        if padding > 0:
+            x = np.concatenate([x, np.zeros((x.shape[0], padding), dtype=np.float32)], axis=1)
+        batch = self.normaliser.apply(x)
         with torch.no_grad():
             action, _ = self.policy.predict(batch, deterministic=True)
         a = np.clip(np.asarray(action, dtype=float)[:, 0], -1.0, 1.0)

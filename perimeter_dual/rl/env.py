@@ -23,11 +23,12 @@ import numpy as np
 
 from perimeter_dual.core.types import Plant
 from perimeter_dual.rl.spaces import (
+    CRITIC_FEATURES,
     ObservationScales,
     action_to_rate_veh_h,
+    policy_input,
     reward_from_completed,
     state_dimension,
-    state_vector,
 )
 
 __all__ = ["MAX_REPLICATION_SEED", "PerimeterEnv", "validate_replication_seeds"]
@@ -55,7 +56,9 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
     ``plant_factory`` builds the plant (called once, here; a plant constructor starts no
     simulation). ``state``: "1d", "2d" or "6d". ``replication_seeds``: the pool the replication
     seed of each episode is drawn from (None: any seed in [0, 2**31 - 1)). ``scales``: the
-    state and reward scales (default: :meth:`ObservationScales.for_scenario`).
+    state and reward scales (default: :meth:`ObservationScales.for_scenario`). ``critic_state``:
+    append the critic-only features to each observation (training with
+    :class:`~perimeter_dual.rl.policy.PrivilegedCriticPolicy`); False gives the study's state.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's class attribute)
@@ -68,12 +71,14 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         replication_seeds: Sequence[int] | None = None,
         scales: ObservationScales | None = None,
         render_mode: str | None = None,
+        critic_state: bool = False,
     ):
         if render_mode is not None:
             raise ValueError(f"PerimeterEnv renders nothing; render_mode must be None, got {render_mode!r}")
         self.render_mode = None
         self.state_design = state
-        dim = state_dimension(state)
+        self.critic_state = bool(critic_state)
+        dim = state_dimension(state) + (len(CRITIC_FEATURES) if self.critic_state else 0)
         self.plant = plant_factory()
         self.scenario = self.plant.scenario
         self.scales = scales if scales is not None else ObservationScales.for_scenario(self.scenario)
@@ -104,7 +109,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         self._cycle = 0
         self._episode_over = False
         info = {"replication_seed": self.replication_seed, "time_s": float(observation.time_s)}
-        return state_vector(observation, self.state_design, self.scales), info
+        return self._input(observation), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self._episode_over:
@@ -131,7 +136,10 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
             self._episode_over = True
             info["tts_h"] = self.plant.summary().tts_h
         reward = float(reward_from_completed(observation.trips_completed_veh, self.scales))
-        return state_vector(observation, self.state_design, self.scales), reward, terminated, truncated, info
+        return self._input(observation), reward, terminated, truncated, info
+
+    def _input(self, observation: Any) -> np.ndarray:
+        return policy_input(observation, self.state_design, self.scales, self.scenario, critic_state=self.critic_state)
 
     def close(self) -> None:
         self.plant.close()

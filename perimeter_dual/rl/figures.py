@@ -67,8 +67,9 @@ class PolicyShape:
     """How a 1D policy curve compares with the study's shape.
 
     ``rate_at_low_veh_h`` / ``rate_at_high_veh_h``: rate at the lowest / highest density of the
-    grid. ``max_increase_veh_h``: the largest rise between neighbouring grid points (0 for a
-    non-increasing curve). ``threshold_low_veh_km``: the last density still at the maximum
+    grid. ``max_increase_veh_h``: the largest rise of the rate above its lowest value at any lower
+    density (0 for a non-increasing curve; a slow climb over many grid points counts in full).
+    ``threshold_low_veh_km``: the last density still at the maximum
     rate; ``threshold_high_veh_km``: the first density at the minimum rate (NaN if none).
     """
 
@@ -94,7 +95,8 @@ def check_1d_shape(
     r = np.asarray(rate_veh_h, dtype=float)
     if d.ndim != 1 or d.shape != r.shape or d.size < 2 or np.any(np.diff(d) <= 0):
         raise ValueError("need increasing densities and one rate per density (at least two points)")
-    increase = float(max(np.max(np.diff(r)), 0.0))
+    # The largest rise anywhere: a rate above the lowest rate at any lower density.
+    increase = float(max(np.max(r - np.minimum.accumulate(r)), 0.0))
     below_max = np.nonzero(r < max_rate_veh_h - tolerance_veh_h)[0]
     last_at_max = (below_max[0] if below_max.size else r.size) - 1
     at_min = np.nonzero(r <= min_rate_veh_h + tolerance_veh_h)[0]

@@ -87,14 +87,17 @@ def make_macro_env(
     replication_seeds: Sequence[int] | None = None,
     render_mode: str | None = None,
     calibration: str | Path | None = None,
+    critic_state: bool = False,
 ) -> PerimeterEnv:
     """Entry point of ``perimeter_dual/Macro-v0``: the env over the macro plant (``calibration``:
-    a calibration file or "shipped"; None: the placeholder model)."""
+    a calibration file or "shipped"; None: the placeholder model; ``critic_state``: see
+    :class:`PerimeterEnv`)."""
     return PerimeterEnv(
         plant_factory("macro", scenario, region_model_from(calibration, scenario)),
         state=state,
         replication_seeds=replication_seeds,
         render_mode=render_mode,
+        critic_state=critic_state,
     )
 
 
@@ -104,10 +107,15 @@ def make_micro_env(
     state: str = "6d",
     replication_seeds: Sequence[int] | None = None,
     render_mode: str | None = None,
+    critic_state: bool = False,
 ) -> PerimeterEnv:
     """Entry point of ``perimeter_dual/Micro-v0``: the env over the SUMO plant."""
     return PerimeterEnv(
-        plant_factory("micro", scenario), state=state, replication_seeds=replication_seeds, render_mode=render_mode
+        plant_factory("micro", scenario),
+        state=state,
+        replication_seeds=replication_seeds,
+        render_mode=render_mode,
+        critic_state=critic_state,
     )
 
 

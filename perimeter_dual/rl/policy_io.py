@@ -21,7 +21,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
-from perimeter_dual.rl.spaces import ObservationScales, state_dimension
+from perimeter_dual.rl.spaces import CRITIC_FEATURES, ObservationScales, state_dimension
 
 __all__ = [
     "METADATA_MEMBER",
@@ -107,7 +107,9 @@ class PolicyMetadata:
     ``min_rate_veh_h`` / ``max_rate_veh_h``: the action mapping's bounds [veh/h].
     ``normaliser``: VecNormalize's observation statistics. ``return_normaliser``: its reward
     statistics (mean, var, count), needed only to resume training. ``training``: plant,
-    scenario, episodes, seeds and hyperparameters (JSON-ready).
+    scenario, episodes, seeds and hyperparameters (JSON-ready). ``critic_features``: the
+    critic-only inputs that follow the state in the network input (empty: the input is the
+    state); the normaliser covers the state and them.
     """
 
     state: str
@@ -117,12 +119,17 @@ class PolicyMetadata:
     normaliser: ObservationNormaliser
     return_normaliser: tuple[float, float, float]
     training: dict[str, Any]
+    critic_features: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        dim = state_dimension(self.state)
+        unknown = [f for f in self.critic_features if f not in CRITIC_FEATURES]
+        if unknown:
+            raise ValueError(f"unknown critic features {unknown}; known: {list(CRITIC_FEATURES)}")
+        dim = state_dimension(self.state) + len(self.critic_features)
         if len(self.normaliser.mean) != dim:
             raise ValueError(
-                f"normaliser has {len(self.normaliser.mean)} state variables; state {self.state!r} has {dim}"
+                f"normaliser has {len(self.normaliser.mean)} variables; state {self.state!r} with "
+                f"{len(self.critic_features)} critic features has {dim}"
             )
 
     def to_dict(self) -> dict[str, Any]:
@@ -135,6 +142,7 @@ class PolicyMetadata:
             "normaliser": self.normaliser.to_dict(),
             "return_normaliser": list(self.return_normaliser),
             "training": self.training,
+            "critic_features": list(self.critic_features),
         }
 
     @classmethod
@@ -150,6 +158,7 @@ class PolicyMetadata:
             normaliser=ObservationNormaliser.from_dict(data["normaliser"]),
             return_normaliser=(rn[0], rn[1], rn[2]),
             training=dict(data["training"]),
+            critic_features=tuple(str(f) for f in data.get("critic_features", [])),
         )
 
 

@@ -25,6 +25,16 @@ Scales (every feature divided by its scale, then clipped to [0, 1]):
 
 Action: one number a in [-1, 1] for every meter, mapped linearly to
 [min_rate_veh_h, max_rate_veh_h] (a Gaussian policy is unbounded: the mapping clips first).
+
+Critic-only features (:data:`CRITIC_FEATURES`, training only): the state design leaves the
+region partly observed (the inner trips waiting to be inserted, which decide how much room the
+feeders get, and the time, which the future demand gives only per demand interval). A critic
+that sees only the state learns a value blurred over those, and its advantages mislead the
+actor. In training the critic also sees the time since the start of the episode (by the
+episode cap), the inner backlog (trips generated and not yet finished, inside or queued at a
+meter: ``generated - finished - N - Q``, by all trips) and the total meter queue (by the
+exogenous trips); the actor never does (see :mod:`perimeter_dual.rl.policy`), so a trained
+policy acts on the state design alone, on either plant.
 """
 
 from __future__ import annotations
@@ -38,10 +48,13 @@ from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 
 __all__ = [
+    "CRITIC_FEATURES",
     "JAM_SPACING_M",
     "STATE_DESIGNS",
     "ObservationScales",
     "action_to_rate_veh_h",
+    "critic_features",
+    "policy_input",
     "rate_to_action",
     "reward_from_completed",
     "state_dimension",
@@ -51,6 +64,8 @@ __all__ = [
 #: Lane length one stopped vehicle occupies [m] (jam density = 1000 / 7.5 veh/km per lane).
 JAM_SPACING_M = 7.5
 STATE_DESIGNS: tuple[str, ...] = ("1d", "2d", "6d")
+#: What the critic sees besides the state in training (see the module docstring).
+CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
 #: Where n12, n22, n21, n11 sit in the OD_CLASSES order of Observation.future_demand_veh.
 _FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
 
@@ -136,6 +151,39 @@ def state_vector(observation: Observation, design: str, scales: ObservationScale
         scaled = np.divide(demand, scale, out=np.zeros_like(demand), where=scale > 0)
         columns.extend(scaled[..., j] for j in _FUTURE_DEMAND_ORDER)
     return np.clip(np.stack(columns, axis=-1), 0.0, 1.0).astype(np.float32)
+
+
+def critic_features(observation: Observation, scenario: Scenario) -> np.ndarray:
+    """The critic-only features of one observation (shape (3,)) or a batch ((B, 3)), float32 in [0, 1]:
+    time / episode cap, inner backlog / all trips, total meter queue / exogenous trips."""
+    n = np.asarray(observation.accumulation_veh, dtype=float)
+    queue = np.asarray(observation.feeder_queue_veh, dtype=float).sum(axis=-1)
+    present = np.asarray(observation.trips_generated_veh, dtype=float) - np.asarray(
+        observation.trips_finished_veh, dtype=float
+    )
+    backlog = np.maximum(present - n - queue, 0.0)
+    time = np.broadcast_to(np.asarray(observation.time_s, dtype=float) / scenario.episode_cap_s, n.shape)
+    columns = [
+        time,
+        backlog / max(scenario.total_trips, 1.0),
+        queue / max(scenario.total_exogenous_trips, 1.0),
+    ]
+    return np.clip(np.stack(columns, axis=-1), 0.0, 1.0).astype(np.float32)
+
+
+def policy_input(
+    observation: Observation,
+    design: str,
+    scales: ObservationScales,
+    scenario: Scenario,
+    *,
+    critic_state: bool,
+) -> np.ndarray:
+    """What the policy network is fed: the state, followed by the critic-only features when ``critic_state``."""
+    state = state_vector(observation, design, scales)
+    if not critic_state:
+        return state
+    return np.concatenate([state, critic_features(observation, scenario)], axis=-1)
 
 
 def action_to_rate_veh_h(action: np.ndarray | float, scenario: Scenario) -> np.ndarray:

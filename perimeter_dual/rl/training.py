@@ -1,14 +1,29 @@
 """Training PPO (stable-baselines3) on either plant, with checkpoints, resume and fine-tuning.
 
-Defaults are the study's (Li et al., ITSC 2023, Table I): actor and critic [256, 256] tanh,
-learning rate 5e-4, entropy coefficient 0.01, gamma 0.9 (the study lists 0.95, 0.9 and
-0.85; on the placeholder macro model at the study's demand 0.9 beat PI on every seed 1..10
-with the default budget, 0.95 on the mean but missed seed 4 by 6 h; on the calibrated default
-scenario 0.9 came within 1.7 % of PI and 0.95 did worse), batches of 25 whole episodes, 1,200
-episodes. What the study leaves open: minibatches of 64 transitions and 10 epochs per
-update, initial log standard deviation 0 (SB3's defaults; on macro, minibatches of 256 or
-log std -0.5 / -1 learned more slowly), GAE lambda 0.95, clip range 0.2, VecNormalize on
-states and rewards.
+Defaults are the study's (Li et al., ITSC 2023, Table I) where it gives them: actor and
+critic [256, 256] tanh, learning rate 5e-4, entropy coefficient 0.01, gamma 0.9 (the study
+lists 0.95, 0.9 and 0.85; 0.95 did worse here), batches of 25 whole episodes. What the study
+leaves open: minibatches of 64 transitions and 10 epochs per update, GAE lambda 0.95, clip
+range 0.2, VecNormalize on states and rewards.
+
+What we add (measured on the calibrated default scenario, PPO seed 1, evaluation on macro
+seeds 1..10; PI: 2,083 h):
+
+- A privileged critic (:mod:`perimeter_dual.rl.policy`): the critic also sees the time, the
+  inner backlog and the meter queue, which the study's states leave out; the actor, and so
+  the saved policy, sees the state design alone. With a critic that sees only the state,
+  1,200 episodes ended at 2,093-2,119 h (6D) and 2,206 h (1D) whatever else we changed
+  (noise, learning rate, gamma 0.85/0.95, GAE lambda 0.8/0.99, smaller batches, gSDE, two
+  stacked states); with it, 2,079 h (6D) and 2,081 h (1D).
+- Schedules: the Gaussian's log standard deviation (action units) is not learned but goes
+  linearly from 0 to -2 over the budget, and the learning rate from 5e-4 to 2.5e-5. Learned,
+  the standard deviation stayed at about 1 (125 veh/h per meter) for the whole budget. With
+  a fixed standard deviation the entropy bonus has no effect.
+- A budget of 2,400 episodes (:data:`DEFAULT_EPISODES`; the study's 1,200 is
+  ``episodes=1200``): 2,076 h (6D) and 2,065 h (1D), both below PI on every seed.
+
+``privileged_critic=False``, ``log_std_final=None`` and ``learning_rate_final=None`` give the
+plain SB3 PPO of the study.
 
 A batch of 25 episodes: ``episodes_per_batch`` envs, each collecting
 ``rollout_cycles_per_env`` cycles per update (default: half the episode cap, 94 cycles for the
@@ -53,6 +68,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.utils import FloatSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
 
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
@@ -60,6 +76,7 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.env import PerimeterEnv, validate_replication_seeds
 from perimeter_dual.rl.plants import PLANTS, batch_macro_plant_factory, plant_factory, region_model_from
+from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.policy_io import (
     ObservationNormaliser,
     PolicyMetadata,
@@ -67,10 +84,11 @@ from perimeter_dual.rl.policy_io import (
     read_metadata,
     save_policy,
 )
-from perimeter_dual.rl.spaces import ObservationScales, state_dimension
+from perimeter_dual.rl.spaces import CRITIC_FEATURES, ObservationScales, state_dimension
 from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
 __all__ = [
+    "DEFAULT_EPISODES",
     "DEFAULT_TRAINING_SEEDS",
     "VECTORISATIONS",
     "TrainResult",
@@ -80,6 +98,8 @@ __all__ = [
 ]
 
 DEFAULT_TRAINING_SEEDS: range = range(1001, 2001)
+#: Default training budget [episodes]: twice the study's 1,200 (see the module docstring).
+DEFAULT_EPISODES = 2400
 VECTORISATIONS: tuple[str, ...] = ("auto", "batch", "subprocess", "serial")
 POLICY_FILE = "policy.zip"
 CHECKPOINT_FILE = "checkpoint.zip"
@@ -139,6 +159,7 @@ def _policy_metadata(
     training: dict[str, Any],
 ) -> PolicyMetadata:
     ret = venv.ret_rms
+    critic = CRITIC_FEATURES if training.get("privileged_critic") else ()
     return PolicyMetadata(
         state=state,
         scales=scales,
@@ -147,6 +168,7 @@ def _policy_metadata(
         normaliser=ObservationNormaliser.from_vec_normalize(venv),
         return_normaliser=(float(ret.mean), float(ret.var), float(ret.count)),
         training=training,
+        critic_features=critic,
     )
 
 
@@ -170,8 +192,10 @@ class _TrainingCallback(BaseCallback):
         evaluations: list[dict[str, Any]],
         progress_bar: bool,
         region_model: Any = None,
+        schedules: _Schedules | None = None,
     ):
         super().__init__(verbose=0)
+        self.schedules = schedules
         self.out_dir = out_dir
         self.budget_episodes = budget_episodes
         self.episodes_done = episodes_done
@@ -207,6 +231,8 @@ class _TrainingCallback(BaseCallback):
             self._bar = tqdm(total=self.budget_episodes, initial=self.episodes_done, unit="episode")
 
     def _on_rollout_start(self) -> None:
+        if self.schedules is not None:
+            self.schedules.apply(self.model, min(self.episodes_done / self.budget_episodes, 1.0))
         # Every rollout after this call's first follows an update: evaluate and checkpoint it.
         self._rollouts += 1
         if self._rollouts == 1:
@@ -282,6 +308,30 @@ class _TrainingCallback(BaseCallback):
             self._bar.close()
 
 
+@dataclass(frozen=True)
+class _Schedules:
+    """Linear schedules over the fraction of the episode budget done (0 at the start, 1 at the end).
+
+    ``learning_rate``: (start, end) [per step] or None (SB3's constant rate). ``log_std``:
+    (start, end) of the Gaussian's log standard deviation, which is then not learned (its
+    gradient is off, so the entropy bonus has no effect), or None (learned).
+    """
+
+    learning_rate: tuple[float, float] | None
+    log_std: tuple[float, float] | None
+
+    def apply(self, model: PPO, fraction_done: float) -> None:
+        if self.learning_rate is not None:
+            start, end = self.learning_rate
+            rate = start + (end - start) * fraction_done
+            model.learning_rate = rate
+            model.lr_schedule = FloatSchedule(rate)
+        if self.log_std is not None:
+            start, end = self.log_std
+            model.policy.log_std.requires_grad_(False)
+            model.policy.log_std.data.fill_(start + (end - start) * fraction_done)
+
+
 def _make_venv(
     *,
     plant: str,
@@ -293,6 +343,7 @@ def _make_venv(
     seed: int,
     scales: ObservationScales,
     region_model: Any = None,
+    critic_state: bool = False,
 ) -> VecEnv:
     if vectorisation == "batch":
         if plant != "macro":
@@ -304,6 +355,7 @@ def _make_venv(
             replication_seeds=training_seeds,
             seed=seed,
             scales=scales,
+            critic_state=critic_state,
         )
         return VecMonitor(batch)
     env_fns = [
@@ -314,6 +366,7 @@ def _make_venv(
             training_seeds=training_seeds,
             scales=scales,
             region_model=region_model,
+            critic_state=critic_state,
         )
         for _ in range(n_envs)
     ]
@@ -332,6 +385,7 @@ class _EnvFactory:
     training_seeds: tuple[int, ...] | None
     scales: ObservationScales
     region_model: Any = None
+    critic_state: bool = False
 
     def __call__(self) -> Monitor:
         env = PerimeterEnv(
@@ -339,6 +393,7 @@ class _EnvFactory:
             state=self.state,
             replication_seeds=self.training_seeds,
             scales=self.scales,
+            critic_state=self.critic_state,
         )
         return Monitor(env, info_keywords=("tts_h",))
 
@@ -362,7 +417,7 @@ def train(
     plant: str = "macro",
     state: str = "6d",
     scenario: Scenario = DEFAULT_SCENARIO,
-    episodes: int = 1200,
+    episodes: int = DEFAULT_EPISODES,
     episodes_per_batch: int = 25,
     n_envs: int | None = None,
     rollout_cycles_per_env: int | None = None,
@@ -373,6 +428,9 @@ def train(
     n_epochs: int = 10,
     minibatch_size: int = 64,
     log_std_init: float = 0.0,
+    log_std_final: float | None = -2.0,
+    learning_rate_final: float | None = 2.5e-5,
+    privileged_critic: bool = True,
     training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
     seed: int = 1,
     init_policy: str | Path | None = None,
@@ -396,6 +454,14 @@ def train(
     ``gamma``, ``learning_rate``, ``ent_coef``, ``net_arch`` (actor and critic, tanh),
     ``n_epochs``, ``minibatch_size`` [transitions], ``log_std_init`` (initial log standard
     deviation of the Gaussian in action units): PPO's hyperparameters.
+    ``log_std_final``: the log standard deviation goes linearly from ``log_std_init`` to this
+    value over the episode budget and is not learned (None: learned, with the entropy bonus).
+    ``learning_rate_final``: the learning rate goes linearly from ``learning_rate`` to this
+    value over the budget (None: constant). With ``init_policy`` and a schedule, the log
+    standard deviation stays at the source policy's (its final value, for a policy trained here).
+    ``privileged_critic``: the critic also sees the critic-only features of
+    :data:`~perimeter_dual.rl.spaces.CRITIC_FEATURES` (the actor never does; see
+    :mod:`perimeter_dual.rl.policy`); with ``init_policy`` the source's setting is kept.
     ``training_seeds``: pool of replication seeds (None: any seed). ``seed``: seed of PPO and of
     the replication-seed draws. ``init_policy``: a saved policy to start from (fine-tuning;
     same state design); its normaliser statistics seed this run's. ``resume``: continue from
@@ -431,6 +497,15 @@ def train(
         raise ValueError(
             f"need 0 < gamma <= 1, learning_rate > 0, ent_coef >= 0; got {gamma}, {learning_rate}, {ent_coef}"
         )
+    for name, value in (("log_std_init", log_std_init), ("log_std_final", log_std_final)):
+        if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)):
+            raise ValueError(f"{name} must be a finite number; got {value!r}")
+    if learning_rate_final is not None and not (
+        isinstance(learning_rate_final, (int, float)) and 0 < learning_rate_final <= learning_rate
+    ):
+        raise ValueError(
+            f"learning_rate_final must be None or in (0, learning_rate={learning_rate}]; got {learning_rate_final!r}"
+        )
     if not net_arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in net_arch):
         raise ValueError(f"net_arch must be a non-empty tuple of layer widths >= 1; got {net_arch!r}")
     seeds_pool = validate_replication_seeds(training_seeds)
@@ -450,6 +525,12 @@ def train(
     init_metadata = read_metadata(init_policy) if init_policy is not None else None
     if init_metadata is not None and init_metadata.state != state:
         raise ValueError(f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}")
+    source = PPO.load(Path(str(init_policy)), device="cpu") if init_policy is not None else None
+    if init_metadata is not None:
+        privileged_critic = bool(init_metadata.critic_features)
+    if source is not None and log_std_final is not None:
+        # Fine-tuning explores as much as the source policy did at the end of its training.
+        log_std_init = log_std_final = float(source.policy.log_std.detach().mean())
     # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
     # source's scales, a resumed one its checkpoint's.
     if resumed:
@@ -474,6 +555,9 @@ def train(
         "n_epochs": n_epochs,
         "minibatch_size": minibatch_size,
         "log_std_init": log_std_init,
+        "log_std_final": log_std_final,
+        "learning_rate_final": learning_rate_final,
+        "privileged_critic": bool(privileged_critic),
         "training_seeds": None if seeds_pool is None else [min(seeds_pool), max(seeds_pool), len(seeds_pool)],
         "seed": seed,
         "init_policy": None if init_policy is None else str(init_policy),
@@ -494,6 +578,7 @@ def train(
             seed=seed,
             scales=scales,
             region_model=region_model,
+            critic_state=bool(privileged_critic),
         ),
         norm_obs=True,
         norm_reward=True,
@@ -512,6 +597,7 @@ def train(
             "n_envs",
             "rollout_cycles_per_env",
             "region_model_fingerprint",
+            "privileged_critic",
         ):
             if saved["training"].get(key) != training[key]:
                 raise ValueError(
@@ -539,7 +625,7 @@ def train(
             # A last, shorter minibatch per epoch is fine (SB3 warns when the rollout is not a multiple).
             warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
             model = PPO(
-                "MlpPolicy",
+                PrivilegedCriticPolicy if privileged_critic else "MlpPolicy",
                 venv,
                 learning_rate=learning_rate,
                 n_steps=rollout_cycles_per_env,
@@ -551,14 +637,14 @@ def train(
                     "net_arch": {"pi": list(net_arch), "vf": list(net_arch)},
                     "activation_fn": torch.nn.Tanh,
                     "log_std_init": log_std_init,
+                    **({"actor_state_dim": state_dimension(state)} if privileged_critic else {}),
                 },
                 tensorboard_log=None if tb_dir is None else str(tb_dir),
                 seed=seed,
                 device="cpu",
                 verbose=0,
             )
-        if init_metadata is not None:
-            source = PPO.load(Path(str(init_policy)), device="cpu")
+        if source is not None and init_metadata is not None:
             model.policy.load_state_dict(source.policy.state_dict())
             init_metadata.normaliser.load_into(venv)
             # Reward statistics are kept too so the critic's scale matches.
@@ -583,6 +669,10 @@ def train(
         evaluations=evaluations,
         progress_bar=progress_bar,
         region_model=region_model,
+        schedules=_Schedules(
+            learning_rate=None if learning_rate_final is None else (learning_rate, learning_rate_final),
+            log_std=None if log_std_final is None else (log_std_init, log_std_final),
+        ),
     )
     start = time.perf_counter()
     if episodes_done < episodes:
@@ -632,12 +722,15 @@ def fine_tune(
     torch_threads: int | None = 1,
     episodes_per_batch: int = 25,
     calibration: str | Path | None = None,
+    learning_rate_final: float | None = 2.5e-5,
 ) -> TrainResult:
     """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant``.
 
-    The state design and the normaliser statistics come from ``init_policy``; the other
-    hyperparameters are the study's defaults of :func:`train`. A small micro budget calls for
-    smaller batches (``episodes_per_batch``) so it makes more than one update.
+    The state design, the normaliser statistics and the exploration noise come from
+    ``init_policy`` (see :func:`train`); the other hyperparameters are
+    the defaults of :func:`train` (the learning rate decays from ``learning_rate`` to
+    ``learning_rate_final``). A small micro budget calls for smaller batches
+    (``episodes_per_batch``) so it makes more than one update.
     """
     metadata = read_metadata(init_policy)
     return train(
@@ -656,4 +749,5 @@ def fine_tune(
         torch_threads=torch_threads,
         episodes_per_batch=episodes_per_batch,
         calibration=calibration,
+        learning_rate_final=learning_rate_final,
     )

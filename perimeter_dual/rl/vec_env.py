@@ -28,11 +28,12 @@ from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation, PlantSummary
 from perimeter_dual.rl.env import MAX_REPLICATION_SEED, validate_replication_seeds
 from perimeter_dual.rl.spaces import (
+    CRITIC_FEATURES,
     ObservationScales,
     action_to_rate_veh_h,
+    policy_input,
     reward_from_completed,
     state_dimension,
-    state_vector,
 )
 
 __all__ = ["BatchPlant", "BatchPlantVecEnv"]
@@ -71,7 +72,8 @@ class BatchPlantVecEnv(VecEnv):
     ``batch_plant_factory`` builds an empty batch plant (called once per cohort).
     ``state``, ``scales``: as in :class:`~perimeter_dual.rl.env.PerimeterEnv`.
     ``replication_seeds``: pool of replication seeds (None: any seed in [0, 2**31 - 1)).
-    ``seed``: seed of the generator that draws them.
+    ``seed``: seed of the generator that draws them. ``critic_state``: append the critic-only
+    features, as :class:`~perimeter_dual.rl.env.PerimeterEnv` does.
     """
 
     def __init__(
@@ -83,6 +85,7 @@ class BatchPlantVecEnv(VecEnv):
         replication_seeds: Sequence[int] | None = None,
         seed: int | None = 0,
         scales: ObservationScales | None = None,
+        critic_state: bool = False,
     ):
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1; got {n_envs!r}")
@@ -94,7 +97,9 @@ class BatchPlantVecEnv(VecEnv):
         self.state_design = state
         self.scales = scales if scales is not None else ObservationScales.for_scenario(self.scenario)
         self.replication_seeds = validate_replication_seeds(replication_seeds)
-        dim = state_dimension(state)
+        self.critic_state = bool(critic_state)
+        dim = state_dimension(state) + (len(CRITIC_FEATURES) if self.critic_state else 0)
+        self._dim = dim
         observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         super().__init__(n_envs, observation_space, action_space)
@@ -129,7 +134,10 @@ class BatchPlantVecEnv(VecEnv):
             _Cohort(plant=plant, members=members.copy(), replication_seeds=seeds, active=np.ones(members.size, bool))
         )
         self.current_replication_seeds[members] = seeds
-        return state_vector(observation, self.state_design, self.scales)
+        return self._input(observation)
+
+    def _input(self, observation: Observation) -> np.ndarray:
+        return policy_input(observation, self.state_design, self.scales, self.scenario, critic_state=self.critic_state)
 
     # -- VecEnv -----------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
@@ -156,15 +164,14 @@ class BatchPlantVecEnv(VecEnv):
         s = self.scenario
         rates = action_to_rate_veh_h(self._actions[:, 0], s)
         self._actions = None
-        dim = state_dimension(self.state_design)
-        states = np.zeros((self.num_envs, dim), dtype=np.float32)
+        states = np.zeros((self.num_envs, self._dim), dtype=np.float32)
         rewards = np.zeros(self.num_envs, dtype=np.float32)
         dones = np.zeros(self.num_envs, dtype=bool)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         ended: list[int] = []
         for cohort in self._cohorts:
             observation = cohort.plant.step(np.repeat(rates[cohort.members][:, None], s.n_feeders, axis=1))
-            cohort_states = state_vector(observation, self.state_design, self.scales)
+            cohort_states = self._input(observation)
             live = cohort.active
             envs = cohort.members[live]
             states[envs] = cohort_states[live]
