@@ -2,9 +2,9 @@
 
 One comparison (:func:`compare` with the profile of ``--profile``) serves every test here. Quick
 profile: macro seeds 1..10, micro seeds 1..3, plus two PPO policies (1D, 6D) trained on macro
-with 600 episodes each for Table I, run on macro only (about 12 minutes on 2 cores, and 2-4
-minutes of training). Full profile: micro seeds 1..10, the three state designs (1D, 2D, 6D) with
-1,200 episodes each, run on macro and micro. Both plants use the shipped calibration, as the
+with 1,200 episodes each for Table I, run on macro only (about 15 minutes on 2 cores, 4-5 of
+them training). Full profile: micro seeds 1..10, the three state designs (1D, 2D, 6D) with
+2,400 episodes each, run on macro and micro. Both plants use the shipped calibration, as the
 CLI does. Claims asserted (each can fail): PI, MPC and PPO lower TTS than NPC on every macro
 seed and on the mean on micro; MPC, the model-based reference, is the best controller on the macro
 plant; most of PI's saving is inside the region (Table III; see its test for how our testbed

@@ -12,7 +12,7 @@ seeds 1..10; PI: 2,083 h):
 - A privileged critic (:mod:`perimeter_dual.rl.policy`): the critic also sees the time, the
   inner backlog and the meter queue, which the study's states leave out; the actor, and so
   the saved policy, sees the state design alone. With a critic that sees only the state,
-  1,200 episodes ended at 2,093-2,119 h (6D) and 2,206 h (1D) whatever else we changed
+  1,200 episodes ended at 2,091 h or worse (6D) and 2,206 h (1D) whatever else we changed
   (noise, learning rate, gamma 0.85/0.95, GAE lambda 0.8/0.99, smaller batches, gSDE, two
   stacked states); with it, 2,079 h (6D) and 2,081 h (1D).
 - Schedules: the Gaussian's log standard deviation (action units) is not learned but goes
