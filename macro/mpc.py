@@ -214,8 +214,7 @@ def estimate_state(observation: Observation) -> AggregateState:
         )
     n = max(float(np.sum(observation.accumulation_veh)), 0.0)
     q = max(float(np.sum(observation.feeder_queue_veh)), 0.0)
-    present = float(observation.trips_generated_veh) - float(observation.trips_finished_veh)
-    b = max(present - n - q, 0.0)
+    b = float(observation.inner_backlog_veh)
     return AggregateState(accumulation_veh=n, feeder_queue_veh=q, inner_backlog_veh=b)
 
 

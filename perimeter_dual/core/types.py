@@ -59,6 +59,15 @@ class Observation:
     def feeder_queue_total_veh(self) -> float:
         return float(np.sum(self.feeder_queue_veh))
 
+    @property
+    def inner_backlog_veh(self) -> np.ndarray | float:
+        """Trips generated, not finished, and neither inside nor queued at a meter: the endogenous
+        trips waiting to be inserted [veh], max(0, generated - finished - N - Q); per episode
+        for a batched observation."""
+        present = np.asarray(self.trips_generated_veh, dtype=float) - np.asarray(self.trips_finished_veh, dtype=float)
+        queued = np.asarray(self.feeder_queue_veh, dtype=float).sum(axis=-1)
+        return np.maximum(present - np.asarray(self.accumulation_veh, dtype=float) - queued, 0.0)
+
 
 @dataclass(frozen=True)
 class PlantSummary:

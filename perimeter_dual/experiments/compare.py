@@ -145,8 +145,8 @@ def ensure_ppo_policy(
     None: the placeholder model) under :func:`ppo_folder` (resumed if interrupted).
 
     A finished policy is reused only when it was trained for this scenario, state design,
-    budget and calibration, with train's default recipe; otherwise a ValueError names what differs (the comparison's
-    stored runs are keyed by the policy's path, so a silently different policy would mix).
+    budget and calibration, with train's default recipe; otherwise a ValueError names what
+    differs (a silently different policy would make the comparison's tables mix recipes).
     """
     from perimeter_dual.rl.policy_io import read_metadata
     from perimeter_dual.rl.training import train

@@ -21,7 +21,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from perimeter_dual.core.types import Plant
+from perimeter_dual.core.types import Observation, Plant
 from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
     ObservationScales,
@@ -138,7 +138,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         reward = float(reward_from_completed(observation.trips_completed_veh, self.scales))
         return self._input(observation), reward, terminated, truncated, info
 
-    def _input(self, observation: Any) -> np.ndarray:
+    def _input(self, observation: Observation) -> np.ndarray:
         return policy_input(observation, self.state_design, self.scales, self.scenario, critic_state=self.critic_state)
 
     def close(self) -> None:

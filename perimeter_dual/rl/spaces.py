@@ -32,7 +32,7 @@ feeders get, and the time, which the future demand gives only per demand interva
 that sees only the state learns a value blurred over those, and its advantages mislead the
 actor. In training the critic also sees the time since the start of the episode (by the
 episode cap), the inner backlog (trips generated and not yet finished, inside or queued at a
-meter: ``generated - finished - N - Q``, by all trips) and the total meter queue (by the
+meter: :attr:`~perimeter_dual.core.types.Observation.inner_backlog_veh`, by all trips) and the total meter queue (by the
 exogenous trips); the actor never does (see :mod:`perimeter_dual.rl.policy`), so a trained
 policy acts on the state design alone, on either plant.
 """
@@ -156,16 +156,11 @@ def state_vector(observation: Observation, design: str, scales: ObservationScale
 def critic_features(observation: Observation, scenario: Scenario) -> np.ndarray:
     """The critic-only features of one observation (shape (3,)) or a batch ((B, 3)), float32 in [0, 1]:
     time / episode cap, inner backlog / all trips, total meter queue / exogenous trips."""
-    n = np.asarray(observation.accumulation_veh, dtype=float)
     queue = np.asarray(observation.feeder_queue_veh, dtype=float).sum(axis=-1)
-    present = np.asarray(observation.trips_generated_veh, dtype=float) - np.asarray(
-        observation.trips_finished_veh, dtype=float
-    )
-    backlog = np.maximum(present - n - queue, 0.0)
-    time = np.broadcast_to(np.asarray(observation.time_s, dtype=float) / scenario.episode_cap_s, n.shape)
+    time = np.broadcast_to(np.asarray(observation.time_s, dtype=float) / scenario.episode_cap_s, queue.shape)
     columns = [
         time,
-        backlog / max(scenario.total_trips, 1.0),
+        np.asarray(observation.inner_backlog_veh) / max(scenario.total_trips, 1.0),
         queue / max(scenario.total_exogenous_trips, 1.0),
     ]
     return np.clip(np.stack(columns, axis=-1), 0.0, 1.0).astype(np.float32)
