@@ -1,20 +1,23 @@
 """Transfer from macro to micro: a macro-pretrained PPO policy fine-tuned on SUMO, against PI.
 
-1. Train PPO (6D) on the calibrated macro plant (the shipped calibration) with the profile's
-   budget.
-2. Fine-tune it on the SUMO plant (micro) for ``MICRO_EPISODES`` episodes, in 2 worker
-   processes, in batches of 4 episodes per PPO update.
-3. Train PPO from scratch on micro for the same number of micro episodes and the same settings.
+1. Train PPO (6D) on the calibrated macro plant (the shipped calibration), train's default budget.
+2. Fine-tune it on the SUMO plant (micro) for ``MICRO_EPISODES`` episodes in 2 worker processes
+   with :func:`~perimeter_dual.rl.fine_tune` (:data:`~perimeter_dual.rl.training.MICRO_FINE_TUNING`:
+   batches of 4 episodes, a fixed exploration noise of log std -1, learning rate 2e-4, the
+   first update trains the critic only). The policy is evaluated on the validation seeds 4..6
+   before the first update and after every second one; the best of those (lowest mean TTS) is
+   the fine-tuned policy.
+3. Train PPO from scratch on micro with the same micro budget, settings and selection.
 4. Evaluate PI, the macro policy as it is (zero-shot), the fine-tuned and the from-scratch
-   policy on micro seeds 1..3 (never used in training).
+   policy on the test seeds 1..3, which neither training nor selection used.
 
 Asserts the issue's claim: the fine-tuned policy beats PI on micro seeds 1..3 (on each seed),
-and it needs fewer micro episodes than training from scratch to reach PI's mean TTS (from
-scratch reaching it within the budget would fail this). Writes ``rl_transfer.json``: TTS per
-seed of each, the micro episodes each policy used, wall times.
+and from scratch does not reach PI's mean TTS within the same micro budget. Writes
+``rl_transfer.json``: TTS per seed of each, every validation evaluation (so the micro episodes
+each needed to reach PI's validation TTS), wall times.
 
-``--profile quick`` (default): train's default budget on macro (2,400 episodes), 8 micro
-episodes each (about 25 min on 2 cores). ``--profile full``: 24 micro episodes each.
+``--profile quick`` (default): 24 micro episodes each (about 65 min on 2 cores).
+``--profile full``: 48 micro episodes each.
 """
 
 from __future__ import annotations
@@ -30,14 +33,11 @@ from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
-from perimeter_dual.rl import train
-from perimeter_dual.rl.training import DEFAULT_EPISODES
+from perimeter_dual.rl import fine_tune, train
+from perimeter_dual.rl.training import DEFAULT_EPISODES, MICRO_FINE_TUNING, VALIDATION_SEEDS, TrainResult
 
-EVAL_SEEDS = (1, 2, 3)
-#: The macro policy: train's default budget in both profiles (it costs minutes; the micro episodes cost most).
-MACRO_EPISODES = {"quick": DEFAULT_EPISODES, "full": DEFAULT_EPISODES}
-MICRO_EPISODES = {"quick": 8, "full": 24}
-EPISODES_PER_BATCH = 4
+TEST_SEEDS = (1, 2, 3)
+MICRO_EPISODES = {"quick": 24, "full": 48}
 
 
 @pytest.fixture(scope="module")
@@ -47,10 +47,10 @@ def run_dir(results_dir: Path) -> Path:
     return out
 
 
-def _micro_tts(controller: str, options: dict[str, Any], store: ResultStore) -> list[float]:
+def _micro_tts(controller: str, options: dict[str, Any], seeds: tuple[int, ...], store: ResultStore) -> list[float]:
     specs = [
         RunSpec("micro", controller, seed, DEFAULT_SCENARIO.to_dict(), str(SHIPPED_CALIBRATION), options)
-        for seed in EVAL_SEEDS
+        for seed in seeds
     ]
     records = run_specs(specs, workers=2, store=store)
     failed = [r for r in records if r.get("status") == "failed"]
@@ -58,48 +58,66 @@ def _micro_tts(controller: str, options: dict[str, Any], store: ResultStore) -> 
     return [float(r["tts_h"]) for r in records]
 
 
+def _episodes_to_reach(result: TrainResult, target_h: float) -> int | None:
+    """Micro episodes of the first validation evaluation at or below ``target_h`` (None: never)."""
+    return next((e["episodes"] for e in result.evaluations if e["mean_tts_h"] <= target_h), None)
+
+
 def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_result: Any) -> None:
     # Runs resume from their folders and stored episodes: an interrupted benchmark goes on.
     store = ResultStore(run_dir / f"store-{profile}")
     macro = train(
-        out_dir=run_dir / f"macro-{profile}",
+        out_dir=run_dir / "macro",
         plant="macro",
         state="6d",
-        episodes=MACRO_EPISODES[profile],
+        episodes=DEFAULT_EPISODES,
         calibration=SHIPPED_CALIBRATION,
         progress_bar=False,
     )
-    micro_budget = MICRO_EPISODES[profile]
-    common = {
-        "plant": "micro",
-        "episodes": micro_budget,
-        "episodes_per_batch": EPISODES_PER_BATCH,
-        "n_envs": 2,
-        "progress_bar": False,
-        "tensorboard": False,
-    }
-    fine = train(out_dir=run_dir / f"fine-tuned-{profile}", state="6d", init_policy=macro.policy_path, **common)
-    scratch = train(out_dir=run_dir / f"scratch-{profile}", state="6d", **common)
+    budget = MICRO_EPISODES[profile]
+    common = {"episodes": budget, "n_envs": 2, "progress_bar": False, "tensorboard": False}
+    fine = fine_tune(out_dir=run_dir / f"fine-tuned-{profile}", init_policy=macro.policy_path, **common)
+    # The same settings from a fresh network (its noise goes from log std 0 to the fine-tuning's).
+    settings = {k: v for k, v in MICRO_FINE_TUNING.items() if k != "fine_tune_log_std"}
+    scratch = train(
+        out_dir=run_dir / f"scratch-{profile}",
+        plant="micro",
+        state="6d",
+        log_std_final=MICRO_FINE_TUNING["fine_tune_log_std"],
+        eval_seeds=VALIDATION_SEEDS,
+        **settings,
+        **common,
+    )
+    assert fine.best_policy_path is not None and scratch.best_policy_path is not None
 
-    tts = {
-        "pi": _micro_tts("pi", {}, store),
-        "ppo_macro_zero_shot": _micro_tts("ppo", {"policy": str(macro.policy_path)}, store),
-        "ppo_fine_tuned": _micro_tts("ppo", {"policy": str(fine.policy_path)}, store),
-        "ppo_from_scratch": _micro_tts("ppo", {"policy": str(scratch.policy_path)}, store),
+    pi_validation = float(np.mean(_micro_tts("pi", {}, VALIDATION_SEEDS, store)))
+    policies = {
+        "ppo_macro_zero_shot": macro.policy_path,
+        "ppo_fine_tuned": fine.best_policy_path,
+        "ppo_from_scratch": scratch.best_policy_path,
     }
+    tts = {"pi": _micro_tts("pi", {}, TEST_SEEDS, store)}
+    tts.update({k: _micro_tts("ppo", {"policy": str(p)}, TEST_SEEDS, store) for k, p in policies.items()})
     pi_mean = float(np.mean(tts["pi"]))
     record = {
         "scenario": DEFAULT_SCENARIO.to_dict(),
         "calibration": str(SHIPPED_CALIBRATION),
-        "eval_seeds": list(EVAL_SEEDS),
+        "test_seeds": list(TEST_SEEDS),
+        "validation_seeds": list(VALIDATION_SEEDS),
+        "micro_training": MICRO_FINE_TUNING,
         "macro_episodes": macro.episodes,
         "macro_training_wall_s": macro.wall_s_total,
-        "micro_episodes_budget": micro_budget,
-        "fine_tuned": {"micro_episodes": fine.episodes, "wall_s": fine.wall_s_total, "updates": fine.updates},
-        "from_scratch": {
-            "micro_episodes": scratch.episodes,
-            "wall_s": scratch.wall_s_total,
-            "updates": scratch.updates,
+        "micro_episodes_budget": budget,
+        "pi_validation_mean_tts_h": pi_validation,
+        **{
+            name: {
+                "micro_episodes": r.episodes,
+                "wall_s": r.wall_s_total,
+                "updates": r.updates,
+                "validation": r.evaluations,
+                "micro_episodes_to_reach_pi_validation": _episodes_to_reach(r, pi_validation),
+            }
+            for name, r in (("fine_tuned", fine), ("from_scratch", scratch))
         },
         "tts_h": tts,
         "mean_tts_h": {k: float(np.mean(v)) for k, v in tts.items()},
@@ -107,7 +125,7 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
     }
     write_result("rl_transfer", record)
     fine_tts, pi = np.array(tts["ppo_fine_tuned"]), np.array(tts["pi"])
-    worse = [(s, round(f), round(p)) for s, f, p in zip(EVAL_SEEDS, fine_tts, pi) if f >= p]
+    worse = [(s, round(f), round(p)) for s, f, p in zip(TEST_SEEDS, fine_tts, pi) if f >= p]
     assert not worse, f"the fine-tuned policy does not beat PI on micro (seed, PPO h, PI h): {worse}"
     assert not record["reaches_pi_mean"]["ppo_from_scratch"], (
         f"from scratch reached PI's mean within {scratch.episodes} micro episodes: fine-tuning saved nothing"

@@ -199,7 +199,20 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--episodes", type=int, default=None, help="training episodes in total (default: 2400, twice the study's 1200)"
     )
-    tr.add_argument("--init", type=Path, default=None, help="start from a saved policy (fine-tuning / transfer)")
+    tr.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="fine-tune a saved policy (transfer; e.g. a macro policy on --plant micro) with the fine-tuning "
+        "recipe: 24 episodes by default, batches of 4, the best policy on --eval-seeds kept as DIR/best.zip",
+    )
+    tr.add_argument(
+        "--eval-seeds",
+        type=_seed,
+        nargs="+",
+        default=None,
+        help="validation seeds evaluated during training (with --init: default 4 5 6, the best policy is kept)",
+    )
     tr.add_argument("--out", type=Path, required=True, help="output folder (checkpoints, logs, policy.zip)")
     tr.add_argument("--seed", type=_seed, default=1, help="seed of PPO and of the training replications")
     tr.add_argument(
@@ -378,29 +391,43 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
 
     if args.command == "train":
-        from perimeter_dual.rl.training import train
+        from perimeter_dual.rl.policy_io import read_metadata
+        from perimeter_dual.rl.training import fine_tune, train
 
         scenario = _scenario_from(args)
         if args.episodes is not None and args.episodes < 1:
             raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
         if args.init is not None and not args.init.is_file():
             raise ValueError(f"--init {args.init}: no such file")
-        result = train(
-            out_dir=args.out,
-            plant=args.plant,
-            state=args.state,
-            scenario=scenario,
+        common = {
+            "out_dir": args.out,
+            "plant": args.plant,
+            "scenario": scenario,
             **({} if args.episodes is None else {"episodes": args.episodes}),
-            init_policy=args.init,
-            seed=args.seed,
-            gamma=args.gamma,
-            progress_bar=not args.no_progress,
-            calibration=_calibration_from(args, scenario) if args.plant == "macro" else None,
-        )
+            **({} if args.eval_seeds is None else {"eval_seeds": tuple(args.eval_seeds)}),
+            "seed": args.seed,
+            "gamma": args.gamma,
+            "progress_bar": not args.no_progress,
+            "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
+        }
+        if args.init is not None:
+            if read_metadata(args.init).state != args.state:
+                raise ValueError(
+                    f"--init {args.init} has state {read_metadata(args.init).state!r}; --state is {args.state!r}"
+                )
+            result = fine_tune(init_policy=args.init, **common)
+        else:
+            result = train(state=args.state, **common)
         print(
             f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
             f"{result.wall_s_total:.0f} s of training)"
         )
+        if result.best_policy_path is not None:
+            best = min(result.evaluations, key=lambda e: e["mean_tts_h"])
+            print(
+                f"best on seeds {best['seeds']}: {result.best_policy_path} (after {best['episodes']} episodes, "
+                f"mean TTS {best['mean_tts_h']:.1f} h)"
+            )
         return 0
 
     if args.command == "report":

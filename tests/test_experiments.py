@@ -234,6 +234,22 @@ def test_cli_ppo_needs_an_existing_policy(capsys, tmp_path):
     assert "no such file" in capsys.readouterr().err
 
 
+def test_cli_trains_and_fine_tunes_keeping_the_best_policy(capsys, tmp_path):
+    source = tmp_path / "macro"
+    assert (
+        main(["train", "--plant", "macro", "--state", "2d", "--episodes", "4", "--out", str(source), "--no-progress"])
+        == 0
+    )
+    assert (source / "policy.zip").is_file()
+    tuned = tmp_path / "tuned"
+    argv = ["train", "--plant", "macro", "--state", "2d", "--init", str(source / "policy.zip"), "--episodes", "8"]
+    assert main([*argv, "--eval-seeds", "1", "2", "--out", str(tuned), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "best on seeds [1, 2]" in out and (tuned / "best.zip").is_file() and (tuned / "best.json").is_file()
+    assert main([*argv[:3], "--state", "6d", *argv[5:], "--out", str(tmp_path / "bad"), "--no-progress"]) == 2
+    assert "has state '2d'" in capsys.readouterr().err
+
+
 def test_cli_value_errors_are_clean(capsys):
     assert main(["evaluate", "--controller", "fixed", "--rate", "500", "--seeds", "1"]) == 2
     err = capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from micro import MicroPlant
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.rl import PerimeterEnv, PPOController, plant_factory, read_metadata, train
+from perimeter_dual.rl.training import micro_tts_h
 
 pytestmark = pytest.mark.micro
 
@@ -68,3 +70,29 @@ def test_macro_policy_transfers_to_micro_and_fine_tunes_in_worker_processes(tmp_
     assert tuned.episodes >= 2 and tuned.updates >= 1
     assert metadata.training["plant"] == "micro" and metadata.training["vectorisation"] == "subprocess"
     assert metadata.scales == read_metadata(macro.policy_path).scales
+
+
+def test_fine_tuning_on_micro_keeps_the_best_policy_on_validation_seeds(tmp_path: Path) -> None:
+    macro = train(out_dir=tmp_path / "macro", plant="macro", episodes=4, **TINY)  # type: ignore[arg-type]
+    tuned = train(
+        out_dir=tmp_path / "micro",
+        plant="micro",
+        episodes=4,
+        init_policy=macro.policy_path,
+        eval_seeds=(7, 8),
+        eval_every_updates=1,
+        keep_best=True,
+        **TINY,  # type: ignore[arg-type]
+    )
+    # The source policy is evaluated before the first update, then after each update.
+    evaluations = tuned.evaluations
+    assert len(evaluations) >= 2 and evaluations[0]["timesteps"] == 0
+    assert all(e["seeds"] == [7, 8] and len(e["tts_h"]) == 2 for e in evaluations)
+    best = json.loads((tmp_path / "micro" / "best.json").read_text())
+    assert best["mean_tts_h"] == min(e["mean_tts_h"] for e in evaluations)
+    assert tuned.best_policy_path is not None and tuned.best_policy_path.is_file()
+    # The kept policy's score is its own: a fresh evaluation of best.zip gives the same TTS.
+    again = micro_tts_h(tuned.best_policy_path, MICRO_SMALL, (7, 8))
+    assert again.tolist() == pytest.approx(best["tts_h"], rel=1e-9)
+    with pytest.raises(ValueError, match="eval_seeds"):
+        train(out_dir=tmp_path / "bad", plant="micro", episodes=2, keep_best=True, **TINY)  # type: ignore[arg-type]

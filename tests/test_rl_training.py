@@ -103,6 +103,13 @@ def test_resume_continues_the_step_and_episode_counts(tmp_path: Path) -> None:
     steps_per_update = TINY["n_envs"] * TINY["rollout_cycles_per_env"]  # type: ignore[operator]
     assert second.timesteps - first.timesteps <= (second.updates - first.updates + 1) * steps_per_update
     assert second.wall_s_total > first.wall_s_total
+    # Called again with a budget it has reached, it trains no more and returns the same policy.
+    third = _train(tmp_path / "run", 14, state="1d", tensorboard=False)
+    assert third.resumed and (third.episodes, third.timesteps, third.updates) == (
+        second.episodes,
+        second.timesteps,
+        second.updates,
+    )
     with pytest.raises(ValueError, match="cannot resume"):
         _train(tmp_path / "run", 20, state="2d", tensorboard=False)
 
@@ -144,6 +151,36 @@ def test_fine_tuning_starts_from_the_saved_policy(trained: TrainResult, tmp_path
     tuned_policy = PPO.load(tuned.policy_path, device="cpu").policy
     assert tuned_policy.log_std.item() == pytest.approx(source_log_std)
     assert metadata.training["log_std_init"] == metadata.training["log_std_final"] == pytest.approx(source_log_std)
+
+
+def _actor_and_critic_weights(path: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    policy = PPO.load(path, device="cpu").policy
+    actor = torch.cat(
+        [p.detach().flatten() for m in (policy.mlp_extractor.policy_net, policy.action_net) for p in m.parameters()]
+    )
+    critic = torch.cat(
+        [p.detach().flatten() for m in (policy.mlp_extractor.value_net, policy.value_net) for p in m.parameters()]
+    )
+    return actor, critic
+
+
+def test_critic_warmup_trains_the_critic_only(trained: TrainResult, tmp_path: Path) -> None:
+    source_actor, source_critic = _actor_and_critic_weights(trained.policy_path)
+    # Every update of this run is a warm-up one: the actor is the source's, the critic moved.
+    warm = _train(
+        tmp_path / "warm", 8, state="6d", init_policy=trained.policy_path, tensorboard=False, critic_warmup_updates=50
+    )
+    assert warm.updates >= 1
+    actor, critic = _actor_and_critic_weights(warm.policy_path)
+    assert torch.equal(actor, source_actor) and not torch.allclose(critic, source_critic)
+    # With one warm-up update out of several, the actor moves after it.
+    after = _train(
+        tmp_path / "after", 12, state="6d", init_policy=trained.policy_path, tensorboard=False, critic_warmup_updates=1
+    )
+    assert after.updates >= 2 and not torch.equal(_actor_and_critic_weights(after.policy_path)[0], source_actor)
+    assert read_metadata(after.policy_path).training["critic_warmup_updates"] == 1
+    with pytest.raises(ValueError, match="critic_warmup_updates"):
+        _train(tmp_path / "bad", 4, state="6d", critic_warmup_updates=-1)
 
 
 def test_the_actor_reads_the_state_and_the_critic_also_the_critic_features(trained: TrainResult) -> None:

@@ -25,6 +25,15 @@ seeds 1..10; PI: 2,083 h):
 ``privileged_critic=False``, ``log_std_final=None`` and ``learning_rate_final=None`` give the
 plain SB3 PPO of the study.
 
+Fine-tuning on SUMO (:func:`fine_tune`, :data:`MICRO_FINE_TUNING`): a SUMO episode costs about
+40 s of a core here, so a micro budget is tens of episodes and each PPO update sees 4 of them.
+The exploration noise is raised to log std -1 (at the macro policy's final -2, PPO's clipped
+ratio lets the mean rate move only a few veh/h per update); the first update fits the critic
+alone (its critic-only inputs mean other numbers on SUMO); and since the return of 4 episodes
+is noisy (PI's own TTS on one seed moves by up to 57 h when its set-point moves by 2 %), the
+policy is evaluated on validation seeds (SUMO episodes in worker processes) before the first
+update and after every second one, and the best is kept (``keep_best``: ``best.zip``).
+
 A batch of 25 episodes: ``episodes_per_batch`` envs, each collecting
 ``rollout_cycles_per_env`` cycles per update (default: half the episode cap, 94 cycles for the
 study; a controlled episode ends in about 90-120 cycles), so one update sees about 25
@@ -40,8 +49,9 @@ Output folder ``out_dir``: ``policy.zip`` (the final policy; SB3 archive with th
 VecNormalize statistics inside, see :mod:`perimeter_dual.rl.policy_io`),
 ``checkpoint.zip`` + ``checkpoint.json`` (written atomically after every
 ``checkpoint_every_updates`` updates: model, optimiser, normaliser, episode count, the
-seed generator's state), ``evaluations.json`` (deterministic evaluations on ``eval_seeds``, macro
-only), ``tensorboard/``. Calling :func:`train` again with ``resume=True`` continues from the
+seed generator's state), ``evaluations.json`` (deterministic evaluations on ``eval_seeds``),
+``best.zip`` + ``best.json`` (with ``keep_best``: the best evaluated policy and its
+evaluation), ``tensorboard/``. Calling :func:`train` again with ``resume=True`` continues from the
 checkpoint (its hyperparameters, normaliser and seed generator; this call's budget): the step
 and episode counts go on; episodes that were running when the checkpoint was written are lost
 (the envs start new ones).
@@ -71,6 +81,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import FloatSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
 
+from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.versions import versions
 from perimeter_dual.rl.controller import PPOController
@@ -90,10 +101,13 @@ from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 __all__ = [
     "DEFAULT_EPISODES",
     "DEFAULT_TRAINING_SEEDS",
+    "MICRO_FINE_TUNING",
+    "VALIDATION_SEEDS",
     "VECTORISATIONS",
     "TrainResult",
     "batch_tts_h",
     "fine_tune",
+    "micro_tts_h",
     "train",
 ]
 
@@ -105,6 +119,9 @@ POLICY_FILE = "policy.zip"
 CHECKPOINT_FILE = "checkpoint.zip"
 CHECKPOINT_STATE_FILE = "checkpoint.json"
 EVALUATIONS_FILE = "evaluations.json"
+EVAL_POLICY_FILE = "eval_policy.zip"
+BEST_POLICY_FILE = "best.zip"
+BEST_STATE_FILE = "best.json"
 
 
 @dataclass(frozen=True)
@@ -115,6 +132,7 @@ class TrainResult:
     ``timesteps``: environment steps (control cycles) in total. ``updates``: PPO updates in
     total. ``wall_s``: wall time of this call [s] (``wall_s_total``: over all resumed calls).
     ``evaluations``: every evaluation on ``eval_seeds`` (wall time, episodes, TTS per seed [h]).
+    ``best_policy_path``: with ``keep_best``, the policy of the best evaluation (else None).
     """
 
     policy_path: Path
@@ -126,6 +144,7 @@ class TrainResult:
     wall_s_total: float
     resumed: bool
     evaluations: list[dict[str, Any]] = field(default_factory=list)
+    best_policy_path: Path | None = None
 
 
 def batch_tts_h(
@@ -147,6 +166,29 @@ def batch_tts_h(
     out = np.array([s.tts_h for s in plant.summaries()])
     plant.close()
     return out
+
+
+def _micro_episode_tts_h(job: dict[str, Any]) -> float:
+    """One deterministic SUMO episode of a saved policy (a worker process's job)."""
+    from perimeter_dual.core.runner import run_episode
+
+    scenario = Scenario.from_dict(job["scenario"])
+    plant = plant_factory("micro", scenario)()
+    try:
+        return float(run_episode(plant, PPOController.from_file(job["policy"]), int(job["seed"])).summary.tts_h)
+    finally:
+        plant.close()
+
+
+def micro_tts_h(policy_path: str | Path, scenario: Scenario, seeds: Sequence[int], *, workers: int = 2) -> np.ndarray:
+    """TTS [h] per replication seed of one deterministic SUMO episode of the saved policy, each
+    episode in a worker process of its own (at most ``workers`` at once)."""
+    jobs = [{"policy": str(policy_path), "scenario": scenario.to_dict(), "seed": int(s)} for s in seeds]
+    outcomes = run_in_processes(_micro_episode_tts_h, jobs, workers=workers)
+    failed = [(job["seed"], payload) for job, (status, payload) in zip(jobs, outcomes) if status != "ok"]
+    if failed:
+        raise RuntimeError(f"evaluation episodes of {policy_path} failed (seed, message): {failed}")
+    return np.array([payload for _, payload in outcomes], dtype=float)
 
 
 def _policy_metadata(
@@ -193,9 +235,17 @@ class _TrainingCallback(BaseCallback):
         progress_bar: bool,
         region_model: Any = None,
         schedules: _Schedules | None = None,
+        critic_warmup_updates: int = 0,
+        plant: str = "macro",
+        keep_best: bool = False,
+        eval_workers: int = 2,
     ):
         super().__init__(verbose=0)
+        self.plant = plant
+        self.keep_best = keep_best
+        self.eval_workers = eval_workers
         self.schedules = schedules
+        self.critic_warmup_updates = critic_warmup_updates
         self.out_dir = out_dir
         self.budget_episodes = budget_episodes
         self.episodes_done = episodes_done
@@ -229,6 +279,9 @@ class _TrainingCallback(BaseCallback):
             from tqdm.rich import tqdm
 
             self._bar = tqdm(total=self.budget_episodes, initial=self.episodes_done, unit="episode")
+        if self.keep_best and self.eval_seeds and not self.evaluations:
+            # The policy before any update (for fine-tuning, the source policy) is a candidate too.
+            self.evaluate()
 
     def _on_rollout_start(self) -> None:
         if self.schedules is not None:
@@ -244,16 +297,40 @@ class _TrainingCallback(BaseCallback):
         if self.updates_this_call % self.checkpoint_every_updates == 0:
             self.checkpoint(updates)
 
-    def evaluate(self) -> dict[str, Any]:
-        controller = PPOController(
-            self.model.policy,
+    def _on_rollout_end(self) -> None:
+        # The update about to run: during the critic's warm-up the actor's weights are frozen.
+        updates = self.model._n_updates // max(self.model.n_epochs, 1)
+        set_actor_trainable(self.model.policy, updates >= self.critic_warmup_updates)
+
+    def _snapshot(self, path: Path) -> Path:
+        """Save the current policy (with this run's normaliser) as a policy file at ``path``."""
+        metadata = _policy_metadata(
+            self.model,
+            self._normalizer(),
             state=self.state,
             scales=self.scales,
-            normaliser=ObservationNormaliser.from_vec_normalize(self._normalizer()),
-            min_rate_veh_h=self.scenario.min_rate_veh_h,
-            max_rate_veh_h=self.scenario.max_rate_veh_h,
+            scenario=self.scenario,
+            training={**self.training, "episodes": self.episodes_done, "timesteps": int(self.model.num_timesteps)},
         )
-        tts = batch_tts_h(controller, self.scenario, self.eval_seeds, self.region_model)
+        return save_policy(path, self.model, metadata)
+
+    def evaluate(self) -> dict[str, Any]:
+        """Deterministic TTS on ``eval_seeds`` of the current policy: on the batched macro plant, or
+        SUMO episodes in worker processes (micro). With ``keep_best`` the best so far is kept."""
+        if self.plant == "macro":
+            controller = PPOController(
+                self.model.policy,
+                state=self.state,
+                scales=self.scales,
+                normaliser=ObservationNormaliser.from_vec_normalize(self._normalizer()),
+                min_rate_veh_h=self.scenario.min_rate_veh_h,
+                max_rate_veh_h=self.scenario.max_rate_veh_h,
+            )
+            tts = batch_tts_h(controller, self.scenario, self.eval_seeds, self.region_model)
+            snapshot = None
+        else:
+            snapshot = self._snapshot(self.out_dir / EVAL_POLICY_FILE)
+            tts = micro_tts_h(snapshot, self.scenario, self.eval_seeds, workers=self.eval_workers)
         record = {
             "wall_s_total": self.wall_s_total,
             "episodes": self.episodes_done,
@@ -265,6 +342,15 @@ class _TrainingCallback(BaseCallback):
         self.evaluations.append(record)
         self.logger.record("eval/mean_tts_h", record["mean_tts_h"])
         atomic_write_json(self.out_dir / EVALUATIONS_FILE, self.evaluations)
+        best_file = self.out_dir / BEST_STATE_FILE
+        if self.keep_best:
+            best = json.loads(best_file.read_text()) if best_file.is_file() else None
+            if best is None or record["mean_tts_h"] < best["mean_tts_h"]:
+                if snapshot is None:
+                    self._snapshot(self.out_dir / BEST_POLICY_FILE)
+                else:
+                    snapshot.replace(self.out_dir / BEST_POLICY_FILE)
+                atomic_write_json(best_file, record)
         return record
 
     def checkpoint(self, updates: int) -> None:
@@ -306,6 +392,16 @@ class _TrainingCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+def set_actor_trainable(policy: Any, trainable: bool) -> None:
+    """Turn the gradient of the actor's weights (the mean of the Gaussian) on or off; the critic's stay on.
+
+    The log standard deviation is left to :class:`_Schedules` (or learned, as SB3 has it).
+    """
+    for module in (policy.mlp_extractor.policy_net, policy.action_net):
+        for parameter in module.parameters():
+            parameter.requires_grad_(trainable)
 
 
 @dataclass(frozen=True)
@@ -431,6 +527,8 @@ def train(
     log_std_final: float | None = -2.0,
     learning_rate_final: float | None = 2.5e-5,
     privileged_critic: bool = True,
+    critic_warmup_updates: int = 0,
+    fine_tune_log_std: float | None = None,
     training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
     seed: int = 1,
     init_policy: str | Path | None = None,
@@ -438,6 +536,7 @@ def train(
     checkpoint_every_updates: int = 1,
     eval_seeds: Sequence[int] = (),
     eval_every_updates: int = 2,
+    keep_best: bool = False,
     vectorisation: str = "auto",
     tensorboard: bool = True,
     progress_bar: bool = True,
@@ -458,16 +557,24 @@ def train(
     value over the episode budget and is not learned (None: learned, with the entropy bonus).
     ``learning_rate_final``: the learning rate goes linearly from ``learning_rate`` to this
     value over the budget (None: constant). With ``init_policy`` and a schedule, the log
-    standard deviation stays at the source policy's (its final value, for a policy trained here).
+    standard deviation stays at ``fine_tune_log_std`` (None: the source policy's, its final
+    value for a policy trained here).
     ``privileged_critic``: the critic also sees the critic-only features of
     :data:`~perimeter_dual.rl.spaces.CRITIC_FEATURES` (the actor never does; see
     :mod:`perimeter_dual.rl.policy`); with ``init_policy`` the source's setting is kept.
+    ``critic_warmup_updates``: the first updates of this run train the critic only (the
+    actor's weights are frozen), so a fine-tuned policy's first steps follow advantages from a
+    critic fitted to the new plant, not the source plant's values.
     ``training_seeds``: pool of replication seeds (None: any seed). ``seed``: seed of PPO and of
     the replication-seed draws. ``init_policy``: a saved policy to start from (fine-tuning;
     same state design); its normaliser statistics seed this run's. ``resume``: continue from
     ``out_dir/checkpoint.zip`` when it exists. ``eval_seeds`` / ``eval_every_updates``:
-    deterministic evaluation on the batched macro plant during training (macro only; it
-    only observes, no model selection). ``torch_threads``: torch's thread count for the run
+    deterministic evaluation during training, on the training plant (the batched macro plant,
+    or SUMO episodes in ``n_envs`` worker processes); use seeds that the final evaluation does
+    not. ``keep_best``: also evaluate the policy before the first update and keep the one with
+    the lowest mean TTS on ``eval_seeds`` as ``out_dir/best.zip`` (``best.json``: its
+    evaluation; model selection on validation seeds, e.g. so a noisy fine-tuning on micro
+    cannot end worse than where it started). ``torch_threads``: torch's thread count for the run
     (None leaves it as it is). ``calibration``: the macro plant's calibration file (or
     "shipped"); None trains on the placeholder model. The micro plant ignores it.
     """
@@ -483,6 +590,12 @@ def train(
         ("eval_every_updates", eval_every_updates),
     ):
         _check_positive_int(name, value)
+    if (
+        isinstance(critic_warmup_updates, bool)
+        or not isinstance(critic_warmup_updates, int)
+        or critic_warmup_updates < 0
+    ):
+        raise ValueError(f"critic_warmup_updates must be an integer >= 0; got {critic_warmup_updates!r}")
     if vectorisation not in VECTORISATIONS:
         raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {vectorisation!r}")
     if vectorisation == "auto":
@@ -497,7 +610,11 @@ def train(
         raise ValueError(
             f"need 0 < gamma <= 1, learning_rate > 0, ent_coef >= 0; got {gamma}, {learning_rate}, {ent_coef}"
         )
-    for name, value in (("log_std_init", log_std_init), ("log_std_final", log_std_final)):
+    for name, value in (
+        ("log_std_init", log_std_init),
+        ("log_std_final", log_std_final),
+        ("fine_tune_log_std", fine_tune_log_std),
+    ):
         if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)):
             raise ValueError(f"{name} must be a finite number; got {value!r}")
     if learning_rate_final is not None and not (
@@ -511,8 +628,8 @@ def train(
     seeds_pool = validate_replication_seeds(training_seeds)
     eval_pool = validate_replication_seeds(eval_seeds) if eval_seeds else ()
     assert eval_pool is not None
-    if eval_pool and plant != "macro":
-        raise ValueError("eval_seeds run on the batched macro plant: use them with plant 'macro' only")
+    if keep_best and not eval_pool:
+        raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
     if torch_threads is not None:
         _check_positive_int("torch_threads", torch_threads)
         torch.set_num_threads(torch_threads)
@@ -522,6 +639,9 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     checkpoint = out / CHECKPOINT_FILE
     resumed = resume and checkpoint.is_file()
+    if not resumed:
+        for stale in (BEST_POLICY_FILE, BEST_STATE_FILE, EVAL_POLICY_FILE):
+            (out / stale).unlink(missing_ok=True)
     init_metadata = read_metadata(init_policy) if init_policy is not None else None
     if init_metadata is not None and init_metadata.state != state:
         raise ValueError(f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}")
@@ -529,8 +649,11 @@ def train(
     if init_metadata is not None:
         privileged_critic = bool(init_metadata.critic_features)
     if source is not None and log_std_final is not None:
-        # Fine-tuning explores as much as the source policy did at the end of its training.
-        log_std_init = log_std_final = float(source.policy.log_std.detach().mean())
+        # Fine-tuning explores at a fixed noise: the source policy's at the end of its training,
+        # unless the call names one.
+        if fine_tune_log_std is None:
+            fine_tune_log_std = float(source.policy.log_std.detach().mean())
+        log_std_init = log_std_final = float(fine_tune_log_std)
     # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
     # source's scales, a resumed one its checkpoint's.
     if resumed:
@@ -558,6 +681,7 @@ def train(
         "log_std_final": log_std_final,
         "learning_rate_final": learning_rate_final,
         "privileged_critic": bool(privileged_critic),
+        "critic_warmup_updates": critic_warmup_updates,
         "training_seeds": None if seeds_pool is None else [min(seeds_pool), max(seeds_pool), len(seeds_pool)],
         "seed": seed,
         "init_policy": None if init_policy is None else str(init_policy),
@@ -601,7 +725,7 @@ def train(
         ):
             if saved["training"].get(key) != training[key]:
                 raise ValueError(
-                    f"cannot resume {checkpoint}: it was trained with {key}={saved['training'][key]!r}, "
+                    f"cannot resume {checkpoint}: it was trained with {key}={saved['training'].get(key)!r}, "
                     f"this call asks for {training[key]!r} (use another out_dir or resume=False)"
                 )
         metadata.normaliser.load_into(venv)
@@ -673,9 +797,14 @@ def train(
             learning_rate=None if learning_rate_final is None else (learning_rate, learning_rate_final),
             log_std=None if log_std_final is None else (log_std_init, log_std_final),
         ),
+        critic_warmup_updates=critic_warmup_updates,
+        plant=plant,
+        keep_best=keep_best,
+        eval_workers=n_envs,
     )
     start = time.perf_counter()
-    if episodes_done < episodes:
+    learning = episodes_done < episodes
+    if learning:
         remaining = episodes - episodes_done
         # An upper bound: the callback stops at the episode budget.
         model.learn(
@@ -685,9 +814,11 @@ def train(
             tb_log_name="ppo",
         )
     updates = model._n_updates // max(model.n_epochs, 1)
-    if eval_pool and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
-        callback.evaluate()
-    callback.checkpoint(updates)
+    if learning:
+        # A resumed run that had already reached its budget has nothing new to evaluate or keep.
+        if eval_pool and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
+            callback.evaluate()
+        callback.checkpoint(updates)
     training["episodes"] = callback.episodes_done
     training["timesteps"] = int(model.num_timesteps)
     metadata = _policy_metadata(model, venv, state=state, scales=scales, scenario=scenario, training=training)
@@ -703,7 +834,28 @@ def train(
         wall_s_total=callback.wall_s_total,
         resumed=resumed,
         evaluations=list(evaluations),
+        best_policy_path=out / BEST_POLICY_FILE if keep_best else None,
     )
+
+
+#: Micro training settings for a small budget of SUMO episodes (:func:`fine_tune`, and the
+#: transfer benchmark's fine-tuned and from-scratch runs): batches of 4 episodes, a constant
+#: learning rate of 2e-4, a fixed exploration noise of log std -1 (about 46 veh/h per meter;
+#: the macro policy ends its training at -2, whose PPO trust region moves the rates by a few
+#: veh/h per update), the first update for the critic alone (it was fitted to the macro
+#: plant's values), an evaluation on the validation seeds before the first update and after
+#: every second one, the best of them kept.
+MICRO_FINE_TUNING: dict[str, Any] = {
+    "episodes_per_batch": 4,
+    "learning_rate": 2e-4,
+    "learning_rate_final": None,
+    "fine_tune_log_std": -1.0,
+    "critic_warmup_updates": 1,
+    "eval_every_updates": 2,
+    "keep_best": True,
+}
+#: Validation seeds of :func:`fine_tune` (the evaluation seeds 1..3 of the benchmarks stay out).
+VALIDATION_SEEDS: tuple[int, ...] = (4, 5, 6)
 
 
 def fine_tune(
@@ -711,26 +863,22 @@ def fine_tune(
     init_policy: str | Path,
     out_dir: str | Path,
     plant: str = "micro",
-    episodes: int = 100,
+    episodes: int = 24,
+    eval_seeds: Sequence[int] = VALIDATION_SEEDS,
     scenario: Scenario = DEFAULT_SCENARIO,
-    training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
-    learning_rate: float = 5e-4,
     n_envs: int | None = None,
     seed: int = 1,
     resume: bool = True,
     progress_bar: bool = True,
-    torch_threads: int | None = 1,
-    episodes_per_batch: int = 25,
     calibration: str | Path | None = None,
-    learning_rate_final: float | None = 2.5e-5,
+    **changes: Any,
 ) -> TrainResult:
-    """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant``.
+    """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant`` with
+    :data:`MICRO_FINE_TUNING` (``changes`` override it or set other :func:`train` arguments).
 
-    The state design, the normaliser statistics and the exploration noise come from
-    ``init_policy`` (see :func:`train`); the other hyperparameters are
-    the defaults of :func:`train` (the learning rate decays from ``learning_rate`` to
-    ``learning_rate_final``). A small micro budget calls for smaller batches
-    (``episodes_per_batch``) so it makes more than one update.
+    The state design, the scales and the normaliser statistics come from ``init_policy``.
+    Returns :func:`train`'s result; ``best_policy_path`` is the policy to use (the best on
+    ``eval_seeds``, which may be the source policy itself when no update improved on it).
     """
     metadata = read_metadata(init_policy)
     return train(
@@ -740,14 +888,11 @@ def fine_tune(
         scenario=scenario,
         episodes=episodes,
         n_envs=n_envs,
-        learning_rate=learning_rate,
-        training_seeds=training_seeds,
         seed=seed,
         init_policy=init_policy,
         resume=resume,
         progress_bar=progress_bar,
-        torch_threads=torch_threads,
-        episodes_per_batch=episodes_per_batch,
         calibration=calibration,
-        learning_rate_final=learning_rate_final,
+        eval_seeds=eval_seeds,
+        **{**MICRO_FINE_TUNING, **changes},
     )
