@@ -27,12 +27,13 @@ plain SB3 PPO of the study.
 
 Fine-tuning on SUMO (:func:`fine_tune`, :data:`MICRO_FINE_TUNING`): a SUMO episode costs about
 40 s of a core here, so a micro budget is tens of episodes and each PPO update sees 4 of them.
-The exploration noise is raised to log std -1 (at the macro policy's final -2, PPO's clipped
-ratio lets the mean rate move only a few veh/h per update); the first update fits the critic
-alone (its critic-only inputs mean other numbers on SUMO); and since the return of 4 episodes
-is noisy (PI's own TTS on one seed moves by up to 57 h when its set-point moves by 2 %), the
-policy is evaluated on validation seeds (SUMO episodes in worker processes) before the first
-update and after every second one, and the best is kept (``keep_best``: ``best.zip``).
+The exploration noise is raised to log std -1 (PPO's clipped ratio bounds a step of the mean
+to about 0.2 standard deviations per sample: a few veh/h at the macro policy's final -2).
+The first update fits the critic alone (its critic-only inputs mean other numbers on SUMO).
+The return of 4 episodes is noisy (PI's own TTS on one seed moves by up to 57 h when its
+set-point moves by 2 %), so the policy is evaluated on validation seeds (SUMO episodes in
+worker processes) before the first update and after every second one, and the best is kept
+(``keep_best``: ``best.zip``).
 
 A batch of 25 episodes: ``episodes_per_batch`` envs, each collecting
 ``rollout_cycles_per_env`` cycles per update (default: half the episode cap, 94 cycles for the
