@@ -411,10 +411,9 @@ def _dispatch(args: argparse.Namespace) -> int:
             "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
         }
         if args.init is not None:
-            if read_metadata(args.init).state != args.state:
-                raise ValueError(
-                    f"--init {args.init} has state {read_metadata(args.init).state!r}; --state is {args.state!r}"
-                )
+            init_state = read_metadata(args.init).state
+            if init_state != args.state:
+                raise ValueError(f"--init {args.init} has state {init_state!r}; --state is {args.state!r}")
             result = fine_tune(init_policy=args.init, **common)
         else:
             result = train(state=args.state, **common)

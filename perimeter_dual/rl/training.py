@@ -292,7 +292,7 @@ class _TrainingCallback(BaseCallback):
         if self._rollouts == 1:
             return
         self.updates_this_call += 1
-        updates = self.model._n_updates // max(self.model.n_epochs, 1)
+        updates = _updates_done(self.model)
         if self.eval_seeds and self.updates_this_call % self.eval_every_updates == 0:
             self.evaluate()
         if self.updates_this_call % self.checkpoint_every_updates == 0:
@@ -300,18 +300,21 @@ class _TrainingCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         # The update about to run: during the critic's warm-up the actor's weights are frozen.
-        updates = self.model._n_updates // max(self.model.n_epochs, 1)
+        updates = _updates_done(self.model)
         set_actor_trainable(self.model.policy, updates >= self.critic_warmup_updates)
 
-    def _snapshot(self, path: Path) -> Path:
-        """Save the current policy (with this run's normaliser) as a policy file at ``path``."""
+    def _snapshot(self, path: Path, training: dict[str, Any] | None = None) -> Path:
+        """Save the current policy (with this run's normaliser) as a policy file at ``path``;
+        ``training`` is recorded in it (default: the run's settings and its counts so far)."""
+        if training is None:
+            training = {**self.training, "episodes": self.episodes_done, "timesteps": int(self.model.num_timesteps)}
         metadata = _policy_metadata(
             self.model,
             self._normalizer(),
             state=self.state,
             scales=self.scales,
             scenario=self.scenario,
-            training={**self.training, "episodes": self.episodes_done, "timesteps": int(self.model.num_timesteps)},
+            training=training,
         )
         return save_policy(path, self.model, metadata)
 
@@ -343,8 +346,8 @@ class _TrainingCallback(BaseCallback):
         self.evaluations.append(record)
         self.logger.record("eval/mean_tts_h", record["mean_tts_h"])
         atomic_write_json(self.out_dir / EVALUATIONS_FILE, self.evaluations)
-        best_file = self.out_dir / BEST_STATE_FILE
         if self.keep_best:
+            best_file = self.out_dir / BEST_STATE_FILE
             best = json.loads(best_file.read_text()) if best_file.is_file() else None
             if best is None or record["mean_tts_h"] < best["mean_tts_h"]:
                 if snapshot is None:
@@ -367,15 +370,7 @@ class _TrainingCallback(BaseCallback):
             "wall_s_total": self.wall_s_total,
             "seed_generator_state": rng_state,
         }
-        metadata = _policy_metadata(
-            self.model,
-            self._normalizer(),
-            state=self.state,
-            scales=self.scales,
-            scenario=self.scenario,
-            training={**self.training, "checkpoint": state},
-        )
-        save_policy(self.out_dir / CHECKPOINT_FILE, self.model, metadata)
+        self._snapshot(self.out_dir / CHECKPOINT_FILE, {**self.training, "checkpoint": state})
         atomic_write_json(self.out_dir / CHECKPOINT_STATE_FILE, {**state, "training": self.training})
 
     def _on_step(self) -> bool:
@@ -393,6 +388,11 @@ class _TrainingCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if self._bar is not None:
             self._bar.close()
+
+
+def _updates_done(model: PPO) -> int:
+    """PPO updates made so far (SB3 counts gradient epochs)."""
+    return model._n_updates // max(model.n_epochs, 1)
 
 
 def set_actor_trainable(policy: Any, trainable: bool) -> None:
@@ -503,9 +503,9 @@ def _region_model_fingerprint(region_model: Any) -> str | None:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def _check_positive_int(name: str, value: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+def _check_int(name: str, value: int, minimum: int = 1) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}")
 
 
 def train(
@@ -590,23 +590,18 @@ def train(
         ("checkpoint_every_updates", checkpoint_every_updates),
         ("eval_every_updates", eval_every_updates),
     ):
-        _check_positive_int(name, value)
-    if (
-        isinstance(critic_warmup_updates, bool)
-        or not isinstance(critic_warmup_updates, int)
-        or critic_warmup_updates < 0
-    ):
-        raise ValueError(f"critic_warmup_updates must be an integer >= 0; got {critic_warmup_updates!r}")
+        _check_int(name, value)
+    _check_int("critic_warmup_updates", critic_warmup_updates, minimum=0)
     if vectorisation not in VECTORISATIONS:
         raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {vectorisation!r}")
     if vectorisation == "auto":
         vectorisation = "batch" if plant == "macro" else "subprocess"
     if n_envs is None:
         n_envs = episodes_per_batch if vectorisation == "batch" else 2
-    _check_positive_int("n_envs", n_envs)
+    _check_int("n_envs", n_envs)
     if rollout_cycles_per_env is None:
         rollout_cycles_per_env = math.ceil(episodes_per_batch * math.ceil(scenario.n_control_cycles / 2) / n_envs)
-    _check_positive_int("rollout_cycles_per_env", rollout_cycles_per_env)
+    _check_int("rollout_cycles_per_env", rollout_cycles_per_env)
     if not (0 < gamma <= 1 and learning_rate > 0 and ent_coef >= 0):
         raise ValueError(
             f"need 0 < gamma <= 1, learning_rate > 0, ent_coef >= 0; got {gamma}, {learning_rate}, {ent_coef}"
@@ -632,7 +627,7 @@ def train(
     if keep_best and not eval_pool:
         raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
     if torch_threads is not None:
-        _check_positive_int("torch_threads", torch_threads)
+        _check_int("torch_threads", torch_threads)
         torch.set_num_threads(torch_threads)
 
     region_model = region_model_from(calibration, scenario) if plant == "macro" else None
@@ -814,7 +809,7 @@ def train(
             reset_num_timesteps=not resumed,
             tb_log_name="ppo",
         )
-    updates = model._n_updates // max(model.n_epochs, 1)
+    updates = _updates_done(model)
     if learning:
         # A resumed run that had already reached its budget has nothing new to evaluate or keep.
         if eval_pool and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
