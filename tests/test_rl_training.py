@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -94,7 +95,13 @@ def test_ppo_controller_runs_an_episode_deterministically(trained: TrainResult) 
     np.testing.assert_allclose(controller.act(obs), np.full(SMALL.n_feeders, expected), rtol=1e-5)
 
 
-def test_resume_continues_the_step_and_episode_counts(tmp_path: Path) -> None:
+def test_resume_continues_the_step_and_episode_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Without TensorBoard nothing is written outside the run's folder (SB3's default logger
+    # would make an empty folder under the system's temporary directory on every learn()).
+    system_tmp = tmp_path / "system-tmp"
+    system_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_tmp))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
     first = _train(tmp_path / "run", 6, state="1d", tensorboard=False)
     second = _train(tmp_path / "run", 14, state="1d", tensorboard=False)
     assert second.resumed and second.episodes >= 14
@@ -112,6 +119,7 @@ def test_resume_continues_the_step_and_episode_counts(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match="cannot resume"):
         _train(tmp_path / "run", 20, state="2d", tensorboard=False)
+    assert list(system_tmp.glob("SB3-*")) == []
 
 
 def test_training_on_the_calibrated_macro_plant(tmp_path: Path) -> None:

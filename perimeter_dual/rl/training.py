@@ -78,6 +78,7 @@ import numpy as np
 import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import FloatSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
@@ -798,6 +799,10 @@ def train(
         keep_best=keep_best,
         eval_workers=n_envs,
     )
+    if tb_dir is None:
+        # Without a folder of its own SB3 makes an empty one under the system's temporary
+        # directory on every learn(); a logger with no outputs writes nothing.
+        model.set_logger(Logger(folder=None, output_formats=[]))
     start = time.perf_counter()
     learning = episodes_done < episodes
     if learning:
