@@ -106,6 +106,8 @@ def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         opts["fixed"] = {"rate_veh_h": args.rate}
     if getattr(args, "horizon", None) is not None:
         opts["mpc"] = {"horizon_cycles": args.horizon}
+    if getattr(args, "setpoint_fraction", None) is not None:
+        opts["pi"] = {"setpoint_fraction": args.setpoint_fraction}
     if getattr(args, "policy", None) is not None:
         opts["ppo"] = {"policy": str(args.policy)}
     return opts
@@ -115,6 +117,12 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("controller options")
     g.add_argument("--rate", type=_positive_float("--rate"), default=None, help="fixed: rate [veh/h per meter]")
     g.add_argument("--horizon", type=int, default=None, help="mpc: prediction horizon [control cycles] (default 20)")
+    g.add_argument(
+        "--setpoint-fraction",
+        type=_positive_float("--setpoint-fraction"),
+        default=None,
+        help="pi: set-point as a fraction of the critical accumulation (default 1)",
+    )
     g.add_argument("--policy", type=Path, default=None, help="ppo: a policy .zip saved by `perimeter-dual train`")
 
 

@@ -207,6 +207,10 @@ def test_cli_evaluate_json(capsys):
     assert [x["controller"] for x in lines] == ["npc", "pi"]
     assert lines[0]["teleports"] == 0 and lines[0]["plant"] == "macro"
     assert lines[1]["tts_h"] < lines[0]["tts_h"]
+    # PI's set-point as a fraction of the critical accumulation: a lower one holds fewer vehicles
+    assert main(["evaluate", "--controller", "pi", "--setpoint-fraction", "0.8", "--seeds", "1", "--json"]) == 0
+    lower = json.loads(capsys.readouterr().out)
+    assert lower["max_accumulation_veh"] < lines[1]["max_accumulation_veh"]
 
 
 @pytest.mark.parametrize(
@@ -217,6 +221,7 @@ def test_cli_evaluate_json(capsys):
         (["evaluate", "--demand-scale", "-2"], "--demand-scale must be a finite number > 0"),
         (["evaluate", "--seeds", "x"], "seed must be a non-negative integer"),
         (["evaluate", "--workers", "0"], "--workers must be an integer >= 1"),
+        (["evaluate", "--setpoint-fraction", "0"], "--setpoint-fraction must be a finite number > 0"),
         (["compare", "--state-designs", "3d"], "--state-designs: invalid choice: '3d'"),
     ],
 )
