@@ -9,7 +9,8 @@
    the fine-tuned policy.
 3. Train PPO from scratch on micro with the same micro budget, settings and selection.
 4. Evaluate PI, the macro policy as it is (zero-shot), the fine-tuned and the from-scratch
-   policy on the test seeds 1..3, which neither training nor selection used.
+   policy on the test seeds 1..3, which neither training nor selection used; PI, zero-shot and
+   fine-tuned also on seeds 7..10 (recorded: a few per cent is within three seeds' noise).
 
 Asserts the issue's claim: the fine-tuned policy beats PI on micro seeds 1..3 (on each seed),
 and from scratch does not reach PI's mean TTS within the same micro budget. Writes
@@ -37,6 +38,8 @@ from perimeter_dual.rl import fine_tune, train
 from perimeter_dual.rl.training import DEFAULT_EPISODES, MICRO_FINE_TUNING, VALIDATION_SEEDS, TrainResult
 
 TEST_SEEDS = (1, 2, 3)
+#: More seeds no run saw (recorded, not asserted): three seeds cannot tell a few per cent apart.
+MORE_TEST_SEEDS = (7, 8, 9, 10)
 MICRO_EPISODES = {"quick": 24, "full": 48}
 
 
@@ -99,6 +102,14 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
     tts = {"pi": _micro_tts("pi", {}, TEST_SEEDS, store)}
     tts.update({k: _micro_tts("ppo", {"policy": str(p)}, TEST_SEEDS, store) for k, p in policies.items()})
     pi_mean = float(np.mean(tts["pi"]))
+    more = {"pi": _micro_tts("pi", {}, MORE_TEST_SEEDS, store)}
+    more.update(
+        {
+            k: _micro_tts("ppo", {"policy": str(policies[k])}, MORE_TEST_SEEDS, store)
+            for k in ("ppo_macro_zero_shot", "ppo_fine_tuned")
+        }
+    )
+    unseen = {k: [*tts[k], *v] for k, v in more.items()}
     record = {
         "scenario": DEFAULT_SCENARIO.to_dict(),
         "calibration": str(SHIPPED_CALIBRATION),
@@ -122,6 +133,12 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
         "tts_h": tts,
         "mean_tts_h": {k: float(np.mean(v)) for k, v in tts.items()},
         "reaches_pi_mean": {k: float(np.mean(v)) <= pi_mean for k, v in tts.items() if k != "pi"},
+        "unseen_seeds": [*TEST_SEEDS, *MORE_TEST_SEEDS],
+        "unseen_tts_h": unseen,
+        "unseen_mean_tts_h": {k: float(np.mean(v)) for k, v in unseen.items()},
+        "unseen_seeds_beating_pi": {
+            k: int(np.sum(np.array(v) < np.array(unseen["pi"]))) for k, v in unseen.items() if k != "pi"
+        },
     }
     write_result("rl_transfer", record)
     fine_tts, pi = np.array(tts["ppo_fine_tuned"]), np.array(tts["pi"])
