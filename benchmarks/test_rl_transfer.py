@@ -34,6 +34,7 @@ from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.tables import paired_table, to_markdown
 from perimeter_dual.rl import fine_tune, train
 from perimeter_dual.rl.training import DEFAULT_EPISODES, MICRO_FINE_TUNING, VALIDATION_SEEDS, TrainResult
 
@@ -110,6 +111,18 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
         }
     )
     unseen = {k: [*tts[k], *v] for k, v in more.items()}
+    paired = paired_table(
+        [
+            {"plant": "micro", "controller": k, "seed": seed, "tts_h": value}
+            for k, values in unseen.items()
+            for seed, value in zip((*TEST_SEEDS, *MORE_TEST_SEEDS), values)
+        ],
+        "micro",
+        list(unseen),
+    )
+    (run_dir / f"paired_pi_{profile}.md").write_text(
+        to_markdown(paired, "Against PI on micro seeds 1-3 and 7-10 (paired by seed; negative = lower TTS)")
+    )
     record = {
         "scenario": DEFAULT_SCENARIO.to_dict(),
         "calibration": str(SHIPPED_CALIBRATION),
@@ -136,9 +149,7 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
         "unseen_seeds": [*TEST_SEEDS, *MORE_TEST_SEEDS],
         "unseen_tts_h": unseen,
         "unseen_mean_tts_h": {k: float(np.mean(v)) for k, v in unseen.items()},
-        "unseen_seeds_beating_pi": {
-            k: int(np.sum(np.array(v) < np.array(unseen["pi"]))) for k, v in unseen.items() if k != "pi"
-        },
+        "unseen_paired_vs_pi": {"header": paired[0], "rows": paired[1]},
     }
     write_result("rl_transfer", record)
     fine_tts, pi = np.array(tts["ppo_fine_tuned"]), np.array(tts["pi"])

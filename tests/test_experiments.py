@@ -13,7 +13,7 @@ from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, Profile, compare
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec, build_controller
-from perimeter_dual.experiments.tables import controller_label, group_tts
+from perimeter_dual.experiments.tables import controller_label, group_tts, paired_table
 
 SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
 
@@ -102,6 +102,7 @@ def test_compare_writes_tables_and_figures(tmp_path):
         "tables/tts_macro.md",
         "tables/tts_macro.csv",
         "tables/inside_outside_macro.md",
+        "tables/paired_pi_macro.md",
         "tables/fidelity.md",
         "figures/time_series_macro.png",
         "figures/mfd_macro.png",
@@ -112,6 +113,24 @@ def test_compare_writes_tables_and_figures(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     assert "| pi |" in result["summary"]
     assert main(["report", str(tmp_path)]) == 0
+
+
+def test_paired_table_against_pi():
+    """Differences by seed, their mean, the t interval and the win count (numbers worked by hand)."""
+
+    def record(controller, seed, tts):
+        return {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": "done"}
+
+    records = [record("pi", s, v) for s, v in ((1, 100.0), (2, 110.0), (3, 120.0))]
+    records += [record("mpc", s, v) for s, v in ((1, 90.0), (2, 112.0), (3, 115.0), (4, 50.0))]  # seed 4: no PI
+    records += [record("npc", 1, 300.0), {**record("fixed", 1, 1.0), "status": "failed"}]
+    header, rows = paired_table(records, "micro", ["npc", "pi", "mpc", "fixed"])
+    assert header[0] == "controller" and len(header) == 6
+    # mpc - pi = -10, +2, -5: mean -4.33 h (-3.9 % of 110), s = 6.03, t(0.975, 2) = 4.303 -> +-15.0
+    assert rows == [
+        ["npc", "1", "+200", "+200.0", "-", "0 / 1"],
+        ["mpc", "3", "-4", "-3.9", "[-19, +11]", "2 / 1"],
+    ]
 
 
 def test_compare_table_i_state_designs(tmp_path):

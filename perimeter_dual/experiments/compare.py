@@ -22,6 +22,7 @@ from perimeter_dual.experiments.tables import (
     fidelity_table,
     group_state_designs,
     inside_outside_table,
+    paired_table,
     state_design_table,
     to_csv,
     to_markdown,
@@ -308,7 +309,8 @@ def write_report(
 
     Per plant: Table II (``tts_<plant>``), Table I (``state_designs_<plant>``, the PPO state
     designs among ``state_designs``; written where the records hold PPO runs of at least two
-    of them), Table III (``inside_outside_<plant>``); then the fidelity table.
+    of them), Table III (``inside_outside_<plant>``), each controller paired against PI by seed
+    (``paired_pi_<plant>``, where PI ran); then the fidelity table.
     """
     _check_state_designs("state_designs", state_designs)
     tables_dir, figures_dir = out / "tables", out / "figures"
@@ -341,6 +343,14 @@ def write_report(
                 f"Table III: TTS inside and outside, {plant} plant",
             )
         )
+        if "pi" in controllers and len(controllers) >= 2:
+            tables.append(
+                (
+                    f"paired_pi_{plant}",
+                    paired_table(records, plant, controllers, reference="pi"),
+                    f"Against PI on the same seeds, {plant} plant (paired; negative = lower TTS than PI)",
+                )
+            )
         for name, table, title in tables:
             md = to_markdown(table, title)
             (tables_dir / f"{name}.md").write_text(md)

@@ -17,6 +17,7 @@ __all__ = [
     "group_state_designs",
     "group_tts",
     "inside_outside_table",
+    "paired_table",
     "state_design_of",
     "state_design_table",
     "to_csv",
@@ -141,6 +142,44 @@ def inside_outside_table(records: Sequence[dict[str, Any]], plant: str, controll
         if (plant, c) not in total:
             continue
         rows.append([c] + [f"{_mean(list(d[(plant, c)].values())):.0f}" for d in (inside, outside, total)])
+    return header, rows
+
+
+def paired_table(
+    records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str], reference: str = "pi"
+) -> Table:
+    """Each controller against ``reference`` on the seeds both ran (paired by seed, so the
+    seed's demand draw cancels): mean TTS difference [h] and [%] of the reference's mean, the
+    95 % confidence interval of the mean difference (Student t over the seeds; "-" with fewer
+    than two), and on how many seeds it was lower / higher. A negative difference is better.
+
+    Three seeds rarely settle a few per cent on micro (see the README's PPO section); the
+    interval says how much the seeds at hand can tell.
+    """
+    from scipy.stats import t as student_t
+
+    by = group_tts(records)
+    base = by.get((plant, reference), {})
+    header = ["controller", "seeds", f"mean - {reference} [h]", f"vs {reference} [%]", "95% CI [h]", "lower / higher"]
+    rows = []
+    for c in controllers:
+        values = by.get((plant, c))
+        if c == reference or not values:
+            continue
+        seeds = sorted(set(values) & set(base))
+        if not seeds:
+            continue
+        diff = [values[s] - base[s] for s in seeds]
+        mean = _mean(diff)
+        if len(diff) >= 2:
+            half = float(student_t.ppf(0.975, len(diff) - 1)) * statistics.stdev(diff) / math.sqrt(len(diff))
+            interval = f"[{mean - half:+.0f}, {mean + half:+.0f}]"
+        else:
+            interval = "-"
+        relative = 100 * mean / _mean([base[s] for s in seeds])
+        lower = sum(d < 0 for d in diff)
+        higher = sum(d > 0 for d in diff)
+        rows.append([c, str(len(seeds)), f"{mean:+.0f}", f"{relative:+.1f}", interval, f"{lower} / {higher}"])
     return header, rows
 
 
