@@ -15,7 +15,8 @@
 Asserts the issue's claim: the fine-tuned policy beats PI on micro seeds 1..3 (on each seed),
 and from scratch does not reach PI's mean TTS within the same micro budget. Writes
 ``rl_transfer.json``: TTS per seed of each, every validation evaluation (so the micro episodes
-each needed to reach PI's validation TTS), wall times.
+each needed to reach PI's validation TTS), wall times, and the paired comparison with PI on
+the seven unseen seeds (also as ``rl_transfer/paired_pi_<profile>.md``).
 
 ``--profile quick`` (default): 24 micro episodes each (about 65 min on 2 cores).
 ``--profile full``: 48 micro episodes each.
