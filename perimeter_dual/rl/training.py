@@ -278,9 +278,13 @@ class _TrainingCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         if self.progress_bar:
+            from tqdm import TqdmExperimentalWarning
             from tqdm.rich import tqdm
 
-            self._bar = tqdm(total=self.budget_episodes, initial=self.episodes_done, unit="episode")
+            with warnings.catch_warnings():
+                # tqdm calls its rich bar experimental on every construction; it is the one SB3 uses.
+                warnings.simplefilter("ignore", TqdmExperimentalWarning)
+                self._bar = tqdm(total=self.budget_episodes, initial=self.episodes_done, unit="episode")
         if self.keep_best and self.eval_seeds and not self.evaluations:
             # The policy before any update (for fine-tuning, the source policy) is a candidate too.
             self.evaluate()
