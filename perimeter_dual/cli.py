@@ -429,8 +429,8 @@ def _dispatch(args: argparse.Namespace) -> int:
             f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
             f"{result.wall_s_total:.0f} s of training)"
         )
-        if result.best_policy_path is not None:
-            best = min(result.evaluations, key=lambda e: e["mean_tts_h"])
+        if result.best_evaluation is not None:
+            best = result.best_evaluation
             print(
                 f"best on seeds {best['seeds']}: {result.best_policy_path} (after {best['episodes']} episodes, "
                 f"mean TTS {best['mean_tts_h']:.1f} h)"

@@ -27,6 +27,7 @@ from perimeter_dual.rl import (
 )
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.spaces import policy_input
+from perimeter_dual.rl.training import actor_parameters
 
 SMALL = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, endogenous_trips=2500.0, exogenous_trips=1500.0)
 TINY = {
@@ -163,9 +164,7 @@ def test_fine_tuning_starts_from_the_saved_policy(trained: TrainResult, tmp_path
 
 def _actor_and_critic_weights(path: Path) -> tuple[torch.Tensor, torch.Tensor]:
     policy = PPO.load(path, device="cpu").policy
-    actor = torch.cat(
-        [p.detach().flatten() for m in (policy.mlp_extractor.policy_net, policy.action_net) for p in m.parameters()]
-    )
+    actor = torch.cat([p.detach().flatten() for p in actor_parameters(policy)])
     critic = torch.cat(
         [p.detach().flatten() for m in (policy.mlp_extractor.value_net, policy.value_net) for p in m.parameters()]
     )

@@ -134,7 +134,8 @@ class TrainResult:
     ``timesteps``: environment steps (control cycles) in total. ``updates``: PPO updates in
     total. ``wall_s``: wall time of this call [s] (``wall_s_total``: over all resumed calls).
     ``evaluations``: every evaluation on ``eval_seeds`` (wall time, episodes, TTS per seed [h]).
-    ``best_policy_path``: with ``keep_best``, the policy of the best evaluation (else None).
+    ``best_policy_path`` / ``best_evaluation``: with ``keep_best``, the policy of the best
+    evaluation and that evaluation (``best.zip`` / ``best.json``; else None).
     """
 
     policy_path: Path
@@ -147,6 +148,7 @@ class TrainResult:
     resumed: bool
     evaluations: list[dict[str, Any]] = field(default_factory=list)
     best_policy_path: Path | None = None
+    best_evaluation: dict[str, Any] | None = None
 
 
 def batch_tts_h(
@@ -400,14 +402,19 @@ def _updates_done(model: PPO) -> int:
     return model._n_updates // max(model.n_epochs, 1)
 
 
+def actor_parameters(policy: Any) -> list[torch.nn.Parameter]:
+    """The actor's weights (the network giving the mean of the Gaussian), without the log
+    standard deviation and without the critic's."""
+    return [p for module in (policy.mlp_extractor.policy_net, policy.action_net) for p in module.parameters()]
+
+
 def set_actor_trainable(policy: Any, trainable: bool) -> None:
-    """Turn the gradient of the actor's weights (the mean of the Gaussian) on or off; the critic's stay on.
+    """Turn the gradient of the actor's weights (:func:`actor_parameters`) on or off; the critic's stay on.
 
     The log standard deviation is left to :class:`_Schedules` (or learned, as SB3 has it).
     """
-    for module in (policy.mlp_extractor.policy_net, policy.action_net):
-        for parameter in module.parameters():
-            parameter.requires_grad_(trainable)
+    for parameter in actor_parameters(policy):
+        parameter.requires_grad_(trainable)
 
 
 @dataclass(frozen=True)
@@ -840,6 +847,7 @@ def train(
         resumed=resumed,
         evaluations=list(evaluations),
         best_policy_path=out / BEST_POLICY_FILE if keep_best else None,
+        best_evaluation=json.loads((out / BEST_STATE_FILE).read_text()) if keep_best else None,
     )
 
 
