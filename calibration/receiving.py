@@ -99,20 +99,10 @@ def simulate_loading_tts(model: RegionModel, job: dict[str, Any], seeds: Sequenc
     return np.array([s.tts_inside_h for s in summaries]), np.array([s.tts_outside_h for s in summaries])
 
 
-def fit_receiving_by_simulation(
-    model: RegionModel,
-    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
-    fit_seeds: Sequence[int],
-    *,
-    max_evaluations: int = 300,
-) -> ReceivingFit:
-    """Choose the receiving parameters of ``model`` so the macro plant replays the fitting runs.
-
-    ``runs``: (job, record) of SUMO loading runs (NPC, fixed rate and PI at a set-point; others
-    are ignored); only those of ``fit_seeds`` enter the fit. The loss is the mean squared log ratio of macro
-    to SUMO TTS, inside and outside the region separately (vehicle-hours outside get a floor
-    of 5% of the run's TTS, so a run that hardly queues does not dominate).
-    """
+def _fitting_groups(
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], fit_seeds: Sequence[int]
+) -> dict[str, dict[str, Any]]:
+    """The fitting runs grouped by job (all but the seed): {key: {job, seeds, inside, outside}}."""
     groups: dict[str, dict[str, Any]] = {}
     for job, record in runs:
         if int(job["seed"]) not in set(fit_seeds) or job["controller"] not in ("npc", "fixed", "pi"):
@@ -130,6 +120,45 @@ def fit_receiving_by_simulation(
         g["outside"].append(float(record["tts_outside_h"]))
     if not groups:
         raise ValueError(f"no NPC, fixed-rate or PI loading runs of the fitting seeds {list(fit_seeds)}")
+    return groups
+
+
+def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each fitting run's SUMO TTS beside the fitted model's replay of it."""
+    report = []
+    for g in groups.values():
+        inside, outside = simulate_loading_tts(fitted, g["job"], g["seeds"])
+        for i, seed in enumerate(g["seeds"]):
+            sumo = g["inside"][i] + g["outside"][i]
+            report.append(
+                {
+                    "controller": g["job"]["controller"],
+                    "rate_veh_h": g["job"].get("rate_veh_h"),
+                    "demand_scale": g["job"]["scenario"]["demand_scale"],
+                    "seed": seed,
+                    "sumo_tts_h": sumo,
+                    "macro_tts_h": float(inside[i] + outside[i]),
+                    "relative_error": float((inside[i] + outside[i]) / sumo - 1.0),
+                }
+            )
+    return report
+
+
+def fit_receiving_by_simulation(
+    model: RegionModel,
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
+    fit_seeds: Sequence[int],
+    *,
+    max_evaluations: int = 300,
+) -> ReceivingFit:
+    """Choose the receiving parameters of ``model`` so the macro plant replays the fitting runs.
+
+    ``runs``: (job, record) of SUMO loading runs (NPC, fixed rate and PI at a set-point; others
+    are ignored); only those of ``fit_seeds`` enter the fit. The loss is the mean squared log ratio of macro
+    to SUMO TTS, inside and outside the region separately (vehicle-hours outside get a floor
+    of 5% of the run's TTS, so a run that hardly queues does not dominate).
+    """
+    groups = _fitting_groups(runs, fit_seeds)
     low = np.array([b[1] for b in RECEIVING_BOUNDS])
     high = np.array([b[2] for b in RECEIVING_BOUNDS])
 
@@ -174,22 +203,7 @@ def fit_receiving_by_simulation(
     )
     x = to_x(result.x)
     fitted = _with_parameters(model, x)
-    report = []
-    for g in groups.values():
-        inside, outside = simulate_loading_tts(fitted, g["job"], g["seeds"])
-        for i, seed in enumerate(g["seeds"]):
-            sumo = g["inside"][i] + g["outside"][i]
-            report.append(
-                {
-                    "controller": g["job"]["controller"],
-                    "rate_veh_h": g["job"].get("rate_veh_h"),
-                    "demand_scale": g["job"]["scenario"]["demand_scale"],
-                    "seed": seed,
-                    "sumo_tts_h": sumo,
-                    "macro_tts_h": float(inside[i] + outside[i]),
-                    "relative_error": float((inside[i] + outside[i]) / sumo - 1.0),
-                }
-            )
+    report = _replay_report(fitted, groups)
     if not math.isfinite(result.fun):
         raise RuntimeError("the receiving fit diverged (non-finite loss)")
     return ReceivingFit(

@@ -34,7 +34,7 @@ import math
 import os
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from micro.sumo_tools import cache_root, run_tool, sumo_version
@@ -113,22 +113,85 @@ def _spread_order(n: int) -> list[int]:
     return sorted(range(n), key=lambda k: ((k + 1) * golden) % 1.0)
 
 
+def _node(c: tuple[int, int]) -> str:
+    return f"J{c[0]}_{c[1]}"
+
+
+Link = tuple[tuple[int, int], tuple[int, int]]
+#: Per junction: (edge id, direction (dx, dy)) of the edges that enter (approaches) or leave (exits) it.
+Movements = dict[str, list[tuple[str, tuple[int, int]]]]
+
+
+@dataclass
+class _NetworkXML:
+    """The plain-XML pieces of a network as they are built, and the ids the plant needs."""
+
+    nodes: list[str] = field(default_factory=list)
+    edges: list[str] = field(default_factory=list)
+    connections: list[str] = field(default_factory=list)
+    grid_edges: list[str] = field(default_factory=list)
+    od_in: dict[int, str] = field(default_factory=dict)
+    od_out: dict[int, str] = field(default_factory=dict)
+    od_entry: dict[int, str] = field(default_factory=dict)
+    approaches: Movements = field(default_factory=dict)
+    exits: Movements = field(default_factory=dict)
+
+
 def layout(scenario: Scenario) -> NetworkLayout:
     """The plain-XML network of a scenario; ValueError if the scenario cannot be represented."""
     n = scenario.intersections_per_side
-    length = float(scenario.link_length_m)
-    lanes = scenario.lanes_per_link
-    n_od = scenario.n_inner_od_points
     if n < 2:
         raise ValueError(f"Scenario.grid_blocks must be >= 1 for a grid; got {scenario.grid_blocks}")
-    # Directed grid links: (from node, to node) as grid coordinates.
-    links: list[tuple[tuple[int, int], tuple[int, int]]] = []
+    links = _directed_links(n)
+    hosted = _host_od_points(scenario, links)
+    xml = _NetworkXML()
+    length = float(scenario.link_length_m)
+    for i in range(n):
+        for j in range(n):
+            x, y = i * length, j * length
+            xml.nodes.append(f'<node id="{_node((i, j))}" x="{x:.2f}" y="{y:.2f}" type="traffic_light"/>')
+    for li, link in enumerate(links):
+        _add_grid_link(xml, scenario, link, hosted.get(li, []))
+    feeder_up, feeder_dn, meters = _add_feeders(xml, scenario)
+    split_junctions, axis = _add_turning_movements(xml, scenario)
+
+    def wrap(tag: str, items: list[str]) -> str:
+        return f'<?xml version="1.0" encoding="UTF-8"?>\n<{tag}>\n  ' + "\n  ".join(items) + f"\n</{tag}>\n"
+
+    n_od = scenario.n_inner_od_points
+    return NetworkLayout(
+        grid_edges=tuple(xml.grid_edges),
+        connector_edges=tuple(e for p in range(n_od) for e in (xml.od_in[p], xml.od_out[p])),
+        feeder_up_edges=tuple(feeder_up),
+        feeder_dn_edges=tuple(feeder_dn),
+        meter_tls=tuple(meters),
+        od_in_edges=tuple(xml.od_in[p] for p in range(n_od)),
+        od_out_edges=tuple(xml.od_out[p] for p in range(n_od)),
+        od_entry_edges=tuple(xml.od_entry[p] for p in range(n_od)),
+        intersections=tuple(_node((i, j)) for i in range(n) for j in range(n)),
+        split_phase_junctions=tuple(split_junctions),
+        approach_axis=axis,
+        nodes_xml=wrap("nodes", xml.nodes),
+        edges_xml=wrap("edges", xml.edges),
+        connections_xml=wrap("connections", xml.connections),
+    )
+
+
+def _directed_links(n: int) -> list[Link]:
+    """Directed grid links of an n x n grid: (from node, to node) as grid coordinates."""
+    links: list[Link] = []
     for j in range(n):
         for i in range(n - 1):
             links += [((i, j), (i + 1, j)), ((i + 1, j), (i, j))]
     for i in range(n):
         for j in range(n - 1):
             links += [((i, j), (i, j + 1)), ((i, j + 1), (i, j))]
+    return links
+
+
+def _host_od_points(scenario: Scenario, links: list[Link]) -> dict[int, list[int]]:
+    """{link index: the OD points whose connectors it hosts}; ValueError where they do not fit."""
+    n, n_od, length = scenario.intersections_per_side, scenario.n_inner_od_points, float(scenario.link_length_m)
     per_link_max = 2
     if n_od > per_link_max * len(links):
         raise ValueError(
@@ -147,77 +210,69 @@ def layout(scenario: Scenario) -> NetworkLayout:
             f"Scenario.link_length_m = {length} m is too short for {k_max} connector(s) per link "
             f"(pieces under {min_piece_m} m)"
         )
+    return hosted
 
-    def node(c: tuple[int, int]) -> str:
-        return f"J{c[0]}_{c[1]}"
 
-    nodes: list[str] = []
-    for i in range(n):
-        for j in range(n):
-            nodes.append(f'<node id="{node((i, j))}" x="{i * length:.2f}" y="{j * length:.2f}" type="traffic_light"/>')
-
-    edges: list[str] = []
-    connections: list[str] = []
-    grid_edges: list[str] = []
-    od_in: dict[int, str] = {}
-    od_out: dict[int, str] = {}
-    od_entry: dict[int, str] = {}
-    approaches: dict[str, list[tuple[str, tuple[int, int]]]] = {}
-    exits: dict[str, list[tuple[str, tuple[int, int]]]] = {}
-    for li, (a, b) in enumerate(links):
-        dx, dy = b[0] - a[0], b[1] - a[1]
-        rx, ry = dy, -dx  # right-hand normal
-        here = hosted.get(li, [])
-        k = len(here)
-        base = f"g{a[0]}_{a[1]}to{b[0]}_{b[1]}"
-        # Split nodes of this direction only, in its upstream part (see CONNECTOR_POSITION).
-        mids: list[str] = []
-        mid_xy: list[tuple[float, float]] = []
-        for s_ in range(k):
-            frac = CONNECTOR_POSITION * (s_ + 1) / k
-            x, y = (a[0] + frac * dx) * length, (a[1] + frac * dy) * length
-            nid = f"M{base[1:]}_{s_}"
-            mids.append(nid)
-            mid_xy.append((x, y))
-            nodes.append(f'<node id="{nid}" x="{x:.2f}" y="{y:.2f}" type="priority"/>')
-        chain = [node(a), *mids, node(b)]
-        pieces = [f"{base}_{m}" for m in range(len(chain) - 1)]
-        for m, eid in enumerate(pieces):
-            edges.append(
-                f'<edge id="{eid}" from="{chain[m]}" to="{chain[m + 1]}" numLanes="{lanes}" '
-                f'speed="{GRID_SPEED_M_S}" priority="3"/>'
+def _add_grid_link(xml: _NetworkXML, scenario: Scenario, link: Link, here: list[int]) -> None:
+    """One directed grid link, split where the OD points ``here`` connect, with their connectors."""
+    a, b = link
+    length, lanes = float(scenario.link_length_m), scenario.lanes_per_link
+    dx, dy = b[0] - a[0], b[1] - a[1]
+    rx, ry = dy, -dx  # right-hand normal
+    k = len(here)
+    base = f"g{a[0]}_{a[1]}to{b[0]}_{b[1]}"
+    # Split nodes of this direction only, in its upstream part (see CONNECTOR_POSITION).
+    mids: list[str] = []
+    mid_xy: list[tuple[float, float]] = []
+    for s_ in range(k):
+        frac = CONNECTOR_POSITION * (s_ + 1) / k
+        x, y = (a[0] + frac * dx) * length, (a[1] + frac * dy) * length
+        nid = f"M{base[1:]}_{s_}"
+        mids.append(nid)
+        mid_xy.append((x, y))
+        xml.nodes.append(f'<node id="{nid}" x="{x:.2f}" y="{y:.2f}" type="priority"/>')
+    chain = [_node(a), *mids, _node(b)]
+    pieces = [f"{base}_{m}" for m in range(len(chain) - 1)]
+    for m, eid in enumerate(pieces):
+        xml.edges.append(
+            f'<edge id="{eid}" from="{chain[m]}" to="{chain[m + 1]}" numLanes="{lanes}" '
+            f'speed="{GRID_SPEED_M_S}" priority="3"/>'
+        )
+    xml.grid_edges += pieces
+    xml.approaches.setdefault(_node(b), []).append((pieces[-1], (dx, dy)))
+    xml.exits.setdefault(_node(a), []).append((pieces[0], (dx, dy)))
+    # Through connections at each split point, lane by lane (no turnarounds, no weaving).
+    for m in range(1, len(chain) - 1):
+        for lane in range(lanes):
+            xml.connections.append(
+                f'<connection from="{pieces[m - 1]}" to="{pieces[m]}" fromLane="{lane}" toLane="{lane}"/>'
             )
-        grid_edges += pieces
-        approaches.setdefault(node(b), []).append((pieces[-1], (dx, dy)))
-        exits.setdefault(node(a), []).append((pieces[0], (dx, dy)))
-        # Through connections at each split point, lane by lane (no turnarounds, no weaving).
-        for m in range(1, len(chain) - 1):
-            for lane in range(lanes):
-                connections.append(
-                    f'<connection from="{pieces[m - 1]}" to="{pieces[m]}" fromLane="{lane}" toLane="{lane}"/>'
-                )
-        # Connectors of the OD points hosted on this link, on its right-hand side.
-        for slot, p in enumerate(here):
-            mid = mids[slot]
-            mx, my = mid_xy[slot]
-            ox, oy = mx + rx * CONNECTOR_LENGTH_M, my + ry * CONNECTOR_LENGTH_M
-            nodes.append(f'<node id="O{p}" x="{ox:.2f}" y="{oy:.2f}" type="dead_end"/>')
-            ein, eout = f"o{p}in", f"o{p}out"
-            od_in[p], od_out[p] = ein, eout
-            for eid, frm, to in ((ein, f"O{p}", mid), (eout, mid, f"O{p}")):
-                edges.append(
-                    f'<edge id="{eid}" from="{frm}" to="{to}" numLanes="{scenario.connector_lanes}" '
-                    f'speed="{CONNECTOR_SPEED_M_S}" priority="1"/>'
-                )
-            upstream, downstream = pieces[slot], pieces[slot + 1]
-            od_entry[p] = downstream
-            connections.append(f'<connection from="{upstream}" to="{eout}" fromLane="0" toLane="0"/>')
-            connections.append(f'<connection from="{ein}" to="{downstream}" fromLane="0" toLane="0"/>')
+    # Connectors of the OD points hosted on this link, on its right-hand side.
+    for slot, p in enumerate(here):
+        mid = mids[slot]
+        mx, my = mid_xy[slot]
+        ox, oy = mx + rx * CONNECTOR_LENGTH_M, my + ry * CONNECTOR_LENGTH_M
+        xml.nodes.append(f'<node id="O{p}" x="{ox:.2f}" y="{oy:.2f}" type="dead_end"/>')
+        ein, eout = f"o{p}in", f"o{p}out"
+        xml.od_in[p], xml.od_out[p] = ein, eout
+        for eid, frm, to in ((ein, f"O{p}", mid), (eout, mid, f"O{p}")):
+            xml.edges.append(
+                f'<edge id="{eid}" from="{frm}" to="{to}" numLanes="{scenario.connector_lanes}" '
+                f'speed="{CONNECTOR_SPEED_M_S}" priority="1"/>'
+            )
+        upstream, downstream = pieces[slot], pieces[slot + 1]
+        xml.od_entry[p] = downstream
+        xml.connections.append(f'<connection from="{upstream}" to="{eout}" fromLane="0" toLane="0"/>')
+        xml.connections.append(f'<connection from="{ein}" to="{downstream}" fromLane="0" toLane="0"/>')
 
-    # Feeders: side order south, east, north, west; index along the side.
+
+def _add_feeders(xml: _NetworkXML, scenario: Scenario) -> tuple[list[str], list[str], list[str]]:
+    """The feeder links, each split by its meter; returns the up / down edges and the meter ids."""
+    n, length, lanes = scenario.intersections_per_side, float(scenario.link_length_m), scenario.lanes_per_link
     feeder_up: list[str] = []
     feeder_dn: list[str] = []
     meters: list[str] = []
+    # Side order south, east, north, west; index along the side.
     sides = [
         (lambda t: (t, 0), (0, -1)),  # south boundary, feeder comes from the south
         (lambda t: (n - 1, t), (1, 0)),  # east
@@ -231,32 +286,41 @@ def layout(scenario: Scenario) -> NetworkLayout:
             jx, jy = c[0] * length, c[1] * length
             fx, fy = jx + ox_ * length, jy + oy_ * length
             gx, gy = fx + (jx - fx) * METER_POSITION, fy + (jy - fy) * METER_POSITION
-            nodes.append(f'<node id="F{f}" x="{fx:.2f}" y="{fy:.2f}" type="dead_end"/>')
-            nodes.append(f'<node id="G{f}" x="{gx:.2f}" y="{gy:.2f}" type="traffic_light" tl="G{f}"/>')
+            xml.nodes.append(f'<node id="F{f}" x="{fx:.2f}" y="{fy:.2f}" type="dead_end"/>')
+            xml.nodes.append(f'<node id="G{f}" x="{gx:.2f}" y="{gy:.2f}" type="traffic_light" tl="G{f}"/>')
             up, dn = f"f{f}up", f"f{f}dn"
-            edges.append(
+            xml.edges.append(
                 f'<edge id="{up}" from="F{f}" to="G{f}" numLanes="{lanes}" speed="{GRID_SPEED_M_S}" priority="3"/>'
             )
-            edges.append(
-                f'<edge id="{dn}" from="G{f}" to="{node(c)}" numLanes="{lanes}" speed="{GRID_SPEED_M_S}" priority="3"/>'
+            xml.edges.append(
+                f'<edge id="{dn}" from="G{f}" to="{_node(c)}" numLanes="{lanes}" '
+                f'speed="{GRID_SPEED_M_S}" priority="3"/>'
             )
             for lane in range(lanes):
-                connections.append(f'<connection from="{up}" to="{dn}" fromLane="{lane}" toLane="{lane}"/>')
-            approaches.setdefault(node(c), []).append((dn, (-ox_, -oy_)))
+                xml.connections.append(f'<connection from="{up}" to="{dn}" fromLane="{lane}" toLane="{lane}"/>')
+            xml.approaches.setdefault(_node(c), []).append((dn, (-ox_, -oy_)))
             feeder_up.append(up)
             feeder_dn.append(dn)
             meters.append(f"G{f}")
             f += 1
     assert f == scenario.n_feeders
+    return feeder_up, feeder_dn, meters
 
-    # Turning movements: inside, straight and right only (no left turns, so the two-phase plan
-    # has no conflicting movements); the boundary intersections keep their lefts and run split
-    # phases (one green per approach), again without conflicting movements.
-    boundary = {node((i, j)) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1)}
+
+def _add_turning_movements(xml: _NetworkXML, scenario: Scenario) -> tuple[list[str], dict[str, str]]:
+    """The connections at every intersection; returns the split-phase junctions and each
+    approach's axis ("ns" / "ew").
+
+    Inside, straight and right only (no left turns, so the two-phase plan has no conflicting
+    movements); the boundary intersections keep their lefts and run split phases (one green
+    per approach), again without conflicting movements.
+    """
+    n, lanes = scenario.intersections_per_side, scenario.lanes_per_link
+    boundary = {_node((i, j)) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1)}
     split_junctions: list[str] = []
     axis: dict[str, str] = {}
-    for jid, incoming in sorted(approaches.items()):
-        outgoing = exits.get(jid, [])
+    for jid, incoming in sorted(xml.approaches.items()):
+        outgoing = xml.exits.get(jid, [])
         has_left = False
         for in_edge, d in incoming:
             axis[in_edge] = "ns" if d[0] == 0 else "ew"
@@ -282,30 +346,12 @@ def layout(scenario: Scenario) -> NetworkLayout:
                 else:  # a left turn from the leftmost lane
                     pairs = [(lanes - 1, lanes - 1)]
                 for fl, tl in pairs:
-                    connections.append(f'<connection from="{in_edge}" to="{out_edge}" fromLane="{fl}" toLane="{tl}"/>')
+                    xml.connections.append(
+                        f'<connection from="{in_edge}" to="{out_edge}" fromLane="{fl}" toLane="{tl}"/>'
+                    )
         if has_left:
             split_junctions.append(jid)
-
-    def wrap(tag: str, items: list[str]) -> str:
-        return f'<?xml version="1.0" encoding="UTF-8"?>\n<{tag}>\n  ' + "\n  ".join(items) + f"\n</{tag}>\n"
-
-    connector_edges = tuple(e for p in range(n_od) for e in (od_in[p], od_out[p]))
-    return NetworkLayout(
-        grid_edges=tuple(grid_edges),
-        connector_edges=connector_edges,
-        feeder_up_edges=tuple(feeder_up),
-        feeder_dn_edges=tuple(feeder_dn),
-        meter_tls=tuple(meters),
-        od_in_edges=tuple(od_in[p] for p in range(n_od)),
-        od_out_edges=tuple(od_out[p] for p in range(n_od)),
-        od_entry_edges=tuple(od_entry[p] for p in range(n_od)),
-        intersections=tuple(node((i, j)) for i in range(n) for j in range(n)),
-        split_phase_junctions=tuple(split_junctions),
-        approach_axis=axis,
-        nodes_xml=wrap("nodes", nodes),
-        edges_xml=wrap("edges", edges),
-        connections_xml=wrap("connections", connections),
-    )
+    return split_junctions, axis
 
 
 def _signal_programmes(net_path: Path, scenario: Scenario, lay: NetworkLayout, timing: SignalTiming) -> str:
