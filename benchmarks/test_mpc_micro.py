@@ -70,5 +70,5 @@ def test_mpc_beside_pi_and_npc_on_sumo(write_result, profile) -> None:
     # what must hold on SUMO whatever the model mismatch: the MPC finishes every episode on its
     # own solves (observations from SUMO are valid NTM states), never on the PI fallback
     for row in rows:
-        assert row["mpc_status"] == "done", row
+        assert row["mpc_status"] == "completed", row
         assert row["mpc_solver_failures"] <= MAX_FAILURE_FRACTION * row["mpc_solves"], row

@@ -111,7 +111,7 @@ def test_mpc_against_pi_bang_bang_and_npc_on_macro(setting, episodes, write_resu
     write_result("mpc_macro_table", {"horizon_cycles": 20, "rows": rows, **means})
     print(rows, means)
     for row in rows:
-        assert row["mpc_status"] == "ok"
+        assert row["mpc_status"] == "completed"
         # the reference: MPC with the plant's own model beats the feedback laws on every seed
         assert row["mpc_tts_h"] <= row["pi_tts_h"]
         assert row["mpc_tts_h"] <= row["bang-bang_tts_h"]

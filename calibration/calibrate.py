@@ -19,7 +19,7 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 
-__all__ = ["build_region_model", "calibrate", "plot_calibration"]
+__all__ = ["build_region_model", "calibrate", "check_calibratable", "plot_calibration"]
 
 
 def build_region_model(best: FitResult, samples: MFDSamples, provenance: str) -> RegionModel:
@@ -28,6 +28,16 @@ def build_region_model(best: FitResult, samples: MFDSamples, provenance: str) ->
     if not (math.isfinite(trip_length) and trip_length > 0):
         raise ValueError("the loading runs measured no positive production: cannot estimate the trip length")
     return replace(default_region_model(), mfd=best.mfd, trip_length_km=trip_length, provenance=provenance)
+
+
+def check_calibratable(plan: LoadingPlan) -> None:
+    """Refuse, before any run, a plan whose runs cannot give an MFD (ValueError saying why)."""
+    if plan.mode == "meso":
+        raise ValueError(
+            "calibrate --mode meso (LoadingPlan.mode 'meso'): SUMO's mesoscopic mode does not measure "
+            "production (reading edge speeds changes meso's own dynamics), so no MFD can be fitted from "
+            "meso runs; calibrate from --mode micro"
+        )
 
 
 def calibrate(
@@ -48,6 +58,7 @@ def calibrate(
     parameters and the MFD's level by replaying the fitting seeds' runs on the macro plant
     (at most ``receiving_evaluations`` replays of all of them).
     """
+    check_calibratable(plan)
     runs = run_loading(scenario, plan, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
     samples = samples_from_runs(runs, scenario.control_cycle_s)
     heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})

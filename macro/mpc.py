@@ -53,8 +53,12 @@ are counted in :meth:`MPCController.info`.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -85,6 +89,30 @@ __all__ = [
 _FORECASTS = ("perfect", "noisy")
 #: IPOPT return statuses that count as a usable solution.
 _SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@contextlib.contextmanager
+def _ctrl_c_after_solve() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) that arrives during a solve, and deliver it when the solve returns.
+
+    CasADi/IPOPT catch Ctrl-C themselves: the solve ends as a failure (``WARNING("Keyboard
+    InterruptException")``) and the episode would go on, to be stored as if nothing happened.
+    Here the solve runs to its end and the interrupt is then raised as Python's own. Only the
+    main thread can take signals; elsewhere nothing changes.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if held:  # wins over a solver error raised meanwhile
+            if callable(previous):
+                previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
+            raise KeyboardInterrupt
 #: Vehicles per unit of the scaled state variables (IPOPT converges better on O(1) numbers).
 _STATE_SCALE_VEH = 1000.0
 
@@ -508,7 +536,8 @@ class MPCController:
         opti.set_initial(self._x_scaled, x_init)
         opti.set_initial(self._u, u_init)
         try:
-            sol = opti.solve_limited()
+            with _ctrl_c_after_solve():
+                sol = opti.solve_limited()
             stats = opti.stats()
             status = str(stats.get("return_status", "unknown"))
             iterations = int(stats.get("iter_count", -1))

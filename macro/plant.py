@@ -15,9 +15,13 @@ import numpy as np
 from macro.ntm import RegionModel, default_region_model, ntm_substep
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rng, sample_trips
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.types import Observation, PlantSummary, validate_action
+from perimeter_dual.core.types import EpisodeStatus, Observation, PlantSummary, validate_action
 
-__all__ = ["BatchMacroPlant", "MacroOptions", "MacroPlant"]
+__all__ = ["MODEL_VERSION", "BatchMacroPlant", "MacroOptions", "MacroPlant"]
+
+#: The macro plant's model version: bump it with any change to its dynamics (the NTM, the
+#: demand binning, the accounting). Stored runs are keyed by it, so a bump reruns macro runs.
+MODEL_VERSION = 1
 
 #: Vehicles left in the macro plant below which an episode counts as finished (the fluid model
 #: keeps fractions of vehicles; half a vehicle rounds to none).
@@ -214,13 +218,17 @@ class BatchMacroPlant:
             trips_generated_veh=self.generated.copy(),
             trips_finished_veh=self.completed.copy(),
             done=self.finished.copy(),
+            truncated=~self.finished & self.truncated,
         )
 
     def summaries(self) -> list[PlantSummary]:
         """One summary per episode of the batch."""
         out = []
         for i in range(self.batch_size):
-            status = "ok" if self.finished[i] else ("truncated" if self.truncated else "running")
+            if self.finished[i]:
+                status = EpisodeStatus.COMPLETED
+            else:
+                status = EpisodeStatus.TRUNCATED if self.truncated else EpisodeStatus.RUNNING
             out.append(
                 PlantSummary(
                     tts_h=float(self.tts_inside_h[i] + self.tts_outside_h[i]),
@@ -285,4 +293,5 @@ def _unbatch(obs: Observation) -> Observation:
         trips_generated_veh=float(obs.trips_generated_veh[0]),
         trips_finished_veh=float(obs.trips_finished_veh[0]),
         done=bool(obs.done[0]),
+        truncated=bool(obs.truncated[0]),
     )

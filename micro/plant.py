@@ -30,9 +30,20 @@ from micro.network import NetworkFiles, SignalTiming, build_network
 from micro.sumo_tools import sumo_binary
 from perimeter_dual.core.demand import ENDOGENOUS, EXOGENOUS, DemandProfile, Trips, replication_rng, sample_trips
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.types import Observation, PlantSummary, validate_action
+from perimeter_dual.core.types import EpisodeStatus, Observation, PlantSummary, validate_action
 
-__all__ = ["RECOVERING_DEMAND_SCALE", "EpisodeFiles", "MicroOptions", "MicroPlant", "write_episode_files"]
+__all__ = [
+    "MODEL_VERSION",
+    "RECOVERING_DEMAND_SCALE",
+    "EpisodeFiles",
+    "MicroOptions",
+    "MicroPlant",
+    "write_episode_files",
+]
+
+#: The SUMO plant's model version (micro and meso): bump it with any change to the network,
+#: the meters, the trips' insertion or the accounting. Stored runs are keyed by it.
+MODEL_VERSION = 1
 
 #: The largest demand scale (of the study's 11,000 + 6,000 trips) at which the micro plant,
 #: without control, congests well past critical and still recovers with at most 1 % teleports
@@ -62,7 +73,7 @@ class MicroOptions:
 
     ``time_to_teleport_s``: a vehicle stuck that long is teleported (counted, never hidden);
     <= 0 disables teleports. ``meter_green_s``: green per release slot [s] (one vehicle per
-    lane). ``stall_cycles``: the episode ends with status "stalled" after that many control
+    lane). ``stall_cycles``: the episode ends with status STALLED after that many control
     cycles without any arrival while vehicles are present. ``cache_dir``: network cache (default
     ``~/.cache/perimeter-dual`` or ``$PERIMETER_DUAL_CACHE``). ``keep_files``: keep the episode's
     run directory (trips, tripinfo, a .sumocfg) after close, for inspection in sumo-gui.
@@ -270,11 +281,13 @@ class MicroPlant:
 
     ``mode``: "micro" (car following, lane changing) or "meso" (SUMO's mesoscopic queues with
     ``--meso-junction-control`` so signals and meters act). ``options``: :class:`MicroOptions`.
-    After each step, ``status`` is "running", "done" (every trip completed), "truncated" (the
-    episode cap was reached) or "stalled" (no arrivals for ``stall_cycles`` cycles; that step's
-    observation has ``done=True`` so that a runner stops, and ``summary().status`` says why) or
-    "failed" (SUMO raised an error: step() raises RuntimeError with SUMO's message, the summary
-    keeps it, and the process's libsumo simulation is released).
+    After each step, ``status`` (an :class:`~perimeter_dual.core.types.EpisodeStatus`; None
+    before the first reset) is RUNNING, COMPLETED (every trip completed: the observation's
+    ``done``), TRUNCATED (the episode cap was reached) or STALLED (no arrivals for
+    ``stall_cycles`` cycles); both of the latter set the observation's ``truncated``, so a runner
+    stops and a gymnasium env truncates. FAILED: SUMO raised an error (step() raises
+    RuntimeError with SUMO's message, the summary keeps it, and the process's libsumo
+    simulation is released).
     """
 
     def __init__(self, scenario: Scenario, *, mode: str = "micro", options: MicroOptions | None = None) -> None:
@@ -296,7 +309,7 @@ class MicroPlant:
         self._running = False
         self._files: EpisodeFiles | None = None
         self._final: PlantSummary | None = None
-        self.status = "new"
+        self.status: EpisodeStatus | None = None  # no episode yet
 
     # -- lifecycle ------------------------------------------------------------------------
     def reset(self, seed: int) -> Observation:
@@ -330,7 +343,7 @@ class MicroPlant:
         _ACTIVE.append(self._dir.name)
         self._running = True
         self._final = None
-        self.status = "running"
+        self.status = EpisodeStatus.RUNNING
         self._wall_start = time.perf_counter()
         self._t = 0.0
         lanes = s.lanes_per_link
@@ -367,7 +380,7 @@ class MicroPlant:
     def close(self) -> None:
         """End the simulation (flushing SUMO's outputs) and remove the episode's files."""
         if self._running:
-            self._finish("truncated" if self.status == "running" else self.status)
+            self._finish(EpisodeStatus.TRUNCATED if self.status is EpisodeStatus.RUNNING else self.status)
         if self._files is not None and not self.options.keep_files:
             shutil.rmtree(self._files.directory, ignore_errors=True)
             self._files = None
@@ -384,39 +397,61 @@ class MicroPlant:
         import libsumo
 
         if not self._running:
-            raise RuntimeError(f"step() needs a running episode (status {self.status!r}); call reset(seed) first")
+            status = self.status or "none"
+            raise RuntimeError(f"step() needs a running episode (status {status}); call reset(seed) first")
         s = self.scenario
         rate, clipped = validate_action(metering_rate_veh_h, s)
         self._clipped += clipped
-        cycle = s.control_cycle_s
-        lanes = s.lanes_per_link
-        lay = self._network.layout
-        if rate is None:
-            if self._npc_state is not True:
-                for tls in lay.meter_tls:
-                    self._set_programme(tls, npc_phases(cycle, lanes))
-                self._npc_state = True
-            counts = None
-            for f in range(s.n_feeders):
-                self._programmes[f].extend(npc_phases(cycle, lanes))
-        else:
-            counts, self._remainder = release_counts(rate, cycle, self._remainder)
-            for f, tls in enumerate(lay.meter_tls):
-                phases = meter_phases(int(counts[f]), cycle, lanes, self.options.meter_green_s, self._lane_rotation)
-                self._set_programme(tls, phases)
-                self._programmes[f].extend(phases)
-            self._lane_rotation = (self._lane_rotation + 1) % lanes
-            self._npc_state = False
-            self._commanded_veh += counts
-            self._metered_cycles += 1
-        t_end = self._t + cycle
+        counts = self._program_meters(rate)
+        t_end = self._t + s.control_cycle_s
         try:
             libsumo.simulationStep(t_end)
         except Exception as exc:  # SUMO's own error (libsumo.TraCIException or a fatal error)
             self._fail(exc)
             raise RuntimeError(f"SUMO failed in the cycle ending at t = {t_end:.0f} s: {exc}") from exc
         self._t = t_end
-        # -- sensing, once per cycle --
+        released, production = self._sense_meters_and_production()
+        if counts is not None:
+            self._released_veh += released
+        self._meter_log.append(released)
+        # Cumulative arrivals: inserted minus running (teleporting vehicles still run).
+        arrived = int(libsumo.simulation.getParameter("", "stats.vehicles.inserted")) - int(
+            libsumo.simulation.getParameter("", "stats.vehicles.running")
+        )
+        completed = arrived - self._arrived
+        self._arrived = arrived
+        obs = self._observe(trips_completed=float(completed), production=production)
+        return self._end_if_over(obs, completed)
+
+    def _program_meters(self, rate: np.ndarray | None) -> np.ndarray | None:
+        """Set every meter's programme for the next cycle; the vehicles each may release (None: NPC)."""
+        s = self.scenario
+        cycle, lanes = s.control_cycle_s, s.lanes_per_link
+        lay = self._network.layout
+        if rate is None:
+            if self._npc_state is not True:
+                for tls in lay.meter_tls:
+                    self._set_programme(tls, npc_phases(cycle, lanes))
+                self._npc_state = True
+            for f in range(s.n_feeders):
+                self._programmes[f].extend(npc_phases(cycle, lanes))
+            return None
+        counts, self._remainder = release_counts(rate, cycle, self._remainder)
+        for f, tls in enumerate(lay.meter_tls):
+            phases = meter_phases(int(counts[f]), cycle, lanes, self.options.meter_green_s, self._lane_rotation)
+            self._set_programme(tls, phases)
+            self._programmes[f].extend(phases)
+        self._lane_rotation = (self._lane_rotation + 1) % lanes
+        self._npc_state = False
+        self._commanded_veh += counts
+        self._metered_cycles += 1
+        return counts
+
+    def _sense_meters_and_production(self) -> tuple[np.ndarray, float]:
+        """Vehicles each meter released in the cycle, and the production [veh-km/h], read once per cycle."""
+        import libsumo
+
+        cycle = self.scenario.control_cycle_s
         if self.mode == "micro":
             released = np.array(
                 [sum(libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in dets) for dets in self._meter_det],
@@ -428,48 +463,41 @@ class MicroPlant:
                 count=len(self._prod_det),
             )
             # Every vehicle that enters a grid edge drives all of it: entries x length = distance.
-            production = float(entries @ self._prod_len) * 3600.0 / cycle
-        else:
-            # Meso has no induction-loop intervals: released = generated - waiting - upstream of
-            # the meter, per feeder. Production is not measured in meso (NaN): querying edge
-            # speeds there changes meso's own dynamics (SUMO 1.28: same seed, other result).
-            generated = np.array([np.searchsorted(d, t_end, side="right") for d in self._feeder_departs], dtype=float)
-            upstream = np.array(
-                [
-                    libsumo.edge.getLastStepVehicleNumber(up) + len(libsumo.edge.getPendingVehicles(up))
-                    for up in lay.feeder_up_edges
-                ],
-                dtype=float,
-            )
-            passed = generated - upstream
-            released = passed - self._passed_prev
-            self._passed_prev = passed
-            production = float("nan")
-        if counts is not None:
-            self._released_veh += released
-        self._meter_log.append(released)
-        # Cumulative arrivals: inserted minus running (teleporting vehicles still run).
-        arrived = int(libsumo.simulation.getParameter("", "stats.vehicles.inserted")) - int(
-            libsumo.simulation.getParameter("", "stats.vehicles.running")
+            return released, float(entries @ self._prod_len) * 3600.0 / cycle
+        # Meso has no induction-loop intervals: released = generated - waiting - upstream of
+        # the meter, per feeder. Production is not measured in meso (NaN): querying edge
+        # speeds there changes meso's own dynamics (SUMO 1.28: same seed, other result).
+        generated = np.array([np.searchsorted(d, self._t, side="right") for d in self._feeder_departs], dtype=float)
+        upstream = np.array(
+            [
+                libsumo.edge.getLastStepVehicleNumber(up) + len(libsumo.edge.getPendingVehicles(up))
+                for up in self._network.layout.feeder_up_edges
+            ],
+            dtype=float,
         )
-        completed = arrived - self._arrived
-        self._arrived = arrived
-        obs = self._observe(trips_completed=float(completed), production=production)
+        passed = generated - upstream
+        released = passed - self._passed_prev
+        self._passed_prev = passed
+        return released, float("nan")
+
+    def _end_if_over(self, obs: Observation, completed: int) -> Observation:
+        """Keep the TTS cross-check and end the episode when it is over: completed, stalled or at the cap."""
+        s = self.scenario
         # -- TTS cross-check: integral of vehicles present (generated and not arrived) --
         present = obs.trips_generated_veh - obs.trips_finished_veh
-        self._tts_integral_s += 0.5 * (self._present_prev + present) * cycle
+        self._tts_integral_s += 0.5 * (self._present_prev + present) * s.control_cycle_s
         self._present_prev = present
-        # -- episode end --
         vehicles_present = present > 0
         self._cycles_without_arrival = self._cycles_without_arrival + 1 if (completed == 0 and vehicles_present) else 0
         if obs.done:
-            self._finish("done")
+            self._finish(EpisodeStatus.COMPLETED)
         elif self._cycles_without_arrival >= self.options.stall_cycles:
-            self._finish("stalled")
-            # The episode is over: tell the runner (summary().status says why).
-            obs = dataclasses.replace(obs, done=True)
+            self._finish(EpisodeStatus.STALLED)
+            # Over, but not terminated: a truncated episode (summary().status says why).
+            obs = dataclasses.replace(obs, truncated=True)
         elif self._t >= s.episode_cap_s - 1e-9:
-            self._finish("truncated")
+            self._finish(EpisodeStatus.TRUNCATED)
+            obs = dataclasses.replace(obs, truncated=True)
         return obs
 
     def _set_programme(self, tls: str, phases: list[tuple[float, str]]) -> None:
@@ -536,7 +564,7 @@ class MicroPlant:
             pass
         finally:
             _ACTIVE.clear()
-        self.status = "failed"
+        self.status = EpisodeStatus.FAILED
         self._final = PlantSummary(
             tts_h=float("nan"),
             tts_inside_h=float("nan"),
@@ -545,11 +573,11 @@ class MicroPlant:
             trips_completed=float(self._arrived),
             simulated_s=self._t,
             clipped_actions=self._clipped,
-            status="failed",
+            status=EpisodeStatus.FAILED,
             message=f"SUMO failed: {exc}",
         )
 
-    def _finish(self, status: str) -> None:
+    def _finish(self, status: EpisodeStatus) -> None:
         import libsumo
 
         teleports = self._teleports()
@@ -588,7 +616,7 @@ class MicroPlant:
             else float("nan"),
         }
         message = ""
-        if status == "stalled":
+        if status is EpisodeStatus.STALLED:
             message = (
                 f"no trip completed for {self.options.stall_cycles} control cycles with vehicles present "
                 f"(t = {t_end:.0f} s)"
@@ -674,7 +702,7 @@ class MicroPlant:
             simulated_s=self._t,
             clipped_actions=self._clipped,
             teleports=self._teleports(),
-            status="running",
+            status=EpisodeStatus.RUNNING,
         )
 
     # -- meters -----------------------------------------------------------------------------

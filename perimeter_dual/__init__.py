@@ -2,6 +2,7 @@
 
 from perimeter_dual.core import DEFAULT_SCENARIO, Controller, Observation, Plant, Scenario
 
-__version__ = "0.1.0"
+#: Bumped with every change to what a stored result means; stored runs are keyed by it.
+__version__ = "0.2.0"
 
 __all__ = ["DEFAULT_SCENARIO", "Controller", "Observation", "Plant", "Scenario", "__version__"]

@@ -127,11 +127,15 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from perimeter_dual.experiments.compare import STATE_DESIGNS
-    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
-
     parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_evaluate, _add_compare, _add_calibrate, _add_sweep, _add_train, _add_report):
+        add(sub)
+    return parser
+
+
+def _add_evaluate(sub: Any) -> None:
+    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
 
     ev = sub.add_parser("evaluate", help="run controllers on a plant for some seeds")
     ev.add_argument("--plant", choices=PLANTS, default="macro")
@@ -142,6 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true", help="one JSON object per episode on stdout")
     ev.add_argument("--series", action="store_true", help="with --json: include the time series")
     _add_scenario_options(ev)
+
+
+def _add_compare(sub: Any) -> None:
+    from perimeter_dual.experiments.compare import STATE_DESIGNS
+    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
 
     cmp_ = sub.add_parser("compare", help="every controller on every plant: tables and figures in one folder")
     cmp_.add_argument("--out", type=Path, default=Path("results/compare"))
@@ -169,6 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_executor_options(cmp_)
     _add_scenario_options(cmp_)
 
+
+def _add_calibrate(sub: Any) -> None:
     cal = sub.add_parser("calibrate", help="loading runs on SUMO -> fitted MFD/NTM -> a calibration file")
     cal.add_argument("--mode", choices=("micro", "meso", "macro"), default="micro", help="plant of the loading runs")
     cal.add_argument("--scales", type=_positive_float("--scales"), nargs="+", default=[0.6, 0.8, 1.0])
@@ -187,6 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_scenario_options(cal)
 
+
+def _add_sweep(sub: Any) -> None:
+    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
+
     sw = sub.add_parser("sweep", help="generalisation test: mean TTS vs demand scale or peakedness")
     sw.add_argument("parameter", choices=("demand_scale", "peakedness"))
     sw.add_argument("--values", type=_positive_float("--values"), nargs="+", default=None, help="default: the study's")
@@ -197,6 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", type=Path, default=Path("results/sweeps"))
     _add_executor_options(sw)
     _add_scenario_options(sw)
+
+
+def _add_train(sub: Any) -> None:
+    from perimeter_dual.experiments.factory import PLANTS
 
     tr = sub.add_parser(
         "train",
@@ -229,227 +248,286 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)
 
+
+def _add_report(sub: Any) -> None:
     rep = sub.add_parser("report", help="rewrite the tables and figures of a comparison folder from its stored results")
     rep.add_argument("folder", type=Path)
-    return parser
+
+
+_TABLE_COLUMNS = (
+    "plant",
+    "controller",
+    "seed",
+    "tts_h",
+    "tts_inside_h",
+    "tts_outside_h",
+    "trips_generated",
+    "trips_completed",
+    "teleports",
+    "status",
+)
+
+#: evaluate's exit status: every episode completed / one failed / usage or input error / none
+#: failed but one was truncated or stalled (its TTS a lower bound).
+EXIT_OK, EXIT_FAILED, EXIT_ERROR, EXIT_INCOMPLETE = 0, 1, 2, 3
 
 
 def _print_table(records: Sequence[dict[str, Any]]) -> None:
-    cols = [
-        "plant",
-        "controller",
-        "seed",
-        "tts_h",
-        "tts_inside_h",
-        "tts_outside_h",
-        "trips_generated",
-        "trips_completed",
-        "teleports",
-        "status",
-    ]
-    print(" ".join(f"{c:>15s}" for c in cols))
+    print(" ".join(f"{c:>15s}" for c in _TABLE_COLUMNS))
     for r in records:
         cells = []
-        for c in cols:
+        for c in _TABLE_COLUMNS:
             v = r.get(c, "")
             cells.append(f"{v:15.1f}" if isinstance(v, float) else f"{v!s:>15s}")
         print(" ".join(cells))
 
 
+def _episodes_exit_status(records: Sequence[dict[str, Any]]) -> int:
+    from perimeter_dual.experiments.tables import is_complete
+
+    if any(r.get("status") == "failed" for r in records):
+        return EXIT_FAILED
+    return EXIT_OK if all(is_complete(r) for r in records) else EXIT_INCOMPLETE
+
+
+def _output_folder(path: Path, option: str = "--out") -> Path:
+    """``path`` as a folder to write into, created now; one clear line when it cannot be."""
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {path}: is a file; name a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{option} {path}: cannot be created ({exc.strerror})") from None
+    return path
+
+
+def _output_file(path: Path, option: str = "--out") -> Path:
+    """``path`` as a file to write, its folder created now; one clear line when it cannot be."""
+    if path.is_dir():
+        raise ValueError(f"{option} {path}: is a folder; name the file to write")
+    _output_folder(path.parent, f"{option} {path}: its folder")
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; exit status 0 on success, 2 (one line on stderr) on bad input, and
+    for evaluate 1 when an episode failed or 3 when one was truncated or stalled."""
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return _dispatch(args)
+        return _HANDLERS[args.command](args)
     except (ValueError, RuntimeError) as exc:
         print(f"perimeter-dual: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
+    except MemoryError:
+        print("perimeter-dual: error: out of memory (is the demand scale or the grid far too large?)", file=sys.stderr)
+        return EXIT_ERROR
 
 
-def _dispatch(args: argparse.Namespace) -> int:
-    from perimeter_dual.core.store import ResultStore
-    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, write_report
+def _evaluate(args: argparse.Namespace) -> int:
+    from perimeter_dual.core.store import strict_json
     from perimeter_dual.experiments.executor import run_specs
-    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS, RunSpec
+    from perimeter_dual.experiments.factory import RunSpec
 
-    if args.command == "evaluate":
-        scenario = _scenario_from(args)
-        opts = _controller_options(args)
-        specs = [
-            RunSpec(args.plant, c, seed, scenario.to_dict(), _calibration_from(args, scenario), opts.get(c, {}))
-            for c in args.controller
-            for seed in args.seeds
-        ]
+    scenario = _scenario_from(args)
+    opts = _controller_options(args)
+    calibration = _calibration_from(args, scenario)
+    specs = [
+        RunSpec(args.plant, c, seed, scenario.to_dict(), calibration, opts.get(c, {}))
+        for c in args.controller
+        for seed in args.seeds
+    ]
 
-        def progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
-            print(
-                f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.get('tts_h', float('nan')):.0f} h",
-                file=sys.stderr,
-                flush=True,
-            )
-
-        records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
-        if args.json:
-            for r in records:
-                if not args.series:
-                    r = {k: v for k, v in r.items() if k != "series"}
-                print(json.dumps(r, sort_keys=True))
-        else:
-            _print_table(records)
-        return 0 if all(r.get("status") != "failed" for r in records) else 1
-
-    if args.command == "compare":
-        scenario = _scenario_from(args)
-        profile = PROFILES[args.profile]
-        plants = args.plants or available_plants(profile)
-        options = _controller_options(args)
-        controllers = args.controllers or ["npc", "fixed", "pi", "bang-bang", "mpc", "ppo"]
-        result = compare(
-            args.out,
-            scenario=scenario,
-            plants=plants,
-            controllers=controllers,
-            profile=profile,
-            workers=args.workers,
-            calibration=_calibration_from(args, scenario),
-            controller_options=options,
-            executor=args.executor,
-            address=args.address,
-            state_designs=args.state_designs,
+    def progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+        print(
+            f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.get('tts_h', float('nan')):.0f} h "
+            f"({record.get('status')})",
+            file=sys.stderr,
+            flush=True,
         )
-        print(result["summary"])
-        print(f"tables and figures in {args.out}", file=sys.stderr)
-        return 0
 
-    if args.command == "calibrate":
-        from calibration.calibrate import calibrate
-        from calibration.loading import LoadingPlan
+    records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
+    if args.json:
+        for r in records:
+            if not args.series:
+                r = {k: v for k, v in r.items() if k != "series"}
+            print(json.dumps(strict_json(r), sort_keys=True, allow_nan=False))
+    else:
+        _print_table(records)
+    return _episodes_exit_status(records)
 
-        scenario = _scenario_from(args)
-        plan = LoadingPlan(
-            scales=tuple(args.scales),
-            seeds=tuple(args.seeds),
-            fixed_rates_veh_h=tuple(args.rates),
-            heldout_seeds=tuple(args.heldout_seeds),
-            mode=args.mode,
-        )
-        cache = args.cache or args.out.with_name(args.out.stem + "-runs")
-        result = calibrate(
+
+def _compare(args: argparse.Namespace) -> int:
+    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare
+    from perimeter_dual.experiments.factory import CONTROLLERS
+
+    scenario = _scenario_from(args)
+    profile = PROFILES[args.profile]
+    result = compare(
+        _output_folder(args.out),
+        scenario=scenario,
+        plants=args.plants or available_plants(profile),
+        controllers=args.controllers or list(CONTROLLERS),
+        profile=profile,
+        workers=args.workers,
+        calibration=_calibration_from(args, scenario),
+        controller_options=_controller_options(args),
+        executor=args.executor,
+        address=args.address,
+        state_designs=args.state_designs,
+    )
+    print(result["summary"])
+    print(f"tables and figures in {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _calibrate(args: argparse.Namespace) -> int:
+    from calibration.calibrate import calibrate, check_calibratable
+    from calibration.loading import LoadingPlan
+
+    scenario = _scenario_from(args)
+    plan = LoadingPlan(
+        scales=tuple(args.scales),
+        seeds=tuple(args.seeds),
+        fixed_rates_veh_h=tuple(args.rates),
+        heldout_seeds=tuple(args.heldout_seeds),
+        mode=args.mode,
+    )
+    check_calibratable(plan)
+    out = _output_file(args.out)
+    cache = _output_folder(args.cache or out.with_name(out.stem + "-runs"), "--cache")
+    figures = _output_folder(args.figures or out.parent, "--figures")
+    result = calibrate(
+        scenario, plan, out=out, cache_dir=cache, workers=args.workers, timeout_s=args.timeout, figures_dir=figures
+    )
+    print(f"calibration written to {result['path']} (figure {result['figure']})")
+    print(_calibration_markdown(result["fit"], args.mode))
+    if not args.no_validate:
+        from calibration.validate import validate, validation_markdown
+        from perimeter_dual.core.store import atomic_write_json
+
+        validation = validate(
             scenario,
-            plan,
-            out=args.out,
+            result["path"],
+            seeds=args.heldout_seeds,
+            mode=args.mode,
             cache_dir=cache,
             workers=args.workers,
             timeout_s=args.timeout,
-            figures_dir=args.figures or args.out.parent,
+            figures_dir=figures,
         )
-        fit = result["fit"]
-        print(f"calibration written to {result['path']} (figure {result['figure']})")
-        print("| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |")
-        print("|---|---|---|---|---|---|")
-        for f in fit["forms"]:
-            chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
-            print(
-                f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
-                f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
-            )
+        atomic_write_json(out.with_name(out.stem + "-validation.json"), validation)
+        print("\nValidation on the held-out seeds (the sim-to-sim gap):\n")
+        print(validation_markdown(validation))
+    return EXIT_OK
+
+
+def _calibration_markdown(fit: dict[str, Any], mode: str) -> str:
+    lines = [
+        "| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in fit["forms"]:
+        chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
+        lines.append(
+            f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
+            f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
+        )
+    lines.append(
+        f"{mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
+        f"trip length {fit['trip_length_km']:.3f} km"
+    )
+    return "\n".join(lines)
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from perimeter_dual.experiments.sweeps import sweep
+
+    scenario = _scenario_from(args)
+    result = sweep(
+        _output_folder(args.out),
+        scenario=scenario,
+        plant=args.plant,
+        parameter=args.parameter,
+        values=args.values,
+        controllers=args.controllers,
+        seeds=args.seeds,
+        workers=args.workers,
+        calibration=_calibration_from(args, scenario),
+        controller_options=_controller_options(args),
+        executor=args.executor,
+        address=args.address,
+    )
+    print(result["markdown"])
+    print(f"figure: {result['figure']}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _train(args: argparse.Namespace) -> int:
+    from perimeter_dual.rl.policy_io import read_metadata
+    from perimeter_dual.rl.training import fine_tune, train
+
+    scenario = _scenario_from(args)
+    if args.episodes is not None and args.episodes < 1:
+        raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
+    if args.init is not None and not args.init.is_file():
+        raise ValueError(f"--init {args.init}: no such file")
+    common = {
+        "out_dir": _output_folder(args.out),
+        "plant": args.plant,
+        "scenario": scenario,
+        **({} if args.episodes is None else {"episodes": args.episodes}),
+        **({} if args.eval_seeds is None else {"eval_seeds": tuple(args.eval_seeds)}),
+        "seed": args.seed,
+        "gamma": args.gamma,
+        "progress_bar": not args.no_progress,
+        "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
+    }
+    if args.init is not None:
+        init_state = read_metadata(args.init).state
+        if init_state != args.state:
+            raise ValueError(f"--init {args.init} has state {init_state!r}; --state is {args.state!r}")
+        result = fine_tune(init_policy=args.init, **common)
+    else:
+        result = train(state=args.state, **common)
+    print(
+        f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
+        f"{result.wall_s_total:.0f} s of training)"
+    )
+    if result.best_evaluation is not None:
+        best = result.best_evaluation
         print(
-            f"{args.mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
-            f"trip length {fit['trip_length_km']:.3f} km"
+            f"best on seeds {best['seeds']}: {result.best_policy_path} (after {best['episodes']} episodes, "
+            f"mean TTS {best['mean_tts_h']:.1f} h)"
         )
-        if not args.no_validate:
-            from calibration.validate import validate, validation_markdown
-            from perimeter_dual.core.store import atomic_write_json
+    return EXIT_OK
 
-            validation = validate(
-                scenario,
-                result["path"],
-                seeds=args.heldout_seeds,
-                mode=args.mode,
-                cache_dir=cache,
-                workers=args.workers,
-                timeout_s=args.timeout,
-                figures_dir=args.figures or args.out.parent,
-            )
-            atomic_write_json(args.out.with_name(args.out.stem + "-validation.json"), validation)
-            print("\nValidation on the held-out seeds (the sim-to-sim gap):\n")
-            print(validation_markdown(validation))
-        return 0
 
-    if args.command == "sweep":
-        from perimeter_dual.experiments.sweeps import sweep
+def _report(args: argparse.Namespace) -> int:
+    """Rebuild a comparison's tables from the runs its manifest lists; 1 when some are left out."""
+    from perimeter_dual.experiments.compare import MANIFEST, load_comparison, write_report
 
-        scenario = _scenario_from(args)
-        result = sweep(
-            args.out,
-            scenario=scenario,
-            plant=args.plant,
-            parameter=args.parameter,
-            values=args.values,
-            controllers=args.controllers,
-            seeds=args.seeds,
-            workers=args.workers,
-            calibration=_calibration_from(args, scenario),
-            controller_options=_controller_options(args),
-            executor=args.executor,
-            address=args.address,
+    if not (args.folder / MANIFEST).is_file():
+        raise ValueError(
+            f"{args.folder}: no {MANIFEST} (not a comparison folder, or one written before version 0.2); "
+            f"run `perimeter-dual compare --out {args.folder}` (it reuses what is stored)"
         )
-        print(result["markdown"])
-        print(f"figure: {result['figure']}", file=sys.stderr)
-        return 0
+    stored = load_comparison(args.folder)
+    result = write_report(args.folder, stored.records, notes=stored.notes, **stored.layout)
+    print(result["summary"])
+    for note in stored.notes:
+        print(f"perimeter-dual: {note}", file=sys.stderr)
+    return EXIT_FAILED if stored.left_out else EXIT_OK
 
-    if args.command == "train":
-        from perimeter_dual.rl.policy_io import read_metadata
-        from perimeter_dual.rl.training import fine_tune, train
 
-        scenario = _scenario_from(args)
-        if args.episodes is not None and args.episodes < 1:
-            raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
-        if args.init is not None and not args.init.is_file():
-            raise ValueError(f"--init {args.init}: no such file")
-        common = {
-            "out_dir": args.out,
-            "plant": args.plant,
-            "scenario": scenario,
-            **({} if args.episodes is None else {"episodes": args.episodes}),
-            **({} if args.eval_seeds is None else {"eval_seeds": tuple(args.eval_seeds)}),
-            "seed": args.seed,
-            "gamma": args.gamma,
-            "progress_bar": not args.no_progress,
-            "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
-        }
-        if args.init is not None:
-            init_state = read_metadata(args.init).state
-            if init_state != args.state:
-                raise ValueError(f"--init {args.init} has state {init_state!r}; --state is {args.state!r}")
-            result = fine_tune(init_policy=args.init, **common)
-        else:
-            result = train(state=args.state, **common)
-        print(
-            f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
-            f"{result.wall_s_total:.0f} s of training)"
-        )
-        if result.best_evaluation is not None:
-            best = result.best_evaluation
-            print(
-                f"best on seeds {best['seeds']}: {result.best_policy_path} (after {best['episodes']} episodes, "
-                f"mean TTS {best['mean_tts_h']:.1f} h)"
-            )
-        return 0
-
-    if args.command == "report":
-        store = ResultStore(args.folder / "store")
-        records = store.records()
-        if not records:
-            raise ValueError(
-                f"no stored results under {args.folder / 'store'}; "
-                f"run `perimeter-dual compare --out {args.folder}` first"
-            )
-        plants = [p for p in PLANTS if any(r["plant"] == p for r in records)]
-        result = write_report(args.folder, records, plants=plants, controllers=list(CONTROLLERS), profile="stored")
-        print(result["summary"])
-        return 0
-    raise AssertionError(f"unhandled command {args.command}")
+_HANDLERS = {
+    "evaluate": _evaluate,
+    "compare": _compare,
+    "calibrate": _calibrate,
+    "sweep": _sweep,
+    "train": _train,
+    "report": _report,
+}
 
 
 if __name__ == "__main__":

@@ -119,7 +119,7 @@ def test_paired_table_against_pi():
     """Differences by seed, their mean, the t interval and the win count (numbers worked by hand)."""
 
     def record(controller, seed, tts):
-        return {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": "done"}
+        return {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": "completed"}
 
     records = [record("pi", s, v) for s, v in ((1, 100.0), (2, 110.0), (3, 120.0))]
     records += [record("mpc", s, v) for s, v in ((1, 90.0), (2, 112.0), (3, 115.0), (4, 50.0))]  # seed 4: no PI

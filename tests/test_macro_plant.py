@@ -66,7 +66,7 @@ def test_npc_shows_the_mechanism_and_pi_lowers_tts():
     loading_best = rate[: np.argmax(n > n_crit)].max()
     assert rate[peak] < 0.6 * loading_best
     assert rate[peak:].max() > 1.3 * rate[peak]
-    assert npc.summary.status == "ok" and pi.summary.status == "ok"
+    assert npc.summary.status == "completed" and pi.summary.status == "completed"
     assert pi.tts_h < 0.5 * npc.tts_h
     # PI holds the region far closer to the set-point than NPC
     assert max(pi.series.accumulation_veh) < 0.5 * n.max()

@@ -85,7 +85,7 @@ def test_plant_protocol_and_episode_accounting() -> None:
     assert isinstance(plant, Plant)
     obs = run(plant, seed=3)
     s = plant.summary()
-    assert s.status == "done" and obs[-1].done
+    assert s.status == "completed" and obs[-1].done
     assert s.trips_completed == s.trips_generated == len(plant._trips)
     # Conservation: every trip completed is counted once per cycle.
     assert sum(o.trips_completed_veh for o in obs) == s.trips_completed
@@ -177,7 +177,7 @@ def test_meso_mode_runs_the_same_network_and_meters() -> None:
     run(plant, seed=3)
     s = plant.summary()
     plant.close()
-    assert s.status == "done" and s.trips_completed == s.trips_generated
+    assert s.status == "completed" and s.trips_completed == s.trips_generated
     assert s.tts_h == pytest.approx(s.extra["tts_integral_h"], rel=0.01)
 
 
@@ -198,7 +198,7 @@ def test_full_size_episode_congests_and_recovers() -> None:
     obs = run(plant, seed=1)
     s = plant.summary()
     plant.close()
-    assert s.status == "done", s.message
+    assert s.status == "completed", s.message
     assert s.trips_completed == s.trips_generated > 0.95 * scenario.total_trips
     assert s.simulated_s <= scenario.episode_cap_s
     assert s.teleports_total <= 0.01 * s.trips_completed, s.teleports
@@ -218,7 +218,7 @@ def test_stall_ends_the_episode() -> None:
     obs = run(plant, seed=1)
     s = plant.summary()
     plant.close()
-    assert s.status == "stalled" and obs[-1].done and "no trip completed" in s.message
+    assert s.status == "stalled" and obs[-1].truncated and not obs[-1].done and "no trip completed" in s.message
     assert 0 < s.trips_generated and s.trips_completed < s.trips_generated
     assert len(obs) < 10
 
@@ -232,7 +232,7 @@ def test_connector_origins_enter_through_their_connectors() -> None:
     routes = files.routes.read_text()  # the episode's files live until close()
     plant.close()
     assert plant.episode_files is None and not files.directory.exists()
-    assert 'from="o' in routes and s.status == "done" and s.trips_completed == s.trips_generated
+    assert 'from="o' in routes and s.status == "completed" and s.trips_completed == s.trips_generated
 
 
 def test_a_sumo_failure_is_reported_and_releases_the_simulation(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -231,7 +231,7 @@ def test_short_episode_runs_with_successful_solves_and_reports_its_statistics() 
     controller = MPCController(model=MODEL, options=MPCOptions(horizon_cycles=5))
     result = run_episode(MacroPlant(SHORT), controller, 1)
     info = result.controller_info
-    assert result.summary.status == "ok"
+    assert result.summary.status == "completed"
     assert info["solves"] == len(result.series.time_s)
     assert info["fallback_pi"] == 0 and info["fallback_previous_plan"] == 0
     assert info["solver_failures"] == 0
@@ -279,7 +279,7 @@ def test_solver_forced_to_fail_falls_back_to_pi_and_the_episode_completes() -> N
     controller = MPCController(model=MODEL, options=MPCOptions(horizon_cycles=5, max_iter=1))
     result = run_episode(MacroPlant(SHORT), controller, 1)
     info = result.controller_info
-    assert result.summary.status == "ok"
+    assert result.summary.status == "completed"
     assert info["fallback_pi"] == info["solves"] == len(result.series.time_s)
     assert info["fallback_previous_plan"] == 0
     assert "Maximum_Iterations_Exceeded" in info["statuses"]
@@ -291,7 +291,7 @@ def test_solver_forced_to_fail_falls_back_to_pi_and_the_episode_completes() -> N
 def test_absurd_time_limit_is_a_counted_fallback_not_a_crash() -> None:
     controller = MPCController(model=MODEL, options=MPCOptions(horizon_cycles=5, max_wall_time_s=1e-9))
     result = run_episode(MacroPlant(SHORT), controller, 2)
-    assert result.summary.status == "ok"
+    assert result.summary.status == "completed"
     assert result.controller_info["solver_failures"] == result.controller_info["solves"] > 0
 
 
@@ -407,7 +407,7 @@ def test_bang_bang_switches_between_the_bounds_at_the_threshold() -> None:
 def test_bang_bang_beats_no_control_on_the_macro_plant() -> None:
     bang = run_episode(MacroPlant(Scenario()), BangBangController(model=MODEL), 1)
     npc = run_episode(MacroPlant(Scenario()), NoControl(), 1)
-    assert bang.summary.status == "ok"
+    assert bang.summary.status == "completed"
     assert bang.tts_h < npc.tts_h
 
 
@@ -422,7 +422,7 @@ def test_mpc_reaches_a_lower_tts_than_pi_on_the_macro_plant() -> None:
         MacroPlant(s), PIController(pi_gains_from_mfd(MODEL.critical_accumulation_veh, s.control_cycle_s)), 1
     )
     npc = run_episode(MacroPlant(s), NoControl(), 1)
-    assert mpc.summary.status == "ok"
+    assert mpc.summary.status == "completed"
     assert mpc.controller_info["fallback_pi"] == 0
     assert mpc.tts_h < pi.tts_h < npc.tts_h
 
@@ -437,7 +437,7 @@ def test_mpc_converges_on_a_piecewise_linear_mfd() -> None:
     controller = MPCController(model=model, options=MPCOptions(horizon_cycles=10))
     result = run_episode(MacroPlant(s, model), controller, 1)
     info = result.controller_info
-    assert result.summary.status == "ok"
+    assert result.summary.status == "completed"
     assert info["solver_failures"] <= 0.05 * info["solves"], info
     pi = run_episode(MacroPlant(s, model), PIController(pi_gains_from_mfd(mfd.critical_accumulation_veh, 96.0)), 1)
     assert result.tts_h < pi.tts_h

@@ -1,5 +1,6 @@
-"""The shared core: scenario, demand, observation, the Plant and Controller protocols."""
+"""The shared core: scenario, demand, observation, the Plant and Controller protocols and their checker."""
 
+from perimeter_dual.core.checker import PlantContractError, check_plant
 from perimeter_dual.core.demand import (
     ENDOGENOUS,
     EXOGENOUS,
@@ -11,7 +12,14 @@ from perimeter_dual.core.demand import (
     sample_trips,
 )
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
-from perimeter_dual.core.types import Controller, Observation, Plant, PlantSummary, validate_action
+from perimeter_dual.core.types import (
+    Controller,
+    EpisodeStatus,
+    Observation,
+    Plant,
+    PlantSummary,
+    validate_action,
+)
 
 __all__ = [
     "DEFAULT_SCENARIO",
@@ -20,11 +28,14 @@ __all__ = [
     "OD_CLASSES",
     "Controller",
     "DemandProfile",
+    "EpisodeStatus",
     "Observation",
     "Plant",
+    "PlantContractError",
     "PlantSummary",
     "Scenario",
     "Trips",
+    "check_plant",
     "interval_weights",
     "replication_rng",
     "sample_trips",

@@ -79,7 +79,7 @@ class EpisodeResult:
             "teleports": s.teleports_total,
             "teleports_by_kind": dict(s.teleports),
             "simulated_s": s.simulated_s,
-            "status": s.status,
+            "status": str(s.status),
             "message": s.message,
             "clipped_actions": s.clipped_actions,
             "max_accumulation_veh": max(self.series.accumulation_veh, default=0.0),
@@ -101,14 +101,15 @@ def run_episode(
     *,
     progress: Callable[[Observation], None] | None = None,
 ) -> EpisodeResult:
-    """Run one episode of replication ``seed`` until every trip is done or the cap is reached."""
+    """Run one episode of replication ``seed`` until it is over: every trip done (terminated), or
+    the plant truncated it (the episode cap, a stall); the summary's status says which."""
     scenario = plant.scenario
     start = time.perf_counter()
     controller.reset(scenario)
     obs = plant.reset(seed)
     series = TimeSeries()
     for _ in range(scenario.n_control_cycles):
-        if obs.done:
+        if obs.over:
             break
         action = controller.act(obs)
         obs = plant.step(action)

@@ -13,7 +13,16 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["DEFAULT_SCENARIO", "Scenario"]
+__all__ = ["DEFAULT_SCENARIO", "Scenario", "canonical_float"]
+
+_INT_FIELDS = ("grid_blocks", "lanes_per_link", "connector_lanes", "n_inner_od_points", "n_demand_intervals")
+#: Significant digits a scenario's float keeps: what a user can type, not a product's rounding error.
+_SIGNIFICANT_DIGITS = 12
+
+
+def canonical_float(value: float) -> float:
+    """``value`` as a float rounded to 12 significant digits (0.8 * 0.9 -> 0.72, 2 -> 2.0)."""
+    return float(f"{float(value):.{_SIGNIFICANT_DIGITS}g}")
 
 
 def _require(condition: bool, field: str, allowed: str, value: object) -> None:
@@ -78,16 +87,17 @@ class Scenario:
                 "a finite number",
                 value,
             )
-        for int_field in (
-            "grid_blocks",
-            "lanes_per_link",
-            "connector_lanes",
-            "n_inner_od_points",
-            "n_demand_intervals",
-        ):
-            value = getattr(self, int_field)
-            _require(float(value).is_integer(), int_field, "an integer", value)
-            object.__setattr__(self, int_field, int(value))
+        for f in dataclasses.fields(self):
+            if f.name == "name":
+                continue
+            value = getattr(self, f.name)
+            if f.name in _INT_FIELDS:
+                _require(float(value).is_integer(), f.name, "an integer", value)
+                object.__setattr__(self, f.name, int(value))
+            else:
+                # Canonical values: 2 and 2.0 are one scenario (equal fingerprints, equal draws),
+                # and 0.8 * 0.9 is the 0.72 a user types (12 significant digits).
+                object.__setattr__(self, f.name, canonical_float(value))
         _require(1 <= self.grid_blocks <= 50, "grid_blocks", "an integer in [1, 50]", self.grid_blocks)
         _require(self.link_length_m >= 20.0, "link_length_m", ">= 20 m", self.link_length_m)
         _require(1 <= self.lanes_per_link <= 6, "lanes_per_link", "an integer in [1, 6]", self.lanes_per_link)

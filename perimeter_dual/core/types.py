@@ -13,6 +13,7 @@ are refused with a :class:`ValueError`); a finite rate outside
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -21,11 +22,46 @@ from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
     "Controller",
+    "EpisodeStatus",
     "Observation",
     "Plant",
     "PlantSummary",
     "validate_action",
 ]
+
+
+class EpisodeStatus(str, Enum):
+    """Where an episode stands, the same words on every plant (a ``str``, so JSON holds the value).
+
+    ``COMPLETED``: every trip generated and completed (Gymnasium's *terminated*).
+    ``TRUNCATED``: the episode cap was reached with trips left; ``STALLED``: the plant ended the
+    episode itself because nothing moved (SUMO: no trip completed for several cycles with
+    vehicles present). Both are Gymnasium's *truncated*: their TTS is a lower bound.
+    ``FAILED``: the simulation raised an error; no TTS. ``RUNNING``: not over yet.
+    """
+
+    RUNNING = "running"
+    COMPLETED = "completed"
+    TRUNCATED = "truncated"
+    STALLED = "stalled"
+    FAILED = "failed"
+
+    def __str__(self) -> str:
+        return self.value
+
+    @property
+    def is_complete(self) -> bool:
+        """True only for a completed episode: the one kind whose TTS is the episode's TTS."""
+        return self is EpisodeStatus.COMPLETED
+
+    @classmethod
+    def parse(cls, value: object) -> EpisodeStatus:
+        """The status named by ``value``; anything else raises ValueError naming the allowed words."""
+        try:
+            return cls(value)
+        except ValueError:
+            allowed = ", ".join(m.value for m in cls)
+            raise ValueError(f"status must be one of {allowed}; got {value!r}") from None
 
 
 @dataclass(frozen=True)
@@ -40,7 +76,10 @@ class Observation:
     ``production_veh_km_h``: vehicle-km travelled inside per hour, averaged over the last cycle.
     ``future_demand_veh``: n_ij over the next cycle in :data:`~perimeter_dual.core.demand.OD_CLASSES`
     order ("11", "12", "21", "22"). ``trips_generated_veh`` / ``trips_finished_veh``: cumulative
-    counts since reset. ``done``: every trip generated and completed.
+    counts since reset. ``done``: every trip generated and completed (the episode *terminated*).
+    ``truncated``: the plant ended the episode before that (the episode cap, or a stall):
+    Gymnasium's distinction, and the plant's summary says which. A runner stops at either.
+    Batched plants hold one flag per episode in both.
     """
 
     time_s: float
@@ -54,6 +93,12 @@ class Observation:
     trips_generated_veh: float
     trips_finished_veh: float
     done: bool
+    truncated: bool = False
+
+    @property
+    def over(self) -> bool:
+        """The episode has ended, completed or truncated (a scalar observation only)."""
+        return bool(self.done) or bool(self.truncated)
 
     @property
     def feeder_queue_total_veh(self) -> float:
@@ -75,7 +120,8 @@ class PlantSummary:
 
     TTS counts every trip from generation to exit, including waiting to enter (virtual queue);
     ``tts_inside_h`` is time inside the region, ``tts_outside_h`` time on feeders and in the
-    virtual queues. ``teleports`` counts SUMO teleports by kind (empty on macro).
+    virtual queues. ``teleports`` counts SUMO teleports by kind (empty on macro). ``status``:
+    an :class:`EpisodeStatus`; only a ``COMPLETED`` episode's TTS is the whole episode's.
     """
 
     tts_h: float
@@ -86,9 +132,12 @@ class PlantSummary:
     simulated_s: float
     clipped_actions: int
     teleports: dict[str, int] = field(default_factory=dict)
-    status: str = "ok"
+    status: EpisodeStatus = EpisodeStatus.RUNNING
     message: str = ""
     extra: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "status", EpisodeStatus.parse(self.status))
 
     @property
     def teleports_total(self) -> int:

@@ -11,13 +11,15 @@ from pathlib import Path
 from typing import Any
 
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.store import ResultStore, atomic_write_json, run_key
+from perimeter_dual.core.store import ResultStore, atomic_write_json, read_json_object, run_key
+from perimeter_dual.core.types import EpisodeStatus
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import print_progress, run_specs
-from perimeter_dual.experiments.factory import PLANTS, RunSpec
+from perimeter_dual.experiments.factory import PLANTS, RunSpec, region_model_for
 from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_tts_per_seed
 from perimeter_dual.experiments.tables import (
     STUDY_STATE_DESIGN,
+    Table,
     controller_label,
     fidelity_table,
     group_state_designs,
@@ -33,12 +35,19 @@ __all__ = [
     "PROFILES",
     "STATE_DESIGNS",
     "Profile",
+    "StoredComparison",
     "available_plants",
     "compare",
     "ensure_ppo_policy",
+    "load_comparison",
     "ppo_folder",
+    "write_manifest",
     "write_report",
 ]
+
+#: The file in a comparison folder that lists its runs (``report`` rebuilds exactly these).
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "perimeter-dual-compare-1"
 
 #: PPO's state designs (Table I), as in :data:`perimeter_dual.rl.spaces.STATE_DESIGNS`; named
 #: here so that reading a profile does not import torch.
@@ -150,7 +159,7 @@ def ensure_ppo_policy(
     differs (a silently different policy would make the comparison's tables mix recipes).
     """
     from perimeter_dual.rl.policy_io import read_metadata
-    from perimeter_dual.rl.training import train
+    from perimeter_dual.rl.training import region_model_fingerprint, train
 
     folder = ppo_folder(out_dir, state)
     policy = folder / "policy.zip"
@@ -161,7 +170,8 @@ def ensure_ppo_policy(
             "state": state,
             "scenario_fingerprint": scenario.fingerprint(),
             "episodes_budget": episodes,
-            "calibration": None if calibration is None else str(calibration),
+            # the model's parameters, not the calibration's name: a rewritten file is another model
+            "region_model_fingerprint": region_model_fingerprint(region_model_for(scenario, calibration)),
         }
         # ...and with this version's training recipe (train's defaults, which compare uses).
         defaults = inspect.signature(train).parameters
@@ -187,6 +197,51 @@ def ensure_ppo_policy(
         {"state": state, "episodes": result.episodes, "episodes_budget": episodes, "wall_s_total": result.wall_s_total},
     )
     return policy
+
+
+def _plant_tables(
+    records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str], state_designs: Sequence[str]
+) -> list[tuple[str, Table, str]]:
+    """(file name, table, title) of each table of ``plant``: II, I where two state designs ran, III,
+    and the paired one against PI where PI ran beside another controller."""
+    title = f"Table II: TTS [h] per seed, {plant} plant (improvement vs NPC)"
+    tables = [(f"tts_{plant}", tts_table(records, plant, controllers), title)]
+    by_design = group_state_designs(records)
+    if sum((plant, d) in by_design for d in state_designs) >= 2:
+        title = f"Table I: PPO state designs, TTS [h] per seed, {plant} plant (improvement of the mean vs NPC)"
+        tables.append((f"state_designs_{plant}", state_design_table(records, plant, state_designs), title))
+    title = f"Table III: TTS inside and outside, {plant} plant"
+    tables.append((f"inside_outside_{plant}", inside_outside_table(records, plant, controllers), title))
+    if "pi" in controllers and len(controllers) >= 2:
+        title = f"Against PI on the same seeds, {plant} plant (paired; negative = lower TTS than PI)"
+        tables.append((f"paired_pi_{plant}", paired_table(records, plant, controllers, reference="pi"), title))
+    return tables
+
+
+def _write_table(folder: Path, name: str, table: Table, title: str) -> str:
+    """Write ``folder/name.md`` and ``.csv``; returns the Markdown."""
+    md = to_markdown(table, title)
+    (folder / f"{name}.md").write_text(md)
+    (folder / f"{name}.csv").write_text(to_csv(table))
+    return md
+
+
+def _status_notes(records: Sequence[dict[str, Any]]) -> list[str]:
+    """One line per kind of episode that did not complete: failed (no TTS), truncated or
+    stalled (TTS a lower bound, in no mean)."""
+    out = []
+    for status, what in (
+        (EpisodeStatus.FAILED, "failed (no TTS; in no table)"),
+        (EpisodeStatus.TRUNCATED, "truncated at the episode cap (TTS a lower bound, marked >=, in no mean)"),
+        (EpisodeStatus.STALLED, "stalled (TTS a lower bound, marked >=, in no mean)"),
+    ):
+        hit = [r for r in records if r.get("status") == status]
+        if hit:
+            runs = "; ".join(
+                f"{r['plant']}/{controller_label(r)}/seed {r['seed']}: {str(r.get('message', ''))[:200]}" for r in hit
+            )
+            out.append(f"**{len(hit)} episode(s) {what}**: {runs}\n")
+    return out
 
 
 def _given_policy_state(options: dict[str, Any]) -> None:
@@ -241,40 +296,13 @@ def compare(
     if not design_plants:
         designs = ()
 
-    if "ppo" in options:
-        _given_policy_state(options["ppo"])
-    needed = list(designs)
-    if "ppo" in controllers and STUDY_STATE_DESIGN not in needed:
-        needed.append(STUDY_STATE_DESIGN)
-    policies: dict[str, str] = {}
-    trained: list[str] = []
-    for design in needed:
-        if design == STUDY_STATE_DESIGN and "ppo" in options and "policy" in options["ppo"]:
-            policies[design] = str(options["ppo"]["policy"])
-            continue
-        if not _policy_done(ppo_folder(out, design)):
-            trained.append(design)
-        policies[design] = str(ensure_ppo_policy(out, scenario, profile.ppo_episodes, calibration, state=design))
+    policies, trained = _comparison_policies(out, scenario, controllers, profile, calibration, options, designs)
     if STUDY_STATE_DESIGN in policies:
         options["ppo"] = {**options.get("ppo", {}), "policy": policies[STUDY_STATE_DESIGN]}
-
-    def seeds_of(plant: str) -> tuple[int, ...]:
-        return profile.macro_seeds if plant == "macro" else profile.sumo_seeds
-
-    def spec(plant: str, controller: str, seed: int, controller_opts: dict[str, Any]) -> RunSpec:
-        return RunSpec(
-            plant=plant,
-            controller=controller,
-            seed=seed,
-            scenario=scenario.to_dict(),
-            calibration=calibration,
-            controller_options=dict(controller_opts),
-        )
-
-    specs = [spec(p, c, seed, options.get(c, {})) for p in plants for c in controllers for seed in seeds_of(p)]
-    specs += [
-        spec(p, "ppo", seed, {"policy": policies[d]}) for p in design_plants for d in designs for seed in seeds_of(p)
-    ]
+    specs = _comparison_specs(scenario, plants, controllers, profile, calibration, options)
+    specs += _comparison_specs(
+        scenario, design_plants, [], profile, calibration, {}, [{"policy": policies[d]} for d in designs]
+    )
     # The 6D design's runs are Table II's "ppo" runs when both are asked for: run them once.
     specs = list({run_key(s.to_dict()): s for s in specs}.values())
     simulated = 0
@@ -285,15 +313,146 @@ def compare(
         print_progress(s, record, done, total)
 
     records = run_specs(specs, workers=workers, store=store, on_done=progress, executor=executor, address=address)
-    result = write_report(
-        out,
-        records,
-        plants=plants,
-        controllers=controllers,
-        profile=profile.name,
-        state_designs=designs or STATE_DESIGNS,
-    )
+    layout = {
+        "plants": list(plants),
+        "controllers": list(controllers),
+        "profile": profile.name,
+        "state_designs": list(designs or STATE_DESIGNS),
+    }
+    write_manifest(out, specs, **layout)
+    notes = _other_runs_note(store, {s.key() for s in specs})
+    result = write_report(out, records, notes=notes, **layout)
     return {**result, "policies": policies, "trained": trained, "simulated": simulated}
+
+
+def _comparison_policies(
+    out: Path,
+    scenario: Scenario,
+    controllers: Sequence[str],
+    profile: Profile,
+    calibration: str | None,
+    options: dict[str, dict[str, Any]],
+    designs: Sequence[str],
+) -> tuple[dict[str, str], list[str]]:
+    """The PPO policy of each state design the comparison needs ({design: path}; a given 6D
+    policy, or one trained on macro, resumed if interrupted) and the designs trained now."""
+    if "ppo" in options:
+        _given_policy_state(options["ppo"])
+    needed = list(designs)
+    if "ppo" in controllers and STUDY_STATE_DESIGN not in needed:
+        needed.append(STUDY_STATE_DESIGN)
+    policies: dict[str, str] = {}
+    trained: list[str] = []
+    for design in needed:
+        if design == STUDY_STATE_DESIGN and "policy" in options.get("ppo", {}):
+            policies[design] = str(options["ppo"]["policy"])
+            continue
+        if not _policy_done(ppo_folder(out, design)):
+            trained.append(design)
+        policies[design] = str(ensure_ppo_policy(out, scenario, profile.ppo_episodes, calibration, state=design))
+    return policies, trained
+
+
+def _comparison_specs(
+    scenario: Scenario,
+    plants: Sequence[str],
+    controllers: Sequence[str],
+    profile: Profile,
+    calibration: str | None,
+    options: dict[str, dict[str, Any]],
+    ppo_options: Sequence[dict[str, Any]] = (),
+) -> list[RunSpec]:
+    """One run per plant, controller (and PPO policy in ``ppo_options``) and seed of the profile."""
+    runs = [(c, options.get(c, {})) for c in controllers] + [("ppo", o) for o in ppo_options]
+    return [
+        RunSpec(plant, c, seed, scenario.to_dict(), calibration, dict(opts))
+        for plant in plants
+        for c, opts in runs
+        for seed in (profile.macro_seeds if plant == "macro" else profile.sumo_seeds)
+    ]
+
+
+def write_manifest(out: Path, specs: Sequence[RunSpec], **layout: Any) -> Path:
+    """``out/manifest.json``: the comparison's layout and every run it holds (spec and key), so that
+    :func:`load_comparison` rebuilds exactly these tables, and notices a run gone stale."""
+    return atomic_write_json(
+        out / MANIFEST,
+        {
+            "format": MANIFEST_FORMAT,
+            **layout,
+            "runs": [{"key": s.key(), "spec": s.to_dict()} for s in specs],
+            "versions": versions(),
+        },
+    )
+
+
+def _other_runs_note(store: ResultStore, keys: set[str]) -> list[str]:
+    others = [k for k in store.keys() if k not in keys]
+    if not others:
+        return []
+    return [
+        f"The store holds {len(others)} run(s) of other configurations or versions (another scenario, "
+        "calibration, policy or package version); they are in none of these tables."
+    ]
+
+
+@dataclass(frozen=True)
+class StoredComparison:
+    """A comparison read back from its folder: the records its manifest lists that are usable,
+    its layout (``write_report``'s keywords), notes on what was left out and why, and how many
+    runs were left out (stale or missing)."""
+
+    records: list[dict[str, Any]]
+    layout: dict[str, Any]
+    notes: list[str]
+    left_out: int
+
+
+def load_comparison(folder: str | Path) -> StoredComparison:
+    """The comparison in ``folder`` as its manifest lists it. A run is left out, with a note,
+    when it is stale (made from other inputs than the files and versions of today: its key has
+    changed; the note names what changed) or missing from the store (or its file unusable).
+
+    Raises ValueError naming the file when the folder holds no readable manifest.
+    """
+    folder = Path(folder)
+    manifest = read_json_object(folder / MANIFEST)
+    if manifest.get("format") != MANIFEST_FORMAT or not isinstance(manifest.get("runs"), list):
+        raise ValueError(f"{folder / MANIFEST}: 'format' must be {MANIFEST_FORMAT!r} with a list of 'runs'")
+    store = ResultStore(folder / "store")
+    records, stale, missing = [], [], []
+    for run in manifest["runs"]:
+        spec = RunSpec(**run["spec"])
+        label = f"{spec.plant}/{spec.controller}/seed {spec.seed}"
+        if spec.key() != run["key"]:
+            old = store.stored_spec(run["key"]) or {}
+            stale.append(f"{label} ({', '.join(_changed_fields(old, spec.store_spec())) or 'inputs changed'})")
+            continue
+        record = store.get(spec.store_spec())
+        if record is None:
+            missing.append(label)
+        else:
+            records.append(record)
+    notes = _other_runs_note(store, {run["key"] for run in manifest["runs"]})
+    rerun = f"rerun `perimeter-dual compare --out {folder}` (it runs only these)"
+    if stale:
+        notes.append(f"**{len(stale)} stale run(s) left out** (made from other inputs; {rerun}): {'; '.join(stale)}")
+    if missing:
+        notes.append(f"**{len(missing)} run(s) missing or unreadable, left out** ({rerun}): {'; '.join(missing)}")
+    layout = {k: manifest[k] for k in ("plants", "controllers", "profile", "state_designs")}
+    return StoredComparison(records, layout, notes, left_out=len(stale) + len(missing))
+
+
+def _changed_fields(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """The dotted names of the fields in which two store specs differ (e.g. "file_sha256.policy")."""
+    out = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _changed_fields(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}")
+    return out
 
 
 def write_report(
@@ -304,8 +463,12 @@ def write_report(
     controllers: Sequence[str],
     profile: str,
     state_designs: Sequence[str] = STATE_DESIGNS,
+    notes: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Write tables (Markdown, CSV), figures and a summary for the given records.
+
+    The summary ends with ``notes`` (runs left out, other runs in the store) and a line for every
+    failed, truncated or stalled episode: none is left out or averaged in silence.
 
     Per plant: Table II (``tts_<plant>``), Table I (``state_designs_<plant>``, the PPO state
     designs among ``state_designs``; written where the records hold PPO runs of at least two
@@ -317,45 +480,11 @@ def write_report(
     tables_dir.mkdir(parents=True, exist_ok=True)
     sections = [f"# perimeter-dual comparison ({profile} profile)\n"]
     written: dict[str, str] = {}
-    by_design = group_state_designs(records)
     for plant in plants:
         if not any(r.get("plant") == plant for r in records):
             continue
-        tables = [
-            (
-                f"tts_{plant}",
-                tts_table(records, plant, controllers),
-                f"Table II: TTS [h] per seed, {plant} plant (improvement vs NPC)",
-            )
-        ]
-        if sum((plant, d) in by_design for d in state_designs) >= 2:
-            tables.append(
-                (
-                    f"state_designs_{plant}",
-                    state_design_table(records, plant, state_designs),
-                    f"Table I: PPO state designs, TTS [h] per seed, {plant} plant (improvement of the mean vs NPC)",
-                )
-            )
-        tables.append(
-            (
-                f"inside_outside_{plant}",
-                inside_outside_table(records, plant, controllers),
-                f"Table III: TTS inside and outside, {plant} plant",
-            )
-        )
-        if "pi" in controllers and len(controllers) >= 2:
-            tables.append(
-                (
-                    f"paired_pi_{plant}",
-                    paired_table(records, plant, controllers, reference="pi"),
-                    f"Against PI on the same seeds, {plant} plant (paired; negative = lower TTS than PI)",
-                )
-            )
-        for name, table, title in tables:
-            md = to_markdown(table, title)
-            (tables_dir / f"{name}.md").write_text(md)
-            (tables_dir / f"{name}.csv").write_text(to_csv(table))
-            sections.append(md)
+        for name, table, title in _plant_tables(records, plant, controllers, state_designs):
+            sections.append(_write_table(tables_dir, name, table, title))
             written[name] = str(tables_dir / f"{name}.md")
         seed = min(int(r["seed"]) for r in records if r.get("plant") == plant)
         written[f"time_series_{plant}"] = str(
@@ -363,20 +492,11 @@ def write_report(
         )
         written[f"mfd_{plant}"] = str(plot_mfd(records, plant, seed, figures_dir / f"mfd_{plant}.png"))
     fid = fidelity_table(records, plants, controllers)
-    md = to_markdown(fid, "Macro vs micro: mean TTS [h] and ranking of controllers")
-    (tables_dir / "fidelity.md").write_text(md)
-    (tables_dir / "fidelity.csv").write_text(to_csv(fid))
-    sections.append(md)
+    title = "Macro vs micro: mean TTS [h] and ranking of controllers"
+    sections.append(_write_table(tables_dir, "fidelity", fid, title))
     written["tts_per_seed"] = str(plot_tts_per_seed(records, plants, controllers, figures_dir / "tts_per_seed.png"))
-    failed = [r for r in records if r.get("status") == "failed"]
-    if failed:
-        sections.append(
-            f"**{len(failed)} episode(s) failed**: "
-            + "; ".join(
-                f"{r['plant']}/{controller_label(r)}/seed {r['seed']}: {str(r.get('message', ''))[:200]}"
-                for r in failed
-            )
-        )
+    sections += _status_notes(records)
+    sections += [f"{note}\n" for note in notes]
     summary = "\n".join(sections)
     (out / "summary.md").write_text(summary)
     atomic_write_json(

@@ -13,6 +13,7 @@ from typing import Any
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.store import ResultStore
+from perimeter_dual.core.types import EpisodeStatus
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
 from perimeter_dual.experiments.tables import controller_label
@@ -60,6 +61,7 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
     finally:
         plant.close()
     record = result.record(with_series=with_series)
+    record["key"] = spec.key()
     record["controller_options"] = dict(spec.controller_options)
     record["calibration"] = spec.calibration
     if spec.controller == "ppo":
@@ -72,7 +74,8 @@ def failed_record(spec: RunSpec, message: str) -> dict[str, Any]:
         "plant": spec.plant,
         "controller": spec.controller,
         "seed": spec.seed,
-        "status": "failed",
+        "key": spec.key(),
+        "status": str(EpisodeStatus.FAILED),
         "message": message,
         "tts_h": float("nan"),
         "tts_inside_h": float("nan"),
@@ -142,7 +145,7 @@ def run_specs(
         nonlocal done
         results[i] = record
         done += 1
-        if store is not None and record.get("status") != "failed":
+        if store is not None and record.get("status") != EpisodeStatus.FAILED:
             store.put(specs[i].store_spec(), record)
         if on_done is not None:
             on_done(specs[i], record, done, total)

@@ -9,9 +9,20 @@ from typing import Any
 
 from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import run_key
 from perimeter_dual.core.types import Controller, Plant
+from perimeter_dual.core.versions import versions
 
-__all__ = ["CONTROLLERS", "PLANTS", "RunSpec", "build_controller", "build_plant", "region_model_for"]
+__all__ = [
+    "CONTROLLERS",
+    "PLANTS",
+    "RunSpec",
+    "build_controller",
+    "build_plant",
+    "plant_model_version",
+    "region_model_for",
+    "result_versions",
+]
 
 PLANTS = ("macro", "micro", "meso")
 CONTROLLERS = ("npc", "fixed", "pi", "bang-bang", "mpc", "ppo")
@@ -47,22 +58,68 @@ class RunSpec:
         return asdict(self)
 
     def store_spec(self) -> dict[str, Any]:
-        """What the results store keys this run by: :meth:`to_dict` plus the SHA-256 of the files
-        it names (the calibration, a PPO policy), so a file rewritten in place makes a new run."""
+        """What the results store keys this run by: :meth:`to_dict`, the SHA-256 of the files it
+        reads (the calibration as resolved, "shipped" included; a PPO policy), and the versions
+        that shape its numbers (:func:`result_versions`). A file rewritten in place, a new
+        package version or a bumped plant model version makes a new run."""
         files = {"calibration": self.calibration, "policy": self.controller_options.get("policy")}
-        return {**self.to_dict(), "file_sha256": {k: _file_sha256(v) for k, v in files.items() if v is not None}}
+        return {
+            **self.to_dict(),
+            "file_sha256": {k: _file_sha256(v, k) for k, v in files.items() if v is not None},
+            "versions": result_versions(self.plant, self.controller),
+        }
+
+    def key(self) -> str:
+        """The store key of this run (see :meth:`store_spec`)."""
+        return run_key(self.store_spec())
 
     @property
     def scenario_spec(self) -> Scenario:
         return Scenario.from_dict(self.scenario)
 
 
-def _file_sha256(path: str) -> str:
-    """Hex SHA-256 of a file's bytes ("missing" when there is none: the run will say so)."""
+def _file_sha256(path: str, kind: str) -> str:
+    """Hex SHA-256 of a file's bytes ("missing" when there is none: the run will say so). A
+    calibration is resolved first, so the name "shipped" hashes the shipped file's bytes."""
+    if kind == "calibration":
+        from macro.calibration_file import resolve_calibration
+
+        try:
+            path = str(resolve_calibration(path))
+        except ValueError:
+            return "missing"
     try:
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
     except OSError:
         return "missing"
+
+
+def plant_model_version(plant: str) -> int:
+    """The model version of a plant: a constant its package bumps when the plant's dynamics change."""
+    if plant == "macro":
+        from macro.plant import MODEL_VERSION
+    elif plant in ("micro", "meso"):
+        from micro.plant import MODEL_VERSION
+    else:
+        raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
+    return int(MODEL_VERSION)
+
+
+#: Libraries whose version shapes a run's numbers, by plant and by controller.
+_PLANT_LIBRARIES = {"macro": (), "micro": ("eclipse-sumo", "libsumo"), "meso": ("eclipse-sumo", "libsumo")}
+_CONTROLLER_LIBRARIES = {"mpc": ("casadi",), "bang-bang": ("casadi",), "ppo": ("stable-baselines3", "torch")}
+
+
+def result_versions(plant: str, controller: str) -> dict[str, Any]:
+    """The versions a run's key holds: the package's, the plant's model version and the
+    libraries the plant and the controller run on (SUMO for micro/meso, CasADi, SB3 and torch)."""
+    installed = versions()
+    libraries = _PLANT_LIBRARIES[plant] + _CONTROLLER_LIBRARIES.get(controller, ())
+    return {
+        "perimeter-dual": installed["perimeter-dual"],
+        "plant_model": plant_model_version(plant),
+        **{name: installed.get(name, "absent") for name in libraries},
+    }
 
 
 def default_calibration(scenario: Scenario) -> str | None:

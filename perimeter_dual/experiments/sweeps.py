@@ -12,7 +12,7 @@ from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.experiments.executor import print_progress, run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_generalisation
-from perimeter_dual.experiments.tables import to_csv, to_markdown
+from perimeter_dual.experiments.tables import is_complete, to_csv, to_markdown
 
 __all__ = ["SWEEP_PARAMETERS", "sweep"]
 
@@ -23,6 +23,21 @@ SWEEP_PARAMETERS: dict[str, tuple[float, ...]] = {
     "peakedness": (1.0, 1.5, 2.0, 2.5, 3.0),
 }
 _LABELS = {"demand_scale": "demand factor (x the base scenario's)", "peakedness": "demand peakedness r"}
+
+
+def _mean_points(records, specs, where, controllers, values):
+    """Mean TTS over the completed episodes per (controller, value), and (completed, run) counts:
+    a truncated, stalled or failed episode is counted, never averaged."""
+    points: dict[str, list[tuple[float, float]]] = {}
+    counts: dict[tuple[str, float], tuple[int, int]] = {}
+    for c in controllers:
+        for value in values:
+            ran = [r for r, v, spec in zip(records, where, specs) if v == value and spec.controller == c]
+            tts = [r["tts_h"] for r in ran if is_complete(r)]
+            counts[(c, value)] = (len(tts), len(ran))
+            if tts:
+                points.setdefault(c, []).append((value, sum(tts) / len(tts)))
+    return points, counts
 
 
 def sweep(
@@ -68,23 +83,15 @@ def sweep(
         executor=executor,
         address=address,
     )
-    points: dict[str, list[tuple[float, float]]] = {}
-    for c in controllers:
-        for value in values:
-            tts = [
-                r["tts_h"]
-                for r, v, spec in zip(records, where, specs)
-                if v == value and spec.controller == c and r.get("status") != "failed"
-            ]
-            if tts:
-                points.setdefault(c, []).append((value, sum(tts) / len(tts)))
+    points, counts = _mean_points(records, specs, where, controllers, values)
     header = [_LABELS[parameter], *controllers]
     rows = []
     for value in values:
         row: list[Any] = [f"{value:g}"]
         for c in controllers:
             y = dict(points.get(c, [])).get(value, math.nan)
-            row.append(f"{y:.0f}")
+            complete, ran = counts[(c, value)]
+            row.append(f"{y:.0f}" + (f" ({complete} of {ran} complete)" if complete < ran else ""))
         rows.append(row)
     table = (header, rows)
     name = f"sweep_{parameter}_{plant}"

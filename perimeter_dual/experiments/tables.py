@@ -10,13 +10,18 @@ from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from typing import Any
 
+from perimeter_dual.core.types import EpisodeStatus
+
 __all__ = [
     "STUDY_STATE_DESIGN",
     "controller_label",
     "fidelity_table",
+    "group_incomplete",
     "group_state_designs",
     "group_tts",
     "inside_outside_table",
+    "is_complete",
+    "is_incomplete",
     "paired_table",
     "state_design_of",
     "state_design_table",
@@ -52,24 +57,42 @@ def controller_label(record: dict[str, Any]) -> str:
     return str(record["controller"])
 
 
+def is_complete(record: dict[str, Any]) -> bool:
+    """A record of a completed episode: the only kind whose TTS enters a mean."""
+    return record.get("status") == EpisodeStatus.COMPLETED
+
+
+def is_incomplete(record: dict[str, Any]) -> bool:
+    """A truncated or stalled episode: its TTS is a lower bound (a failed one has none)."""
+    return record.get("status") in (EpisodeStatus.TRUNCATED, EpisodeStatus.STALLED)
+
+
 def group_tts(records: Iterable[dict[str, Any]], key: str = "tts_h") -> dict[tuple[str, str], dict[int, float]]:
-    """{(plant, controller label): {seed: value}} over the records that did not fail (see :func:`controller_label`)."""
+    """{(plant, controller label): {seed: value}} over the completed episodes (see :func:`controller_label`);
+    truncated, stalled and failed ones are in :func:`group_incomplete` or nowhere."""
     out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
     for r in records:
-        if r.get("status") == "failed":
-            continue
-        out[(r["plant"], controller_label(r))][int(r["seed"])] = float(r[key])
+        if is_complete(r):
+            out[(r["plant"], controller_label(r))][int(r["seed"])] = float(r[key])
+    return out
+
+
+def group_incomplete(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], dict[int, tuple[float, str]]]:
+    """{(plant, controller label): {seed: (TTS lower bound [h], status)}} over the truncated and stalled episodes."""
+    out: dict[tuple[str, str], dict[int, tuple[float, str]]] = defaultdict(dict)
+    for r in records:
+        if is_incomplete(r):
+            out[(r["plant"], controller_label(r))][int(r["seed"])] = (float(r["tts_h"]), str(r["status"]))
     return out
 
 
 def group_state_designs(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], dict[int, float]]:
-    """{(plant, state design): {seed: TTS [h]}} over the PPO records that did not fail."""
+    """{(plant, state design): {seed: TTS [h]}} over the completed PPO episodes."""
     out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
     for r in records:
         design = state_design_of(r)
-        if design is None or r.get("status") == "failed":
-            continue
-        out[(r["plant"], design)][int(r["seed"])] = float(r["tts_h"])
+        if design is not None and is_complete(r):
+            out[(r["plant"], design)][int(r["seed"])] = float(r["tts_h"])
     return out
 
 
@@ -78,31 +101,47 @@ def _mean(values: Sequence[float]) -> float:
 
 
 def tts_table(records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str]) -> Table:
-    """Table II: TTS [h] per seed and mean, with the improvement against NPC."""
-    by = group_tts(records)
-    seeds = sorted({s for (p, _), v in by.items() if p == plant for s in v})
-    header = ["controller", *[str(s) for s in seeds], "mean"]
+    """Table II: TTS [h] per seed and mean, with the improvement against NPC.
+
+    The mean is over the completed episodes only. A truncated or stalled episode shows its TTS
+    as a lower bound (">= 1234 (stalled)") and is counted in the "incomplete" column, never
+    averaged; a failed one shows "-". With any incomplete seed, the mean says over how many
+    seeds it is ("1234 (9 of 10)").
+    """
+    by, partial = group_tts(records), group_incomplete(records)
+    seeds = sorted({s for (p, _), v in [*by.items(), *partial.items()] if p == plant for s in v})
+    header = ["controller", *[str(s) for s in seeds], "mean", "incomplete"]
     rows = []
     base = by.get((plant, "npc"), {})
     for c in controllers:
-        values = by.get((plant, c))
-        if not values:
+        values, lower = by.get((plant, c), {}), partial.get((plant, c), {})
+        if not values and not lower:
             continue
-        row: list[Any] = [c]
-        for s in seeds:
-            v = values.get(s, math.nan)
-            if c != "npc" and s in base and math.isfinite(v):
-                row.append(f"{v:.0f} ({100 * (1 - v / base[s]):.1f}%)")
-            else:
-                row.append(f"{v:.0f}")
-        mean = _mean([values[s] for s in seeds if s in values])
-        base_mean = _mean([base[s] for s in seeds if s in base])
-        if c != "npc" and math.isfinite(base_mean):
-            row.append(f"{mean:.0f} ({100 * (1 - mean / base_mean):.1f}%)")
-        else:
-            row.append(f"{mean:.0f}")
-        rows.append(row)
+        row: list[Any] = [c, *[_seed_cell(values, lower, base, s, c != "npc") for s in seeds]]
+        ran = [s for s in seeds if s in values]
+        mean = _mean([values[s] for s in ran])
+        cell = f"{mean:.0f}"
+        base_mean = _mean([base[s] for s in ran if s in base])
+        if c != "npc" and ran and all(s in base for s in ran):
+            cell += f" ({100 * (1 - mean / base_mean):.1f}%)"
+        if lower:
+            cell += f" ({len(ran)} of {len(ran) + len(lower)})"
+        rows.append([*row, cell, str(len(lower))])
     return header, rows
+
+
+def _seed_cell(
+    values: dict[int, float], lower: dict[int, tuple[float, str]], base: dict[int, float], seed: int, vs_npc: bool
+) -> str:
+    if seed in lower:
+        tts, status = lower[seed]
+        return f">= {tts:.0f} ({status})"
+    if seed not in values:
+        return "-"
+    v = values[seed]
+    if vs_npc and seed in base:
+        return f"{v:.0f} ({100 * (1 - v / base[seed]):.1f}%)"
+    return f"{v:.0f}"
 
 
 def state_design_table(records: Sequence[dict[str, Any]], plant: str, designs: Sequence[str]) -> Table:

@@ -2,10 +2,9 @@
 
 One step is one control cycle. The action a in [-1, 1] sets the same metering rate for every
 meter (see :mod:`perimeter_dual.rl.spaces`); the reward is the trips completed in the cycle,
-scaled to [0, 1]. An episode terminates when every trip is generated and completed and is
-truncated at the scenario's episode cap (``Scenario.n_control_cycles``) or when the plant
-ends the episode itself (a ``status`` attribute of "stalled" or "truncated", as the micro
-plant has).
+scaled to [0, 1]. An episode terminates when every trip is generated and completed (the
+observation's ``done``) and is truncated when the plant truncates it (its ``truncated``: the
+episode cap, or a SUMO stall) or at the scenario's episode cap (``Scenario.n_control_cycles``).
 
 Seeding: ``reset(seed=s)`` seeds the env's generator, which draws the replication seed of the
 plant (from ``replication_seeds`` when given, otherwise from [0, 2**31 - 1)); the same seed
@@ -36,8 +35,6 @@ __all__ = ["MAX_REPLICATION_SEED", "PerimeterEnv", "validate_replication_seeds"]
 #: Replication seeds drawn without a pool lie in [0, MAX_REPLICATION_SEED).
 MAX_REPLICATION_SEED = 2**31 - 1
 _RESET_OPTIONS = ("replication_seed",)
-#: Values of a plant's optional ``status`` attribute that end an episode early (truncation).
-_PLANT_END_STATUSES = ("stalled", "truncated")
 
 
 def validate_replication_seeds(seeds: Sequence[int] | None) -> tuple[int, ...] | None:
@@ -121,11 +118,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         observation = self.plant.step(np.full(self.scenario.n_feeders, rate_veh_h))
         self._cycle += 1
         terminated = bool(observation.done)
-        # A plant may end an episode itself (the micro plant's "stalled" or "truncated" status).
-        plant_status = getattr(self.plant, "status", None)
-        truncated = (not terminated) and (
-            self._cycle >= self.scenario.n_control_cycles or plant_status in _PLANT_END_STATUSES
-        )
+        truncated = (not terminated) and (bool(observation.truncated) or self._cycle >= self.scenario.n_control_cycles)
         info: dict[str, Any] = {
             "replication_seed": self.replication_seed,
             "time_s": float(observation.time_s),
@@ -134,7 +127,9 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         }
         if terminated or truncated:
             self._episode_over = True
-            info["tts_h"] = self.plant.summary().tts_h
+            summary = self.plant.summary()
+            info["tts_h"] = summary.tts_h
+            info["status"] = str(summary.status)
         reward = float(reward_from_completed(observation.trips_completed_veh, self.scales))
         return self._input(observation), reward, terminated, truncated, info
 

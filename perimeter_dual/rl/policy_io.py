@@ -180,7 +180,20 @@ def read_metadata(path: Path | str) -> PolicyMetadata:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no policy file at {path}")
-    with zipfile.ZipFile(path) as archive:
-        if METADATA_MEMBER not in archive.namelist():
-            raise ValueError(f"{path} is an SB3 archive without {METADATA_MEMBER}: not saved by perimeter_dual.rl")
-        return PolicyMetadata.from_dict(json.loads(archive.read(METADATA_MEMBER)))
+    try:
+        with zipfile.ZipFile(path) as archive:
+            if METADATA_MEMBER not in archive.namelist():
+                raise ValueError(f"{path} is an SB3 archive without {METADATA_MEMBER}: not saved by perimeter_dual.rl")
+            data = json.loads(archive.read(METADATA_MEMBER).decode("utf-8"))
+    except zipfile.BadZipFile:
+        raise ValueError(f"policy file {path}: not a zip archive (policies come from `perimeter-dual train`)") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"policy file {path}: its {METADATA_MEMBER} is not JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"policy file {path}: its {METADATA_MEMBER} must hold a JSON object")
+    try:
+        return PolicyMetadata.from_dict(data)
+    except KeyError as exc:
+        raise ValueError(f"policy file {path}: its metadata lacks the field {exc.args[0]!r}") from None
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"policy file {path}: invalid metadata ({exc})") from None

@@ -110,6 +110,7 @@ __all__ = [
     "batch_tts_h",
     "fine_tune",
     "micro_tts_h",
+    "region_model_fingerprint",
     "train",
 ]
 
@@ -507,10 +508,12 @@ class _EnvFactory:
         return Monitor(env, info_keywords=("tts_h",))
 
 
-def _region_model_fingerprint(region_model: Any) -> str | None:
-    """A short hash of the region model's parameters (None: the placeholder model)."""
+def region_model_fingerprint(region_model: Any) -> str:
+    """A short hash of a macro region model's parameters (None: the placeholder model, hashed as such)."""
     if region_model is None:
-        return None
+        from macro.ntm import default_region_model
+
+        region_model = default_region_model()
     text = json.dumps(region_model.to_dict(), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -695,7 +698,7 @@ def train(
         "init_policy": None if init_policy is None else str(init_policy),
         "vectorisation": vectorisation,
         "calibration": None if calibration is None else str(calibration),
-        "region_model_fingerprint": _region_model_fingerprint(region_model),
+        "region_model_fingerprint": region_model_fingerprint(region_model) if plant == "macro" else None,
         "versions": versions(),
     }
 
