@@ -41,7 +41,15 @@ from macro.plant import MacroPlant
 from perimeter_dual.controllers import NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.runner import run_episode
-from perimeter_dual.rl import PPOController, TrainResult, check_1d_shape, plot_policy, policy_rates_veh_h, train
+from perimeter_dual.rl import (
+    DEFAULT_RECIPE,
+    PPOController,
+    TrainResult,
+    check_1d_shape,
+    plot_policy,
+    policy_rates_veh_h,
+    train,
+)
 
 EVAL_SEEDS = tuple(range(1, 11))
 #: gamma of the runs held to "beats PI on every seed": 0.9, one of the study's three values
@@ -111,9 +119,8 @@ def trained(profile: str, run_dir: Path) -> dict[Job, TrainResult]:
                 plant="macro",
                 state=job[0],
                 seed=job[1],
-                gamma=job[2],
+                recipe=DEFAULT_RECIPE.replace(gamma=job[2], eval_every_updates=2),
                 eval_seeds=EVAL_SEEDS,
-                eval_every_updates=2,
                 calibration=SHIPPED_CALIBRATION,
                 resume=False,
                 progress_bar=False,

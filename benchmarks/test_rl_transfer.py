@@ -24,6 +24,7 @@ the seven unseen seeds (also as ``rl_transfer/paired_pi_<profile>.md``).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,7 @@ from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.tables import paired_table, to_markdown
 from perimeter_dual.rl import fine_tune, train
-from perimeter_dual.rl.training import DEFAULT_EPISODES, MICRO_FINE_TUNING, VALIDATION_SEEDS, TrainResult
+from perimeter_dual.rl.training import DEFAULT_RECIPE, MICRO_FINE_TUNING, VALIDATION_SEEDS, TrainResult
 
 TEST_SEEDS = (1, 2, 3)
 #: More seeds no run saw (recorded, not asserted): three seeds cannot tell a few per cent apart.
@@ -75,22 +76,21 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
         out_dir=run_dir / "macro",
         plant="macro",
         state="6d",
-        episodes=DEFAULT_EPISODES,
+        recipe=DEFAULT_RECIPE,
         calibration=SHIPPED_CALIBRATION,
         progress_bar=False,
     )
     budget = MICRO_EPISODES[profile]
-    common = {"episodes": budget, "n_envs": 2, "progress_bar": False, "tensorboard": False}
-    fine = fine_tune(out_dir=run_dir / f"fine-tuned-{profile}", init_policy=macro.policy_path, **common)
+    recipe = MICRO_FINE_TUNING.replace(episodes=budget)
+    common = {"n_envs": 2, "progress_bar": False, "tensorboard": False}
+    fine = fine_tune(out_dir=run_dir / f"fine-tuned-{profile}", init_policy=macro.policy_path, recipe=recipe, **common)
     # The same settings from a fresh network (its noise goes from log std 0 to the fine-tuning's).
-    settings = {k: v for k, v in MICRO_FINE_TUNING.items() if k != "fine_tune_log_std"}
     scratch = train(
         out_dir=run_dir / f"scratch-{profile}",
         plant="micro",
         state="6d",
-        log_std_final=MICRO_FINE_TUNING["fine_tune_log_std"],
+        recipe=recipe.replace(fine_tune_log_std=None, log_std_final=recipe.fine_tune_log_std),
         eval_seeds=VALIDATION_SEEDS,
-        **settings,
         **common,
     )
     assert fine.best_policy_path is not None and scratch.best_policy_path is not None
@@ -114,7 +114,7 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
     unseen = {k: [*tts[k], *v] for k, v in more.items()}
     paired = paired_table(
         [
-            {"plant": "micro", "controller": k, "seed": seed, "tts_h": value}
+            {"plant": "micro", "controller": k, "seed": seed, "tts_h": value, "status": "completed"}
             for k, values in unseen.items()
             for seed, value in zip((*TEST_SEEDS, *MORE_TEST_SEEDS), values)
         ],
@@ -129,7 +129,7 @@ def test_fine_tuned_policy_beats_pi_on_micro(profile: str, run_dir: Path, write_
         "calibration": str(SHIPPED_CALIBRATION),
         "test_seeds": list(TEST_SEEDS),
         "validation_seeds": list(VALIDATION_SEEDS),
-        "micro_training": MICRO_FINE_TUNING,
+        "micro_training": dataclasses.asdict(recipe),
         "macro_episodes": macro.episodes,
         "macro_training_wall_s": macro.wall_s_total,
         "micro_episodes_budget": budget,

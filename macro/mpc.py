@@ -113,6 +113,8 @@ def _ctrl_c_after_solve() -> Iterator[None]:
             if callable(previous):
                 previous(signal.SIGINT, None)  # Python's default handler raises KeyboardInterrupt
             raise KeyboardInterrupt
+
+
 #: Vehicles per unit of the scaled state variables (IPOPT converges better on O(1) numbers).
 _STATE_SCALE_VEH = 1000.0
 

@@ -465,21 +465,22 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from perimeter_dual.rl.policy_io import read_metadata
-    from perimeter_dual.rl.training import fine_tune, train
+    from perimeter_dual.rl.training import DEFAULT_RECIPE, MICRO_FINE_TUNING, fine_tune, train
 
     scenario = _scenario_from(args)
     if args.episodes is not None and args.episodes < 1:
         raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
     if args.init is not None and not args.init.is_file():
         raise ValueError(f"--init {args.init}: no such file")
-    common = {
+    changes: dict[str, Any] = {"gamma": args.gamma}
+    if args.episodes is not None:
+        changes["episodes"] = args.episodes
+    common: dict[str, Any] = {
         "out_dir": _output_folder(args.out),
         "plant": args.plant,
         "scenario": scenario,
-        **({} if args.episodes is None else {"episodes": args.episodes}),
         **({} if args.eval_seeds is None else {"eval_seeds": tuple(args.eval_seeds)}),
         "seed": args.seed,
-        "gamma": args.gamma,
         "progress_bar": not args.no_progress,
         "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
     }
@@ -487,9 +488,9 @@ def _train(args: argparse.Namespace) -> int:
         init_state = read_metadata(args.init).state
         if init_state != args.state:
             raise ValueError(f"--init {args.init} has state {init_state!r}; --state is {args.state!r}")
-        result = fine_tune(init_policy=args.init, **common)
+        result = fine_tune(init_policy=args.init, recipe=MICRO_FINE_TUNING.replace(**changes), **common)
     else:
-        result = train(state=args.state, **common)
+        result = train(state=args.state, recipe=DEFAULT_RECIPE.replace(**changes), **common)
     print(
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"

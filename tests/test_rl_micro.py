@@ -14,25 +14,16 @@ from micro import MicroPlant
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.rl import PerimeterEnv, PPOController, plant_factory, read_metadata, train
-from perimeter_dual.rl.training import micro_tts_h
+from perimeter_dual.rl.training import DEFAULT_RECIPE, micro_tts_h
 
 pytestmark = pytest.mark.micro
 
 MICRO_SMALL = Scenario(
     name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0
 )
-TINY = {
-    "scenario": MICRO_SMALL,
-    "state": "2d",
-    "episodes_per_batch": 2,
-    "n_envs": 2,
-    "rollout_cycles_per_env": 24,
-    "net_arch": (16, 16),
-    "n_epochs": 2,
-    "minibatch_size": 16,
-    "progress_bar": False,
-    "tensorboard": False,
-}
+TINY = {"scenario": MICRO_SMALL, "state": "2d", "n_envs": 2, "rollout_cycles_per_env": 24}
+TINY.update(progress_bar=False, tensorboard=False)
+TINY_RECIPE = DEFAULT_RECIPE.replace(episodes_per_batch=2, net_arch=(16, 16), n_epochs=2, minibatch_size=16)
 
 
 def test_check_env_passes_on_micro_and_an_episode_ends() -> None:
@@ -51,7 +42,7 @@ def test_check_env_passes_on_micro_and_an_episode_ends() -> None:
 
 
 def test_macro_policy_transfers_to_micro_and_fine_tunes_in_worker_processes(tmp_path: Path) -> None:
-    macro = train(out_dir=tmp_path / "macro", plant="macro", episodes=4, **TINY)  # type: ignore[arg-type]
+    macro = train(out_dir=tmp_path / "macro", plant="macro", recipe=TINY_RECIPE.replace(episodes=4), **TINY)
     controller = PPOController.from_file(macro.policy_path)
     result = run_episode(MicroPlant(MICRO_SMALL, mode="micro"), controller, 1)
     assert result.plant == "micro" and result.controller == "ppo" and result.summary.trips_completed > 0
@@ -61,10 +52,10 @@ def test_macro_policy_transfers_to_micro_and_fine_tunes_in_worker_processes(tmp_
     tuned = train(
         out_dir=tmp_path / "micro",
         plant="micro",
-        episodes=2,
+        recipe=TINY_RECIPE.replace(episodes=2),
         init_policy=macro.policy_path,
         vectorisation="subprocess",
-        **TINY,  # type: ignore[arg-type]
+        **TINY,
     )
     metadata = read_metadata(tuned.policy_path)
     assert tuned.episodes >= 2 and tuned.updates >= 1
@@ -73,16 +64,14 @@ def test_macro_policy_transfers_to_micro_and_fine_tunes_in_worker_processes(tmp_
 
 
 def test_fine_tuning_on_micro_keeps_the_best_policy_on_validation_seeds(tmp_path: Path) -> None:
-    macro = train(out_dir=tmp_path / "macro", plant="macro", episodes=4, **TINY)  # type: ignore[arg-type]
+    macro = train(out_dir=tmp_path / "macro", plant="macro", recipe=TINY_RECIPE.replace(episodes=4), **TINY)
     tuned = train(
         out_dir=tmp_path / "micro",
         plant="micro",
-        episodes=4,
+        recipe=TINY_RECIPE.replace(episodes=4, eval_every_updates=1, keep_best=True),
         init_policy=macro.policy_path,
         eval_seeds=(7, 8),
-        eval_every_updates=1,
-        keep_best=True,
-        **TINY,  # type: ignore[arg-type]
+        **TINY,
     )
     # The source policy is evaluated before the first update, then after each update.
     evaluations = tuned.evaluations
@@ -95,4 +84,4 @@ def test_fine_tuning_on_micro_keeps_the_best_policy_on_validation_seeds(tmp_path
     again = micro_tts_h(tuned.best_policy_path, MICRO_SMALL, (7, 8))
     assert again.tolist() == pytest.approx(best["tts_h"], rel=1e-9)
     with pytest.raises(ValueError, match="eval_seeds"):
-        train(out_dir=tmp_path / "bad", plant="micro", episodes=2, keep_best=True, **TINY)  # type: ignore[arg-type]
+        train(out_dir=tmp_path / "bad", plant="micro", recipe=TINY_RECIPE.replace(keep_best=True), **TINY)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import tempfile
 from pathlib import Path
@@ -27,8 +28,9 @@ from perimeter_dual.rl import (
 )
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.spaces import policy_input
-from perimeter_dual.rl.training import actor_parameters
+from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe, actor_parameters
 
+RECIPE_FIELDS = {f.name for f in dataclasses.fields(Recipe)}
 SMALL = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, endogenous_trips=2500.0, exogenous_trips=1500.0)
 TINY = {
     "scenario": SMALL,
@@ -44,8 +46,10 @@ TINY = {
 
 
 def _train(out: Path, episodes: int, **changes: object) -> TrainResult:
+    """train() with the TINY settings: recipe fields go into the recipe, the rest to the run."""
     kwargs = {**TINY, **changes}
-    return train(out_dir=out, episodes=episodes, **kwargs)  # type: ignore[arg-type]
+    recipe = {k: kwargs.pop(k) for k in list(kwargs) if k in RECIPE_FIELDS}
+    return train(out_dir=out, recipe=DEFAULT_RECIPE.replace(episodes=episodes, **recipe), **kwargs)  # type: ignore[arg-type]
 
 
 @pytest.fixture(scope="module")

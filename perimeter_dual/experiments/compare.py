@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import inspect
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -159,7 +158,7 @@ def ensure_ppo_policy(
     differs (a silently different policy would make the comparison's tables mix recipes).
     """
     from perimeter_dual.rl.policy_io import read_metadata
-    from perimeter_dual.rl.training import region_model_fingerprint, train
+    from perimeter_dual.rl.training import DEFAULT_RECIPE, region_model_fingerprint, train
 
     folder = ppo_folder(out_dir, state)
     policy = folder / "policy.zip"
@@ -173,9 +172,8 @@ def ensure_ppo_policy(
             # the model's parameters, not the calibration's name: a rewritten file is another model
             "region_model_fingerprint": region_model_fingerprint(region_model_for(scenario, calibration)),
         }
-        # ...and with this version's training recipe (train's defaults, which compare uses).
-        defaults = inspect.signature(train).parameters
-        wanted.update({key: defaults[key].default for key in _RECIPE_KEYS})
+        # ...and with this version's training recipe (the default one, which compare uses).
+        wanted.update({key: getattr(DEFAULT_RECIPE, key) for key in _RECIPE_KEYS})
         for key, value in wanted.items():
             if training.get(key) != value:
                 raise ValueError(
@@ -189,8 +187,9 @@ def ensure_ppo_policy(
         file=sys.stderr,
         flush=True,
     )
+    recipe = DEFAULT_RECIPE.replace(episodes=episodes)
     result = train(
-        out_dir=folder, plant="macro", state=state, scenario=scenario, episodes=episodes, calibration=calibration
+        out_dir=folder, plant="macro", state=state, scenario=scenario, recipe=recipe, calibration=calibration
     )
     atomic_write_json(
         folder / "trained.json",

@@ -32,18 +32,31 @@ from perimeter_dual.rl.spaces import (
     state_dimension,
     state_vector,
 )
-from perimeter_dual.rl.training import DEFAULT_TRAINING_SEEDS, TrainResult, batch_tts_h, fine_tune, train
+from perimeter_dual.rl.training import (
+    DEFAULT_RECIPE,
+    DEFAULT_TRAINING_SEEDS,
+    MICRO_FINE_TUNING,
+    STUDY_RECIPE,
+    Recipe,
+    TrainResult,
+    batch_tts_h,
+    fine_tune,
+    train,
+)
 from perimeter_dual.rl.vec_env import BatchPlant, BatchPlantVecEnv
 
 register_envs()
 
 __all__ = [
     "CRITIC_FEATURES",
+    "DEFAULT_RECIPE",
     "DEFAULT_TRAINING_SEEDS",
     "MACRO_ENV_ID",
     "MICRO_ENV_ID",
+    "MICRO_FINE_TUNING",
     "PLANTS",
     "STATE_DESIGNS",
+    "STUDY_RECIPE",
     "BatchPlant",
     "BatchPlantVecEnv",
     "ObservationNormaliser",
@@ -53,6 +66,7 @@ __all__ = [
     "PolicyMetadata",
     "PolicyShape",
     "PrivilegedCriticPolicy",
+    "Recipe",
     "TrainResult",
     "action_to_rate_veh_h",
     "batch_macro_plant_factory",

@@ -70,7 +70,7 @@ import math
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -102,10 +102,13 @@ from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
 __all__ = [
     "DEFAULT_EPISODES",
+    "DEFAULT_RECIPE",
     "DEFAULT_TRAINING_SEEDS",
     "MICRO_FINE_TUNING",
+    "STUDY_RECIPE",
     "VALIDATION_SEEDS",
     "VECTORISATIONS",
+    "Recipe",
     "TrainResult",
     "batch_tts_h",
     "fine_tune",
@@ -523,355 +526,508 @@ def _check_int(name: str, value: int, minimum: int = 1) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}")
 
 
-def train(
-    *,
-    out_dir: str | Path,
-    plant: str = "macro",
-    state: str = "6d",
-    scenario: Scenario = DEFAULT_SCENARIO,
-    episodes: int = DEFAULT_EPISODES,
-    episodes_per_batch: int = 25,
-    n_envs: int | None = None,
-    rollout_cycles_per_env: int | None = None,
-    gamma: float = 0.9,
-    learning_rate: float = 5e-4,
-    ent_coef: float = 0.01,
-    net_arch: tuple[int, ...] = (256, 256),
-    n_epochs: int = 10,
-    minibatch_size: int = 64,
-    log_std_init: float = 0.0,
-    log_std_final: float | None = -2.0,
-    learning_rate_final: float | None = 2.5e-5,
-    privileged_critic: bool = True,
-    critic_warmup_updates: int = 0,
-    fine_tune_log_std: float | None = None,
-    training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
-    seed: int = 1,
-    init_policy: str | Path | None = None,
-    resume: bool = True,
-    checkpoint_every_updates: int = 1,
-    eval_seeds: Sequence[int] = (),
-    eval_every_updates: int = 2,
-    keep_best: bool = False,
-    vectorisation: str = "auto",
-    tensorboard: bool = True,
-    progress_bar: bool = True,
-    torch_threads: int | None = 1,
-    calibration: str | Path | None = None,
-) -> TrainResult:
-    """Train a PPO policy on ``plant`` and save it as ``out_dir/policy.zip`` (see the module docstring).
+@dataclass(frozen=True)
+class Recipe:
+    """What a training run learns with: PPO's hyperparameters, the schedules and the selection.
 
     ``episodes``: budget of completed training episodes (in total, when resuming).
     ``episodes_per_batch``: whole episodes per PPO update (the study's batch of 25).
-    ``n_envs``: parallel envs (default: ``episodes_per_batch`` with the batch VecEnv, 2 worker
-    processes otherwise); the rollout per env is then sized so one update sees about
-    ``episodes_per_batch`` episodes. ``rollout_cycles_per_env``: override that size [cycles].
     ``gamma``, ``learning_rate``, ``ent_coef``, ``net_arch`` (actor and critic, tanh),
     ``n_epochs``, ``minibatch_size`` [transitions], ``log_std_init`` (initial log standard
     deviation of the Gaussian in action units): PPO's hyperparameters.
     ``log_std_final``: the log standard deviation goes linearly from ``log_std_init`` to this
     value over the episode budget and is not learned (None: learned, with the entropy bonus).
     ``learning_rate_final``: the learning rate goes linearly from ``learning_rate`` to this
-    value over the budget (None: constant). With ``init_policy`` and a schedule, the log
-    standard deviation stays at ``fine_tune_log_std`` (None: the source policy's, its final
-    value for a policy trained here).
+    value over the budget (None: constant). ``fine_tune_log_std``: with an initial policy and
+    a schedule, the log standard deviation stays at this value (None: the source policy's).
     ``privileged_critic``: the critic also sees the critic-only features of
     :data:`~perimeter_dual.rl.spaces.CRITIC_FEATURES` (the actor never does; see
-    :mod:`perimeter_dual.rl.policy`); with ``init_policy`` the source's setting is kept.
-    ``critic_warmup_updates``: the first updates of this run train the critic only (the
-    actor's weights are frozen), so a fine-tuned policy's first steps follow advantages from a
-    critic fitted to the new plant, not the source plant's values.
-    ``training_seeds``: pool of replication seeds (None: any seed). ``seed``: seed of PPO and of
-    the replication-seed draws. ``init_policy``: a saved policy to start from (fine-tuning;
-    same state design); its normaliser statistics seed this run's. ``resume``: continue from
-    ``out_dir/checkpoint.zip`` when it exists. ``eval_seeds`` / ``eval_every_updates``:
-    deterministic evaluation during training, on the training plant (the batched macro plant,
-    or SUMO episodes in ``n_envs`` worker processes); use seeds that the final evaluation does
-    not. ``keep_best``: also evaluate the policy before the first update and keep the one with
-    the lowest mean TTS on ``eval_seeds`` as ``out_dir/best.zip`` (``best.json``: its
-    evaluation; model selection on validation seeds, e.g. so a noisy fine-tuning on micro
-    cannot end worse than where it started). ``torch_threads``: torch's thread count for the run
-    (None leaves it as it is). ``calibration``: the macro plant's calibration file (or
-    "shipped"); None trains on the placeholder model. The micro plant ignores it.
+    :mod:`perimeter_dual.rl.policy`); with an initial policy the source's setting is kept.
+    ``critic_warmup_updates``: the first updates of a run train the critic only (the actor's
+    weights are frozen), so a fine-tuned policy's first steps follow advantages from a critic
+    fitted to the new plant. ``eval_every_updates``: how often the policy is evaluated on the
+    run's evaluation seeds. ``keep_best``: also evaluate the policy before the first update and
+    keep the one with the lowest mean TTS there as ``best.zip`` (model selection on validation
+    seeds, e.g. so that a noisy fine-tuning on micro cannot end worse than where it started).
+
+    Variants are made with :meth:`replace` (validated): :data:`STUDY_RECIPE`,
+    :data:`DEFAULT_RECIPE` (ours), :data:`MICRO_FINE_TUNING`.
     """
-    if plant not in PLANTS:
-        raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
-    state_dimension(state)
-    for name, value in (
-        ("episodes", episodes),
-        ("episodes_per_batch", episodes_per_batch),
-        ("n_epochs", n_epochs),
-        ("minibatch_size", minibatch_size),
-        ("checkpoint_every_updates", checkpoint_every_updates),
-        ("eval_every_updates", eval_every_updates),
-    ):
-        _check_int(name, value)
-    _check_int("critic_warmup_updates", critic_warmup_updates, minimum=0)
-    if vectorisation not in VECTORISATIONS:
-        raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {vectorisation!r}")
-    if vectorisation == "auto":
-        vectorisation = "batch" if plant == "macro" else "subprocess"
-    if n_envs is None:
-        n_envs = episodes_per_batch if vectorisation == "batch" else 2
-    _check_int("n_envs", n_envs)
-    if rollout_cycles_per_env is None:
-        rollout_cycles_per_env = math.ceil(episodes_per_batch * math.ceil(scenario.n_control_cycles / 2) / n_envs)
-    _check_int("rollout_cycles_per_env", rollout_cycles_per_env)
-    if not (0 < gamma <= 1 and learning_rate > 0 and ent_coef >= 0):
-        raise ValueError(
-            f"need 0 < gamma <= 1, learning_rate > 0, ent_coef >= 0; got {gamma}, {learning_rate}, {ent_coef}"
-        )
-    for name, value in (
-        ("log_std_init", log_std_init),
-        ("log_std_final", log_std_final),
-        ("fine_tune_log_std", fine_tune_log_std),
-    ):
-        if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)):
-            raise ValueError(f"{name} must be a finite number; got {value!r}")
-    if learning_rate_final is not None and not (
-        isinstance(learning_rate_final, (int, float)) and 0 < learning_rate_final <= learning_rate
-    ):
-        raise ValueError(
-            f"learning_rate_final must be None or in (0, learning_rate={learning_rate}]; got {learning_rate_final!r}"
-        )
-    if not net_arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in net_arch):
-        raise ValueError(f"net_arch must be a non-empty tuple of layer widths >= 1; got {net_arch!r}")
-    seeds_pool = validate_replication_seeds(training_seeds)
-    eval_pool = validate_replication_seeds(eval_seeds) if eval_seeds else ()
-    assert eval_pool is not None
-    if keep_best and not eval_pool:
-        raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
-    if torch_threads is not None:
-        _check_int("torch_threads", torch_threads)
-        torch.set_num_threads(torch_threads)
 
-    region_model = region_model_from(calibration, scenario) if plant == "macro" else None
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    checkpoint = out / CHECKPOINT_FILE
-    resumed = resume and checkpoint.is_file()
-    if not resumed:
-        for stale in (BEST_POLICY_FILE, BEST_STATE_FILE, EVAL_POLICY_FILE):
-            (out / stale).unlink(missing_ok=True)
-    init_metadata = read_metadata(init_policy) if init_policy is not None else None
-    if init_metadata is not None and init_metadata.state != state:
-        raise ValueError(f"init_policy {init_policy} has state {init_metadata.state!r}; this run uses {state!r}")
-    source = PPO.load(Path(str(init_policy)), device="cpu") if init_policy is not None else None
-    if init_metadata is not None:
-        privileged_critic = bool(init_metadata.critic_features)
-    if source is not None and log_std_final is not None:
-        # Fine-tuning explores at a fixed noise: the source policy's at the end of its training,
-        # unless the call names one.
-        if fine_tune_log_std is None:
-            fine_tune_log_std = float(source.policy.log_std.detach().mean())
-        log_std_init = log_std_final = float(fine_tune_log_std)
-    # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
-    # source's scales, a resumed one its checkpoint's.
-    if resumed:
-        scales = read_metadata(checkpoint).scales
-    elif init_metadata is not None:
-        scales = init_metadata.scales
-    else:
-        scales = ObservationScales.for_scenario(scenario)
-    training: dict[str, Any] = {
-        "plant": plant,
-        "state": state,
-        "scenario": scenario.to_dict(),
-        "scenario_fingerprint": scenario.fingerprint(),
-        "episodes_budget": episodes,
-        "episodes_per_batch": episodes_per_batch,
-        "n_envs": n_envs,
-        "rollout_cycles_per_env": rollout_cycles_per_env,
-        "gamma": gamma,
-        "learning_rate": learning_rate,
-        "ent_coef": ent_coef,
-        "net_arch": list(net_arch),
-        "n_epochs": n_epochs,
-        "minibatch_size": minibatch_size,
-        "log_std_init": log_std_init,
-        "log_std_final": log_std_final,
-        "learning_rate_final": learning_rate_final,
-        "privileged_critic": bool(privileged_critic),
-        "critic_warmup_updates": critic_warmup_updates,
-        "training_seeds": None if seeds_pool is None else [min(seeds_pool), max(seeds_pool), len(seeds_pool)],
-        "seed": seed,
-        "init_policy": None if init_policy is None else str(init_policy),
-        "vectorisation": vectorisation,
-        "calibration": None if calibration is None else str(calibration),
-        "region_model_fingerprint": region_model_fingerprint(region_model) if plant == "macro" else None,
-        "versions": versions(),
-    }
+    episodes: int = DEFAULT_EPISODES
+    episodes_per_batch: int = 25
+    gamma: float = 0.9
+    learning_rate: float = 5e-4
+    ent_coef: float = 0.01
+    net_arch: tuple[int, ...] = (256, 256)
+    n_epochs: int = 10
+    minibatch_size: int = 64
+    log_std_init: float = 0.0
+    log_std_final: float | None = -2.0
+    learning_rate_final: float | None = 2.5e-5
+    privileged_critic: bool = True
+    critic_warmup_updates: int = 0
+    fine_tune_log_std: float | None = None
+    eval_every_updates: int = 2
+    keep_best: bool = False
 
-    venv = VecNormalize(
-        _make_venv(
-            plant=plant,
-            scenario=scenario,
-            state=state,
-            n_envs=n_envs,
-            vectorisation=vectorisation,
-            training_seeds=seeds_pool,
-            seed=seed,
-            scales=scales,
-            region_model=region_model,
-            critic_state=bool(privileged_critic),
-        ),
-        norm_obs=True,
-        norm_reward=True,
-        gamma=gamma,
-    )
-    tb_dir = out / "tensorboard" if tensorboard else None
-    episodes_done, wall_s_before = 0, 0.0
-    evaluations: list[dict[str, Any]] = []
-    if resumed:
-        metadata = read_metadata(checkpoint)
-        saved = {**metadata.training["checkpoint"], "training": metadata.training}
-        for key in (
-            "plant",
-            "state",
-            "scenario_fingerprint",
-            "n_envs",
-            "rollout_cycles_per_env",
-            "region_model_fingerprint",
-            "privileged_critic",
-        ):
-            if saved["training"].get(key) != training[key]:
-                raise ValueError(
-                    f"cannot resume {checkpoint}: it was trained with {key}={saved['training'].get(key)!r}, "
-                    f"this call asks for {training[key]!r} (use another out_dir or resume=False)"
-                )
-        metadata.normaliser.load_into(venv)
-        venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
-            np.float64(metadata.return_normaliser[0]),
-            np.float64(metadata.return_normaliser[1]),
-            metadata.return_normaliser[2],
-        )
-        model = PPO.load(checkpoint, env=venv, device="cpu", tensorboard_log=None if tb_dir is None else str(tb_dir))
-        if saved["seed_generator_state"] is not None and isinstance(venv.unwrapped, BatchPlantVecEnv):
-            venv.unwrapped.set_rng_state(saved["seed_generator_state"])
-        episodes_done = int(saved["episodes"])
-        wall_s_before = float(saved["wall_s_total"])
-        if (out / EVALUATIONS_FILE).is_file():
-            # Only what the checkpoint had seen (an evaluation may have been written after it).
-            evaluations = [
-                e for e in json.loads((out / EVALUATIONS_FILE).read_text()) if e["timesteps"] <= int(saved["timesteps"])
-            ]
-    else:
-        with warnings.catch_warnings():
-            # A last, shorter minibatch per epoch is fine (SB3 warns when the rollout is not a multiple).
-            warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
-            model = PPO(
-                PrivilegedCriticPolicy if privileged_critic else "MlpPolicy",
-                venv,
-                learning_rate=learning_rate,
-                n_steps=rollout_cycles_per_env,
-                batch_size=minibatch_size,
-                n_epochs=n_epochs,
-                gamma=gamma,
-                ent_coef=ent_coef,
-                policy_kwargs={
-                    "net_arch": {"pi": list(net_arch), "vf": list(net_arch)},
-                    "activation_fn": torch.nn.Tanh,
-                    "log_std_init": log_std_init,
-                    **({"actor_state_dim": state_dimension(state)} if privileged_critic else {}),
-                },
-                tensorboard_log=None if tb_dir is None else str(tb_dir),
-                seed=seed,
-                device="cpu",
-                verbose=0,
+    def __post_init__(self) -> None:
+        for name in ("episodes", "episodes_per_batch", "n_epochs", "minibatch_size", "eval_every_updates"):
+            _check_int(f"Recipe.{name}", getattr(self, name))
+        _check_int("Recipe.critic_warmup_updates", self.critic_warmup_updates, minimum=0)
+        if not (0 < self.gamma <= 1 and self.learning_rate > 0 and self.ent_coef >= 0):
+            raise ValueError(
+                "Recipe needs 0 < gamma <= 1, learning_rate > 0, ent_coef >= 0; "
+                f"got {self.gamma}, {self.learning_rate}, {self.ent_coef}"
             )
-        if source is not None and init_metadata is not None:
-            model.policy.load_state_dict(source.policy.state_dict())
-            init_metadata.normaliser.load_into(venv)
-            # Reward statistics are kept too so the critic's scale matches.
-            venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
-                np.float64(init_metadata.return_normaliser[0]),
-                np.float64(init_metadata.return_normaliser[1]),
-                init_metadata.return_normaliser[2],
+        for name in ("log_std_init", "log_std_final", "fine_tune_log_std"):
+            value = getattr(self, name)
+            if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise ValueError(f"Recipe.{name} must be a finite number; got {value!r}")
+        final = self.learning_rate_final
+        if final is not None and not (isinstance(final, (int, float)) and 0 < final <= self.learning_rate):
+            raise ValueError(
+                f"Recipe.learning_rate_final must be None or in (0, learning_rate={self.learning_rate}]; got {final!r}"
             )
+        arch = self.net_arch
+        if not arch or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in arch):
+            raise ValueError(f"Recipe.net_arch must be a non-empty tuple of layer widths >= 1; got {arch!r}")
+        object.__setattr__(self, "net_arch", tuple(arch))
 
-    callback = _TrainingCallback(
-        out_dir=out,
-        budget_episodes=episodes,
-        episodes_done=episodes_done,
-        wall_s_before=wall_s_before,
-        checkpoint_every_updates=checkpoint_every_updates,
-        eval_every_updates=eval_every_updates,
-        eval_seeds=tuple(eval_pool),
-        scenario=scenario,
-        state=state,
-        scales=scales,
-        training=training,
-        evaluations=evaluations,
-        progress_bar=progress_bar,
-        region_model=region_model,
-        schedules=_Schedules(
-            learning_rate=None if learning_rate_final is None else (learning_rate, learning_rate_final),
-            log_std=None if log_std_final is None else (log_std_init, log_std_final),
-        ),
-        critic_warmup_updates=critic_warmup_updates,
-        plant=plant,
-        keep_best=keep_best,
-        eval_workers=n_envs,
-    )
-    if tb_dir is None:
-        # Without a folder of its own SB3 makes an empty one under the system's temporary
-        # directory on every learn(); a logger with no outputs writes nothing.
-        model.set_logger(Logger(folder=None, output_formats=[]))
-    start = time.perf_counter()
-    learning = episodes_done < episodes
-    if learning:
-        remaining = episodes - episodes_done
-        # An upper bound: the callback stops at the episode budget.
-        model.learn(
-            total_timesteps=remaining * scenario.n_control_cycles + n_envs * rollout_cycles_per_env,
-            callback=callback,
-            reset_num_timesteps=not resumed,
-            tb_log_name="ppo",
+    def replace(self, **changes: Any) -> Recipe:
+        """A variant of this recipe; unknown fields are refused, values validated."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - known)
+        if unknown:
+            raise ValueError(f"unknown Recipe field(s) {unknown}; allowed: {sorted(known)}")
+        return replace(self, **changes)
+
+    @property
+    def schedules(self) -> _Schedules:
+        return _Schedules(
+            learning_rate=None if self.learning_rate_final is None else (self.learning_rate, self.learning_rate_final),
+            log_std=None if self.log_std_final is None else (self.log_std_init, self.log_std_final),
         )
-    updates = _updates_done(model)
-    if learning:
-        # A resumed run that had already reached its budget has nothing new to evaluate or keep.
-        if eval_pool and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
-            callback.evaluate()
-        callback.checkpoint(updates)
-    training["episodes"] = callback.episodes_done
-    training["timesteps"] = int(model.num_timesteps)
-    metadata = _policy_metadata(model, venv, state=state, scales=scales, scenario=scenario, training=training)
-    policy_path = save_policy(out / POLICY_FILE, model, metadata)
-    venv.close()
-    return TrainResult(
-        policy_path=policy_path,
-        out_dir=out,
-        episodes=callback.episodes_done,
-        timesteps=int(model.num_timesteps),
-        updates=updates,
-        wall_s=time.perf_counter() - start,
-        wall_s_total=callback.wall_s_total,
-        resumed=resumed,
-        evaluations=list(evaluations),
-        best_policy_path=out / BEST_POLICY_FILE if keep_best else None,
-        best_evaluation=json.loads((out / BEST_STATE_FILE).read_text()) if keep_best else None,
-    )
 
 
-#: Micro training settings for a small budget of SUMO episodes (:func:`fine_tune`, and the
-#: transfer benchmark's fine-tuned and from-scratch runs): batches of 4 episodes, a constant
+#: Ours (see the module docstring): a privileged critic, annealed noise and learning rate, 2,400 episodes.
+DEFAULT_RECIPE = Recipe()
+#: The study's: plain SB3 PPO (learned noise, constant learning rate, a critic that sees the state), 1,200 episodes.
+STUDY_RECIPE = Recipe(episodes=1200, log_std_final=None, learning_rate_final=None, privileged_critic=False)
+#: Micro training for a small budget of SUMO episodes (:func:`fine_tune`, and the transfer
+#: benchmark's fine-tuned and from-scratch runs): 24 episodes in batches of 4, a constant
 #: learning rate of 2e-4, a fixed exploration noise of log std -1 (about 46 veh/h per meter;
 #: the macro policy ends its training at -2, whose PPO trust region moves the rates by a few
 #: veh/h per update), the first update for the critic alone (it was fitted to the macro
 #: plant's values), an evaluation on the validation seeds before the first update and after
 #: every second one, the best of them kept.
-MICRO_FINE_TUNING: dict[str, Any] = {
-    "episodes_per_batch": 4,
-    "learning_rate": 2e-4,
-    "learning_rate_final": None,
-    "fine_tune_log_std": -1.0,
-    "critic_warmup_updates": 1,
-    "eval_every_updates": 2,
-    "keep_best": True,
-}
+MICRO_FINE_TUNING = DEFAULT_RECIPE.replace(
+    episodes=24,
+    episodes_per_batch=4,
+    learning_rate=2e-4,
+    learning_rate_final=None,
+    fine_tune_log_std=-1.0,
+    critic_warmup_updates=1,
+    eval_every_updates=2,
+    keep_best=True,
+)
 #: Validation seeds of :func:`fine_tune` (the evaluation seeds 1..3 of the benchmarks stay out).
 VALIDATION_SEEDS: tuple[int, ...] = (4, 5, 6)
+
+
+@dataclass(frozen=True)
+class _Run:
+    """Where and how one training run runs (everything but the recipe), validated and resolved."""
+
+    out: Path
+    plant: str
+    state: str
+    scenario: Scenario
+    n_envs: int
+    rollout_cycles_per_env: int
+    vectorisation: str
+    training_seeds: tuple[int, ...] | None
+    eval_seeds: tuple[int, ...]
+    seed: int
+    init_policy: Path | None
+    resume: bool
+    checkpoint_every_updates: int
+    tensorboard: bool
+    progress_bar: bool
+    calibration: str | Path | None
+
+
+def train(
+    *,
+    out_dir: str | Path,
+    plant: str = "macro",
+    state: str = "6d",
+    scenario: Scenario = DEFAULT_SCENARIO,
+    recipe: Recipe = DEFAULT_RECIPE,
+    calibration: str | Path | None = None,
+    init_policy: str | Path | None = None,
+    seed: int = 1,
+    training_seeds: Sequence[int] | None = DEFAULT_TRAINING_SEEDS,
+    eval_seeds: Sequence[int] = (),
+    n_envs: int | None = None,
+    rollout_cycles_per_env: int | None = None,
+    vectorisation: str = "auto",
+    resume: bool = True,
+    checkpoint_every_updates: int = 1,
+    tensorboard: bool = True,
+    progress_bar: bool = True,
+    torch_threads: int | None = 1,
+) -> TrainResult:
+    """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see
+    the module docstring and :class:`Recipe`).
+
+    ``calibration``: the macro plant's calibration file (or "shipped"); None trains on the
+    placeholder model; the micro plant ignores it. ``init_policy``: a saved policy to start
+    from (fine-tuning; same state design); its scales and normaliser statistics seed this
+    run's. ``seed``: seed of PPO and of the replication-seed draws; ``training_seeds``: the
+    pool of replication seeds (None: any seed). ``eval_seeds``: deterministic evaluation
+    during training every ``recipe.eval_every_updates`` updates, on the training plant (the
+    batched macro plant, or SUMO episodes in ``n_envs`` worker processes); use seeds that the
+    final evaluation does not. ``n_envs``: parallel envs (default: ``episodes_per_batch`` with
+    the batch VecEnv, 2 worker processes otherwise); the rollout per env is then sized so one
+    update sees about ``episodes_per_batch`` episodes (``rollout_cycles_per_env`` overrides it
+    [cycles]). ``resume``: continue from ``out_dir/checkpoint.zip`` when it exists;
+    ``checkpoint_every_updates``: how often it is written. ``torch_threads``: torch's thread
+    count for the run (None leaves it as it is).
+
+    The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new,
+    from ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
+    """
+    if torch_threads is not None:
+        _check_int("torch_threads", torch_threads)
+    run = _resolve_run(
+        out_dir=out_dir,
+        plant=plant,
+        state=state,
+        scenario=scenario,
+        recipe=recipe,
+        calibration=calibration,
+        init_policy=init_policy,
+        seed=seed,
+        training_seeds=training_seeds,
+        eval_seeds=eval_seeds,
+        n_envs=n_envs,
+        rollout_cycles_per_env=rollout_cycles_per_env,
+        vectorisation=vectorisation,
+        resume=resume,
+        checkpoint_every_updates=checkpoint_every_updates,
+        tensorboard=tensorboard,
+        progress_bar=progress_bar,
+    )
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    trainer = _Trainer(run, recipe)
+    trainer.setup()
+    trainer.build_model()
+    trainer.learn()
+    return trainer.save()
+
+
+def _resolve_run(*, out_dir, plant, state, scenario, recipe, vectorisation, n_envs, rollout_cycles_per_env, **run):
+    """Validate the run's options and fill in what they leave to the plant (vectorisation, envs, rollout)."""
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
+    state_dimension(state)
+    _check_int("checkpoint_every_updates", run["checkpoint_every_updates"])
+    if vectorisation not in VECTORISATIONS:
+        raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {vectorisation!r}")
+    if vectorisation == "auto":
+        vectorisation = "batch" if plant == "macro" else "subprocess"
+    if n_envs is None:
+        n_envs = recipe.episodes_per_batch if vectorisation == "batch" else 2
+    _check_int("n_envs", n_envs)
+    if rollout_cycles_per_env is None:
+        cycles = math.ceil(scenario.n_control_cycles / 2)
+        rollout_cycles_per_env = math.ceil(recipe.episodes_per_batch * cycles / n_envs)
+    _check_int("rollout_cycles_per_env", rollout_cycles_per_env)
+    eval_pool = validate_replication_seeds(run["eval_seeds"]) if run["eval_seeds"] else ()
+    assert eval_pool is not None
+    if recipe.keep_best and not eval_pool:
+        raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
+    init = run["init_policy"]
+    return _Run(
+        out=Path(out_dir),
+        plant=plant,
+        state=state,
+        scenario=scenario,
+        n_envs=n_envs,
+        rollout_cycles_per_env=rollout_cycles_per_env,
+        vectorisation=vectorisation,
+        training_seeds=validate_replication_seeds(run["training_seeds"]),
+        eval_seeds=tuple(eval_pool),
+        seed=run["seed"],
+        init_policy=None if init is None else Path(str(init)),
+        resume=run["resume"],
+        checkpoint_every_updates=run["checkpoint_every_updates"],
+        tensorboard=run["tensorboard"],
+        progress_bar=run["progress_bar"],
+        calibration=run["calibration"],
+    )
+
+
+#: Settings a checkpoint must share with the call that resumes it.
+_RESUME_KEYS = (
+    "plant",
+    "state",
+    "scenario_fingerprint",
+    "n_envs",
+    "rollout_cycles_per_env",
+    "region_model_fingerprint",
+    "privileged_critic",
+)
+
+
+class _Trainer:
+    """One training run in named steps, as SB3 splits an algorithm: :meth:`setup` (the region
+    model, the initial policy, the effective recipe, the run's record, the envs),
+    :meth:`build_model` (new, fine-tuned or resumed), :meth:`learn`, :meth:`save`."""
+
+    def __init__(self, run: _Run, recipe: Recipe):
+        self.run = run
+        self.recipe = recipe
+
+    # -- setup ----------------------------------------------------------------------------
+    def setup(self) -> None:
+        run = self.run
+        self.region_model = region_model_from(run.calibration, run.scenario) if run.plant == "macro" else None
+        run.out.mkdir(parents=True, exist_ok=True)
+        self.checkpoint_path = run.out / CHECKPOINT_FILE
+        self.resumed = run.resume and self.checkpoint_path.is_file()
+        if not self.resumed:
+            for stale in (BEST_POLICY_FILE, BEST_STATE_FILE, EVAL_POLICY_FILE):
+                (run.out / stale).unlink(missing_ok=True)
+        self.init_metadata = read_metadata(run.init_policy) if run.init_policy is not None else None
+        if self.init_metadata is not None and self.init_metadata.state != run.state:
+            raise ValueError(
+                f"init_policy {run.init_policy} has state {self.init_metadata.state!r}; this run uses {run.state!r}"
+            )
+        self.source = PPO.load(run.init_policy, device="cpu") if run.init_policy is not None else None
+        self.recipe = self._effective_recipe()
+        # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
+        # source's scales, a resumed one its checkpoint's.
+        if self.resumed:
+            self.scales = read_metadata(self.checkpoint_path).scales
+        elif self.init_metadata is not None:
+            self.scales = self.init_metadata.scales
+        else:
+            self.scales = ObservationScales.for_scenario(run.scenario)
+        self.training = self._training_record()
+        self.venv = VecNormalize(
+            _make_venv(
+                plant=run.plant,
+                scenario=run.scenario,
+                state=run.state,
+                n_envs=run.n_envs,
+                vectorisation=run.vectorisation,
+                training_seeds=run.training_seeds,
+                seed=run.seed,
+                scales=self.scales,
+                region_model=self.region_model,
+                critic_state=self.recipe.privileged_critic,
+            ),
+            norm_obs=True,
+            norm_reward=True,
+            gamma=self.recipe.gamma,
+        )
+        self.tb_dir = run.out / "tensorboard" if run.tensorboard else None
+
+    def _effective_recipe(self) -> Recipe:
+        """The recipe as this run applies it: an initial policy keeps its critic's design and,
+        with a noise schedule, explores at a fixed noise (the recipe's, or the source's final)."""
+        recipe = self.recipe
+        if self.init_metadata is not None:
+            recipe = recipe.replace(privileged_critic=bool(self.init_metadata.critic_features))
+        if self.source is not None and recipe.log_std_final is not None:
+            noise = recipe.fine_tune_log_std
+            if noise is None:
+                noise = float(self.source.policy.log_std.detach().mean())
+            recipe = recipe.replace(fine_tune_log_std=noise, log_std_init=float(noise), log_std_final=float(noise))
+        return recipe
+
+    def _training_record(self) -> dict[str, Any]:
+        """What the policy file records of its training (and a resume must agree with)."""
+        run, r = self.run, self.recipe
+        pool = run.training_seeds
+        return {
+            "plant": run.plant,
+            "state": run.state,
+            "scenario": run.scenario.to_dict(),
+            "scenario_fingerprint": run.scenario.fingerprint(),
+            "episodes_budget": r.episodes,
+            "episodes_per_batch": r.episodes_per_batch,
+            "n_envs": run.n_envs,
+            "rollout_cycles_per_env": run.rollout_cycles_per_env,
+            "gamma": r.gamma,
+            "learning_rate": r.learning_rate,
+            "ent_coef": r.ent_coef,
+            "net_arch": list(r.net_arch),
+            "n_epochs": r.n_epochs,
+            "minibatch_size": r.minibatch_size,
+            "log_std_init": r.log_std_init,
+            "log_std_final": r.log_std_final,
+            "learning_rate_final": r.learning_rate_final,
+            "privileged_critic": bool(r.privileged_critic),
+            "critic_warmup_updates": r.critic_warmup_updates,
+            "training_seeds": None if pool is None else [min(pool), max(pool), len(pool)],
+            "seed": run.seed,
+            "init_policy": None if run.init_policy is None else str(run.init_policy),
+            "vectorisation": run.vectorisation,
+            "calibration": None if run.calibration is None else str(run.calibration),
+            "region_model_fingerprint": region_model_fingerprint(self.region_model) if run.plant == "macro" else None,
+            "versions": versions(),
+        }
+
+    # -- the model --------------------------------------------------------------------------
+    def build_model(self) -> None:
+        self.episodes_done, self.wall_s_before = 0, 0.0
+        self.evaluations: list[dict[str, Any]] = []
+        if self.resumed:
+            self._resume()
+        else:
+            self.model = self._new_model()
+            if self.source is not None and self.init_metadata is not None:
+                self.model.policy.load_state_dict(self.source.policy.state_dict())
+                self.init_metadata.normaliser.load_into(self.venv)
+                _load_return_normaliser(self.venv, self.init_metadata)  # so the critic's scale matches
+        if self.tb_dir is None:
+            # Without a folder of its own SB3 makes an empty one under the system's temporary
+            # directory on every learn(); a logger with no outputs writes nothing.
+            self.model.set_logger(Logger(folder=None, output_formats=[]))
+
+    def _new_model(self) -> PPO:
+        r, run = self.recipe, self.run
+        with warnings.catch_warnings():
+            # A last, shorter minibatch per epoch is fine (SB3 warns when the rollout is not a multiple).
+            warnings.filterwarnings("ignore", message="You have specified a mini-batch size")
+            return PPO(
+                PrivilegedCriticPolicy if r.privileged_critic else "MlpPolicy",
+                self.venv,
+                learning_rate=r.learning_rate,
+                n_steps=run.rollout_cycles_per_env,
+                batch_size=r.minibatch_size,
+                n_epochs=r.n_epochs,
+                gamma=r.gamma,
+                ent_coef=r.ent_coef,
+                policy_kwargs={
+                    "net_arch": {"pi": list(r.net_arch), "vf": list(r.net_arch)},
+                    "activation_fn": torch.nn.Tanh,
+                    "log_std_init": r.log_std_init,
+                    **({"actor_state_dim": state_dimension(run.state)} if r.privileged_critic else {}),
+                },
+                tensorboard_log=None if self.tb_dir is None else str(self.tb_dir),
+                seed=run.seed,
+                device="cpu",
+                verbose=0,
+            )
+
+    def _resume(self) -> None:
+        metadata = read_metadata(self.checkpoint_path)
+        saved = {**metadata.training["checkpoint"], "training": metadata.training}
+        for key in _RESUME_KEYS:
+            if saved["training"].get(key) != self.training[key]:
+                raise ValueError(
+                    f"cannot resume {self.checkpoint_path}: it was trained with {key}={saved['training'].get(key)!r}, "
+                    f"this call asks for {self.training[key]!r} (use another out_dir or resume=False)"
+                )
+        metadata.normaliser.load_into(self.venv)
+        _load_return_normaliser(self.venv, metadata)
+        self.model = PPO.load(
+            self.checkpoint_path,
+            env=self.venv,
+            device="cpu",
+            tensorboard_log=None if self.tb_dir is None else str(self.tb_dir),
+        )
+        if saved["seed_generator_state"] is not None and isinstance(self.venv.unwrapped, BatchPlantVecEnv):
+            self.venv.unwrapped.set_rng_state(saved["seed_generator_state"])
+        self.episodes_done = int(saved["episodes"])
+        self.wall_s_before = float(saved["wall_s_total"])
+        evaluations_file = self.run.out / EVALUATIONS_FILE
+        if evaluations_file.is_file():
+            # Only what the checkpoint had seen (an evaluation may have been written after it).
+            self.evaluations = [
+                e for e in json.loads(evaluations_file.read_text()) if e["timesteps"] <= int(saved["timesteps"])
+            ]
+
+    # -- learn and save ---------------------------------------------------------------------
+    def learn(self) -> None:
+        run, r = self.run, self.recipe
+        self.callback = _TrainingCallback(
+            out_dir=run.out,
+            budget_episodes=r.episodes,
+            episodes_done=self.episodes_done,
+            wall_s_before=self.wall_s_before,
+            checkpoint_every_updates=run.checkpoint_every_updates,
+            eval_every_updates=r.eval_every_updates,
+            eval_seeds=run.eval_seeds,
+            scenario=run.scenario,
+            state=run.state,
+            scales=self.scales,
+            training=self.training,
+            evaluations=self.evaluations,
+            progress_bar=run.progress_bar,
+            region_model=self.region_model,
+            schedules=r.schedules,
+            critic_warmup_updates=r.critic_warmup_updates,
+            plant=run.plant,
+            keep_best=r.keep_best,
+            eval_workers=run.n_envs,
+        )
+        self.start = time.perf_counter()
+        self.learned = self.episodes_done < r.episodes
+        if not self.learned:
+            return
+        remaining = r.episodes - self.episodes_done
+        # An upper bound: the callback stops at the episode budget.
+        self.model.learn(
+            total_timesteps=remaining * run.scenario.n_control_cycles + run.n_envs * run.rollout_cycles_per_env,
+            callback=self.callback,
+            reset_num_timesteps=not self.resumed,
+            tb_log_name="ppo",
+        )
+
+    def save(self) -> TrainResult:
+        run, model, callback = self.run, self.model, self.callback
+        updates = _updates_done(model)
+        if self.learned:
+            # A resumed run that had already reached its budget has nothing new to evaluate or keep.
+            evaluations = self.evaluations
+            if run.eval_seeds and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
+                callback.evaluate()
+            callback.checkpoint(updates)
+        self.training["episodes"] = callback.episodes_done
+        self.training["timesteps"] = int(model.num_timesteps)
+        metadata = _policy_metadata(
+            model, self.venv, state=run.state, scales=self.scales, scenario=run.scenario, training=self.training
+        )
+        policy_path = save_policy(run.out / POLICY_FILE, model, metadata)
+        self.venv.close()
+        keep_best = self.recipe.keep_best
+        return TrainResult(
+            policy_path=policy_path,
+            out_dir=run.out,
+            episodes=callback.episodes_done,
+            timesteps=int(model.num_timesteps),
+            updates=updates,
+            wall_s=time.perf_counter() - self.start,
+            wall_s_total=callback.wall_s_total,
+            resumed=self.resumed,
+            evaluations=list(self.evaluations),
+            best_policy_path=run.out / BEST_POLICY_FILE if keep_best else None,
+            best_evaluation=json.loads((run.out / BEST_STATE_FILE).read_text()) if keep_best else None,
+        )
+
+
+def _load_return_normaliser(venv: VecNormalize, metadata: PolicyMetadata) -> None:
+    venv.ret_rms.mean, venv.ret_rms.var, venv.ret_rms.count = (
+        np.float64(metadata.return_normaliser[0]),
+        np.float64(metadata.return_normaliser[1]),
+        metadata.return_normaliser[2],
+    )
 
 
 def fine_tune(
@@ -879,18 +1035,18 @@ def fine_tune(
     init_policy: str | Path,
     out_dir: str | Path,
     plant: str = "micro",
-    episodes: int = 24,
-    eval_seeds: Sequence[int] = VALIDATION_SEEDS,
     scenario: Scenario = DEFAULT_SCENARIO,
+    recipe: Recipe = MICRO_FINE_TUNING,
+    eval_seeds: Sequence[int] = VALIDATION_SEEDS,
     n_envs: int | None = None,
     seed: int = 1,
     resume: bool = True,
     progress_bar: bool = True,
+    tensorboard: bool = True,
     calibration: str | Path | None = None,
-    **changes: Any,
 ) -> TrainResult:
     """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant`` with
-    :data:`MICRO_FINE_TUNING` (``changes`` override it or set other :func:`train` arguments).
+    ``recipe`` (:data:`MICRO_FINE_TUNING`; a variant: ``MICRO_FINE_TUNING.replace(episodes=48)``).
 
     The state design, the scales and the normaliser statistics come from ``init_policy``.
     Returns :func:`train`'s result; ``best_policy_path`` is the policy to use (the best on
@@ -902,13 +1058,13 @@ def fine_tune(
         plant=plant,
         state=metadata.state,
         scenario=scenario,
-        episodes=episodes,
+        recipe=recipe,
         n_envs=n_envs,
         seed=seed,
         init_policy=init_policy,
         resume=resume,
         progress_bar=progress_bar,
+        tensorboard=tensorboard,
         calibration=calibration,
         eval_seeds=eval_seeds,
-        **{**MICRO_FINE_TUNING, **changes},
     )
