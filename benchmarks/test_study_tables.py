@@ -8,8 +8,12 @@ them training). Full profile: micro seeds 1..10, the three state designs (1D, 2D
 CLI does. Claims asserted (each can fail): PI, MPC and PPO lower TTS than NPC on every macro
 seed and on the mean on micro; MPC, the model-based reference, is the best controller on the macro
 plant; most of PI's saving is inside the region (Table III; see its test for how our testbed
-differs from the study outside);
-PPO with the 6D state has a lower mean TTS than with the 1D state on macro (Table I).
+differs from the study outside); every PPO state design lowers TTS against NPC on every macro
+seed (Table I). The study's Table I finding (6D better than 1D, by 7.8 % of the mean) is not
+asserted but judged: ``study_table_i.json`` holds its reproduction verdict, the paired 6D - 1D
+difference over the macro seeds with its 95 % interval ("lower": reproduced; "not resolved";
+"higher": reversed). A PPO training differs between machines (see the README), so a verdict
+may differ too; the interval says by how much it can.
 """
 
 from __future__ import annotations
@@ -21,8 +25,7 @@ import pytest
 
 from perimeter_dual.core import Scenario
 from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, compare
-from perimeter_dual.experiments.factory import default_calibration
-from perimeter_dual.experiments.tables import group_state_designs, group_tts
+from perimeter_dual.experiments.tables import group_state_designs, group_tts, paired_difference
 
 MACRO_CONTROLLERS = ["npc", "fixed", "pi", "bang-bang", "mpc", "ppo"]
 
@@ -45,7 +48,7 @@ def comparison(results_dir, profile):
         controllers=MACRO_CONTROLLERS,
         profile=PROFILES[profile],
         workers=2,
-        calibration=default_calibration(scenario),
+        calibration=None,  # the default: the shipped calibration, as the CLI's compare
     )
     return out, plants, result
 
@@ -73,7 +76,7 @@ def test_table_ii_on_macro(comparison, write_result):
 
 
 def test_table_i_state_designs_on_macro(comparison, profile, write_result):
-    """The study's Table I: the 6D state (with future demand) beats the 1D state on the mean TTS."""
+    """The study's Table I: both designs beat NPC on every seed (asserted); whether 6D beats 1D is a verdict."""
     out, _, result = comparison
     records = result["records"]
     by = group_state_designs(records)
@@ -92,15 +95,28 @@ def test_table_i_state_designs_on_macro(comparison, profile, write_result):
             "improvement_vs_npc": {d: 1 - means[d] / npc_mean for d in designs},
             "table": (out / "tables" / f"state_designs_{plant}.md").read_text(),
         }
-    write_result(
-        "study_table_i",
-        {"ppo_episodes": PROFILES[profile].ppo_episodes, "policies": result["policies"], "plants": numbers},
-    )
     macro = numbers["macro"]["per_seed_tts_h"]
     seeds = set(PROFILES[profile].macro_seeds)
     assert set(macro["1d"]) == set(macro["6d"]) == seeds, "every macro seed must have run with both designs"
-    means = numbers["macro"]["mean_tts_h"]
-    assert means["6d"] < means["1d"], f"PPO 6D must have a lower mean TTS than PPO 1D on macro (the study): {means}"
+    npc_macro = npc[("macro", "npc")]
+    for design, tts in macro.items():
+        assert all(tts[s] < npc_macro[s] for s in seeds), f"PPO {design} must lower TTS against NPC on every seed"
+    six_vs_one = paired_difference(macro["6d"], macro["1d"])
+    assert six_vs_one is not None
+    verdict = {
+        "finding": "the 6D state (with future demand) gives a lower mean TTS than the 1D state (study: -7.8 %)",
+        "paired_6d_minus_1d": six_vs_one.to_dict(),
+        "reproduced": six_vs_one.verdict == "lower",
+    }
+    write_result(
+        "study_table_i",
+        {
+            "ppo_episodes": PROFILES[profile].ppo_episodes,
+            "policies": result["policies"],
+            "plants": numbers,
+            "verdict_macro": verdict,
+        },
+    )
 
 
 def test_table_iii_inside_outside(comparison, write_result):

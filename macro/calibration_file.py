@@ -14,25 +14,39 @@ says what is wrong: a corrupted or truncated file never becomes a wrong plant.
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from macro.ntm import RegionModel
+from macro.ntm import RegionModel, default_region_model
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_bytes
 
 __all__ = [
     "CALIBRATION_FORMAT",
     "CALIBRATION_FORMAT_VERSION",
+    "DEFAULT_CALIBRATION",
+    "PLACEHOLDER",
+    "ResolvedCalibration",
     "load_region_model",
     "read_calibration",
+    "resolve",
     "write_calibration",
 ]
 
 #: The default scenario's calibration, produced by `perimeter-dual calibrate --mode micro` and
 #: shipped with the package (see README); ``--calibration shipped`` names it.
 SHIPPED_CALIBRATION = Path(__file__).parent / "data" / "calibration_default.json"
+
+#: The calibration everything uses when none is named (the CLI, ``compare``, ``train``, a
+#: ``RunSpec`` whose calibration is None): the shipped one where it fits the scenario's
+#: network, else the placeholder model.
+DEFAULT_CALIBRATION = "default"
+#: The uncalibrated placeholder model (:func:`macro.ntm.default_region_model`), by name.
+PLACEHOLDER = "placeholder"
 
 CALIBRATION_FORMAT = "perimeter-dual-calibration"
 CALIBRATION_FORMAT_VERSION = 1
@@ -73,30 +87,87 @@ def resolve_calibration(name: str | Path) -> Path:
 def read_calibration(path: str | Path) -> dict[str, Any]:
     """Read and check a calibration file's structure; raises ValueError naming the problem."""
     path = resolve_calibration(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ValueError(f"calibration file {path}: cannot be read ({exc.strerror})") from None
+    text, sha256 = _read(path)
+    return _check_document(text, sha256, path)
+
+
+def _check_document(text: str, sha256: str, path: Path | str = "") -> dict[str, Any]:
+    where = f"calibration file {path}" if path else f"calibration (sha256 {sha256[:12]})"
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValueError(f"calibration file {path}: not valid JSON (corrupted or truncated?): {exc}") from None
+        raise ValueError(f"{where}: not valid JSON (corrupted or truncated?): {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
-        raise ValueError(f"calibration file {path}: 'format' must be {CALIBRATION_FORMAT!r}")
+        raise ValueError(f"{where}: 'format' must be {CALIBRATION_FORMAT!r}")
     if doc.get("format_version") != CALIBRATION_FORMAT_VERSION:
         raise ValueError(
-            f"calibration file {path}: format_version {doc.get('format_version')!r} is not supported "
+            f"{where}: format_version {doc.get('format_version')!r} is not supported "
             f"(this package reads version {CALIBRATION_FORMAT_VERSION})"
         )
     for key in ("network_fingerprint", "scenario", "region_model"):
         if key not in doc:
-            raise ValueError(f"calibration file {path}: missing field {key!r}")
+            raise ValueError(f"{where}: missing field {key!r}")
     return doc
+
+
+@dataclass(frozen=True)
+class ResolvedCalibration:
+    """A calibration resolved once: its name as given ("default", "shipped", "placeholder" or a
+    path), the file it read (None: the placeholder), the SHA-256 of that file's bytes
+    ("placeholder" for the placeholder model) and the region model."""
+
+    name: str
+    path: Path | None
+    sha256: str
+    model: RegionModel
+
+
+def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
+    """Resolve a calibration name for ``scenario`` (None: :data:`DEFAULT_CALIBRATION`).
+
+    "default": the shipped calibration when it fits the scenario's network, else the
+    placeholder; "shipped": the shipped file (refused on another network); "placeholder": the
+    uncalibrated model; anything else is a calibration file's path. The file is read once and
+    parsed once per content (its hash) in a process.
+    """
+    name = DEFAULT_CALIBRATION if name is None else str(name)
+    if name == DEFAULT_CALIBRATION:
+        fits = SHIPPED_CALIBRATION.is_file() and (
+            _parse(*_read(SHIPPED_CALIBRATION))["network_fingerprint"] == scenario.network_fingerprint()
+        )
+        name_to_load = "shipped" if fits else PLACEHOLDER
+    else:
+        name_to_load = name
+    if name_to_load == PLACEHOLDER:
+        return ResolvedCalibration(name, None, PLACEHOLDER, default_region_model())
+    path = resolve_calibration(name_to_load)
+    text, sha256 = _read(path)
+    return ResolvedCalibration(name, path, sha256, _region_model(_parse(text, sha256), path, scenario))
+
+
+def _read(path: Path) -> tuple[str, str]:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"calibration file {path}: cannot be read ({exc.strerror})") from None
+    try:
+        return data.decode("utf-8"), hashlib.sha256(data).hexdigest()
+    except UnicodeDecodeError:
+        raise ValueError(f"calibration file {path}: not UTF-8 text (corrupted?)") from None
+
+
+@functools.lru_cache(maxsize=16)
+def _parse(text: str, sha256: str) -> dict[str, Any]:
+    """A calibration document checked for structure (cached by content: one parse per file version)."""
+    return _check_document(text, sha256)
 
 
 def load_region_model(path: str | Path, scenario: Scenario) -> RegionModel:
     """The region model of a calibration file, refused if it was fitted on another network."""
-    doc = read_calibration(path)
+    return resolve(path, scenario).model
+
+
+def _region_model(doc: dict[str, Any], path: Path, scenario: Scenario) -> RegionModel:
     if doc["network_fingerprint"] != scenario.network_fingerprint():
         raise ValueError(
             f"calibration file {path} was fitted on network {doc['network_fingerprint']} "

@@ -68,8 +68,8 @@ def _add_scenario_options(p: argparse.ArgumentParser) -> None:
         type=str,
         default=None,
         help=(
-            "calibration file for the macro model, MPC and PI set-point (default: the shipped calibration "
-            'when it fits the network; "placeholder": the uncalibrated default model)'
+            'calibration of the macro model, the MPC and PI\'s set-point: a file, "shipped" or "placeholder" '
+            "(the uncalibrated model); default: the shipped calibration where it fits the network, else the placeholder"
         ),
     )
 
@@ -92,12 +92,8 @@ def _add_executor_options(p: argparse.ArgumentParser) -> None:
 
 
 def _calibration_from(args: argparse.Namespace, scenario: Scenario) -> str | None:
-    """--calibration, else the shipped calibration when it fits the scenario's network."""
-    from perimeter_dual.experiments.factory import default_calibration
-
-    if args.calibration == "placeholder":
-        return None
-    return args.calibration if args.calibration is not None else default_calibration(scenario)
+    """--calibration as named; None: the default (the shipped calibration where it fits the network)."""
+    return args.calibration
 
 
 def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import statistics
@@ -327,4 +328,8 @@ def test_a_policy_or_calibration_rewritten_in_place_is_a_new_run(tmp_path):
     changed = spec.store_spec()
     calibration.write_text('{"other": 1}')
     assert spec.store_spec() != changed
-    assert RunSpec("macro", "pi", 1, SMALL.to_dict()).store_spec()["file_sha256"] == {}
+    # without a calibration named, the default one (the shipped file, for this network) is hashed
+    from macro.calibration_file import SHIPPED_CALIBRATION
+
+    shipped = hashlib.sha256(SHIPPED_CALIBRATION.read_bytes()).hexdigest()
+    assert RunSpec("macro", "pi", 1, SMALL.to_dict()).store_spec()["file_sha256"] == {"calibration": shipped}

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from macro.plant import MacroPlant
 from perimeter_dual.controllers import FixedRate
 from perimeter_dual.core import DEFAULT_SCENARIO, DemandProfile, Observation, Scenario
 from perimeter_dual.core.runner import run_episode
@@ -129,7 +128,7 @@ def test_env_episode_equals_run_episode_of_the_same_replication() -> None:
         np.full(DEFAULT_SCENARIO.n_control_cycles, float(rate_to_action(rate, DEFAULT_SCENARIO))),
         options={"replication_seed": 3},
     )
-    result = run_episode(MacroPlant(DEFAULT_SCENARIO), FixedRate(rate), 3)
+    result = run_episode(plant_factory("macro", DEFAULT_SCENARIO)(), FixedRate(rate), 3)
     assert info["tts_h"] == pytest.approx(result.tts_h, rel=1e-8)  # float32 action: rate to ~1e-6 veh/h
     assert len(rewards) == len(result.series.time_s)
     completed = np.array(result.series.completion_rate_veh_s) * DEFAULT_SCENARIO.control_cycle_s
@@ -154,7 +153,7 @@ def test_truncation_at_the_episode_cap() -> None:
 def test_vec_env_equals_single_env_for_the_same_replications() -> None:
     n_envs, n_steps = 3, 2 * SMALL.n_control_cycles
     vec = BatchPlantVecEnv(
-        batch_macro_plant_factory(SMALL), n_envs, state="6d", replication_seeds=range(10, 40), seed=5
+        batch_macro_plant_factory(SMALL, "placeholder"), n_envs, state="6d", replication_seeds=range(10, 40), seed=5
     )
     # Different actions per env so episodes end at different cycles (several cohorts).
     actions = np.stack([np.cos(np.arange(n_steps) / (2.0 + k)) * (0.5 + 0.25 * k) for k in range(n_envs)], axis=1)
@@ -180,7 +179,7 @@ def test_vec_env_equals_single_env_for_the_same_replications() -> None:
             else:
                 current["states"].append(obs[k])
     assert max_cohorts > 1
-    single = PerimeterEnv(plant_factory("macro", SMALL), state="6d")
+    single = PerimeterEnv(plant_factory("macro", SMALL, "placeholder"), state="6d")
     compared = 0
     for k in range(n_envs):
         for segment in trajectories[k]:

@@ -129,7 +129,7 @@ def test_resume_continues_the_step_and_episode_counts(tmp_path: Path, monkeypatc
 
 def test_training_on_the_calibrated_macro_plant(tmp_path: Path) -> None:
     """The env's plant is the calibrated model: the policy records it, and a resume with another model is refused."""
-    from macro.calibration_file import SHIPPED_CALIBRATION, load_region_model
+    from macro.calibration_file import SHIPPED_CALIBRATION
     from perimeter_dual.rl.training import batch_tts_h
 
     result = _train(tmp_path / "cal", 4, state="1d", tensorboard=False, calibration=SHIPPED_CALIBRATION)
@@ -137,11 +137,12 @@ def test_training_on_the_calibrated_macro_plant(tmp_path: Path) -> None:
     assert training["calibration"] == str(SHIPPED_CALIBRATION)
     assert training["region_model_fingerprint"] is not None
     with pytest.raises(ValueError, match="region_model_fingerprint"):
-        _train(tmp_path / "cal", 8, state="1d", tensorboard=False)
+        _train(tmp_path / "cal", 8, state="1d", tensorboard=False, calibration="placeholder")
     # the calibrated plant is another plant: the same policy gives another TTS
     controller = PPOController.from_file(result.policy_path)
-    calibrated = batch_tts_h(controller, SMALL, [1], load_region_model(SHIPPED_CALIBRATION, SMALL))
-    placeholder = batch_tts_h(controller, SMALL, [1])
+    calibrated = batch_tts_h(controller, SMALL, [1], str(SHIPPED_CALIBRATION))
+    placeholder = batch_tts_h(controller, SMALL, [1], "placeholder")
+    assert batch_tts_h(controller, SMALL, [1]).tolist() == calibrated.tolist()  # the default: shipped
     assert abs(calibrated[0] - placeholder[0]) > 1.0
 
 

@@ -168,4 +168,4 @@ def test_json_lines_are_strict_json_with_their_key(capsys):
     record = json.loads(line, parse_constant=refuse)
     assert record["series"]["metering_rate_veh_h"][0] is None  # NPC: no rate (NaN) -> null
     scenario = Scenario()
-    assert record["key"] == RunSpec("macro", "npc", 1, scenario.to_dict(), calibration="shipped").key()
+    assert record["key"] == RunSpec("macro", "npc", 1, scenario.to_dict()).key()  # the default calibration

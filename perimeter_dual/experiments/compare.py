@@ -151,7 +151,7 @@ def ensure_ppo_policy(
     state: str = STUDY_STATE_DESIGN,
 ) -> Path:
     """A PPO policy of state design ``state`` trained on the macro plant (with ``calibration``;
-    None: the placeholder model) under :func:`ppo_folder` (resumed if interrupted).
+    None: the default calibration) under :func:`ppo_folder` (resumed if interrupted).
 
     A finished policy is reused only when it was trained for this scenario, state design,
     budget and calibration, with train's default recipe; otherwise a ValueError names what
@@ -182,7 +182,7 @@ def ensure_ppo_policy(
                 )
         return policy
     print(
-        f"training PPO ({state.upper()}) on macro ({calibration or 'placeholder model'}), {episodes} episodes, "
+        f"training PPO ({state.upper()}) on macro ({calibration or 'default calibration'}), {episodes} episodes, "
         f"into {folder}",
         file=sys.stderr,
         flush=True,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core.scenario import Scenario
@@ -13,14 +13,20 @@ from perimeter_dual.core.store import run_key
 from perimeter_dual.core.types import Controller, Plant
 from perimeter_dual.core.versions import versions
 
+if TYPE_CHECKING:
+    from macro.calibration_file import ResolvedCalibration
+    from macro.ntm import RegionModel
+
 __all__ = [
     "CONTROLLERS",
     "PLANTS",
     "RunSpec",
+    "build_batch_macro_plant",
     "build_controller",
     "build_plant",
     "plant_model_version",
     "region_model_for",
+    "resolve_calibration",
     "result_versions",
 ]
 
@@ -32,8 +38,10 @@ CONTROLLERS = ("npc", "fixed", "pi", "bang-bang", "mpc", "ppo")
 class RunSpec:
     """One episode, fully described: what a worker process needs to run it, and its key.
 
-    ``scenario``: the scenario's fields. ``calibration``: path of a calibration file (macro
-    model, PI set-point) or None for the package default. ``controller_options``: e.g.
+    ``scenario``: the scenario's fields. ``calibration``: the calibration of the macro model,
+    the MPC and the PI set-point: "shipped", "placeholder", a file's path, or None for the
+    default (:data:`macro.calibration_file.DEFAULT_CALIBRATION`: the shipped calibration where
+    it fits the scenario's network). ``controller_options``: e.g.
     ``{"rate_veh_h": 150}`` for "fixed", ``{"horizon_cycles": 20}`` for "mpc",
     ``{"policy": "path/to/policy.zip"}`` for "ppo".
     """
@@ -62,12 +70,11 @@ class RunSpec:
         reads (the calibration as resolved, "shipped" included; a PPO policy), and the versions
         that shape its numbers (:func:`result_versions`). A file rewritten in place, a new
         package version or a bumped plant model version makes a new run."""
-        files = {"calibration": self.calibration, "policy": self.controller_options.get("policy")}
-        return {
-            **self.to_dict(),
-            "file_sha256": {k: _file_sha256(v, k) for k, v in files.items() if v is not None},
-            "versions": result_versions(self.plant, self.controller),
-        }
+        hashes = {"calibration": _calibration_sha256(self.calibration, self.scenario_spec)}
+        policy = self.controller_options.get("policy")
+        if policy is not None:
+            hashes["policy"] = _file_sha256(policy)
+        return {**self.to_dict(), "file_sha256": hashes, "versions": result_versions(self.plant, self.controller)}
 
     def key(self) -> str:
         """The store key of this run (see :meth:`store_spec`)."""
@@ -78,20 +85,22 @@ class RunSpec:
         return Scenario.from_dict(self.scenario)
 
 
-def _file_sha256(path: str, kind: str) -> str:
-    """Hex SHA-256 of a file's bytes ("missing" when there is none: the run will say so). A
-    calibration is resolved first, so the name "shipped" hashes the shipped file's bytes."""
-    if kind == "calibration":
-        from macro.calibration_file import resolve_calibration
-
-        try:
-            path = str(resolve_calibration(path))
-        except ValueError:
-            return "missing"
+def _file_sha256(path: str) -> str:
+    """Hex SHA-256 of a file's bytes ("missing" when there is none: the run will say so)."""
     try:
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
     except OSError:
         return "missing"
+
+
+def _calibration_sha256(calibration: str | None, scenario: Scenario) -> str:
+    """The SHA-256 of the calibration as resolved for ``scenario`` ("default" and "shipped" included;
+    "placeholder" for the placeholder model); of the file's bytes when it cannot be resolved, or
+    "missing" without a file (the run will say why)."""
+    try:
+        return resolve_calibration(calibration, scenario).sha256
+    except ValueError:  # not a usable calibration: key it by its bytes, if it has any
+        return _file_sha256(str(calibration))
 
 
 def plant_model_version(plant: str) -> int:
@@ -122,28 +131,27 @@ def result_versions(plant: str, controller: str) -> dict[str, Any]:
     }
 
 
-def default_calibration(scenario: Scenario) -> str | None:
-    """The calibration the CLI uses when none is named: the shipped one, if it fits the network."""
-    from macro.calibration_file import SHIPPED_CALIBRATION, read_calibration
+def resolve_calibration(
+    calibration: str | Path | ResolvedCalibration | None, scenario: Scenario
+) -> ResolvedCalibration:
+    """A calibration name resolved once into its region model and content hash (see
+    :func:`macro.calibration_file.resolve`; None: the default, the shipped calibration where it
+    fits the scenario's network). An already resolved calibration is returned as it is."""
+    from macro.calibration_file import ResolvedCalibration, resolve
 
-    if not SHIPPED_CALIBRATION.is_file():
-        return None
-    if read_calibration(SHIPPED_CALIBRATION)["network_fingerprint"] != scenario.network_fingerprint():
-        return None
-    return "shipped"
-
-
-def region_model_for(scenario: Scenario, calibration: str | Path | None):
-    """The macro region model: from a calibration file, or the package's placeholder model."""
-    from macro.calibration_file import load_region_model
-    from macro.ntm import default_region_model
-
-    if calibration is None:
-        return default_region_model()
-    return load_region_model(calibration, scenario)
+    if isinstance(calibration, ResolvedCalibration):
+        return calibration
+    return resolve(calibration, scenario)
 
 
-def build_plant(name: str, scenario: Scenario, *, calibration: str | Path | None = None) -> Plant:
+def region_model_for(scenario: Scenario, calibration: str | Path | ResolvedCalibration | None) -> RegionModel:
+    """The macro region model of a calibration (see :func:`resolve_calibration`)."""
+    return resolve_calibration(calibration, scenario).model
+
+
+def build_plant(name: str, scenario: Scenario, *, calibration: str | Path | ResolvedCalibration | None = None) -> Plant:
+    """The plant ``name`` ("macro", "micro", "meso") for ``scenario``; the macro plant's region model
+    is ``calibration``'s (None: the default calibration). Nothing starts until ``reset``."""
     if name == "macro":
         from macro.plant import MacroPlant
 
@@ -155,13 +163,22 @@ def build_plant(name: str, scenario: Scenario, *, calibration: str | Path | None
     raise ValueError(f"unknown plant {name!r}; allowed: {', '.join(PLANTS)}")
 
 
+def build_batch_macro_plant(scenario: Scenario, calibration: str | Path | ResolvedCalibration | None = None):
+    """An empty batched macro plant (:class:`macro.plant.BatchMacroPlant`) with ``calibration``'s model."""
+    from macro.plant import BatchMacroPlant
+
+    return BatchMacroPlant(scenario, region_model_for(scenario, calibration))
+
+
 def build_controller(
     name: str,
     scenario: Scenario,
     *,
-    calibration: str | Path | None = None,
+    calibration: str | Path | ResolvedCalibration | None = None,
     options: dict[str, Any] | None = None,
 ) -> Controller:
+    """The controller ``name`` with its ``options``; PI's set-point, the MPC's and bang-bang's model
+    come from ``calibration`` (None: the default calibration). Unknown options are refused."""
     options = dict(options or {})
     if name == "npc":
         _no_options(name, options)

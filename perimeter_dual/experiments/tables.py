@@ -8,12 +8,14 @@ import math
 import statistics
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from perimeter_dual.core.types import EpisodeStatus
 
 __all__ = [
     "STUDY_STATE_DESIGN",
+    "PairedDifference",
     "controller_label",
     "fidelity_table",
     "group_incomplete",
@@ -22,6 +24,7 @@ __all__ = [
     "inside_outside_table",
     "is_complete",
     "is_incomplete",
+    "paired_difference",
     "paired_table",
     "state_design_of",
     "state_design_table",
@@ -184,19 +187,75 @@ def inside_outside_table(records: Sequence[dict[str, Any]], plant: str, controll
     return header, rows
 
 
+@dataclass(frozen=True)
+class PairedDifference:
+    """``a - b`` paired by seed over the seeds both have [h]: the mean, its 95 % confidence
+    interval (Student t over the seeds; NaN with fewer than two), the seeds, and on how many
+    ``a`` was lower / higher. ``verdict``: "lower" when the whole interval is below zero,
+    "higher" when it is above, else "not resolved"."""
+
+    mean_h: float
+    low_h: float
+    high_h: float
+    seeds: tuple[int, ...]
+    lower: int
+    higher: int
+    reference_mean_h: float
+
+    @property
+    def verdict(self) -> str:
+        if self.high_h < 0:
+            return "lower"
+        if self.low_h > 0:
+            return "higher"
+        return "not resolved"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean_h": self.mean_h,
+            "ci95_h": [self.low_h, self.high_h],
+            "relative": self.mean_h / self.reference_mean_h,
+            "seeds": list(self.seeds),
+            "lower": self.lower,
+            "higher": self.higher,
+            "verdict": self.verdict,
+        }
+
+
+def paired_difference(a: dict[int, float], b: dict[int, float]) -> PairedDifference | None:
+    """``a - b`` by seed (see :class:`PairedDifference`); None when they share no seed."""
+    from scipy.stats import t as student_t
+
+    seeds = tuple(sorted(set(a) & set(b)))
+    if not seeds:
+        return None
+    diff = [a[s] - b[s] for s in seeds]
+    mean = _mean(diff)
+    half = math.nan
+    if len(diff) >= 2:
+        half = float(student_t.ppf(0.975, len(diff) - 1)) * statistics.stdev(diff) / math.sqrt(len(diff))
+    return PairedDifference(
+        mean_h=mean,
+        low_h=mean - half,
+        high_h=mean + half,
+        seeds=seeds,
+        lower=sum(d < 0 for d in diff),
+        higher=sum(d > 0 for d in diff),
+        reference_mean_h=_mean([b[s] for s in seeds]),
+    )
+
+
 def paired_table(
     records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str], reference: str = "pi"
 ) -> Table:
-    """Each controller against ``reference`` on the seeds both ran (paired by seed, so the
+    """Each controller against ``reference`` on the seeds both completed (paired by seed, so the
     seed's demand draw cancels): mean TTS difference [h] and [%] of the reference's mean, the
     95 % confidence interval of the mean difference (Student t over the seeds; "-" with fewer
     than two), and on how many seeds it was lower / higher. A negative difference is better.
 
-    Three seeds rarely settle a few per cent on micro (see the README's PPO section); the
-    interval says how much the seeds at hand can tell.
+    Three seeds rarely settle a few per cent on micro (see the research log's PPO section);
+    the interval says how much the seeds at hand can tell.
     """
-    from scipy.stats import t as student_t
-
     by = group_tts(records)
     base = by.get((plant, reference), {})
     header = ["controller", "seeds", f"mean - {reference} [h]", f"vs {reference} [%]", "95% CI [h]", "lower / higher"]
@@ -205,20 +264,12 @@ def paired_table(
         values = by.get((plant, c))
         if c == reference or not values:
             continue
-        seeds = sorted(set(values) & set(base))
-        if not seeds:
+        d = paired_difference(values, base)
+        if d is None:
             continue
-        diff = [values[s] - base[s] for s in seeds]
-        mean = _mean(diff)
-        if len(diff) >= 2:
-            half = float(student_t.ppf(0.975, len(diff) - 1)) * statistics.stdev(diff) / math.sqrt(len(diff))
-            interval = f"[{mean - half:+.0f}, {mean + half:+.0f}]"
-        else:
-            interval = "-"
-        relative = 100 * mean / _mean([base[s] for s in seeds])
-        lower = sum(d < 0 for d in diff)
-        higher = sum(d > 0 for d in diff)
-        rows.append([c, str(len(seeds)), f"{mean:+.0f}", f"{relative:+.1f}", interval, f"{lower} / {higher}"])
+        interval = f"[{d.low_h:+.0f}, {d.high_h:+.0f}]" if math.isfinite(d.low_h) else "-"
+        relative = 100 * d.mean_h / d.reference_mean_h
+        rows.append([c, str(len(d.seeds)), f"{d.mean_h:+.0f}", f"{relative:+.1f}", interval, f"{d.lower} / {d.higher}"])
     return header, rows
 
 

@@ -1,12 +1,14 @@
-"""Plant factories for the RL package and the registered gymnasium ids.
+"""The RL package's plants (through the composition root's factory) and the registered gymnasium ids.
 
-The rl package is where the core's env meets concrete plants: the plants are imported inside
-the factory functions, so importing :mod:`perimeter_dual.rl` imports neither SUMO nor the
-macro model. ``PLANTS`` names the plants ``train`` and the CLI accept.
+The plants are built by :func:`perimeter_dual.experiments.factory.build_plant`, the one place
+that turns names into plants; the plant packages are imported when a plant is first built, so
+importing :mod:`perimeter_dual.rl` imports neither SUMO nor the macro model.
+``TRAINING_PLANTS`` names the plants ``train`` accepts (of the factory's ``PLANTS``).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -15,69 +17,40 @@ import gymnasium as gym
 
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.types import Plant
+from perimeter_dual.experiments.factory import build_batch_macro_plant, build_plant, resolve_calibration
 from perimeter_dual.rl.env import PerimeterEnv
 from perimeter_dual.rl.vec_env import BatchPlant
 
 __all__ = [
     "MACRO_ENV_ID",
     "MICRO_ENV_ID",
-    "PLANTS",
+    "TRAINING_PLANTS",
     "batch_macro_plant_factory",
     "make_macro_env",
     "make_micro_env",
     "plant_factory",
-    "region_model_from",
     "register_envs",
 ]
 
 MACRO_ENV_ID = "perimeter_dual/Macro-v0"
 MICRO_ENV_ID = "perimeter_dual/Micro-v0"
-PLANTS: tuple[str, ...] = ("macro", "micro")
+TRAINING_PLANTS: tuple[str, ...] = ("macro", "micro")
 
 
-def region_model_from(calibration: str | Path | None, scenario: Scenario) -> Any:
-    """The macro plant's region model: from a calibration file (checked against ``scenario``), or
-    None for the package's placeholder model."""
-    if calibration is None:
-        return None
-    from macro.calibration_file import load_region_model  # resolves "shipped"
-
-    return load_region_model(calibration, scenario)
-
-
-def plant_factory(plant: str, scenario: Scenario, region_model: Any = None) -> Callable[[], Plant]:
-    """A function that builds a fresh plant ("macro": MacroPlant with ``region_model``, a
-    :class:`macro.ntm.RegionModel`, or the placeholder when None; "micro": MicroPlant in mode
-    "micro") for ``scenario``; the plant packages load on first call."""
-    if plant == "macro":
-
-        def build_macro() -> Plant:
-            from macro.plant import MacroPlant
-
-            return MacroPlant(scenario, region_model)
-
-        return build_macro
-    if plant == "micro":
-
-        def build_micro() -> Plant:
-            from micro import MicroPlant  # type: ignore[attr-defined]
-
-            return MicroPlant(scenario, mode="micro")
-
-        return build_micro
-    raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
+def plant_factory(plant: str, scenario: Scenario, calibration: Any = None) -> Callable[[], Plant]:
+    """A picklable function that builds a fresh plant ("macro" with ``calibration``'s model, a
+    name or an already resolved calibration, None: the default; "micro": SUMO in micro mode);
+    the calibration is resolved here, once."""
+    if plant not in TRAINING_PLANTS:
+        raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {plant!r}")
+    resolved = resolve_calibration(calibration, scenario) if plant == "macro" else None
+    return functools.partial(build_plant, plant, scenario, calibration=resolved)
 
 
-def batch_macro_plant_factory(scenario: Scenario, region_model: Any = None) -> Callable[[], BatchPlant]:
-    """A function that builds an empty :class:`macro.plant.BatchMacroPlant` for ``scenario``
-    (with ``region_model``, or the placeholder when None)."""
-
-    def build() -> BatchPlant:
-        from macro.plant import BatchMacroPlant
-
-        return BatchMacroPlant(scenario, region_model)
-
-    return build
+def batch_macro_plant_factory(scenario: Scenario, calibration: Any = None) -> Callable[[], BatchPlant]:
+    """A picklable function that builds an empty batched macro plant for ``scenario`` with
+    ``calibration``'s model (a name or a resolved calibration; None: the default)."""
+    return functools.partial(build_batch_macro_plant, scenario, resolve_calibration(calibration, scenario))
 
 
 def make_macro_env(
@@ -90,10 +63,10 @@ def make_macro_env(
     critic_state: bool = False,
 ) -> PerimeterEnv:
     """Entry point of ``perimeter_dual/Macro-v0``: the env over the macro plant (``calibration``:
-    a calibration file or "shipped"; None: the placeholder model; ``critic_state``: see
+    a calibration file, "shipped" or "placeholder"; None: the default; ``critic_state``: see
     :class:`PerimeterEnv`)."""
     return PerimeterEnv(
-        plant_factory("macro", scenario, region_model_from(calibration, scenario)),
+        plant_factory("macro", scenario, calibration),
         state=state,
         replication_seeds=replication_seeds,
         render_mode=render_mode,

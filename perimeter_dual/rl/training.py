@@ -86,9 +86,10 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.versions import versions
+from perimeter_dual.experiments.factory import resolve_calibration
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.env import PerimeterEnv, validate_replication_seeds
-from perimeter_dual.rl.plants import PLANTS, batch_macro_plant_factory, plant_factory, region_model_from
+from perimeter_dual.rl.plants import TRAINING_PLANTS, batch_macro_plant_factory, plant_factory
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.policy_io import (
     ObservationNormaliser,
@@ -156,15 +157,15 @@ class TrainResult:
 
 
 def batch_tts_h(
-    controller: PPOController, scenario: Scenario, seeds: Sequence[int], region_model: Any = None
+    controller: PPOController, scenario: Scenario, seeds: Sequence[int], calibration: Any = None
 ) -> np.ndarray:
     """TTS [h] per replication seed of one deterministic run of ``controller`` on the batched macro plant
-    (with ``region_model``, or the placeholder when None).
+    (with ``calibration``'s model: a name or a resolved calibration; None: the default).
 
     All seeds run in one batch; an episode that ends early is stepped on, empty (its TTS stays
     within 0.5 veh x the remaining cycles of the exact value), until every episode is over.
     """
-    plant = batch_macro_plant_factory(scenario, region_model)()
+    plant = batch_macro_plant_factory(scenario, calibration)()
     observation = plant.reset([int(s) for s in seeds])
     controller.reset(scenario)
     for _ in range(scenario.n_control_cycles):
@@ -241,7 +242,7 @@ class _TrainingCallback(BaseCallback):
         training: dict[str, Any],
         evaluations: list[dict[str, Any]],
         progress_bar: bool,
-        region_model: Any = None,
+        calibration: Any = None,
         schedules: _Schedules | None = None,
         critic_warmup_updates: int = 0,
         plant: str = "macro",
@@ -267,7 +268,7 @@ class _TrainingCallback(BaseCallback):
         self.training = training
         self.evaluations = evaluations
         self.progress_bar = progress_bar
-        self.region_model = region_model
+        self.calibration = calibration
         self.updates_this_call = 0
         self._rollouts = 0
         self.start = time.perf_counter()
@@ -341,7 +342,7 @@ class _TrainingCallback(BaseCallback):
                 min_rate_veh_h=self.scenario.min_rate_veh_h,
                 max_rate_veh_h=self.scenario.max_rate_veh_h,
             )
-            tts = batch_tts_h(controller, self.scenario, self.eval_seeds, self.region_model)
+            tts = batch_tts_h(controller, self.scenario, self.eval_seeds, self.calibration)
             snapshot = None
         else:
             snapshot = self._snapshot(self.out_dir / EVAL_POLICY_FILE)
@@ -455,14 +456,14 @@ def _make_venv(
     training_seeds: tuple[int, ...] | None,
     seed: int,
     scales: ObservationScales,
-    region_model: Any = None,
+    calibration: Any = None,
     critic_state: bool = False,
 ) -> VecEnv:
     if vectorisation == "batch":
         if plant != "macro":
             raise ValueError(f"vectorisation 'batch' needs a batch plant: only 'macro' has one; got plant {plant!r}")
         batch = BatchPlantVecEnv(
-            batch_macro_plant_factory(scenario, region_model),
+            batch_macro_plant_factory(scenario, calibration),
             n_envs,
             state=state,
             replication_seeds=training_seeds,
@@ -478,7 +479,7 @@ def _make_venv(
             state=state,
             training_seeds=training_seeds,
             scales=scales,
-            region_model=region_model,
+            calibration=calibration,
             critic_state=critic_state,
         )
         for _ in range(n_envs)
@@ -497,12 +498,12 @@ class _EnvFactory:
     state: str
     training_seeds: tuple[int, ...] | None
     scales: ObservationScales
-    region_model: Any = None
+    calibration: Any = None
     critic_state: bool = False
 
     def __call__(self) -> Monitor:
         env = PerimeterEnv(
-            plant_factory(self.factory_plant, self.scenario, self.region_model),
+            plant_factory(self.factory_plant, self.scenario, self.calibration),
             state=self.state,
             replication_seeds=self.training_seeds,
             scales=self.scales,
@@ -730,8 +731,8 @@ def train(
 
 def _resolve_run(*, out_dir, plant, state, scenario, recipe, vectorisation, n_envs, rollout_cycles_per_env, **run):
     """Validate the run's options and fill in what they leave to the plant (vectorisation, envs, rollout)."""
-    if plant not in PLANTS:
-        raise ValueError(f"plant must be one of {PLANTS}; got {plant!r}")
+    if plant not in TRAINING_PLANTS:
+        raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {plant!r}")
     state_dimension(state)
     _check_int("checkpoint_every_updates", run["checkpoint_every_updates"])
     if vectorisation not in VECTORISATIONS:
@@ -794,7 +795,7 @@ class _Trainer:
     # -- setup ----------------------------------------------------------------------------
     def setup(self) -> None:
         run = self.run
-        self.region_model = region_model_from(run.calibration, run.scenario) if run.plant == "macro" else None
+        self.calibration = resolve_calibration(run.calibration, run.scenario) if run.plant == "macro" else None
         run.out.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = run.out / CHECKPOINT_FILE
         self.resumed = run.resume and self.checkpoint_path.is_file()
@@ -827,7 +828,7 @@ class _Trainer:
                 training_seeds=run.training_seeds,
                 seed=run.seed,
                 scales=self.scales,
-                region_model=self.region_model,
+                calibration=self.calibration,
                 critic_state=self.recipe.privileged_critic,
             ),
             norm_obs=True,
@@ -877,8 +878,11 @@ class _Trainer:
             "seed": run.seed,
             "init_policy": None if run.init_policy is None else str(run.init_policy),
             "vectorisation": run.vectorisation,
-            "calibration": None if run.calibration is None else str(run.calibration),
-            "region_model_fingerprint": region_model_fingerprint(self.region_model) if run.plant == "macro" else None,
+            "calibration": None if self.calibration is None else self.calibration.name,
+            "calibration_sha256": None if self.calibration is None else self.calibration.sha256,
+            "region_model_fingerprint": None
+            if self.calibration is None
+            else region_model_fingerprint(self.calibration.model),
             "versions": versions(),
         }
 
@@ -970,7 +974,7 @@ class _Trainer:
             training=self.training,
             evaluations=self.evaluations,
             progress_bar=run.progress_bar,
-            region_model=self.region_model,
+            calibration=self.calibration,
             schedules=r.schedules,
             critic_warmup_updates=r.critic_warmup_updates,
             plant=run.plant,
