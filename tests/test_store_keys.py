@@ -87,6 +87,8 @@ def test_equal_scenarios_share_a_fingerprint_and_draw_the_same_trips():
     assert Scenario(peakedness=2) == Scenario() and Scenario(peakedness=2).fingerprint() == Scenario().fingerprint()
     assert sample_trips(Scenario(peakedness=2), 1).depart_s.tolist() == sample_trips(Scenario(), 1).depart_s.tolist()
     # a sweep point (0.8 x 0.9) is the scenario a user types
+    as_typed = {**Scenario().to_dict(), "peakedness": 2}
+    assert RunSpec("macro", "pi", 1, as_typed).key() == RunSpec("macro", "pi", 1, Scenario().to_dict()).key()
     swept = Scenario().replace(demand_scale=Scenario().demand_scale * 0.9)
     assert swept.demand_scale == 0.72 and swept.fingerprint() == Scenario(demand_scale=0.72).fingerprint()
 

@@ -421,7 +421,10 @@ def load_comparison(folder: str | Path) -> StoredComparison:
     store = ResultStore(folder / "store")
     records, stale, missing = [], [], []
     for run in manifest["runs"]:
-        spec = RunSpec(**run["spec"])
+        try:
+            spec = RunSpec(**run["spec"])
+        except (TypeError, KeyError, ValueError) as exc:
+            raise ValueError(f"{folder / MANIFEST}: a run that is not a run spec ({exc}); rerun compare") from None
         label = f"{spec.plant}/{spec.controller}/seed {spec.seed}"
         if spec.key() != run["key"]:
             old = store.stored_spec(run["key"]) or {}
@@ -438,6 +441,9 @@ def load_comparison(folder: str | Path) -> StoredComparison:
         notes.append(f"**{len(stale)} stale run(s) left out** (made from other inputs; {rerun}): {'; '.join(stale)}")
     if missing:
         notes.append(f"**{len(missing)} run(s) missing or unreadable, left out** ({rerun}): {'; '.join(missing)}")
+    missing_keys = [k for k in ("plants", "controllers", "profile", "state_designs") if k not in manifest]
+    if missing_keys:
+        raise ValueError(f"{folder / MANIFEST}: missing field(s) {missing_keys}; rerun compare")
     layout = {k: manifest[k] for k in ("plants", "controllers", "profile", "state_designs")}
     return StoredComparison(records, layout, notes, left_out=len(stale) + len(missing))
 

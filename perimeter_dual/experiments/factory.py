@@ -60,7 +60,8 @@ class RunSpec:
             raise ValueError(f"controller must be one of {CONTROLLERS}; got {self.controller!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer; got {self.seed!r}")
-        Scenario.from_dict(self.scenario)  # validates
+        # validated, and canonical: a scenario given as {"peakedness": 2} keys as the one with 2.0
+        object.__setattr__(self, "scenario", Scenario.from_dict(self.scenario).to_dict())
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -14,9 +14,11 @@ from perimeter_dual.experiments.tables import controller_label
 __all__ = ["plot_generalisation", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
 
 
-def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[str, dict[str, Any]]:
+def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[str, dict[str, np.ndarray]]:
+    """{controller: {series name: values}} of one seed; values as floats (a stored record's null,
+    strict JSON's NaN, is NaN again)."""
     return {
-        controller_label(r): r["series"]
+        controller_label(r): {name: np.asarray(values, dtype=float) for name, values in r["series"].items()}
         for r in records
         if r.get("plant") == plant and int(r.get("seed", -1)) == seed and "series" in r
     }
