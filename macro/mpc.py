@@ -355,8 +355,9 @@ def _smooth_for_ipopt(model: RegionModel) -> RegionModel:
 class MPCController:
     """Receding-horizon MPC on the aggregate NTM (Controller protocol; name "mpc").
 
-    ``model``: the region model the prediction uses (the default placeholder model when
-    None; pass the calibrated one, or a mismatched one, on purpose). ``options``: see
+    ``model``: the region model the prediction uses (the uncalibrated placeholder when None;
+    pass the calibrated one, e.g. ``macro.calibration_file.resolve(None, scenario).model``, or
+    a mismatched one on purpose; ``build_controller("mpc", ...)`` takes the default calibration). ``options``: see
     :class:`MPCOptions`. The optimisation problem is built in :meth:`reset` (once per
     scenario; a later reset with the same scenario reuses it).
     """

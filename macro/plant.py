@@ -56,7 +56,8 @@ class MacroOptions:
 class BatchMacroPlant:
     """B independent macro episodes stepped together.
 
-    Arrays have a leading batch axis: accumulation (B,), feeder queues (B, M).
+    Arrays have a leading batch axis: accumulation (B,), feeder queues (B, M). ``model``: as
+    :class:`MacroPlant`'s (None: the placeholder).
     """
 
     fidelity = "macro"
@@ -253,7 +254,13 @@ class BatchMacroPlant:
 
 
 class MacroPlant:
-    """The macro plant behind the Plant protocol (a batch of one)."""
+    """The macro plant behind the Plant protocol (a batch of one).
+
+    ``model``: the region model (None: the uncalibrated placeholder,
+    :func:`macro.ntm.default_region_model`). By name, with the package's one default (the
+    shipped calibration where it fits the network): ``perimeter_dual.experiments.factory.
+    build_plant("macro", scenario)``, or ``macro.calibration_file.resolve(name, scenario).model``.
+    """
 
     fidelity = "macro"
 
