@@ -19,7 +19,7 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 
-__all__ = ["build_region_model", "calibrate", "check_calibratable", "plot_calibration"]
+__all__ = ["build_region_model", "calibrate", "check_calibratable", "fit_markdown", "plot_calibration"]
 
 
 def build_region_model(best: FitResult, samples: MFDSamples, provenance: str) -> RegionModel:
@@ -189,3 +189,22 @@ def plot_calibration(
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return save_figure(fig, path)
+
+
+def fit_markdown(fit: dict[str, Any], mode: str) -> str:
+    """The calibration file's fit as a Markdown table: every MFD form, the chosen one marked."""
+    lines = [
+        "| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in fit["forms"]:
+        chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
+        lines.append(
+            f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
+            f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
+        )
+    lines.append(
+        f"{mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
+        f"trip length {fit['trip_length_km']:.3f} km"
+    )
+    return "\n".join(lines)

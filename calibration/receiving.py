@@ -25,6 +25,7 @@ from scipy.optimize import minimize
 from calibration.loading import loading_controller
 from macro.ntm import RegionModel
 from macro.plant import BatchMacroPlant
+from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
@@ -87,15 +88,7 @@ def _with_parameters(model: RegionModel, x: Sequence[float]) -> RegionModel:
 def simulate_loading_tts(model: RegionModel, job: dict[str, Any], seeds: Sequence[int]):
     """TTS inside and outside [h] of the job's controller on the macro plant, one episode per seed."""
     scenario = Scenario.from_dict(job["scenario"])
-    plant = BatchMacroPlant(scenario, model)
-    controller = loading_controller(job)
-    controller.reset(scenario)
-    obs = plant.reset(list(seeds))
-    for _ in range(scenario.n_control_cycles):
-        if bool(np.all(obs.done)):
-            break
-        obs = plant.step(controller.act(obs))
-    summaries = plant.summaries()
+    summaries = run_batch_episodes(BatchMacroPlant(scenario, model), loading_controller(job), seeds)
     return np.array([s.tts_inside_h for s in summaries]), np.array([s.tts_outside_h for s in summaries])
 
 

@@ -378,7 +378,7 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from calibration.calibrate import calibrate, check_calibratable
+    from calibration.calibrate import calibrate, check_calibratable, fit_markdown
     from calibration.loading import LoadingPlan
 
     scenario = _scenario_from(args)
@@ -397,7 +397,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         scenario, plan, out=out, cache_dir=cache, workers=args.workers, timeout_s=args.timeout, figures_dir=figures
     )
     print(f"calibration written to {result['path']} (figure {result['figure']})")
-    print(_calibration_markdown(result["fit"], args.mode))
+    print(fit_markdown(result["fit"], args.mode))
     if not args.no_validate:
         from calibration.validate import validate, validation_markdown
         from perimeter_dual.core.store import atomic_write_json
@@ -416,24 +416,6 @@ def _calibrate(args: argparse.Namespace) -> int:
         print("\nValidation on the held-out seeds (the sim-to-sim gap):\n")
         print(validation_markdown(validation))
     return EXIT_OK
-
-
-def _calibration_markdown(fit: dict[str, Any], mode: str) -> str:
-    lines = [
-        "| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |",
-        "|---|---|---|---|---|---|",
-    ]
-    for f in fit["forms"]:
-        chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
-        lines.append(
-            f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
-            f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
-        )
-    lines.append(
-        f"{mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
-        f"trip length {fit['trip_length_km']:.3f} km"
-    )
-    return "\n".join(lines)
 
 
 def _sweep(args: argparse.Namespace) -> int:

@@ -70,3 +70,16 @@ def test_loading_plan_validation():
         LoadingPlan(mode="aimsun")
     with pytest.raises(ValueError, match="scales"):
         LoadingPlan(scales=(0.0,))
+
+
+def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
+    """The command's success path (macro self-check plan): the file, the figure and the fit table."""
+    from perimeter_dual.cli import main
+
+    out = tmp_path / "cal.json"
+    argv = ["calibrate", "--mode", "macro", "--scales", "0.8", "--seeds", "1", "2", "--heldout-seeds", "2"]
+    assert main([*argv, "--out", str(out), "--no-validate"]) == 0
+    printed = capsys.readouterr().out
+    assert out.is_file() and (tmp_path / "calibration_mfd.png").is_file()
+    assert "(chosen)" in printed and "| form | R2 |" in printed
+    assert load_region_model(out, Scenario()).critical_accumulation_veh > 0

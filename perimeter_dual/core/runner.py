@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
-from perimeter_dual.core.types import Controller, Observation, Plant, PlantSummary
+from perimeter_dual.core.types import BatchPlant, Controller, Observation, Plant, PlantSummary
 from perimeter_dual.core.versions import versions
 
-__all__ = ["EpisodeResult", "TimeSeries", "run_episode"]
+__all__ = ["EpisodeResult", "TimeSeries", "run_batch_episodes", "run_episode"]
 
 
 @dataclass(frozen=True)
@@ -129,3 +129,18 @@ def run_episode(
         versions=versions(),
         controller_info=dict(info_fn()) if callable(info_fn) else {},
     )
+
+
+def run_batch_episodes(plant: BatchPlant, controller: Controller, seeds: Sequence[int]) -> list[PlantSummary]:
+    """One episode per replication seed on a batched plant, all stepped together by one
+    controller (which sees the batched observations), until every episode is over or the cap
+    is reached; the summaries in seed order. An episode that ends early is stepped on, empty,
+    while the others run (its accounting stays as it ended)."""
+    scenario = plant.scenario
+    controller.reset(scenario)
+    obs = plant.reset([int(s) for s in seeds])
+    for _ in range(scenario.n_control_cycles):
+        if bool(np.all(np.asarray(obs.done) | np.asarray(obs.truncated))):
+            break
+        obs = plant.step(controller.act(obs))
+    return plant.summaries()

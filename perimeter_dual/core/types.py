@@ -21,6 +21,7 @@ import numpy as np
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
+    "BatchPlant",
     "Controller",
     "EpisodeStatus",
     "Observation",
@@ -166,6 +167,26 @@ class Plant(Protocol):
     def close(self) -> None:
         """Release what the plant holds (a SUMO process, files)."""
         ...
+
+
+class BatchPlant(Protocol):
+    """B episodes on one clock (the batched macro plant): observation fields carry a leading
+    batch axis; ``finished`` per episode, ``truncated`` once the cap is reached."""
+
+    scenario: Scenario
+    fidelity: str
+    finished: np.ndarray
+
+    def reset(self, seeds: np.ndarray | list[int]) -> Observation: ...
+
+    def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation: ...
+
+    @property
+    def truncated(self) -> bool: ...
+
+    def summaries(self) -> list[PlantSummary]: ...
+
+    def close(self) -> None: ...
 
 
 @runtime_checkable

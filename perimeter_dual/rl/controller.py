@@ -12,7 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 from perimeter_dual.rl.policy_io import ObservationNormaliser, read_metadata
-from perimeter_dual.rl.spaces import ObservationScales, state_dimension, state_vector
+from perimeter_dual.rl.spaces import ObservationScales, action_to_rate, state_dimension, state_vector
 
 __all__ = ["PPOController"]
 
@@ -86,8 +86,7 @@ class PPOController:
         batch = self.normaliser.apply(x)
         with torch.no_grad():
             action, _ = self.policy.predict(batch, deterministic=True)
-        a = np.clip(np.asarray(action, dtype=float)[:, 0], -1.0, 1.0)
-        rate = self.min_rate_veh_h + 0.5 * (a + 1.0) * (self.max_rate_veh_h - self.min_rate_veh_h)
+        rate = action_to_rate(np.asarray(action, dtype=float)[:, 0], self.min_rate_veh_h, self.max_rate_veh_h)
         return rate[0] if single else rate
 
     def act(self, observation: Observation) -> np.ndarray:

@@ -52,6 +52,7 @@ __all__ = [
     "JAM_SPACING_M",
     "STATE_DESIGNS",
     "ObservationScales",
+    "action_to_rate",
     "action_to_rate_veh_h",
     "critic_features",
     "policy_input",
@@ -182,10 +183,14 @@ def policy_input(
 
 
 def action_to_rate_veh_h(action: np.ndarray | float, scenario: Scenario) -> np.ndarray:
-    """Map a in [-1, 1] (clipped first) to a metering rate in [min_rate, max_rate] veh/h; keeps the shape."""
+    """Map a in [-1, 1] (clipped first) to a metering rate in the scenario's [min_rate, max_rate] veh/h."""
+    return action_to_rate(action, scenario.min_rate_veh_h, scenario.max_rate_veh_h)
+
+
+def action_to_rate(action: np.ndarray | float, low_veh_h: float, high_veh_h: float) -> np.ndarray:
+    """The one action mapping: a in [-1, 1] (clipped first) to a rate in [low, high] veh/h; keeps the shape."""
     a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-    low, high = scenario.min_rate_veh_h, scenario.max_rate_veh_h
-    return low + 0.5 * (a + 1.0) * (high - low)
+    return low_veh_h + 0.5 * (a + 1.0) * (high_veh_h - low_veh_h)
 
 
 def rate_to_action(rate_veh_h: np.ndarray | float, scenario: Scenario) -> np.ndarray:

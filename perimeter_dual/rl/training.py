@@ -84,6 +84,7 @@ from stable_baselines3.common.utils import FloatSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
 
 from perimeter_dual.core.parallel import run_in_processes
+from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import resolve_calibration
@@ -166,15 +167,10 @@ def batch_tts_h(
     within 0.5 veh x the remaining cycles of the exact value), until every episode is over.
     """
     plant = batch_macro_plant_factory(scenario, calibration)()
-    observation = plant.reset([int(s) for s in seeds])
-    controller.reset(scenario)
-    for _ in range(scenario.n_control_cycles):
-        if bool(np.all(plant.finished)):
-            break
-        observation = plant.step(controller.act(observation))
-    out = np.array([s.tts_h for s in plant.summaries()])
-    plant.close()
-    return out
+    try:
+        return np.array([s.tts_h for s in run_batch_episodes(plant, controller, seeds)])
+    finally:
+        plant.close()
 
 
 def _micro_episode_tts_h(job: dict[str, Any]) -> float:

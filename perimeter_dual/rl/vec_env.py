@@ -18,14 +18,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.types import Observation, PlantSummary
+from perimeter_dual.core.types import BatchPlant, Observation
 from perimeter_dual.rl.env import MAX_REPLICATION_SEED, validate_replication_seeds
 from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
@@ -37,25 +37,6 @@ from perimeter_dual.rl.spaces import (
 )
 
 __all__ = ["BatchPlant", "BatchPlantVecEnv"]
-
-
-class BatchPlant(Protocol):
-    """B episodes on one clock: observation fields carry a leading batch axis."""
-
-    scenario: Scenario
-    fidelity: str
-    finished: np.ndarray
-
-    def reset(self, seeds: np.ndarray | list[int]) -> Observation: ...
-
-    def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation: ...
-
-    @property
-    def truncated(self) -> bool: ...
-
-    def summaries(self) -> list[PlantSummary]: ...
-
-    def close(self) -> None: ...
 
 
 @dataclass
