@@ -133,7 +133,7 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
     name = DEFAULT_CALIBRATION if name is None else str(name)
     if name == DEFAULT_CALIBRATION:
         fits = SHIPPED_CALIBRATION.is_file() and (
-            _parse(*_read(SHIPPED_CALIBRATION))["network_fingerprint"] == scenario.network_fingerprint()
+            _document(SHIPPED_CALIBRATION)["network_fingerprint"] == scenario.network_fingerprint()
         )
         name_to_load = "shipped" if fits else PLACEHOLDER
     else:
@@ -142,7 +142,7 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
         return ResolvedCalibration(name, None, PLACEHOLDER, default_region_model())
     path = resolve_calibration(name_to_load)
     text, sha256 = _read(path)
-    return ResolvedCalibration(name, path, sha256, _region_model(_parse(text, sha256), path, scenario))
+    return ResolvedCalibration(name, path, sha256, _region_model(_document(path, text, sha256), path, scenario))
 
 
 def _read(path: Path) -> tuple[str, str]:
@@ -154,6 +154,16 @@ def _read(path: Path) -> tuple[str, str]:
         return data.decode("utf-8"), hashlib.sha256(data).hexdigest()
     except UnicodeDecodeError:
         raise ValueError(f"calibration file {path}: not UTF-8 text (corrupted?)") from None
+
+
+def _document(path: Path, text: str | None = None, sha256: str | None = None) -> dict[str, Any]:
+    """The checked document of the calibration file at ``path`` (its text and hash when already read)."""
+    if text is None or sha256 is None:
+        text, sha256 = _read(path)
+    try:
+        return _parse(text, sha256)
+    except ValueError:
+        return _check_document(text, sha256, path)  # raises again, naming the file
 
 
 @functools.lru_cache(maxsize=16)

@@ -634,14 +634,15 @@ VALIDATION_SEEDS: tuple[int, ...] = (4, 5, 6)
 
 @dataclass(frozen=True)
 class _Run:
-    """Where and how one training run runs (everything but the recipe), validated and resolved."""
+    """Where and how one training run runs (everything but the recipe); :meth:`resolved` checks
+    it and fills in what it leaves to the plant (vectorisation, envs, rollout length)."""
 
     out: Path
     plant: str
     state: str
     scenario: Scenario
-    n_envs: int
-    rollout_cycles_per_env: int
+    n_envs: int | None
+    rollout_cycles_per_env: int | None
     vectorisation: str
     training_seeds: tuple[int, ...] | None
     eval_seeds: tuple[int, ...]
@@ -652,6 +653,28 @@ class _Run:
     tensorboard: bool
     progress_bar: bool
     calibration: str | Path | None
+
+    def resolved(self, recipe: Recipe) -> _Run:
+        if self.plant not in TRAINING_PLANTS:
+            raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {self.plant!r}")
+        state_dimension(self.state)
+        _check_int("checkpoint_every_updates", self.checkpoint_every_updates)
+        if self.vectorisation not in VECTORISATIONS:
+            raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {self.vectorisation!r}")
+        if recipe.keep_best and not self.eval_seeds:
+            raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
+        vectorisation = self.vectorisation
+        if vectorisation == "auto":
+            vectorisation = "batch" if self.plant == "macro" else "subprocess"
+        n_envs = self.n_envs
+        if n_envs is None:
+            n_envs = recipe.episodes_per_batch if vectorisation == "batch" else 2
+        _check_int("n_envs", n_envs)
+        rollout = self.rollout_cycles_per_env
+        if rollout is None:
+            rollout = math.ceil(recipe.episodes_per_batch * math.ceil(self.scenario.n_control_cycles / 2) / n_envs)
+        _check_int("rollout_cycles_per_env", rollout)
+        return replace(self, vectorisation=vectorisation, n_envs=n_envs, rollout_cycles_per_env=rollout)
 
 
 def train(
@@ -697,57 +720,7 @@ def train(
     """
     if torch_threads is not None:
         _check_int("torch_threads", torch_threads)
-    run = _resolve_run(
-        out_dir=out_dir,
-        plant=plant,
-        state=state,
-        scenario=scenario,
-        recipe=recipe,
-        calibration=calibration,
-        init_policy=init_policy,
-        seed=seed,
-        training_seeds=training_seeds,
-        eval_seeds=eval_seeds,
-        n_envs=n_envs,
-        rollout_cycles_per_env=rollout_cycles_per_env,
-        vectorisation=vectorisation,
-        resume=resume,
-        checkpoint_every_updates=checkpoint_every_updates,
-        tensorboard=tensorboard,
-        progress_bar=progress_bar,
-    )
-    if torch_threads is not None:
-        torch.set_num_threads(torch_threads)
-    trainer = _Trainer(run, recipe)
-    trainer.setup()
-    trainer.build_model()
-    trainer.learn()
-    return trainer.save()
-
-
-def _resolve_run(*, out_dir, plant, state, scenario, recipe, vectorisation, n_envs, rollout_cycles_per_env, **run):
-    """Validate the run's options and fill in what they leave to the plant (vectorisation, envs, rollout)."""
-    if plant not in TRAINING_PLANTS:
-        raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {plant!r}")
-    state_dimension(state)
-    _check_int("checkpoint_every_updates", run["checkpoint_every_updates"])
-    if vectorisation not in VECTORISATIONS:
-        raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {vectorisation!r}")
-    if vectorisation == "auto":
-        vectorisation = "batch" if plant == "macro" else "subprocess"
-    if n_envs is None:
-        n_envs = recipe.episodes_per_batch if vectorisation == "batch" else 2
-    _check_int("n_envs", n_envs)
-    if rollout_cycles_per_env is None:
-        cycles = math.ceil(scenario.n_control_cycles / 2)
-        rollout_cycles_per_env = math.ceil(recipe.episodes_per_batch * cycles / n_envs)
-    _check_int("rollout_cycles_per_env", rollout_cycles_per_env)
-    eval_pool = validate_replication_seeds(run["eval_seeds"]) if run["eval_seeds"] else ()
-    assert eval_pool is not None
-    if recipe.keep_best and not eval_pool:
-        raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
-    init = run["init_policy"]
-    return _Run(
+    run = _Run(
         out=Path(out_dir),
         plant=plant,
         state=state,
@@ -755,16 +728,23 @@ def _resolve_run(*, out_dir, plant, state, scenario, recipe, vectorisation, n_en
         n_envs=n_envs,
         rollout_cycles_per_env=rollout_cycles_per_env,
         vectorisation=vectorisation,
-        training_seeds=validate_replication_seeds(run["training_seeds"]),
-        eval_seeds=tuple(eval_pool),
-        seed=run["seed"],
-        init_policy=None if init is None else Path(str(init)),
-        resume=run["resume"],
-        checkpoint_every_updates=run["checkpoint_every_updates"],
-        tensorboard=run["tensorboard"],
-        progress_bar=run["progress_bar"],
-        calibration=run["calibration"],
-    )
+        training_seeds=validate_replication_seeds(training_seeds),
+        eval_seeds=validate_replication_seeds(eval_seeds) if eval_seeds else (),
+        seed=seed,
+        init_policy=None if init_policy is None else Path(str(init_policy)),
+        resume=resume,
+        checkpoint_every_updates=checkpoint_every_updates,
+        tensorboard=tensorboard,
+        progress_bar=progress_bar,
+        calibration=calibration,
+    ).resolved(recipe)
+    if torch_threads is not None:
+        torch.set_num_threads(torch_threads)
+    trainer = _Trainer(run, recipe)
+    trainer.setup()
+    trainer.build_model()
+    trainer.learn()
+    return trainer.save()
 
 
 #: Settings a checkpoint must share with the call that resumes it.
