@@ -171,3 +171,27 @@ def test_json_lines_are_strict_json_with_their_key(capsys):
     assert record["series"]["metering_rate_veh_h"][0] is None  # NPC: no rate (NaN) -> null
     scenario = Scenario()
     assert record["key"] == RunSpec("macro", "npc", 1, scenario.to_dict()).key()  # the default calibration
+
+
+def test_report_announces_runs_whose_policy_was_replaced_in_place(tmp_path, capsys):
+    """The probe's case: a policy file overwritten by another training; report must not mix them."""
+    from perimeter_dual.rl import DEFAULT_RECIPE, train
+
+    tiny = DEFAULT_RECIPE.replace(episodes=4, episodes_per_batch=4, net_arch=(8, 8), n_epochs=1, minibatch_size=32)
+    common = {"scenario": SMALL, "recipe": tiny, "n_envs": 4, "rollout_cycles_per_env": 8}
+    common.update(progress_bar=False, tensorboard=False, calibration="placeholder")
+    first = train(out_dir=tmp_path / "first", seed=1, **common).policy_path
+    second = train(out_dir=tmp_path / "second", seed=2, **common).policy_path
+    policy = tmp_path / "policy.zip"
+    shutil.copyfile(first, policy)
+    out = tmp_path / "cmp"
+    options = {"ppo": {"policy": str(policy)}}
+    compare(
+        out, scenario=SMALL, plants=["macro"], controllers=["pi", "ppo"], profile=PROFILE, controller_options=options
+    )
+    shutil.copyfile(second, policy)  # replaced in place
+    capsys.readouterr()
+    assert main(["report", str(out)]) == 1
+    captured = capsys.readouterr()
+    assert "2 stale run(s) left out" in captured.out and "file_sha256.policy" in captured.err
+    assert {r["controller"] for r in load_comparison(out).records} == {"pi"}
