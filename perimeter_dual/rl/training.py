@@ -6,8 +6,9 @@ lists 0.95, 0.9 and 0.85; 0.95 did worse here), batches of 25 whole episodes. Wh
 leaves open: minibatches of 64 transitions and 10 epochs per update, GAE lambda 0.95, clip
 range 0.2, VecNormalize on states and rewards.
 
-What we add (measured on the calibrated default scenario, PPO seed 1, evaluation on macro
-seeds 1..10; PI: 2,083 h):
+What we add (measured with version 0.1.0 on the calibrated default scenario, PPO seed 1,
+evaluation on macro seeds 1..10; PI: 2,083 h; the current code trains the 1,200-episode
+policies to 2,101 h (6D) and 2,090 h (1D), see docs/research-log.md):
 
 - A privileged critic (:mod:`perimeter_dual.rl.policy`): the critic also sees the time, the
   inner backlog and the meter queue, which the study's states leave out; the actor, and so
@@ -20,10 +21,11 @@ seeds 1..10; PI: 2,083 h):
   the standard deviation stayed at about 1 (125 veh/h per meter) for the whole budget. With
   a fixed standard deviation the entropy bonus has no effect.
 - A budget of 2,400 episodes (:data:`DEFAULT_EPISODES`; the study's 1,200 is
-  ``episodes=1200``): 2,076 h (6D) and 2,065 h (1D), both below PI on every seed.
+  ``DEFAULT_RECIPE.replace(episodes=1200)``): 2,076 h (6D) and 2,065 h (1D), both below PI on every seed.
 
-``privileged_critic=False``, ``log_std_final=None`` and ``learning_rate_final=None`` give the
-plain SB3 PPO of the study.
+:data:`STUDY_RECIPE` (``privileged_critic=False``, ``log_std_final=None``,
+``learning_rate_final=None``, 1,200 episodes) is the plain SB3 PPO of the study;
+:data:`DEFAULT_RECIPE` is ours; variants are ``recipe.replace(...)``.
 
 Fine-tuning on SUMO (:func:`fine_tune`, :data:`MICRO_FINE_TUNING`): a SUMO episode costs about
 40 s of a core here, so a micro budget is tens of episodes and each PPO update sees 4 of them.
@@ -701,8 +703,9 @@ def train(
     """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see
     the module docstring and :class:`Recipe`).
 
-    ``calibration``: the macro plant's calibration file (or "shipped"); None trains on the
-    placeholder model; the micro plant ignores it. ``init_policy``: a saved policy to start
+    ``calibration``: the macro plant's calibration: a file, "shipped" or "placeholder"; None:
+    the default (the shipped calibration where it fits the network), as the CLI; the micro
+    plant ignores it. ``init_policy``: a saved policy to start
     from (fine-tuning; same state design); its scales and normaliser statistics seed this
     run's. ``seed``: seed of PPO and of the replication-seed draws; ``training_seeds``: the
     pool of replication seeds (None: any seed). ``eval_seeds``: deterministic evaluation
