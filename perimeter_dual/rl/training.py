@@ -511,11 +511,7 @@ class _EnvFactory:
 
 
 def region_model_fingerprint(region_model: Any) -> str:
-    """A short hash of a macro region model's parameters (None: the placeholder model, hashed as such)."""
-    if region_model is None:
-        from macro.ntm import default_region_model
-
-        region_model = default_region_model()
+    """A short hash of a macro region model's parameters."""
     text = json.dumps(region_model.to_dict(), sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

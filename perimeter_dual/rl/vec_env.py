@@ -158,7 +158,7 @@ class BatchPlantVecEnv(VecEnv):
             states[envs] = cohort_states[live]
             rewards[envs] = reward_from_completed(observation.trips_completed_veh, self.scales)[live]
             terminated = np.asarray(observation.done, dtype=bool)
-            over = live & (terminated | cohort.plant.truncated)
+            over = live & (terminated | np.asarray(observation.truncated, dtype=bool))
             if not over.any():
                 continue
             summaries = cohort.plant.summaries()
