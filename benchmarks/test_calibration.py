@@ -33,6 +33,7 @@ from calibration.loading import LoadingPlan
 from calibration.validate import validate, validation_markdown
 from macro.calibration_file import SHIPPED_CALIBRATION, load_region_model, read_calibration
 from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.experiments.factory import BUILDERS
 
 PLANS = {
     "quick": LoadingPlan(scales=(0.75, 1.0), seeds=(1, 2, 3), heldout_seeds=(3,), fixed_rates_veh_h=(150.0,)),
@@ -48,10 +49,17 @@ def test_default_calibration_wall_time_and_gap(profile: str, results_dir: Path, 
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir(parents=True)
     start = time.perf_counter()
-    result = calibrate(DEFAULT_SCENARIO, plan, out=work / "cal.json", cache_dir=work / "runs", workers=2)
+    result = calibrate(
+        DEFAULT_SCENARIO, plan, builders=BUILDERS, out=work / "cal.json", cache_dir=work / "runs", workers=2
+    )
     calibrate_s = time.perf_counter() - start
     validation = validate(
-        DEFAULT_SCENARIO, work / "cal.json", seeds=plan.heldout_seeds, cache_dir=work / "runs", workers=2
+        DEFAULT_SCENARIO,
+        work / "cal.json",
+        builders=BUILDERS,
+        seeds=plan.heldout_seeds,
+        cache_dir=work / "runs",
+        workers=2,
     )
     wall_s = time.perf_counter() - start
     fit = result["fit"]

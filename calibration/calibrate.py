@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from calibration.builders import Builders
 from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
 from calibration.receiving import fit_receiving_by_simulation
@@ -44,6 +45,7 @@ def calibrate(
     scenario: Scenario,
     plan: LoadingPlan,
     *,
+    builders: Builders,
     out: str | Path,
     cache_dir: str | Path,
     workers: int = 2,
@@ -57,9 +59,12 @@ def calibrate(
     trip length. Stage 2: PI runs at the fitted critical accumulation; then the receiving
     parameters and the MFD's level by replaying the fitting seeds' runs on the macro plant
     (at most ``receiving_evaluations`` replays of all of them).
+
+    ``builders``: the composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`),
+    which build every plant and controller of the loading runs and the replays.
     """
     check_calibratable(plan)
-    runs = run_loading(scenario, plan, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
+    runs = run_loading(scenario, plan, builders=builders, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
     samples = samples_from_runs(runs, scenario.control_cycle_s)
     heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
     results = fit_all(samples, heldout)
@@ -69,13 +74,16 @@ def calibrate(
         scenario,
         None,
         jobs=pi_loading_jobs(scenario, plan, best.critical_accumulation_veh),
+        builders=builders,
         cache_dir=cache_dir,
         workers=workers,
         timeout_s=timeout_s,
     )
     fit_seeds = [s for s in plan.seeds if s not in plan.heldout_seeds]
     shape = build_region_model(best, train, provenance="")
-    receiving = fit_receiving_by_simulation(shape, [*runs, *pi_runs], fit_seeds, max_evaluations=receiving_evaluations)
+    receiving = fit_receiving_by_simulation(
+        shape, [*runs, *pi_runs], fit_seeds, builders=builders, max_evaluations=receiving_evaluations
+    )
     model = replace(
         receiving.model,
         provenance=(

@@ -11,14 +11,14 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from calibration.builders import Builders
 from calibration.fit import MFDSamples
-from macro.calibration_file import load_region_model
-from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core.demand import sample_trips
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_episode
@@ -27,7 +27,6 @@ from perimeter_dual.core.store import ResultStore
 
 __all__ = [
     "LoadingPlan",
-    "loading_controller",
     "loading_episode",
     "loading_jobs",
     "pi_loading_jobs",
@@ -109,42 +108,16 @@ def pi_loading_jobs(scenario: Scenario, plan: LoadingPlan, setpoint_veh: float) 
     ]
 
 
-def loading_controller(job: dict[str, Any]) -> NoControl | FixedRate | PIController:
-    """The controller of a loading job: NPC, a fixed rate, or PI.
-
-    PI's set-point is ``job["pi_setpoint_veh"]`` (the fitted critical accumulation, so the job's
-    cache key changes with it).
-    """
-    controller = job["controller"]
-    if controller == "npc":
-        return NoControl()
-    if controller == "fixed":
-        return FixedRate(float(job["rate_veh_h"]))
-    if controller == "pi":
-        if job.get("pi_setpoint_veh") is None:
-            raise ValueError("loading job: controller 'pi' needs pi_setpoint_veh")
-        cycle_s = float(job["scenario"]["control_cycle_s"])
-        return PIController(pi_gains_from_mfd(float(job["pi_setpoint_veh"]), cycle_s))
-    raise ValueError(f"loading job: unknown controller {controller!r}; allowed: npc, fixed, pi")
-
-
-def loading_episode(job: dict[str, Any]) -> dict[str, Any]:
+def loading_episode(job: dict[str, Any], builders: Builders) -> dict[str, Any]:
     """Run one loading job in this process (a worker) and return its record with series.
 
-    ``job["plant_calibration"]`` (optional, macro mode) gives the macro plant's region model.
+    ``job["plant_calibration"]`` (optional, macro mode) gives the macro plant's calibration; without
+    it the macro plant runs the placeholder model (the pipeline's self-check recovers it).
     """
     scenario = Scenario.from_dict(job["scenario"])
-    controller = loading_controller(job)
-    if job["mode"] == "macro":
-        from macro.plant import MacroPlant
-
-        # the macro plant runs the package default unless the job names a calibration for it
-        plant_model = load_region_model(job["plant_calibration"], scenario) if job.get("plant_calibration") else None
-        plant = MacroPlant(scenario, plant_model)
-    else:
-        from micro import MicroPlant
-
-        plant = MicroPlant(scenario, mode=job["mode"])
+    controller = builders.loading_controller(job)
+    calibration = (job.get("plant_calibration") or "placeholder") if job["mode"] == "macro" else None
+    plant = builders.plant(job["mode"], scenario, calibration=calibration)
     try:
         result = run_episode(plant, controller, int(job["seed"]))
     finally:
@@ -162,12 +135,15 @@ def run_loading(
     scenario: Scenario,
     plan: LoadingPlan | None,
     *,
+    builders: Builders,
     cache_dir: str | Path,
     workers: int = 2,
     timeout_s: float | None = None,
     jobs: Sequence[dict[str, Any]] | None = None,
 ) -> list[tuple[dict[str, Any], dict[str, Any]]]:
     """Run the plan's loading runs (or the given ``jobs``) not yet cached; returns (job, record) for every job.
+
+    ``builders``: the composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`).
 
     Raises RuntimeError naming the failed runs if any failed (the others stay cached).
     """
@@ -202,7 +178,13 @@ def run_loading(
         else:
             failures.append(f"{label}: {payload.splitlines()[0]}")
 
-    run_in_processes(loading_episode, [jobs[i] for i in todo], workers=workers, timeout_s=timeout_s, on_done=done)
+    run_in_processes(
+        partial(loading_episode, builders=builders),
+        [jobs[i] for i in todo],
+        workers=workers,
+        timeout_s=timeout_s,
+        on_done=done,
+    )
     if failures:
         raise RuntimeError("loading runs failed (the rest are cached; rerun to retry):\n" + "\n".join(failures))
     return [(jobs[i], records[i]) for i in range(len(jobs))]

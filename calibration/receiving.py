@@ -22,9 +22,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
-from calibration.loading import loading_controller
+from calibration.builders import Builders
 from macro.ntm import RegionModel
-from macro.plant import BatchMacroPlant
 from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import Scenario
 
@@ -85,10 +84,11 @@ def _with_parameters(model: RegionModel, x: Sequence[float]) -> RegionModel:
     )
 
 
-def simulate_loading_tts(model: RegionModel, job: dict[str, Any], seeds: Sequence[int]):
+def simulate_loading_tts(model: RegionModel, job: dict[str, Any], seeds: Sequence[int], builders: Builders):
     """TTS inside and outside [h] of the job's controller on the macro plant, one episode per seed."""
     scenario = Scenario.from_dict(job["scenario"])
-    summaries = run_batch_episodes(BatchMacroPlant(scenario, model), loading_controller(job), seeds)
+    plant = builders.batch_macro_plant(scenario, model)
+    summaries = run_batch_episodes(plant, builders.loading_controller(job), seeds)
     return np.array([s.tts_inside_h for s in summaries]), np.array([s.tts_outside_h for s in summaries])
 
 
@@ -116,11 +116,11 @@ def _fitting_groups(
     return groups
 
 
-def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]], builders: Builders) -> list[dict[str, Any]]:
     """Each fitting run's SUMO TTS beside the fitted model's replay of it."""
     report = []
     for g in groups.values():
-        inside, outside = simulate_loading_tts(fitted, g["job"], g["seeds"])
+        inside, outside = simulate_loading_tts(fitted, g["job"], g["seeds"], builders)
         for i, seed in enumerate(g["seeds"]):
             sumo = g["inside"][i] + g["outside"][i]
             report.append(
@@ -142,6 +142,7 @@ def fit_receiving_by_simulation(
     runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
     fit_seeds: Sequence[int],
     *,
+    builders: Builders,
     max_evaluations: int = 300,
 ) -> ReceivingFit:
     """Choose the receiving parameters of ``model`` so the macro plant replays the fitting runs.
@@ -162,7 +163,7 @@ def fit_receiving_by_simulation(
         m = _with_parameters(model, x)
         out = []
         for g in groups.values():
-            inside, outside = simulate_loading_tts(m, g["job"], g["seeds"])
+            inside, outside = simulate_loading_tts(m, g["job"], g["seeds"], builders)
             ref_in, ref_out = np.array(g["inside"]), np.array(g["outside"])
             floor = 0.05 * (ref_in + ref_out)
             out.append(np.log(inside / ref_in))
@@ -196,7 +197,7 @@ def fit_receiving_by_simulation(
     )
     x = to_x(result.x)
     fitted = _with_parameters(model, x)
-    report = _replay_report(fitted, groups)
+    report = _replay_report(fitted, groups, builders)
     if not math.isfinite(result.fun):
         raise RuntimeError("the receiving fit diverged (non-finite loss)")
     return ReceivingFit(

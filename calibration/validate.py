@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from calibration.builders import Builders
 from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs, run_loading
 from macro.calibration_file import load_region_model, read_calibration, resolve_calibration
 from perimeter_dual.core.plotting import pyplot, save_figure
@@ -26,6 +27,7 @@ def validate(
     scenario: Scenario,
     calibration: str | Path,
     *,
+    builders: Builders,
     seeds: Sequence[int],
     mode: str = "micro",
     controllers: Sequence[str] = ("npc", "pi"),
@@ -37,7 +39,8 @@ def validate(
     """TTS on the SUMO plant (``mode``) and the calibrated macro plant, per controller and seed.
 
     With ``figures_dir``: ``validation_accumulation.png``, the accumulation over time of both
-    plants under the same controller and trips, one panel per controller.
+    plants under the same controller and trips, one panel per controller. ``builders``: the
+    composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`).
     """
     calibration = str(resolve_calibration(calibration).resolve())
     doc = read_calibration(calibration)
@@ -49,11 +52,13 @@ def validate(
     if unknown:
         raise ValueError(f"validate: controllers {unknown} not supported; allowed: {sorted(by_controller)}")
     jobs = [job for c in controllers for job in by_controller[c]]
-    sumo = run_loading(scenario, None, jobs=jobs, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
+    sumo = run_loading(
+        scenario, None, jobs=jobs, builders=builders, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s
+    )
     rows = []
     pairs = []
     for job, record in sumo:
-        macro = loading_episode({**job, "mode": "macro", "plant_calibration": calibration})
+        macro = loading_episode({**job, "mode": "macro", "plant_calibration": calibration}, builders)
         pairs.append((job, record, macro))
         rows.append(
             {

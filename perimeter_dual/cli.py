@@ -380,6 +380,7 @@ def _compare(args: argparse.Namespace) -> int:
 def _calibrate(args: argparse.Namespace) -> int:
     from calibration.calibrate import calibrate, check_calibratable, fit_markdown
     from calibration.loading import LoadingPlan
+    from perimeter_dual.experiments.factory import BUILDERS
 
     scenario = _scenario_from(args)
     plan = LoadingPlan(
@@ -394,7 +395,14 @@ def _calibrate(args: argparse.Namespace) -> int:
     cache = _output_folder(args.cache or out.with_name(out.stem + "-runs"), "--cache")
     figures = _output_folder(args.figures or out.parent, "--figures")
     result = calibrate(
-        scenario, plan, out=out, cache_dir=cache, workers=args.workers, timeout_s=args.timeout, figures_dir=figures
+        scenario,
+        plan,
+        builders=BUILDERS,
+        out=out,
+        cache_dir=cache,
+        workers=args.workers,
+        timeout_s=args.timeout,
+        figures_dir=figures,
     )
     print(f"calibration written to {result['path']} (figure {result['figure']})")
     print(fit_markdown(result["fit"], args.mode))
@@ -405,6 +413,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         validation = validate(
             scenario,
             result["path"],
+            builders=BUILDERS,
             seeds=args.heldout_seeds,
             mode=args.mode,
             cache_dir=cache,

@@ -11,6 +11,7 @@ from macro.calibration_file import load_region_model
 from perimeter_dual.controllers import NoControl
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.experiments.factory import BUILDERS
 
 
 def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
@@ -22,6 +23,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     result = calibrate(
         s,
         plan,
+        builders=BUILDERS,
         out=tmp_path / "cal.json",
         cache_dir=tmp_path / "cache",
         workers=2,
@@ -48,7 +50,13 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     from calibration.validate import validate
 
     validation = validate(
-        s, tmp_path / "cal.json", seeds=[3], mode="macro", cache_dir=tmp_path / "cache", figures_dir=tmp_path
+        s,
+        tmp_path / "cal.json",
+        builders=BUILDERS,
+        seeds=[3],
+        mode="macro",
+        cache_dir=tmp_path / "cache",
+        figures_dir=tmp_path,
     )
     assert (tmp_path / "validation_accumulation.png").stat().st_size > 0
     assert all(e < 0.10 for e in validation["mean_abs_relative_error"].values()), validation
@@ -58,7 +66,13 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     # replaying its own runs, the receiving fit nearly reproduces them
     assert doc["fit"]["receiving"]["loss"] < 0.01
     again = calibrate(
-        s, plan, out=tmp_path / "cal2.json", cache_dir=tmp_path / "cache", workers=2, receiving_evaluations=40
+        s,
+        plan,
+        builders=BUILDERS,
+        out=tmp_path / "cal2.json",
+        cache_dir=tmp_path / "cache",
+        workers=2,
+        receiving_evaluations=40,
     )
     assert again["fit"]["critical_accumulation_veh"] == fit["critical_accumulation_veh"]
 
@@ -83,3 +97,30 @@ def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
     assert out.is_file() and (tmp_path / "calibration_mfd.png").is_file()
     assert "(chosen)" in printed and "| form | R2 |" in printed
     assert load_region_model(out, Scenario()).critical_accumulation_veh > 0
+
+
+def test_calibration_builds_through_the_builders_it_is_given():
+    """Calibration builds no plant or controller itself: the composition root hands its builders down."""
+    import dataclasses
+
+    from calibration.receiving import simulate_loading_tts
+
+    built = []
+
+    def batch_plant(scenario, calibration):
+        built.append(calibration)
+        return BUILDERS.batch_macro_plant(scenario, calibration)
+
+    builders = dataclasses.replace(BUILDERS, batch_macro_plant=batch_plant)
+    s = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0)
+    job = next(
+        j
+        for j in loading_jobs(s, LoadingPlan(seeds=(1, 2), heldout_seeds=(2,), mode="macro"))
+        if j["controller"] == "fixed"
+    )
+    model = default_region_model()
+    inside, outside = simulate_loading_tts(model, job, [1, 2], builders)
+    assert built == [model]
+    assert inside.shape == outside.shape == (2,)
+    pi = builders.loading_controller({**job, "controller": "pi", "pi_setpoint_veh": 900.0})
+    assert pi.gains.setpoint_veh == 900.0

@@ -7,17 +7,24 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from calibration.builders import Builders
 from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import run_key
-from perimeter_dual.core.types import Controller, Plant
+from perimeter_dual.core.types import BatchPlant, Controller, Plant
 from perimeter_dual.core.versions import versions
 
 if TYPE_CHECKING:
     from macro.calibration_file import ResolvedCalibration
     from macro.ntm import RegionModel
 
+    #: What the builders take as a calibration: a name ("shipped", "placeholder"), a file, a
+    #: resolved calibration, a region model itself (calibration's candidates under fit), or None
+    #: for the default.
+    CalibrationLike = str | Path | ResolvedCalibration | RegionModel | None
+
 __all__ = [
+    "BUILDERS",
     "CONTROLLERS",
     "PLANTS",
     "RunSpec",
@@ -145,12 +152,17 @@ def resolve_calibration(
     return resolve(calibration, scenario)
 
 
-def region_model_for(scenario: Scenario, calibration: str | Path | ResolvedCalibration | None) -> RegionModel:
-    """The macro region model of a calibration (see :func:`resolve_calibration`)."""
+def region_model_for(scenario: Scenario, calibration: CalibrationLike) -> RegionModel:
+    """The macro region model of a calibration (see :func:`resolve_calibration`); a region model
+    is its own."""
+    from macro.ntm import RegionModel
+
+    if isinstance(calibration, RegionModel):
+        return calibration
     return resolve_calibration(calibration, scenario).model
 
 
-def build_plant(name: str, scenario: Scenario, *, calibration: str | Path | ResolvedCalibration | None = None) -> Plant:
+def build_plant(name: str, scenario: Scenario, *, calibration: CalibrationLike = None) -> Plant:
     """The plant ``name`` ("macro", "micro", "meso") for ``scenario``; the macro plant's region model
     is ``calibration``'s (None: the default calibration). Nothing starts until ``reset``."""
     if name == "macro":
@@ -164,7 +176,7 @@ def build_plant(name: str, scenario: Scenario, *, calibration: str | Path | Reso
     raise ValueError(f"unknown plant {name!r}; allowed: {', '.join(PLANTS)}")
 
 
-def build_batch_macro_plant(scenario: Scenario, calibration: str | Path | ResolvedCalibration | None = None):
+def build_batch_macro_plant(scenario: Scenario, calibration: CalibrationLike = None) -> BatchPlant:
     """An empty batched macro plant (:class:`macro.plant.BatchMacroPlant`) with ``calibration``'s model."""
     from macro.plant import BatchMacroPlant
 
@@ -175,11 +187,15 @@ def build_controller(
     name: str,
     scenario: Scenario,
     *,
-    calibration: str | Path | ResolvedCalibration | None = None,
+    calibration: CalibrationLike = None,
     options: dict[str, Any] | None = None,
 ) -> Controller:
     """The controller ``name`` with its ``options``; PI's set-point, the MPC's and bang-bang's model
-    come from ``calibration`` (None: the default calibration). Unknown options are refused."""
+    come from ``calibration`` (None: the default calibration). Unknown options are refused.
+
+    Options: "fixed" ``rate_veh_h``; "pi" ``setpoint_veh`` (an absolute set-point instead of the
+    calibration's critical accumulation), ``setpoint_fraction``, ``closed_loop_pole``; "mpc"
+    ``horizon_cycles``; "ppo" ``policy`` (a file)."""
     options = dict(options or {})
     if name == "npc":
         _no_options(name, options)
@@ -189,12 +205,14 @@ def build_controller(
         _no_options(name, options)
         return FixedRate(rate)
     if name == "pi":
+        setpoint = options.pop("setpoint_veh", None)
         fraction = options.pop("setpoint_fraction", 1.0)
         pole = options.pop("closed_loop_pole", 0.8)
         _no_options(name, options)
-        model = region_model_for(scenario, calibration)
+        if setpoint is None:  # the calibration's critical accumulation
+            setpoint = region_model_for(scenario, calibration).critical_accumulation_veh
         gains = pi_gains_from_mfd(
-            model.critical_accumulation_veh,
+            float(setpoint),
             scenario.control_cycle_s,
             setpoint_fraction=fraction,
             closed_loop_pole=pole,
@@ -222,6 +240,10 @@ def build_controller(
 
         return PPOController.from_file(policy)
     raise ValueError(f"unknown controller {name!r}; allowed: {', '.join(CONTROLLERS)}")
+
+
+#: The composition root's builders, as calibration takes them (its loading runs and replays).
+BUILDERS = Builders(plant=build_plant, batch_macro_plant=build_batch_macro_plant, controller=build_controller)
 
 
 def _no_options(name: str, options: dict[str, Any]) -> None:
