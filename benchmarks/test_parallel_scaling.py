@@ -26,8 +26,8 @@ def test_n_episodes_on_n_workers(profile, write_result):
         start = time.perf_counter()
         records = run_specs(specs, workers=n)
         wall = time.perf_counter() - start
-        assert all(r["status"] != "failed" for r in records), [r.get("message") for r in records]
-        rows.append({"workers": n, "episodes": n, "wall_s": wall, "tts_h": [r["tts_h"] for r in records]})
+        assert all(r.status != "failed" for r in records), [r.message for r in records]
+        rows.append({"workers": n, "episodes": n, "wall_s": wall, "tts_h": [r.tts_h for r in records]})
     base = rows[0]["wall_s"]
     for row in rows:
         row["efficiency"] = base / row["wall_s"]

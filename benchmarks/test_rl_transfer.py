@@ -63,9 +63,9 @@ def _micro_tts(controller: str, options: dict[str, Any], seeds: tuple[int, ...],
         for seed in seeds
     ]
     records = run_specs(specs, workers=2, store=store)
-    failed = [r for r in records if r.get("status") == "failed"]
-    assert not failed, f"micro episodes failed: {[r.get('message') for r in failed]}"
-    return [float(r["tts_h"]) for r in records]
+    failed = [r for r in records if r.status == "failed"]
+    assert not failed, f"micro episodes failed: {[r.message for r in failed]}"
+    return [r.tts_h for r in records]
 
 
 def _episodes_to_reach(result: TrainResult, target_h: float) -> int | None:

@@ -122,7 +122,7 @@ def loading_episode(job: dict[str, Any], builders: Builders) -> dict[str, Any]:
         result = run_episode(plant, controller, int(job["seed"]))
     finally:
         plant.close()
-    record = result.record(with_series=True)
+    record = result.record(with_series=True).to_json()  # the loading-run cache holds JSON
     n_cycles = len(result.series.time_s)
     _, exogenous = sample_trips(scenario, int(job["seed"]), sort=False).counts_per_bin(
         scenario.control_cycle_s, max(n_cycles, 1), scenario.n_feeders

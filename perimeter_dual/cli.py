@@ -11,9 +11,12 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from perimeter_dual.core.scenario import Scenario
+
+if TYPE_CHECKING:
+    from perimeter_dual.core.records import EpisodeRecord
 
 __all__ = ["build_parser", "main"]
 
@@ -268,22 +271,20 @@ _TABLE_COLUMNS = (
 EXIT_OK, EXIT_FAILED, EXIT_ERROR, EXIT_INCOMPLETE = 0, 1, 2, 3
 
 
-def _print_table(records: Sequence[dict[str, Any]]) -> None:
+def _print_table(records: Sequence[EpisodeRecord]) -> None:
     print(" ".join(f"{c:>15s}" for c in _TABLE_COLUMNS))
     for r in records:
         cells = []
         for c in _TABLE_COLUMNS:
-            v = r.get(c, "")
+            v = getattr(r, c)
             cells.append(f"{v:15.1f}" if isinstance(v, float) else f"{v!s:>15s}")
         print(" ".join(cells))
 
 
-def _episodes_exit_status(records: Sequence[dict[str, Any]]) -> int:
-    from perimeter_dual.experiments.tables import is_complete
-
-    if any(r.get("status") == "failed" for r in records):
+def _episodes_exit_status(records: Sequence[EpisodeRecord]) -> int:
+    if any(r.status == "failed" for r in records):
         return EXIT_FAILED
-    return EXIT_OK if all(is_complete(r) for r in records) else EXIT_INCOMPLETE
+    return EXIT_OK if all(r.is_complete for r in records) else EXIT_INCOMPLETE
 
 
 def _output_folder(path: Path, option: str = "--out") -> Path:
@@ -334,10 +335,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         for seed in args.seeds
     ]
 
-    def progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+    def progress(spec: RunSpec, record: EpisodeRecord, done: int, total: int) -> None:
         print(
-            f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.get('tts_h', float('nan')):.0f} h "
-            f"({record.get('status')})",
+            f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.tts_h:.0f} h ({record.status})",
             file=sys.stderr,
             flush=True,
         )
@@ -345,9 +345,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
     if args.json:
         for r in records:
-            if not args.series:
-                r = {k: v for k, v in r.items() if k != "series"}
-            print(json.dumps(strict_json(r), sort_keys=True, allow_nan=False))
+            print(json.dumps(strict_json(r.to_json(with_series=args.series)), sort_keys=True, allow_nan=False))
     else:
         _print_table(records)
     return _episodes_exit_status(records)

@@ -12,6 +12,7 @@ import pytest
 from perimeter_dual.cli import EXIT_INCOMPLETE, EXIT_OK, main
 from perimeter_dual.controllers import NoControl
 from perimeter_dual.core import EpisodeStatus, PlantSummary, Scenario
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
@@ -31,7 +32,7 @@ def test_status_vocabulary_is_one_enum():
 
 def test_macro_truncation_at_the_cap_is_truncated_not_terminated():
     [record] = run_specs([RunSpec("macro", "npc", 1, OVERLOADED.to_dict())])
-    assert record["status"] == "truncated" and record["trips_completed"] < record["trips_generated"]
+    assert record.status == "truncated" and record.trips_completed < record.trips_generated
     from perimeter_dual.rl.plants import make_macro_env
 
     env = make_macro_env(scenario=OVERLOADED, replication_seeds=[1])
@@ -44,7 +45,9 @@ def test_macro_truncation_at_the_cap_is_truncated_not_terminated():
 
 def _records():
     def record(controller, seed, tts, status="completed"):
-        return {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": status}
+        return EpisodeRecord.from_json(
+            {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": status}
+        )
 
     return [
         record("npc", 1, 400.0),
@@ -91,10 +94,10 @@ def test_a_stalled_sumo_episode_is_truncated_in_the_env_and_flagged_in_table_ii(
     assert truncated and not terminated and info["status"] == "stalled"
     stalled = run_episode(MicroPlant(small, options=MicroOptions(stall_cycles=1)), NoControl(), 1).record()
     complete = run_episode(MicroPlant(small), NoControl(), 2).record()
-    assert stalled["status"] == "stalled" and complete["status"] == "completed"
+    assert stalled.status == "stalled" and complete.status == "completed"
     _, [row] = tts_table([stalled, complete], "micro", ["npc"])
     assert row[1].startswith(">= ") and row[1].endswith("(stalled)") and row[-1] == "1"
-    assert row[3] == f"{complete['tts_h']:.0f} (1 of 2)"
+    assert row[3] == f"{complete.tts_h:.0f} (1 of 2)"
 
 
 def test_ctrl_c_stops_an_mpc_run_and_stores_nothing(tmp_path, monkeypatch):

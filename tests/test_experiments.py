@@ -10,6 +10,7 @@ import pytest
 
 from perimeter_dual.cli import main
 from perimeter_dual.core import Scenario
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, Profile, compare
 from perimeter_dual.experiments.executor import run_specs
@@ -40,7 +41,7 @@ def test_interrupted_sweep_resumes_without_rerunning(tmp_path):
     records = run_specs(specs, store=store, on_done=lambda spec, r, d, t: ran.append(spec))
     assert len(ran) == len(specs) - 2  # nothing run twice
     assert len(records) == len(specs) and len(store.records()) == len(specs)
-    assert all(math.isfinite(r["tts_h"]) for r in records)
+    assert all(math.isfinite(r.tts_h) for r in records)
 
 
 def test_parallel_workers_agree_with_serial(tmp_path):
@@ -48,17 +49,17 @@ def test_parallel_workers_agree_with_serial(tmp_path):
     serial = run_specs(specs, workers=1)
     parallel = run_specs(specs, workers=2, in_process=False)
     for a, b in zip(serial, parallel):
-        assert a["tts_h"] == b["tts_h"]
-        assert json.dumps(a["series"]) == json.dumps(b["series"])  # NaN-aware: NPC has no rate
+        assert a.tts_h == b.tts_h
+        assert json.dumps(a.series.to_dict()) == json.dumps(b.series.to_dict())  # NaN-aware: NPC has no rate
 
 
 def test_worker_failure_and_timeout_are_reported_not_hung():
     # the controller builds (NPC reads no calibration), the plant fails inside the worker
     bad = RunSpec("macro", "npc", 1, SMALL.to_dict(), calibration="/nonexistent/cal.json")
     [record] = run_specs([bad], workers=1, in_process=False)
-    assert record["status"] == "failed" and "cannot be read" in record["message"]
+    assert record.status == "failed" and "cannot be read" in record.message
     [slow] = run_specs([RunSpec("macro", "npc", 1, Scenario().to_dict())], in_process=False, timeout_s=0.01)
-    assert slow["status"] == "failed" and "time limit" in slow["message"]
+    assert slow.status == "failed" and "time limit" in slow.message
 
 
 def test_bad_controller_options_fail_before_any_worker_starts():
@@ -89,11 +90,10 @@ def test_every_record_carries_versions_and_keys():
         "teleports",
         "versions",
     ):
-        assert key in record
-    assert record["tts_h"] == pytest.approx(record["tts_inside_h"] + record["tts_outside_h"])
-    assert {"perimeter-dual", "numpy", "eclipse-sumo", "casadi", "stable-baselines3", "torch"} <= set(
-        record["versions"]
-    )
+        assert key in record.to_json()
+    assert record.tts_h == pytest.approx(record.tts_inside_h + record.tts_outside_h)
+    assert record.key == RunSpec("macro", "pi", 2, SMALL.to_dict()).key()
+    assert {"perimeter-dual", "numpy", "eclipse-sumo", "casadi", "stable-baselines3", "torch"} <= set(record.versions)
 
 
 def test_compare_writes_tables_and_figures(tmp_path):
@@ -119,12 +119,14 @@ def test_compare_writes_tables_and_figures(tmp_path):
 def test_paired_table_against_pi():
     """Differences by seed, their mean, the t interval and the win count (numbers worked by hand)."""
 
-    def record(controller, seed, tts):
-        return {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": "completed"}
+    def record(controller, seed, tts, status="completed"):
+        return EpisodeRecord.from_json(
+            {"plant": "micro", "controller": controller, "seed": seed, "tts_h": tts, "status": status}
+        )
 
     records = [record("pi", s, v) for s, v in ((1, 100.0), (2, 110.0), (3, 120.0))]
     records += [record("mpc", s, v) for s, v in ((1, 90.0), (2, 112.0), (3, 115.0), (4, 50.0))]  # seed 4: no PI
-    records += [record("npc", 1, 300.0), {**record("fixed", 1, 1.0), "status": "failed"}]
+    records += [record("npc", 1, 300.0), record("fixed", 1, 1.0, "failed")]
     header, rows = paired_table(records, "micro", ["npc", "pi", "mpc", "fixed"])
     assert header[0] == "controller" and len(header) == 6
     # mpc - pi = -10, +2, -5: mean -4.33 h (-3.9 % of 110), s = 6.03, t(0.975, 2) = 4.303 -> +-15.0
@@ -145,9 +147,9 @@ def test_compare_table_i_state_designs(tmp_path):
         "6d": str(tmp_path / "ppo" / "policy.zip"),
     }
     # npc, 1D and 6D on two seeds: Table II's "ppo" runs are the 6D design's, stored once
-    stored = ResultStore(tmp_path / "store").records()
+    stored = [EpisodeRecord.from_json(doc) for doc in ResultStore(tmp_path / "store").records()]
     assert first["simulated"] == len(stored) == 6
-    assert sorted((controller_label(r), r.get("state_design"), r["seed"]) for r in stored) == [
+    assert sorted((controller_label(r), r.state_design, r.seed) for r in stored) == [
         ("npc", None, 1),
         ("npc", None, 2),
         ("ppo", "6d", 1),
@@ -155,9 +157,7 @@ def test_compare_table_i_state_designs(tmp_path):
         ("ppo-1d", "1d", 1),
         ("ppo-1d", "1d", 2),
     ]
-    assert {r["controller_options"]["policy"] for r in stored if r["controller"] == "ppo"} == set(
-        first["policies"].values()
-    )
+    assert {r.controller_options["policy"] for r in stored if r.controller == "ppo"} == set(first["policies"].values())
     with open(tmp_path / "tables" / "state_designs_macro.csv", newline="") as fh:
         header, *rows = list(csv.reader(fh))
     assert header == ["state design", "1", "2", "mean TTS [h]", "std [h]", "vs NPC [%]"]
@@ -181,8 +181,8 @@ def test_compare_table_i_state_designs(tmp_path):
     (tmp_path / "tables" / "state_designs_macro.md").unlink()
     assert main(["report", str(tmp_path)]) == 0
     assert (tmp_path / "tables" / "state_designs_macro.md").read_text() == table
-    old = {k: v for k, v in stored[-1].items() if k != "state_design"}
-    assert controller_label(old) == controller_label(stored[-1])
+    old = {k: v for k, v in stored[-1].to_json().items() if k != "state_design"}
+    assert controller_label(EpisodeRecord.from_json(old)) == controller_label(stored[-1])
 
     # a finished policy of another budget is not reused silently; a 1D policy is not Table II's "ppo"
     with pytest.raises(ValueError, match="episodes_budget=25"):
@@ -287,7 +287,7 @@ def test_ray_executor_gives_the_same_results_as_local(tmp_path):
     specs = _specs([1, 2])
     local = run_specs(specs, workers=1)
     on_ray = run_specs(specs, workers=2, executor="ray", store=ResultStore(tmp_path))
-    assert [r["tts_h"] for r in on_ray] == [r["tts_h"] for r in local]
+    assert [r.tts_h for r in on_ray] == [r.tts_h for r in local]
     assert len(ResultStore(tmp_path).records()) == len(specs)
 
 

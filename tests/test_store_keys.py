@@ -56,7 +56,7 @@ def test_rewriting_the_shipped_calibration_changes_the_key_and_reruns_compare(sh
         out, scenario=SMALL, plants=["macro"], controllers=["npc", "pi"], profile=PROFILE, calibration="shipped"
     )
     assert rerun["simulated"] == 4
-    assert all(r["key"] in {s.name[:-5] for s in (out / "store" / "runs").iterdir()} for r in rerun["records"])
+    assert all(r.key in {s.name[:-5] for s in (out / "store" / "runs").iterdir()} for r in rerun["records"])
 
 
 def test_a_bumped_model_version_invalidates_exactly_that_plants_runs(monkeypatch, tmp_path):
@@ -102,7 +102,7 @@ def test_report_keeps_two_configurations_apart(tmp_path, capsys):
     assert main(["report", str(out)]) == 0
     summary = capsys.readouterr().out
     stored = load_comparison(out)
-    assert {r["scenario"]["demand_scale"] for r in stored.records} == {1.1}
+    assert {r.scenario["demand_scale"] for r in stored.records} == {1.1}
     assert len(stored.records) == 20 and "20 run(s) of other configurations" in summary
 
 
@@ -139,13 +139,13 @@ def test_a_bad_run_file_is_named_and_run_again(tmp_path, capsys, content, why):
     [again] = run_specs([spec], store=store)
     err = capsys.readouterr().err
     assert path.name in err and why in err and "runs again" in err
-    assert again["tts_h"] == good["tts_h"] and store.get(spec.store_spec()) is not None  # replaced
+    assert again.tts_h == good.tts_h and store.get(spec.store_spec()) is not None  # replaced
 
 
 def test_report_names_a_run_file_gone_bad(tmp_path, capsys):
     out = tmp_path / "cmp"
     result = compare(out, scenario=SMALL, plants=["macro"], controllers=["npc", "pi"], profile=PROFILE)
-    key = result["records"][0]["key"]
+    key = result["records"][0].key
     (out / "store" / "runs" / f"{key}.json").write_bytes(b"")
     capsys.readouterr()
     assert main(["report", str(out)]) == 1
@@ -194,4 +194,4 @@ def test_report_announces_runs_whose_policy_was_replaced_in_place(tmp_path, caps
     assert main(["report", str(out)]) == 1
     captured = capsys.readouterr()
     assert "2 stale run(s) left out" in captured.out and "file_sha256.policy" in captured.err
-    assert {r["controller"] for r in load_comparison(out).records} == {"pi"}
+    assert {r.controller for r in load_comparison(out).records} == {"pi"}

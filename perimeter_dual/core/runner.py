@@ -4,46 +4,16 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from perimeter_dual.core.records import EpisodeRecord, TimeSeries
 from perimeter_dual.core.types import BatchPlant, Controller, Observation, Plant, PlantSummary
 from perimeter_dual.core.versions import versions
 
 __all__ = ["EpisodeResult", "TimeSeries", "run_batch_episodes", "run_episode"]
-
-
-@dataclass(frozen=True)
-class TimeSeries:
-    """One value per control cycle, observed at the end of the cycle (time_s is that end).
-
-    ``metering_rate_veh_h`` is the mean commanded rate per meter (NaN = no restriction).
-    ``completion_rate_veh_s`` is trips completed in the cycle divided by the cycle length.
-    """
-
-    time_s: list[float] = field(default_factory=list)
-    accumulation_veh: list[float] = field(default_factory=list)
-    inner_density_veh_km: list[float] = field(default_factory=list)
-    feeder_density_veh_km: list[float] = field(default_factory=list)
-    feeder_queue_veh: list[float] = field(default_factory=list)
-    completion_rate_veh_s: list[float] = field(default_factory=list)
-    production_veh_km_h: list[float] = field(default_factory=list)
-    metering_rate_veh_h: list[float] = field(default_factory=list)
-
-    def append(self, obs: Observation, action: np.ndarray | None, cycle_s: float) -> None:
-        self.time_s.append(float(obs.time_s))
-        self.accumulation_veh.append(float(obs.accumulation_veh))
-        self.inner_density_veh_km.append(float(obs.inner_density_veh_km))
-        self.feeder_density_veh_km.append(float(obs.feeder_density_veh_km))
-        self.feeder_queue_veh.append(obs.feeder_queue_total_veh)
-        self.completion_rate_veh_s.append(float(obs.trips_completed_veh) / cycle_s)
-        self.production_veh_km_h.append(float(obs.production_veh_km_h))
-        self.metering_rate_veh_h.append(float("nan") if action is None else float(np.mean(action)))
-
-    def to_dict(self) -> dict[str, list[float]]:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -64,34 +34,32 @@ class EpisodeResult:
     def tts_h(self) -> float:
         return self.summary.tts_h
 
-    def record(self, *, with_series: bool = False) -> dict[str, Any]:
-        """A flat JSON-ready record (the CLI's --json line)."""
+    def record(self, *, with_series: bool = False) -> EpisodeRecord:
+        """The episode's typed record (with its time series if ``with_series``)."""
         s = self.summary
-        out: dict[str, Any] = {
-            "plant": self.plant,
-            "controller": self.controller,
-            "seed": self.seed,
-            "tts_h": s.tts_h,
-            "tts_inside_h": s.tts_inside_h,
-            "tts_outside_h": s.tts_outside_h,
-            "trips_generated": s.trips_generated,
-            "trips_completed": s.trips_completed,
-            "teleports": s.teleports_total,
-            "teleports_by_kind": dict(s.teleports),
-            "simulated_s": s.simulated_s,
-            "status": str(s.status),
-            "message": s.message,
-            "clipped_actions": s.clipped_actions,
-            "max_accumulation_veh": max(self.series.accumulation_veh, default=0.0),
-            "wall_s": self.wall_s,
-            "scenario": self.scenario,
-            "controller_info": self.controller_info,
-            "plant_extra": dict(s.extra),
-            "versions": self.versions,
-        }
-        if with_series:
-            out["series"] = self.series.to_dict()
-        return out
+        return EpisodeRecord(
+            plant=self.plant,
+            controller=self.controller,
+            seed=self.seed,
+            status=s.status,
+            tts_h=s.tts_h,
+            tts_inside_h=s.tts_inside_h,
+            tts_outside_h=s.tts_outside_h,
+            trips_generated=s.trips_generated,
+            trips_completed=s.trips_completed,
+            teleports=s.teleports_total,
+            message=s.message,
+            teleports_by_kind=dict(s.teleports),
+            simulated_s=s.simulated_s,
+            clipped_actions=s.clipped_actions,
+            max_accumulation_veh=max(self.series.accumulation_veh, default=0.0),
+            wall_s=self.wall_s,
+            scenario=self.scenario,
+            controller_info=self.controller_info,
+            plant_extra=dict(s.extra),
+            versions=self.versions,
+            series=self.series if with_series else None,
+        )
 
 
 def run_episode(

@@ -9,11 +9,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json, read_json_object, run_key
 from perimeter_dual.core.types import EpisodeStatus
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.executor import print_progress, run_specs
+from perimeter_dual.experiments.executor import print_progress, run_specs, stored_record
 from perimeter_dual.experiments.factory import PLANTS, RunSpec, region_model_for
 from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_tts_per_seed
 from perimeter_dual.experiments.tables import (
@@ -199,7 +200,7 @@ def ensure_ppo_policy(
 
 
 def _plant_tables(
-    records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str], state_designs: Sequence[str]
+    records: Sequence[EpisodeRecord], plant: str, controllers: Sequence[str], state_designs: Sequence[str]
 ) -> list[tuple[str, Table, str]]:
     """(file name, table, title) of each table of ``plant``: II, I where two state designs ran, III,
     and the paired one against PI where PI ran beside another controller."""
@@ -225,7 +226,7 @@ def _write_table(folder: Path, name: str, table: Table, title: str) -> str:
     return md
 
 
-def _status_notes(records: Sequence[dict[str, Any]]) -> list[str]:
+def _status_notes(records: Sequence[EpisodeRecord]) -> list[str]:
     """One line per kind of episode that did not complete: failed (no TTS), truncated or
     stalled (TTS a lower bound, in no mean)."""
     out = []
@@ -234,11 +235,9 @@ def _status_notes(records: Sequence[dict[str, Any]]) -> list[str]:
         (EpisodeStatus.TRUNCATED, "truncated at the episode cap (TTS a lower bound, marked >=, in no mean)"),
         (EpisodeStatus.STALLED, "stalled (TTS a lower bound, marked >=, in no mean)"),
     ):
-        hit = [r for r in records if r.get("status") == status]
+        hit = [r for r in records if r.status == status]
         if hit:
-            runs = "; ".join(
-                f"{r['plant']}/{controller_label(r)}/seed {r['seed']}: {str(r.get('message', ''))[:200]}" for r in hit
-            )
+            runs = "; ".join(f"{r.plant}/{controller_label(r)}/seed {r.seed}: {r.message[:200]}" for r in hit)
             out.append(f"**{len(hit)} episode(s) {what}**: {runs}\n")
     return out
 
@@ -306,7 +305,7 @@ def compare(
     specs = list({run_key(s.to_dict()): s for s in specs}.values())
     simulated = 0
 
-    def progress(s: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+    def progress(s: RunSpec, record: EpisodeRecord, done: int, total: int) -> None:
         nonlocal simulated
         simulated += 1
         print_progress(s, record, done, total)
@@ -359,7 +358,7 @@ def _comparison_specs(
     profile: Profile,
     calibration: str | None,
     options: dict[str, dict[str, Any]],
-    ppo_options: Sequence[dict[str, Any]] = (),
+    ppo_options: Sequence[EpisodeRecord] = (),
 ) -> list[RunSpec]:
     """One run per plant, controller (and PPO policy in ``ppo_options``) and seed of the profile."""
     runs = [(c, options.get(c, {})) for c in controllers] + [("ppo", o) for o in ppo_options]
@@ -401,7 +400,7 @@ class StoredComparison:
     its layout (``write_report``'s keywords), notes on what was left out and why, and how many
     runs were left out (stale or missing)."""
 
-    records: list[dict[str, Any]]
+    records: list[EpisodeRecord]
     layout: dict[str, Any]
     notes: list[str]
     left_out: int
@@ -430,7 +429,7 @@ def load_comparison(folder: str | Path) -> StoredComparison:
             old = store.stored_spec(run["key"]) or {}
             stale.append(f"{label} ({', '.join(_changed_fields(old, spec.store_spec())) or 'inputs changed'})")
             continue
-        record = store.get(spec.store_spec())
+        record = stored_record(store, spec)
         if record is None:
             missing.append(label)
         else:
@@ -462,7 +461,7 @@ def _changed_fields(old: dict[str, Any], new: dict[str, Any], prefix: str = "") 
 
 def write_report(
     out: Path,
-    records: Sequence[dict[str, Any]],
+    records: Sequence[EpisodeRecord],
     *,
     plants: Sequence[str],
     controllers: Sequence[str],
@@ -486,12 +485,12 @@ def write_report(
     sections = [f"# perimeter-dual comparison ({profile} profile)\n"]
     written: dict[str, str] = {}
     for plant in plants:
-        if not any(r.get("plant") == plant for r in records):
+        if not any(r.plant == plant for r in records):
             continue
         for name, table, title in _plant_tables(records, plant, controllers, state_designs):
             sections.append(_write_table(tables_dir, name, table, title))
             written[name] = str(tables_dir / f"{name}.md")
-        seed = min(int(r["seed"]) for r in records if r.get("plant") == plant)
+        seed = min(r.seed for r in records if r.plant == plant)
         written[f"time_series_{plant}"] = str(
             plot_time_series(records, plant, seed, figures_dir / f"time_series_{plant}.png")
         )
@@ -506,6 +505,6 @@ def write_report(
     (out / "summary.md").write_text(summary)
     atomic_write_json(
         out / "results.json",
-        {"versions": versions(), "records": [{k: v for k, v in r.items() if k != "series"} for r in records]},
+        {"versions": versions(), "records": [r.to_json(with_series=False) for r in records]},
     )
     return {"summary": summary, "files": written, "records": list(records)}

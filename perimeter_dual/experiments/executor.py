@@ -6,11 +6,14 @@ a worker that dies is reported as a failed episode with its message, never hangs
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import Any
 
 from perimeter_dual.core.parallel import run_in_processes
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.core.types import EpisodeStatus
@@ -18,17 +21,17 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
 from perimeter_dual.experiments.tables import controller_label
 
-__all__ = ["EXECUTORS", "failed_record", "print_progress", "run_spec", "run_specs"]
+__all__ = ["EXECUTORS", "failed_record", "print_progress", "run_spec", "run_specs", "stored_record"]
 
 EXECUTORS = ("local", "ray")
 
 
-def print_progress(spec: RunSpec, record: dict[str, Any], done: int, total: int) -> None:
+def print_progress(spec: RunSpec, record: EpisodeRecord, done: int, total: int) -> None:
     """One line per finished episode on stderr."""
-    tts = record.get("tts_h", float("nan"))
+    wall = record.wall_s if math.isfinite(record.wall_s) else 0.0
     print(
         f"[{done}/{total}] {spec.plant:5s} {controller_label(record):9s} seed {spec.seed:2d}: "
-        f"TTS {tts:8.0f} h  ({record.get('status')}, {record.get('wall_s', 0.0):.1f} s)",
+        f"TTS {record.tts_h:8.0f} h  ({record.status}, {wall:.1f} s)",
         file=sys.stderr,
         flush=True,
     )
@@ -46,7 +49,7 @@ def _state_design(spec: RunSpec) -> str | None:
         return None
 
 
-def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
+def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     """Run one episode in this process and return its record.
 
     A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
@@ -60,40 +63,45 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> dict[str, Any]:
         result = run_episode(plant, controller, spec.seed)
     finally:
         plant.close()
-    record = result.record(with_series=with_series)
-    record["key"] = spec.key()
-    record["controller_options"] = dict(spec.controller_options)
-    record["calibration"] = spec.calibration
-    if spec.controller == "ppo":
-        record["state_design"] = getattr(controller, "state_design", None)
-    return record
+    design = getattr(controller, "state_design", None) if spec.controller == "ppo" else None
+    return replace(result.record(with_series=with_series), **_provenance(spec), state_design=design)
 
 
-def failed_record(spec: RunSpec, message: str) -> dict[str, Any]:
-    record: dict[str, Any] = {
-        "plant": spec.plant,
-        "controller": spec.controller,
-        "seed": spec.seed,
-        "key": spec.key(),
-        "status": str(EpisodeStatus.FAILED),
-        "message": message,
-        "tts_h": float("nan"),
-        "tts_inside_h": float("nan"),
-        "tts_outside_h": float("nan"),
-        "trips_generated": float("nan"),
-        "trips_completed": float("nan"),
-        "teleports": 0,
-        "scenario": spec.scenario,
-        "controller_options": dict(spec.controller_options),
-        "calibration": spec.calibration,
-        "versions": versions(),
-    }
-    if spec.controller == "ppo":
-        record["state_design"] = _state_design(spec)
-    return record
+def _provenance(spec: RunSpec) -> dict[str, Any]:
+    """What the experiment adds to a record: the run's key, calibration and options."""
+    return {"key": spec.key(), "calibration": spec.calibration, "controller_options": dict(spec.controller_options)}
 
 
-def _run_spec_job(spec_dict: dict[str, Any]) -> dict[str, Any]:
+def failed_record(spec: RunSpec, message: str) -> EpisodeRecord:
+    """The record of a spec whose episode raised or whose worker died."""
+    return EpisodeRecord.failed(
+        spec.plant,
+        spec.controller,
+        spec.seed,
+        message,
+        scenario=spec.scenario,
+        versions=versions(),
+        state_design=_state_design(spec),
+        **_provenance(spec),
+    )
+
+
+def stored_record(store: ResultStore, spec: RunSpec) -> EpisodeRecord | None:
+    """The stored record of ``spec`` (None: not run, or its run file unusable: said on stderr, it runs again)."""
+    doc = store.get(spec.store_spec())
+    if doc is None:
+        return None
+    try:
+        return EpisodeRecord.from_json(doc)
+    except ValueError as exc:
+        print(
+            f"perimeter-dual: stored run ignored, it runs again: {store.path_for(spec.store_spec())}: {exc}",
+            file=sys.stderr,
+        )
+        return None
+
+
+def _run_spec_job(spec_dict: dict[str, Any]) -> EpisodeRecord:
     return run_spec(RunSpec(**spec_dict))
 
 
@@ -104,10 +112,10 @@ def run_specs(
     store: ResultStore | None = None,
     in_process: bool | None = None,
     timeout_s: float | None = None,
-    on_done: Callable[[RunSpec, dict[str, Any], int, int], None] | None = None,
+    on_done: Callable[[RunSpec, EpisodeRecord, int, int], None] | None = None,
     executor: str = "local",
     address: str | None = None,
-) -> list[dict[str, Any]]:
+) -> list[EpisodeRecord]:
     """Run every spec not yet in ``store``; returns the records in the order of ``specs``.
 
     ``in_process`` (default: when every spec is macro, whose episodes take a fraction of a
@@ -124,10 +132,10 @@ def run_specs(
         raise ValueError(f"executor must be one of {EXECUTORS}; got {executor!r}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
-    results: dict[int, dict[str, Any]] = {}
+    results: dict[int, EpisodeRecord] = {}
     todo: list[int] = []
     for i, spec in enumerate(specs):
-        cached = store.get(spec.store_spec()) if store is not None else None
+        cached = stored_record(store, spec) if store is not None else None
         if cached is not None:
             results[i] = cached
         else:
@@ -141,12 +149,12 @@ def run_specs(
     if in_process is None:
         in_process = all(specs[i].plant == "macro" for i in todo)
 
-    def finish(i: int, record: dict[str, Any]) -> None:
+    def finish(i: int, record: EpisodeRecord) -> None:
         nonlocal done
         results[i] = record
         done += 1
-        if store is not None and record.get("status") != EpisodeStatus.FAILED:
-            store.put(specs[i].store_spec(), record)
+        if store is not None and record.status != EpisodeStatus.FAILED:
+            store.put(specs[i].store_spec(), record.to_json())
         if on_done is not None:
             on_done(specs[i], record, done, total)
 

@@ -4,27 +4,26 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from perimeter_dual.core.plotting import pyplot, save_figure
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.experiments.tables import controller_label
 
 __all__ = ["plot_generalisation", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
 
 
-def _series(records: Sequence[dict[str, Any]], plant: str, seed: int) -> dict[str, dict[str, np.ndarray]]:
-    """{controller: {series name: values}} of one seed; values as floats (a stored record's null,
-    strict JSON's NaN, is NaN again)."""
+def _series(records: Sequence[EpisodeRecord], plant: str, seed: int) -> dict[str, dict[str, np.ndarray]]:
+    """{controller: {series name: values}} of one seed, as float arrays."""
     return {
-        controller_label(r): {name: np.asarray(values, dtype=float) for name, values in r["series"].items()}
+        controller_label(r): {name: np.asarray(values, dtype=float) for name, values in r.series.to_dict().items()}
         for r in records
-        if r.get("plant") == plant and int(r.get("seed", -1)) == seed and "series" in r
+        if r.plant == plant and r.seed == seed and r.series is not None
     }
 
 
-def plot_time_series(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str | Path) -> Path:
+def plot_time_series(records: Sequence[EpisodeRecord], plant: str, seed: int, path: str | Path) -> Path:
     """Inner density, feeder density, completion rate and metering rate over time, per controller."""
     plt = pyplot()
     by = _series(records, plant, seed)
@@ -47,7 +46,7 @@ def plot_time_series(records: Sequence[dict[str, Any]], plant: str, seed: int, p
     return save_figure(fig, path)
 
 
-def plot_mfd(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str | Path) -> Path:
+def plot_mfd(records: Sequence[EpisodeRecord], plant: str, seed: int, path: str | Path) -> Path:
     """Production vs inner density: NPC loading/unloading coloured by time, and every controller."""
     plt = pyplot()
     by = _series(records, plant, seed)
@@ -74,19 +73,17 @@ def plot_mfd(records: Sequence[dict[str, Any]], plant: str, seed: int, path: str
 
 
 def plot_tts_per_seed(
-    records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str], path: str | Path
+    records: Sequence[EpisodeRecord], plants: Sequence[str], controllers: Sequence[str], path: str | Path
 ) -> Path:
     """Per-seed TTS scatter with a box per controller, one panel per plant."""
     plt = pyplot()
-    present = [p for p in plants if any(r.get("plant") == p for r in records)]
+    present = [p for p in plants if any(r.plant == p for r in records)]
     fig, axes = plt.subplots(1, max(len(present), 1), figsize=(5 * max(len(present), 1), 4), squeeze=False)
     for ax, plant in zip(axes[0], present):
         data, labels = [], []
         for c in controllers:
             values = [
-                r["tts_h"]
-                for r in records
-                if r.get("plant") == plant and controller_label(r) == c and r.get("status") != "failed"
+                r.tts_h for r in records if r.plant == plant and controller_label(r) == c and r.status != "failed"
             ]
             if values:
                 data.append(values)

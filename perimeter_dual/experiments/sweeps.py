@@ -12,7 +12,7 @@ from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.experiments.executor import print_progress, run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_generalisation
-from perimeter_dual.experiments.tables import is_complete, to_csv, to_markdown
+from perimeter_dual.experiments.tables import to_csv, to_markdown
 
 __all__ = ["SWEEP_PARAMETERS", "sweep"]
 
@@ -33,7 +33,7 @@ def _mean_points(records, specs, where, controllers, values):
     for c in controllers:
         for value in values:
             ran = [r for r, v, spec in zip(records, where, specs) if v == value and spec.controller == c]
-            tts = [r["tts_h"] for r in ran if is_complete(r)]
+            tts = [r.tts_h for r in ran if r.is_complete]
             counts[(c, value)] = (len(tts), len(ran))
             if tts:
                 points.setdefault(c, []).append((value, sum(tts) / len(tts)))

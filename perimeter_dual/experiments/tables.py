@@ -11,7 +11,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from perimeter_dual.core.types import EpisodeStatus
+from perimeter_dual.core.records import EpisodeRecord
 
 __all__ = [
     "STUDY_STATE_DESIGN",
@@ -22,8 +22,6 @@ __all__ = [
     "group_state_designs",
     "group_tts",
     "inside_outside_table",
-    "is_complete",
-    "is_incomplete",
     "paired_difference",
     "paired_table",
     "state_design_of",
@@ -39,63 +37,46 @@ Table = tuple[list[str], list[list[Any]]]
 STUDY_STATE_DESIGN = "6d"
 
 
-def state_design_of(record: dict[str, Any]) -> str | None:
-    """A PPO record's state design ("1d", "2d", "6d"); None for the other controllers.
-
-    From the record's ``state_design`` field, or (stores written before it existed) the
-    policy's state in ``controller_info``.
-    """
-    if record.get("controller") != "ppo":
-        return None
-    design = record.get("state_design") or (record.get("controller_info") or {}).get("state")
-    return str(design) if design else None
+def state_design_of(record: EpisodeRecord) -> str | None:
+    """A PPO record's state design ("1d", "2d", "6d"); None for the other controllers."""
+    return record.state_design if record.controller == "ppo" else None
 
 
-def controller_label(record: dict[str, Any]) -> str:
+def controller_label(record: EpisodeRecord) -> str:
     """The controller's name in the tables: its name, except a PPO policy of another state design
     than the study's 6D, which is "ppo-1d" / "ppo-2d" (so Table II's "ppo" is always the 6D policy)."""
     design = state_design_of(record)
     if design is not None and design != STUDY_STATE_DESIGN:
         return f"ppo-{design}"
-    return str(record["controller"])
+    return record.controller
 
 
-def is_complete(record: dict[str, Any]) -> bool:
-    """A record of a completed episode: the only kind whose TTS enters a mean."""
-    return record.get("status") == EpisodeStatus.COMPLETED
-
-
-def is_incomplete(record: dict[str, Any]) -> bool:
-    """A truncated or stalled episode: its TTS is a lower bound (a failed one has none)."""
-    return record.get("status") in (EpisodeStatus.TRUNCATED, EpisodeStatus.STALLED)
-
-
-def group_tts(records: Iterable[dict[str, Any]], key: str = "tts_h") -> dict[tuple[str, str], dict[int, float]]:
+def group_tts(records: Iterable[EpisodeRecord], key: str = "tts_h") -> dict[tuple[str, str], dict[int, float]]:
     """{(plant, controller label): {seed: value}} over the completed episodes (see :func:`controller_label`);
     truncated, stalled and failed ones are in :func:`group_incomplete` or nowhere."""
     out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
     for r in records:
-        if is_complete(r):
-            out[(r["plant"], controller_label(r))][int(r["seed"])] = float(r[key])
+        if r.is_complete:
+            out[(r.plant, controller_label(r))][r.seed] = float(getattr(r, key))
     return out
 
 
-def group_incomplete(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], dict[int, tuple[float, str]]]:
+def group_incomplete(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str], dict[int, tuple[float, str]]]:
     """{(plant, controller label): {seed: (TTS lower bound [h], status)}} over the truncated and stalled episodes."""
     out: dict[tuple[str, str], dict[int, tuple[float, str]]] = defaultdict(dict)
     for r in records:
-        if is_incomplete(r):
-            out[(r["plant"], controller_label(r))][int(r["seed"])] = (float(r["tts_h"]), str(r["status"]))
+        if r.is_incomplete:
+            out[(r.plant, controller_label(r))][r.seed] = (r.tts_h, str(r.status))
     return out
 
 
-def group_state_designs(records: Iterable[dict[str, Any]]) -> dict[tuple[str, str], dict[int, float]]:
+def group_state_designs(records: Iterable[EpisodeRecord]) -> dict[tuple[str, str], dict[int, float]]:
     """{(plant, state design): {seed: TTS [h]}} over the completed PPO episodes."""
     out: dict[tuple[str, str], dict[int, float]] = defaultdict(dict)
     for r in records:
         design = state_design_of(r)
-        if design is not None and is_complete(r):
-            out[(r["plant"], design)][int(r["seed"])] = float(r["tts_h"])
+        if design is not None and r.is_complete:
+            out[(r.plant, design)][r.seed] = r.tts_h
     return out
 
 
@@ -103,7 +84,7 @@ def _mean(values: Sequence[float]) -> float:
     return sum(values) / len(values) if values else math.nan
 
 
-def tts_table(records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str]) -> Table:
+def tts_table(records: Sequence[EpisodeRecord], plant: str, controllers: Sequence[str]) -> Table:
     """Table II: TTS [h] per seed and mean, with the improvement against NPC.
 
     The mean is over the completed episodes only. A truncated or stalled episode shows its TTS
@@ -147,7 +128,7 @@ def _seed_cell(
     return f"{v:.0f}"
 
 
-def state_design_table(records: Sequence[dict[str, Any]], plant: str, designs: Sequence[str]) -> Table:
+def state_design_table(records: Sequence[EpisodeRecord], plant: str, designs: Sequence[str]) -> Table:
     """Table I: the PPO state designs on ``plant``: TTS [h] per seed, mean, standard deviation
     (sample, over the seeds) and the improvement of the mean against NPC's mean on the same seeds [%].
 
@@ -175,7 +156,7 @@ def state_design_table(records: Sequence[dict[str, Any]], plant: str, designs: S
     return header, rows
 
 
-def inside_outside_table(records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str]) -> Table:
+def inside_outside_table(records: Sequence[EpisodeRecord], plant: str, controllers: Sequence[str]) -> Table:
     """Table III: mean TTS inside, outside and total [h] per controller."""
     inside, outside, total = (group_tts(records, k) for k in ("tts_inside_h", "tts_outside_h", "tts_h"))
     header = ["controller", "TTS inside [h]", "TTS outside [h]", "TTS [h]"]
@@ -246,7 +227,7 @@ def paired_difference(a: dict[int, float], b: dict[int, float]) -> PairedDiffere
 
 
 def paired_table(
-    records: Sequence[dict[str, Any]], plant: str, controllers: Sequence[str], reference: str = "pi"
+    records: Sequence[EpisodeRecord], plant: str, controllers: Sequence[str], reference: str = "pi"
 ) -> Table:
     """Each controller against ``reference`` on the seeds both completed (paired by seed, so the
     seed's demand draw cancels): mean TTS difference [h] and [%] of the reference's mean, the
@@ -273,7 +254,7 @@ def paired_table(
     return header, rows
 
 
-def fidelity_table(records: Sequence[dict[str, Any]], plants: Sequence[str], controllers: Sequence[str]) -> Table:
+def fidelity_table(records: Sequence[EpisodeRecord], plants: Sequence[str], controllers: Sequence[str]) -> Table:
     """Macro vs micro: mean TTS per controller and plant, each plant's ranking, and agreement."""
     by = group_tts(records)
     present = [p for p in plants if any((p, c) in by for c in controllers)]
