@@ -17,7 +17,16 @@ from typing import Any
 from calibration.builders import Builders
 from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs, run_loading
 from macro.calibration_file import load_region_model, read_calibration, resolve_calibration
+from perimeter_dual.core.fidelity import (
+    TrajectoryGap,
+    gap_cells,
+    gap_header,
+    mean_gap,
+    plot_trajectory_overlay,
+    trajectory_gap,
+)
 from perimeter_dual.core.plotting import pyplot, save_figure
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = ["plot_validation", "validate", "validation_markdown"]
@@ -60,6 +69,7 @@ def validate(
     for job, record in sumo:
         macro = loading_episode({**job, "mode": "macro", "plant_calibration": calibration}, builders)
         pairs.append((job, record, macro))
+        gap = trajectory_gap(EpisodeRecord.from_json(record), EpisodeRecord.from_json(macro))
         rows.append(
             {
                 "controller": job["controller"],
@@ -68,6 +78,7 @@ def validate(
                 "macro_tts_h": macro["tts_h"],
                 "relative_error": macro["tts_h"] / record["tts_h"] - 1.0,
                 "reference_status": record["status"],
+                "trajectory": gap.to_dict(),
             }
         )
     per_controller = {
@@ -84,8 +95,10 @@ def validate(
     figure = None
     if figures_dir is not None:
         figure = str(plot_validation(pairs, list(controllers), mode, Path(figures_dir) / "validation_accumulation.png"))
+        _plot_trajectories(pairs, controllers, mode, Path(figures_dir))
     return {
         "figure": figure,
+        "trajectory": _mean_trajectory(rows, controllers),
         "mode": mode,
         "rows": rows,
         "mean_abs_relative_error": per_controller,
@@ -93,6 +106,21 @@ def validate(
         "critical_accumulation_veh": fit.get("critical_accumulation_veh"),
         "peak_production_accumulation_veh": fit.get("peak_production_accumulation_veh"),
     }
+
+
+def _mean_trajectory(rows: Sequence[dict[str, Any]], controllers: Sequence[str]) -> dict[str, dict[str, float]]:
+    """Per controller, the trajectory gap's mean over the held-out seeds (see :func:`mean_gap`)."""
+    return {c: mean_gap([TrajectoryGap(**r["trajectory"]) for r in rows if r["controller"] == c]) for c in controllers}
+
+
+def _plot_trajectories(pairs, controllers: Sequence[str], mode: str, folder: Path) -> None:
+    """``validation_trajectory_<controller>.png``: the overlay of both plants under each controller."""
+    for c in controllers:
+        episodes = [
+            (EpisodeRecord.from_json(r), EpisodeRecord.from_json(m)) for job, r, m in pairs if job["controller"] == c
+        ]
+        title = f"{c}: {mode} (solid) and the calibrated macro model (dashed), held-out seeds"
+        plot_trajectory_overlay(episodes, title, folder / f"validation_trajectory_{c}.png", (mode, "calibrated macro"))
 
 
 def plot_validation(
@@ -137,9 +165,17 @@ def validation_markdown(result: dict[str, Any]) -> str:
         sumo = statistics.mean(r["reference_tts_h"] for r in rows)
         macro = statistics.mean(r["macro_tts_h"] for r in rows)
         lines.append(f"| {c} | mean TTS | {sumo:.0f} | {macro:.0f} | {100 * e:+.1f}% |")
-    lines.append("")
+    lines += ["", *_trajectory_markdown(result, mode), ""]
     lines.append(
         f"critical accumulation of the calibration: {result['critical_accumulation_veh']:.0f} veh; "
         f"{mode} production peaks at {result['peak_production_accumulation_veh']:.0f} veh"
     )
     return "\n".join(lines) + "\n"
+
+
+def _trajectory_markdown(result: dict[str, Any], mode: str) -> list[str]:
+    """The trajectory-fidelity table of a validation: per controller, the mean over the held-out seeds."""
+    header = ["controller", *gap_header(mode, "calibrated macro")]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += [f"| {c} | " + " | ".join(gap_cells(m)) + " |" for c, m in result.get("trajectory", {}).items()]
+    return lines

@@ -47,7 +47,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     calibrated = run_episode(MacroPlant(s, model), NoControl(), 3).tts_h
     assert calibrated == pytest.approx(original, rel=0.15)
     # validation across fidelity on the held-out seed (here the "SUMO" side is the original macro plant)
-    from calibration.validate import validate
+    from calibration.validate import validate, validation_markdown
 
     validation = validate(
         s,
@@ -60,6 +60,13 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     )
     assert (tmp_path / "validation_accumulation.png").stat().st_size > 0
     assert all(e < 0.10 for e in validation["mean_abs_relative_error"].values()), validation
+    # and its trajectories: the calibrated model follows the original's accumulation, cycle by cycle
+    trajectory = validation["trajectory"]
+    assert set(trajectory) == {"npc", "pi"}
+    for c, gap in trajectory.items():
+        assert gap["accumulation_rmse_veh"] < 0.1 * gap["peak_accumulation_veh_reference"], (c, gap)
+        assert (tmp_path / f"validation_trajectory_{c}.png").stat().st_size > 0
+    assert "peak inner backlog" in validation_markdown(validation)
     # the cache holds every run: a rerun simulates nothing
     doc = json.loads((tmp_path / "cal.json").read_text())
     assert len(doc["fit"]["loading_runs"]) == len(loading_jobs(s, plan)) + len(plan.seeds)  # + the PI runs

@@ -27,6 +27,9 @@ class TimeSeries:
 
     ``metering_rate_veh_h`` is the mean commanded rate per meter (NaN = no restriction).
     ``completion_rate_veh_s`` is trips completed in the cycle divided by the cycle length.
+    ``feeder_queue_veh``: the vehicles waiting at all meters together; ``inner_backlog_veh``: the
+    inner-origin trips waiting to be inserted (:attr:`Observation.inner_backlog_veh`; empty in
+    records stored before it was kept).
     """
 
     time_s: list[float] = field(default_factory=list)
@@ -37,6 +40,7 @@ class TimeSeries:
     completion_rate_veh_s: list[float] = field(default_factory=list)
     production_veh_km_h: list[float] = field(default_factory=list)
     metering_rate_veh_h: list[float] = field(default_factory=list)
+    inner_backlog_veh: list[float] = field(default_factory=list)
 
     def append(self, obs: Observation, action: np.ndarray | None, cycle_s: float) -> None:
         self.time_s.append(float(obs.time_s))
@@ -47,6 +51,7 @@ class TimeSeries:
         self.completion_rate_veh_s.append(float(obs.trips_completed_veh) / cycle_s)
         self.production_veh_km_h.append(float(obs.production_veh_km_h))
         self.metering_rate_veh_h.append(float("nan") if action is None else float(np.mean(action)))
+        self.inner_backlog_veh.append(float(obs.inner_backlog_veh))
 
     def to_dict(self) -> dict[str, list[float]]:
         return asdict(self)

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from perimeter_dual.core.fidelity import plot_trajectory_overlay
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json, read_json_object, run_key
@@ -28,6 +29,8 @@ from perimeter_dual.experiments.tables import (
     state_design_table,
     to_csv,
     to_markdown,
+    trajectory_pairs,
+    trajectory_table,
     tts_table,
 )
 
@@ -447,6 +450,30 @@ def load_comparison(folder: str | Path) -> StoredComparison:
     return StoredComparison(records, layout, notes, left_out=len(stale) + len(missing))
 
 
+def _write_trajectory_fidelity(
+    out: Path, records: Sequence[EpisodeRecord], controllers: Sequence[str], reference: str, written: dict[str, str]
+) -> list[str]:
+    """The trajectory-fidelity table of macro against ``reference`` (micro or meso) and one overlay
+    figure per controller that ran on both; nothing where no controller did."""
+    pairs = trajectory_pairs(records, reference, "macro")
+    if not any(pairs.get(c) for c in controllers):
+        return []
+    name = f"trajectory_{reference}_macro"
+    table = trajectory_table(records, controllers, reference=reference, model="macro")
+    title = (
+        f"Trajectory fidelity: the macro model against {reference} under each controller, same trips "
+        "(mean over the seeds both completed)"
+    )
+    md = _write_table(out / "tables", name, table, title)
+    written[name] = str(out / "tables" / f"{name}.md")
+    for c in controllers:
+        if pairs.get(c):
+            path = out / "figures" / f"trajectory_{reference}_macro_{c}.png"
+            title = f"{c}: {reference} (solid) and macro (dashed), same trips"
+            written[path.stem] = str(plot_trajectory_overlay(pairs[c], title, path, (reference, "macro")))
+    return [md]
+
+
 def _changed_fields(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
     """The dotted names of the fields in which two store specs differ (e.g. "file_sha256.policy")."""
     out = []
@@ -498,6 +525,8 @@ def write_report(
     fid = fidelity_table(records, plants, controllers)
     title = "Macro vs micro: mean TTS [h] and ranking of controllers"
     sections.append(_write_table(tables_dir, "fidelity", fid, title))
+    for reference in (p for p in plants if p != "macro" and "macro" in plants):
+        sections += _write_trajectory_fidelity(out, records, controllers, reference, written)
     written["tts_per_seed"] = str(plot_tts_per_seed(records, plants, controllers, figures_dir / "tts_per_seed.png"))
     sections += _status_notes(records)
     sections += [f"{note}\n" for note in notes]

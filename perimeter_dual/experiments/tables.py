@@ -11,6 +11,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from perimeter_dual.core.fidelity import gap_cells, gap_header, mean_gap, trajectory_gap
 from perimeter_dual.core.records import EpisodeRecord
 
 __all__ = [
@@ -28,6 +29,8 @@ __all__ = [
     "state_design_table",
     "to_csv",
     "to_markdown",
+    "trajectory_pairs",
+    "trajectory_table",
     "tts_table",
 ]
 
@@ -279,6 +282,35 @@ def fidelity_table(records: Sequence[EpisodeRecord], plants: Sequence[str], cont
         agree = len({tuple(o) for o in orders.values()}) == 1
         rows.append(["ranking agrees", *[""] * len(present), *[("yes" if agree else "no")] * len(present)])
     return header, rows
+
+
+def trajectory_pairs(
+    records: Sequence[EpisodeRecord], reference: str, model: str
+) -> dict[str, list[tuple[EpisodeRecord, EpisodeRecord]]]:
+    """{controller label: [(reference record, model record)]}: the completed episodes with series of
+    the same controller and seed on both plants, in seed order."""
+    by = {(r.plant, controller_label(r), r.seed): r for r in records if r.is_complete and r.series is not None}
+    out: dict[str, list[tuple[EpisodeRecord, EpisodeRecord]]] = defaultdict(list)
+    for (plant, label, seed), r in sorted(by.items(), key=lambda kv: (kv[0][1], kv[0][2])):
+        if plant == reference and (model, label, seed) in by:
+            out[label].append((r, by[(model, label, seed)]))
+    return out
+
+
+def trajectory_table(
+    records: Sequence[EpisodeRecord], controllers: Sequence[str], reference: str = "micro", model: str = "macro"
+) -> Table:
+    """Trajectory fidelity of ``model`` against ``reference`` per controller, the mean over the seeds
+    both completed (see :func:`perimeter_dual.core.fidelity.trajectory_gap`): accumulation RMSE and
+    peaks, the peak total meter queue, the peak inner insertion backlog, the completion-rate RMSE,
+    and TTS inside and outside. Pairs read "reference / model"."""
+    pairs = trajectory_pairs(records, reference, model)
+    rows = [
+        [c, str(len(pairs[c])), *gap_cells(mean_gap([trajectory_gap(a, b) for a, b in pairs[c]]))]
+        for c in controllers
+        if pairs.get(c)
+    ]
+    return ["controller", "seeds", *gap_header(reference, model)], rows
 
 
 def to_markdown(table: Table, title: str | None = None) -> str:
