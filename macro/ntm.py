@@ -25,13 +25,23 @@ departDelay outside).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
+
+import numpy as np
 
 from macro.mfd import GEROLIMINIS_2013, MFD, CubicMFD, mfd_from_dict
 from macro.ops import NUMPY_OPS, ArrayOps
 
-__all__ = ["NTMStep", "RegionModel", "default_region_model", "ntm_substep"]
+__all__ = [
+    "NTMStep",
+    "RegionModel",
+    "StackedRegionModel",
+    "default_region_model",
+    "ntm_substep",
+    "receiving_fraction",
+]
 
 
 @dataclass(frozen=True)
@@ -82,8 +92,7 @@ class RegionModel:
 
     def receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
         """f(N): the fraction of each entry's capacity the region accepts at accumulation N."""
-        span = self.jam_accumulation_veh - self.receiving_onset_veh
-        return ops.minimum(ops.maximum((self.jam_accumulation_veh - accumulation_veh) / span, 0.0), 1.0)
+        return receiving_fraction(self.jam_accumulation_veh, self.receiving_onset_veh, accumulation_veh, ops)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -121,6 +130,55 @@ class RegionModel:
         return replace(self, mfd=mfd)
 
 
+def receiving_fraction(jam_veh: Any, onset_veh: Any, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+    """f(N) = clip((N_jam - N) / (N_jam - N_onset), 0, 1): full receiving capacity until the onset,
+    none at jam accumulation (parameters may be per-episode arrays)."""
+    return ops.minimum(ops.maximum((jam_veh - accumulation_veh) / (jam_veh - onset_veh), 0.0), 1.0)
+
+
+class StackedRegionModel:
+    """One region model per episode of a batch, for :func:`ntm_substep` on the whole batch at once.
+
+    The numeric parameters are arrays with one value per episode (B,). G(N) of every member is
+    tabulated on a grid of ``grid_step_veh`` up to 1.5 x the largest jam accumulation (held at
+    the last value beyond) and interpolated linearly, so one numpy evaluation serves members of
+    any MFD form. Accumulations must have the batch's shape (B,). Numpy only (the MPC optimises
+    one model).
+    """
+
+    def __init__(self, models: Sequence[RegionModel], grid_step_veh: float = 1.0):
+        if not models:
+            raise ValueError("StackedRegionModel needs at least one region model")
+        self.members = tuple(models)
+        for name in _STACKED:
+            setattr(self, name, np.array([getattr(m, name) for m in self.members], dtype=float))
+        self.grid_step_veh = float(grid_step_veh)
+        grid = np.arange(0.0, 1.5 * float(np.max(self.jam_accumulation_veh)) + 2 * grid_step_veh, grid_step_veh)
+        self._table = np.stack([np.asarray(m.trip_completion_veh_h(grid), dtype=float) for m in self.members])
+        self._rows = np.arange(len(self.members))
+
+    def receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        return receiving_fraction(self.jam_accumulation_veh, self.receiving_onset_veh, accumulation_veh, ops)
+
+    def trip_completion_veh_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        """G(N) of each episode's own member [veh/h], shape (B,)."""
+        last = self._table.shape[1] - 1
+        x = np.clip(np.asarray(accumulation_veh, dtype=float) / self.grid_step_veh, 0.0, last - 1e-9)
+        i = x.astype(int)
+        low = self._table[self._rows, i]
+        return low + (x - i) * (self._table[self._rows, i + 1] - low)
+
+
+#: The parameters a stacked model holds per episode.
+_STACKED = (
+    "trip_length_km",
+    "jam_accumulation_veh",
+    "receiving_onset_veh",
+    "entry_capacity_veh_h",
+    "inner_entry_capacity_veh_h",
+)
+
+
 @dataclass(frozen=True)
 class NTMStep:
     """The result of one sub-step; every count is in vehicles over the sub-step."""
@@ -143,7 +201,7 @@ def ntm_substep(
     exogenous_arrivals_veh: Any,
     meter_rate_veh_h: Any,
     dt_s: float,
-    model: RegionModel,
+    model: RegionModel | StackedRegionModel,
     ops: ArrayOps = NUMPY_OPS,
     completion_factor: Any = 1.0,
 ) -> NTMStep:
@@ -152,7 +210,8 @@ def ntm_substep(
     Shapes with numpy: accumulation, inner backlog and endogenous arrivals (...,); queues,
     exogenous arrivals and meter rates (..., n_feeders). ``meter_rate_veh_h`` is the effective
     rate of each meter (the caller passes the entry capacity for an unmetered feeder).
-    ``completion_factor`` multiplies G(N) (MFD scatter; 1 = the deterministic MFD).
+    ``completion_factor`` multiplies G(N) (MFD scatter; 1 = the deterministic MFD). ``model``:
+    one region model, or a :class:`StackedRegionModel` of one per episode (numpy).
     """
     dt_h = dt_s / 3600.0
     n = accumulation_veh

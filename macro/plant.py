@@ -8,16 +8,17 @@ Plant protocol.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from macro.ntm import RegionModel, default_region_model, ntm_substep
+from macro.ntm import RegionModel, StackedRegionModel, default_region_model, ntm_substep
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile, replication_rng, sample_trips
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import EpisodeStatus, Observation, PlantSummary, validate_action
 
-__all__ = ["MODEL_VERSION", "BatchMacroPlant", "MacroOptions", "MacroPlant"]
+__all__ = ["MODEL_VERSION", "BatchMacroPlant", "EpisodeVariant", "MacroOptions", "MacroPlant"]
 
 #: The macro plant's model version: bump it with any change to its dynamics (the NTM, the
 #: demand binning, the accounting). Stored runs are keyed by it, so a bump reruns macro runs.
@@ -53,11 +54,31 @@ class MacroOptions:
             raise ValueError(f"MacroOptions.scatter_sigma must be in [0, 2); got {self.scatter_sigma!r}")
 
 
+@dataclass(frozen=True)
+class EpisodeVariant:
+    """What one episode of a batch draws instead of the plant's own: a region model (an
+    ensemble member) and the demand's scale and peakedness. None keeps the plant's value."""
+
+    model: RegionModel | None = None
+    demand_scale: float | None = None
+    peakedness: float | None = None
+
+    def scenario_for(self, scenario: Scenario) -> Scenario:
+        """The episode's scenario: ``scenario`` with this variant's demand (validated by Scenario)."""
+        changes = {
+            k: v for k, v in (("demand_scale", self.demand_scale), ("peakedness", self.peakedness)) if v is not None
+        }
+        return scenario.replace(**changes) if changes else scenario
+
+
 class BatchMacroPlant:
     """B independent macro episodes stepped together.
 
     Arrays have a leading batch axis: accumulation (B,), feeder queues (B, M). ``model``: as
-    :class:`MacroPlant`'s (None: the placeholder).
+    :class:`MacroPlant`'s (None: the placeholder). ``reset(seeds, variants)`` may give each
+    episode its own region model and demand (:class:`EpisodeVariant`, e.g. to train across a
+    calibration's ensemble); the batch is still one numpy evaluation per sub-step
+    (:class:`macro.ntm.StackedRegionModel`).
     """
 
     fidelity = "macro"
@@ -77,27 +98,18 @@ class BatchMacroPlant:
         self._seeds: np.ndarray | None = None
 
     # -- episode ----------------------------------------------------------------------------
-    def reset(self, seeds: np.ndarray | list[int]) -> Observation:
+    def reset(self, seeds: np.ndarray | list[int], variants: Sequence[EpisodeVariant] | None = None) -> Observation:
+        """Start one episode per replication seed; ``variants`` (one per seed): each episode's own
+        region model and demand (None: the plant's for every episode)."""
         seeds = np.asarray(seeds)
         if seeds.ndim != 1 or seeds.size == 0:
             raise ValueError(f"seeds must be a non-empty 1-D list of integers; got shape {seeds.shape}")
         s, b, m = self.scenario, seeds.size, self.scenario.n_feeders
+        self._set_variants(variants, b)
         # Arrivals are binned per control cycle and spread evenly over its sub-steps, and only
         # over the cycles that have demand (memory stays small for large batches).
         self.n_demand_cycles = min(s.n_control_cycles, int(np.ceil(s.demand_duration_s / s.control_cycle_s - 1e-9)))
-        cycle_s = s.control_cycle_s
-        # cycle-major, so each cycle's slice is contiguous (same sums for any batch size)
-        self._endo = np.zeros((self.n_demand_cycles, b))
-        self._exo = np.zeros((self.n_demand_cycles, b, m))
-        if self.options.demand == "trips":
-            for i, seed in enumerate(seeds.tolist()):
-                trips = sample_trips(s, int(seed), sort=False)
-                self._endo[:, i], self._exo[:, i] = trips.counts_per_bin(cycle_s, self.n_demand_cycles, m)
-        else:
-            t = np.arange(self.n_demand_cycles) * cycle_s
-            expected = self.profile.cumulative(t + cycle_s) - self.profile.cumulative(t)
-            self._endo[:] = expected[:, OD_CLASSES.index("22"), None]
-            self._exo[:] = (expected[:, OD_CLASSES.index("12")] / m)[:, None, None]  # split evenly over the feeders
+        self._bin_demand(seeds)
         self._endo /= self.substeps_per_cycle
         self._exo /= self.substeps_per_cycle
         if self.options.scatter_sigma > 0:
@@ -125,6 +137,33 @@ class BatchMacroPlant:
         self.clipped_actions = np.zeros(b, dtype=int)
         return self._observe(np.zeros(b), np.zeros(b))
 
+    def _set_variants(self, variants: Sequence[EpisodeVariant] | None, b: int) -> None:
+        """The episodes' scenarios and the region model the NTM steps (the plant's own, or one per episode)."""
+        if variants is not None and len(variants) != b:
+            raise ValueError(f"variants: need one per seed ({b}); got {len(variants)}")
+        variants = list(variants) if variants is not None else [EpisodeVariant()] * b
+        self._scenarios = [v.scenario_for(self.scenario) for v in variants]
+        self._profiles = {sc: DemandProfile(sc) for sc in dict.fromkeys(self._scenarios)}
+        models = [v.model if v.model is not None else self.model for v in variants]
+        self._step_model = self.model if all(mod is self.model for mod in models) else StackedRegionModel(models)
+
+    def _bin_demand(self, seeds: np.ndarray) -> None:
+        """Each episode's arrivals per control cycle (its own scenario's trips, or expected rates)."""
+        b, m, cycle_s = seeds.size, self.scenario.n_feeders, self.scenario.control_cycle_s
+        # cycle-major, so each cycle's slice is contiguous (same sums for any batch size)
+        self._endo = np.zeros((self.n_demand_cycles, b))
+        self._exo = np.zeros((self.n_demand_cycles, b, m))
+        t = np.arange(self.n_demand_cycles) * cycle_s
+        for i, (seed, scenario) in enumerate(zip(seeds.tolist(), self._scenarios)):
+            if self.options.demand == "trips":
+                trips = sample_trips(scenario, int(seed), sort=False)
+                self._endo[:, i], self._exo[:, i] = trips.counts_per_bin(cycle_s, self.n_demand_cycles, m)
+            else:
+                profile = self._profiles[scenario]
+                expected = profile.cumulative(t + cycle_s) - profile.cumulative(t)
+                self._endo[:, i] = expected[:, OD_CLASSES.index("22")]
+                self._exo[:, i] = (expected[:, OD_CLASSES.index("12")] / m)[:, None]  # split evenly over the feeders
+
     @property
     def batch_size(self) -> int:
         if self._seeds is None:
@@ -150,8 +189,12 @@ class BatchMacroPlant:
         if self.truncated:
             raise RuntimeError(f"the episode reached its cap ({self.scenario.episode_cap_s} s); reset() first")
         s, b = self.scenario, self.batch_size
+        model = self._step_model
+        entry_capacity = np.broadcast_to(
+            np.asarray(model.entry_capacity_veh_h, dtype=float)[..., None], (b, s.n_feeders)
+        )
         if metering_rate_veh_h is None:
-            effective = np.full((b, s.n_feeders), self.model.entry_capacity_veh_h)
+            effective = entry_capacity.copy()
         else:
             rate, _ = validate_action(metering_rate_veh_h, s)
             if rate.ndim > 2 or (rate.ndim == 2 and rate.shape[0] not in (1, b)):
@@ -163,7 +206,7 @@ class BatchMacroPlant:
             self.clipped_actions += np.count_nonzero(
                 (raw < s.min_rate_veh_h - 1e-9) | (raw > s.max_rate_veh_h + 1e-9), axis=1
             )
-            effective = np.minimum(rate, self.model.entry_capacity_veh_h)
+            effective = np.minimum(rate, entry_capacity)
         factor = 1.0 if self._scatter is None else self._scatter[:, self.cycle]
         dt = self.options.substep_s
         completed_cycle = np.zeros(b)
@@ -184,7 +227,7 @@ class BatchMacroPlant:
                 exo,
                 effective,
                 dt,
-                self.model,
+                model,
                 completion_factor=factor,
             )
             self.accumulation = np.where(active, np.maximum(out.accumulation_veh, 0.0), self.accumulation)
@@ -194,7 +237,7 @@ class BatchMacroPlant:
             self.completed += out.completed_veh
             completed_cycle += out.completed_veh
             # G(N) from the transition itself: the MFD is evaluated once per sub-step
-            production_cycle += out.trip_completion_veh_h * self.model.trip_length_km
+            production_cycle += out.trip_completion_veh_h * model.trip_length_km
             self.tts_inside_h += np.where(active, out.vehicle_hours_inside, 0.0)
             self.tts_outside_h += np.where(active, out.vehicle_hours_outside, 0.0)
         self.cycle += 1
@@ -215,12 +258,20 @@ class BatchMacroPlant:
             feeder_queue_veh=self.queue.copy(),
             trips_completed_veh=completed_cycle,
             production_veh_km_h=production,
-            future_demand_veh=np.broadcast_to(self.profile.future_demand(self.time_s), (b, 4)).copy(),
+            future_demand_veh=self._future_demand(b),
             trips_generated_veh=self.generated.copy(),
             trips_finished_veh=self.completed.copy(),
             done=self.finished.copy(),
             truncated=~self.finished & self.truncated,
         )
+
+    def _future_demand(self, b: int) -> np.ndarray:
+        """n_ij over the next cycle, (B, 4): each episode's own demand profile."""
+        if len(self._profiles) == 1:
+            [profile] = self._profiles.values()
+            return np.broadcast_to(profile.future_demand(self.time_s), (b, 4)).copy()
+        by = {sc: p.future_demand(self.time_s) for sc, p in self._profiles.items()}
+        return np.stack([by[sc] for sc in self._scenarios])
 
     def summaries(self) -> list[PlantSummary]:
         """One summary per episode of the batch."""
