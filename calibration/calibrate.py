@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.builders import Builders
+from calibration.ensemble import EnsembleMember, fit_ensemble, heldout_tts_errors
 from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
-from calibration.receiving import fit_receiving_by_simulation
+from calibration.receiving import ReceivingFit, fit_receiving_by_simulation
 from macro.calibration_file import write_calibration
 from macro.mfd import mfd_from_dict
 from macro.ntm import RegionModel, default_region_model
@@ -20,7 +23,14 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 
-__all__ = ["build_region_model", "calibrate", "check_calibratable", "fit_markdown", "plot_calibration"]
+__all__ = [
+    "build_region_model",
+    "calibrate",
+    "check_calibratable",
+    "ensemble_markdown",
+    "fit_markdown",
+    "plot_calibration",
+]
 
 
 def build_region_model(best: FitResult, samples: MFDSamples, provenance: str) -> RegionModel:
@@ -52,6 +62,7 @@ def calibrate(
     timeout_s: float | None = None,
     figures_dir: str | Path | None = None,
     receiving_evaluations: int = 300,
+    ensemble_members: int = 8,
 ) -> dict[str, Any]:
     """Run (or reuse) the loading runs, fit, choose, and write the calibration file ``out``.
 
@@ -62,38 +73,78 @@ def calibrate(
 
     ``builders``: the composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`),
     which build every plant and controller of the loading runs and the replays.
+    Stage 3: ``ensemble_members`` bootstrap refits (:func:`calibration.ensemble.fit_ensemble`,
+    each with a third of ``receiving_evaluations``), stored with the point model; every model's
+    held-out TTS errors on the held-out seeds' loading runs are in ``fit["heldout_tts_error"]``.
     """
     check_calibratable(plan)
-    runs = run_loading(scenario, plan, builders=builders, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
+    loading = partial(
+        run_loading, scenario, builders=builders, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s
+    )
+    runs = loading(plan)
     samples = samples_from_runs(runs, scenario.control_cycle_s)
     heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
     results = fit_all(samples, heldout)
     best = choose_model(results)
     train = samples.select(~np.isin(samples.group, heldout))
-    pi_runs = run_loading(
-        scenario,
-        None,
-        jobs=pi_loading_jobs(scenario, plan, best.critical_accumulation_veh),
-        builders=builders,
-        cache_dir=cache_dir,
-        workers=workers,
-        timeout_s=timeout_s,
-    )
+    all_runs = [*runs, *loading(None, jobs=pi_loading_jobs(scenario, plan, best.critical_accumulation_veh))]
     fit_seeds = [s for s in plan.seeds if s not in plan.heldout_seeds]
     shape = build_region_model(best, train, provenance="")
     receiving = fit_receiving_by_simulation(
-        shape, [*runs, *pi_runs], fit_seeds, builders=builders, max_evaluations=receiving_evaluations
+        shape, all_runs, fit_seeds, builders=builders, max_evaluations=receiving_evaluations
     )
-    model = replace(
-        receiving.model,
-        provenance=(
-            f"calibrated from {len(runs) + len(pi_runs)} {plan.mode} loading runs (scales {list(plan.scales)}, "
-            f"seeds {list(plan.seeds)}, held out {list(plan.heldout_seeds)}); MFD form chosen by held-out RMSE, "
-            f"receiving capacity and MFD level by macro replay of the fitting seeds"
-        ),
+    model = replace(receiving.model, provenance=_provenance(plan, len(all_runs)))
+    fit = _fit_record(plan, results, best, model, receiving, samples, train, all_runs)
+    fit["heldout_tts_error"] = heldout_tts_errors(model, all_runs, plan.heldout_seeds, builders)
+    ensemble = fit_ensemble(
+        scenario,
+        best.form,
+        samples,
+        all_runs,
+        fit_seeds,
+        plan.heldout_seeds,
+        members=ensemble_members,
+        builders=builders,
+        receiving_evaluations=max(1, receiving_evaluations // 3),
     )
-    peak_production = _peak_production_accumulation(samples)
-    fit = {
+    path = write_calibration(
+        out, scenario, model, fit=fit, versions=versions(), ensemble=[m.to_dict() for m in ensemble]
+    )
+    figure = None
+    if figures_dir is not None:
+        figure = plot_calibration(
+            samples, results, best, Path(figures_dir) / "calibration_mfd.png", hysteresis=fit["hysteresis"]
+        )
+    return {
+        "path": str(path),
+        "model": model,
+        "fit": fit,
+        "ensemble": ensemble,
+        "figure": None if figure is None else str(figure),
+    }
+
+
+def _provenance(plan: LoadingPlan, n_runs: int) -> str:
+    return (
+        f"calibrated from {n_runs} {plan.mode} loading runs (scales {list(plan.scales)}, "
+        f"seeds {list(plan.seeds)}, held out {list(plan.heldout_seeds)}); MFD form chosen by held-out RMSE, "
+        f"receiving capacity and MFD level by macro replay of the fitting seeds"
+    )
+
+
+def _fit_record(
+    plan: LoadingPlan,
+    results: list[FitResult],
+    best: FitResult,
+    model: RegionModel,
+    receiving: ReceivingFit,
+    samples: MFDSamples,
+    train: MFDSamples,
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
+) -> dict[str, Any]:
+    """What the calibration file keeps of the fit: every form, the chosen one, the receiving fit,
+    the samples' own peak, scatter and hysteresis, the plan and every loading run's outcome."""
+    return {
         "chosen_form": best.form,
         "forms": [r.to_dict() for r in results],
         "critical_accumulation_veh": best.critical_accumulation_veh,
@@ -101,23 +152,16 @@ def calibrate(
         "sample_fit_capacity_veh_h": best.capacity_veh_h,
         "trip_length_km": model.trip_length_km,
         "receiving": receiving.to_dict(),
-        "peak_production_accumulation_veh": peak_production,
+        "peak_production_accumulation_veh": _peak_production_accumulation(samples),
         "scatter_sigma": _scatter_sigma(best, train),
         "hysteresis": _hysteresis(best, samples),
         "plan": asdict(plan),
         "n_samples": int(samples.accumulation_veh.size),
         "loading_runs": [
             {"job": job, "tts_h": rec["tts_h"], "status": rec["status"], "teleports": rec["teleports"]}
-            for job, rec in [*runs, *pi_runs]
+            for job, rec in runs
         ],
     }
-    path = write_calibration(out, scenario, model, fit=fit, versions=versions())
-    figure = None
-    if figures_dir is not None:
-        figure = plot_calibration(
-            samples, results, best, Path(figures_dir) / "calibration_mfd.png", hysteresis=fit["hysteresis"]
-        )
-    return {"path": str(path), "model": model, "fit": fit, "figure": None if figure is None else str(figure)}
 
 
 def _peak_production_accumulation(samples: MFDSamples, bins: int = 30) -> float:
@@ -215,4 +259,28 @@ def fit_markdown(fit: dict[str, Any], mode: str) -> str:
         f"{mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
         f"trip length {fit['trip_length_km']:.3f} km"
     )
+    return "\n".join(lines)
+
+
+def ensemble_markdown(model: RegionModel, point_error: dict[str, float], ensemble: Sequence[EnsembleMember]) -> str:
+    """The point model and every ensemble member: critical accumulation, capacity, held-out TTS errors."""
+    kinds = list(point_error)
+    lines = [
+        "| model | drawn seeds | N_crit [veh] | capacity [veh/h] | " + " | ".join(kinds) + " |",
+        "|" + "---|" * (4 + len(kinds)),
+    ]
+
+    def row(name: str, seeds: str, model: RegionModel, errors: dict[str, float]) -> str:
+        cells = [f"{100 * errors[k]:+.1f}%" if k in errors else "-" for k in kinds]
+        mfd = model.mfd
+        return (
+            f"| {name} | {seeds} | {mfd.critical_accumulation_veh:.0f} | {mfd.capacity_veh_h:.0f} | "
+            + " | ".join(cells)
+            + " |"
+        )
+
+    lines.append(row("point model", "all fitting seeds", model, point_error))
+    lines += [
+        row(f"member {k}", " ".join(map(str, m.drawn_seeds)), m.model, m.heldout_error) for k, m in enumerate(ensemble)
+    ]
     return "\n".join(lines)

@@ -31,6 +31,7 @@ __all__ = [
     "RECEIVING_BOUNDS",
     "ReceivingFit",
     "fit_receiving_by_simulation",
+    "group_runs",
     "simulate_loading_tts",
 ]
 
@@ -92,10 +93,11 @@ def simulate_loading_tts(model: RegionModel, job: dict[str, Any], seeds: Sequenc
     return np.array([s.tts_inside_h for s in summaries]), np.array([s.tts_outside_h for s in summaries])
 
 
-def _fitting_groups(
+def group_runs(
     runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], fit_seeds: Sequence[int]
 ) -> dict[str, dict[str, Any]]:
-    """The fitting runs grouped by job (all but the seed): {key: {job, seeds, inside, outside}}."""
+    """The NPC, fixed-rate and PI runs of ``fit_seeds`` grouped by job (all but the seed):
+    {key: {job, seeds, inside, outside}} (TTS inside and outside [h] of each seed's run)."""
     groups: dict[str, dict[str, Any]] = {}
     for job, record in runs:
         if int(job["seed"]) not in set(fit_seeds) or job["controller"] not in ("npc", "fixed", "pi"):
@@ -152,7 +154,7 @@ def fit_receiving_by_simulation(
     to SUMO TTS, inside and outside the region separately (vehicle-hours outside get a floor
     of 5% of the run's TTS, so a run that hardly queues does not dominate).
     """
-    groups = _fitting_groups(runs, fit_seeds)
+    groups = group_runs(runs, fit_seeds)
     low = np.array([b[1] for b in RECEIVING_BOUNDS])
     high = np.array([b[2] for b in RECEIVING_BOUNDS])
 

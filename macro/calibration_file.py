@@ -49,7 +49,10 @@ DEFAULT_CALIBRATION = "default"
 PLACEHOLDER = "placeholder"
 
 CALIBRATION_FORMAT = "perimeter-dual-calibration"
-CALIBRATION_FORMAT_VERSION = 1
+#: 2: the file holds the calibration's ``ensemble`` (region models refitted on bootstrap
+#: resamples of the fitting seeds). A version-1 file is read as one without an ensemble.
+CALIBRATION_FORMAT_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 
 
 def write_calibration(
@@ -59,8 +62,10 @@ def write_calibration(
     *,
     fit: dict[str, Any],
     versions: dict[str, str],
+    ensemble: list[dict[str, Any]] | None = None,
 ) -> Path:
-    """Write a calibration file atomically (temporary file, then rename)."""
+    """Write a calibration file atomically (temporary file, then rename). ``ensemble``: one
+    ``{"region_model": ..., ...}`` per member (:class:`calibration.ensemble.EnsembleMember`)."""
     path = Path(path)
     doc = {
         "format": CALIBRATION_FORMAT,
@@ -68,6 +73,7 @@ def write_calibration(
         "network_fingerprint": scenario.network_fingerprint(),
         "scenario": scenario.to_dict(),
         "region_model": model.to_dict(),
+        "ensemble": list(ensemble or []),
         "fit": fit,
         "versions": versions,
     }
@@ -99,14 +105,19 @@ def _check_document(text: str, sha256: str, path: Path | str = "") -> dict[str, 
         raise ValueError(f"{where}: not valid JSON (corrupted or truncated?): {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
         raise ValueError(f"{where}: 'format' must be {CALIBRATION_FORMAT!r}")
-    if doc.get("format_version") != CALIBRATION_FORMAT_VERSION:
+    if doc.get("format_version") not in _READABLE_VERSIONS:
         raise ValueError(
             f"{where}: format_version {doc.get('format_version')!r} is not supported "
-            f"(this package reads version {CALIBRATION_FORMAT_VERSION})"
+            f"(this package reads versions {list(_READABLE_VERSIONS)}); rerun `perimeter-dual calibrate`"
         )
     for key in ("network_fingerprint", "scenario", "region_model"):
         if key not in doc:
             raise ValueError(f"{where}: missing field {key!r}")
+    if doc["format_version"] == 1:  # migrated: made before ensembles
+        doc = {**doc, "ensemble": []}
+    ensemble = doc.get("ensemble")
+    if not isinstance(ensemble, list) or not all(isinstance(m, dict) and "region_model" in m for m in ensemble):
+        raise ValueError(f"{where}: 'ensemble' must be a list of {{'region_model': ...}} objects")
     return doc
 
 
@@ -120,6 +131,17 @@ class ResolvedCalibration:
     path: Path | None
     sha256: str
     model: RegionModel
+    ensemble: tuple[RegionModel, ...] = ()
+
+    def ensemble_models(self) -> tuple[RegionModel, ...]:
+        """The calibration's ensemble; ValueError saying how to get one when it has none."""
+        if not self.ensemble:
+            what = "the placeholder model" if self.path is None else f"calibration {self.path}"
+            raise ValueError(
+                f"{what} holds no ensemble of region models (made before ensembles, or with "
+                "--ensemble-members 0); rerun `perimeter-dual calibrate` to train across one"
+            )
+        return self.ensemble
 
 
 def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
@@ -142,7 +164,9 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
         return ResolvedCalibration(name, None, PLACEHOLDER, default_region_model())
     path = resolve_calibration(name_to_load)
     text, sha256 = _read(path)
-    return ResolvedCalibration(name, path, sha256, _region_model(_document(path, text, sha256), path, scenario))
+    doc = _document(path, text, sha256)
+    model = _region_model(doc, path, scenario)
+    return ResolvedCalibration(name, path, sha256, model, _ensemble(doc, path))
 
 
 def _read(path: Path) -> tuple[str, str]:
@@ -188,6 +212,16 @@ def _region_model(doc: dict[str, Any], path: Path, scenario: Scenario) -> Region
         return RegionModel.from_dict(doc["region_model"])
     except (ValueError, TypeError) as exc:
         raise ValueError(f"calibration file {path}: invalid region_model: {exc}") from None
+
+
+def _ensemble(doc: dict[str, Any], path: Path) -> tuple[RegionModel, ...]:
+    members = []
+    for k, member in enumerate(doc["ensemble"]):
+        try:
+            members.append(RegionModel.from_dict(member["region_model"]))
+        except (ValueError, TypeError) as exc:
+            raise ValueError(f"calibration file {path}: ensemble member {k}: invalid region_model: {exc}") from None
+    return tuple(members)
 
 
 def _describe(scenario: dict[str, Any]) -> str:

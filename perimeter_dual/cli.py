@@ -195,6 +195,12 @@ def _add_calibrate(sub: Any) -> None:
     cal.add_argument(
         "--no-validate", action="store_true", help="skip the macro-vs-SUMO validation on the held-out seeds"
     )
+    cal.add_argument(
+        "--ensemble-members",
+        type=_integer_at_least(0, "--ensemble-members must be an integer >= 0"),
+        default=8,
+        help="region models refitted on bootstrap resamples of the fitting seeds (default 8; 0: none)",
+    )
     _add_scenario_options(cal)
 
 
@@ -376,7 +382,7 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from calibration.calibrate import calibrate, check_calibratable, fit_markdown
+    from calibration.calibrate import calibrate, check_calibratable, ensemble_markdown, fit_markdown
     from calibration.loading import LoadingPlan
     from perimeter_dual.experiments.factory import BUILDERS
 
@@ -401,9 +407,12 @@ def _calibrate(args: argparse.Namespace) -> int:
         workers=args.workers,
         timeout_s=args.timeout,
         figures_dir=figures,
+        ensemble_members=args.ensemble_members,
     )
     print(f"calibration written to {result['path']} (figure {result['figure']})")
     print(fit_markdown(result["fit"], args.mode))
+    print("\nHeld-out TTS error of the point model and of each ensemble member (macro mean / SUMO mean - 1):\n")
+    print(ensemble_markdown(result["model"], result["fit"]["heldout_tts_error"], result["ensemble"]))
     if not args.no_validate:
         from calibration.validate import validate, validation_markdown
         from perimeter_dual.core.store import atomic_write_json

@@ -7,7 +7,7 @@ import pytest
 from calibration.calibrate import calibrate
 from calibration.loading import LoadingPlan, loading_jobs
 from macro import MacroPlant, default_region_model
-from macro.calibration_file import load_region_model
+from macro.calibration_file import load_region_model, resolve
 from perimeter_dual.controllers import NoControl
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
@@ -29,6 +29,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         workers=2,
         figures_dir=tmp_path,
         receiving_evaluations=120,
+        ensemble_members=2,
     )
     truth = default_region_model()
     fit = result["fit"]
@@ -42,6 +43,15 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         branches["unloading"]["critical_accumulation_veh"], rel=0.25
     )
     model = load_region_model(tmp_path / "cal.json", s)
+    # the ensemble: bootstrap refits, each a valid model scored on the held-out runs, kept in the file
+    assert len(result["ensemble"]) == 2
+    for member in result["ensemble"]:
+        assert set(member.drawn_seeds) <= {1, 2} and len(member.drawn_seeds) == 2
+        assert set(member.heldout_error) == set(fit["heldout_tts_error"]) == {"fixed 100 veh/h", "npc", "pi"}
+        assert member.model.critical_accumulation_veh == pytest.approx(truth.critical_accumulation_veh, rel=0.15)
+        assert all(abs(e) < 0.15 for e in member.heldout_error.values()), member.heldout_error
+    stored = resolve(tmp_path / "cal.json", s)
+    assert stored.ensemble_models() == tuple(m.model for m in result["ensemble"])
     # the calibrated macro plant predicts the original's TTS under no control
     original = run_episode(MacroPlant(s, truth), NoControl(), 3).tts_h
     calibrated = run_episode(MacroPlant(s, model), NoControl(), 3).tts_h
@@ -76,6 +86,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         s,
         plan,
         builders=BUILDERS,
+        ensemble_members=0,
         out=tmp_path / "cal2.json",
         cache_dir=tmp_path / "cache",
         workers=2,
@@ -99,10 +110,11 @@ def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
 
     out = tmp_path / "cal.json"
     argv = ["calibrate", "--mode", "macro", "--scales", "0.8", "--seeds", "1", "2", "--heldout-seeds", "2"]
-    assert main([*argv, "--out", str(out), "--no-validate"]) == 0
+    assert main([*argv, "--out", str(out), "--no-validate", "--ensemble-members", "1"]) == 0
     printed = capsys.readouterr().out
     assert out.is_file() and (tmp_path / "calibration_mfd.png").is_file()
     assert "(chosen)" in printed and "| form | R2 |" in printed
+    assert "| point model | all fitting seeds |" in printed and "| member 0 | 1 |" in printed
     assert load_region_model(out, Scenario()).critical_accumulation_veh > 0
 
 
@@ -131,3 +143,22 @@ def test_calibration_builds_through_the_builders_it_is_given():
     assert inside.shape == outside.shape == (2,)
     pi = builders.loading_controller({**job, "controller": "pi", "pi_setpoint_veh": 900.0})
     assert pi.gains.setpoint_veh == 900.0
+
+
+def test_a_calibration_without_an_ensemble_says_how_to_get_one(tmp_path):
+    """A format-1 file (made before ensembles) is read as one without; training across it is refused clearly."""
+    shipped = resolve("shipped", Scenario())
+    doc = json.loads(shipped.path.read_text())
+    doc["format_version"] = 1
+    doc.pop("ensemble", None)
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps(doc))
+    migrated = resolve(old, Scenario())
+    assert migrated.model == shipped.model and migrated.ensemble == ()
+    with pytest.raises(ValueError, match=r"holds no ensemble.*rerun `perimeter-dual calibrate`"):
+        migrated.ensemble_models()
+    doc["format_version"] = 2
+    doc["ensemble"] = [{"drawn_seeds": [1]}]
+    old.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="'ensemble' must be a list of"):
+        resolve(old, Scenario())
