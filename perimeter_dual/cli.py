@@ -250,6 +250,13 @@ def _add_train(sub: Any) -> None:
     tr.add_argument(
         "--gamma", type=_positive_float("--gamma"), default=0.9, help="discount (the study: 0.95, 0.9, 0.85)"
     )
+    tr.add_argument(
+        "--randomise",
+        choices=("none", "calibration", "demand", "both"),
+        default="none",
+        help="macro: what each training episode draws: a member of the calibration's ensemble, a demand "
+        "(factor 0.8..1.2 of --demand-scale, peakedness 1..3), or both (default none)",
+    )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)
 
@@ -478,13 +485,15 @@ def _train(args: argparse.Namespace) -> int:
         "progress_bar": not args.no_progress,
         "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
     }
+    if args.randomise != "none" and (args.plant != "macro" or args.init is not None):
+        raise ValueError("--randomise draws per episode on the macro plant: use it with --plant macro, without --init")
     if args.init is not None:
         init_state = read_metadata(args.init).state
         if init_state != args.state:
             raise ValueError(f"--init {args.init} has state {init_state!r}; --state is {args.state!r}")
         result = fine_tune(init_policy=args.init, recipe=MICRO_FINE_TUNING.replace(**changes), **common)
     else:
-        result = train(state=args.state, recipe=DEFAULT_RECIPE.replace(**changes), **common)
+        result = train(state=args.state, recipe=DEFAULT_RECIPE.replace(**changes), randomise=args.randomise, **common)
     print(
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"

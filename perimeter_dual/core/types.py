@@ -12,9 +12,10 @@ are refused with a :class:`ValueError`); a finite rate outside
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -177,7 +178,10 @@ class BatchPlant(Protocol):
     fidelity: str
     finished: np.ndarray
 
-    def reset(self, seeds: np.ndarray | list[int]) -> Observation: ...
+    def reset(self, seeds: np.ndarray | list[int], variants: Sequence[Any] | None = None) -> Observation:
+        """One episode per seed; ``variants`` (optional, one per seed): what each episode draws
+        instead of the plant's own (the macro plant's :class:`macro.plant.EpisodeVariant`)."""
+        ...
 
     def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation: ...
 

@@ -101,6 +101,7 @@ from perimeter_dual.rl.policy_io import (
     read_metadata,
     save_policy,
 )
+from perimeter_dual.rl.randomise import RANDOMISE, Randomisation
 from perimeter_dual.rl.spaces import CRITIC_FEATURES, ObservationScales, state_dimension
 from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
@@ -456,6 +457,7 @@ def _make_venv(
     scales: ObservationScales,
     calibration: Any = None,
     critic_state: bool = False,
+    randomisation: Randomisation | None = None,
 ) -> VecEnv:
     if vectorisation == "batch":
         if plant != "macro":
@@ -468,6 +470,7 @@ def _make_venv(
             seed=seed,
             scales=scales,
             critic_state=critic_state,
+            draw_variants=None if randomisation is None or randomisation.kind == "none" else randomisation.draw,
         )
         return VecMonitor(batch)
     env_fns = [
@@ -651,6 +654,7 @@ class _Run:
     tensorboard: bool
     progress_bar: bool
     calibration: str | Path | None
+    randomise: str = "none"
 
     def resolved(self, recipe: Recipe) -> _Run:
         if self.plant not in TRAINING_PLANTS:
@@ -664,6 +668,13 @@ class _Run:
         vectorisation = self.vectorisation
         if vectorisation == "auto":
             vectorisation = "batch" if self.plant == "macro" else "subprocess"
+        if self.randomise not in RANDOMISE:
+            raise ValueError(f"randomise must be one of {', '.join(RANDOMISE)}; got {self.randomise!r}")
+        if self.randomise != "none" and vectorisation != "batch":
+            raise ValueError(
+                f"randomise {self.randomise!r} draws per episode on the batched macro plant: use plant 'macro' "
+                f"with vectorisation 'batch' (got plant {self.plant!r}, vectorisation {vectorisation!r})"
+            )
         n_envs = self.n_envs
         if n_envs is None:
             n_envs = recipe.episodes_per_batch if vectorisation == "batch" else 2
@@ -695,6 +706,7 @@ def train(
     tensorboard: bool = True,
     progress_bar: bool = True,
     torch_threads: int | None = 1,
+    randomise: str = "none",
 ) -> TrainResult:
     """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see
     the module docstring and :class:`Recipe`).
@@ -712,7 +724,10 @@ def train(
     update sees about ``episodes_per_batch`` episodes (``rollout_cycles_per_env`` overrides it
     [cycles]). ``resume``: continue from ``out_dir/checkpoint.zip`` when it exists;
     ``checkpoint_every_updates``: how often it is written. ``torch_threads``: torch's thread
-    count for the run (None leaves it as it is).
+    count for the run (None leaves it as it is). ``randomise`` (macro, batched): what each
+    training episode draws (:class:`~perimeter_dual.rl.randomise.Randomisation`): "calibration"
+    a member of the calibration's ensemble, "demand" a demand factor and peakedness, "both";
+    the evaluations during training stay on the point model and the scenario's demand.
 
     The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new,
     from ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
@@ -736,6 +751,7 @@ def train(
         tensorboard=tensorboard,
         progress_bar=progress_bar,
         calibration=calibration,
+        randomise=randomise,
     ).resolved(recipe)
     if torch_threads is not None:
         torch.set_num_threads(torch_threads)
@@ -755,6 +771,7 @@ _RESUME_KEYS = (
     "rollout_cycles_per_env",
     "region_model_fingerprint",
     "privileged_critic",
+    "randomise",
 )
 
 
@@ -771,6 +788,10 @@ class _Trainer:
     def setup(self) -> None:
         run = self.run
         self.calibration = resolve_calibration(run.calibration, run.scenario) if run.plant == "macro" else None
+        self.randomisation = Randomisation(
+            run.randomise,
+            self.calibration.ensemble_models() if run.randomise in ("calibration", "both") else (),
+        )
         run.out.mkdir(parents=True, exist_ok=True)
         self.checkpoint_path = run.out / CHECKPOINT_FILE
         self.resumed = run.resume and self.checkpoint_path.is_file()
@@ -805,6 +826,7 @@ class _Trainer:
                 scales=self.scales,
                 calibration=self.calibration,
                 critic_state=self.recipe.privileged_critic,
+                randomisation=self.randomisation,
             ),
             norm_obs=True,
             norm_reward=True,
@@ -858,6 +880,7 @@ class _Trainer:
             "region_model_fingerprint": None
             if self.calibration is None
             else region_model_fingerprint(self.calibration.model),
+            "randomise": self.randomisation.record(),
             "versions": versions(),
         }
 

@@ -54,7 +54,10 @@ class BatchPlantVecEnv(VecEnv):
     ``state``, ``scales``: as in :class:`~perimeter_dual.rl.env.PerimeterEnv`.
     ``replication_seeds``: pool of replication seeds (None: any seed in [0, 2**31 - 1)).
     ``seed``: seed of the generator that draws them. ``critic_state``: append the critic-only
-    features, as :class:`~perimeter_dual.rl.env.PerimeterEnv` does.
+    features, as :class:`~perimeter_dual.rl.env.PerimeterEnv` does. ``draw_variants(rng, n,
+    scenario)``: what each of ``n`` new episodes draws instead of the plant's own region model
+    and demand (e.g. :meth:`~perimeter_dual.rl.randomise.Randomisation.draw`), from the same
+    generator as the seeds (so a resumed run draws what the interrupted one would have).
     """
 
     def __init__(
@@ -67,11 +70,13 @@ class BatchPlantVecEnv(VecEnv):
         seed: int | None = 0,
         scales: ObservationScales | None = None,
         critic_state: bool = False,
+        draw_variants: Callable[[np.random.Generator, int, Scenario], Sequence[Any] | None] | None = None,
     ):
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1; got {n_envs!r}")
         self.render_mode = None
         self._factory = batch_plant_factory
+        self._draw_variants = draw_variants
         probe = batch_plant_factory()
         self.scenario: Scenario = probe.scenario
         self.fidelity = probe.fidelity
@@ -110,7 +115,9 @@ class BatchPlantVecEnv(VecEnv):
     def _start_cohort(self, members: np.ndarray, seeds: np.ndarray | None = None) -> np.ndarray:
         seeds = self._draw_seeds(members.size) if seeds is None else np.asarray(seeds, dtype=np.int64)
         plant = self._factory()
-        observation = plant.reset([int(s) for s in seeds])
+        variants = None if self._draw_variants is None else self._draw_variants(self._rng, members.size, self.scenario)
+        replications = [int(s) for s in seeds]
+        observation = plant.reset(replications) if variants is None else plant.reset(replications, variants)
         self._cohorts.append(
             _Cohort(plant=plant, members=members.copy(), replication_seeds=seeds, active=np.ones(members.size, bool))
         )
