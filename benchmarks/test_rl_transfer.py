@@ -37,6 +37,7 @@ import pytest
 
 from macro.calibration_file import SHIPPED_CALIBRATION
 from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
@@ -118,7 +119,9 @@ def test_transfer_to_micro_against_pi(profile: str, run_dir: Path, write_result:
     unseen = {k: [*tts[k], *v] for k, v in more.items()}
     paired = paired_table(
         [
-            {"plant": "micro", "controller": k, "seed": seed, "tts_h": value, "status": "completed"}
+            EpisodeRecord.from_json(
+                {"plant": "micro", "controller": k, "seed": seed, "tts_h": value, "status": "completed"}
+            )
             for k, values in unseen.items()
             for seed, value in zip((*TEST_SEEDS, *MORE_TEST_SEEDS), values)
         ],
