@@ -10,7 +10,9 @@ trips B [veh] that could not yet enter the network at their inner origin. In one
 
 - the region accepts a fraction f(N) = clip((N_jam - N) / (N_jam - N_onset), 0, 1) of each
   entry's capacity: full until N_onset, none at jam accumulation N_jam;
-- endogenous trips enter from the inner origins: e = min(B + arrivals, f(N) E_inner dt);
+- endogenous trips enter from the inner origins: e = min(B + arrivals, f_in(N) E_inner dt), where
+  f_in is f (the "shared" receiving structure) or the inner origins' own fraction of the same
+  shape with its own onset and jam ("inner-separate");
 - exogenous trips join the queue of their feeder; each meter lets through
   u_m = min(Q_m + arrivals_m, r_m dt, f(N) E_feeder dt), what is queued, the meter's rate r_m
   (the caller passes the feeder's entry capacity for an unmetered feeder) and the feeder's
@@ -52,7 +54,12 @@ class RegionModel:
     (production = G(N) * trip_length_km). ``jam_accumulation_veh``: N at which the region
     accepts no more inflow. ``receiving_onset_veh``: N past which the receiving capacity
     starts to fall. ``entry_capacity_veh_h``: what one unmetered feeder can pass into the
-    region [veh/h]. ``provenance``: where the numbers come from.
+    region [veh/h]. ``inner_entry_capacity_veh_h``: what all inner origins together can insert
+    [veh/h]. ``inner_receiving_onset_veh`` / ``inner_jam_accumulation_veh``: where the inner
+    origins' own receiving fraction starts to fall and reaches zero (SUMO inserts a trip at an
+    inner origin only where its lane has room, which need not follow the feeders' entry); None:
+    the inner origins share the feeders' fraction f(N) (the "shared" receiving structure).
+    ``provenance``: where the numbers come from.
     """
 
     mfd: MFD
@@ -62,6 +69,8 @@ class RegionModel:
     entry_capacity_veh_h: float
     inner_entry_capacity_veh_h: float = 60000.0
     provenance: str = ""
+    inner_receiving_onset_veh: float | None = None
+    inner_jam_accumulation_veh: float | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -79,6 +88,20 @@ class RegionModel:
                 f"RegionModel.receiving_onset_veh ({self.receiving_onset_veh}) must be below "
                 f"jam_accumulation_veh ({self.jam_accumulation_veh})"
             )
+        inner = (self.inner_receiving_onset_veh, self.inner_jam_accumulation_veh)
+        if (inner[0] is None) != (inner[1] is None):
+            raise ValueError("RegionModel.inner_receiving_onset_veh and inner_jam_accumulation_veh go together")
+        if inner[0] is not None and not (
+            all(isinstance(v, (int, float)) and math.isfinite(v) for v in inner) and 0 < inner[0] < inner[1]
+        ):
+            raise ValueError(
+                f"RegionModel: need 0 < inner_receiving_onset_veh < inner_jam_accumulation_veh; got {inner}"
+            )
+
+    @property
+    def receiving_structure(self) -> str:
+        """ "shared": inner origins and feeders enter under one f(N); "inner-separate": each its own."""
+        return "shared" if self.inner_receiving_onset_veh is None else "inner-separate"
 
     @property
     def critical_accumulation_veh(self) -> float:
@@ -94,6 +117,14 @@ class RegionModel:
         """f(N): the fraction of each entry's capacity the region accepts at accumulation N."""
         return receiving_fraction(self.jam_accumulation_veh, self.receiving_onset_veh, accumulation_veh, ops)
 
+    def inner_receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        """The inner origins' fraction: their own (see the class docstring), else f(N)."""
+        if self.inner_receiving_onset_veh is None:
+            return self.receiving_fraction(accumulation_veh, ops)
+        return receiving_fraction(
+            self.inner_jam_accumulation_veh, self.inner_receiving_onset_veh, accumulation_veh, ops
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "mfd": self.mfd.to_dict(),
@@ -103,6 +134,14 @@ class RegionModel:
             "entry_capacity_veh_h": self.entry_capacity_veh_h,
             "inner_entry_capacity_veh_h": self.inner_entry_capacity_veh_h,
             "provenance": self.provenance,
+            **(
+                {}
+                if self.inner_receiving_onset_veh is None
+                else {
+                    "inner_receiving_onset_veh": self.inner_receiving_onset_veh,
+                    "inner_jam_accumulation_veh": self.inner_jam_accumulation_veh,
+                }
+            ),
         }
 
     @classmethod
@@ -113,7 +152,13 @@ class RegionModel:
         missing = sorted(required - set(data))
         if missing:
             raise ValueError(f"region model is missing field(s) {missing}")
-        unknown = sorted(set(data) - required - {"provenance", "inner_entry_capacity_veh_h"})
+        optional = {
+            "provenance",
+            "inner_entry_capacity_veh_h",
+            "inner_receiving_onset_veh",
+            "inner_jam_accumulation_veh",
+        }
+        unknown = sorted(set(data) - required - optional)
         if unknown:
             raise ValueError(f"region model has unknown field(s) {unknown}")
         return cls(
@@ -124,6 +169,8 @@ class RegionModel:
             entry_capacity_veh_h=data["entry_capacity_veh_h"],
             inner_entry_capacity_veh_h=data.get("inner_entry_capacity_veh_h", 60000.0),
             provenance=str(data.get("provenance", "")),
+            inner_receiving_onset_veh=data.get("inner_receiving_onset_veh"),
+            inner_jam_accumulation_veh=data.get("inner_jam_accumulation_veh"),
         )
 
     def with_mfd(self, mfd: MFD) -> RegionModel:
@@ -152,6 +199,21 @@ class StackedRegionModel:
         self.members = tuple(models)
         for name in _STACKED:
             setattr(self, name, np.array([getattr(m, name) for m in self.members], dtype=float))
+        # members of the shared structure hold the feeders' f(N) for their inner origins too
+        self.inner_receiving_onset_veh = np.array(
+            [
+                m.receiving_onset_veh if m.inner_receiving_onset_veh is None else m.inner_receiving_onset_veh
+                for m in models
+            ]
+        )
+        self.inner_jam_accumulation_veh = np.array(
+            [
+                m.jam_accumulation_veh if m.inner_jam_accumulation_veh is None else m.inner_jam_accumulation_veh
+                for m in models
+            ]
+        )
+        separate = any(m.receiving_structure != "shared" for m in self.members)
+        self.receiving_structure = "inner-separate" if separate else "shared"
         self.grid_step_veh = float(grid_step_veh)
         grid = np.arange(0.0, 1.5 * float(np.max(self.jam_accumulation_veh)) + 2 * grid_step_veh, grid_step_veh)
         self._table = np.stack([np.asarray(m.trip_completion_veh_h(grid), dtype=float) for m in self.members])
@@ -159,6 +221,11 @@ class StackedRegionModel:
 
     def receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
         return receiving_fraction(self.jam_accumulation_veh, self.receiving_onset_veh, accumulation_veh, ops)
+
+    def inner_receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        return receiving_fraction(
+            self.inner_jam_accumulation_veh, self.inner_receiving_onset_veh, accumulation_veh, ops
+        )
 
     def trip_completion_veh_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
         """G(N) of each episode's own member [veh/h], shape (B,)."""
@@ -217,7 +284,8 @@ def ntm_substep(
     n = accumulation_veh
     accepted = model.receiving_fraction(n, ops)
     backlog = inner_backlog_veh + endogenous_arrivals_veh
-    entered = ops.minimum(backlog, accepted * (model.inner_entry_capacity_veh_h * dt_h))
+    inner_accepted = accepted if model.receiving_structure == "shared" else model.inner_receiving_fraction(n, ops)
+    entered = ops.minimum(backlog, inner_accepted * (model.inner_entry_capacity_veh_h * dt_h))
     waiting = feeder_queue_veh + exogenous_arrivals_veh
     feeder_share = ops.per_meter(accepted * (model.entry_capacity_veh_h * dt_h))
     inflow = ops.minimum(waiting, ops.minimum(meter_rate_veh_h * dt_h, feeder_share))

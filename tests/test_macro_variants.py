@@ -73,3 +73,24 @@ def test_bad_variants_are_refused():
         plant.reset([1], [EpisodeVariant(demand_scale=-1.0)])
     with pytest.raises(ValueError, match="at least one"):
         StackedRegionModel([])
+
+
+def test_inner_origins_may_have_their_own_receiving_fraction():
+    shared = default_region_model()
+    separate = replace(shared, inner_receiving_onset_veh=200.0, inner_jam_accumulation_veh=600.0)
+    assert shared.receiving_structure == "shared" and separate.receiving_structure == "inner-separate"
+    assert "inner_receiving_onset_veh" not in shared.to_dict()
+    assert type(shared).from_dict(separate.to_dict()) == separate
+    assert separate.inner_receiving_fraction(400.0) == pytest.approx(0.5)
+    assert separate.receiving_fraction(400.0) == shared.receiving_fraction(400.0) == 1.0
+    # inner trips wait longer to be inserted once the region holds a few hundred vehicles
+    a, b = _alone(SMALL, shared, 1), _alone(SMALL, separate, 1)
+    assert b.tts_outside_h > a.tts_outside_h
+    # a batch mixing both structures runs each episode as it runs alone
+    summaries, _ = _batch(SMALL, shared, [1, 1], [EpisodeVariant(), EpisodeVariant(separate)])
+    assert summaries[1].tts_h == pytest.approx(b.tts_h, rel=1e-4)
+    assert summaries[0].tts_h == pytest.approx(a.tts_h, rel=1e-4)
+    with pytest.raises(ValueError, match="go together"):
+        replace(shared, inner_receiving_onset_veh=200.0)
+    with pytest.raises(ValueError, match="inner_receiving_onset_veh < inner_jam"):
+        replace(shared, inner_receiving_onset_veh=700.0, inner_jam_accumulation_veh=600.0)
