@@ -15,7 +15,7 @@ from calibration.builders import Builders
 from calibration.ensemble import EnsembleMember, fit_ensemble, heldout_tts_errors
 from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
-from calibration.receiving import ReceivingFit, fit_receiving_by_simulation
+from calibration.receiving import ReceivingFit, fit_receiving_by_simulation, replay_loss
 from macro.calibration_file import write_calibration
 from macro.mfd import mfd_from_dict
 from macro.ntm import RegionModel, default_region_model
@@ -90,11 +90,12 @@ def calibrate(
     all_runs = [*runs, *loading(None, jobs=pi_loading_jobs(scenario, plan, best.critical_accumulation_veh))]
     fit_seeds = [s for s in plan.seeds if s not in plan.heldout_seeds]
     shape = build_region_model(best, train, provenance="")
-    receiving = fit_receiving_by_simulation(
-        shape, all_runs, fit_seeds, builders=builders, max_evaluations=receiving_evaluations
+    receiving, structures = _fit_receiving_structures(
+        shape, all_runs, fit_seeds, plan.heldout_seeds, builders, receiving_evaluations
     )
     model = replace(receiving.model, provenance=_provenance(plan, len(all_runs)))
     fit = _fit_record(plan, results, best, model, receiving, samples, train, all_runs)
+    fit["receiving_structures"] = structures
     fit["heldout_tts_error"] = heldout_tts_errors(model, all_runs, plan.heldout_seeds, builders)
     ensemble = fit_ensemble(
         scenario,
@@ -106,6 +107,7 @@ def calibrate(
         members=ensemble_members,
         builders=builders,
         receiving_evaluations=max(1, receiving_evaluations // 3),
+        start=model,
     )
     path = write_calibration(
         out, scenario, model, fit=fit, versions=versions(), ensemble=[m.to_dict() for m in ensemble]
@@ -124,11 +126,43 @@ def calibrate(
     }
 
 
+def _fit_receiving_structures(
+    shape: RegionModel,
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
+    fit_seeds: Sequence[int],
+    heldout_seeds: Sequence[int],
+    builders: Builders,
+    evaluations: int,
+) -> tuple[ReceivingFit, dict[str, dict[str, float]]]:
+    """Fit every receiving structure on the fitting seeds (inner-separate starting from the shared
+    fit) and keep the one whose replay of the held-out seeds' runs (NPC, fixed rate and PI
+    together) has the lowest loss; returns it and each structure's fit and held-out loss."""
+    fits = {
+        "shared": fit_receiving_by_simulation(shape, runs, fit_seeds, builders=builders, max_evaluations=evaluations)
+    }
+    fits["inner-separate"] = fit_receiving_by_simulation(
+        shape,
+        runs,
+        fit_seeds,
+        builders=builders,
+        max_evaluations=evaluations,
+        structure="inner-separate",
+        start=fits["shared"].model,
+    )
+    scores = {
+        name: {"fit_loss": f.loss, "heldout_loss": replay_loss(f.model, runs, heldout_seeds, builders)}
+        for name, f in fits.items()
+    }
+    chosen = min(scores, key=lambda name: scores[name]["heldout_loss"])
+    return fits[chosen], {name: {**score, "chosen": name == chosen} for name, score in scores.items()}
+
+
 def _provenance(plan: LoadingPlan, n_runs: int) -> str:
     return (
         f"calibrated from {n_runs} {plan.mode} loading runs (scales {list(plan.scales)}, "
         f"seeds {list(plan.seeds)}, held out {list(plan.heldout_seeds)}); MFD form chosen by held-out RMSE, "
-        f"receiving capacity and MFD level by macro replay of the fitting seeds"
+        f"receiving capacity and MFD level by macro replay of the fitting seeds, the receiving structure "
+        f"by the replay of the held-out seeds"
     )
 
 
@@ -259,6 +293,12 @@ def fit_markdown(fit: dict[str, Any], mode: str) -> str:
         f"{mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
         f"trip length {fit['trip_length_km']:.3f} km"
     )
+    structures = fit.get("receiving_structures", {})
+    if structures:
+        scores = ", ".join(
+            f"{name} {s['heldout_loss']:.4f}{' (chosen)' if s['chosen'] else ''}" for name, s in structures.items()
+        )
+        lines.append(f"receiving structure by held-out replay loss: {scores}")
     return "\n".join(lines)
 
 

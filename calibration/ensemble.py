@@ -92,10 +92,13 @@ def fit_ensemble(
     members: int,
     builders: Builders,
     receiving_evaluations: int = 120,
+    start: RegionModel | None = None,
 ) -> list[EnsembleMember]:
     """``members`` bootstrap refits (see the module docstring); ``samples`` and ``runs`` hold
-    every seed's (the held-out ones are only scored on). A draw whose refit fails (too few
-    samples for the form) is replaced by the next draw, at most ``3 * members`` draws in all."""
+    every seed's (the held-out ones are only scored on). ``start``: the point model, whose
+    receiving structure every member keeps and whose parameters start each member's search
+    (None: the shared structure from a coarse grid). A draw whose refit fails (too few samples
+    for the form) is replaced by the next draw, at most ``3 * members`` draws in all."""
     if members < 0:
         raise ValueError(f"ensemble members must be >= 0; got {members}")
     out: list[EnsembleMember] = []
@@ -110,7 +113,13 @@ def fit_ensemble(
         except ValueError:
             continue
         fit = fit_receiving_by_simulation(
-            shape, runs, sorted(set(drawn)), builders=builders, max_evaluations=receiving_evaluations
+            shape,
+            runs,
+            sorted(set(drawn)),
+            builders=builders,
+            max_evaluations=receiving_evaluations,
+            structure="shared" if start is None else start.receiving_structure,
+            start=start,
         )
         model = replace(fit.model, provenance=f"ensemble member {len(out)}: bootstrap of fitting seeds {list(drawn)}")
         out.append(EnsembleMember(model, drawn, heldout_tts_errors(model, runs, heldout_seeds, builders)))

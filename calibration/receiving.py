@@ -7,12 +7,16 @@ data rarely show a supply-limited feeder. Instead the four receiving parameters 
 (:class:`macro.ntm.RegionModel`: the onset and the jam accumulation of the falling receiving
 capacity, the entry capacity of the inner origins and of one unmetered feeder) are chosen so
 that the macro plant, driven by the same trips and the same controller as each SUMO loading
-run of the fitting seeds, reproduces its TTS inside and outside the region. Held-out seeds stay
-out of the fit; :mod:`calibration.validate` scores them.
+run of the fitting seeds, reproduces its TTS inside and outside the region and the peaks of its
+meter queue and inner insertion backlog (where control acts). Two receiving structures are
+candidates (:data:`RECEIVING_STRUCTURES`): "shared" (inner origins and feeders enter under one
+receiving fraction) and "inner-separate" (the inner origins' own onset and jam); the calibration
+chooses between them by the replay loss on the held-out seeds (:func:`replay_loss`).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Sequence
@@ -29,9 +33,13 @@ from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
     "RECEIVING_BOUNDS",
+    "RECEIVING_STRUCTURES",
     "ReceivingFit",
+    "Replay",
     "fit_receiving_by_simulation",
     "group_runs",
+    "replay_loss",
+    "simulate_loading",
     "simulate_loading_tts",
 ]
 
@@ -39,13 +47,21 @@ __all__ = [
 #: least 200 veh keeps the receiving fraction a slope the MPC's solver can follow. The
 #: completion factor multiplies the fitted MFD's G(N) (its critical accumulation stays): the
 #: per-cycle samples give the curve's shape, the replay its level along a whole episode.
+#: "inner-separate" adds the inner origins' own onset and span.
 RECEIVING_BOUNDS: tuple[tuple[str, float, float], ...] = (
     ("receiving_onset_veh", 500.0, 5000.0),
     ("receiving_span_veh", 200.0, 5000.0),
     ("inner_entry_capacity_veh_h", 2000.0, 200000.0),
     ("entry_capacity_veh_h", 200.0, 1800.0),
     ("completion_factor", 0.8, 1.2),
+    ("inner_receiving_onset_veh", 100.0, 5000.0),
+    ("inner_receiving_span_veh", 200.0, 5000.0),
 )
+RECEIVING_STRUCTURES = ("shared", "inner-separate")
+_N_PARAMETERS = {"shared": 5, "inner-separate": 7}
+#: Floors of the loss's log ratios: vehicle-hours outside get 5 % of the run's TTS, peaks 50 veh,
+#: so a run that hardly queues does not dominate.
+_OUTSIDE_FLOOR, _PEAK_FLOOR_VEH = 0.05, 50.0
 
 
 @dataclass(frozen=True)
@@ -61,12 +77,16 @@ class ReceivingFit:
     def to_dict(self) -> dict[str, Any]:
         m = self.model
         return {
-            "method": "macro replay of the fitting loading runs (Nelder-Mead on log TTS inside and outside)",
+            "method": "macro replay of the fitting loading runs (Nelder-Mead on log TTS inside and outside, "
+            "log peak meter queue and inner backlog)",
+            "structure": m.receiving_structure,
             "completion_factor": self.completion_factor,
             "receiving_onset_veh": m.receiving_onset_veh,
             "jam_accumulation_veh": m.jam_accumulation_veh,
             "inner_entry_capacity_veh_h": m.inner_entry_capacity_veh_h,
             "entry_capacity_veh_h": m.entry_capacity_veh_h,
+            "inner_receiving_onset_veh": m.inner_receiving_onset_veh,
+            "inner_jam_accumulation_veh": m.inner_jam_accumulation_veh,
             "loss": self.loss,
             "evaluations": self.evaluations,
             "runs": self.runs,
@@ -74,7 +94,12 @@ class ReceivingFit:
 
 
 def _with_parameters(model: RegionModel, x: Sequence[float]) -> RegionModel:
-    onset, span, inner, feeder, factor = (float(v) for v in x)
+    """``model`` with the receiving parameters ``x`` (5: shared, 7: inner-separate; see
+    :data:`RECEIVING_BOUNDS`); the completion factor scales the MFD."""
+    onset, span, inner, feeder, factor = (float(v) for v in x[:5])
+    separate = {}
+    if len(x) == 7:
+        separate = {"inner_receiving_onset_veh": float(x[5]), "inner_jam_accumulation_veh": float(x[5] + x[6])}
     return replace(
         model,
         mfd=model.mfd.completion_scaled(factor),
@@ -82,22 +107,76 @@ def _with_parameters(model: RegionModel, x: Sequence[float]) -> RegionModel:
         jam_accumulation_veh=onset + span,
         inner_entry_capacity_veh_h=inner,
         entry_capacity_veh_h=feeder,
+        **separate,
+    )
+
+
+def _parameters_of(model: RegionModel, structure: str) -> np.ndarray:
+    """The receiving parameters of ``model`` as ``structure`` holds them (completion factor 1, set
+    by the caller; an inner-separate search from a shared model starts with the inner origins at
+    the feeders' f)."""
+    x = [
+        model.receiving_onset_veh,
+        model.jam_accumulation_veh - model.receiving_onset_veh,
+        model.inner_entry_capacity_veh_h,
+        model.entry_capacity_veh_h,
+        1.0,
+    ]
+    if structure == "inner-separate":
+        onset = model.inner_receiving_onset_veh or model.receiving_onset_veh
+        jam = model.inner_jam_accumulation_veh or model.jam_accumulation_veh
+        x += [onset, jam - onset]
+    return np.array(x, dtype=float)
+
+
+@dataclass(frozen=True)
+class Replay:
+    """A job's episodes on the macro plant, per seed: TTS inside and outside [h], the peak total
+    meter queue and the peak inner insertion backlog [veh]."""
+
+    inside_h: np.ndarray
+    outside_h: np.ndarray
+    peak_queue_veh: np.ndarray
+    peak_backlog_veh: np.ndarray
+
+
+def simulate_loading(model: RegionModel, job: dict[str, Any], seeds: Sequence[int], builders: Builders) -> Replay:
+    """The job's controller on the macro plant, one episode per seed (see :class:`Replay`)."""
+    scenario = Scenario.from_dict(job["scenario"])
+    plant = builders.batch_macro_plant(scenario, model)
+    peaks = {"queue": np.zeros(len(seeds)), "backlog": np.zeros(len(seeds))}
+
+    def observe(obs: Any) -> None:
+        peaks["queue"] = np.maximum(peaks["queue"], np.asarray(obs.feeder_queue_veh).sum(axis=-1))
+        peaks["backlog"] = np.maximum(peaks["backlog"], obs.inner_backlog_veh)
+
+    summaries = run_batch_episodes(plant, builders.loading_controller(job), seeds, observe=observe)
+    return Replay(
+        np.array([s.tts_inside_h for s in summaries]),
+        np.array([s.tts_outside_h for s in summaries]),
+        peaks["queue"],
+        peaks["backlog"],
     )
 
 
 def simulate_loading_tts(model: RegionModel, job: dict[str, Any], seeds: Sequence[int], builders: Builders):
     """TTS inside and outside [h] of the job's controller on the macro plant, one episode per seed."""
-    scenario = Scenario.from_dict(job["scenario"])
-    plant = builders.batch_macro_plant(scenario, model)
-    summaries = run_batch_episodes(plant, builders.loading_controller(job), seeds)
-    return np.array([s.tts_inside_h for s in summaries]), np.array([s.tts_outside_h for s in summaries])
+    replay = simulate_loading(model, job, seeds, builders)
+    return replay.inside_h, replay.outside_h
+
+
+def _peak(record: dict[str, Any], column: str) -> float:
+    values = (record.get("series") or {}).get(column) or []
+    finite = [v for v in values if v is not None]
+    return float(max(finite)) if finite else math.nan
 
 
 def group_runs(
     runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], fit_seeds: Sequence[int]
 ) -> dict[str, dict[str, Any]]:
     """The NPC, fixed-rate and PI runs of ``fit_seeds`` grouped by job (all but the seed):
-    {key: {job, seeds, inside, outside}} (TTS inside and outside [h] of each seed's run)."""
+    {key: {job, seeds, inside, outside, peak_queue, peak_backlog}} (per seed: TTS inside and
+    outside [h], the peak meter queue and inner backlog [veh], NaN where the record has none)."""
     groups: dict[str, dict[str, Any]] = {}
     for job, record in runs:
         if int(job["seed"]) not in set(fit_seeds) or job["controller"] not in ("npc", "fixed", "pi"):
@@ -105,17 +184,44 @@ def group_runs(
         if job["controller"] == "pi" and job.get("pi_setpoint_veh") is None:
             continue
         common = {k: v for k, v in job.items() if k != "seed"}
+        fields = ("inside", "outside", "peak_queue", "peak_backlog")
         g = groups.setdefault(
-            json.dumps(common, sort_keys=True), {"job": common, "seeds": [], "inside": [], "outside": []}
+            json.dumps(common, sort_keys=True), {"job": common, "seeds": [], **{f: [] for f in fields}}
         )
         if int(job["seed"]) in g["seeds"]:
             continue
         g["seeds"].append(int(job["seed"]))
         g["inside"].append(float(record["tts_inside_h"]))
         g["outside"].append(float(record["tts_outside_h"]))
+        g["peak_queue"].append(_peak(record, "feeder_queue_veh"))
+        g["peak_backlog"].append(_peak(record, "inner_backlog_veh"))
     if not groups:
-        raise ValueError(f"no NPC, fixed-rate or PI loading runs of the fitting seeds {list(fit_seeds)}")
+        raise ValueError(f"no NPC, fixed-rate or PI loading runs of the seeds {list(fit_seeds)}")
     return groups
+
+
+def _residuals(model: RegionModel, groups: dict[str, dict[str, Any]], builders: Builders) -> np.ndarray:
+    """Log ratios macro / SUMO per run: TTS inside, outside (floored), peak queue and backlog
+    (floored; only where the SUMO record holds the series)."""
+    out = []
+    for g in groups.values():
+        replay = simulate_loading(model, g["job"], g["seeds"], builders)
+        ref_in, ref_out = np.array(g["inside"]), np.array(g["outside"])
+        floor = _OUTSIDE_FLOOR * (ref_in + ref_out)
+        out += [np.log(replay.inside_h / ref_in), np.log((replay.outside_h + floor) / (ref_out + floor))]
+        for mine, ref in ((replay.peak_queue_veh, g["peak_queue"]), (replay.peak_backlog_veh, g["peak_backlog"])):
+            ref = np.array(ref)
+            kept = np.isfinite(ref)
+            out.append(np.log((mine[kept] + _PEAK_FLOOR_VEH) / (ref[kept] + _PEAK_FLOOR_VEH)))
+    return np.concatenate(out)
+
+
+def replay_loss(
+    model: RegionModel, runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], seeds: Sequence[int], builders: Builders
+) -> float:
+    """The mean squared log ratio of the macro replay to the SUMO runs of ``seeds`` (the receiving
+    fit's objective; on held-out seeds, the score that chooses the structure)."""
+    return float(np.mean(np.square(_residuals(model, group_runs(runs, seeds), builders))))
 
 
 def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]], builders: Builders) -> list[dict[str, Any]]:
@@ -139,6 +245,12 @@ def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]], build
     return report
 
 
+def _coarse_grid(n_parameters: int) -> list[np.ndarray]:
+    """The starting grid of a search without a start (the shared structure's 5 parameters)."""
+    levels = ((0.3, 0.6), (0.2, 0.6), (0.3, 0.8), (0.4, 0.8), (0.35, 0.55), (0.2, 0.5), (0.2, 0.6))
+    return [np.array(z) for z in itertools.product(*levels[:n_parameters])]
+
+
 def fit_receiving_by_simulation(
     model: RegionModel,
     runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
@@ -146,62 +258,57 @@ def fit_receiving_by_simulation(
     *,
     builders: Builders,
     max_evaluations: int = 300,
+    structure: str = "shared",
+    start: RegionModel | None = None,
 ) -> ReceivingFit:
     """Choose the receiving parameters of ``model`` so the macro plant replays the fitting runs.
 
     ``runs``: (job, record) of SUMO loading runs (NPC, fixed rate and PI at a set-point; others
-    are ignored); only those of ``fit_seeds`` enter the fit. The loss is the mean squared log ratio of macro
-    to SUMO TTS, inside and outside the region separately (vehicle-hours outside get a floor
-    of 5% of the run's TTS, so a run that hardly queues does not dominate).
+    are ignored); only those of ``fit_seeds`` enter the fit. The loss is :func:`replay_loss`.
+    ``structure``: one of :data:`RECEIVING_STRUCTURES`. ``start``: a model whose receiving
+    parameters start the search (Nelder-Mead from there); None: the best of a coarse grid.
     """
+    if structure not in RECEIVING_STRUCTURES:
+        raise ValueError(f"receiving structure must be one of {RECEIVING_STRUCTURES}; got {structure!r}")
     groups = group_runs(runs, fit_seeds)
-    low = np.array([b[1] for b in RECEIVING_BOUNDS])
-    high = np.array([b[2] for b in RECEIVING_BOUNDS])
+    k = _N_PARAMETERS[structure]
+    low = np.array([b[1] for b in RECEIVING_BOUNDS[:k]])
+    high = np.array([b[2] for b in RECEIVING_BOUNDS[:k]])
 
-    def to_x(z: np.ndarray) -> np.ndarray:  # z in [0, 1]^5, log-uniform between the bounds
+    def to_x(z: np.ndarray) -> np.ndarray:  # z in [0, 1]^k, log-uniform between the bounds
         return np.exp(np.log(low) + np.clip(z, 0.0, 1.0) * (np.log(high) - np.log(low)))
-
-    def residuals(x: np.ndarray) -> np.ndarray:
-        m = _with_parameters(model, x)
-        out = []
-        for g in groups.values():
-            inside, outside = simulate_loading_tts(m, g["job"], g["seeds"], builders)
-            ref_in, ref_out = np.array(g["inside"]), np.array(g["outside"])
-            floor = 0.05 * (ref_in + ref_out)
-            out.append(np.log(inside / ref_in))
-            out.append(np.log((outside + floor) / (ref_out + floor)))
-        return np.concatenate(out)
 
     evaluations = 0
 
     def loss(z: np.ndarray) -> float:
         nonlocal evaluations
         evaluations += 1
-        r = residuals(to_x(z))
+        r = _residuals(_with_parameters(model, to_x(z)), groups, builders)
         penalty = float(np.sum(np.square(np.clip(z, 0, 1) - z)))  # keep the simplex inside the box
         return float(np.mean(r**2)) + penalty
 
-    # a coarse start: the best of a small grid, then Nelder-Mead
-    grid = [
-        np.array([a, b, c, d, e])
-        for a in (0.3, 0.6)
-        for b in (0.2, 0.6)
-        for c in (0.3, 0.8)
-        for d in (0.4, 0.8)
-        for e in (0.35, 0.55)
-    ]
-    start = min(grid, key=loss)
+    if start is None:
+        grid = _coarse_grid(k)
+        z0 = min(grid, key=loss)
+    else:
+        x0 = _parameters_of(start, structure)
+        x0[4] = start.mfd.capacity_veh_h / model.mfd.capacity_veh_h  # the start's level of the MFD
+        x0 = np.clip(x0, low, high)
+        z0 = (np.log(x0) - np.log(low)) / (np.log(high) - np.log(low))
     result = minimize(
         loss,
-        start,
+        z0,
         method="Nelder-Mead",
-        options={"maxfev": max(1, max_evaluations - len(grid)), "xatol": 1e-3, "fatol": 1e-5},
+        options={"maxfev": max(1, max_evaluations - evaluations), "xatol": 1e-3, "fatol": 1e-5},
     )
-    x = to_x(result.x)
-    fitted = _with_parameters(model, x)
-    report = _replay_report(fitted, groups, builders)
     if not math.isfinite(result.fun):
         raise RuntimeError("the receiving fit diverged (non-finite loss)")
+    x = to_x(result.x)
+    fitted = _with_parameters(model, x)
     return ReceivingFit(
-        model=fitted, completion_factor=float(x[4]), loss=float(result.fun), evaluations=evaluations, runs=report
+        model=fitted,
+        completion_factor=float(x[4]),
+        loss=float(result.fun),
+        evaluations=evaluations,
+        runs=_replay_report(fitted, groups, builders),
     )

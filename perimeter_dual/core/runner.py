@@ -99,11 +99,18 @@ def run_episode(
     )
 
 
-def run_batch_episodes(plant: BatchPlant, controller: Controller, seeds: Sequence[int]) -> list[PlantSummary]:
+def run_batch_episodes(
+    plant: BatchPlant,
+    controller: Controller,
+    seeds: Sequence[int],
+    *,
+    observe: Callable[[Observation], None] | None = None,
+) -> list[PlantSummary]:
     """One episode per replication seed on a batched plant, all stepped together by one
     controller (which sees the batched observations), until every episode is over or the cap
     is reached; the summaries in seed order. An episode that ends early is stepped on, empty,
-    while the others run (its accounting stays as it ended)."""
+    while the others run (its accounting stays as it ended). ``observe(obs)``: called with the
+    batched observation after each step (e.g. to track peaks)."""
     scenario = plant.scenario
     controller.reset(scenario)
     obs = plant.reset([int(s) for s in seeds])
@@ -111,4 +118,6 @@ def run_batch_episodes(plant: BatchPlant, controller: Controller, seeds: Sequenc
         if bool(np.all(np.asarray(obs.done) | np.asarray(obs.truncated))):
             break
         obs = plant.step(controller.act(obs))
+        if observe is not None:
+            observe(obs)
     return plant.summaries()
