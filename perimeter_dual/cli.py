@@ -196,6 +196,12 @@ def _add_calibrate(sub: Any) -> None:
         "--no-validate", action="store_true", help="skip the macro-vs-SUMO validation on the held-out seeds"
     )
     cal.add_argument(
+        "--receiving-evaluations",
+        type=_integer_at_least(1, "--receiving-evaluations must be an integer >= 1"),
+        default=300,
+        help="macro replays of the fitting runs per receiving structure (default 300; members: a third)",
+    )
+    cal.add_argument(
         "--ensemble-members",
         type=_integer_at_least(0, "--ensemble-members must be an integer >= 0"),
         default=8,
@@ -415,6 +421,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         timeout_s=args.timeout,
         figures_dir=figures,
         ensemble_members=args.ensemble_members,
+        receiving_evaluations=args.receiving_evaluations,
     )
     print(f"calibration written to {result['path']} (figure {result['figure']})")
     print(fit_markdown(result["fit"], args.mode))
