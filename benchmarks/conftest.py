@@ -21,11 +21,21 @@ matplotlib.use("Agg")
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--profile", choices=("quick", "full"), default="quick", help="benchmark size (default quick)")
+    parser.addoption(
+        "--calibration",
+        default="shipped",
+        help="the macro model's calibration for the transfer benchmarks: 'shipped' (default) or a file",
+    )
 
 
 @pytest.fixture(scope="session")
 def profile(request: pytest.FixtureRequest) -> str:
     return request.config.getoption("--profile")
+
+
+@pytest.fixture(scope="session")
+def calibration(request: pytest.FixtureRequest) -> str:
+    return request.config.getoption("--calibration")
 
 
 @pytest.fixture(scope="session")

@@ -16,7 +16,9 @@ at most +1 % of PI's mean, and the MPC no worse than PI (mean difference <= 0). 
 TTS per seed of every controller, the paired table (``transfer_zero_shot/paired_pi.md``) and
 the trajectory-fidelity table of the macro model under each controller on the same seeds.
 
-``--profile quick`` (default): micro seeds 1-10 at the default demand (about 30 min on 2 cores).
+``--calibration FILE`` judges another calibration than the shipped one (its ensemble is trained
+across). ``--profile quick`` (default): micro seeds 1-10 at the default demand (about 30 min on
+2 cores).
 ``--profile full``: also at the study's own demand (``demand_scale`` 1.0), where PI congests.
 """
 
@@ -30,6 +32,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from macro.calibration_file import resolve
 from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
@@ -47,7 +50,6 @@ from perimeter_dual.rl.training import DEFAULT_RECIPE
 
 SEEDS = tuple(range(1, 11))
 DEMANDS = {"quick": (None,), "full": (None, 1.0)}
-CALIBRATION = "shipped"
 MPC_OPTIONS = {"horizon_cycles": 20}
 CONTROLLERS = ["pi", "mpc", "ppo_point", "ppo_ensemble"]
 #: The ensemble training's wall-time target on this 2-core machine [s].
@@ -61,17 +63,18 @@ def run_dir(results_dir: Path) -> Path:
     return out
 
 
-def _policies(run_dir: Path) -> tuple[dict[str, str], dict[str, float]]:
+def _policies(run_dir: Path, calibration: str) -> tuple[dict[str, str], dict[str, float]]:
     """{name: policy path} of the point-model and the ensemble-trained policy, and their training
     wall times [s] (resumed from their folders when the benchmark is rerun)."""
     paths, walls = {}, {}
+    sha = resolve(calibration, DEFAULT_SCENARIO).sha256[:10]  # a folder per calibration: no resume across them
     for name, randomise in (("ppo_point", "none"), ("ppo_ensemble", "both")):
         start = time.perf_counter()
         result = train(
-            out_dir=run_dir / name,
+            out_dir=run_dir / f"{name}-{sha}",
             randomise=randomise,
             recipe=DEFAULT_RECIPE,
-            calibration=CALIBRATION,
+            calibration=calibration,
             progress_bar=False,
             tensorboard=False,
         )
@@ -80,9 +83,11 @@ def _policies(run_dir: Path) -> tuple[dict[str, str], dict[str, float]]:
     return paths, walls
 
 
-def _records(plant: str, scenario: Scenario, policies: dict[str, str], store: ResultStore) -> list[EpisodeRecord]:
+def _records(
+    plant: str, scenario: Scenario, policies: dict[str, str], store: ResultStore, calibration: str
+) -> list[EpisodeRecord]:
     runs = [("pi", {}), ("mpc", MPC_OPTIONS), *[("ppo", {"policy": p}) for p in policies.values()]]
-    specs = [RunSpec(plant, c, s, scenario.to_dict(), CALIBRATION, o) for c, o in runs for s in SEEDS]
+    specs = [RunSpec(plant, c, s, scenario.to_dict(), calibration, o) for c, o in runs for s in SEEDS]
     records = run_specs(specs, workers=2, store=store)
     labels = {p: name for name, p in policies.items()}
     # the two PPO policies are told apart by their file, not their state design
@@ -144,22 +149,24 @@ def _per_seed(records: list[EpisodeRecord], field: str) -> dict[str, list[Any]]:
     return {c: [value(r) for r in records if r.controller == c] for c in CONTROLLERS}
 
 
-def test_zero_shot_transfer_to_sumo_against_pi(profile: str, run_dir: Path, write_result: Any) -> None:
+def test_zero_shot_transfer_to_sumo_against_pi(
+    profile: str, calibration: str, run_dir: Path, write_result: Any
+) -> None:
     store = ResultStore(run_dir / "store")
-    policies, walls = _policies(run_dir)
-    record: dict[str, Any] = {"seeds": list(SEEDS), "calibration": CALIBRATION, "training_wall_s": walls}
+    policies, walls = _policies(run_dir, calibration)
+    record: dict[str, Any] = {"seeds": list(SEEDS), "calibration": calibration, "training_wall_s": walls}
     record["policies"] = {
         k: {"path": p, "trained_across": read_metadata(p).training["randomise"]} for k, p in policies.items()
     }
-    macro = _records("macro", DEFAULT_SCENARIO, policies, store)
+    macro = _records("macro", DEFAULT_SCENARIO, policies, store, calibration)
     by_macro = group_tts(macro)
     record["macro"] = {"tts_h": {c: v for (_, c), v in by_macro.items()}, "verdicts": _verdicts(by_macro, "macro")}
     record["demands"] = {}
     for demand in DEMANDS[profile]:
         scenario = DEFAULT_SCENARIO if demand is None else DEFAULT_SCENARIO.replace(demand_scale=demand)
         label = f"demand_scale {scenario.demand_scale:g}"
-        micro = _records("micro", scenario, policies, store)
-        macro_here = macro if demand is None else _records("macro", scenario, policies, store)
+        micro = _records("micro", scenario, policies, store, calibration)
+        macro_here = macro if demand is None else _records("macro", scenario, policies, store, calibration)
         name = f"paired_pi_{scenario.demand_scale:g}"
         record["demands"][label] = _demand_result(micro, macro_here, label, run_dir, name)
     write_result("transfer_zero_shot", record)
