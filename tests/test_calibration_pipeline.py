@@ -110,7 +110,10 @@ def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
 
     out = tmp_path / "cal.json"
     argv = ["calibrate", "--mode", "macro", "--scales", "0.8", "--seeds", "1", "2", "--heldout-seeds", "2"]
-    assert main([*argv, "--out", str(out), "--no-validate", "--ensemble-members", "1", "--receiving-evaluations", "36"]) == 0
+    assert (
+        main([*argv, "--out", str(out), "--no-validate", "--ensemble-members", "1", "--receiving-evaluations", "36"])
+        == 0
+    )
     printed = capsys.readouterr().out
     assert out.is_file() and (tmp_path / "calibration_mfd.png").is_file()
     assert "(chosen)" in printed and "| form | R2 |" in printed
