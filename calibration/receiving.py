@@ -7,8 +7,8 @@ data rarely show a supply-limited feeder. Instead the four receiving parameters 
 (:class:`macro.ntm.RegionModel`: the onset and the jam accumulation of the falling receiving
 capacity, the entry capacity of the inner origins and of one unmetered feeder) are chosen so
 that the macro plant, driven by the same trips and the same controller as each SUMO loading
-run of the fitting seeds, reproduces its TTS inside and outside the region and the peaks of its
-meter queue and inner insertion backlog (where control acts). Two receiving structures are
+run of the fitting seeds, reproduces its TTS inside and outside the region (optionally also the
+peaks of its meter queue and inner insertion backlog: ``peak_weight``). Two receiving structures are
 candidates (:data:`RECEIVING_STRUCTURES`): "shared" (inner origins and feeders enter under one
 receiving fraction) and "inner-separate" (the inner origins' own onset and jam); the calibration
 chooses between them by the replay loss on the held-out seeds (:func:`replay_loss`).
@@ -77,8 +77,7 @@ class ReceivingFit:
     def to_dict(self) -> dict[str, Any]:
         m = self.model
         return {
-            "method": "macro replay of the fitting loading runs (Nelder-Mead on log TTS inside and outside, "
-            "log peak meter queue and inner backlog)",
+            "method": "macro replay of the fitting loading runs (Nelder-Mead on log TTS inside and outside)",
             "structure": m.receiving_structure,
             "completion_factor": self.completion_factor,
             "receiving_onset_veh": m.receiving_onset_veh,
@@ -200,28 +199,37 @@ def group_runs(
     return groups
 
 
-def _residuals(model: RegionModel, groups: dict[str, dict[str, Any]], builders: Builders) -> np.ndarray:
-    """Log ratios macro / SUMO per run: TTS inside, outside (floored), peak queue and backlog
-    (floored; only where the SUMO record holds the series)."""
+def _residuals(
+    model: RegionModel, groups: dict[str, dict[str, Any]], builders: Builders, peak_weight: float = 0.0
+) -> np.ndarray:
+    """Log ratios macro / SUMO per run: TTS inside, outside (floored) and, with ``peak_weight`` > 0,
+    the peak queue and backlog (floored; only where the SUMO record holds the series) times
+    ``peak_weight``."""
     out = []
     for g in groups.values():
         replay = simulate_loading(model, g["job"], g["seeds"], builders)
         ref_in, ref_out = np.array(g["inside"]), np.array(g["outside"])
         floor = _OUTSIDE_FLOOR * (ref_in + ref_out)
         out += [np.log(replay.inside_h / ref_in), np.log((replay.outside_h + floor) / (ref_out + floor))]
+        if peak_weight <= 0:
+            continue
         for mine, ref in ((replay.peak_queue_veh, g["peak_queue"]), (replay.peak_backlog_veh, g["peak_backlog"])):
             ref = np.array(ref)
             kept = np.isfinite(ref)
-            out.append(np.log((mine[kept] + _PEAK_FLOOR_VEH) / (ref[kept] + _PEAK_FLOOR_VEH)))
+            out.append(peak_weight * np.log((mine[kept] + _PEAK_FLOOR_VEH) / (ref[kept] + _PEAK_FLOOR_VEH)))
     return np.concatenate(out)
 
 
 def replay_loss(
-    model: RegionModel, runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], seeds: Sequence[int], builders: Builders
+    model: RegionModel,
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
+    seeds: Sequence[int],
+    builders: Builders,
+    peak_weight: float = 0.0,
 ) -> float:
     """The mean squared log ratio of the macro replay to the SUMO runs of ``seeds`` (the receiving
     fit's objective; on held-out seeds, the score that chooses the structure)."""
-    return float(np.mean(np.square(_residuals(model, group_runs(runs, seeds), builders))))
+    return float(np.mean(np.square(_residuals(model, group_runs(runs, seeds), builders, peak_weight))))
 
 
 def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]], builders: Builders) -> list[dict[str, Any]]:
@@ -260,6 +268,7 @@ def fit_receiving_by_simulation(
     max_evaluations: int = 300,
     structure: str = "shared",
     start: RegionModel | None = None,
+    peak_weight: float = 0.0,
 ) -> ReceivingFit:
     """Choose the receiving parameters of ``model`` so the macro plant replays the fitting runs.
 
@@ -267,6 +276,10 @@ def fit_receiving_by_simulation(
     are ignored); only those of ``fit_seeds`` enter the fit. The loss is :func:`replay_loss`.
     ``structure``: one of :data:`RECEIVING_STRUCTURES`. ``start``: a model whose receiving
     parameters start the search (Nelder-Mead from there); None: the best of a coarse grid.
+    ``peak_weight``: the weight of the peak meter queue and inner backlog in the loss (0: TTS
+    only). Measured on the default scenario's SUMO runs: at weight 1 the fit matches the peaks
+    and misses the held-out TTS (NPC -41 %, PI +20 %, against -7 % / +8 % at weight 0): today's
+    structures cannot match both, so the default is 0.
     """
     if structure not in RECEIVING_STRUCTURES:
         raise ValueError(f"receiving structure must be one of {RECEIVING_STRUCTURES}; got {structure!r}")
@@ -283,7 +296,7 @@ def fit_receiving_by_simulation(
     def loss(z: np.ndarray) -> float:
         nonlocal evaluations
         evaluations += 1
-        r = _residuals(_with_parameters(model, to_x(z)), groups, builders)
+        r = _residuals(_with_parameters(model, to_x(z)), groups, builders, peak_weight)
         penalty = float(np.sum(np.square(np.clip(z, 0, 1) - z)))  # keep the simplex inside the box
         return float(np.mean(r**2)) + penalty
 
