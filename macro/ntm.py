@@ -216,7 +216,8 @@ class StackedRegionModel:
         self.receiving_structure = "inner-separate" if separate else "shared"
         self.grid_step_veh = float(grid_step_veh)
         grid = np.arange(0.0, 1.5 * float(np.max(self.jam_accumulation_veh)) + 2 * grid_step_veh, grid_step_veh)
-        self._table = np.stack([np.asarray(m.trip_completion_veh_h(grid), dtype=float) for m in self.members])
+        curves = {id(m): np.asarray(m.trip_completion_veh_h(grid), dtype=float) for m in self.members}
+        self._table = np.stack([curves[id(m)] for m in self.members])  # each distinct member tabulated once
         self._rows = np.arange(len(self.members))
 
     def receiving_fraction(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
