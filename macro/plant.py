@@ -144,6 +144,12 @@ class BatchMacroPlant:
         variants = list(variants) if variants is not None else [EpisodeVariant()] * b
         self._scenarios = [v.scenario_for(self.scenario) for v in variants]
         self._profiles = {sc: DemandProfile(sc) for sc in dict.fromkeys(self._scenarios)}
+        self._future = None
+        if len(self._profiles) > 1:  # each episode's n_ij at every cycle start, computed once: (cycles + 1, B, 4)
+            s = self.scenario
+            t = np.arange(s.n_control_cycles + 1) * s.control_cycle_s
+            by = {sc: p.future_demand(t) for sc, p in self._profiles.items()}
+            self._future = np.stack([by[sc] for sc in self._scenarios], axis=1)
         models = [v.model if v.model is not None else self.model for v in variants]
         self._step_model = self.model if all(mod is self.model for mod in models) else StackedRegionModel(models)
 
@@ -267,11 +273,10 @@ class BatchMacroPlant:
 
     def _future_demand(self, b: int) -> np.ndarray:
         """n_ij over the next cycle, (B, 4): each episode's own demand profile."""
-        if len(self._profiles) == 1:
-            [profile] = self._profiles.values()
-            return np.broadcast_to(profile.future_demand(self.time_s), (b, 4)).copy()
-        by = {sc: p.future_demand(self.time_s) for sc, p in self._profiles.items()}
-        return np.stack([by[sc] for sc in self._scenarios])
+        if self._future is not None:
+            return self._future[self.cycle].copy()
+        [profile] = self._profiles.values()
+        return np.broadcast_to(profile.future_demand(self.time_s), (b, 4)).copy()
 
     def summaries(self) -> list[PlantSummary]:
         """One summary per episode of the batch."""
