@@ -17,7 +17,8 @@ seeds' mean TTS under NPC and under PI within 10 %, mean absolute error per seed
 critical accumulation within 10 % of micro's production peak; and that it reproduces the
 shipped file's region model exactly (SUMO and the fit are deterministic).
 
-Writes ``calibration.json``: wall time, runs, fitted parameters, validation rows.
+Writes ``calibration.json``: wall time, runs, fitted parameters, validation rows and the verdict on
+each of issue 15's sim-to-sim targets (:data:`calibration.targets.TARGETS`; recorded, not asserted).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from typing import Any
 
 from calibration.calibrate import calibrate
 from calibration.loading import LoadingPlan
+from calibration.targets import targets_markdown
 from calibration.validate import validate, validation_markdown
 from macro.calibration_file import SHIPPED_CALIBRATION, load_region_model, read_calibration
 from perimeter_dual.core import DEFAULT_SCENARIO
@@ -77,6 +79,10 @@ def test_default_calibration_wall_time_and_gap(profile: str, results_dir: Path, 
         "receiving": {k: v for k, v in fit["receiving"].items() if k != "runs"},
         "validation": validation,
         "validation_markdown": validation_markdown(validation),
+        # issue 15's sim-to-sim targets, judged on the held-out seeds (recorded, not asserted: missed
+        # by today's structures, see docs/research/calibration_structures.md)
+        "heldout_targets": fit["heldout_targets"],
+        "heldout_targets_markdown": targets_markdown(fit["heldout_targets"]),
     }
     write_result("calibration", record)
     load_region_model(work / "cal.json", DEFAULT_SCENARIO)  # a valid file for the scenario

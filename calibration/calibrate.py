@@ -12,10 +12,11 @@ from typing import Any
 import numpy as np
 
 from calibration.builders import Builders
-from calibration.ensemble import EnsembleMember, fit_ensemble, heldout_tts_errors
+from calibration.ensemble import EnsembleMember, fit_ensemble
 from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
 from calibration.receiving import ReceivingFit, fit_receiving_by_simulation, replay_loss
+from calibration.targets import heldout_fidelity, target_verdicts
 from macro.calibration_file import write_calibration
 from macro.mfd import mfd_from_dict
 from macro.ntm import RegionModel, default_region_model
@@ -75,7 +76,9 @@ def calibrate(
     which build every plant and controller of the loading runs and the replays.
     Stage 3: ``ensemble_members`` bootstrap refits (:func:`calibration.ensemble.fit_ensemble`,
     each with a third of ``receiving_evaluations``), stored with the point model; every model's
-    held-out TTS errors on the held-out seeds' loading runs are in ``fit["heldout_tts_error"]``.
+    held-out TTS errors on the held-out seeds' loading runs are in ``fit["heldout_tts_error"]``, the
+    point model's verdict on each sim-to-sim target (:data:`calibration.targets.TARGETS`) in
+    ``fit["heldout_targets"]``.
     """
     check_calibratable(plan)
     loading = partial(
@@ -96,7 +99,9 @@ def calibrate(
     model = replace(receiving.model, provenance=_provenance(plan, len(all_runs)))
     fit = _fit_record(plan, results, best, model, receiving, samples, train, all_runs)
     fit["receiving_structures"] = structures
-    fit["heldout_tts_error"] = heldout_tts_errors(model, all_runs, plan.heldout_seeds, builders)
+    fidelity = heldout_fidelity(model, all_runs, plan.heldout_seeds, builders)
+    fit["heldout_tts_error"] = {kind: f.mean_error for kind, f in fidelity.items()}
+    fit["heldout_targets"] = target_verdicts(fidelity)
     ensemble = fit_ensemble(
         scenario,
         best.form,

@@ -18,12 +18,13 @@ import numpy as np
 
 from calibration.builders import Builders
 from calibration.fit import FORMS, MFDSamples
-from calibration.receiving import fit_receiving_by_simulation, group_runs, simulate_loading_tts
+from calibration.receiving import fit_receiving_by_simulation
+from calibration.targets import heldout_fidelity
 from macro.ntm import RegionModel, default_region_model
 from perimeter_dual.core.demand import replication_rng
 from perimeter_dual.core.scenario import Scenario
 
-__all__ = ["EnsembleMember", "fit_ensemble", "heldout_tts_errors", "run_kind"]
+__all__ = ["EnsembleMember", "fit_ensemble", "heldout_tts_errors"]
 
 Runs = Sequence[tuple[dict[str, Any], dict[str, Any]]]
 
@@ -45,25 +46,12 @@ class EnsembleMember:
         }
 
 
-def run_kind(job: dict[str, Any]) -> str:
-    """A loading run's kind: "npc", "fixed <rate> veh/h" or "pi" (all demand scales together)."""
-    if job["controller"] == "fixed":
-        return f"fixed {float(job['rate_veh_h']):.0f} veh/h"
-    return str(job["controller"])
-
-
 def heldout_tts_errors(
     model: RegionModel, runs: Runs, heldout_seeds: Sequence[int], builders: Builders
 ) -> dict[str, float]:
     """{run kind: mean macro TTS / mean SUMO TTS - 1} over the held-out seeds' loading runs, the
     macro plant driven by the same trips and controller as each SUMO run."""
-    sums: dict[str, list[float]] = {}
-    for group in group_runs(runs, heldout_seeds).values():
-        inside, outside = simulate_loading_tts(model, group["job"], group["seeds"], builders)
-        total = sums.setdefault(run_kind(group["job"]), [0.0, 0.0])
-        total[0] += float(np.sum(inside + outside))
-        total[1] += float(np.sum(group["inside"]) + np.sum(group["outside"]))
-    return {kind: macro / sumo - 1.0 for kind, (macro, sumo) in sorted(sums.items())}
+    return {kind: f.mean_error for kind, f in heldout_fidelity(model, runs, heldout_seeds, builders).items()}
 
 
 def _resample(samples: MFDSamples, drawn: Sequence[int]) -> MFDSamples:

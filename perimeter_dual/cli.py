@@ -397,6 +397,7 @@ def _compare(args: argparse.Namespace) -> int:
 def _calibrate(args: argparse.Namespace) -> int:
     from calibration.calibrate import calibrate, check_calibratable, ensemble_markdown, fit_markdown
     from calibration.loading import LoadingPlan
+    from calibration.targets import targets_markdown
     from perimeter_dual.experiments.factory import BUILDERS
 
     scenario = _scenario_from(args)
@@ -427,6 +428,8 @@ def _calibrate(args: argparse.Namespace) -> int:
     print(fit_markdown(result["fit"], args.mode))
     print("\nHeld-out TTS error of the point model and of each ensemble member (macro mean / SUMO mean - 1):\n")
     print(ensemble_markdown(result["model"], result["fit"]["heldout_tts_error"], result["ensemble"]))
+    print("\nThe point model against the sim-to-sim targets on the held-out seeds:\n")
+    print(targets_markdown(result["fit"]["heldout_targets"]))
     if not args.no_validate:
         from calibration.validate import validate, validation_markdown
         from perimeter_dual.core.store import atomic_write_json

@@ -6,6 +6,7 @@ import pytest
 
 from calibration.calibrate import calibrate
 from calibration.loading import LoadingPlan, loading_jobs
+from calibration.targets import TARGETS
 from macro import MacroPlant, default_region_model
 from macro.calibration_file import load_region_model, resolve
 from perimeter_dual.controllers import NoControl
@@ -50,6 +51,13 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         assert set(member.heldout_error) == set(fit["heldout_tts_error"]) == {"fixed 100 veh/h", "npc", "pi"}
         assert member.model.critical_accumulation_veh == pytest.approx(truth.critical_accumulation_veh, rel=0.15)
         assert all(abs(e) < 0.15 for e in member.heldout_error.values()), member.heldout_error
+    # every sim-to-sim target judged on the held-out seed, the mean errors those of heldout_tts_error
+    verdicts = {(v["target"], v["kind"]): v for v in fit["heldout_targets"]}
+    assert {t for t, _ in verdicts} == {t for t, *_ in TARGETS}
+    for kind, error in fit["heldout_tts_error"].items():
+        name = {"npc": "NPC", "pi": "PI"}.get(kind, "fixed-rate")
+        assert verdicts[(f"{name} mean TTS", kind)]["measured"] == pytest.approx(error)
+    assert all(v["met"] is not None for v in verdicts.values())  # the macro runs keep every series
     stored = resolve(tmp_path / "cal.json", s)
     assert stored.ensemble_models() == tuple(m.model for m in result["ensemble"])
     # the calibrated macro plant predicts the original's TTS under no control
@@ -119,6 +127,7 @@ def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
     assert "(chosen)" in printed and "| form | R2 |" in printed
     assert "| point model | all fitting seeds |" in printed and "| member 0 | 1 |" in printed
     assert "receiving structure by held-out replay loss: shared" in printed
+    assert "| PI peak inner backlog | pi |" in printed and "| NPC worst run TTS | npc |" in printed
     assert load_region_model(out, Scenario()).critical_accumulation_veh > 0
 
 
