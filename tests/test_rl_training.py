@@ -115,8 +115,11 @@ def test_resume_continues_the_step_and_episode_counts(tmp_path: Path, monkeypatc
     steps_per_update = TINY["n_envs"] * TINY["rollout_cycles_per_env"]  # type: ignore[operator]
     assert second.timesteps - first.timesteps <= (second.updates - first.updates + 1) * steps_per_update
     assert second.wall_s_total > first.wall_s_total
-    # Called again with a budget it has reached, it trains no more and returns the same policy.
+    # Called again with a budget it has reached, it trains no more and returns the same policy,
+    # its file untouched (results stored under the file's SHA-256 stay current).
+    policy_bytes = second.policy_path.read_bytes()
     third = _train(tmp_path / "run", 14, state="1d", tensorboard=False)
+    assert third.policy_path.read_bytes() == policy_bytes
     assert third.resumed and (third.episodes, third.timesteps, third.updates) == (
         second.episodes,
         second.timesteps,

@@ -1003,10 +1003,14 @@ class _Trainer:
             callback.checkpoint(updates)
         self.training["episodes"] = callback.episodes_done
         self.training["timesteps"] = int(model.num_timesteps)
-        metadata = _policy_metadata(
-            model, self.venv, state=run.state, scales=self.scales, scenario=run.scenario, training=self.training
-        )
-        policy_path = save_policy(run.out / POLICY_FILE, model, metadata)
+        policy_path = run.out / POLICY_FILE
+        # A run that had already reached its budget keeps its policy file byte for byte: stored
+        # results are keyed by the file's SHA-256, and rewriting the same policy would rerun them.
+        if self.learned or not policy_path.is_file():
+            metadata = _policy_metadata(
+                model, self.venv, state=run.state, scales=self.scales, scenario=run.scenario, training=self.training
+            )
+            save_policy(policy_path, model, metadata)
         self.venv.close()
         keep_best = self.recipe.keep_best
         return TrainResult(
