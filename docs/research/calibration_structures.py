@@ -9,12 +9,27 @@ settings read off the validation figures); the searches are described in
 ``docs/research-log.md``. For each candidate the macro plant replays the loading runs of the
 fitting seeds (1-5) and the held-out seeds (6-8) under the same controller and trips as SUMO.
 
-Run from the repository root (reuses the calibration's loading-run cache; a missing run is
-simulated, 40 runs in all, about 35 minutes on 2 cores)::
+``score`` (run from the repository root; reuses the calibration's loading-run cache, a missing
+run is simulated, 40 runs in all, about 35 minutes on 2 cores) writes
+``docs/research/calibration_structures.{json,md}``::
 
-    python docs/research/calibration_structures.py --cache CACHE_DIR
+    python docs/research/calibration_structures.py score --cache CACHE_DIR
 
-Writes ``docs/research/calibration_structures.{json,md}`` atomically.
+``transfer`` asks whether a model that matches SUMO's states under PI trains a PPO policy that
+transfers better: the "sumo-like-states" candidate (its PI peaks within 10 % of SUMO's, its TTS
+16 % low under PI and 24 % low under NPC) is written as a calibration file, PPO 6D is trained on
+it with train's default recipe, and the policy runs zero-shot on SUMO seeds 1-10 at the default
+demand, paired by seed against PI and against the policy trained on the TTS-fitted point model,
+whose SUMO episodes the zero-shot benchmark (``benchmarks/test_transfer_zero_shot.py
+--calibration docs/results/calibration-ensemble/cal.json``) stored: pass that benchmark's store
+so they are read, not rerun (PI's set-point is the same critical accumulation, 1,101 veh, under
+both models)::
+
+    python docs/research/calibration_structures.py transfer --store BENCH_DIR/transfer_zero_shot/store \
+        --point-policy BENCH_DIR/transfer_zero_shot/ppo_point-dfa1687dee/policy.zip --out OUT
+
+It writes ``OUT/state_matched_transfer.{json,md}`` and the candidate's calibration file; the
+training and the SUMO episodes resume from ``OUT`` and the store. Everything is written atomically.
 """
 
 from __future__ import annotations
@@ -30,13 +45,17 @@ import numpy as np
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading
 from calibration.receiving import replay_loss
 from calibration.targets import heldout_fidelity, target_verdicts
-from macro.calibration_file import read_calibration
+from macro.calibration_file import read_calibration, write_calibration
 from macro.mfd import PiecewiseLinearMFD
 from macro.ntm import RegionModel
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.store import atomic_write_json
+from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.factory import BUILDERS
+from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.factory import BUILDERS, RunSpec
+from perimeter_dual.experiments.tables import paired_difference
+from perimeter_dual.rl import train
+from perimeter_dual.rl.training import DEFAULT_RECIPE
 
 HERE = Path(__file__).parent
 CALIBRATION = (HERE.parent / "results" / "calibration-ensemble" / "cal.json").resolve()
@@ -172,10 +191,29 @@ def main_runs(scenario: Scenario, data: dict[str, Any], cache: Path) -> list:
     return runs + run_loading(scenario, None, jobs=pi_jobs, builders=BUILDERS, cache_dir=cache)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
-    args = parser.parse_args()
+CANDIDATE = "sumo-like-states"
+SEEDS = tuple(range(1, 11))
+
+
+def write_candidate_calibration(out: Path, cache: Path | None) -> Path:
+    """The candidate as a calibration file (its fit record says where it comes from)."""
+    data = read_calibration(CALIBRATION)
+    scenario = Scenario.from_dict(data["scenario"])
+    shipped = RegionModel.from_dict(data["region_model"])
+    model = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), CANDIDATE)
+    fit = {
+        "candidate": CANDIDATE,
+        "from": str(CALIBRATION),
+        "critical_accumulation_veh": model.critical_accumulation_veh,
+    }
+    if cache is not None:
+        scores = evaluate(model, main_runs(scenario, data, cache))
+        fit["targets"] = scores["targets"]
+    return write_calibration(out / f"cal-{CANDIDATE}.json", scenario, model, fit=fit, versions=versions())
+
+
+def score(args: argparse.Namespace) -> None:
+    """Every candidate replayed against the loading runs: the table and its JSON."""
     data = read_calibration(CALIBRATION)
     scenario = Scenario.from_dict(data["scenario"])
     shipped = RegionModel.from_dict(data["region_model"])
@@ -193,6 +231,68 @@ def main() -> None:
     table = markdown(rows)
     (HERE / "calibration_structures.md").write_text(table)
     print(table)
+
+
+def transfer(args: argparse.Namespace) -> None:
+    """Train PPO on the candidate, run it zero-shot on SUMO seeds 1-10, pair it against PI and
+    against the point-model policy (see the module docstring)."""
+    args.out.mkdir(parents=True, exist_ok=True)
+    calibration = str(write_candidate_calibration(args.out, args.cache))
+    trained = train(
+        out_dir=args.out / f"ppo-{CANDIDATE}",
+        randomise="none",
+        recipe=DEFAULT_RECIPE,
+        calibration=calibration,
+        progress_bar=False,
+        tensorboard=False,
+    )
+    scenario = read_calibration(CALIBRATION)["scenario"]
+    specs = [RunSpec("micro", "pi", s, scenario, args.pi_calibration, {}) for s in SEEDS]
+    policies = {"ppo_point": str(args.point_policy), f"ppo_{CANDIDATE}": str(trained.policy_path)}
+    for policy in policies.values():
+        specs += [RunSpec("micro", "ppo", s, scenario, args.pi_calibration, {"policy": policy}) for s in SEEDS]
+    records = run_specs(specs, workers=2, store=ResultStore(args.store))
+    by = {policy: {} for policy in ("pi", *policies)}
+    names = {p: name for name, p in policies.items()}
+    for r in records:
+        if r.is_complete:
+            by["pi" if r.controller == "pi" else names[r.controller_options["policy"]]][r.seed] = r.tts_h
+    result = {
+        "versions": versions(),
+        "calibration": calibration,
+        "training_wall_s": trained.wall_s_total,
+        "tts_h": by,
+        "paired": {
+            f"{a} - {b}": paired_difference(by[a], by[b]).to_dict()
+            for a, b in ((f"ppo_{CANDIDATE}", "pi"), ("ppo_point", "pi"), (f"ppo_{CANDIDATE}", "ppo_point"))
+        },
+    }
+    atomic_write_json(args.out / "state_matched_transfer.json", result)
+    lines = ["| difference | seeds | mean [h] | 95 % interval [h] |", "|---|---|---|---|"]
+    for name, d in result["paired"].items():
+        low, high = d["ci95_h"]
+        lines.append(f"| {name} | {len(d['seeds'])} | {d['mean_h']:+.0f} | [{low:+.0f}, {high:+.0f}] |")
+    (args.out / "state_matched_transfer.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("score", help="replay every candidate against the loading runs")
+    p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
+    p = sub.add_parser("transfer", help="PPO trained on the state-matched candidate, zero-shot on SUMO")
+    p.add_argument("--store", type=Path, required=True, help="the zero-shot benchmark's result store")
+    p.add_argument("--point-policy", type=Path, required=True, help="the benchmark's ppo_point policy.zip")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--cache", type=Path, default=None, help="loading-run cache: also score the candidate")
+    p.add_argument(
+        "--pi-calibration",
+        default=str(CALIBRATION),
+        help="the calibration path the benchmark's runs name (the store keys a run by it)",
+    )
+    args = parser.parse_args()
+    {"score": score, "transfer": transfer}[args.command](args)
 
 
 if __name__ == "__main__":
