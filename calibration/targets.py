@@ -55,11 +55,17 @@ class KindFidelity:
 
     @property
     def peak_queue_error(self) -> float:
-        return self.macro_peak_queue_veh / self.sumo_peak_queue_veh - 1.0
+        """macro / SUMO - 1 of the mean peak meter queue (NaN where SUMO's is zero or unknown)."""
+        return _relative_error(self.macro_peak_queue_veh, self.sumo_peak_queue_veh)
 
     @property
     def peak_backlog_error(self) -> float:
-        return self.macro_peak_backlog_veh / self.sumo_peak_backlog_veh - 1.0
+        """macro / SUMO - 1 of the mean peak inner backlog (NaN where SUMO's is zero or unknown)."""
+        return _relative_error(self.macro_peak_backlog_veh, self.sumo_peak_backlog_veh)
+
+
+def _relative_error(value: float, reference: float) -> float:
+    return value / reference - 1.0 if reference > 0 else math.nan
 
 
 def run_kind(job: dict[str, Any]) -> str:

@@ -42,16 +42,21 @@ def test_verdicts_judge_each_target_on_its_kinds():
 
 
 def test_an_unknown_measure_is_said_not_met_nor_passed():
-    """No PI runs, or SUMO records without the backlog series: the verdict says it was not measured."""
-    fidelity = {"npc": _kind("npc", [100.0], [101.0], backlog=(math.nan, 40.0))}
+    """No fixed-rate runs, SUMO records without the backlog series, a SUMO peak of zero: the
+    verdict says it was not measured."""
+    fidelity = {
+        "npc": _kind("npc", [100.0], [101.0]),
+        "pi": _kind("pi", [100.0], [101.0], queue=(0.0, 30.0), backlog=(math.nan, 40.0)),
+    }
     rows = {(v["target"], v["kind"]): v for v in target_verdicts(fidelity)}
-    assert rows[("PI mean TTS", "pi")] == {
-        "target": "PI mean TTS",
+    assert rows[("PI peak meter queue", "pi")] == {
+        "target": "PI peak meter queue",
         "kind": "pi",
         "measured": None,
-        "limit": 0.05,
+        "limit": 0.25,
         "met": None,
     }
+    assert rows[("PI mean TTS", "pi")]["met"] is True
     assert rows[("fixed-rate mean TTS", "fixed")]["met"] is None
     table = targets_markdown(list(rows.values()))
     assert "| PI peak inner backlog | pi | not measured | within 25% | - |" in table
