@@ -28,7 +28,9 @@ both models)::
     python docs/research/calibration_structures.py transfer --store BENCH_DIR/transfer_zero_shot/store \
         --point-policy BENCH_DIR/transfer_zero_shot/ppo_point-dfa1687dee/policy.zip --out OUT
 
-It writes ``OUT/state_matched_transfer.{json,md}`` and the candidate's calibration file; the
+It writes ``OUT/state_matched_transfer.{json,md}`` (``..._<demand>`` with ``--demand-scale``: the
+same policies on SUMO at another demand, as the benchmark's ``--profile full``) and the candidate's
+calibration file; the
 training and the SUMO episodes resume from ``OUT`` and the store. Everything is written atomically.
 """
 
@@ -246,7 +248,10 @@ def transfer(args: argparse.Namespace) -> None:
         progress_bar=False,
         tensorboard=False,
     )
-    scenario = read_calibration(CALIBRATION)["scenario"]
+    scenario = Scenario.from_dict(read_calibration(CALIBRATION)["scenario"])
+    if args.demand_scale is not None:  # the policies were trained at the calibration's demand
+        scenario = scenario.replace(demand_scale=args.demand_scale)
+    scenario = scenario.to_dict()
     specs = [RunSpec("micro", "pi", s, scenario, args.pi_calibration, {}) for s in SEEDS]
     policies = {"ppo_point": str(args.point_policy), f"ppo_{CANDIDATE}": str(trained.policy_path)}
     for policy in policies.values():
@@ -260,6 +265,7 @@ def transfer(args: argparse.Namespace) -> None:
     result = {
         "versions": versions(),
         "calibration": calibration,
+        "demand_scale": scenario["demand_scale"],
         "training_wall_s": trained.wall_s_total,
         "tts_h": by,
         "paired": {
@@ -267,12 +273,13 @@ def transfer(args: argparse.Namespace) -> None:
             for a, b in ((f"ppo_{CANDIDATE}", "pi"), ("ppo_point", "pi"), (f"ppo_{CANDIDATE}", "ppo_point"))
         },
     }
-    atomic_write_json(args.out / "state_matched_transfer.json", result)
+    stem = "state_matched_transfer" + ("" if args.demand_scale is None else f"_{args.demand_scale:g}")
+    atomic_write_json(args.out / f"{stem}.json", result)
     lines = ["| difference | seeds | mean [h] | 95 % interval [h] |", "|---|---|---|---|"]
-    for name, d in result["paired"].items():
+    for difference, d in result["paired"].items():
         low, high = d["ci95_h"]
-        lines.append(f"| {name} | {len(d['seeds'])} | {d['mean_h']:+.0f} | [{low:+.0f}, {high:+.0f}] |")
-    (args.out / "state_matched_transfer.md").write_text("\n".join(lines) + "\n")
+        lines.append(f"| {difference} | {len(d['seeds'])} | {d['mean_h']:+.0f} | [{low:+.0f}, {high:+.0f}] |")
+    (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
@@ -291,6 +298,7 @@ def main() -> None:
         default=str(CALIBRATION),
         help="the calibration path the benchmark's runs name (the store keys a run by it)",
     )
+    p.add_argument("--demand-scale", type=float, default=None, help="run SUMO at this demand (default: the file's)")
     args = parser.parse_args()
     {"score": score, "transfer": transfer}[args.command](args)
 
