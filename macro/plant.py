@@ -168,7 +168,8 @@ class BatchMacroPlant:
                 profile = self._profiles[scenario]
                 expected = profile.cumulative(t + cycle_s) - profile.cumulative(t)
                 self._endo[:, i] = expected[:, OD_CLASSES.index("22")]
-                self._exo[:, i] = (expected[:, OD_CLASSES.index("12")] / m)[:, None]  # split evenly over the feeders
+                shares = np.asarray(scenario.feeder_demand_shares())  # uniform unless the scenario skews it
+                self._exo[:, i] = expected[:, OD_CLASSES.index("12")][:, None] * shares
 
     @property
     def batch_size(self) -> int:

@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from micro.sumo_tools import cache_root, run_tool, sumo_version
-from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.scenario import FEEDER_SIDES, METER_POSITION, Scenario
 
 __all__ = ["NetworkFiles", "NetworkLayout", "SignalTiming", "build_network", "layout"]
 
@@ -52,9 +52,6 @@ CONNECTOR_LENGTH_M = 40.0
 #: (several connectors share this upstream part evenly). Near the upstream end, exiting and
 #: entering traffic is clear of the queue of the downstream signal ("corner clearance").
 CONNECTOR_POSITION = 0.25
-#: Share of the feeder link upstream of the meter (queue storage); the rest lies between
-#: meter and region so released vehicles do not block the meter.
-METER_POSITION = 0.6
 
 
 @dataclass(frozen=True)
@@ -272,7 +269,7 @@ def _add_feeders(xml: _NetworkXML, scenario: Scenario) -> tuple[list[str], list[
     feeder_up: list[str] = []
     feeder_dn: list[str] = []
     meters: list[str] = []
-    # Side order south, east, north, west; index along the side.
+    # Side order south, east, north, west (FEEDER_SIDES); index along the side.
     sides = [
         (lambda t: (t, 0), (0, -1)),  # south boundary, feeder comes from the south
         (lambda t: (n - 1, t), (1, 0)),  # east
@@ -303,7 +300,7 @@ def _add_feeders(xml: _NetworkXML, scenario: Scenario) -> tuple[list[str], list[
             feeder_dn.append(dn)
             meters.append(f"G{f}")
             f += 1
-    assert f == scenario.n_feeders
+    assert f == scenario.n_feeders and len(sides) == len(FEEDER_SIDES)
     return feeder_up, feeder_dn, meters
 
 

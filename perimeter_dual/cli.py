@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.scenario import FEEDER_SIDES, Scenario
 
 if TYPE_CHECKING:
     from perimeter_dual.core.records import EpisodeRecord
@@ -67,6 +67,18 @@ def _add_scenario_options(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument("--grid-blocks", type=int, default=None, help="blocks per side of the region (default 5)")
     g.add_argument(
+        "--feeder-skew",
+        type=_positive_float("--feeder-skew"),
+        default=None,
+        help="demand per feeder on --skewed-side over each other feeder's (default 1: uniform; total unchanged)",
+    )
+    g.add_argument(
+        "--skewed-side",
+        choices=FEEDER_SIDES,
+        default=None,
+        help="the side whose feeders carry --feeder-skew times the demand (default north)",
+    )
+    g.add_argument(
         "--calibration",
         type=str,
         default=None,
@@ -85,6 +97,10 @@ def _scenario_from(args: argparse.Namespace) -> Scenario:
         changes["peakedness"] = args.peakedness
     if args.grid_blocks is not None:
         changes["grid_blocks"] = args.grid_blocks
+    if args.feeder_skew is not None:
+        changes["feeder_skew"] = args.feeder_skew
+    if args.skewed_side is not None:
+        changes["skewed_side"] = args.skewed_side
     return Scenario().replace(**changes)
 
 
@@ -106,7 +122,7 @@ def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     if getattr(args, "horizon", None) is not None:
         opts["mpc"] = {"horizon_cycles": args.horizon}
     if getattr(args, "setpoint_fraction", None) is not None:
-        opts["pi"] = {"setpoint_fraction": args.setpoint_fraction}
+        opts["pi"] = opts["pi-balanced"] = {"setpoint_fraction": args.setpoint_fraction}
     if getattr(args, "policy", None) is not None:
         opts["ppo"] = {"policy": str(args.policy)}
     return opts

@@ -151,14 +151,24 @@ class Trips:
         return endogenous, exogenous
 
 
+def _feeder_origins(scenario: Scenario, rng: np.random.Generator, size: int) -> np.ndarray:
+    """Feeder indices of ``size`` exogenous trips: uniform, or by the scenario's feeder shares
+    when its demand is skewed (a uniform scenario keeps the draws it always had)."""
+    if scenario.feeder_skew == 1.0:
+        return rng.integers(0, scenario.n_feeders, size=size)
+    return rng.choice(scenario.n_feeders, size=size, p=np.asarray(scenario.feeder_demand_shares()))
+
+
 def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:
     """Draw the trips of one replication from the demand definition.
 
     The number of trips of each interval and OD class is Poisson with the profile's mean (so
     totals vary by about 1% across seeds at the study's demand, as in the study); departure
     times are uniform inside the interval; origins and destinations are uniform over the OD
-    points (an endogenous trip never ends where it starts). ``sort=False`` skips sorting by
-    departure time (the same trips, in draw order: enough for binning).
+    points (an endogenous trip never ends where it starts), except that an exogenous trip's
+    feeder follows :meth:`Scenario.feeder_demand_shares` (uniform unless the demand is skewed).
+    ``sort=False`` skips sorting by departure time (the same trips, in draw order: enough for
+    binning).
     """
     rng = replication_rng(scenario, seed, "trips")
     profile = DemandProfile(scenario)
@@ -175,7 +185,7 @@ def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:
     n_inner = scenario.n_inner_od_points
     origin = np.where(
         kinds == EXOGENOUS,
-        rng.integers(0, scenario.n_feeders, size=kinds.shape[0]),
+        _feeder_origins(scenario, rng, kinds.shape[0]),
         rng.integers(0, n_inner, size=kinds.shape[0]),
     )
     # Endogenous destinations: uniform over the other n_inner - 1 points.

@@ -13,9 +13,29 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-__all__ = ["DEFAULT_SCENARIO", "Scenario", "canonical_float"]
+__all__ = [
+    "DEFAULT_SCENARIO",
+    "FEEDER_SIDES",
+    "METER_POSITION",
+    "VEHICLE_SPACING_AT_JAM_M",
+    "Scenario",
+    "canonical_float",
+]
 
 _INT_FIELDS = ("grid_blocks", "lanes_per_link", "connector_lanes", "n_inner_od_points", "n_demand_intervals")
+_TEXT_FIELDS = ("name", "skewed_side")
+#: The sides of the region in feeder index order: feeders 0 .. n-1 enter from the south, then
+#: east, north and west (n = intersections per side), as the micro network numbers them.
+FEEDER_SIDES = ("south", "east", "north", "west")
+#: Share of a feeder link upstream of its meter: the feeder's queue storage (the rest lies between
+#: meter and region, so that released vehicles clear the meter).
+METER_POSITION = 0.6
+#: Road length one queued vehicle takes at jam [m] (SUMO's default car: 5 m long, 2.5 m gap).
+VEHICLE_SPACING_AT_JAM_M = 7.5
+#: Fields added after 0.2 with the value that every earlier scenario had: a scenario at that value
+#: leaves them out of :meth:`Scenario.to_dict`, so its fingerprint, its draws and the store keys of
+#: its results stay what they were.
+_ADDED_LATER = {"feeder_skew": 1.0, "skewed_side": "north"}
 #: Significant digits a scenario's float keeps: what a user can type, not a product's rounding error.
 _SIGNIFICANT_DIGITS = 12
 
@@ -53,6 +73,11 @@ class Scenario:
         well past critical and still recovers with at most 1 % teleports (measured on seeds 1-3;
         at 0.85 and above it gridlocks: see micro/README.md). The study's demand is
         ``demand_scale=1.0``.
+    Feeder demand
+        ``feeder_skew``: the exogenous demand of each feeder on ``skewed_side`` ("south",
+        "east", "north" or "west") as a multiple of each other feeder's (1 = uniform, the
+        study's; 3 = a directional peak from that side). The exogenous total is unchanged: the
+        skew only moves trips between feeders.
     Episode
         ``episode_cap_s``: simulated time after which an episode is truncated [s].
     """
@@ -74,11 +99,14 @@ class Scenario:
     exogenous_trips: float = 6000.0
     demand_scale: float = 0.8
     episode_cap_s: float = 5 * 3600.0
+    feeder_skew: float = 1.0
+    skewed_side: str = "north"
 
     def __post_init__(self) -> None:
         _require(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
+        _require(self.skewed_side in FEEDER_SIDES, "skewed_side", f"one of {', '.join(FEEDER_SIDES)}", self.skewed_side)
         for f in dataclasses.fields(self):
-            if f.name == "name":
+            if f.name in _TEXT_FIELDS:
                 continue
             value = getattr(self, f.name)
             _require(
@@ -88,7 +116,7 @@ class Scenario:
                 value,
             )
         for f in dataclasses.fields(self):
-            if f.name == "name":
+            if f.name in _TEXT_FIELDS:
                 continue
             value = getattr(self, f.name)
             if f.name in _INT_FIELDS:
@@ -124,6 +152,14 @@ class Scenario:
             f">= demand_duration_s ({self.demand_duration_s} s)",
             self.episode_cap_s,
         )
+        _require(
+            0 < self.feeder_skew <= 100,
+            "feeder_skew",
+            "in (0, 100] (the skewed side's demand per feeder over each other feeder's; 1 = uniform)",
+            self.feeder_skew,
+        )
+        if self.feeder_skew == 1.0:  # uniform: the side plays no part, so it takes one value
+            object.__setattr__(self, "skewed_side", _ADDED_LATER["skewed_side"])
 
     # -- derived geometry -------------------------------------------------------------
     @property
@@ -157,6 +193,20 @@ class Scenario:
         return self.n_feeders * self.link_length_m / 1000.0
 
     @property
+    def feeder_storage_veh(self) -> float:
+        """Vehicles one feeder holds upstream of its meter at jam [veh]: what a meter's queue may
+        reach before it spills back past the feeder (into SUMO's insertion backlog on micro)."""
+        return METER_POSITION * self.link_length_m * self.lanes_per_link / VEHICLE_SPACING_AT_JAM_M
+
+    def feeder_demand_shares(self) -> tuple[float, ...]:
+        """Each feeder's share of the exogenous demand, in feeder index order (they sum to 1)."""
+        n = self.intersections_per_side
+        heavy = FEEDER_SIDES.index(self.skewed_side)
+        weights = [self.feeder_skew if f // n == heavy else 1.0 for f in range(self.n_feeders)]
+        total = sum(weights)
+        return tuple(w / total for w in weights)
+
+    @property
     def max_inner_od_points(self) -> int:
         """OD points the grid can host: two connectors per directed grid link at most."""
         return 2 * self.n_inner_links
@@ -187,7 +237,13 @@ class Scenario:
 
     # -- identity ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Every field, except those added after 0.2 while they hold the value every earlier
+        scenario had (so that scenario's identity is unchanged)."""
+        out = dataclasses.asdict(self)
+        if self.feeder_skew == _ADDED_LATER["feeder_skew"]:
+            for name in _ADDED_LATER:
+                del out[name]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Scenario:
