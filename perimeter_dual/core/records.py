@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from perimeter_dual.core.fairness import FeederFairness
 from perimeter_dual.core.types import EpisodeStatus, Observation
 
 __all__ = ["EpisodeRecord", "TimeSeries"]
@@ -29,7 +30,8 @@ class TimeSeries:
     ``completion_rate_veh_s`` is trips completed in the cycle divided by the cycle length.
     ``feeder_queue_veh``: the vehicles waiting at all meters together; ``inner_backlog_veh``: the
     inner-origin trips waiting to be inserted (:attr:`Observation.inner_backlog_veh`; empty in
-    records stored before it was kept).
+    records stored before it was kept). ``meter_queue_veh``: the queue at each meter, one list of
+    n_feeders values per cycle (empty in records stored before it was kept).
     """
 
     time_s: list[float] = field(default_factory=list)
@@ -41,6 +43,7 @@ class TimeSeries:
     production_veh_km_h: list[float] = field(default_factory=list)
     metering_rate_veh_h: list[float] = field(default_factory=list)
     inner_backlog_veh: list[float] = field(default_factory=list)
+    meter_queue_veh: list[list[float]] = field(default_factory=list)
 
     def append(self, obs: Observation, action: np.ndarray | None, cycle_s: float) -> None:
         self.time_s.append(float(obs.time_s))
@@ -52,6 +55,7 @@ class TimeSeries:
         self.production_veh_km_h.append(float(obs.production_veh_km_h))
         self.metering_rate_veh_h.append(float("nan") if action is None else float(np.mean(action)))
         self.inner_backlog_veh.append(float(obs.inner_backlog_veh))
+        self.meter_queue_veh.append([float(q) for q in np.asarray(obs.feeder_queue_veh, dtype=float)])
 
     def to_dict(self) -> dict[str, list[float]]:
         return asdict(self)
@@ -66,7 +70,10 @@ class TimeSeries:
             values = doc.get(f.name, [])
             if not isinstance(values, list):
                 raise ValueError(f"series.{f.name} must be a list of numbers; got {type(values).__name__}")
-            columns[f.name] = [_number(f"series.{f.name}", v) for v in values]
+            if f.name == "meter_queue_veh":
+                columns[f.name] = [_numbers(f"series.{f.name}[{i}]", row) for i, row in enumerate(values)]
+            else:
+                columns[f.name] = [_number(f"series.{f.name}", v) for v in values]
         if len({len(v) for v in columns.values() if v}) > 1:
             raise ValueError("series: every column must have one value per control cycle (lengths differ)")
         return cls(**columns)
@@ -79,6 +86,12 @@ def _number(name: str, value: object) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"{name} must be a number or null; got {value!r}")
     return float(value)
+
+
+def _numbers(name: str, value: object) -> list[float]:
+    if not isinstance(value, list):
+        raise ValueError(f"{name} must be a list of numbers (one per meter); got {type(value).__name__}")
+    return [_number(name, v) for v in value]
 
 
 def _text(name: str, value: object, *, optional: bool = False) -> str | None:
@@ -116,6 +129,8 @@ class EpisodeRecord:
     episode; a lower bound unless ``status`` is completed). ``teleports``: SUMO teleports (their
     kinds in ``teleports_by_kind``). ``max_accumulation_veh``: the peak of the series.
     ``series``: per control cycle (None when the record was stored without it).
+    ``feeder_fairness``: who waited, per feeder (:class:`~perimeter_dual.core.fairness.FeederFairness`
+    as a dict; empty in records stored before it was kept).
 
     What the experiment adds: ``key`` (the results store's key of the run), ``calibration`` (as
     the run named it), ``controller_options`` and, for PPO, the policy's ``state_design``.
@@ -146,9 +161,15 @@ class EpisodeRecord:
     calibration: str | None = None
     controller_options: dict[str, Any] = field(default_factory=dict)
     state_design: str | None = None
+    feeder_fairness: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "status", EpisodeStatus.parse(self.status))
+
+    @property
+    def fairness(self) -> FeederFairness | None:
+        """The episode's :class:`FeederFairness` (None when the record has none)."""
+        return FeederFairness.from_dict(self.feeder_fairness) if self.feeder_fairness else None
 
     @property
     def is_complete(self) -> bool:
@@ -210,7 +231,14 @@ class EpisodeRecord:
             calibration=_text("calibration", doc.get("calibration"), optional=True),
             controller_options=_object("controller_options", doc.get("controller_options")),
             state_design=_text("state_design", design, optional=True),
+            feeder_fairness=_fairness(doc.get("feeder_fairness")),
         )
+
+
+def _fairness(value: object) -> dict[str, Any]:
+    """A record's feeder fairness, checked (empty: the record has none)."""
+    doc = _object("feeder_fairness", value)
+    return FeederFairness.from_dict(doc).to_dict() if doc else {}
 
 
 #: The float fields of a record (null in JSON: NaN).

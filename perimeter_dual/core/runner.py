@@ -9,11 +9,14 @@ from typing import Any
 
 import numpy as np
 
+from perimeter_dual.core.demand import EXOGENOUS, sample_trips
+from perimeter_dual.core.fairness import FeederFairness, feeder_fairness
 from perimeter_dual.core.records import EpisodeRecord, TimeSeries
+from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import BatchPlant, Controller, Observation, Plant, PlantSummary
 from perimeter_dual.core.versions import versions
 
-__all__ = ["EpisodeResult", "TimeSeries", "run_batch_episodes", "run_episode"]
+__all__ = ["EpisodeResult", "TimeSeries", "episode_fairness", "run_batch_episodes", "run_episode"]
 
 
 @dataclass(frozen=True)
@@ -29,6 +32,7 @@ class EpisodeResult:
     wall_s: float
     versions: dict[str, str]
     controller_info: dict[str, Any] = field(default_factory=dict)
+    fairness: FeederFairness | None = None
 
     @property
     def tts_h(self) -> float:
@@ -59,6 +63,7 @@ class EpisodeResult:
             plant_extra=dict(s.extra),
             versions=self.versions,
             series=self.series if with_series else None,
+            feeder_fairness=self.fairness.to_dict() if self.fairness is not None else {},
         )
 
 
@@ -96,7 +101,19 @@ def run_episode(
         wall_s=time.perf_counter() - start,
         versions=versions(),
         controller_info=dict(info_fn()) if callable(info_fn) else {},
+        fairness=episode_fairness(scenario, seed, series, summary.simulated_s),
     )
+
+
+def episode_fairness(scenario: Scenario, seed: int, series: TimeSeries, simulated_s: float) -> FeederFairness | None:
+    """Who waited in an episode: its meter queues against the exogenous trips each feeder generated
+    until the episode ended (the replication's trips, the same on both plants); None without cycles."""
+    if not series.meter_queue_veh:
+        return None
+    trips = sample_trips(scenario, seed, sort=False)
+    exogenous = (trips.kind == EXOGENOUS) & (trips.depart_s <= simulated_s)
+    per_feeder = np.bincount(trips.origin[exogenous], minlength=scenario.n_feeders)
+    return feeder_fairness(series.meter_queue_veh, scenario.control_cycle_s, per_feeder, scenario.feeder_storage_veh)
 
 
 def run_batch_episodes(
