@@ -1,5 +1,15 @@
-"""Controllers that see only observations: no control, fixed rate, PI (and, with extras, PPO)."""
+"""Controllers that see only observations: no control, fixed rate, PI, queue-balanced PI (and, with
+extras, PPO)."""
 
 from perimeter_dual.controllers.basic import FixedRate, NoControl, PIController, PIGains, pi_gains_from_mfd
+from perimeter_dual.controllers.per_gate import QueueBalancedPI, balanced_split
 
-__all__ = ["FixedRate", "NoControl", "PIController", "PIGains", "pi_gains_from_mfd"]
+__all__ = [
+    "FixedRate",
+    "NoControl",
+    "PIController",
+    "PIGains",
+    "QueueBalancedPI",
+    "balanced_split",
+    "pi_gains_from_mfd",
+]

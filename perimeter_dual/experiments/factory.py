@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from calibration.builders import Builders
-from perimeter_dual.controllers import FixedRate, NoControl, PIController, pi_gains_from_mfd
+from perimeter_dual.controllers import FixedRate, NoControl, PIController, QueueBalancedPI, pi_gains_from_mfd
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import run_key
 from perimeter_dual.core.types import BatchPlant, Controller, Plant
@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 PLANTS = ("macro", "micro", "meso")
-CONTROLLERS = ("npc", "fixed", "pi", "bang-bang", "mpc", "ppo")
+CONTROLLERS = ("npc", "fixed", "pi", "pi-balanced", "bang-bang", "mpc", "ppo")
 
 
 @dataclass(frozen=True)
@@ -193,8 +193,9 @@ def build_controller(
     """The controller ``name`` with its ``options``; PI's set-point, the MPC's and bang-bang's model
     come from ``calibration`` (None: the default calibration). Unknown options are refused.
 
-    Options: "fixed" ``rate_veh_h``; "pi" ``setpoint_veh`` (an absolute set-point instead of the
-    calibration's critical accumulation), ``setpoint_fraction``, ``closed_loop_pole``; "mpc"
+    Options: "fixed" ``rate_veh_h``; "pi" and "pi-balanced" (PI's total split over the gates by
+    queue balancing) ``setpoint_veh`` (an absolute set-point instead of the calibration's critical
+    accumulation), ``setpoint_fraction``, ``closed_loop_pole``; "mpc"
     ``horizon_cycles``; "ppo" ``policy`` (a file)."""
     options = dict(options or {})
     if name == "npc":
@@ -204,7 +205,7 @@ def build_controller(
         rate = options.pop("rate_veh_h", 0.5 * (scenario.min_rate_veh_h + scenario.max_rate_veh_h))
         _no_options(name, options)
         return FixedRate(rate)
-    if name == "pi":
+    if name in ("pi", "pi-balanced"):
         setpoint = options.pop("setpoint_veh", None)
         fraction = options.pop("setpoint_fraction", 1.0)
         pole = options.pop("closed_loop_pole", 0.8)
@@ -217,7 +218,7 @@ def build_controller(
             setpoint_fraction=fraction,
             closed_loop_pole=pole,
         )
-        return PIController(gains)
+        return PIController(gains) if name == "pi" else QueueBalancedPI(gains)
     if name == "bang-bang":
         _no_options(name, options)
         from macro.mpc import BangBangController
