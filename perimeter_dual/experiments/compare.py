@@ -17,11 +17,12 @@ from perimeter_dual.core.types import EpisodeStatus
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import print_progress, run_specs, stored_record
 from perimeter_dual.experiments.factory import PLANTS, RunSpec, region_model_for
-from perimeter_dual.experiments.figures import plot_mfd, plot_time_series, plot_tts_per_seed
+from perimeter_dual.experiments.figures import plot_meter_queues, plot_mfd, plot_time_series, plot_tts_per_seed
 from perimeter_dual.experiments.tables import (
     STUDY_STATE_DESIGN,
     Table,
     controller_label,
+    fairness_table,
     fidelity_table,
     group_state_designs,
     inside_outside_table,
@@ -206,7 +207,8 @@ def _plant_tables(
     records: Sequence[EpisodeRecord], plant: str, controllers: Sequence[str], state_designs: Sequence[str]
 ) -> list[tuple[str, Table, str]]:
     """(file name, table, title) of each table of ``plant``: II, I where two state designs ran, III,
-    and the paired one against PI where PI ran beside another controller."""
+    the paired one against PI where PI ran beside another controller, and IV (who waits: where
+    some episode kept its feeder fairness)."""
     title = f"Table II: TTS [h] per seed, {plant} plant (improvement vs NPC)"
     tables = [(f"tts_{plant}", tts_table(records, plant, controllers), title)]
     by_design = group_state_designs(records)
@@ -218,6 +220,9 @@ def _plant_tables(
     if "pi" in controllers and len(controllers) >= 2:
         title = f"Against PI on the same seeds, {plant} plant (paired; negative = lower TTS than PI)"
         tables.append((f"paired_pi_{plant}", paired_table(records, plant, controllers, reference="pi"), title))
+    if any(r.plant == plant and r.feeder_fairness for r in records):  # runs stored before it was kept have none
+        title = f"Table IV: who waits, homogeneous and per-gate control, {plant} plant (means over seeds)"
+        tables.append((f"fairness_{plant}", fairness_table(records, plant, controllers), title))
     return tables
 
 
@@ -504,7 +509,8 @@ def write_report(
     Per plant: Table II (``tts_<plant>``), Table I (``state_designs_<plant>``, the PPO state
     designs among ``state_designs``; written where the records hold PPO runs of at least two
     of them), Table III (``inside_outside_<plant>``), each controller paired against PI by seed
-    (``paired_pi_<plant>``, where PI ran); then the fidelity table.
+    (``paired_pi_<plant>``, where PI ran), Table IV (``fairness_<plant>``: who waits) and the
+    figure of the queue at each meter (where the records keep them); then the fidelity table.
     """
     _check_state_designs("state_designs", state_designs)
     tables_dir, figures_dir = out / "tables", out / "figures"
@@ -522,6 +528,9 @@ def write_report(
             plot_time_series(records, plant, seed, figures_dir / f"time_series_{plant}.png")
         )
         written[f"mfd_{plant}"] = str(plot_mfd(records, plant, seed, figures_dir / f"mfd_{plant}.png"))
+        if any(r.plant == plant and r.series is not None and r.series.meter_queue_veh for r in records):
+            queues = figures_dir / f"meter_queues_{plant}.png"
+            written[f"meter_queues_{plant}"] = str(plot_meter_queues(records, plant, seed, queues))
     fid = fidelity_table(records, plants, controllers)
     title = "Macro vs micro: mean TTS [h] and ranking of controllers"
     sections.append(_write_table(tables_dir, "fidelity", fid, title))

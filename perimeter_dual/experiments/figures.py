@@ -11,7 +11,7 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.experiments.tables import controller_label
 
-__all__ = ["plot_generalisation", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
+__all__ = ["plot_generalisation", "plot_meter_queues", "plot_mfd", "plot_time_series", "plot_tts_per_seed"]
 
 
 def _series(records: Sequence[EpisodeRecord], plant: str, seed: int) -> dict[str, dict[str, np.ndarray]]:
@@ -43,6 +43,42 @@ def plot_time_series(records: Sequence[EpisodeRecord], plant: str, seed: int, pa
         ax.set_xlabel("time [h]")
     axes[0, 0].legend()
     fig.suptitle(f"{plant} plant, seed {seed}")
+    return save_figure(fig, path)
+
+
+def plot_meter_queues(records: Sequence[EpisodeRecord], plant: str, seed: int, path: str | Path) -> Path:
+    """The queue at every meter over time, one heat map per controller (gates by side, in feeder
+    index order), with the feeders' storage as the colour scale's marked level."""
+    plt = pyplot()
+    by = {
+        controller_label(r): r
+        for r in records
+        if r.plant == plant and r.seed == seed and r.series is not None and r.series.meter_queue_veh
+    }
+    names = sorted(by)
+    fig, axes = plt.subplots(len(names) or 1, 1, figsize=(10, 1.2 + 2.2 * max(len(names), 1)), squeeze=False)
+    top = max((max(map(max, by[c].series.meter_queue_veh)) for c in names), default=1.0) or 1.0
+    for ax, controller in zip(axes[:, 0], names):
+        r = by[controller]
+        queue = np.asarray(r.series.meter_queue_veh, dtype=float).T
+        hours = np.asarray(r.series.time_s, dtype=float) / 3600.0
+        image = ax.imshow(
+            queue,
+            aspect="auto",
+            origin="lower",
+            cmap="magma_r",
+            vmin=0.0,
+            vmax=top,
+            extent=(0.0, float(hours[-1]), -0.5, queue.shape[0] - 0.5),
+            interpolation="nearest",
+        )
+        storage = r.fairness.storage_veh if r.fairness is not None else None
+        bar = fig.colorbar(image, ax=ax, label="queue [veh]")
+        if storage is not None and storage < top:
+            bar.ax.axhline(storage, color="cyan", lw=1.5)
+        ax.set_ylabel(f"{controller}\ngate")
+    axes[-1, 0].set_xlabel("time [h]")
+    fig.suptitle(f"Queue at each meter, {plant} plant, seed {seed} (cyan: feeder storage)")
     return save_figure(fig, path)
 
 

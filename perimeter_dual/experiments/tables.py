@@ -18,6 +18,7 @@ __all__ = [
     "STUDY_STATE_DESIGN",
     "PairedDifference",
     "controller_label",
+    "fairness_table",
     "fidelity_table",
     "group_incomplete",
     "group_state_designs",
@@ -311,6 +312,50 @@ def trajectory_table(
         if pairs.get(c)
     ]
     return ["controller", "seeds", *gap_header(reference, model)], rows
+
+
+def fairness_table(records: Sequence[EpisodeRecord], plant: str, controllers: Sequence[str]) -> Table:
+    """Table IV, who waits: per controller on ``plant``, over the completed episodes that kept their
+    feeder fairness (:class:`~perimeter_dual.core.fairness.FeederFairness`), the means over seeds of:
+    TTS and TTS outside [h], the feeders' mean and worst mean delay [min per trip], the Gini and
+    Jain indices of feeder delay, the longest meter queue [veh] and the vehicle-hours spilled back
+    past a feeder's storage. "seeds" says how many episodes had fairness (a record stored before
+    it was kept has none)."""
+    header = [
+        "controller",
+        "seeds",
+        "TTS [h]",
+        "outside [h]",
+        "feeder delay mean / worst [min]",
+        "Gini",
+        "Jain",
+        "max feeder queue [veh]",
+        "spillback [veh h]",
+    ]
+    rows = []
+    for c in controllers:
+        done = [r for r in records if r.plant == plant and controller_label(r) == c and r.is_complete]
+        kept = [(r, r.fairness) for r in done if r.fairness is not None]
+        if not done:
+            continue
+        if not kept:
+            rows.append([c, f"0 of {len(done)}", f"{_mean([r.tts_h for r in done]):.0f}", *["not recorded"] * 6])
+            continue
+        delays = [[d for d in f.delay_min if math.isfinite(d)] for _, f in kept]
+        rows.append(
+            [
+                c,
+                str(len(kept)) if len(kept) == len(done) else f"{len(kept)} of {len(done)}",
+                f"{_mean([r.tts_h for r, _ in kept]):.0f}",
+                f"{_mean([r.tts_outside_h for r, _ in kept]):.0f}",
+                f"{_mean([_mean(d) for d in delays]):.1f} / {_mean([max(d, default=math.nan) for d in delays]):.1f}",
+                f"{_mean([f.gini for _, f in kept]):.3f}",
+                f"{_mean([f.jain for _, f in kept]):.3f}",
+                f"{_mean([f.max_feeder_queue_veh for _, f in kept]):.0f}",
+                f"{_mean([f.spillback_veh_h for _, f in kept]):.0f}",
+            ]
+        )
+    return header, rows
 
 
 def to_markdown(table: Table, title: str | None = None) -> str:

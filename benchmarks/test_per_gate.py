@@ -1,0 +1,110 @@
+"""Per-gate control and who waits: homogeneous PI against queue-balanced PI on a skewed scenario.
+
+The skewed scenario: the default (demand scale 0.8) with the north side's six feeders carrying
+three times the exogenous demand of each other feeder (``feeder_skew=3``, ``skewed_side="north"``;
+the exogenous total unchanged). Beside it, the uniform default scenario.
+
+1. Macro seeds 1-10, both scenarios: NPC, PI, queue-balanced PI (``pi-balanced``: PI's total
+   split over the gates so that relative queues level out) and the homogeneous MPC (horizon 20).
+2. Micro (SUMO) seeds 1-10 on the skewed scenario: PI and ``pi-balanced``
+   (``--profile full``: also on the uniform scenario, and the MPC on the skewed one).
+
+Every controller is paired against PI by seed with the 95 % interval, and Table IV (TTS, feeder
+delay, Gini and Jain indices, longest queue, spillback) is written per plant and scenario to
+``per_gate.json`` and ``per_gate/table_iv.md``.
+
+Asserted: on macro, skewed, pi-balanced's TTS is lower than PI's with the whole paired 95 %
+interval below zero and its Gini index of feeder delay lower than PI's on every seed; every SUMO
+episode completed and is paired with PI on all ten seeds. Written as verdicts (the targets of
+issue 16 for per-gate control): on micro, skewed, at least 5 % lower mean TTS than PI.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
+from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.store import ResultStore
+from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.tables import fairness_table, group_tts, paired_difference, paired_table, to_markdown
+
+SEEDS = tuple(range(1, 11))
+SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
+SCENARIOS = {"skewed": SKEWED, "uniform": DEFAULT_SCENARIO}
+MACRO_CONTROLLERS = ("npc", "pi", "pi-balanced", "mpc")
+MICRO_RUNS = {
+    "quick": {"skewed": ("pi", "pi-balanced")},
+    "full": {"skewed": ("pi", "pi-balanced", "mpc"), "uniform": ("pi", "pi-balanced")},
+}
+OPTIONS = {"mpc": {"horizon_cycles": 20}}
+#: The issue's floor for per-gate control on micro: mean TTS at least 5 % below PI's.
+MICRO_TARGET = 0.05
+
+
+@pytest.fixture(scope="module")
+def run_dir(results_dir: Path) -> Path:
+    out = results_dir / "per_gate"
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _records(plant: str, scenario: Scenario, controllers: tuple[str, ...], store: ResultStore) -> list[EpisodeRecord]:
+    specs = [RunSpec(plant, c, s, scenario.to_dict(), None, OPTIONS.get(c, {})) for c in controllers for s in SEEDS]
+    return run_specs(specs, workers=2, store=store)
+
+
+def _section(records: list[EpisodeRecord], plant: str, controllers: tuple[str, ...]) -> dict[str, Any]:
+    """TTS per seed, each controller against PI, Table IV and the Gini index per seed."""
+    by = group_tts(records)
+    pi = by.get((plant, "pi"), {})
+    paired = {c: d.to_dict() for c in controllers if c != "pi" and (d := paired_difference(by.get((plant, c), {}), pi))}
+    table = fairness_table(records, plant, list(controllers))
+    return {
+        "tts_h": {c: by.get((plant, c), {}) for c in controllers},
+        "status": {c: [str(r.status) for r in records if r.controller == c] for c in controllers},
+        "teleports": {c: [r.teleports for r in records if r.controller == c] for c in controllers},
+        "gini": {
+            c: {r.seed: r.fairness.gini for r in records if r.controller == c and r.fairness} for c in controllers
+        },
+        "paired_vs_pi": paired,
+        "paired_table": paired_table(records, plant, list(controllers)),
+        "table_iv": {"header": table[0], "rows": table[1]},
+    }
+
+
+def test_queue_balanced_pi_against_homogeneous_pi(profile: str, run_dir: Path, write_result: Any) -> None:
+    store = ResultStore(run_dir / "store")
+    result: dict[str, Any] = {"seeds": list(SEEDS), "scenarios": {k: s.to_dict() for k, s in SCENARIOS.items()}}
+    markdown = []
+    for plant, runs in (("macro", dict.fromkeys(SCENARIOS, MACRO_CONTROLLERS)), ("micro", MICRO_RUNS[profile])):
+        for name, controllers in runs.items():
+            records = _records(plant, SCENARIOS[name], controllers, store)
+            section = _section(records, plant, controllers)
+            result[f"{plant}_{name}"] = section
+            header, rows = section["table_iv"]["header"], section["table_iv"]["rows"]
+            markdown.append(to_markdown((header, rows), f"Table IV, {plant} plant, {name} scenario, seeds 1-10"))
+            markdown.append(to_markdown(section["paired_table"], f"Against PI, {plant} plant, {name} scenario"))
+    micro = result["micro_skewed"]["paired_vs_pi"]["pi-balanced"]
+    result["verdicts"] = {
+        "micro skewed: pi-balanced at least 5 % below PI (mean)": bool(micro["relative"] <= -MICRO_TARGET),
+        "micro skewed: pi-balanced's whole paired 95 % interval below zero": bool(micro["ci95_h"][1] < 0),
+    }
+    (run_dir / "table_iv.md").write_text("\n".join(markdown))
+    write_result("per_gate", result)
+
+    macro = result["macro_skewed"]
+    assert macro["paired_vs_pi"]["pi-balanced"]["ci95_h"][1] < 0, macro["paired_vs_pi"]["pi-balanced"]
+    gini_pi, gini_balanced = macro["gini"]["pi"], macro["gini"]["pi-balanced"]
+    assert all(gini_balanced[s] < gini_pi[s] for s in SEEDS), (gini_pi, gini_balanced)
+    for name in MICRO_RUNS[profile]:
+        section = result[f"micro_{name}"]
+        assert all(s == "completed" for statuses in section["status"].values() for s in statuses), section["status"]
+        for c, d in section["paired_vs_pi"].items():
+            assert len(d["seeds"]) == len(SEEDS), (name, c, d)
+    assert np.isfinite(micro["mean_h"])
