@@ -420,40 +420,23 @@ class MPCController:
 
         o = self.options
         h, s_per = o.horizon_cycles, self.substeps_per_cycle
-        m = scenario.n_feeders
         low, high = scenario.min_rate_veh_h, scenario.max_rate_veh_h
-        agg = aggregate_region_model(self.model, m)
         ops = scaled_casadi_ops(o.smoothing_relative, o.smoothing_absolute)
-
-        # ---- one shooting interval: `per_node` sub-steps of the NTM as a CasADi function ----
         per_node = self.substeps_per_node
         nodes_per_cycle = s_per // per_node
-        x_sym = ca.SX.sym("x", 3)  # N, Q, B [veh]
-        rate_sym = ca.SX.sym("rate_veh_h")  # per meter
-        endo_sym = ca.SX.sym("endo_veh", per_node)
-        exo_sym = ca.SX.sym("exo_veh", per_node)
-        x_next, vehicle_hours = cycle_transition(
-            (x_sym[0], x_sym[1], x_sym[2]), m * rate_sym, endo_sym, exo_sym, o.substep_s, agg, ops
-        )
-        cycle = ca.Function(
-            "ntm_cycle",
-            [x_sym, rate_sym, endo_sym, exo_sym],
-            [ca.vertcat(*x_next), vehicle_hours],
-            ["x", "rate_veh_h", "endo_veh", "exo_veh"],
-            ["x_next", "vehicle_hours"],
-        )
+        cycle, n_states, n_rates = self._prediction(scenario, ops, per_node)
 
         opti = ca.Opti()
         # ---- decision variables (scaled: state in kveh, rate as a fraction of [min, max]) ----
-        x_scaled = opti.variable(3, h * nodes_per_cycle + 1)
-        u = opti.variable(1, h)
+        x_scaled = opti.variable(n_states, h * nodes_per_cycle + 1)
+        u = opti.variable(n_rates, h)
         rate = low + (high - low) * u
 
         # ---- parameters: current state, demand forecast, last applied rate ----
-        p_x0 = opti.parameter(3)
+        p_x0 = opti.parameter(n_states)
         p_endo = opti.parameter(s_per, h)
         p_exo = opti.parameter(s_per, h)
-        p_u_prev = opti.parameter()
+        p_u_prev = opti.parameter(n_rates)
 
         # ---- dynamics (multiple shooting, nodes every `per_node` sub-steps) and objective ----
         tts: Any = 0
@@ -463,7 +446,7 @@ class MPCController:
                 rows = slice(j * per_node, (j + 1) * per_node)
                 step = cycle(
                     x=_STATE_SCALE_VEH * x_scaled[:, node],
-                    rate_veh_h=rate[k],
+                    rate_veh_h=rate[:, k],
                     endo_veh=p_endo[rows, k],
                     exo_veh=p_exo[rows, k],
                 )
@@ -496,6 +479,42 @@ class MPCController:
         self._objective = objective
         self._cycle = cycle
 
+    def _prediction(self, scenario: Scenario, ops: ArrayOps, per_node: int) -> tuple[Any, int, int]:
+        """One shooting interval of ``per_node`` sub-steps as a CasADi function (x, rate_veh_h,
+        endo_veh, exo_veh) -> (x_next, vehicle_hours), and the sizes of the state and the rate:
+        here the aggregate NTM (N, Q, B) and one rate for every meter."""
+        import casadi as ca
+
+        m = scenario.n_feeders
+        agg = aggregate_region_model(self.model, m)
+        x_sym = ca.SX.sym("x", 3)  # N, Q, B [veh]
+        rate_sym = ca.SX.sym("rate_veh_h")  # per meter
+        endo_sym = ca.SX.sym("endo_veh", per_node)
+        exo_sym = ca.SX.sym("exo_veh", per_node)
+        x_next, vehicle_hours = cycle_transition(
+            (x_sym[0], x_sym[1], x_sym[2]), m * rate_sym, endo_sym, exo_sym, self.options.substep_s, agg, ops
+        )
+        cycle = ca.Function(
+            "ntm_cycle",
+            [x_sym, rate_sym, endo_sym, exo_sym],
+            [ca.vertcat(*x_next), vehicle_hours],
+            ["x", "rate_veh_h", "endo_veh", "exo_veh"],
+            ["x_next", "vehicle_hours"],
+        )
+        return cycle, 3, 1
+
+    def _initial_state(self, observation: Observation) -> np.ndarray:
+        """The prediction's initial state from an observation (here N, Q, B: :func:`estimate_state`)."""
+        return estimate_state(observation).as_array()
+
+    def _fallback_rate(self, pi_rates: np.ndarray) -> Any:
+        """The rate(s) to apply when no plan is left: the shadow PI's (one rate for every meter)."""
+        return float(np.mean(pi_rates))
+
+    def _gate_rates(self, rate: Any, observation: Observation) -> np.ndarray:
+        """The action of a planned rate: here the same rate at every meter."""
+        return np.full(self.scenario.n_feeders, float(rate))
+
     # -- control ----------------------------------------------------------------------------
     def plan(self, observation: Observation) -> MPCPlan:
         """Solve the optimal control problem from this observation (does not advance the episode)."""
@@ -504,16 +523,17 @@ class MPCController:
         s, o = self.scenario, self.options
         low, high = s.min_rate_veh_h, s.max_rate_veh_h
         start, start_cpu = time.perf_counter(), time.process_time()
-        state = estimate_state(observation)
+        state = self._initial_state(observation)
         endo, exo = forecast_arrivals(self.profile, float(observation.time_s), o.horizon_cycles, o.substep_s)
         if self._forecast_factor is not None:
             cycle0 = round(float(observation.time_s) / s.control_cycle_s)
             factor = self._forecast_factor[cycle0 : cycle0 + o.horizon_cycles]
             endo, exo = endo * factor[:, :1], exo * factor[:, 1:]
-        if not (np.all(np.isfinite(state.as_array())) and np.all(np.isfinite(endo)) and np.all(np.isfinite(exo))):
+        n_rates = int(self._u.shape[0])
+        if not (np.all(np.isfinite(state)) and np.all(np.isfinite(endo)) and np.all(np.isfinite(exo))):
             elapsed = time.perf_counter() - start
             return MPCPlan(
-                rates_veh_h=np.full(o.horizon_cycles, np.nan),
+                rates_veh_h=np.full(o.horizon_cycles if n_rates == 1 else (o.horizon_cycles, n_rates), np.nan),
                 predicted_cost_veh_h=math.nan,
                 status="non-finite observation",
                 success=False,
@@ -522,20 +542,20 @@ class MPCController:
                 solve_cpu_s=time.process_time() - start_cpu,
             )
         opti = self._opti
-        opti.set_value(self._p_x0, state.as_array())
+        opti.set_value(self._p_x0, state)
         opti.set_value(self._p_endo, endo.T)
         opti.set_value(self._p_exo, exo.T)
         opti.set_value(self._p_u_prev, (self._previous_rate_veh_h - low) / (high - low))
-        x0 = state.as_array()[:, None] / _STATE_SCALE_VEH
+        x0 = state[:, None] / _STATE_SCALE_VEH
         shift = self.substeps_per_cycle // self.substeps_per_node  # shooting nodes per cycle
         n_nodes = o.horizon_cycles * shift + 1
         if o.warm_start and self._warm_x is not None and self._warm_u is not None:
             # the previous plan one cycle on: drop its first cycle, hold its last state
             x_init = np.hstack([x0, self._warm_x[:, shift + 1 :], np.repeat(self._warm_x[:, -1:], shift, axis=1)])
-            u_init = np.hstack([self._warm_u[1:], self._warm_u[-1:]])
+            u_init = np.hstack([self._warm_u[:, 1:], self._warm_u[:, -1:]])
         else:
             x_init = np.repeat(x0, n_nodes, axis=1)
-            u_init = np.full(o.horizon_cycles, 0.5)
+            u_init = np.full((n_rates, o.horizon_cycles), 0.5)
         opti.set_initial(self._x_scaled, x_init)
         opti.set_initial(self._u, u_init)
         try:
@@ -544,20 +564,20 @@ class MPCController:
             stats = opti.stats()
             status = str(stats.get("return_status", "unknown"))
             iterations = int(stats.get("iter_count", -1))
-            u_opt = np.atleast_1d(np.asarray(sol.value(self._u), dtype=float)).ravel()
-            x_opt = np.asarray(sol.value(self._x_scaled), dtype=float).reshape(3, n_nodes)
+            u_opt = np.asarray(sol.value(self._u), dtype=float).reshape(n_rates, o.horizon_cycles)
+            x_opt = np.asarray(sol.value(self._x_scaled), dtype=float).reshape(len(state), n_nodes)
             cost = float(sol.value(self._objective))
             success = status in _SUCCESS and bool(np.all(np.isfinite(u_opt)))
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN, ...)
             status, iterations, success = f"error: {exc}".splitlines()[0][:200], -1, False
-            u_opt = np.full(o.horizon_cycles, np.nan)
+            u_opt = np.full((n_rates, o.horizon_cycles), np.nan)
             x_opt, cost = None, math.nan
         elapsed, elapsed_cpu = time.perf_counter() - start, time.process_time() - start_cpu
         if success:
             self._warm_x, self._warm_u = x_opt, u_opt
         rates = low + (high - low) * np.clip(u_opt, 0.0, 1.0)
         return MPCPlan(
-            rates_veh_h=rates,
+            rates_veh_h=rates[0] if n_rates == 1 else rates.T,
             predicted_cost_veh_h=cost,
             status=status,
             success=success,
@@ -579,20 +599,20 @@ class MPCController:
         self.statuses[result.status] = self.statuses.get(result.status, 0) + 1
         if result.success:
             self._plan, self._plan_age = result.rates_veh_h, 0
-            rate = float(result.rates_veh_h[0])
+            rate = result.rates_veh_h[0]
         elif self._plan is not None and self._plan_age + 1 < len(self._plan):
             self._plan_age += 1
             self.fallback_previous_plan += 1
-            rate = float(self._plan[self._plan_age])
+            rate = self._plan[self._plan_age]
         else:
             self._plan = None
             self.fallback_pi += 1
-            rate = float(np.mean(pi_rates))
-            if not math.isfinite(rate):  # a non-finite observation: hold the last rate
+            rate = self._fallback_rate(pi_rates)
+            if not np.all(np.isfinite(rate)):  # a non-finite observation: hold the last rate
                 rate = self._previous_rate_veh_h
-        rate = float(np.clip(rate, s.min_rate_veh_h, s.max_rate_veh_h))
-        self._previous_rate_veh_h = rate
-        return np.full(s.n_feeders, rate)
+        rate = np.clip(rate, s.min_rate_veh_h, s.max_rate_veh_h)
+        self._previous_rate_veh_h = float(rate) if np.ndim(rate) == 0 else rate
+        return self._gate_rates(self._previous_rate_veh_h, observation)
 
     def info(self) -> dict[str, Any]:
         """Solve statistics and fallback counts of the episode (collected by the runner)."""

@@ -120,7 +120,7 @@ def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     if getattr(args, "rate", None) is not None:
         opts["fixed"] = {"rate_veh_h": args.rate}
     if getattr(args, "horizon", None) is not None:
-        opts["mpc"] = {"horizon_cycles": args.horizon}
+        opts["mpc"] = opts["mpc-gates"] = {"horizon_cycles": args.horizon}
     if getattr(args, "setpoint_fraction", None) is not None:
         opts["pi"] = opts["pi-balanced"] = {"setpoint_fraction": args.setpoint_fraction}
     if getattr(args, "policy", None) is not None:

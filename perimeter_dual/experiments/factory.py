@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 PLANTS = ("macro", "micro", "meso")
-CONTROLLERS = ("npc", "fixed", "pi", "pi-balanced", "bang-bang", "mpc", "ppo")
+CONTROLLERS = ("npc", "fixed", "pi", "pi-balanced", "bang-bang", "mpc", "mpc-gates", "ppo")
 
 
 @dataclass(frozen=True)
@@ -124,7 +124,12 @@ def plant_model_version(plant: str) -> int:
 
 #: Libraries whose version shapes a run's numbers, by plant and by controller.
 _PLANT_LIBRARIES = {"macro": (), "micro": ("eclipse-sumo", "libsumo"), "meso": ("eclipse-sumo", "libsumo")}
-_CONTROLLER_LIBRARIES = {"mpc": ("casadi",), "bang-bang": ("casadi",), "ppo": ("stable-baselines3", "torch")}
+_CONTROLLER_LIBRARIES = {
+    "mpc": ("casadi",),
+    "mpc-gates": ("casadi",),
+    "bang-bang": ("casadi",),
+    "ppo": ("stable-baselines3", "torch"),
+}
 
 
 def result_versions(plant: str, controller: str) -> dict[str, Any]:
@@ -196,7 +201,7 @@ def build_controller(
     Options: "fixed" ``rate_veh_h``; "pi" and "pi-balanced" (PI's total split over the gates by
     queue balancing) ``setpoint_veh`` (an absolute set-point instead of the calibration's critical
     accumulation), ``setpoint_fraction``, ``closed_loop_pole``; "mpc"
-    ``horizon_cycles``; "ppo" ``policy`` (a file)."""
+    ``horizon_cycles``; "mpc-gates" ``horizon_cycles``, ``spillback_weight``; "ppo" ``policy`` (a file)."""
     options = dict(options or {})
     if name == "npc":
         _no_options(name, options)
@@ -230,6 +235,15 @@ def build_controller(
         horizon = options.pop("horizon_cycles", MPCOptions().horizon_cycles)
         _no_options(name, options)
         return MPCController(model=region_model_for(scenario, calibration), options=MPCOptions(horizon_cycles=horizon))
+    if name == "mpc-gates":
+        from macro.mpc import MPCOptions
+        from macro.mpc_gates import GateClassMPC
+
+        horizon = options.pop("horizon_cycles", MPCOptions().horizon_cycles)
+        weight = options.pop("spillback_weight", 1.0)
+        _no_options(name, options)
+        model = region_model_for(scenario, calibration)
+        return GateClassMPC(model=model, options=MPCOptions(horizon_cycles=horizon), spillback_weight=weight)
     if name == "ppo":
         policy = options.pop("policy", None)
         _no_options(name, options)
