@@ -1,22 +1,25 @@
-"""Per-gate control and who waits: homogeneous PI against queue-balanced PI on a skewed scenario.
+"""Per-gate control and who waits: homogeneous PI against queue-balanced PI and the per-gate MPC.
 
 The skewed scenario: the default (demand scale 0.8) with the north side's six feeders carrying
 three times the exogenous demand of each other feeder (``feeder_skew=3``, ``skewed_side="north"``;
 the exogenous total unchanged). Beside it, the uniform default scenario.
 
 1. Macro seeds 1-10, both scenarios: NPC, PI, queue-balanced PI (``pi-balanced``: PI's total
-   split over the gates so that relative queues level out) and the homogeneous MPC (horizon 20).
-2. Micro (SUMO) seeds 1-10 on the skewed scenario: PI and ``pi-balanced``
-   (``--profile full``: also on the uniform scenario, and the MPC on the skewed one).
+   split over the gates so that relative queues level out), the homogeneous MPC and the per-gate
+   MPC (``mpc-gates``: one rate per class of gates, storage as a soft constraint), horizon 20.
+2. Micro (SUMO) seeds 1-10 on the skewed scenario: PI, ``pi-balanced`` and ``mpc-gates``
+   (``--profile full``: also on the uniform scenario, and the homogeneous MPC on the skewed one).
 
 Every controller is paired against PI by seed with the 95 % interval, and Table IV (TTS, feeder
 delay, Gini and Jain indices, longest queue, spillback) is written per plant and scenario to
 ``per_gate.json`` and ``per_gate/table_iv.md``.
 
-Asserted: on macro, skewed, pi-balanced's TTS is lower than PI's with the whole paired 95 %
-interval below zero and its Gini index of feeder delay lower than PI's on every seed; every SUMO
-episode completed and is paired with PI on all ten seeds. Written as verdicts (the targets of
-issue 16 for per-gate control): on micro, skewed, at least 5 % lower mean TTS than PI.
+Asserted: on macro, skewed, pi-balanced's and mpc-gates' TTS are lower than PI's with the whole
+paired 95 % interval below zero and their Gini index of feeder delay lower than PI's on every
+seed; the per-gate MPC's median solve (CPU time, horizon 20, over the macro episodes) is under
+100 ms; every SUMO episode completed and is paired with PI on all ten seeds. Written as verdicts
+(the targets of issue 16 for per-gate control): on micro, skewed, at least 5 % lower mean TTS
+than PI, and whether the whole paired interval is below zero.
 """
 
 from __future__ import annotations
@@ -37,12 +40,16 @@ from perimeter_dual.experiments.tables import fairness_table, group_tts, paired_
 SEEDS = tuple(range(1, 11))
 SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
 SCENARIOS = {"skewed": SKEWED, "uniform": DEFAULT_SCENARIO}
-MACRO_CONTROLLERS = ("npc", "pi", "pi-balanced", "mpc")
+MACRO_CONTROLLERS = ("npc", "pi", "pi-balanced", "mpc", "mpc-gates")
+PER_GATE = ("pi-balanced", "mpc-gates")
 MICRO_RUNS = {
-    "quick": {"skewed": ("pi", "pi-balanced")},
-    "full": {"skewed": ("pi", "pi-balanced", "mpc"), "uniform": ("pi", "pi-balanced")},
+    "quick": {"skewed": ("pi", *PER_GATE)},
+    "full": {"skewed": ("pi", *PER_GATE, "mpc"), "uniform": ("pi", *PER_GATE)},
 }
-OPTIONS = {"mpc": {"horizon_cycles": 20}}
+OPTIONS = {"mpc": {"horizon_cycles": 20}, "mpc-gates": {"horizon_cycles": 20}}
+#: The issue's bound on the per-gate MPC's median solve time at horizon 20 [ms] (CPU time: the
+#: two cores are shared with the other episode).
+SOLVE_TARGET_MS = 100.0
 #: The issue's floor for per-gate control on micro: mean TTS at least 5 % below PI's.
 MICRO_TARGET = 0.05
 
@@ -78,33 +85,48 @@ def _section(records: list[EpisodeRecord], plant: str, controllers: tuple[str, .
     }
 
 
-def test_queue_balanced_pi_against_homogeneous_pi(profile: str, run_dir: Path, write_result: Any) -> None:
+def test_per_gate_control_against_homogeneous_pi(profile: str, run_dir: Path, write_result: Any) -> None:
     store = ResultStore(run_dir / "store")
     result: dict[str, Any] = {"seeds": list(SEEDS), "scenarios": {k: s.to_dict() for k, s in SCENARIOS.items()}}
     markdown = []
     for plant, runs in (("macro", dict.fromkeys(SCENARIOS, MACRO_CONTROLLERS)), ("micro", MICRO_RUNS[profile])):
         for name, controllers in runs.items():
             records = _records(plant, SCENARIOS[name], controllers, store)
+            if (plant, name) == ("macro", "skewed"):
+                result["mpc_gates_solve_ms"] = _solve_times(records)
             section = _section(records, plant, controllers)
             result[f"{plant}_{name}"] = section
             header, rows = section["table_iv"]["header"], section["table_iv"]["rows"]
             markdown.append(to_markdown((header, rows), f"Table IV, {plant} plant, {name} scenario, seeds 1-10"))
             markdown.append(to_markdown(section["paired_table"], f"Against PI, {plant} plant, {name} scenario"))
-    micro = result["micro_skewed"]["paired_vs_pi"]["pi-balanced"]
-    result["verdicts"] = {
-        "micro skewed: pi-balanced at least 5 % below PI (mean)": bool(micro["relative"] <= -MICRO_TARGET),
-        "micro skewed: pi-balanced's whole paired 95 % interval below zero": bool(micro["ci95_h"][1] < 0),
-    }
+    result["verdicts"] = {}
+    for c in PER_GATE:
+        micro = result["micro_skewed"]["paired_vs_pi"][c]
+        result["verdicts"][f"micro skewed: {c} at least 5 % below PI (mean)"] = bool(micro["relative"] <= -MICRO_TARGET)
+        result["verdicts"][f"micro skewed: {c}'s whole paired 95 % interval below zero"] = bool(micro["ci95_h"][1] < 0)
     (run_dir / "table_iv.md").write_text("\n".join(markdown))
     write_result("per_gate", result)
 
     macro = result["macro_skewed"]
-    assert macro["paired_vs_pi"]["pi-balanced"]["ci95_h"][1] < 0, macro["paired_vs_pi"]["pi-balanced"]
-    gini_pi, gini_balanced = macro["gini"]["pi"], macro["gini"]["pi-balanced"]
-    assert all(gini_balanced[s] < gini_pi[s] for s in SEEDS), (gini_pi, gini_balanced)
+    for c in PER_GATE:
+        assert macro["paired_vs_pi"][c]["ci95_h"][1] < 0, (c, macro["paired_vs_pi"][c])
+        gini_pi, gini = macro["gini"]["pi"], macro["gini"][c]
+        assert all(gini[s] < gini_pi[s] for s in SEEDS), (c, gini_pi, gini)
+    assert result["mpc_gates_solve_ms"]["cpu_median_of_episode_medians"] < SOLVE_TARGET_MS, result["mpc_gates_solve_ms"]
     for name in MICRO_RUNS[profile]:
         section = result[f"micro_{name}"]
         assert all(s == "completed" for statuses in section["status"].values() for s in statuses), section["status"]
         for c, d in section["paired_vs_pi"].items():
             assert len(d["seeds"]) == len(SEEDS), (name, c, d)
-    assert np.isfinite(micro["mean_h"])
+
+
+def _solve_times(records: list[EpisodeRecord]) -> dict[str, Any]:
+    """The per-gate MPC's solve times over its episodes: each episode's median and 95th percentile
+    [ms] (wall and CPU), its solver failures, and the median of the episodes' medians."""
+    infos = [r.controller_info for r in sorted(records, key=lambda r: r.seed) if r.controller == "mpc-gates"]
+    out = {
+        k: [i[k] for i in infos] for k in ("solve_ms_median", "solve_ms_p95", "solve_cpu_ms_median", "solver_failures")
+    }
+    out["cpu_median_of_episode_medians"] = float(np.median(out["solve_cpu_ms_median"]))
+    out["wall_median_of_episode_medians"] = float(np.median(out["solve_ms_median"]))
+    return out

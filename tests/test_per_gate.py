@@ -196,3 +196,71 @@ def test_the_cli_takes_a_skew_and_refuses_a_bad_one(capsys: pytest.CaptureFixtur
     assert doc["scenario"]["feeder_skew"] == 2.0 and doc["feeder_fairness"]["jain"] > 0
     assert main([*args, "--feeder-skew", "200"]) == 2
     assert "Scenario.feeder_skew must be in (0, 100]" in capsys.readouterr().err
+
+
+# -- the per-gate MPC -------------------------------------------------------------------------
+def test_gate_classes_follow_the_demand_shares() -> None:
+    from macro.mpc_gates import gate_classes
+
+    assert [c.tolist() for c in gate_classes(SMALL)] == [list(range(SMALL.n_feeders))]
+    n = SKEWED.intersections_per_side
+    heavy, light = gate_classes(SKEWED)
+    assert heavy.tolist() == list(range(n, 2 * n)) and len(light) == SKEWED.n_feeders - n
+
+
+def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
+    """With equal queues and rates inside each class, one cycle of the MPC's class prediction is
+    the plant's per-meter NTM summed over each class (up to the smoothing)."""
+    from macro.mpc_gates import GateClassMPC, gate_classes
+    from macro.ntm import default_region_model, ntm_substep
+
+    controller = GateClassMPC(spillback_weight=0.0)
+    controller.reset(SKEWED)
+    classes = gate_classes(SKEWED)
+    import casadi as ca
+
+    from macro.mpc import scaled_casadi_ops
+
+    fn, n_states, n_rates = controller._prediction(SKEWED, scaled_casadi_ops(0.03, 0.01), 8)
+    assert (n_states, n_rates) == (4, 2)
+    per_gate_queue = {0: 40.0, 1: 10.0}
+    rates = np.array([300.0, 120.0])
+    queue = np.empty(SKEWED.n_feeders)
+    rate = np.empty(SKEWED.n_feeders)
+    for i, gates in enumerate(classes):
+        queue[gates], rate[gates] = per_gate_queue[i], rates[i]
+    exo_total, endo = 20.0, 30.0
+    shares = np.asarray(SKEWED.feeder_demand_shares())
+    n, b, q = 1000.0, 50.0, queue.copy()
+    for _ in range(8):
+        out = ntm_substep(n, q, b, endo, exo_total * shares, rate, 12.0, default_region_model())
+        n, b, q = out.accumulation_veh, out.inner_backlog_veh, out.feeder_queue_veh
+    x0 = [1000.0, 50.0, *[queue[g].sum() for g in classes]]
+    x_next = np.asarray(fn(x0, rates, [endo] * 8, [exo_total] * 8)[0]).ravel()
+    expected = [n, b, *[q[g].sum() for g in classes]]
+    np.testing.assert_allclose(x_next, expected, rtol=0.02, atol=1.0)
+    assert isinstance(fn, ca.Function)
+
+
+def test_mpc_gates_plans_per_class_and_acts_per_gate_on_a_skewed_scenario() -> None:
+    from macro.mpc import MPCOptions
+    from macro.mpc_gates import GateClassMPC
+
+    controller = GateClassMPC(options=MPCOptions(horizon_cycles=5))
+    result = run_episode(MacroPlant(SKEWED), controller, 2)
+    info = result.controller_info
+    assert info["gate_classes"] == [6, 18] and info["solves"] == len(result.series.time_s)
+    assert controller.last_plan.rates_veh_h.shape == (5, 2)
+    assert result.summary.status == "completed"
+    assert result.summary.trips_completed == pytest.approx(result.summary.trips_generated, abs=1.0)
+    pi = run_episode(MacroPlant(SKEWED), PIController(GAINS), 2)
+    assert result.fairness.gini < pi.fairness.gini
+    with pytest.raises(ValueError, match="spillback_weight must be a finite number >= 0"):
+        GateClassMPC(spillback_weight=-1.0)
+
+
+def test_a_rate_vector_of_the_wrong_length_is_refused() -> None:
+    plant = MacroPlant(SKEWED)
+    plant.reset(1)
+    with pytest.raises(ValueError, match=r"one rate per meter \(last axis 24\)"):
+        plant.step(np.full(23, 100.0))
