@@ -34,23 +34,15 @@ import numpy as np
 from macro.mpc import MPCController, MPCOptions
 from macro.ntm import RegionModel, ntm_substep
 from macro.ops import ArrayOps
-from perimeter_dual.controllers.per_gate import balanced_split
-from perimeter_dual.core.demand import OD_CLASSES
+from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 
-__all__ = ["GateClassMPC", "gate_classes"]
+__all__ = ["GateClassMPC"]
 
 #: Width of the smoothed corner of the spillback penalty, as a share of the storage: a corner as
 #: sharp as the NTM's (relative) smoothing makes IPOPT hit its iteration limit in 1 solve of 5.
 _CORNER = 0.1
-
-
-def gate_classes(scenario: Scenario) -> tuple[np.ndarray, ...]:
-    """The gates grouped by their share of the exogenous demand (feeder indices, each class in
-    index order, classes by falling share): one class when the demand is uniform."""
-    shares = np.round(np.asarray(scenario.feeder_demand_shares()), 12)
-    return tuple(np.flatnonzero(shares == value) for value in sorted(set(shares.tolist()), reverse=True))
 
 
 class GateClassMPC(MPCController):
@@ -75,7 +67,6 @@ class GateClassMPC(MPCController):
             self.classes = gate_classes(scenario)
         super().reset(scenario)
         self._previous_rate_veh_h = np.full(len(self.classes), scenario.max_rate_veh_h)
-        self._shares = np.asarray(scenario.feeder_demand_shares())
 
     def _prediction(self, scenario: Scenario, ops: ArrayOps, per_node: int) -> tuple[Any, int, int]:
         import casadi as ca
@@ -121,20 +112,7 @@ class GateClassMPC(MPCController):
         return np.full(len(self.classes), float(np.mean(pi_rates)))
 
     def _gate_rates(self, rate: Any, observation: Observation) -> np.ndarray:
-        s = self.scenario
-        queue = np.maximum(np.asarray(observation.feeder_queue_veh, dtype=float), 0.0)
-        exogenous_next = float(np.asarray(observation.future_demand_veh)[OD_CLASSES.index("12")])
-        action = np.empty(s.n_feeders)
-        for class_rate, gates in zip(np.atleast_1d(rate), self.classes):
-            action[gates] = balanced_split(
-                class_rate * len(gates),
-                queue[gates],
-                exogenous_next * self._shares[gates],
-                s.feeder_storage_veh,
-                s.control_cycle_s,
-                (s.min_rate_veh_h, s.max_rate_veh_h),
-            )
-        return action
+        return split_class_rates(np.atleast_1d(rate), self.classes, observation, self.scenario)
 
     def info(self) -> dict[str, Any]:
         return {

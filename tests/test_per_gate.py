@@ -200,7 +200,7 @@ def test_the_cli_takes_a_skew_and_refuses_a_bad_one(capsys: pytest.CaptureFixtur
 
 # -- the per-gate MPC -------------------------------------------------------------------------
 def test_gate_classes_follow_the_demand_shares() -> None:
-    from macro.mpc_gates import gate_classes
+    from perimeter_dual.controllers import gate_classes
 
     assert [c.tolist() for c in gate_classes(SMALL)] == [list(range(SMALL.n_feeders))]
     n = SKEWED.intersections_per_side
@@ -211,8 +211,9 @@ def test_gate_classes_follow_the_demand_shares() -> None:
 def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
     """With equal queues and rates inside each class, one cycle of the MPC's class prediction is
     the plant's per-meter NTM summed over each class (up to the smoothing)."""
-    from macro.mpc_gates import GateClassMPC, gate_classes
+    from macro.mpc_gates import GateClassMPC
     from macro.ntm import default_region_model, ntm_substep
+    from perimeter_dual.controllers import gate_classes
 
     controller = GateClassMPC(spillback_weight=0.0)
     controller.reset(SKEWED)

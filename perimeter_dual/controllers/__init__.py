@@ -2,7 +2,7 @@
 extras, PPO)."""
 
 from perimeter_dual.controllers.basic import FixedRate, NoControl, PIController, PIGains, pi_gains_from_mfd
-from perimeter_dual.controllers.per_gate import QueueBalancedPI, balanced_split
+from perimeter_dual.controllers.per_gate import QueueBalancedPI, balanced_split, gate_classes, split_class_rates
 
 __all__ = [
     "FixedRate",
@@ -11,5 +11,7 @@ __all__ = [
     "PIGains",
     "QueueBalancedPI",
     "balanced_split",
+    "gate_classes",
     "pi_gains_from_mfd",
+    "split_class_rates",
 ]

@@ -15,7 +15,7 @@ from perimeter_dual.core.demand import OD_CLASSES
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 
-__all__ = ["QueueBalancedPI", "balanced_split"]
+__all__ = ["QueueBalancedPI", "balanced_split", "gate_classes", "split_class_rates"]
 
 #: Bisection steps of the balancing level: the level's bracket shrinks 2^-60 times.
 _BISECTION_STEPS = 60
@@ -56,6 +56,38 @@ def balanced_split(
     return rates(0.5 * (lower + upper))
 
 
+def gate_classes(scenario: Scenario) -> tuple[np.ndarray, ...]:
+    """The gates grouped by their share of the exogenous demand (feeder indices, each class in
+    index order, classes by falling share): one class when the demand is uniform."""
+    shares = np.round(np.asarray(scenario.feeder_demand_shares()), 12)
+    return tuple(np.flatnonzero(shares == value) for value in sorted(set(shares.tolist()), reverse=True))
+
+
+def split_class_rates(
+    class_rate_veh_h: np.ndarray, classes: tuple[np.ndarray, ...], observation: Observation, scenario: Scenario
+) -> np.ndarray:
+    """Rates per gate [veh/h], shape (..., n_feeders), from one rate per gate of each class
+    (..., n_classes): each class's inflow (its rate times its gates) split over its gates by
+    :func:`balanced_split` on the measured queues and the arrivals the demand definition expects
+    at each gate in the next cycle. Works on one observation or a batch."""
+    s = scenario
+    rate = np.asarray(class_rate_veh_h, dtype=float)
+    queue = np.maximum(np.asarray(observation.feeder_queue_veh, dtype=float), 0.0)
+    exogenous_next = np.asarray(observation.future_demand_veh, dtype=float)[..., OD_CLASSES.index("12")]
+    arrivals = exogenous_next[..., None] * np.asarray(s.feeder_demand_shares())
+    action = np.empty(queue.shape)
+    for c, gates in enumerate(classes):
+        action[..., gates] = balanced_split(
+            rate[..., c] * len(gates),
+            queue[..., gates],
+            arrivals[..., gates],
+            s.feeder_storage_veh,
+            s.control_cycle_s,
+            (s.min_rate_veh_h, s.max_rate_veh_h),
+        )
+    return action
+
+
 class QueueBalancedPI:
     """PI gating on the total inflow (:class:`PIController`, the same law and gains), split over
     the gates by :func:`balanced_split`: queues measured at the meters, and each feeder's expected
@@ -70,18 +102,8 @@ class QueueBalancedPI:
     def reset(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self._pi.reset(scenario)
-        self._shares = np.asarray(scenario.feeder_demand_shares())
+        self._all_gates = (np.arange(scenario.n_feeders),)
 
     def act(self, observation: Observation) -> np.ndarray:
-        s = self.scenario
-        total = self._pi.act(observation).sum(axis=-1)
-        exogenous_next = np.asarray(observation.future_demand_veh, dtype=float)[..., OD_CLASSES.index("12")]
-        arrivals = exogenous_next[..., None] * self._shares
-        return balanced_split(
-            total,
-            np.asarray(observation.feeder_queue_veh, dtype=float),
-            arrivals,
-            s.feeder_storage_veh,
-            s.control_cycle_s,
-            (s.min_rate_veh_h, s.max_rate_veh_h),
-        )
+        per_gate = self._pi.act(observation).mean(axis=-1, keepdims=True)  # PI's total over the gates
+        return split_class_rates(per_gate, self._all_gates, observation, self.scenario)
