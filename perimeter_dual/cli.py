@@ -279,6 +279,13 @@ def _add_train(sub: Any) -> None:
         help="macro: what each training episode draws: a member of the calibration's ensemble, a demand "
         "(factor 0.8..1.2 of --demand-scale, peakedness 1..3), or both (default none)",
     )
+    tr.add_argument(
+        "--action",
+        choices=("homogeneous", "per-class", "per-gate"),
+        default="homogeneous",
+        help="one rate for every meter (the study's), one per class of gates of equal demand share "
+        "(see --feeder-skew), or one per gate; per-class and per-gate also see their gates' queues",
+    )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)
 
@@ -514,12 +521,16 @@ def _train(args: argparse.Namespace) -> int:
     if args.randomise != "none" and (args.plant != "macro" or args.init is not None):
         raise ValueError("--randomise draws per episode on the macro plant: use it with --plant macro, without --init")
     if args.init is not None:
-        init_state = read_metadata(args.init).state
-        if init_state != args.state:
-            raise ValueError(f"--init {args.init} has state {init_state!r}; --state is {args.state!r}")
+        init = read_metadata(args.init)
+        if init.state != args.state:
+            raise ValueError(f"--init {args.init} has state {init.state!r}; --state is {args.state!r}")
+        init_action = "homogeneous" if init.action is None else init.action.kind
+        if init_action != args.action:
+            raise ValueError(f"--init {args.init} has action {init_action!r}; --action is {args.action!r}")
         result = fine_tune(init_policy=args.init, recipe=MICRO_FINE_TUNING.replace(**changes), **common)
     else:
-        result = train(state=args.state, recipe=DEFAULT_RECIPE.replace(**changes), randomise=args.randomise, **common)
+        recipe = DEFAULT_RECIPE.replace(**changes)
+        result = train(state=args.state, recipe=recipe, randomise=args.randomise, action=args.action, **common)
     print(
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"

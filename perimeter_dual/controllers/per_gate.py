@@ -77,6 +77,9 @@ def split_class_rates(
     arrivals = exogenous_next[..., None] * np.asarray(s.feeder_demand_shares())
     action = np.empty(queue.shape)
     for c, gates in enumerate(classes):
+        if len(gates) == 1:  # a class of one gate keeps its rate
+            action[..., gates] = np.clip(rate[..., c : c + 1], s.min_rate_veh_h, s.max_rate_veh_h)
+            continue
         action[..., gates] = balanced_split(
             rate[..., c] * len(gates),
             queue[..., gates],

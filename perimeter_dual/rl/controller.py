@@ -12,7 +12,7 @@ from stable_baselines3.common.policies import BasePolicy
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 from perimeter_dual.rl.policy_io import ObservationNormaliser, read_metadata
-from perimeter_dual.rl.spaces import ObservationScales, action_to_rate, state_dimension, state_vector
+from perimeter_dual.rl.spaces import ActionLayout, ObservationScales, action_to_rate, policy_input, state_dimension
 
 __all__ = ["PPOController"]
 
@@ -25,7 +25,9 @@ class PPOController:
     saved VecNormalize statistics; the action maps to [min_rate, max_rate] of the training
     scenario, one rate for every meter of the scenario it runs on. A policy trained with a
     privileged critic (see :mod:`perimeter_dual.rl.policy`) gets zeros for the critic-only
-    inputs, which its actor never reads.
+    inputs, which its actor never reads. A per-class or per-gate policy (``action``, an
+    :class:`~perimeter_dual.rl.spaces.ActionLayout`) also sees its gate features and sets one
+    rate per class of gates, split over the class's gates by queue balancing.
     Build it with :meth:`from_file` (a saved ``.zip``) or from an in-memory policy.
     """
 
@@ -41,6 +43,7 @@ class PPOController:
         min_rate_veh_h: float,
         max_rate_veh_h: float,
         source: str = "",
+        action: ActionLayout | None = None,
     ):
         state_dimension(state)
         if not 0 < min_rate_veh_h <= max_rate_veh_h:
@@ -52,6 +55,7 @@ class PPOController:
         self.min_rate_veh_h = float(min_rate_veh_h)
         self.max_rate_veh_h = float(max_rate_veh_h)
         self.source = source
+        self.layout = action if action is not None and action.kind != "homogeneous" else None
         self.scenario: Scenario | None = None
 
     @classmethod
@@ -70,31 +74,51 @@ class PPOController:
             min_rate_veh_h=metadata.min_rate_veh_h,
             max_rate_veh_h=metadata.max_rate_veh_h,
             source=str(path),
+            action=metadata.action,
         )
 
     def reset(self, scenario: Scenario) -> None:
+        if self.layout is not None:
+            self.layout.check_gates(scenario)
         self.scenario = scenario
 
-    def rate_for_states(self, states: np.ndarray) -> np.ndarray:
-        """Metering rate per meter [veh/h] for scaled states of shape (d,) or (n, d)."""
-        x = np.asarray(states, dtype=np.float32)
-        single = x.ndim == 1
-        x = np.atleast_2d(x)
+    def actions_for_inputs(self, inputs: np.ndarray) -> np.ndarray:
+        """The deterministic actions, shape (n, k), for actor inputs of shape (n, d) (zeros
+        stand in for the critic-only inputs, which the actor never reads)."""
+        x = np.atleast_2d(np.asarray(inputs, dtype=np.float32))
         padding = len(self.normaliser.mean) - x.shape[1]
         if padding > 0:
             x = np.concatenate([x, np.zeros((x.shape[0], padding), dtype=np.float32)], axis=1)
-        batch = self.normaliser.apply(x)
         with torch.no_grad():
-            action, _ = self.policy.predict(batch, deterministic=True)
-        rate = action_to_rate(np.asarray(action, dtype=float)[:, 0], self.min_rate_veh_h, self.max_rate_veh_h)
+            action, _ = self.policy.predict(self.normaliser.apply(x), deterministic=True)
+        return np.asarray(action, dtype=float)
+
+    def rate_for_states(self, states: np.ndarray) -> np.ndarray:
+        """Metering rate per meter [veh/h] for scaled states of shape (d,) or (n, d) (a policy with
+        one action for every meter)."""
+        if self.layout is not None:
+            raise ValueError(f"a {self.layout.kind} policy sets one rate per class of gates: use act()")
+        x = np.asarray(states, dtype=np.float32)
+        single = x.ndim == 1
+        action = self.actions_for_inputs(x)
+        rate = action_to_rate(action[:, 0], self.min_rate_veh_h, self.max_rate_veh_h)
         return rate[0] if single else rate
 
     def act(self, observation: Observation) -> np.ndarray:
         if self.scenario is None:
             raise RuntimeError("reset(scenario) the controller before act()")
-        rate = np.asarray(self.rate_for_states(state_vector(observation, self.state_design, self.scales)))
-        shape = np.shape(observation.feeder_queue_veh)
-        return np.broadcast_to(rate[..., None], shape).copy()
+        s = self.scenario
+        inputs = policy_input(observation, self.state_design, self.scales, s, critic_state=False, layout=self.layout)
+        if self.layout is None:
+            rate = np.asarray(self.rate_for_states(inputs))
+            return np.broadcast_to(rate[..., None], np.shape(observation.feeder_queue_veh)).copy()
+        action = self.actions_for_inputs(inputs)
+        action = action[0] if inputs.ndim == 1 else action
+        return self.layout.rates(action, observation, s, self.min_rate_veh_h, self.max_rate_veh_h)
 
     def info(self) -> dict[str, Any]:
-        return {"policy": self.source, "state": self.state_design}
+        return {
+            "policy": self.source,
+            "state": self.state_design,
+            **({} if self.layout is None else {"action": self.layout.kind}),
+        }

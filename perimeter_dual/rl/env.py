@@ -1,10 +1,12 @@
 """The gymnasium environment: a thin adapter over any Plant (state design, scaling, action mapping).
 
 One step is one control cycle. The action a in [-1, 1] sets the same metering rate for every
-meter (see :mod:`perimeter_dual.rl.spaces`); the reward is the trips completed in the cycle,
-scaled to [0, 1]. An episode terminates when every trip is generated and completed (the
-observation's ``done``) and is truncated when the plant truncates it (its ``truncated``: the
-episode cap, or a SUMO stall) or at the scenario's episode cap (``Scenario.n_control_cycles``).
+meter, or with per-class / per-gate actions one rate per class of gates (see
+:mod:`perimeter_dual.rl.spaces`, :class:`~perimeter_dual.rl.spaces.ActionLayout`); the reward
+is the trips completed in the cycle, scaled to [0, 1]. An episode terminates when every trip is
+generated and completed (the observation's ``done``) and is truncated when the plant truncates
+it (its ``truncated``: the episode cap, or a SUMO stall) or at the scenario's episode cap
+(``Scenario.n_control_cycles``).
 
 Seeding: ``reset(seed=s)`` seeds the env's generator, which draws the replication seed of the
 plant (from ``replication_seeds`` when given, otherwise from [0, 2**31 - 1)); the same seed
@@ -23,8 +25,8 @@ import numpy as np
 from perimeter_dual.core.types import Observation, Plant
 from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
+    ActionLayout,
     ObservationScales,
-    action_to_rate_veh_h,
     policy_input,
     reward_from_completed,
     state_dimension,
@@ -56,6 +58,8 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
     state and reward scales (default: :meth:`ObservationScales.for_scenario`). ``critic_state``:
     append the critic-only features to each observation (training with
     :class:`~perimeter_dual.rl.policy.PrivilegedCriticPolicy`); False gives the study's state.
+    ``action``: "homogeneous" (the study's one action), "per-class", "per-gate", or a policy's
+    own :class:`~perimeter_dual.rl.spaces.ActionLayout`.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's class attribute)
@@ -69,20 +73,24 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         scales: ObservationScales | None = None,
         render_mode: str | None = None,
         critic_state: bool = False,
+        action: str | ActionLayout = "homogeneous",
     ):
         if render_mode is not None:
             raise ValueError(f"PerimeterEnv renders nothing; render_mode must be None, got {render_mode!r}")
         self.render_mode = None
         self.state_design = state
         self.critic_state = bool(critic_state)
-        dim = state_dimension(state) + (len(CRITIC_FEATURES) if self.critic_state else 0)
         self.plant = plant_factory()
         self.scenario = self.plant.scenario
+        self.layout = action if isinstance(action, ActionLayout) else ActionLayout.for_scenario(action, self.scenario)
+        self.layout.check_gates(self.scenario)
+        dim = state_dimension(state) + self.layout.n_gate_features + (len(CRITIC_FEATURES) if self.critic_state else 0)
         self.scales = scales if scales is not None else ObservationScales.for_scenario(self.scenario)
         self.replication_seeds = validate_replication_seeds(replication_seeds)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(self.layout.n_actions,), dtype=np.float32)
         self.replication_seed: int | None = None
+        self._observation: Observation | None = None
         self._cycle = 0
         self._episode_over = True
 
@@ -103,6 +111,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             self.replication_seed = int(self.np_random.integers(0, MAX_REPLICATION_SEED))
         observation = self.plant.reset(self.replication_seed)
+        self._observation = observation
         self._cycle = 0
         self._episode_over = False
         info = {"replication_seed": self.replication_seed, "time_s": float(observation.time_s)}
@@ -112,10 +121,14 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._episode_over:
             raise RuntimeError("the episode is over (or never started): call reset() first")
         a = np.asarray(action, dtype=float).reshape(-1)
-        if a.shape != (1,) or not np.isfinite(a[0]):
-            raise ValueError(f"action must be one finite number in [-1, 1]; got {action!r}")
-        rate_veh_h = float(action_to_rate_veh_h(a[0], self.scenario))
-        observation = self.plant.step(np.full(self.scenario.n_feeders, rate_veh_h))
+        k = self.layout.n_actions
+        if a.shape != (k,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be {k} finite number(s) in [-1, 1]; got {action!r}")
+        s = self.scenario
+        rates = self.layout.rates(a, self._observation, s, s.min_rate_veh_h, s.max_rate_veh_h)
+        rate_veh_h = float(np.mean(rates))
+        observation = self.plant.step(rates)
+        self._observation = observation
         self._cycle += 1
         terminated = bool(observation.done)
         truncated = (not terminated) and (bool(observation.truncated) or self._cycle >= self.scenario.n_control_cycles)
@@ -134,7 +147,10 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._input(observation), reward, terminated, truncated, info
 
     def _input(self, observation: Observation) -> np.ndarray:
-        return policy_input(observation, self.state_design, self.scales, self.scenario, critic_state=self.critic_state)
+        critic = self.critic_state
+        return policy_input(
+            observation, self.state_design, self.scales, self.scenario, critic_state=critic, layout=self.layout
+        )
 
     def close(self) -> None:
         self.plant.close()

@@ -21,7 +21,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
-from perimeter_dual.rl.spaces import CRITIC_FEATURES, ObservationScales, state_dimension
+from perimeter_dual.rl.spaces import CRITIC_FEATURES, ActionLayout, ObservationScales, state_dimension
 
 __all__ = [
     "METADATA_MEMBER",
@@ -34,7 +34,10 @@ __all__ = [
 ]
 
 METADATA_MEMBER = "perimeter_dual.json"
-FORMAT_VERSION = 1
+#: 1: one action for every meter; 2: adds ``action`` (an :class:`ActionLayout`), written only for
+#: per-class and per-gate policies (a homogeneous policy's file stays format 1, byte for byte).
+FORMAT_VERSION = 2
+_FORMATS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -109,7 +112,8 @@ class PolicyMetadata:
     statistics (mean, var, count), needed only to resume training. ``training``: plant,
     scenario, episodes, seeds and hyperparameters (JSON-ready). ``critic_features``: the
     critic-only inputs that follow the state in the network input (empty: the input is the
-    state); the normaliser covers the state and them.
+    state); the normaliser covers the state and them. ``action``: what the actions set (None:
+    one action for every meter, the study's); its gate features follow the state.
     """
 
     state: str
@@ -120,21 +124,35 @@ class PolicyMetadata:
     return_normaliser: tuple[float, float, float]
     training: dict[str, Any]
     critic_features: tuple[str, ...] = ()
+    action: ActionLayout | None = None
 
     def __post_init__(self) -> None:
         unknown = [f for f in self.critic_features if f not in CRITIC_FEATURES]
         if unknown:
             raise ValueError(f"unknown critic features {unknown}; known: {list(CRITIC_FEATURES)}")
-        dim = state_dimension(self.state) + len(self.critic_features)
+        if self.action is not None and self.action.kind == "homogeneous":
+            object.__setattr__(self, "action", None)
+        dim = self.actor_dimension + len(self.critic_features)
         if len(self.normaliser.mean) != dim:
             raise ValueError(
                 f"normaliser has {len(self.normaliser.mean)} variables; state {self.state!r} with "
                 f"{len(self.critic_features)} critic features has {dim}"
             )
 
+    @property
+    def actor_dimension(self) -> int:
+        """The actor's inputs: the state design's variables and the action layout's gate features."""
+        return state_dimension(self.state) + (0 if self.action is None else self.action.n_gate_features)
+
+    def layout(self, n_feeders: int) -> ActionLayout:
+        """The policy's action layout (one action for every one of ``n_feeders`` meters when homogeneous)."""
+        return self.action if self.action is not None else ActionLayout("homogeneous", (tuple(range(n_feeders)),))
+
     def to_dict(self) -> dict[str, Any]:
+        layout = {} if self.action is None else {"action": self.action.to_dict()}
         return {
-            "format": FORMAT_VERSION,
+            "format": 1 if self.action is None else FORMAT_VERSION,
+            **layout,
             "state": self.state,
             "scales": self.scales.to_dict(),
             "min_rate_veh_h": self.min_rate_veh_h,
@@ -147,8 +165,8 @@ class PolicyMetadata:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyMetadata:
-        if data.get("format") != FORMAT_VERSION:
-            raise ValueError(f"unsupported policy metadata format {data.get('format')!r}; expected {FORMAT_VERSION}")
+        if data.get("format") not in _FORMATS:
+            raise ValueError(f"unsupported policy metadata format {data.get('format')!r}; expected one of {_FORMATS}")
         rn = [float(v) for v in data["return_normaliser"]]
         return cls(
             state=str(data["state"]),
@@ -159,6 +177,7 @@ class PolicyMetadata:
             return_normaliser=(rn[0], rn[1], rn[2]),
             training=dict(data["training"]),
             critic_features=tuple(str(f) for f in data.get("critic_features", [])),
+            action=ActionLayout.from_dict(data["action"]) if "action" in data else None,
         )
 
 

@@ -26,6 +26,16 @@ Scales (every feature divided by its scale, then clipped to [0, 1]):
 Action: one number a in [-1, 1] for every meter, mapped linearly to
 [min_rate_veh_h, max_rate_veh_h] (a Gaussian policy is unbounded: the mapping clips first).
 
+Per-gate actions (:class:`ActionLayout`, ``train --action``): "homogeneous" is the study's one
+action; "per-class" gives one action per class of gates of equal demand share
+(:func:`~perimeter_dual.controllers.per_gate.gate_classes`: the skewed side and the rest); and
+"per-gate" one action per gate (24 classes of one). Each action is the rate of every gate of its
+class, whose inflow is split over the class's gates by queue balancing
+(:func:`~perimeter_dual.controllers.per_gate.split_class_rates`; a class of one gate keeps its
+rate). The actor then also sees each class's meter queue, scaled like D_f by the class's share
+of all exogenous trips of the training scenario (a hard bound), after the state design's
+variables.
+
 Critic-only features (:data:`CRITIC_FEATURES`, training only): the state design leaves the
 region partly observed (the inner trips waiting to be inserted, which decide how much room the
 feeders get, and the time, which the future demand gives only per demand interval). A critic
@@ -43,14 +53,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 
 __all__ = [
+    "ACTIONS",
     "CRITIC_FEATURES",
     "JAM_SPACING_M",
     "STATE_DESIGNS",
+    "ActionLayout",
     "ObservationScales",
     "action_to_rate",
     "action_to_rate_veh_h",
@@ -69,6 +82,92 @@ STATE_DESIGNS: tuple[str, ...] = ("1d", "2d", "6d")
 CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
 #: Where n12, n22, n21, n11 sit in the OD_CLASSES order of Observation.future_demand_veh.
 _FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
+
+
+ACTIONS: tuple[str, ...] = ("homogeneous", "per-class", "per-gate")
+
+
+@dataclass(frozen=True)
+class ActionLayout:
+    """What a policy's actions set: ``kind`` (one of :data:`ACTIONS`) and ``classes``, the gates
+    (feeder indices) each action sets, in action order."""
+
+    kind: str
+    classes: tuple[tuple[int, ...], ...]
+    queue_scales_veh: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.kind not in ACTIONS:
+            raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {self.kind!r}")
+        gates = sorted(g for c in self.classes for g in c)
+        if not self.classes or gates != list(range(len(gates))):
+            raise ValueError(f"action classes must split the gates 0..n-1 into non-empty classes; got {self.classes}")
+        if self.kind != "homogeneous" and (
+            len(self.queue_scales_veh) != len(self.classes) or not all(v > 0 for v in self.queue_scales_veh)
+        ):
+            raise ValueError(f"action layout needs one queue scale > 0 per class; got {self.queue_scales_veh}")
+
+    @classmethod
+    def for_scenario(cls, kind: str, scenario: Scenario) -> ActionLayout:
+        """The layout of ``kind`` on ``scenario``'s gates (its classes from its demand shares)."""
+        if kind not in ACTIONS:
+            raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {kind!r}")
+        gates = range(scenario.n_feeders)
+        if kind == "homogeneous":
+            return cls(kind, (tuple(gates),))
+        if kind == "per-gate":
+            classes = tuple((g,) for g in gates)
+        else:
+            classes = tuple(tuple(int(g) for g in c) for c in gate_classes(scenario))
+        shares = np.asarray(scenario.feeder_demand_shares())
+        scales = tuple(max(float(shares[list(c)].sum()) * scenario.total_exogenous_trips, 1.0) for c in classes)
+        return cls(kind, classes, scales)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.classes)
+
+    @property
+    def n_gate_features(self) -> int:
+        """The actor's inputs after the state design's: one queue per class (none when homogeneous)."""
+        return 0 if self.kind == "homogeneous" else self.n_actions
+
+    def check_gates(self, scenario: Scenario) -> None:
+        """ValueError unless the layout's gates are ``scenario``'s."""
+        n = sum(len(c) for c in self.classes)
+        if n != scenario.n_feeders:
+            raise ValueError(f"the policy's actions set {n} gates; the scenario has {scenario.n_feeders} feeders")
+
+    def gate_features(self, observation: Observation) -> np.ndarray:
+        """Each class's meter queue by its scale (the class's exogenous trips in the training
+        scenario), shape (..., k), clipped to [0, 1]."""
+        queue = np.asarray(observation.feeder_queue_veh, dtype=float)
+        columns = [queue[..., list(c)].sum(axis=-1) / v for c, v in zip(self.classes, self.queue_scales_veh)]
+        return np.clip(np.stack(columns, axis=-1), 0.0, 1.0).astype(np.float32)
+
+    def rates(
+        self, action: np.ndarray, observation: Observation, scenario: Scenario, low_veh_h: float, high_veh_h: float
+    ) -> np.ndarray:
+        """Rates per gate [veh/h], shape (..., n_feeders), of actions (..., k) in [-1, 1]."""
+        class_rate = action_to_rate(action, low_veh_h, high_veh_h)
+        if self.kind == "homogeneous":
+            return np.repeat(class_rate[..., :1], scenario.n_feeders, axis=-1)
+        classes = tuple(np.asarray(c) for c in self.classes)
+        return split_class_rates(class_rate, classes, observation, scenario)
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "kind": self.kind,
+            "classes": [list(c) for c in self.classes],
+            "queue_scales_veh": list(self.queue_scales_veh),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, object]) -> ActionLayout:
+        classes, scales = data.get("classes"), data.get("queue_scales_veh", [])
+        if not isinstance(classes, list) or not isinstance(scales, list):
+            raise ValueError("action layout: classes must be lists of gate indices, queue_scales_veh a list of numbers")
+        return cls(str(data.get("kind")), tuple(tuple(int(g) for g in c) for c in classes), tuple(map(float, scales)))
 
 
 def state_dimension(design: str) -> int:
@@ -174,12 +273,16 @@ def policy_input(
     scenario: Scenario,
     *,
     critic_state: bool,
+    layout: ActionLayout | None = None,
 ) -> np.ndarray:
-    """What the policy network is fed: the state, followed by the critic-only features when ``critic_state``."""
-    state = state_vector(observation, design, scales)
-    if not critic_state:
-        return state
-    return np.concatenate([state, critic_features(observation, scenario)], axis=-1)
+    """What the policy network is fed: the state, the layout's gate features (per-class and
+    per-gate actions), then the critic-only features when ``critic_state``."""
+    parts = [state_vector(observation, design, scales)]
+    if layout is not None and layout.n_gate_features:
+        parts.append(layout.gate_features(observation))
+    if critic_state:
+        parts.append(critic_features(observation, scenario))
+    return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
 
 
 def action_to_rate_veh_h(action: np.ndarray | float, scenario: Scenario) -> np.ndarray:

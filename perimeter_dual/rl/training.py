@@ -102,7 +102,7 @@ from perimeter_dual.rl.policy_io import (
     save_policy,
 )
 from perimeter_dual.rl.randomise import RANDOMISE, Randomisation
-from perimeter_dual.rl.spaces import CRITIC_FEATURES, ObservationScales, state_dimension
+from perimeter_dual.rl.spaces import ACTIONS, CRITIC_FEATURES, ActionLayout, ObservationScales, state_dimension
 from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
 __all__ = [
@@ -207,6 +207,7 @@ def _policy_metadata(
     scales: ObservationScales,
     scenario: Scenario,
     training: dict[str, Any],
+    layout: ActionLayout | None = None,
 ) -> PolicyMetadata:
     ret = venv.ret_rms
     critic = CRITIC_FEATURES if training.get("privileged_critic") else ()
@@ -219,6 +220,7 @@ def _policy_metadata(
         return_normaliser=(float(ret.mean), float(ret.var), float(ret.count)),
         training=training,
         critic_features=critic,
+        action=layout,
     )
 
 
@@ -247,8 +249,10 @@ class _TrainingCallback(BaseCallback):
         plant: str = "macro",
         keep_best: bool = False,
         eval_workers: int = 2,
+        layout: ActionLayout | None = None,
     ):
         super().__init__(verbose=0)
+        self.layout = layout
         self.plant = plant
         self.keep_best = keep_best
         self.eval_workers = eval_workers
@@ -326,6 +330,7 @@ class _TrainingCallback(BaseCallback):
             scales=self.scales,
             scenario=self.scenario,
             training=training,
+            layout=self.layout,
         )
         return save_policy(path, self.model, metadata)
 
@@ -340,6 +345,7 @@ class _TrainingCallback(BaseCallback):
                 normaliser=ObservationNormaliser.from_vec_normalize(self._normalizer()),
                 min_rate_veh_h=self.scenario.min_rate_veh_h,
                 max_rate_veh_h=self.scenario.max_rate_veh_h,
+                action=self.layout,
             )
             tts = batch_tts_h(controller, self.scenario, self.eval_seeds, self.calibration)
             snapshot = None
@@ -458,7 +464,9 @@ def _make_venv(
     calibration: Any = None,
     critic_state: bool = False,
     randomisation: Randomisation | None = None,
+    layout: ActionLayout | None = None,
 ) -> VecEnv:
+    action = layout if layout is not None else "homogeneous"
     if vectorisation == "batch":
         if plant != "macro":
             raise ValueError(f"vectorisation 'batch' needs a batch plant: only 'macro' has one; got plant {plant!r}")
@@ -471,6 +479,7 @@ def _make_venv(
             scales=scales,
             critic_state=critic_state,
             draw_variants=None if randomisation is None or randomisation.kind == "none" else randomisation.draw,
+            action=action,
         )
         return VecMonitor(batch)
     env_fns = [
@@ -482,6 +491,7 @@ def _make_venv(
             scales=scales,
             calibration=calibration,
             critic_state=critic_state,
+            action=action,
         )
         for _ in range(n_envs)
     ]
@@ -501,6 +511,7 @@ class _EnvFactory:
     scales: ObservationScales
     calibration: Any = None
     critic_state: bool = False
+    action: str | ActionLayout = "homogeneous"
 
     def __call__(self) -> Monitor:
         env = PerimeterEnv(
@@ -509,6 +520,7 @@ class _EnvFactory:
             replication_seeds=self.training_seeds,
             scales=self.scales,
             critic_state=self.critic_state,
+            action=self.action,
         )
         return Monitor(env, info_keywords=("tts_h",))
 
@@ -655,11 +667,14 @@ class _Run:
     progress_bar: bool
     calibration: str | Path | None
     randomise: str = "none"
+    action: str = "homogeneous"
 
     def resolved(self, recipe: Recipe) -> _Run:
         if self.plant not in TRAINING_PLANTS:
             raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {self.plant!r}")
         state_dimension(self.state)
+        if self.action not in ACTIONS:
+            raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {self.action!r}")
         _check_int("checkpoint_every_updates", self.checkpoint_every_updates)
         if self.vectorisation not in VECTORISATIONS:
             raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {self.vectorisation!r}")
@@ -707,6 +722,7 @@ def train(
     progress_bar: bool = True,
     torch_threads: int | None = 1,
     randomise: str = "none",
+    action: str = "homogeneous",
 ) -> TrainResult:
     """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see
     the module docstring and :class:`Recipe`).
@@ -728,6 +744,9 @@ def train(
     training episode draws (:class:`~perimeter_dual.rl.randomise.Randomisation`): "calibration"
     a member of the calibration's ensemble, "demand" a demand factor and peakedness, "both";
     the evaluations during training stay on the point model and the scenario's demand.
+    ``action``: "homogeneous" (one rate for every meter, the study's), "per-class" (one rate per
+    class of gates of equal demand share) or "per-gate" (one per gate); see
+    :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
 
     The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new,
     from ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
@@ -752,6 +771,7 @@ def train(
         progress_bar=progress_bar,
         calibration=calibration,
         randomise=randomise,
+        action=action,
     ).resolved(recipe)
     if torch_threads is not None:
         torch.set_num_threads(torch_threads)
@@ -772,6 +792,7 @@ _RESUME_KEYS = (
     "region_model_fingerprint",
     "privileged_critic",
     "randomise",
+    "action",
 )
 
 
@@ -813,6 +834,7 @@ class _Trainer:
             self.scales = self.init_metadata.scales
         else:
             self.scales = ObservationScales.for_scenario(run.scenario)
+        self.layout = self._action_layout()
         self.training = self._training_record()
         self.venv = VecNormalize(
             _make_venv(
@@ -827,12 +849,34 @@ class _Trainer:
                 calibration=self.calibration,
                 critic_state=self.recipe.privileged_critic,
                 randomisation=self.randomisation,
+                layout=self.layout,
             ),
             norm_obs=True,
             norm_reward=True,
             gamma=self.recipe.gamma,
         )
         self.tb_dir = run.out / "tensorboard" if run.tensorboard else None
+
+    def _action_layout(self) -> ActionLayout | None:
+        """What the actions set (None: one rate for every meter): a resumed run's checkpoint's, a
+        fine-tuned policy's source's (which must be the run's kind), else the run's on its scenario."""
+        run = self.run
+        if self.resumed:
+            saved = read_metadata(self.checkpoint_path).action
+            kind = "homogeneous" if saved is None else saved.kind
+            if kind != run.action:
+                raise ValueError(
+                    f"cannot resume {self.checkpoint_path}: it was trained with action={kind!r}, this call asks for "
+                    f"{run.action!r} (use another out_dir or resume=False)"
+                )
+            return saved
+        if self.init_metadata is not None:
+            source = self.init_metadata.action
+            kind = "homogeneous" if source is None else source.kind
+            if kind != run.action:
+                raise ValueError(f"init_policy {run.init_policy} has action {kind!r}; this run uses {run.action!r}")
+            return source
+        return None if run.action == "homogeneous" else ActionLayout.for_scenario(run.action, run.scenario)
 
     def _effective_recipe(self) -> Recipe:
         """The recipe as this run applies it: an initial policy keeps its critic's design and,
@@ -882,6 +926,8 @@ class _Trainer:
             else region_model_fingerprint(self.calibration.model),
             "randomise": self.randomisation.record(),
             "versions": versions(),
+            # written only for per-class and per-gate actions: a homogeneous run's record is unchanged
+            **({} if self.layout is None else {"action": self.layout.kind}),
         }
 
     # -- the model --------------------------------------------------------------------------
@@ -919,7 +965,7 @@ class _Trainer:
                     "net_arch": {"pi": list(r.net_arch), "vf": list(r.net_arch)},
                     "activation_fn": torch.nn.Tanh,
                     "log_std_init": r.log_std_init,
-                    **({"actor_state_dim": state_dimension(run.state)} if r.privileged_critic else {}),
+                    **({"actor_state_dim": self._actor_dimension} if r.privileged_critic else {}),
                 },
                 tensorboard_log=None if self.tb_dir is None else str(self.tb_dir),
                 seed=run.seed,
@@ -927,14 +973,19 @@ class _Trainer:
                 verbose=0,
             )
 
+    @property
+    def _actor_dimension(self) -> int:
+        """The actor's inputs: the state design's variables and the layout's gate features."""
+        return state_dimension(self.run.state) + (0 if self.layout is None else self.layout.n_gate_features)
+
     def _resume(self) -> None:
         metadata = read_metadata(self.checkpoint_path)
         saved = {**metadata.training["checkpoint"], "training": metadata.training}
         for key in _RESUME_KEYS:
-            if saved["training"].get(key) != self.training[key]:
+            if saved["training"].get(key) != self.training.get(key):
                 raise ValueError(
                     f"cannot resume {self.checkpoint_path}: it was trained with {key}={saved['training'].get(key)!r}, "
-                    f"this call asks for {self.training[key]!r} (use another out_dir or resume=False)"
+                    f"this call asks for {self.training.get(key)!r} (use another out_dir or resume=False)"
                 )
         metadata.normaliser.load_into(self.venv)
         _load_return_normaliser(self.venv, metadata)
@@ -978,6 +1029,7 @@ class _Trainer:
             plant=run.plant,
             keep_best=r.keep_best,
             eval_workers=run.n_envs,
+            layout=self.layout,
         )
         self.start = time.perf_counter()
         self.learned = self.episodes_done < r.episodes
@@ -1008,7 +1060,13 @@ class _Trainer:
         # results are keyed by the file's SHA-256, and rewriting the same policy would rerun them.
         if self.learned or not policy_path.is_file():
             metadata = _policy_metadata(
-                model, self.venv, state=run.state, scales=self.scales, scenario=run.scenario, training=self.training
+                model,
+                self.venv,
+                state=run.state,
+                scales=self.scales,
+                scenario=run.scenario,
+                training=self.training,
+                layout=self.layout,
             )
             save_policy(policy_path, model, metadata)
         self.venv.close()
@@ -1054,7 +1112,8 @@ def fine_tune(
     """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant`` with
     ``recipe`` (:data:`MICRO_FINE_TUNING`; a variant: ``MICRO_FINE_TUNING.replace(episodes=48)``).
 
-    The state design, the scales and the normaliser statistics come from ``init_policy``.
+    The state design, the action layout, the scales and the normaliser statistics come from
+    ``init_policy``.
     Returns :func:`train`'s result; ``best_policy_path`` is the policy to use (the best on
     ``eval_seeds``, which may be the source policy itself when no update improved on it).
     """
@@ -1073,4 +1132,5 @@ def fine_tune(
         tensorboard=tensorboard,
         calibration=calibration,
         eval_seeds=eval_seeds,
+        action="homogeneous" if metadata.action is None else metadata.action.kind,
     )

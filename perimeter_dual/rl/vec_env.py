@@ -29,6 +29,7 @@ from perimeter_dual.core.types import BatchPlant, Observation
 from perimeter_dual.rl.env import MAX_REPLICATION_SEED, validate_replication_seeds
 from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
+    ActionLayout,
     ObservationScales,
     action_to_rate_veh_h,
     policy_input,
@@ -45,6 +46,7 @@ class _Cohort:
     members: np.ndarray  # env index of each batch slot
     replication_seeds: np.ndarray
     active: np.ndarray  # slot still holds its env's current episode
+    observation: Observation  # the last one, at the start of the next cycle
 
 
 class BatchPlantVecEnv(VecEnv):
@@ -58,6 +60,7 @@ class BatchPlantVecEnv(VecEnv):
     scenario)``: what each of ``n`` new episodes draws instead of the plant's own region model
     and demand (e.g. :meth:`~perimeter_dual.rl.randomise.Randomisation.draw`), from the same
     generator as the seeds (so a resumed run draws what the interrupted one would have).
+    ``action``: as in :class:`~perimeter_dual.rl.env.PerimeterEnv`.
     """
 
     def __init__(
@@ -71,6 +74,7 @@ class BatchPlantVecEnv(VecEnv):
         scales: ObservationScales | None = None,
         critic_state: bool = False,
         draw_variants: Callable[[np.random.Generator, int, Scenario], Sequence[Any] | None] | None = None,
+        action: str | ActionLayout = "homogeneous",
     ):
         if isinstance(n_envs, bool) or not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"n_envs must be an integer >= 1; got {n_envs!r}")
@@ -84,10 +88,12 @@ class BatchPlantVecEnv(VecEnv):
         self.scales = scales if scales is not None else ObservationScales.for_scenario(self.scenario)
         self.replication_seeds = validate_replication_seeds(replication_seeds)
         self.critic_state = bool(critic_state)
-        dim = state_dimension(state) + (len(CRITIC_FEATURES) if self.critic_state else 0)
+        self.layout = action if isinstance(action, ActionLayout) else ActionLayout.for_scenario(action, self.scenario)
+        self.layout.check_gates(self.scenario)
+        dim = state_dimension(state) + self.layout.n_gate_features + (len(CRITIC_FEATURES) if self.critic_state else 0)
         self._dim = dim
         observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
-        action_space = gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, shape=(self.layout.n_actions,), dtype=np.float32)
         super().__init__(n_envs, observation_space, action_space)
         self._rng = np.random.default_rng(seed)
         self._cohorts: list[_Cohort] = []
@@ -118,14 +124,16 @@ class BatchPlantVecEnv(VecEnv):
         variants = None if self._draw_variants is None else self._draw_variants(self._rng, members.size, self.scenario)
         replications = [int(s) for s in seeds]
         observation = plant.reset(replications) if variants is None else plant.reset(replications, variants)
-        self._cohorts.append(
-            _Cohort(plant=plant, members=members.copy(), replication_seeds=seeds, active=np.ones(members.size, bool))
-        )
+        slots = np.ones(members.size, bool)
+        self._cohorts.append(_Cohort(plant, members.copy(), seeds, slots, observation))
         self.current_replication_seeds[members] = seeds
         return self._input(observation)
 
     def _input(self, observation: Observation) -> np.ndarray:
-        return policy_input(observation, self.state_design, self.scales, self.scenario, critic_state=self.critic_state)
+        critic = self.critic_state
+        return policy_input(
+            observation, self.state_design, self.scales, self.scenario, critic_state=critic, layout=self.layout
+        )
 
     # -- VecEnv -----------------------------------------------------------------------------
     def reset(self) -> np.ndarray:
@@ -149,16 +157,15 @@ class BatchPlantVecEnv(VecEnv):
     def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None or not self._cohorts:
             raise RuntimeError("reset() the VecEnv and call step_async() before step_wait()")
-        s = self.scenario
-        rates = action_to_rate_veh_h(self._actions[:, 0], s)
-        self._actions = None
+        actions, self._actions = self._actions, None
         states = np.zeros((self.num_envs, self._dim), dtype=np.float32)
         rewards = np.zeros(self.num_envs, dtype=np.float32)
         dones = np.zeros(self.num_envs, dtype=bool)
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         ended: list[int] = []
         for cohort in self._cohorts:
-            observation = cohort.plant.step(np.repeat(rates[cohort.members][:, None], s.n_feeders, axis=1))
+            observation = cohort.plant.step(self._gate_rates(actions[cohort.members], cohort.observation))
+            cohort.observation = observation
             cohort_states = self._input(observation)
             live = cohort.active
             envs = cohort.members[live]
@@ -187,6 +194,13 @@ class BatchPlantVecEnv(VecEnv):
             members = np.asarray(sorted(ended), dtype=np.int64)
             states[members] = self._start_cohort(members)
         return states, rewards, dones, infos
+
+    def _gate_rates(self, actions: np.ndarray, observation: Observation) -> np.ndarray:
+        """Rates per gate (B, n_feeders) of a cohort's actions (B, k), from the cycle's first observation."""
+        s = self.scenario
+        if self.layout.kind == "homogeneous":
+            return np.repeat(action_to_rate_veh_h(actions[:, 0], s)[:, None], s.n_feeders, axis=1)
+        return self.layout.rates(actions, observation, s, s.min_rate_veh_h, s.max_rate_veh_h)
 
     @property
     def n_cohorts(self) -> int:

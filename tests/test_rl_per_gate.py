@@ -1,0 +1,120 @@
+"""PPO with per-class and per-gate actions: the layout, the envs, training, saving and acting."""
+
+from __future__ import annotations
+
+import json
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from macro.plant import MacroPlant
+from perimeter_dual.cli import main
+from perimeter_dual.core import Scenario
+from perimeter_dual.core.runner import run_episode
+from perimeter_dual.rl import PPOController, read_metadata, train
+from perimeter_dual.rl.env import PerimeterEnv
+from perimeter_dual.rl.plants import batch_macro_plant_factory, plant_factory
+from perimeter_dual.rl.spaces import ActionLayout
+from perimeter_dual.rl.training import DEFAULT_RECIPE
+from perimeter_dual.rl.vec_env import BatchPlantVecEnv
+
+SMALL = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, endogenous_trips=2500.0, exogenous_trips=1500.0)
+SKEWED = SMALL.replace(feeder_skew=3.0)
+TINY = DEFAULT_RECIPE.replace(episodes=8, episodes_per_batch=4, net_arch=(16, 16), n_epochs=2, minibatch_size=32)
+
+
+def _train(out: Path, action: str, **changes: object) -> Path:
+    kwargs = {
+        "scenario": SKEWED,
+        "n_envs": 4,
+        "rollout_cycles_per_env": 16,
+        "training_seeds": range(1001, 1050),
+        "progress_bar": False,
+        "tensorboard": False,
+        **changes,
+    }
+    return train(out_dir=out, action=action, recipe=TINY, calibration="placeholder", **kwargs).policy_path  # type: ignore[arg-type]
+
+
+def test_layouts_of_the_three_action_designs() -> None:
+    n = SKEWED.intersections_per_side
+    homogeneous = ActionLayout.for_scenario("homogeneous", SKEWED)
+    per_class = ActionLayout.for_scenario("per-class", SKEWED)
+    per_gate = ActionLayout.for_scenario("per-gate", SKEWED)
+    assert (homogeneous.n_actions, homogeneous.n_gate_features) == (1, 0)
+    assert per_class.n_actions == 2 and per_class.classes[0] == tuple(range(2 * n, 3 * n))  # north first
+    assert per_gate.n_actions == per_gate.n_gate_features == SKEWED.n_feeders
+    assert ActionLayout.from_dict(json.loads(json.dumps(per_class.to_dict()))) == per_class
+    assert ActionLayout.for_scenario("per-class", SMALL).n_actions == 1  # uniform: one class
+    with pytest.raises(ValueError, match="action must be one of homogeneous, per-class, per-gate"):
+        ActionLayout.for_scenario("per-side", SKEWED)
+    with pytest.raises(ValueError, match=r"split the gates 0\.\.n-1"):
+        ActionLayout("per-gate", ((0, 1), (1, 2)), (1.0, 1.0))
+
+
+def test_per_class_env_passes_check_env_and_keeps_each_class_total() -> None:
+    env = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="6d", action="per-class")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env, skip_render_check=True)
+    assert env.action_space.shape == (2,) and env.observation_space.shape == (8,)
+    env.reset(options={"replication_seed": 3})
+    for _ in range(15):  # let queues build
+        env.step(np.array([-1.0, -1.0]))
+    before = env._observation
+    heavy, light = (np.asarray(c) for c in env.layout.classes)
+    rates = env.layout.rates(np.array([0.5, -0.5]), before, SKEWED, 50.0, 300.0)
+    assert rates[heavy].sum() == pytest.approx(len(heavy) * 237.5)  # a = 0.5 -> 237.5 veh/h per gate
+    assert rates[light].sum() == pytest.approx(len(light) * 112.5)
+    with pytest.raises(ValueError, match=r"action must be 2 finite number\(s\)"):
+        env.step(np.array([0.1]))
+
+
+def test_batched_and_single_per_gate_envs_give_the_same_episode() -> None:
+    vec = BatchPlantVecEnv(batch_macro_plant_factory(SKEWED, "placeholder"), 1, state="2d", action="per-gate")
+    single = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="2d", action="per-gate")
+    states = [vec.reset_with_seeds([7])[0]]
+    single_states = [single.reset(options={"replication_seed": 7})[0]]
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        action = rng.uniform(-1, 1, size=SKEWED.n_feeders)
+        states.append(vec.step(action[None, :])[0][0])
+        single_states.append(single.step(action)[0])
+    np.testing.assert_allclose(np.array(states), np.array(single_states), rtol=1e-6, atol=1e-7)
+
+
+def test_a_per_class_policy_trains_saves_and_acts_per_gate(tmp_path: Path) -> None:
+    path = _train(tmp_path / "run", "per-class")
+    metadata = read_metadata(path)
+    assert metadata.action is not None and metadata.action.kind == "per-class"
+    assert metadata.training["action"] == "per-class" and metadata.actor_dimension == 8
+    with zipfile.ZipFile(path) as archive:
+        assert json.loads(archive.read("perimeter_dual.json"))["format"] == 2
+    controller = PPOController.from_file(path)
+    first = run_episode(MacroPlant(SKEWED), controller, 2)
+    again = run_episode(MacroPlant(SKEWED), PPOController.from_file(path), 2)
+    assert first.summary == again.summary and first.controller_info["action"] == "per-class"
+    assert first.summary.status == "completed"
+    with pytest.raises(ValueError, match="use act"):
+        controller.rate_for_states(np.zeros(6))
+    with pytest.raises(ValueError, match="it was trained with action='per-class'"):
+        _train(tmp_path / "run", "per-gate")  # resuming with another action design is refused
+
+
+def test_a_homogeneous_policy_file_keeps_format_1(tmp_path: Path) -> None:
+    path = _train(tmp_path / "run", "homogeneous", scenario=SMALL)
+    with zipfile.ZipFile(path) as archive:
+        doc = json.loads(archive.read("perimeter_dual.json"))
+    assert doc["format"] == 1 and "action" not in doc and "action" not in doc["training"]
+    assert read_metadata(path).action is None
+
+
+def test_fine_tuning_keeps_the_source_action_design(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = _train(tmp_path / "run", "per-class")
+    args = ["train", "--plant", "macro", "--init", str(path), "--out", str(tmp_path / "ft"), "--no-progress"]
+    assert main([*args, "--action", "per-gate"]) == 2
+    assert "has action 'per-class'; --action is 'per-gate'" in capsys.readouterr().err
