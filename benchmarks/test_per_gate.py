@@ -24,18 +24,22 @@ than PI, and whether the whole paired interval is below zero.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from macro.calibration_file import resolve
 from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.tables import fairness_table, group_tts, paired_difference, paired_table, to_markdown
+from perimeter_dual.rl import train
+from perimeter_dual.rl.training import DEFAULT_RECIPE
 
 SEEDS = tuple(range(1, 11))
 SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
@@ -130,3 +134,85 @@ def _solve_times(records: list[EpisodeRecord]) -> dict[str, Any]:
     out["cpu_median_of_episode_medians"] = float(np.median(out["solve_cpu_ms_median"]))
     out["wall_median_of_episode_medians"] = float(np.median(out["solve_ms_median"]))
     return out
+
+
+#: PPO's per-gate action designs (``train --action``), compared on macro; the better goes to SUMO.
+PPO_ACTIONS = ("homogeneous", "per-class", "per-gate")
+
+
+def _train_policies(run_dir: Path) -> tuple[dict[str, str], dict[str, float]]:
+    """{action: policy path} of PPO (train's default recipe, 6D, seed 1) trained on the skewed
+    macro scenario with each action design, and their training wall times [s] (resumed when the
+    benchmark runs again)."""
+    paths, walls = {}, {}
+    sha = resolve(None, SKEWED).sha256[:10]  # a folder per calibration: no resume across them
+    for action in PPO_ACTIONS:
+        result = train(
+            out_dir=run_dir / f"ppo_{action}-{sha}",
+            scenario=SKEWED,
+            action=action,
+            recipe=DEFAULT_RECIPE,
+            progress_bar=False,
+            tensorboard=False,
+        )
+        paths[action], walls[action] = str(result.policy_path), result.wall_s_total
+    return paths, walls
+
+
+def _ppo_records(plant: str, policies: dict[str, str], store: ResultStore) -> list[EpisodeRecord]:
+    """PI and each policy on the skewed scenario, the policies labelled "ppo-<action>"."""
+    runs = [("pi", {}), *[("ppo", {"policy": p}) for p in policies.values()]]
+    specs = [RunSpec(plant, c, s, SKEWED.to_dict(), None, o) for c, o in runs for s in SEEDS]
+    labels = {p: f"ppo-{a}" for a, p in policies.items()}
+    records = run_specs(specs, workers=2, store=store)
+    return [
+        r if r.controller != "ppo" else replace(r, controller=labels[r.controller_options["policy"]]) for r in records
+    ]
+
+
+def test_per_gate_ppo_against_homogeneous_pi(run_dir: Path, write_result: Any) -> None:
+    """PPO with one rate for every meter, one per class of gates and one per gate, trained on the
+    skewed macro scenario; on macro seeds 1-10 each against PI, and on SUMO seeds 1-10 the better
+    of the two per-gate designs (by its macro mean) and the homogeneous policy, paired against PI.
+
+    Asserted: every SUMO episode completed and each policy is paired with PI on all ten seeds on
+    both plants. Written as verdicts (issue 16's targets): on macro, the chosen per-gate policy's
+    whole paired interval below zero; on SUMO, its mean at least 5 % below PI's."""
+    store = ResultStore(run_dir / "store")
+    policies, walls = _train_policies(run_dir)
+    macro = _ppo_records("macro", policies, store)
+    labels = ["pi", *[f"ppo-{a}" for a in PPO_ACTIONS]]
+    macro_section = _section(macro, "macro", tuple(labels))
+    macro_means = {a: float(np.mean(list(macro_section["tts_h"][f"ppo-{a}"].values()))) for a in PPO_ACTIONS[1:]}
+    chosen = min(macro_means, key=macro_means.get)
+    micro = _ppo_records("micro", {a: policies[a] for a in ("homogeneous", chosen)}, store)
+    micro_labels = ("pi", "ppo-homogeneous", f"ppo-{chosen}")
+    micro_section = _section(micro, "micro", micro_labels)
+    on_macro, on_micro = macro_section["paired_vs_pi"][f"ppo-{chosen}"], micro_section["paired_vs_pi"][f"ppo-{chosen}"]
+    result = {
+        "seeds": list(SEEDS),
+        "scenario": SKEWED.to_dict(),
+        "policies": policies,
+        "training_wall_s": walls,
+        "macro_mean_tts_h": macro_means,
+        "chosen_per_gate_design": chosen,
+        "macro_skewed": macro_section,
+        "micro_skewed": micro_section,
+        "verdicts": {
+            f"macro: ppo-{chosen}'s whole paired 95 % interval below zero": bool(on_macro["ci95_h"][1] < 0),
+            f"micro: ppo-{chosen} at least 5 % below PI (mean)": bool(on_micro["relative"] <= -MICRO_TARGET),
+            f"micro: ppo-{chosen}'s whole paired 95 % interval below zero": bool(on_micro["ci95_h"][1] < 0),
+        },
+    }
+    markdown = [
+        to_markdown(tuple(macro_section["table_iv"].values()), "Table IV, PPO designs, macro plant, skewed scenario"),
+        to_markdown(macro_section["paired_table"], "PPO designs against PI, macro plant, skewed scenario"),
+        to_markdown(tuple(micro_section["table_iv"].values()), "Table IV, PPO designs, micro plant, skewed scenario"),
+        to_markdown(micro_section["paired_table"], "PPO designs against PI, micro plant, skewed scenario"),
+    ]
+    (run_dir / "table_iv_ppo.md").write_text("\n".join(markdown))
+    write_result("per_gate_ppo", result)
+
+    assert all(s == "completed" for statuses in micro_section["status"].values() for s in statuses)
+    for section in (macro_section, micro_section):
+        assert all(len(d["seeds"]) == len(SEEDS) for d in section["paired_vs_pi"].values()), section["paired_vs_pi"]
