@@ -265,3 +265,30 @@ def test_a_rate_vector_of_the_wrong_length_is_refused() -> None:
     plant.reset(1)
     with pytest.raises(ValueError, match=r"one rate per meter \(last axis 24\)"):
         plant.step(np.full(23, 100.0))
+
+
+@pytest.mark.micro
+def test_skewed_demand_and_balanced_pi_on_sumo() -> None:
+    """The skew reaches SUMO (the skewed side's meters release more vehicles, as its trips say),
+    and pi-balanced runs a whole small SUMO episode with every trip and its fairness counted."""
+    from micro import MicroPlant
+
+    small = Scenario(
+        name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0
+    ).replace(exogenous_trips=60000.0, demand_duration_s=1800.0, n_demand_intervals=1, feeder_skew=4.0)
+    plant = MicroPlant(small)
+    result = run_episode(plant, build_controller("pi-balanced", small, calibration="placeholder"), 2)
+    plant.close()
+    s = result.summary
+    assert s.status == "completed" and s.trips_completed == s.trips_generated
+    trips = sample_trips(small, 2)
+    per_feeder = np.bincount(trips.origin[trips.kind == EXOGENOUS], minlength=small.n_feeders)
+    n = small.intersections_per_side
+    north = slice(2 * n, 3 * n)
+    assert per_feeder[north].mean() > 2.5 * np.delete(per_feeder, np.s_[north]).mean()
+    released = plant.meter_released_veh.sum(axis=0)
+    assert released.sum() == pytest.approx(per_feeder.sum(), abs=0.5)  # every exogenous trip passed a meter
+    assert released[north].mean() > 2.5 * np.delete(released, np.s_[north]).mean()
+    fairness = result.fairness
+    assert fairness is not None and len(fairness.delay_min) == small.n_feeders
+    assert all(np.isfinite(fairness.delay_min)) and fairness.max_feeder_queue_veh > 0
