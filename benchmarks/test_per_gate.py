@@ -20,6 +20,12 @@ seed; the per-gate MPC's median solve (CPU time, horizon 20, over the macro epis
 100 ms; every SUMO episode completed and is paired with PI on all ten seeds. Written as verdicts
 (the targets of issue 16 for per-gate control): on micro, skewed, at least 5 % lower mean TTS
 than PI, and whether the whole paired interval is below zero.
+
+A second test trains PPO (train's default recipe, 2,400 macro episodes each, resumable) on the
+skewed macro scenario with each action design (``homogeneous``, ``per-class``, ``per-gate``),
+pairs each against PI on macro seeds 1-10, and runs the better per-gate design (by its macro
+mean) and the homogeneous one on SUMO seeds 1-10 (``per_gate_ppo.json``,
+``per_gate/table_iv_ppo.md``). About 1.5 h on this machine when the trainings have to run.
 """
 
 from __future__ import annotations
