@@ -143,7 +143,7 @@ def _solve_times(records: list[EpisodeRecord]) -> dict[str, Any]:
 
 
 #: PPO's per-gate action designs (``train --action``), compared on macro; the better goes to SUMO.
-PPO_ACTIONS = ("homogeneous", "per-class", "per-gate")
+PPO_ACTIONS = ("homogeneous", "balanced", "per-class", "per-gate")
 
 
 def _train_policies(run_dir: Path) -> tuple[dict[str, str], dict[str, float]]:

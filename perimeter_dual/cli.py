@@ -281,10 +281,10 @@ def _add_train(sub: Any) -> None:
     )
     tr.add_argument(
         "--action",
-        choices=("homogeneous", "per-class", "per-gate"),
+        choices=("homogeneous", "balanced", "per-class", "per-gate"),
         default="homogeneous",
-        help="one rate for every meter (the study's), one per class of gates of equal demand share "
-        "(see --feeder-skew), or one per gate; per-class and per-gate also see their gates' queues",
+        help="one rate for every meter (the study's); one rate whose total is split over the gates by "
+        "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate",
     )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)

@@ -58,8 +58,8 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
     state and reward scales (default: :meth:`ObservationScales.for_scenario`). ``critic_state``:
     append the critic-only features to each observation (training with
     :class:`~perimeter_dual.rl.policy.PrivilegedCriticPolicy`); False gives the study's state.
-    ``action``: "homogeneous" (the study's one action), "per-class", "per-gate", or a policy's
-    own :class:`~perimeter_dual.rl.spaces.ActionLayout`.
+    ``action``: "homogeneous" (the study's one action), "balanced", "per-class", "per-gate", or a
+    policy's own :class:`~perimeter_dual.rl.spaces.ActionLayout`.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's class attribute)

@@ -35,7 +35,7 @@ __all__ = [
 
 METADATA_MEMBER = "perimeter_dual.json"
 #: 1: one action for every meter; 2: adds ``action`` (an :class:`ActionLayout`), written only for
-#: per-class and per-gate policies (a homogeneous policy's file stays format 1, byte for byte).
+#: the per-gate designs (a homogeneous policy's file stays format 1, byte for byte).
 FORMAT_VERSION = 2
 _FORMATS = (1, 2)
 
@@ -143,10 +143,6 @@ class PolicyMetadata:
     def actor_dimension(self) -> int:
         """The actor's inputs: the state design's variables and the action layout's gate features."""
         return state_dimension(self.state) + (0 if self.action is None else self.action.n_gate_features)
-
-    def layout(self, n_feeders: int) -> ActionLayout:
-        """The policy's action layout (one action for every one of ``n_feeders`` meters when homogeneous)."""
-        return self.action if self.action is not None else ActionLayout("homogeneous", (tuple(range(n_feeders)),))
 
     def to_dict(self) -> dict[str, Any]:
         layout = {} if self.action is None else {"action": self.action.to_dict()}

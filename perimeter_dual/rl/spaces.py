@@ -27,14 +27,16 @@ Action: one number a in [-1, 1] for every meter, mapped linearly to
 [min_rate_veh_h, max_rate_veh_h] (a Gaussian policy is unbounded: the mapping clips first).
 
 Per-gate actions (:class:`ActionLayout`, ``train --action``): "homogeneous" is the study's one
-action; "per-class" gives one action per class of gates of equal demand share
+action; "balanced" is one action too, the rate of every gate on average, whose total is split
+over the gates by queue balancing (as ``pi-balanced`` splits PI's); "per-class" gives one action
+per class of gates of equal demand share
 (:func:`~perimeter_dual.controllers.per_gate.gate_classes`: the skewed side and the rest); and
 "per-gate" one action per gate (24 classes of one). Each action is the rate of every gate of its
 class, whose inflow is split over the class's gates by queue balancing
 (:func:`~perimeter_dual.controllers.per_gate.split_class_rates`; a class of one gate keeps its
 rate). The actor then also sees each class's meter queue, scaled like D_f by the class's share
 of all exogenous trips of the training scenario (a hard bound), after the state design's
-variables.
+variables (not for "balanced": its one class's queue is D_f).
 
 Critic-only features (:data:`CRITIC_FEATURES`, training only): the state design leaves the
 region partly observed (the inner trips waiting to be inserted, which decide how much room the
@@ -84,7 +86,7 @@ CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
 _FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
 
 
-ACTIONS: tuple[str, ...] = ("homogeneous", "per-class", "per-gate")
+ACTIONS: tuple[str, ...] = ("homogeneous", "balanced", "per-class", "per-gate")
 
 
 @dataclass(frozen=True)
@@ -102,7 +104,7 @@ class ActionLayout:
         gates = sorted(g for c in self.classes for g in c)
         if not self.classes or gates != list(range(len(gates))):
             raise ValueError(f"action classes must split the gates 0..n-1 into non-empty classes; got {self.classes}")
-        if self.kind != "homogeneous" and (
+        if self.kind not in ("homogeneous", "balanced") and (
             len(self.queue_scales_veh) != len(self.classes) or not all(v > 0 for v in self.queue_scales_veh)
         ):
             raise ValueError(f"action layout needs one queue scale > 0 per class; got {self.queue_scales_veh}")
@@ -113,7 +115,7 @@ class ActionLayout:
         if kind not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {kind!r}")
         gates = range(scenario.n_feeders)
-        if kind == "homogeneous":
+        if kind in ("homogeneous", "balanced"):
             return cls(kind, (tuple(gates),))
         if kind == "per-gate":
             classes = tuple((g,) for g in gates)
@@ -130,7 +132,7 @@ class ActionLayout:
     @property
     def n_gate_features(self) -> int:
         """The actor's inputs after the state design's: one queue per class (none when homogeneous)."""
-        return 0 if self.kind == "homogeneous" else self.n_actions
+        return 0 if self.kind in ("homogeneous", "balanced") else self.n_actions
 
     def check_gates(self, scenario: Scenario) -> None:
         """ValueError unless the layout's gates are ``scenario``'s."""

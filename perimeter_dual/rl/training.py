@@ -744,8 +744,9 @@ def train(
     training episode draws (:class:`~perimeter_dual.rl.randomise.Randomisation`): "calibration"
     a member of the calibration's ensemble, "demand" a demand factor and peakedness, "both";
     the evaluations during training stay on the point model and the scenario's demand.
-    ``action``: "homogeneous" (one rate for every meter, the study's), "per-class" (one rate per
-    class of gates of equal demand share) or "per-gate" (one per gate); see
+    ``action``: "homogeneous" (one rate for every meter, the study's), "balanced" (one rate whose
+    total is split over the gates by queue balancing), "per-class" (one rate per class of gates
+    of equal demand share) or "per-gate" (one per gate); see
     :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
 
     The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new,
