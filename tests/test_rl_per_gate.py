@@ -40,7 +40,7 @@ def _train(out: Path, action: str, **changes: object) -> Path:
     return train(out_dir=out, action=action, recipe=TINY, calibration="placeholder", **kwargs).policy_path  # type: ignore[arg-type]
 
 
-def test_layouts_of_the_three_action_designs() -> None:
+def test_layouts_of_the_action_designs() -> None:
     n = SKEWED.intersections_per_side
     homogeneous = ActionLayout.for_scenario("homogeneous", SKEWED)
     per_class = ActionLayout.for_scenario("per-class", SKEWED)
@@ -50,7 +50,16 @@ def test_layouts_of_the_three_action_designs() -> None:
     assert per_gate.n_actions == per_gate.n_gate_features == SKEWED.n_feeders
     assert ActionLayout.from_dict(json.loads(json.dumps(per_class.to_dict()))) == per_class
     assert ActionLayout.for_scenario("per-class", SMALL).n_actions == 1  # uniform: one class
-    with pytest.raises(ValueError, match="action must be one of homogeneous, per-class, per-gate"):
+    balanced = ActionLayout.for_scenario("balanced", SKEWED)
+    assert (balanced.n_actions, balanced.n_gate_features) == (1, 0)
+    env = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="6d", action="balanced")
+    env.reset(options={"replication_seed": 1})
+    for _ in range(20):
+        env.step(np.array([-1.0]))
+    rates = balanced.rates(np.array([0.0]), env._observation, SKEWED, 50.0, 300.0)
+    assert rates.sum() == pytest.approx(SKEWED.n_feeders * 175.0)  # the total of a = 0, split by the queues
+    assert rates[2 * n : 3 * n].mean() > rates.mean()  # the north queues get more
+    with pytest.raises(ValueError, match="action must be one of homogeneous, balanced, per-class, per-gate"):
         ActionLayout.for_scenario("per-side", SKEWED)
     with pytest.raises(ValueError, match=r"split the gates 0\.\.n-1"):
         ActionLayout("per-gate", ((0, 1), (1, 2)), (1.0, 1.0))
