@@ -25,9 +25,10 @@ class PPOController:
     saved VecNormalize statistics; the action maps to [min_rate, max_rate] of the training
     scenario, one rate for every meter of the scenario it runs on. A policy trained with a
     privileged critic (see :mod:`perimeter_dual.rl.policy`) gets zeros for the critic-only
-    inputs, which its actor never reads. A per-class or per-gate policy (``action``, an
-    :class:`~perimeter_dual.rl.spaces.ActionLayout`) also sees its gate features and sets one
-    rate per class of gates, split over the class's gates by queue balancing.
+    inputs, which its actor never reads. A policy of a per-gate design (``action``, an
+    :class:`~perimeter_dual.rl.spaces.ActionLayout`: balanced, per-class, per-gate) sets one
+    rate per class of gates, split over the class's gates by queue balancing, and per-class and
+    per-gate policies also see their classes' queues.
     Build it with :meth:`from_file` (a saved ``.zip``) or from an in-memory policy.
     """
 

@@ -927,7 +927,7 @@ class _Trainer:
             else region_model_fingerprint(self.calibration.model),
             "randomise": self.randomisation.record(),
             "versions": versions(),
-            # written only for per-class and per-gate actions: a homogeneous run's record is unchanged
+            # written only for the per-gate designs: a homogeneous run's record is unchanged
             **({} if self.layout is None else {"action": self.layout.kind}),
         }
 
