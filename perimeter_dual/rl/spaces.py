@@ -57,7 +57,7 @@ import numpy as np
 
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile
-from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.scenario import VEHICLE_SPACING_AT_JAM_M, Scenario
 from perimeter_dual.core.types import Observation
 
 __all__ = [
@@ -77,8 +77,9 @@ __all__ = [
     "state_vector",
 ]
 
-#: Lane length one stopped vehicle occupies [m] (jam density = 1000 / 7.5 veh/km per lane).
-JAM_SPACING_M = 7.5
+#: Lane length one stopped vehicle occupies [m] (jam density = 1000 / 7.5 veh/km per lane): the
+#: scenario's, which also sizes the feeders' storage.
+JAM_SPACING_M = VEHICLE_SPACING_AT_JAM_M
 STATE_DESIGNS: tuple[str, ...] = ("1d", "2d", "6d")
 #: What the critic sees besides the state in training (see the module docstring).
 CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
