@@ -27,9 +27,9 @@ from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
     ActionLayout,
     ObservationScales,
+    actor_dimension,
     policy_input,
     reward_from_completed,
-    state_dimension,
 )
 
 __all__ = ["MAX_REPLICATION_SEED", "PerimeterEnv", "validate_replication_seeds"]
@@ -84,7 +84,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         self.scenario = self.plant.scenario
         self.layout = action if isinstance(action, ActionLayout) else ActionLayout.for_scenario(action, self.scenario)
         self.layout.check_gates(self.scenario)
-        dim = state_dimension(state) + self.layout.n_gate_features + (len(CRITIC_FEATURES) if self.critic_state else 0)
+        dim = actor_dimension(state, self.layout) + (len(CRITIC_FEATURES) if self.critic_state else 0)
         self.scales = scales if scales is not None else ObservationScales.for_scenario(self.scenario)
         self.replication_seeds = validate_replication_seeds(replication_seeds)
         self.observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)

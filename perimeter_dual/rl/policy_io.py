@@ -21,7 +21,7 @@ from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
-from perimeter_dual.rl.spaces import CRITIC_FEATURES, ActionLayout, ObservationScales, state_dimension
+from perimeter_dual.rl.spaces import CRITIC_FEATURES, ActionLayout, ObservationScales, actor_dimension
 
 __all__ = [
     "METADATA_MEMBER",
@@ -142,7 +142,7 @@ class PolicyMetadata:
     @property
     def actor_dimension(self) -> int:
         """The actor's inputs: the state design's variables and the action layout's gate features."""
-        return state_dimension(self.state) + (0 if self.action is None else self.action.n_gate_features)
+        return actor_dimension(self.state, self.action)
 
     def to_dict(self) -> dict[str, Any]:
         layout = {} if self.action is None else {"action": self.action.to_dict()}

@@ -69,6 +69,7 @@ __all__ = [
     "ObservationScales",
     "action_to_rate",
     "action_to_rate_veh_h",
+    "actor_dimension",
     "critic_features",
     "policy_input",
     "rate_to_action",
@@ -171,6 +172,11 @@ class ActionLayout:
         if not isinstance(classes, list) or not isinstance(scales, list):
             raise ValueError("action layout: classes must be lists of gate indices, queue_scales_veh a list of numbers")
         return cls(str(data.get("kind")), tuple(tuple(int(g) for g in c) for c in classes), tuple(map(float, scales)))
+
+
+def actor_dimension(design: str, layout: ActionLayout | None = None) -> int:
+    """The actor's inputs: the state design's variables, then the layout's gate features."""
+    return state_dimension(design) + (0 if layout is None else layout.n_gate_features)
 
 
 def state_dimension(design: str) -> int:

@@ -102,7 +102,14 @@ from perimeter_dual.rl.policy_io import (
     save_policy,
 )
 from perimeter_dual.rl.randomise import RANDOMISE, Randomisation
-from perimeter_dual.rl.spaces import ACTIONS, CRITIC_FEATURES, ActionLayout, ObservationScales, state_dimension
+from perimeter_dual.rl.spaces import (
+    ACTIONS,
+    CRITIC_FEATURES,
+    ActionLayout,
+    ObservationScales,
+    actor_dimension,
+    state_dimension,
+)
 from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
 __all__ = [
@@ -977,7 +984,7 @@ class _Trainer:
     @property
     def _actor_dimension(self) -> int:
         """The actor's inputs: the state design's variables and the layout's gate features."""
-        return state_dimension(self.run.state) + (0 if self.layout is None else self.layout.n_gate_features)
+        return actor_dimension(self.run.state, self.layout)
 
     def _resume(self) -> None:
         metadata = read_metadata(self.checkpoint_path)

@@ -32,9 +32,9 @@ from perimeter_dual.rl.spaces import (
     ActionLayout,
     ObservationScales,
     action_to_rate_veh_h,
+    actor_dimension,
     policy_input,
     reward_from_completed,
-    state_dimension,
 )
 
 __all__ = ["BatchPlant", "BatchPlantVecEnv"]
@@ -90,7 +90,7 @@ class BatchPlantVecEnv(VecEnv):
         self.critic_state = bool(critic_state)
         self.layout = action if isinstance(action, ActionLayout) else ActionLayout.for_scenario(action, self.scenario)
         self.layout.check_gates(self.scenario)
-        dim = state_dimension(state) + self.layout.n_gate_features + (len(CRITIC_FEATURES) if self.critic_state else 0)
+        dim = actor_dimension(state, self.layout) + (len(CRITIC_FEATURES) if self.critic_state else 0)
         self._dim = dim
         observation_space = gym.spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
         action_space = gym.spaces.Box(-1.0, 1.0, shape=(self.layout.n_actions,), dtype=np.float32)
