@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from macro.mpc import MPCController, MPCOptions
+from macro.mpc import MPCController, MPCOptions, estimate_state
 from macro.ntm import RegionModel, ntm_substep
 from macro.ops import ArrayOps
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
@@ -102,11 +102,10 @@ class GateClassMPC(MPCController):
         return cycle, 2 + n_classes, n_classes
 
     def _initial_state(self, observation: Observation) -> np.ndarray:
-        if np.ndim(observation.accumulation_veh) != 0:
-            raise ValueError("the MPC plans one episode at a time; got a batched observation")
+        aggregate = estimate_state(observation)  # N and B as the homogeneous MPC sees them
         queue = np.maximum(np.asarray(observation.feeder_queue_veh, dtype=float), 0.0)
-        n = max(float(observation.accumulation_veh), 0.0)
-        return np.array([n, float(observation.inner_backlog_veh), *[queue[c].sum() for c in self.classes]])
+        classes = [queue[c].sum() for c in self.classes]
+        return np.array([aggregate.accumulation_veh, aggregate.inner_backlog_veh, *classes])
 
     def _fallback_rate(self, pi_rates: np.ndarray) -> Any:
         return np.full(len(self.classes), float(np.mean(pi_rates)))

@@ -31,7 +31,6 @@ from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
     ActionLayout,
     ObservationScales,
-    action_to_rate_veh_h,
     actor_dimension,
     policy_input,
     reward_from_completed,
@@ -198,8 +197,6 @@ class BatchPlantVecEnv(VecEnv):
     def _gate_rates(self, actions: np.ndarray, observation: Observation) -> np.ndarray:
         """Rates per gate (B, n_feeders) of a cohort's actions (B, k), from the cycle's first observation."""
         s = self.scenario
-        if self.layout.kind == "homogeneous":
-            return np.repeat(action_to_rate_veh_h(actions[:, 0], s)[:, None], s.n_feeders, axis=1)
         return self.layout.rates(actions, observation, s, s.min_rate_veh_h, s.max_rate_veh_h)
 
     @property
