@@ -16,6 +16,7 @@ gives the same episode. ``reset(options={"replication_seed": k})`` runs replicat
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -93,6 +94,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         self._observation: Observation | None = None
         self._cycle = 0
         self._episode_over = True
+        self._plant_s = 0.0
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -110,7 +112,9 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
             self.replication_seed = int(self.np_random.choice(np.asarray(self.replication_seeds)))
         else:
             self.replication_seed = int(self.np_random.integers(0, MAX_REPLICATION_SEED))
+        start = time.perf_counter()
         observation = self.plant.reset(self.replication_seed)
+        self._plant_s = time.perf_counter() - start  # the plant's own time this episode [s]
         self._observation = observation
         self._cycle = 0
         self._episode_over = False
@@ -127,7 +131,9 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         s = self.scenario
         rates = self.layout.rates(a, self._observation, s, s.min_rate_veh_h, s.max_rate_veh_h)
         rate_veh_h = float(np.mean(rates))
+        start = time.perf_counter()
         observation = self.plant.step(rates)
+        self._plant_s += time.perf_counter() - start
         self._observation = observation
         self._cycle += 1
         terminated = bool(observation.done)
@@ -143,6 +149,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
             summary = self.plant.summary()
             info["tts_h"] = summary.tts_h
             info["status"] = str(summary.status)
+            info["plant_s"] = self._plant_s
         reward = float(reward_from_completed(observation.trips_completed_veh, self.scales))
         return self._input(observation), reward, terminated, truncated, info
 

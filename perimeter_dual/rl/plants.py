@@ -34,12 +34,12 @@ __all__ = [
 
 MACRO_ENV_ID = "perimeter_dual/Macro-v0"
 MICRO_ENV_ID = "perimeter_dual/Micro-v0"
-TRAINING_PLANTS: tuple[str, ...] = ("macro", "micro")
+TRAINING_PLANTS: tuple[str, ...] = ("macro", "micro", "meso")
 
 
 def plant_factory(plant: str, scenario: Scenario, calibration: Any = None) -> Callable[[], Plant]:
     """A picklable function that builds a fresh plant ("macro" with ``calibration``'s model, a
-    name or an already resolved calibration, None: the default; "micro": SUMO in micro mode);
+    name or an already resolved calibration, None: the default; "micro" / "meso": SUMO in that mode);
     the calibration is resolved here, once."""
     if plant not in TRAINING_PLANTS:
         raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {plant!r}")

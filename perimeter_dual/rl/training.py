@@ -61,7 +61,11 @@ and episode counts go on; episodes that were running when the checkpoint was wri
 
 Vectorisation: ``"batch"`` steps all envs in one :class:`BatchPlantVecEnv` (macro only; the
 default there); ``"subprocess"`` runs one ``PerimeterEnv`` per worker process (the default for
-micro: libsumo runs one simulation per process); ``"serial"`` runs them in this process.
+micro and meso: libsumo runs one simulation per process); ``"ray"`` runs each in a Ray actor
+(:class:`~perimeter_dual.rl.ray_vec_env.RayVecEnv`: a local Ray or the cluster at
+``ray_address``; a worker that dies or hangs is replaced and its episode replayed, or reported
+lost in ``worker_events.json``); ``"serial"`` runs them in this process. Subprocess and Ray
+give the same trajectories, and the same policy, for the same seeds.
 """
 
 from __future__ import annotations
@@ -132,7 +136,7 @@ __all__ = [
 DEFAULT_TRAINING_SEEDS: range = range(1001, 2001)
 #: Default training budget [episodes]: twice the study's 1,200 (see the module docstring).
 DEFAULT_EPISODES = 2400
-VECTORISATIONS: tuple[str, ...] = ("auto", "batch", "subprocess", "serial")
+VECTORISATIONS: tuple[str, ...] = ("auto", "batch", "subprocess", "ray", "serial")
 POLICY_FILE = "policy.zip"
 CHECKPOINT_FILE = "checkpoint.zip"
 CHECKPOINT_STATE_FILE = "checkpoint.json"
@@ -140,6 +144,7 @@ EVALUATIONS_FILE = "evaluations.json"
 EVAL_POLICY_FILE = "eval_policy.zip"
 BEST_POLICY_FILE = "best.zip"
 BEST_STATE_FILE = "best.json"
+WORKER_EVENTS_FILE = "worker_events.json"
 
 
 @dataclass(frozen=True)
@@ -152,6 +157,11 @@ class TrainResult:
     ``evaluations``: every evaluation on ``eval_seeds`` (wall time, episodes, TTS per seed [h]).
     ``best_policy_path`` / ``best_evaluation``: with ``keep_best``, the policy of the best
     evaluation and that evaluation (``best.zip`` / ``best.json``; else None).
+    ``worker_events``: the Ray workers' failures (replayed or lost; see ``worker_events.json``).
+    ``timing``: where this call's wall time went [s]: ``collect_s`` (rollouts: the plants, the
+    policy's forward passes, transport), ``update_s`` (PPO updates), ``evaluate_s`` (evaluations
+    on ``eval_seeds`` and checkpoints between updates), ``plant_s`` (the plants' own
+    time in reset and step of the episodes completed, summed over envs; the batched macro plant: 0).
     """
 
     policy_path: Path
@@ -165,6 +175,8 @@ class TrainResult:
     evaluations: list[dict[str, Any]] = field(default_factory=list)
     best_policy_path: Path | None = None
     best_evaluation: dict[str, Any] | None = None
+    worker_events: list[dict[str, Any]] = field(default_factory=list)
+    timing: dict[str, float] = field(default_factory=dict)
 
 
 def batch_tts_h(
@@ -184,21 +196,24 @@ def batch_tts_h(
 
 
 def _micro_episode_tts_h(job: dict[str, Any]) -> float:
-    """One deterministic SUMO episode of a saved policy (a worker process's job)."""
+    """One deterministic SUMO episode (micro, or meso: ``job["plant"]``) of a saved policy (a worker's job)."""
     from perimeter_dual.core.runner import run_episode
 
     scenario = Scenario.from_dict(job["scenario"])
-    plant = plant_factory("micro", scenario)()
+    plant = plant_factory(job.get("plant", "micro"), scenario)()
     try:
         return float(run_episode(plant, PPOController.from_file(job["policy"]), int(job["seed"])).summary.tts_h)
     finally:
         plant.close()
 
 
-def micro_tts_h(policy_path: str | Path, scenario: Scenario, seeds: Sequence[int], *, workers: int = 2) -> np.ndarray:
-    """TTS [h] per replication seed of one deterministic SUMO episode of the saved policy, each
-    episode in a worker process of its own (at most ``workers`` at once)."""
-    jobs = [{"policy": str(policy_path), "scenario": scenario.to_dict(), "seed": int(s)} for s in seeds]
+def micro_tts_h(
+    policy_path: str | Path, scenario: Scenario, seeds: Sequence[int], *, workers: int = 2, plant: str = "micro"
+) -> np.ndarray:
+    """TTS [h] per replication seed of one deterministic SUMO episode of the saved policy (on
+    ``plant``: "micro" or "meso"), each episode in a worker process of its own (at most
+    ``workers`` at once)."""
+    jobs = [{"policy": str(policy_path), "scenario": scenario.to_dict(), "seed": int(s), "plant": plant} for s in seeds]
     outcomes = run_in_processes(_micro_episode_tts_h, jobs, workers=workers)
     failed = [(job["seed"], payload) for job, (status, payload) in zip(jobs, outcomes) if status != "ok"]
     if failed:
@@ -257,8 +272,10 @@ class _TrainingCallback(BaseCallback):
         keep_best: bool = False,
         eval_workers: int = 2,
         layout: ActionLayout | None = None,
+        earlier_worker_events: list[dict[str, Any]] | None = None,
     ):
         super().__init__(verbose=0)
+        self.earlier_worker_events = list(earlier_worker_events or [])
         self.layout = layout
         self.plant = plant
         self.keep_best = keep_best
@@ -282,6 +299,8 @@ class _TrainingCallback(BaseCallback):
         self.updates_this_call = 0
         self._rollouts = 0
         self.start = time.perf_counter()
+        self.timing = {"collect_s": 0.0, "update_s": 0.0, "evaluate_s": 0.0, "plant_s": 0.0}
+        self._phase: tuple[str, float] | None = None  # ("collect_s" | "update_s", since)
         self._bar: Any = None
 
     @property
@@ -307,12 +326,16 @@ class _TrainingCallback(BaseCallback):
             self.evaluate()
 
     def _on_rollout_start(self) -> None:
+        self._enter_phase("evaluate_s")
         if self.schedules is not None:
             self.schedules.apply(self.model, min(self.episodes_done / self.budget_episodes, 1.0))
         # Every rollout after this call's first follows an update: evaluate and checkpoint it.
         self._rollouts += 1
-        if self._rollouts == 1:
-            return
+        if self._rollouts > 1:
+            self._after_update()
+        self._enter_phase("collect_s")
+
+    def _after_update(self) -> None:
         self.updates_this_call += 1
         updates = _updates_done(self.model)
         if self.eval_seeds and self.updates_this_call % self.eval_every_updates == 0:
@@ -321,6 +344,7 @@ class _TrainingCallback(BaseCallback):
             self.checkpoint(updates)
 
     def _on_rollout_end(self) -> None:
+        self._enter_phase("update_s")
         # The update about to run: during the critic's warm-up the actor's weights are frozen.
         updates = _updates_done(self.model)
         set_actor_trainable(self.model.policy, updates >= self.critic_warmup_updates)
@@ -358,7 +382,7 @@ class _TrainingCallback(BaseCallback):
             snapshot = None
         else:
             snapshot = self._snapshot(self.out_dir / EVAL_POLICY_FILE)
-            tts = micro_tts_h(snapshot, self.scenario, self.eval_seeds, workers=self.eval_workers)
+            tts = micro_tts_h(snapshot, self.scenario, self.eval_seeds, workers=self.eval_workers, plant=self.plant)
         record = {
             "wall_s_total": self.wall_s_total,
             "episodes": self.episodes_done,
@@ -396,22 +420,44 @@ class _TrainingCallback(BaseCallback):
         }
         self._snapshot(self.out_dir / CHECKPOINT_FILE, {**self.training, "checkpoint": state})
         atomic_write_json(self.out_dir / CHECKPOINT_STATE_FILE, {**state, "training": self.training})
+        self.write_worker_events()
+
+    def write_worker_events(self) -> list[dict[str, Any]]:
+        """The Ray workers' failures so far, this call's after those of the calls it resumed
+        (``worker_events.json``; nothing is written when there were none)."""
+        model = getattr(self, "model", None)  # None when learn() had nothing to do
+        env = model.get_env() if model is not None else None
+        events = list(getattr(env.unwrapped, "events", [])) if env is not None else []
+        everything = self.earlier_worker_events + events
+        if everything:
+            atomic_write_json(self.out_dir / WORKER_EVENTS_FILE, everything)
+        return everything
 
     def _on_step(self) -> bool:
-        dones = self.locals["dones"]
-        finished = int(np.count_nonzero(dones))
+        dones, infos = self.locals["dones"], self.locals["infos"]
+        # a lost episode (its Ray worker failed past its retries) is not one of the budget's
+        finished = sum(1 for done, info in zip(dones, infos) if done and not info.get("lost_episode"))
         if finished:
             self.episodes_done += finished
-            for info in self.locals["infos"]:
+            for info in infos:
                 if "tts_h" in info:
                     self.logger.record_mean("rollout/tts_h", info["tts_h"])
+                self.timing["plant_s"] += float(info.get("plant_s", 0.0))
             if self._bar is not None:
                 self._bar.update(finished)
         return self.episodes_done < self.budget_episodes
 
     def _on_training_end(self) -> None:
+        self._enter_phase(None)
         if self._bar is not None:
             self._bar.close()
+
+    def _enter_phase(self, phase: str | None) -> None:
+        """Charge the time since the last phase change to that phase (``timing``), then start ``phase``."""
+        now = time.perf_counter()
+        if self._phase is not None:
+            self.timing[self._phase[0]] += now - self._phase[1]
+        self._phase = None if phase is None else (phase, now)
 
 
 def _updates_done(model: PPO) -> int:
@@ -472,6 +518,7 @@ def _make_venv(
     critic_state: bool = False,
     randomisation: Randomisation | None = None,
     layout: ActionLayout | None = None,
+    ray_address: str | None = None,
 ) -> VecEnv:
     action = layout if layout is not None else "homogeneous"
     if vectorisation == "batch":
@@ -504,6 +551,10 @@ def _make_venv(
     ]
     if vectorisation == "subprocess":
         return SubprocVecEnv(env_fns, start_method="spawn")
+    if vectorisation == "ray":
+        from perimeter_dual.rl.ray_vec_env import RayVecEnv
+
+        return RayVecEnv(env_fns, address=ray_address)
     return DummyVecEnv(env_fns)
 
 
@@ -675,6 +726,7 @@ class _Run:
     calibration: str | Path | None
     randomise: str = "none"
     action: str = "homogeneous"
+    ray_address: str | None = None
 
     def resolved(self, recipe: Recipe) -> _Run:
         if self.plant not in TRAINING_PLANTS:
@@ -688,6 +740,8 @@ class _Run:
         if recipe.keep_best and not self.eval_seeds:
             raise ValueError("keep_best selects by the evaluations on eval_seeds: name eval_seeds")
         vectorisation = self.vectorisation
+        if self.ray_address is not None and vectorisation != "ray":
+            raise ValueError(f"ray_address needs vectorisation 'ray'; got vectorisation {vectorisation!r}")
         if vectorisation == "auto":
             vectorisation = "batch" if self.plant == "macro" else "subprocess"
         if self.randomise not in RANDOMISE:
@@ -730,6 +784,7 @@ def train(
     torch_threads: int | None = 1,
     randomise: str = "none",
     action: str = "homogeneous",
+    ray_address: str | None = None,
 ) -> TrainResult:
     """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see
     the module docstring and :class:`Recipe`).
@@ -755,6 +810,8 @@ def train(
     total is split over the gates by queue balancing), "per-class" (one rate per class of gates
     of equal demand share) or "per-gate" (one per gate); see
     :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
+    ``vectorisation``: "auto" (batch on macro, subprocess on SUMO), "batch", "subprocess", "ray"
+    (each env a Ray actor on the cluster at ``ray_address``, None: a local Ray) or "serial".
 
     The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new,
     from ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
@@ -780,6 +837,7 @@ def train(
         calibration=calibration,
         randomise=randomise,
         action=action,
+        ray_address=ray_address,
     ).resolved(recipe)
     if torch_threads is not None:
         torch.set_num_threads(torch_threads)
@@ -825,7 +883,7 @@ class _Trainer:
         self.checkpoint_path = run.out / CHECKPOINT_FILE
         self.resumed = run.resume and self.checkpoint_path.is_file()
         if not self.resumed:
-            for stale in (BEST_POLICY_FILE, BEST_STATE_FILE, EVAL_POLICY_FILE):
+            for stale in (BEST_POLICY_FILE, BEST_STATE_FILE, EVAL_POLICY_FILE, WORKER_EVENTS_FILE):
                 (run.out / stale).unlink(missing_ok=True)
         self.init_metadata = read_metadata(run.init_policy) if run.init_policy is not None else None
         if self.init_metadata is not None and self.init_metadata.state != run.state:
@@ -858,6 +916,7 @@ class _Trainer:
                 critic_state=self.recipe.privileged_critic,
                 randomisation=self.randomisation,
                 layout=self.layout,
+                ray_address=run.ray_address,
             ),
             norm_obs=True,
             norm_reward=True,
@@ -942,6 +1001,10 @@ class _Trainer:
     def build_model(self) -> None:
         self.episodes_done, self.wall_s_before = 0, 0.0
         self.evaluations: list[dict[str, Any]] = []
+        events_file = self.run.out / WORKER_EVENTS_FILE
+        self.earlier_worker_events = (
+            json.loads(events_file.read_text()) if self.resumed and events_file.is_file() else []
+        )
         if self.resumed:
             self._resume()
         else:
@@ -1038,6 +1101,7 @@ class _Trainer:
             keep_best=r.keep_best,
             eval_workers=run.n_envs,
             layout=self.layout,
+            earlier_worker_events=self.earlier_worker_events,
         )
         self.start = time.perf_counter()
         self.learned = self.episodes_done < r.episodes
@@ -1077,6 +1141,7 @@ class _Trainer:
                 layout=self.layout,
             )
             save_policy(policy_path, model, metadata)
+        worker_events = callback.write_worker_events()
         self.venv.close()
         keep_best = self.recipe.keep_best
         return TrainResult(
@@ -1091,6 +1156,8 @@ class _Trainer:
             evaluations=list(self.evaluations),
             best_policy_path=run.out / BEST_POLICY_FILE if keep_best else None,
             best_evaluation=json.loads((run.out / BEST_STATE_FILE).read_text()) if keep_best else None,
+            worker_events=worker_events,
+            timing=dict(callback.timing),
         )
 
 
@@ -1116,12 +1183,14 @@ def fine_tune(
     progress_bar: bool = True,
     tensorboard: bool = True,
     calibration: str | Path | None = None,
+    vectorisation: str = "auto",
+    ray_address: str | None = None,
 ) -> TrainResult:
     """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant`` with
     ``recipe`` (:data:`MICRO_FINE_TUNING`; a variant: ``MICRO_FINE_TUNING.replace(episodes=48)``).
 
     The state design, the action layout, the scales and the normaliser statistics come from
-    ``init_policy``.
+    ``init_policy``. ``vectorisation`` and ``ray_address``: as :func:`train`'s.
     Returns :func:`train`'s result; ``best_policy_path`` is the policy to use (the best on
     ``eval_seeds``, which may be the source policy itself when no update improved on it).
     """
@@ -1141,4 +1210,6 @@ def fine_tune(
         calibration=calibration,
         eval_seeds=eval_seeds,
         action="homogeneous" if metadata.action is None else metadata.action.kind,
+        vectorisation=vectorisation,
+        ray_address=ray_address,
     )
