@@ -32,8 +32,9 @@ def _env_fns(plant: str = "micro") -> list[_EnvFactory]:
     return [_EnvFactory(plant, SMALL, "2d", (1, 2, 3), ObservationScales.for_scenario(SMALL)) for _ in range(2)]
 
 
-def _rollout(venv, steps: int, kill_at: int | None = None) -> tuple[np.ndarray, ...]:
-    """Observations, rewards and dones of ``steps`` random actions from seed 7 (actor 0 killed at ``kill_at``)."""
+def _rollout(venv, steps: int, kill_at: int | None = None, hang_at: int | None = None) -> tuple[np.ndarray, ...]:
+    """Observations, rewards and dones of ``steps`` random actions from seed 7 (actor 0 killed at
+    ``kill_at``; one worker process stopped, as a stalled SUMO, at ``hang_at``)."""
     import ray
 
     venv.seed(7)
@@ -42,6 +43,8 @@ def _rollout(venv, steps: int, kill_at: int | None = None) -> tuple[np.ndarray, 
     for k in range(steps):
         if k == kill_at:
             ray.kill(venv.actors[0])
+        if k == hang_at:
+            os.kill(min(_ray_worker_pids()), signal.SIGSTOP)
         actions = rng.uniform(-1, 1, size=(2, 1)).astype(np.float32)
         o, r, d, _ = venv.step(actions)
         observations.append(o)
@@ -65,6 +68,11 @@ def test_ray_steps_as_worker_processes_do_and_a_killed_worker_is_replayed_or_its
             assert all(np.array_equal(a, b) for a, b in zip(reference, got, strict=True))
         assert [(e["env"], e["outcome"], e["steps_into_episode"] > 0) for e in venv.events] == [(0, "replayed", True)]
         assert "ActorDiedError" in venv.events[0]["error"]
+        venv.step_timeout_s = 5.0
+        hung = _rollout(venv, steps, hang_at=50)
+        assert all(np.array_equal(a, b) for a, b in zip(reference, hung, strict=True))
+        assert venv.events[1]["outcome"] == "replayed" and "hung worker" in venv.events[1]["error"]
+        venv.step_timeout_s = 600.0
 
         # With no retries, the killed worker's episode is lost: a truncated transition, reported.
         venv.max_retries = 0

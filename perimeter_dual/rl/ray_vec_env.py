@@ -122,6 +122,7 @@ class RayVecEnv(VecEnv):
     ``address``: the Ray cluster to join (None: the running Ray, or a local one started here
     with one CPU per env). ``step_timeout_s``: a step that takes longer is a hung worker.
     ``max_retries``: replays of one failed step before its episode is reported lost.
+    ``start_timeout_s``: how long a new worker may take to start (import, build its env).
     """
 
     def __init__(
@@ -131,11 +132,14 @@ class RayVecEnv(VecEnv):
         address: str | None = None,
         step_timeout_s: float = 600.0,
         max_retries: int = 2,
+        start_timeout_s: float = 600.0,
     ):
         if not env_fns:
             raise ValueError("RayVecEnv needs at least one env")
-        if not step_timeout_s > 0:
-            raise ValueError(f"step_timeout_s must be > 0 s; got {step_timeout_s!r}")
+        if not (step_timeout_s > 0 and start_timeout_s > 0):
+            raise ValueError(
+                f"step_timeout_s and start_timeout_s must be > 0 s; got {step_timeout_s!r}, {start_timeout_s!r}"
+            )
         if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
             raise ValueError(f"max_retries must be an integer >= 0; got {max_retries!r}")
         ray = self._ray = _import_ray()
@@ -148,6 +152,7 @@ class RayVecEnv(VecEnv):
         self._worker_class = ray.remote(num_cpus=1, max_restarts=0)(_EnvWorker)
         self.env_fns = list(env_fns)
         self.step_timeout_s = float(step_timeout_s)
+        self.start_timeout_s = float(start_timeout_s)
         self.max_retries = max_retries
         self.actors = [self._worker_class.remote(fn) for fn in self.env_fns]
         observation_space, action_space = ray.get(self.actors[0].spaces.remote())
@@ -263,6 +268,10 @@ class RayVecEnv(VecEnv):
         ray = self._ray
         ray.kill(self.actors[i], no_restart=True)
         self.actors[i] = self._worker_class.remote(self.env_fns[i])
+        try:  # started (its env built) before its step timeouts apply; a failed start counts as a failure
+            ray.get(self.actors[i].spaces.remote(), timeout=self.start_timeout_s)
+        except (ray.exceptions.RayError, TimeoutError):
+            pass  # the call that follows fails the same way and is counted there
         message = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         self.events.append(
             {
