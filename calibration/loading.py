@@ -82,9 +82,19 @@ def loading_jobs(scenario: Scenario, plan: LoadingPlan) -> list[dict[str, Any]]:
                         "seed": int(seed),
                         "controller": "npc" if rate is None else "fixed",
                         "rate_veh_h": rate,
+                        **_plant_fields(plan.mode),
                     }
                 )
     return jobs
+
+
+def _plant_fields(mode: str) -> dict[str, Any]:
+    """What keys a job by its plant beyond the mode: a meso job's parameters (the shipped ones)."""
+    if mode != "meso":
+        return {}
+    from micro.meso import shipped_meso_parameters
+
+    return {"meso": shipped_meso_parameters().to_dict()}
 
 
 def pi_loading_jobs(scenario: Scenario, plan: LoadingPlan, setpoint_veh: float) -> list[dict[str, Any]]:
@@ -103,6 +113,7 @@ def pi_loading_jobs(scenario: Scenario, plan: LoadingPlan, setpoint_veh: float) 
             "controller": "pi",
             "rate_veh_h": None,
             "pi_setpoint_veh": round(float(setpoint_veh), 1),
+            **_plant_fields(plan.mode),
         }
         for seed in plan.seeds
     ]
@@ -117,7 +128,8 @@ def loading_episode(job: dict[str, Any], builders: Builders) -> dict[str, Any]:
     scenario = Scenario.from_dict(job["scenario"])
     controller = builders.loading_controller(job)
     calibration = (job.get("plant_calibration") or "placeholder") if job["mode"] == "macro" else None
-    plant = builders.plant(job["mode"], scenario, calibration=calibration)
+    meso = {"meso": job["meso"]} if job.get("meso") is not None else {}  # a meso job's own parameters
+    plant = builders.plant(job["mode"], scenario, calibration=calibration, **meso)
     try:
         result = run_episode(plant, controller, int(job["seed"]))
     finally:

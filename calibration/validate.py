@@ -67,7 +67,8 @@ def validate(
     rows = []
     pairs = []
     for job, record in sumo:
-        macro = loading_episode({**job, "mode": "macro", "plant_calibration": calibration}, builders)
+        same_trips = {k: v for k, v in job.items() if k != "meso"}  # the macro plant has no meso parameters
+        macro = loading_episode({**same_trips, "mode": "macro", "plant_calibration": calibration}, builders)
         pairs.append((job, record, macro))
         gap = trajectory_gap(EpisodeRecord.from_json(record), EpisodeRecord.from_json(macro))
         rows.append(

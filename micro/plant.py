@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from micro.meso import MesoParameters, shipped_meso_parameters
 from micro.meters import meter_phases, npc_phases, release_counts
 from micro.network import NetworkFiles, SignalTiming, build_network
 from micro.sumo_tools import sumo_binary
@@ -81,6 +82,8 @@ class MicroOptions:
     long start to force their way in). ``inner_origin``: where inner trips enter, "connector"
     (on their 1-lane connector, merging into the grid; the study's layout) or "link" (inserted
     straight onto the grid edge the connector joins, when there is room, as Aimsun's centroids do).
+    ``meso``: the meso model's parameters (:class:`~micro.meso.MesoParameters`; None: the
+    shipped calibration, :func:`~micro.meso.shipped_meso_parameters`); micro ignores them.
     """
 
     routing_random_factor: float = 2.0
@@ -94,6 +97,7 @@ class MicroOptions:
     keep_files: bool = False
     signal_timing: SignalTiming = field(default_factory=SignalTiming)
     inner_origin: str = "link"
+    meso: MesoParameters | None = None
 
     def __post_init__(self) -> None:
         if not self.routing_random_factor >= 1.0:
@@ -208,7 +212,8 @@ def _sumo_args(
             "--device.rerouting.adaptation-steps", "18",
         ]  # fmt: skip
     if mode == "meso":
-        args += ["--mesosim", "true", "--meso-junction-control", "true"]
+        meso = options.meso if options.meso is not None else shipped_meso_parameters()
+        args += ["--mesosim", "true", "--meso-junction-control", "true", *meso.sumo_args()]
     return args
 
 

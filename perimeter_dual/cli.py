@@ -144,7 +144,7 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_evaluate, _add_compare, _add_calibrate, _add_sweep, _add_train, _add_report):
+    for add in (_add_evaluate, _add_compare, _add_calibrate, _add_calibrate_meso, _add_sweep, _add_train, _add_report):
         add(sub)
     return parser
 
@@ -226,6 +226,27 @@ def _add_calibrate(sub: Any) -> None:
     _add_scenario_options(cal)
 
 
+def _add_calibrate_meso(sub: Any) -> None:
+    from calibration.meso import MesoFitPlan
+
+    plan = MesoFitPlan()
+    cm = sub.add_parser(
+        "calibrate-meso",
+        help="fit SUMO meso's headways so meso's TTS (no control, PI) matches micro's; writes a meso calibration file",
+    )
+    cm.add_argument("--out", type=Path, required=True, help="the meso calibration file to write (JSON)")
+    cm.add_argument("--cache", type=Path, default=None, help="episode cache (default: next to --out)")
+    cm.add_argument("--fit-seeds", type=_seed, nargs="+", default=list(plan.fit_seeds))
+    cm.add_argument("--heldout-seeds", type=_seed, nargs="+", default=list(plan.heldout_seeds))
+    cm.add_argument("--free", type=_positive_float("--free"), nargs="+", default=list(plan.free_factors),
+                    help="factors on SUMO's free-flow headways (tau_ff, tau_fj) to try")  # fmt: skip
+    cm.add_argument("--jam", type=_positive_float("--jam"), nargs="+", default=list(plan.jam_factors),
+                    help="factors on SUMO's jam headways (tau_jf, tau_jj) to try")  # fmt: skip
+    cm.add_argument("--workers", type=_workers, default=2)
+    cm.add_argument("--timeout", type=_positive_float("--timeout"), default=None, help="wall-time limit per run [s]")
+    _add_scenario_options(cm)
+
+
 def _add_sweep(sub: Any) -> None:
     from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
 
@@ -286,6 +307,20 @@ def _add_train(sub: Any) -> None:
         help="one rate for every meter (the study's); one rate whose total is split over the gates by "
         "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate",
     )
+    tr.add_argument(
+        "--envs",
+        type=_workers,
+        default=None,
+        help="parallel envs (default: 2 SUMO worker processes or Ray actors; on macro the batch of 25)",
+    )
+    tr.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local: SUMO envs in worker processes (macro: one batched plant); ray: each env a Ray actor that "
+        "owns one SUMO process (a dead or hung worker is replaced and its episode replayed)",
+    )
+    tr.add_argument("--address", default=None, help="with --executor ray: the cluster (default: a local Ray)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)
 
@@ -497,6 +532,36 @@ def _sweep(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _calibrate_meso(args: argparse.Namespace) -> int:
+    from calibration.meso import MesoFitPlan, calibrate_meso, meso_markdown, write_meso_file
+    from perimeter_dual.core.versions import versions
+    from perimeter_dual.experiments.factory import BUILDERS, resolve_calibration
+
+    scenario = _scenario_from(args)
+    plan = MesoFitPlan(
+        fit_seeds=tuple(args.fit_seeds),
+        heldout_seeds=tuple(args.heldout_seeds),
+        free_factors=tuple(args.free),
+        jam_factors=tuple(args.jam),
+    )
+    out = _output_file(args.out)
+    cache = _output_folder(args.cache or out.with_name(out.stem + "-runs"), "--cache")
+    micro_ncrit = resolve_calibration(None, scenario).model.mfd.critical_accumulation_veh
+    result = calibrate_meso(
+        scenario,
+        plan,
+        builders=BUILDERS,
+        micro_critical_accumulation_veh=micro_ncrit,
+        cache_dir=cache,
+        workers=args.workers,
+        timeout_s=args.timeout,
+    )
+    path = write_meso_file(out, result, versions())
+    print(f"meso calibration written to {path} (ship it as micro/data/meso_default.json)")
+    print(meso_markdown(result))
+    return EXIT_OK if all(result["verdicts"].values()) else EXIT_INCOMPLETE
+
+
 def _train(args: argparse.Namespace) -> int:
     from perimeter_dual.rl.policy_io import read_metadata
     from perimeter_dual.rl.training import DEFAULT_RECIPE, MICRO_FINE_TUNING, fine_tune, train
@@ -517,7 +582,12 @@ def _train(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "progress_bar": not args.no_progress,
         "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
+        "vectorisation": "ray" if args.executor == "ray" else "auto",
+        "ray_address": args.address,
+        **({} if args.envs is None else {"n_envs": args.envs}),
     }
+    if args.address is not None and args.executor != "ray":
+        raise ValueError("--address names a Ray cluster: use it with --executor ray")
     if args.randomise != "none" and (args.plant != "macro" or args.init is not None):
         raise ValueError("--randomise draws per episode on the macro plant: use it with --plant macro, without --init")
     if args.init is not None:
@@ -565,6 +635,7 @@ _HANDLERS = {
     "evaluate": _evaluate,
     "compare": _compare,
     "calibrate": _calibrate,
+    "calibrate-meso": _calibrate_meso,
     "sweep": _sweep,
     "train": _train,
     "report": _report,

@@ -81,3 +81,9 @@ def test_a_policy_file_that_is_not_one(tmp_path, capsys, content, needle):
 def test_a_demand_too_large_to_allocate(capsys):
     assert main(["evaluate", "--plant", "macro", "--controller", "npc", "--seeds", "1", "--demand-scale", "1e9"]) == 2
     _one_line(capsys, "out of memory")
+
+
+def test_train_address_needs_the_ray_executor(tmp_path, capsys):
+    argv = ["train", "--plant", "micro", "--address", "auto", "--no-progress", "--out", str(tmp_path / "run")]
+    assert main(argv) == EXIT_ERROR
+    _one_line(capsys, "--address", "--executor ray")

@@ -55,7 +55,7 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
     """
     scenario = spec.scenario_spec
-    plant = build_plant(spec.plant, scenario, calibration=spec.calibration)
+    plant = build_plant(spec.plant, scenario, calibration=spec.calibration, meso=spec.plant_options.get("meso"))
     try:
         controller = build_controller(
             spec.controller, scenario, calibration=spec.calibration, options=spec.controller_options

@@ -50,7 +50,8 @@ class RunSpec:
     default (:data:`macro.calibration_file.DEFAULT_CALIBRATION`: the shipped calibration where
     it fits the scenario's network). ``controller_options``: e.g.
     ``{"rate_veh_h": 150}`` for "fixed", ``{"horizon_cycles": 20}`` for "mpc",
-    ``{"policy": "path/to/policy.zip"}`` for "ppo".
+    ``{"policy": "path/to/policy.zip"}`` for "ppo". ``plant_options``: ``{"meso": {...}}``
+    (meso only: :class:`micro.meso.MesoParameters` fields; empty: the shipped meso calibration).
     """
 
     plant: str
@@ -59,6 +60,7 @@ class RunSpec:
     scenario: dict[str, Any]
     calibration: str | None = None
     controller_options: dict[str, Any] = field(default_factory=dict)
+    plant_options: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.plant not in PLANTS:
@@ -69,9 +71,13 @@ class RunSpec:
             raise ValueError(f"seed must be a non-negative integer; got {self.seed!r}")
         # validated, and canonical: a scenario given as {"peakedness": 2} keys as the one with 2.0
         object.__setattr__(self, "scenario", Scenario.from_dict(self.scenario).to_dict())
+        object.__setattr__(self, "plant_options", _canonical_plant_options(self.plant, self.plant_options))
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        out = asdict(self)
+        if not self.plant_options:  # a run with the default plant keeps the key it always had
+            del out["plant_options"]
+        return out
 
     def store_spec(self) -> dict[str, Any]:
         """What the results store keys this run by: :meth:`to_dict`, the SHA-256 of the files it
@@ -91,6 +97,20 @@ class RunSpec:
     @property
     def scenario_spec(self) -> Scenario:
         return Scenario.from_dict(self.scenario)
+
+
+def _canonical_plant_options(plant: str, options: Any) -> dict[str, Any]:
+    """``plant_options`` checked: only {"meso": MesoParameters fields} on the meso plant."""
+    if not isinstance(options, dict):
+        raise ValueError(f"plant_options must be an object; got {options!r}")
+    unknown = sorted(set(options) - {"meso"})
+    if unknown or (options and plant != "meso"):
+        raise ValueError(f"plant_options: only 'meso' (on plant 'meso') is allowed; got {sorted(options)} on {plant!r}")
+    if "meso" not in options:
+        return {}
+    from micro.meso import MesoParameters
+
+    return {"meso": MesoParameters.from_dict(options["meso"], where="plant_options.meso").to_dict()}
 
 
 def _file_sha256(path: str) -> str:
@@ -137,11 +157,16 @@ def result_versions(plant: str, controller: str) -> dict[str, Any]:
     libraries the plant and the controller run on (SUMO for micro/meso, CasADi, SB3 and torch)."""
     installed = versions()
     libraries = _PLANT_LIBRARIES[plant] + _CONTROLLER_LIBRARIES.get(controller, ())
-    return {
+    out = {
         "perimeter-dual": installed["perimeter-dual"],
         "plant_model": plant_model_version(plant),
         **{name: installed.get(name, "absent") for name in libraries},
     }
+    if plant == "meso":  # a recalibrated meso plant is another plant: its runs go stale
+        from micro.meso import shipped_meso_parameters
+
+        out["meso_shipped"] = shipped_meso_parameters().fingerprint()
+    return out
 
 
 def resolve_calibration(
@@ -167,17 +192,24 @@ def region_model_for(scenario: Scenario, calibration: CalibrationLike) -> Region
     return resolve_calibration(calibration, scenario).model
 
 
-def build_plant(name: str, scenario: Scenario, *, calibration: CalibrationLike = None) -> Plant:
+def build_plant(
+    name: str, scenario: Scenario, *, calibration: CalibrationLike = None, meso: dict[str, Any] | None = None
+) -> Plant:
     """The plant ``name`` ("macro", "micro", "meso") for ``scenario``; the macro plant's region model
-    is ``calibration``'s (None: the default calibration). Nothing starts until ``reset``."""
+    is ``calibration``'s (None: the default calibration); the meso plant's parameters are ``meso``
+    (:class:`micro.meso.MesoParameters` fields; None: the shipped meso calibration). Nothing
+    starts until ``reset``."""
+    if meso is not None and name != "meso":
+        raise ValueError(f"meso parameters are for plant 'meso'; got plant {name!r}")
     if name == "macro":
         from macro.plant import MacroPlant
 
         return MacroPlant(scenario, region_model_for(scenario, calibration))
     if name in ("micro", "meso"):
-        from micro import MicroPlant
+        from micro import MesoParameters, MicroOptions, MicroPlant
 
-        return MicroPlant(scenario, mode=name)
+        options = MicroOptions(meso=None if meso is None else MesoParameters.from_dict(meso))
+        return MicroPlant(scenario, mode=name, options=options)
     raise ValueError(f"unknown plant {name!r}; allowed: {', '.join(PLANTS)}")
 
 

@@ -1,0 +1,228 @@
+"""Calibrating SUMO's meso mode against micro: the middle rung between macro and micro.
+
+At SUMO's own meso parameters the default scenario barely congests (no control: about
+1,200-1,500 h on meso against 3,800-5,100 h on micro). Two factors are fitted, on SUMO's
+headways (:class:`micro.meso.MesoParameters`): ``free`` multiplies the free-free and free-jam
+headways (how fast uncongested traffic discharges: what PI meets) and ``jam`` the jam-free and
+jam-jam ones (how a jammed segment discharges: what no control meets). A grid search over both
+on the fitting seeds minimises the sum over no control and PI of the squared relative error of
+meso's mean TTS against micro's, the same trips on both. The held-out seeds judge the choice
+(target: each controller's mean within 10 %), and so does the MFD: meso's loading runs are fitted
+exactly as micro's are (:func:`calibration.fit.fit_all`) and its critical accumulation is
+compared with micro's, the shipped macro calibration's (target: within 10 %).
+
+Every episode is a loading job (:mod:`calibration.loading`) cached on disk and keyed by
+everything that made it, the meso parameters included, so an interrupted calibration resumes
+and a changed grid reruns only what is new. PI runs at micro's critical accumulation on both
+plants (the set-point the package's PI uses).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.builders import Builders
+from calibration.fit import choose_model, fit_all
+from calibration.loading import LoadingPlan, loading_jobs, run_loading, samples_from_runs
+from micro.meso import MESO_FILE_FORMAT, MESO_FILE_VERSION, SUMO_DEFAULTS, MesoParameters
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import atomic_write_json
+
+__all__ = [
+    "MESO_TARGET_NCRIT_ERROR",
+    "MESO_TARGET_TTS_ERROR",
+    "MesoFitPlan",
+    "calibrate_meso",
+    "meso_markdown",
+    "meso_parameters",
+    "write_meso_file",
+]
+
+#: The issue's targets: held-out mean TTS per controller and critical accumulation within 10 % of micro's.
+MESO_TARGET_TTS_ERROR = 0.10
+MESO_TARGET_NCRIT_ERROR = 0.10
+_CONTROLLERS = ("npc", "pi")
+#: Meso's loading runs for its MFD: no control and 150 veh/h at 0.75 and 1 x the demand, seeds 1-4 (4 held out).
+_MESO_LOADING = LoadingPlan(scales=(0.75, 1.0), seeds=(1, 2, 3, 4), heldout_seeds=(4,), mode="meso")
+
+
+@dataclass(frozen=True)
+class MesoFitPlan:
+    """What the meso calibration runs: the grid of ``free_factors`` x ``jam_factors`` on
+    ``fit_seeds``, the held-out check on ``heldout_seeds`` (no control and PI on both plants),
+    and meso loading runs (``loading``: scales, seeds, fixed rates, held-out seeds) for its MFD."""
+
+    fit_seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
+    heldout_seeds: tuple[int, ...] = (6, 7, 8, 9, 10)
+    free_factors: tuple[float, ...] = (1.0, 1.05, 1.1, 1.15)
+    jam_factors: tuple[float, ...] = (1.2, 1.25, 1.3, 1.35)
+    loading: LoadingPlan = field(default_factory=lambda: _MESO_LOADING)
+
+    def __post_init__(self) -> None:
+        for name in ("fit_seeds", "heldout_seeds"):
+            seeds = getattr(self, name)
+            if not seeds or any(isinstance(s, bool) or not isinstance(s, int) or s < 0 for s in seeds):
+                raise ValueError(f"MesoFitPlan.{name} must be non-negative integers; got {seeds!r}")
+        if set(self.fit_seeds) & set(self.heldout_seeds):
+            raise ValueError(
+                f"MesoFitPlan: fit_seeds and heldout_seeds overlap: {self.fit_seeds}, {self.heldout_seeds}"
+            )
+        for name in ("free_factors", "jam_factors"):
+            factors = getattr(self, name)
+            if not factors or any(not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0) for f in factors):
+                raise ValueError(f"MesoFitPlan.{name} must be finite numbers > 0; got {factors!r}")
+        if self.loading.mode != "meso":
+            raise ValueError(f"MesoFitPlan.loading.mode must be 'meso'; got {self.loading.mode!r}")
+
+
+def meso_parameters(free: float, jam: float, base: MesoParameters = SUMO_DEFAULTS) -> MesoParameters:
+    """``base`` with its free-flow headways (ff, fj) times ``free`` and its jam headways (jf, jj) times ``jam``."""
+    d = base.to_dict()
+    d.update(tauff_s=d["tauff_s"] * free, taufj_s=d["taufj_s"] * free)
+    d.update(taujf_s=d["taujf_s"] * jam, taujj_s=d["taujj_s"] * jam)
+    return MesoParameters(**d)
+
+
+def _episode_jobs(
+    scenario: Scenario, mode: str, seeds: Sequence[int], setpoint_veh: float, meso: MesoParameters | None
+) -> list[dict[str, Any]]:
+    """No control and PI (at ``setpoint_veh``) on ``seeds``: loading jobs, keyed by the meso parameters."""
+    jobs = []
+    for controller, seed in itertools.product(_CONTROLLERS, seeds):
+        job = {
+            "kind": "loading-run",
+            "mode": mode,
+            "scenario": scenario.to_dict(),
+            "seed": int(seed),
+            "controller": controller,
+            "rate_veh_h": None,
+            "pi_setpoint_veh": round(float(setpoint_veh), 1) if controller == "pi" else None,
+        }
+        if meso is not None:
+            job["meso"] = meso.to_dict()
+        jobs.append(job)
+    return jobs
+
+
+def _tts_by_controller(runs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, dict[int, float]]:
+    out: dict[str, dict[int, float]] = {c: {} for c in _CONTROLLERS}
+    for job, record in runs:
+        out[job["controller"]][int(job["seed"])] = float(record["tts_h"])
+    return out
+
+
+def _errors(meso: dict[str, dict[int, float]], micro: dict[str, dict[int, float]]) -> dict[str, float]:
+    """Relative error of meso's mean TTS against micro's, per controller, on the seeds meso ran."""
+    return {
+        c: float(np.mean([meso[c][s] for s in meso[c]]) / np.mean([micro[c][s] for s in meso[c]]) - 1.0)
+        for c in _CONTROLLERS
+    }
+
+
+def _critical_accumulation(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters, run: Any) -> dict[str, Any]:
+    """Meso's MFD from its loading runs, fitted and chosen as micro's is."""
+    jobs = [{**job, "meso": meso.to_dict()} for job in loading_jobs(scenario, plan)]
+    samples = samples_from_runs(run(None, jobs=jobs), scenario.control_cycle_s)
+    heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
+    best = choose_model(fit_all(samples, heldout))
+    return {"form": best.form, "critical_accumulation_veh": best.critical_accumulation_veh, "runs": len(jobs)}
+
+
+def calibrate_meso(
+    scenario: Scenario,
+    plan: MesoFitPlan,
+    *,
+    builders: Builders,
+    micro_critical_accumulation_veh: float,
+    cache_dir: str | Path,
+    workers: int = 2,
+    timeout_s: float | None = None,
+) -> dict[str, Any]:
+    """Fit the meso factors (module docstring); returns the parameters, the grid, the held-out
+    errors, the MFD check and the verdicts (``write_meso_file`` ships them).
+
+    ``micro_critical_accumulation_veh``: micro's (the shipped calibration's MFD): PI's set-point
+    on both plants and the MFD target.
+    """
+    run = partial(run_loading, scenario, builders=builders, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
+    setpoint = micro_critical_accumulation_veh
+    micro = _tts_by_controller(
+        run(None, jobs=_episode_jobs(scenario, "micro", (*plan.fit_seeds, *plan.heldout_seeds), setpoint, None))
+    )
+    grid = []
+    for free, jam in itertools.product(plan.free_factors, plan.jam_factors):
+        params = meso_parameters(free, jam)
+        errors = _errors(
+            _tts_by_controller(run(None, jobs=_episode_jobs(scenario, "meso", plan.fit_seeds, setpoint, params))), micro
+        )
+        grid.append({"free": free, "jam": jam, "fit_errors": errors, "loss": sum(e * e for e in errors.values())})
+    best = min(grid, key=lambda g: g["loss"])
+    params = meso_parameters(best["free"], best["jam"])
+    heldout_meso = _tts_by_controller(
+        run(None, jobs=_episode_jobs(scenario, "meso", plan.heldout_seeds, setpoint, params))
+    )
+    heldout_errors = _errors(heldout_meso, micro)
+    mfd = _critical_accumulation(scenario, plan.loading, params, run)
+    ncrit_error = mfd["critical_accumulation_veh"] / micro_critical_accumulation_veh - 1.0
+    verdicts = {
+        **{f"heldout_tts_{c}": abs(e) <= MESO_TARGET_TTS_ERROR for c, e in heldout_errors.items()},
+        "critical_accumulation": abs(ncrit_error) <= MESO_TARGET_NCRIT_ERROR,
+    }
+    return {
+        "parameters": params.to_dict(),
+        "factors": {"free": best["free"], "jam": best["jam"]},
+        "plan": {**asdict(plan), "loading": asdict(plan.loading)},
+        "grid": grid,
+        "micro_tts_h": {c: {str(s): v for s, v in sorted(d.items())} for c, d in micro.items()},
+        "heldout_meso_tts_h": {c: {str(s): v for s, v in sorted(d.items())} for c, d in heldout_meso.items()},
+        "heldout_tts_error": heldout_errors,
+        "mfd": {**mfd, "micro_critical_accumulation_veh": micro_critical_accumulation_veh, "error": ncrit_error},
+        "verdicts": verdicts,
+        "scenario": scenario.to_dict(),
+        "scenario_fingerprint": scenario.fingerprint(),
+    }
+
+
+def write_meso_file(path: str | Path, result: dict[str, Any], versions: dict[str, Any]) -> Path:
+    """The meso calibration file (read by :func:`micro.meso.read_meso_file`), written atomically."""
+    return atomic_write_json(
+        path, {"format": MESO_FILE_FORMAT, "format_version": MESO_FILE_VERSION, **result, "versions": versions}
+    )
+
+
+def meso_markdown(result: dict[str, Any]) -> str:
+    """The calibration as tables: the held-out check and the MFD, then the grid."""
+    f, e, m = result["factors"], result["heldout_tts_error"], result["mfd"]
+    micro, meso = result["micro_tts_h"], result["heldout_meso_tts_h"]
+    lines = [
+        f"Meso factors: free {f['free']:g}, jam {f['jam']:g} (headways x SUMO's own).",
+        "",
+        "| held-out seeds | micro mean TTS [h] | meso mean TTS [h] | error | target |",
+        "|---|---|---|---|---|",
+    ]
+    for c in _CONTROLLERS:
+        seeds = sorted(meso[c], key=int)
+        lines.append(
+            f"| {c} ({', '.join(seeds)}) | {np.mean([micro[c][s] for s in seeds]):,.0f} | "
+            f"{np.mean([meso[c][s] for s in seeds]):,.0f} | {e[c]:+.1%} | within {MESO_TARGET_TTS_ERROR:.0%} |"
+        )
+    lines += [
+        f"| critical accumulation [veh] | {m['micro_critical_accumulation_veh']:,.0f} | "
+        f"{m['critical_accumulation_veh']:,.0f} ({m['form']}, {m['runs']} loading runs) | {m['error']:+.1%} | "
+        f"within {MESO_TARGET_NCRIT_ERROR:.0%} |",
+        "",
+        "| free | jam | NPC error (fit seeds) | PI error (fit seeds) | loss |",
+        "|---|---|---|---|---|",
+    ]
+    for g in result["grid"]:
+        e = g["fit_errors"]
+        lines.append(f"| {g['free']:g} | {g['jam']:g} | {e['npc']:+.1%} | {e['pi']:+.1%} | {g['loss']:.4f} |")
+    return "\n".join(lines) + "\n"

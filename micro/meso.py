@@ -1,0 +1,146 @@
+"""SUMO's mesoscopic model as the middle rung: its parameters, and the calibrated set shipped.
+
+SUMO's meso model (``--mesosim``) moves vehicles between edge segments of ``edge_length_m``
+with headways that depend on whether the segment left and the one entered are free or jammed
+(``tau*`` [s]; a segment is jammed above ``jam_threshold``, -1: SUMO's speed-dependent rule).
+With ``--meso-junction-control`` the signals and the meters act as in micro. At SUMO's own
+values meso barely congests the default scenario (no control about 1,200-1,500 h against
+micro's 3,800-5,600 h), so :data:`SUMO_DEFAULTS` is not the plant's default: the meso plant
+runs :func:`shipped_meso_parameters`, fitted to micro by ``perimeter-dual calibrate-meso``
+(:mod:`calibration.meso`) and stored with its provenance, its held-out errors and its verdicts
+in ``micro/data/meso_default.json`` (its tables: ``docs/results/meso/meso_calibration.md``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "MESO_FILE_FORMAT",
+    "MESO_FILE_VERSION",
+    "SHIPPED_MESO_FILE",
+    "SUMO_DEFAULTS",
+    "MesoParameters",
+    "read_meso_file",
+    "shipped_meso_parameters",
+]
+
+MESO_FILE_FORMAT = "perimeter-dual-meso"
+MESO_FILE_VERSION = 1
+SHIPPED_MESO_FILE = Path(__file__).parent / "data" / "meso_default.json"
+
+
+@dataclass(frozen=True)
+class MesoParameters:
+    """The ``--meso-*`` options of one meso plant (SUMO's names; time headways in s).
+
+    ``tauff_s`` / ``taufj_s`` / ``taujf_s`` / ``taujj_s``: headway factors free-free,
+    free-jam, jam-free, jam-jam; ``jam_threshold``: occupancy above which a segment is jammed
+    (-1: speed-dependent); ``edge_length_m``: segment length; ``tls_flow_penalty``: headway
+    penalty at signals (0: none; signals are simulated with junction control);
+    ``minor_penalty_s``: time penalty on minor links (0: none).
+    """
+
+    tauff_s: float = 1.13
+    taufj_s: float = 1.13
+    taujf_s: float = 1.73
+    taujj_s: float = 1.4
+    jam_threshold: float = -1.0
+    edge_length_m: float = 98.0
+    tls_flow_penalty: float = 0.0
+    minor_penalty_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"MesoParameters.{f.name} must be a finite number; got {value!r}")
+        for name in ("tauff_s", "taufj_s", "taujf_s", "taujj_s", "edge_length_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MesoParameters.{name} must be > 0; got {getattr(self, name)!r}")
+        if not (self.jam_threshold == -1.0 or 0.0 < self.jam_threshold < 1.0):
+            raise ValueError(f"MesoParameters.jam_threshold must be -1 or in (0, 1); got {self.jam_threshold!r}")
+        if self.tls_flow_penalty < 0 or self.minor_penalty_s < 0:
+            raise ValueError(
+                f"MesoParameters.tls_flow_penalty and minor_penalty_s must be >= 0; got "
+                f"{self.tls_flow_penalty!r}, {self.minor_penalty_s!r}"
+            )
+        for f in fields(self):
+            object.__setattr__(self, f.name, float(getattr(self, f.name)))
+
+    def sumo_args(self) -> list[str]:
+        """The options SUMO's meso model reads (with ``--mesosim``)."""
+        return [
+            "--meso-tauff", f"{self.tauff_s:g}",
+            "--meso-taufj", f"{self.taufj_s:g}",
+            "--meso-taujf", f"{self.taujf_s:g}",
+            "--meso-taujj", f"{self.taujj_s:g}",
+            "--meso-jam-threshold", f"{self.jam_threshold:g}",
+            "--meso-edgelength", f"{self.edge_length_m:g}",
+            "--meso-tls-flow-penalty", f"{self.tls_flow_penalty:g}",
+            "--meso-minor-penalty", f"{self.minor_penalty_s:g}",
+        ]  # fmt: skip
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Any, *, where: str = "meso parameters") -> MesoParameters:
+        """Validated: unknown or missing fields and bad values raise ValueError naming the field."""
+        if not isinstance(data, dict):
+            raise ValueError(f"{where}: must be an object of {sorted(f.name for f in fields(cls))}; got {data!r}")
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; allowed: {sorted(known)}")
+        try:
+            return cls(**data)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+    def fingerprint(self) -> str:
+        """16 hex digits of the SHA-256 of the canonical JSON: equal parameters, equal fingerprint."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    def scaled_headways(self, factor: float) -> MesoParameters:
+        """The same parameters with the four headway factors multiplied by ``factor`` (> 0)."""
+        if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
+            raise ValueError(f"factor must be a finite number > 0; got {factor!r}")
+        changes = {name: getattr(self, name) * factor for name in ("tauff_s", "taufj_s", "taujf_s", "taujj_s")}
+        return MesoParameters(**{**self.to_dict(), **changes})
+
+
+#: SUMO's own values (SUMO 1.28): meso at these barely congests the default scenario.
+SUMO_DEFAULTS = MesoParameters()
+
+
+def read_meso_file(path: str | Path) -> tuple[MesoParameters, dict[str, Any]]:
+    """The parameters of a meso calibration file and its whole content; a file that is not one,
+    of another format version or with a bad field raises ValueError naming it."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a readable meso calibration file ({exc})") from None
+    found = data.get("format") if isinstance(data, dict) else data
+    if found != MESO_FILE_FORMAT:
+        raise ValueError(f"{path}: format must be {MESO_FILE_FORMAT!r}; got {found!r}")
+    if data.get("format_version") != MESO_FILE_VERSION:
+        raise ValueError(
+            f"{path}: format_version must be {MESO_FILE_VERSION}; got {data.get('format_version')!r} "
+            "(recalibrate with `python -m calibration.meso`)"
+        )
+    return MesoParameters.from_dict(data.get("parameters"), where=f"{path}: parameters"), data
+
+
+@lru_cache(maxsize=1)
+def shipped_meso_parameters() -> MesoParameters:
+    """The meso plant's default parameters: those of :data:`SHIPPED_MESO_FILE` (a missing or bad
+    file raises ValueError naming it)."""
+    return read_meso_file(SHIPPED_MESO_FILE)[0]

@@ -1,0 +1,153 @@
+"""SUMO meso as the middle rung: its parameters reach SUMO, are validated, key every meso run,
+and the shipped meso calibration is a valid file the plant runs by default."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+import micro.meso as meso_module
+from calibration.meso import MesoFitPlan, meso_parameters
+from micro import MesoParameters, MicroOptions, MicroPlant, shipped_meso_parameters, write_episode_files
+from micro.meso import SHIPPED_MESO_FILE, SUMO_DEFAULTS, read_meso_file
+from perimeter_dual.core import Scenario
+from perimeter_dual.core.runner import run_episode
+from perimeter_dual.experiments.factory import RunSpec, build_controller
+
+SMALL = Scenario(name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "needle"),
+    [
+        ({"tauff_s": -1.0}, "tauff_s must be > 0"),
+        ({"taujj_s": float("nan")}, "taujj_s must be a finite number"),
+        ({"jam_threshold": 1.5}, "jam_threshold must be -1 or in (0, 1)"),
+        ({"minor_penalty_s": -2.0}, "minor_penalty_s must be >= 0"),
+        ({"edge_length_m": True}, "edge_length_m must be a finite number"),
+    ],
+)
+def test_bad_meso_parameters_name_the_field(changes, needle):
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        MesoParameters(**changes)
+    with pytest.raises(ValueError, match=r"plant_options\.meso: "):
+        RunSpec("meso", "npc", 1, SMALL.to_dict(), plant_options={"meso": {**SUMO_DEFAULTS.to_dict(), **changes}})
+
+
+def test_from_dict_refuses_unknown_fields_and_the_factors_scale_the_right_headways():
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['tau'\]"):
+        MesoParameters.from_dict({"tau": 1.0})
+    p = meso_parameters(1.1, 1.3)
+    assert p.tauff_s == pytest.approx(1.13 * 1.1) and p.taufj_s == pytest.approx(1.13 * 1.1)
+    assert p.taujf_s == pytest.approx(1.73 * 1.3) and p.taujj_s == pytest.approx(1.4 * 1.3)
+    assert p.fingerprint() == MesoParameters.from_dict(p.to_dict()).fingerprint() != SUMO_DEFAULTS.fingerprint()
+    with pytest.raises(ValueError, match="overlap"):
+        MesoFitPlan(fit_seeds=(1, 2), heldout_seeds=(2, 3))
+
+
+def test_the_meso_plant_hands_its_parameters_to_sumo_and_micro_ignores_them(tmp_path):
+    p = meso_parameters(1.2, 1.4)
+    options = MicroOptions(meso=p)
+    meso_args = write_episode_files(SMALL, 1, mode="meso", options=options, directory=tmp_path / "m").sumo_args
+    micro_args = write_episode_files(SMALL, 1, mode="micro", options=options, directory=tmp_path / "u").sumo_args
+    assert meso_args[meso_args.index("--meso-taujj") + 1] == f"{p.taujj_s:g}"
+    assert "--meso-taujj" not in micro_args
+    default_args = write_episode_files(SMALL, 1, mode="meso", directory=tmp_path / "d").sumo_args
+    assert default_args[default_args.index("--meso-tauff") + 1] == f"{shipped_meso_parameters().tauff_s:g}"
+
+
+def test_slower_meso_headways_make_a_slower_meso_episode():
+    pi = build_controller("pi", SMALL)
+    tts = {}
+    for factor in (1.0, 1.5):
+        plant = MicroPlant(SMALL, mode="meso", options=MicroOptions(meso=SUMO_DEFAULTS.scaled_headways(factor)))
+        tts[factor] = run_episode(plant, pi, 1).summary.tts_h
+    assert tts[1.5] > tts[1.0] > 0
+
+
+def test_meso_runs_are_keyed_by_their_parameters_and_default_runs_keep_their_keys():
+    scenario = SMALL.to_dict()
+    default = RunSpec("meso", "npc", 1, scenario)
+    assert "plant_options" not in default.to_dict()  # the keys of runs stored before stay
+    custom = RunSpec("meso", "npc", 1, scenario, plant_options={"meso": meso_parameters(1.1, 1.3).to_dict()})
+    other = RunSpec("meso", "npc", 1, scenario, plant_options={"meso": meso_parameters(1.1, 1.2).to_dict()})
+    assert len({default.key(), custom.key(), other.key()}) == 3
+    assert default.store_spec()["versions"]["meso_shipped"] == shipped_meso_parameters().fingerprint()
+    assert "meso_shipped" not in RunSpec("micro", "npc", 1, scenario).store_spec()["versions"]
+    with pytest.raises(ValueError, match="only 'meso' \\(on plant 'meso'\\)"):
+        RunSpec("micro", "npc", 1, scenario, plant_options={"meso": SUMO_DEFAULTS.to_dict()})
+
+
+def test_the_shipped_meso_file_is_the_plants_default_and_a_recalibration_rekeys_meso(tmp_path, monkeypatch):
+    parameters, doc = read_meso_file(SHIPPED_MESO_FILE)
+    assert parameters == shipped_meso_parameters() != SUMO_DEFAULTS
+    assert set(doc["verdicts"]) == {"heldout_tts_npc", "heldout_tts_pi", "critical_accumulation"}
+    assert {"eclipse-sumo", "perimeter-dual"} <= set(doc["versions"])
+    before = RunSpec("meso", "pi", 1, SMALL.to_dict()).key()
+    copy = tmp_path / "meso.json"
+    copy.write_text(json.dumps({**doc, "parameters": meso_parameters(1.0, 1.0).to_dict()}))
+    monkeypatch.setattr(meso_module, "SHIPPED_MESO_FILE", copy)
+    shipped_meso_parameters.cache_clear()
+    try:
+        assert RunSpec("meso", "pi", 1, SMALL.to_dict()).key() != before
+    finally:
+        shipped_meso_parameters.cache_clear()
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        ("not json", "not a readable meso calibration file"),
+        ('{"format": "perimeter-dual-calibration"}', "format must be 'perimeter-dual-meso'"),
+        ('{"format": "perimeter-dual-meso", "format_version": 0}', "format_version must be 1"),
+        ('{"format": "perimeter-dual-meso", "format_version": 1, "parameters": {"tauff_s": 0}}', "tauff_s must be > 0"),
+    ],
+)
+def test_a_meso_file_that_is_not_one_is_named(tmp_path, content, needle):
+    path = tmp_path / "meso.json"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=str(path)) as info:
+        read_meso_file(path)
+    assert needle in str(info.value)
+
+
+def test_the_meso_calibration_runs_end_to_end_on_real_plants_and_resumes_from_its_cache(tmp_path, capsys):
+    from calibration.loading import LoadingPlan
+    from calibration.meso import calibrate_meso, meso_markdown, write_meso_file
+    from perimeter_dual.core.versions import versions
+    from perimeter_dual.experiments.factory import BUILDERS
+
+    plan = MesoFitPlan(
+        fit_seeds=(1,),
+        heldout_seeds=(2,),
+        free_factors=(1.0,),
+        jam_factors=(1.0, 1.3),
+        loading=LoadingPlan(scales=(1.0, 2.0), seeds=(1, 2), heldout_seeds=(2,), mode="meso"),
+    )
+    kwargs = {"builders": BUILDERS, "micro_critical_accumulation_veh": 40.0, "cache_dir": tmp_path / "runs"}
+    result = calibrate_meso(SMALL, plan, **kwargs)
+    assert [(g["free"], g["jam"]) for g in result["grid"]] == [(1.0, 1.0), (1.0, 1.3)]
+    best = min(result["grid"], key=lambda g: g["loss"])
+    assert result["factors"] == {"free": best["free"], "jam": best["jam"]}
+    assert set(result["heldout_tts_error"]) == {"npc", "pi"} and result["mfd"]["critical_accumulation_veh"] > 0
+    assert result["verdicts"]["critical_accumulation"] == (abs(result["mfd"]["error"]) <= 0.10)
+    parameters, doc = read_meso_file(write_meso_file(tmp_path / "meso.json", result, versions()))
+    assert parameters == meso_parameters(best["free"], best["jam"]) and doc["grid"] == result["grid"]
+    assert "| critical accumulation [veh] |" in meso_markdown(result)
+    capsys.readouterr()
+    assert calibrate_meso(SMALL, plan, **kwargs) == result  # every episode from the cache
+    planned = [line for line in capsys.readouterr().err.splitlines() if line.startswith("loading runs:")]
+    assert planned and all(line.endswith(" 0 to simulate") for line in planned), planned
+
+
+def test_the_committed_meso_tables_are_the_shipped_files():
+    from pathlib import Path
+
+    from calibration.meso import meso_markdown
+
+    committed = Path(__file__).resolve().parents[1] / "docs" / "results" / "meso" / "meso_calibration.md"
+    assert committed.read_text() == meso_markdown(read_meso_file(SHIPPED_MESO_FILE)[1]), (
+        "regenerate docs/results/meso/meso_calibration.md with the command in docs/results/README.md"
+    )
