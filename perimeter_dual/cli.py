@@ -375,6 +375,11 @@ def _output_folder(path: Path, option: str = "--out") -> Path:
     return path
 
 
+def _cache_folder(cache: Path | None, out: Path) -> Path:
+    """--cache as given, or the folder next to the output file ``out`` (``<stem>-runs``)."""
+    return _output_folder(cache or out.with_name(out.stem + "-runs"), "--cache")
+
+
 def _output_file(path: Path, option: str = "--out") -> Path:
     """``path`` as a file to write, its folder created now; one clear line when it cannot be."""
     if path.is_dir():
@@ -468,7 +473,7 @@ def _calibrate(args: argparse.Namespace) -> int:
     )
     check_calibratable(plan)
     out = _output_file(args.out)
-    cache = _output_folder(args.cache or out.with_name(out.stem + "-runs"), "--cache")
+    cache = _cache_folder(args.cache, out)
     figures = _output_folder(args.figures or out.parent, "--figures")
     result = calibrate(
         scenario,
@@ -545,7 +550,7 @@ def _calibrate_meso(args: argparse.Namespace) -> int:
         jam_factors=tuple(args.jam),
     )
     out = _output_file(args.out)
-    cache = _output_folder(args.cache or out.with_name(out.stem + "-runs"), "--cache")
+    cache = _cache_folder(args.cache, out)
     micro_ncrit = resolve_calibration(None, scenario).model.mfd.critical_accumulation_veh
     result = calibrate_meso(
         scenario,
