@@ -786,35 +786,31 @@ def train(
     action: str = "homogeneous",
     ray_address: str | None = None,
 ) -> TrainResult:
-    """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see
-    the module docstring and :class:`Recipe`).
+    """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see the module
+    docstring and :class:`Recipe`).
 
-    ``calibration``: the macro plant's calibration: a file, "shipped" or "placeholder"; None:
-    the default (the shipped calibration where it fits the network), as the CLI; the micro
-    plant ignores it. ``init_policy``: a saved policy to start
-    from (fine-tuning; same state design); its scales and normaliser statistics seed this
-    run's. ``seed``: seed of PPO and of the replication-seed draws; ``training_seeds``: the
-    pool of replication seeds (None: any seed). ``eval_seeds``: deterministic evaluation
-    during training every ``recipe.eval_every_updates`` updates, on the training plant (the
-    batched macro plant, or SUMO episodes in ``n_envs`` worker processes); use seeds that the
-    final evaluation does not. ``n_envs``: parallel envs (default: ``episodes_per_batch`` with
-    the batch VecEnv, 2 worker processes otherwise); the rollout per env is then sized so one
-    update sees about ``episodes_per_batch`` episodes (``rollout_cycles_per_env`` overrides it
-    [cycles]). ``resume``: continue from ``out_dir/checkpoint.zip`` when it exists;
-    ``checkpoint_every_updates``: how often it is written. ``torch_threads``: torch's thread
-    count for the run (None leaves it as it is). ``randomise`` (macro, batched): what each
-    training episode draws (:class:`~perimeter_dual.rl.randomise.Randomisation`): "calibration"
-    a member of the calibration's ensemble, "demand" a demand factor and peakedness, "both";
-    the evaluations during training stay on the point model and the scenario's demand.
-    ``action``: "homogeneous" (one rate for every meter, the study's), "balanced" (one rate whose
-    total is split over the gates by queue balancing), "per-class" (one rate per class of gates
-    of equal demand share) or "per-gate" (one per gate); see
-    :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
-    ``vectorisation``: "auto" (batch on macro, subprocess on SUMO), "batch", "subprocess", "ray"
-    (each env a Ray actor on the cluster at ``ray_address``, None: a local Ray) or "serial".
+    ``calibration``: the macro plant's calibration: a file, "shipped" or "placeholder"; None: the default (the
+    shipped calibration where it fits the network), as the CLI; the SUMO plants ignore it. ``init_policy``: a
+    saved policy to start from (fine-tuning; same state design); its scales and normaliser statistics seed this
+    run's. ``seed``: seed of PPO and of the replication-seed draws; ``training_seeds``: the pool of replication
+    seeds (None: any seed). ``eval_seeds``: deterministic evaluation during training every
+    ``recipe.eval_every_updates`` updates, on the training plant (the batched macro plant, or SUMO episodes in
+    ``n_envs`` worker processes); use seeds that the final evaluation does not. ``n_envs``: parallel envs
+    (default: ``episodes_per_batch`` with the batch VecEnv, 2 otherwise); the rollout per env is then sized so
+    one update sees about ``episodes_per_batch`` episodes (``rollout_cycles_per_env`` overrides it [cycles]).
+    ``vectorisation``: "auto" (batch on macro, subprocess on SUMO), "batch", "subprocess", "ray" (each env a
+    Ray actor on the cluster at ``ray_address``; None: a local Ray) or "serial". ``resume``: continue from
+    ``out_dir/checkpoint.zip`` when it exists; ``checkpoint_every_updates``: how often it is written.
+    ``torch_threads``: torch's thread count for the run (None leaves it as it is). ``randomise`` (macro,
+    batched): what each training episode draws (:class:`~perimeter_dual.rl.randomise.Randomisation`):
+    "calibration" a member of the calibration's ensemble, "demand" a demand factor and peakedness, "both"; the
+    evaluations during training stay on the point model and the scenario's demand. ``action``: "homogeneous"
+    (one rate for every meter, the study's), "balanced" (one rate whose total is split over the gates by queue
+    balancing), "per-class" (one rate per class of gates of equal demand share) or "per-gate" (one per gate);
+    see :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
 
-    The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new,
-    from ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
+    The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new, from
+    ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
     """
     if torch_threads is not None:
         _check_int("torch_threads", torch_threads)
