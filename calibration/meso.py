@@ -41,6 +41,7 @@ __all__ = [
     "MESO_TARGET_TTS_ERROR",
     "MesoFitPlan",
     "calibrate_meso",
+    "meso_critical_accumulation",
     "meso_markdown",
     "meso_parameters",
     "write_meso_file",
@@ -127,8 +128,9 @@ def _errors(meso: dict[str, dict[int, float]], micro: dict[str, dict[int, float]
     }
 
 
-def _critical_accumulation(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters, run: Any) -> dict[str, Any]:
-    """Meso's MFD from its loading runs, fitted and chosen as micro's is."""
+def meso_critical_accumulation(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters, run: Any) -> dict[str, Any]:
+    """Meso's MFD from its loading runs (``plan``; ``run``: :func:`run_loading` with its cache
+    bound), fitted and chosen as micro's is: its form, critical accumulation and run count."""
     jobs = [{**job, "meso": meso.to_dict()} for job in loading_jobs(scenario, plan)]
     samples = samples_from_runs(run(None, jobs=jobs), scenario.control_cycle_s)
     heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
@@ -170,7 +172,7 @@ def calibrate_meso(
         run(None, jobs=_episode_jobs(scenario, "meso", plan.heldout_seeds, setpoint, params))
     )
     heldout_errors = _errors(heldout_meso, micro)
-    mfd = _critical_accumulation(scenario, plan.loading, params, run)
+    mfd = meso_critical_accumulation(scenario, plan.loading, params, run)
     ncrit_error = mfd["critical_accumulation_veh"] / micro_critical_accumulation_veh - 1.0
     verdicts = {
         **{f"heldout_tts_{c}": abs(e) <= MESO_TARGET_TTS_ERROR for c, e in heldout_errors.items()},
