@@ -84,12 +84,9 @@ class MesoFitPlan:
             raise ValueError(f"MesoFitPlan.loading.mode must be 'meso'; got {self.loading.mode!r}")
 
 
-def meso_parameters(free: float, jam: float, base: MesoParameters = SUMO_DEFAULTS) -> MesoParameters:
-    """``base`` with its free-flow headways (ff, fj) times ``free`` and its jam headways (jf, jj) times ``jam``."""
-    d = base.to_dict()
-    d.update(tauff_s=d["tauff_s"] * free, taufj_s=d["taufj_s"] * free)
-    d.update(taujf_s=d["taujf_s"] * jam, taujj_s=d["taujj_s"] * jam)
-    return MesoParameters(**d)
+def meso_parameters(free: float, jam: float) -> MesoParameters:
+    """The grid's point (``free``, ``jam``): SUMO's own meso parameters with those headway factors."""
+    return SUMO_DEFAULTS.scaled_headways(free, jam)
 
 
 def _episode_jobs(

@@ -108,12 +108,18 @@ class MesoParameters:
         """16 hex digits of the SHA-256 of the canonical JSON: equal parameters, equal fingerprint."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
 
-    def scaled_headways(self, factor: float) -> MesoParameters:
-        """The same parameters with the four headway factors multiplied by ``factor`` (> 0)."""
-        if not (isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0):
-            raise ValueError(f"factor must be a finite number > 0; got {factor!r}")
-        changes = {name: getattr(self, name) * factor for name in ("tauff_s", "taufj_s", "taujf_s", "taujj_s")}
-        return MesoParameters(**{**self.to_dict(), **changes})
+    def scaled_headways(self, free: float, jam: float) -> MesoParameters:
+        """The same parameters with the free-flow headways (ff, fj) times ``free`` and the jam
+        headways (jf, jj) times ``jam`` (both finite and > 0)."""
+        for name, factor in (("free", free), ("jam", jam)):
+            if isinstance(factor, bool) or not (
+                isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0
+            ):
+                raise ValueError(f"{name} must be a finite number > 0; got {factor!r}")
+        d = self.to_dict()
+        d.update(tauff_s=d["tauff_s"] * free, taufj_s=d["taufj_s"] * free)
+        d.update(taujf_s=d["taujf_s"] * jam, taujj_s=d["taujj_s"] * jam)
+        return MesoParameters(**d)
 
 
 #: SUMO's own values (SUMO 1.28): meso at these barely congests the default scenario.

@@ -62,7 +62,7 @@ def test_slower_meso_headways_make_a_slower_meso_episode():
     pi = build_controller("pi", SMALL)
     tts = {}
     for factor in (1.0, 1.5):
-        plant = MicroPlant(SMALL, mode="meso", options=MicroOptions(meso=SUMO_DEFAULTS.scaled_headways(factor)))
+        plant = MicroPlant(SMALL, mode="meso", options=MicroOptions(meso=SUMO_DEFAULTS.scaled_headways(factor, factor)))
         tts[factor] = run_episode(plant, pi, 1).summary.tts_h
     assert tts[1.5] > tts[1.0] > 0
 

@@ -300,7 +300,7 @@ class _TrainingCallback(BaseCallback):
         self._rollouts = 0
         self.start = time.perf_counter()
         self.timing = {"collect_s": 0.0, "update_s": 0.0, "evaluate_s": 0.0, "plant_s": 0.0}
-        self._phase: tuple[str, float] | None = None  # ("collect_s" | "update_s", since)
+        self._phase: tuple[str, float] | None = None  # (a key of timing, since when)
         self._bar: Any = None
 
     @property
