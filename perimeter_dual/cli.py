@@ -279,7 +279,16 @@ def _add_train(sub: Any) -> None:
         type=Path,
         default=None,
         help="fine-tune a saved policy (transfer; e.g. a macro policy on --plant micro) with the fine-tuning "
-        "recipe: 24 episodes by default, batches of 4, the best policy on --eval-seeds kept as DIR/best.zip",
+        "recipe: 24 episodes by default in batches of 4 (--plant meso: 240 in batches of 8), the best policy "
+        "on --eval-seeds kept as DIR/best.zip",
+    )
+    tr.add_argument(
+        "--stop-after",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run in pieces: stop at the first update after N episodes in total and save the partial policy; "
+        "the same command again (with a larger N, or without it) goes on to --episodes",
     )
     tr.add_argument(
         "--eval-seeds",
@@ -569,11 +578,12 @@ def _calibrate_meso(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from perimeter_dual.rl.policy_io import read_metadata
-    from perimeter_dual.rl.training import DEFAULT_RECIPE, MICRO_FINE_TUNING, fine_tune, train
+    from perimeter_dual.rl.training import DEFAULT_RECIPE, MESO_FINE_TUNING, MICRO_FINE_TUNING, fine_tune, train
 
     scenario = _scenario_from(args)
-    if args.episodes is not None and args.episodes < 1:
-        raise ValueError(f"--episodes must be an integer >= 1; got {args.episodes}")
+    for option, value in (("--episodes", args.episodes), ("--stop-after", args.stop_after)):
+        if value is not None and value < 1:
+            raise ValueError(f"{option} must be an integer >= 1; got {value}")
     if args.init is not None and not args.init.is_file():
         raise ValueError(f"--init {args.init}: no such file")
     changes: dict[str, Any] = {"gamma": args.gamma}
@@ -590,6 +600,7 @@ def _train(args: argparse.Namespace) -> int:
         "vectorisation": "ray" if args.executor == "ray" else "auto",
         "ray_address": args.address,
         **({} if args.envs is None else {"n_envs": args.envs}),
+        "stop_after_episodes": args.stop_after,
     }
     if args.address is not None and args.executor != "ray":
         raise ValueError("--address names a Ray cluster: use it with --executor ray")
@@ -602,7 +613,8 @@ def _train(args: argparse.Namespace) -> int:
         init_action = "homogeneous" if init.action is None else init.action.kind
         if init_action != args.action:
             raise ValueError(f"--init {args.init} has action {init_action!r}; --action is {args.action!r}")
-        result = fine_tune(init_policy=args.init, recipe=MICRO_FINE_TUNING.replace(**changes), **common)
+        recipe = (MESO_FINE_TUNING if args.plant == "meso" else MICRO_FINE_TUNING).replace(**changes)
+        result = fine_tune(init_policy=args.init, recipe=recipe, **common)
     else:
         recipe = DEFAULT_RECIPE.replace(**changes)
         result = train(state=args.state, recipe=recipe, randomise=args.randomise, action=args.action, **common)
@@ -610,6 +622,11 @@ def _train(args: argparse.Namespace) -> int:
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"
     )
+    if not result.complete:
+        print(
+            f"partial: {result.episodes} of {result.budget_episodes} episodes; the same command again goes on "
+            "(with a larger --stop-after, or without it to finish)"
+        )
     if result.best_evaluation is not None:
         best = result.best_evaluation
         print(

@@ -44,6 +44,11 @@ def test_out_that_cannot_be_created(a_file, capsys):
     _one_line(capsys, "cannot be created")
 
 
+def test_train_stop_after_must_be_positive(tmp_path, capsys):
+    assert main(["train", "--stop-after", "0", "--out", str(tmp_path / "run"), "--no-progress"]) == EXIT_ERROR
+    _one_line(capsys, "--stop-after must be an integer >= 1")
+
+
 def test_calibrate_refuses_before_any_run(tmp_path, capsys):
     start = time.perf_counter()
     assert main(["calibrate", "--out", str(tmp_path)]) == EXIT_ERROR

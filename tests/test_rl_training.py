@@ -130,6 +130,23 @@ def test_resume_continues_the_step_and_episode_counts(tmp_path: Path, monkeypatc
     assert list(system_tmp.glob("SB3-*")) == []
 
 
+def test_a_run_in_pieces_stops_between_updates_and_goes_on_to_its_budget(tmp_path: Path) -> None:
+    run = {"state": "1d", "tensorboard": False, "eval_seeds": (1,), "eval_every_updates": 1}
+    first = _train(tmp_path / "run", 16, stop_after_episodes=4, **run)
+    assert not first.complete and first.budget_episodes == 16 and 4 <= first.episodes < 16
+    training = read_metadata(first.policy_path).training
+    assert (training["episodes"], training["episodes_budget"]) == (first.episodes, 16)
+    # It stopped right after an update, whose evaluation is the last: no evaluation is repeated.
+    assert len(first.evaluations) == first.updates
+    assert len({e["timesteps"] for e in first.evaluations}) == len(first.evaluations)
+    again = _train(tmp_path / "run", 16, stop_after_episodes=4, **run)  # reached: nothing more to do
+    assert (again.episodes, again.updates) == (first.episodes, first.updates) and not again.complete
+    rest = _train(tmp_path / "run", 16, **run)
+    assert rest.resumed and rest.complete and rest.episodes >= 16 and rest.updates > first.updates
+    with pytest.raises(ValueError, match="stop_after_episodes must be an integer >= 1"):
+        _train(tmp_path / "bad", 16, stop_after_episodes=0, **run)
+
+
 def test_training_on_the_calibrated_macro_plant(tmp_path: Path) -> None:
     """The env's plant is the calibrated model: the policy records it, and a resume with another model is refused."""
     from macro.calibration_file import SHIPPED_CALIBRATION

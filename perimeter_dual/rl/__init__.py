@@ -35,6 +35,7 @@ from perimeter_dual.rl.spaces import (
 from perimeter_dual.rl.training import (
     DEFAULT_RECIPE,
     DEFAULT_TRAINING_SEEDS,
+    MESO_FINE_TUNING,
     MICRO_FINE_TUNING,
     STUDY_RECIPE,
     Recipe,
@@ -52,6 +53,7 @@ __all__ = [
     "DEFAULT_RECIPE",
     "DEFAULT_TRAINING_SEEDS",
     "MACRO_ENV_ID",
+    "MESO_FINE_TUNING",
     "MICRO_ENV_ID",
     "MICRO_FINE_TUNING",
     "STATE_DESIGNS",

@@ -158,6 +158,8 @@ class TrainResult:
     ``best_policy_path`` / ``best_evaluation``: with ``keep_best``, the policy of the best
     evaluation and that evaluation (``best.zip`` / ``best.json``; else None).
     ``worker_events``: the Ray workers' failures (replayed or lost; see ``worker_events.json``).
+    ``budget_episodes``: the recipe's episode budget; ``complete``: whether the run reached it
+    (False after a stop at ``stop_after_episodes``: the policy is a partial one, resumable).
     ``timing``: where this call's wall time went [s]: ``collect_s`` (rollouts: the plants, the
     policy's forward passes, transport), ``update_s`` (PPO updates), ``evaluate_s`` (evaluations
     on ``eval_seeds`` and checkpoints between updates), ``plant_s`` (the plants' own
@@ -177,6 +179,11 @@ class TrainResult:
     best_evaluation: dict[str, Any] | None = None
     worker_events: list[dict[str, Any]] = field(default_factory=list)
     timing: dict[str, float] = field(default_factory=dict)
+    budget_episodes: int | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.budget_episodes is None or self.episodes >= self.budget_episodes
 
 
 def batch_tts_h(
@@ -273,8 +280,12 @@ class _TrainingCallback(BaseCallback):
         eval_workers: int = 2,
         layout: ActionLayout | None = None,
         earlier_worker_events: list[dict[str, Any]] | None = None,
+        stop_after_episodes: int | None = None,
     ):
         super().__init__(verbose=0)
+        self.stop_after_episodes = stop_after_episodes
+        #: set when this call stops at stop_after_episodes: the timesteps of its last update
+        self.stopped_at_timesteps: int | None = None
         self.earlier_worker_events = list(earlier_worker_events or [])
         self.layout = layout
         self.plant = plant
@@ -333,6 +344,10 @@ class _TrainingCallback(BaseCallback):
         self._rollouts += 1
         if self._rollouts > 1:
             self._after_update()
+            stop = self.stop_after_episodes
+            if stop is not None and self.episodes_done >= stop:
+                # A stop between updates: the next step ends this call (no rollout is cut).
+                self.stopped_at_timesteps = int(self.model.num_timesteps)
         self._enter_phase("collect_s")
 
     def _after_update(self) -> None:
@@ -445,7 +460,7 @@ class _TrainingCallback(BaseCallback):
                 self.timing["plant_s"] += float(info.get("plant_s", 0.0))
             if self._bar is not None:
                 self._bar.update(finished)
-        return self.episodes_done < self.budget_episodes
+        return self.episodes_done < self.budget_episodes and self.stopped_at_timesteps is None
 
     def _on_training_end(self) -> None:
         self._enter_phase(None)
@@ -699,6 +714,10 @@ MICRO_FINE_TUNING = DEFAULT_RECIPE.replace(
     eval_every_updates=2,
     keep_best=True,
 )
+#: The curriculum's middle rung (:func:`fine_tune` on ``plant="meso"``): the micro fine-tuning's
+#: settings for ten times the episodes in batches of 8 (a meso episode costs about a tenth of a
+#: micro one), the best on the validation seeds kept.
+MESO_FINE_TUNING = MICRO_FINE_TUNING.replace(episodes=240, episodes_per_batch=8)
 #: Validation seeds of :func:`fine_tune` (the evaluation seeds 1..3 of the benchmarks stay out).
 VALIDATION_SEEDS: tuple[int, ...] = (4, 5, 6)
 
@@ -727,6 +746,7 @@ class _Run:
     randomise: str = "none"
     action: str = "homogeneous"
     ray_address: str | None = None
+    stop_after_episodes: int | None = None
 
     def resolved(self, recipe: Recipe) -> _Run:
         if self.plant not in TRAINING_PLANTS:
@@ -735,6 +755,8 @@ class _Run:
         if self.action not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {self.action!r}")
         _check_int("checkpoint_every_updates", self.checkpoint_every_updates)
+        if self.stop_after_episodes is not None:
+            _check_int("stop_after_episodes", self.stop_after_episodes)
         if self.vectorisation not in VECTORISATIONS:
             raise ValueError(f"vectorisation must be one of {VECTORISATIONS}; got {self.vectorisation!r}")
         if recipe.keep_best and not self.eval_seeds:
@@ -785,6 +807,7 @@ def train(
     randomise: str = "none",
     action: str = "homogeneous",
     ray_address: str | None = None,
+    stop_after_episodes: int | None = None,
 ) -> TrainResult:
     """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see the module
     docstring and :class:`Recipe`).
@@ -808,6 +831,9 @@ def train(
     (one rate for every meter, the study's), "balanced" (one rate whose total is split over the gates by queue
     balancing), "per-class" (one rate per class of gates of equal demand share) or "per-gate" (one per gate);
     see :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
+    ``stop_after_episodes``: run in pieces: stop at the first update after this many episodes in total,
+    checkpoint and save the partial policy (the schedules stay those of ``recipe.episodes``; the result's
+    ``complete`` is False); the next call with a larger value, or without it, goes on from there.
 
     The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new, from
     ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
@@ -834,6 +860,7 @@ def train(
         randomise=randomise,
         action=action,
         ray_address=ray_address,
+        stop_after_episodes=stop_after_episodes,
     ).resolved(recipe)
     if torch_threads is not None:
         torch.set_num_threads(torch_threads)
@@ -1098,9 +1125,11 @@ class _Trainer:
             eval_workers=run.n_envs,
             layout=self.layout,
             earlier_worker_events=self.earlier_worker_events,
+            stop_after_episodes=run.stop_after_episodes,
         )
         self.start = time.perf_counter()
-        self.learned = self.episodes_done < r.episodes
+        until = r.episodes if run.stop_after_episodes is None else min(r.episodes, run.stop_after_episodes)
+        self.learned = self.episodes_done < until
         if not self.learned:
             return
         remaining = r.episodes - self.episodes_done
@@ -1118,7 +1147,8 @@ class _Trainer:
         if self.learned:
             # A resumed run that had already reached its budget has nothing new to evaluate or keep.
             evaluations = self.evaluations
-            if run.eval_seeds and (not evaluations or evaluations[-1]["timesteps"] != model.num_timesteps):
+            evaluated = (model.num_timesteps, callback.stopped_at_timesteps)
+            if run.eval_seeds and (not evaluations or evaluations[-1]["timesteps"] not in evaluated):
                 callback.evaluate()
             callback.checkpoint(updates)
         self.training["episodes"] = callback.episodes_done
@@ -1154,6 +1184,7 @@ class _Trainer:
             best_evaluation=json.loads((run.out / BEST_STATE_FILE).read_text()) if keep_best else None,
             worker_events=worker_events,
             timing=dict(callback.timing),
+            budget_episodes=self.recipe.episodes,
         )
 
 
@@ -1181,12 +1212,13 @@ def fine_tune(
     calibration: str | Path | None = None,
     vectorisation: str = "auto",
     ray_address: str | None = None,
+    stop_after_episodes: int | None = None,
 ) -> TrainResult:
     """Transfer: continue training a saved policy (e.g. macro-trained) on ``plant`` with
     ``recipe`` (:data:`MICRO_FINE_TUNING`; a variant: ``MICRO_FINE_TUNING.replace(episodes=48)``).
 
     The state design, the action layout, the scales and the normaliser statistics come from
-    ``init_policy``. ``vectorisation`` and ``ray_address``: as :func:`train`'s.
+    ``init_policy``. ``vectorisation``, ``ray_address`` and ``stop_after_episodes``: as :func:`train`'s.
     Returns :func:`train`'s result; ``best_policy_path`` is the policy to use (the best on
     ``eval_seeds``, which may be the source policy itself when no update improved on it).
     """
@@ -1208,4 +1240,5 @@ def fine_tune(
         action="homogeneous" if metadata.action is None else metadata.action.kind,
         vectorisation=vectorisation,
         ray_address=ray_address,
+        stop_after_episodes=stop_after_episodes,
     )
