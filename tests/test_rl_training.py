@@ -147,6 +147,27 @@ def test_a_run_in_pieces_stops_between_updates_and_goes_on_to_its_budget(tmp_pat
         _train(tmp_path / "bad", 16, stop_after_episodes=0, **run)
 
 
+def test_a_resumed_sumo_style_run_draws_new_replication_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Envs in worker processes (here in-process, "serial") are seeded again by SB3's load: a
+    resumed run must not replay the first piece's replication seeds."""
+    from perimeter_dual.rl.env import PerimeterEnv
+
+    drawn: list[int] = []
+    reset = PerimeterEnv.reset
+
+    def recording_reset(self: PerimeterEnv, **kwargs: object) -> object:
+        out = reset(self, **kwargs)  # type: ignore[arg-type]
+        drawn.append(self.replication_seed)
+        return out
+
+    monkeypatch.setattr(PerimeterEnv, "reset", recording_reset)
+    run = {"state": "1d", "tensorboard": False, "vectorisation": "serial", "n_envs": 2}
+    first = _train(tmp_path / "run", 12, stop_after_episodes=2, **run)
+    first_seeds, drawn[:] = list(drawn), []
+    _train(tmp_path / "run", 12, stop_after_episodes=first.episodes + 2, **run)
+    assert drawn[:2] != first_seeds[:2], (first_seeds, drawn)
+
+
 def test_training_on_the_calibrated_macro_plant(tmp_path: Path) -> None:
     """The env's plant is the calibrated model: the policy records it, and a resume with another model is refused."""
     from macro.calibration_file import SHIPPED_CALIBRATION

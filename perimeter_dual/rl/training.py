@@ -475,6 +475,11 @@ class _TrainingCallback(BaseCallback):
         self._phase = None if phase is None else (phase, now)
 
 
+def resume_seed(seed: int, episodes_done: int) -> int:
+    """The envs' seed of a run resumed after ``episodes_done`` episodes (``seed``: the run's)."""
+    return int(np.random.SeedSequence([seed, episodes_done]).generate_state(1)[0])
+
+
 def _updates_done(model: PPO) -> int:
     """PPO updates made so far (SB3 counts gradient epochs)."""
     return model._n_updates // max(model.n_epochs, 1)
@@ -1089,9 +1094,13 @@ class _Trainer:
             device="cpu",
             tensorboard_log=None if self.tb_dir is None else str(self.tb_dir),
         )
+        self.episodes_done = int(saved["episodes"])
         if saved["seed_generator_state"] is not None and isinstance(self.venv.unwrapped, BatchPlantVecEnv):
             self.venv.unwrapped.set_rng_state(saved["seed_generator_state"])
-        self.episodes_done = int(saved["episodes"])
+        elif not isinstance(self.venv.unwrapped, BatchPlantVecEnv):
+            # SB3's load seeds the envs as at the run's start, so they would draw the replication
+            # seeds of the first episodes again: the rest of the run draws from a seed of its own.
+            self.venv.seed(resume_seed(self.run.seed, self.episodes_done))
         self.wall_s_before = float(saved["wall_s_total"])
         evaluations_file = self.run.out / EVALUATIONS_FILE
         if evaluations_file.is_file():
