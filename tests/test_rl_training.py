@@ -317,3 +317,17 @@ def test_1d_shape_check_accepts_the_study_shape_and_rejects_others() -> None:
     climb[:61] = np.minimum(240.0 + d[:61], 300.0)
     slow = check_1d_shape(d, climb, min_rate_veh_h=50.0, max_rate_veh_h=300.0)
     assert slow.max_increase_veh_h == pytest.approx(60.0) and not slow.is_study_shape
+
+
+def test_learning_curves_draw_every_run_and_refuse_an_empty_panel(tmp_path: Path) -> None:
+    from perimeter_dual.rl.figures import plot_learning_curves
+
+    curve = [{"episodes": 0, "mean_tts_h": 2100.0}, {"episodes": 40, "mean_tts_h": 2050.0}]
+    path = plot_learning_curves(
+        {"meso": {"a": curve, "b": curve[:1]}, "micro": {"c": curve}},
+        tmp_path / "curves.png",
+        references_h={"meso": {"PI": 2000.0}},
+    )
+    assert path.is_file() and path.stat().st_size > 0
+    with pytest.raises(ValueError, match="at least one run"):
+        plot_learning_curves({"meso": {}}, tmp_path / "empty.png")

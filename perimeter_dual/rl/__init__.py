@@ -7,7 +7,13 @@ registry; nothing else happens at import. ``import perimeter_dual`` alone import
 
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.env import PerimeterEnv
-from perimeter_dual.rl.figures import PolicyShape, check_1d_shape, plot_policy, policy_rates_veh_h
+from perimeter_dual.rl.figures import (
+    PolicyShape,
+    check_1d_shape,
+    plot_learning_curves,
+    plot_policy,
+    policy_rates_veh_h,
+)
 from perimeter_dual.rl.plants import (
     MACRO_ENV_ID,
     MICRO_ENV_ID,
@@ -79,6 +85,7 @@ __all__ = [
     "make_macro_env",
     "make_micro_env",
     "plant_factory",
+    "plot_learning_curves",
     "plot_policy",
     "policy_input",
     "policy_rates_veh_h",

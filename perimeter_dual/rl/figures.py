@@ -10,8 +10,10 @@ Figures use matplotlib's Agg backend and are written to a file whose path is ret
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -21,7 +23,7 @@ from perimeter_dual.core.types import Observation
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.spaces import state_vector
 
-__all__ = ["PolicyShape", "check_1d_shape", "plot_policy", "policy_rates_veh_h"]
+__all__ = ["PolicyShape", "check_1d_shape", "plot_learning_curves", "plot_policy", "policy_rates_veh_h"]
 
 
 def _observations(
@@ -176,3 +178,35 @@ def plot_policy(
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def plot_learning_curves(
+    panels: Mapping[str, Mapping[str, Sequence[Mapping[str, Any]]]],
+    out_path: str | Path,
+    *,
+    references_h: Mapping[str, Mapping[str, float]] | None = None,
+) -> Path:
+    """Training curves: one panel per plant, one line per run, each run's evaluations as
+    :func:`~perimeter_dual.rl.train` writes them (``evaluations.json``: ``episodes`` trained and
+    ``mean_tts_h`` on its evaluation seeds) against the training episodes of that run.
+
+    ``panels``: {panel title: {run name: evaluations}}; ``references_h``: {panel title:
+    {label: mean TTS [h]}} drawn as horizontal lines (e.g. PI on the same seeds). Returns the path.
+    """
+    from perimeter_dual.core.plotting import pyplot, save_figure
+
+    if not panels or not all(panels.values()):
+        raise ValueError("plot_learning_curves needs at least one panel, each with at least one run")
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.0 * len(panels), 3.8), squeeze=False)
+    for ax, (title, runs) in zip(axes[0], panels.items()):
+        for name, evaluations in runs.items():
+            episodes = [e["episodes"] for e in evaluations]
+            ax.plot(episodes, [e["mean_tts_h"] for e in evaluations], marker=".", label=name)
+        for k, (label, value) in enumerate((references_h or {}).get(title, {}).items()):
+            ax.axhline(value, color=f"C{7 + k}", linestyle="--", linewidth=1.0, label=label)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("training episodes")
+        ax.set_ylabel("mean TTS on the evaluation seeds [h]")
+        ax.legend(fontsize=8)
+    return save_figure(fig, out_path)
