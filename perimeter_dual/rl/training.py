@@ -843,8 +843,7 @@ def train(
     The steps (:class:`_Trainer`): set up the envs and the run's record, build the model (new, from
     ``init_policy``, or resumed from the checkpoint), learn to the budget, save.
     """
-    if torch_threads is not None:
-        _check_int("torch_threads", torch_threads)
+    _set_torch_threads(torch_threads)
     run = _Run(
         out=Path(out_dir),
         plant=plant,
@@ -867,13 +866,14 @@ def train(
         ray_address=ray_address,
         stop_after_episodes=stop_after_episodes,
     ).resolved(recipe)
-    if torch_threads is not None:
-        torch.set_num_threads(torch_threads)
-    trainer = _Trainer(run, recipe)
-    trainer.setup()
-    trainer.build_model()
-    trainer.learn()
-    return trainer.save()
+    return _Trainer(run, recipe).train()
+
+
+def _set_torch_threads(threads: int | None) -> None:
+    """torch's thread count for a training run (None leaves it as it is)."""
+    if threads is not None:
+        _check_int("torch_threads", threads)
+        torch.set_num_threads(threads)
 
 
 #: Settings a checkpoint must share with the call that resumes it.
@@ -893,11 +893,17 @@ _RESUME_KEYS = (
 class _Trainer:
     """One training run in named steps, as SB3 splits an algorithm: :meth:`setup` (the region
     model, the initial policy, the effective recipe, the run's record, the envs),
-    :meth:`build_model` (new, fine-tuned or resumed), :meth:`learn`, :meth:`save`."""
+    :meth:`build_model` (new, fine-tuned or resumed), :meth:`learn`, :meth:`save`; :meth:`train` runs them."""
 
     def __init__(self, run: _Run, recipe: Recipe):
         self.run = run
         self.recipe = recipe
+
+    def train(self) -> TrainResult:
+        self.setup()
+        self.build_model()
+        self.learn()
+        return self.save()
 
     # -- setup ----------------------------------------------------------------------------
     def setup(self) -> None:
