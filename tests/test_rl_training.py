@@ -136,6 +136,9 @@ def test_a_run_in_pieces_stops_between_updates_and_goes_on_to_its_budget(tmp_pat
     assert not first.complete and first.budget_episodes == 16 and 4 <= first.episodes < 16
     training = read_metadata(first.policy_path).training
     assert (training["episodes"], training["episodes_budget"]) == (first.episodes, 16)
+    # and every result of the partial policy says so
+    trained = PPOController.from_file(first.policy_path).info()["trained"]
+    assert trained == {"plant": "macro", "episodes": first.episodes, "episodes_budget": 16}
     # It stopped right after an update, whose evaluation is the last: no evaluation is repeated.
     assert len(first.evaluations) == first.updates
     assert len({e["timesteps"] for e in first.evaluations}) == len(first.evaluations)

@@ -45,6 +45,7 @@ class PPOController:
         max_rate_veh_h: float,
         source: str = "",
         action: ActionLayout | None = None,
+        trained: dict[str, Any] | None = None,
     ):
         state_dimension(state)
         if not 0 < min_rate_veh_h <= max_rate_veh_h:
@@ -56,6 +57,7 @@ class PPOController:
         self.min_rate_veh_h = float(min_rate_veh_h)
         self.max_rate_veh_h = float(max_rate_veh_h)
         self.source = source
+        self.trained = dict(trained or {})
         self.layout = action if action is not None and action.kind != "homogeneous" else None
         self.scenario: Scenario | None = None
 
@@ -76,6 +78,7 @@ class PPOController:
             max_rate_veh_h=metadata.max_rate_veh_h,
             source=str(path),
             action=metadata.action,
+            trained=_how_trained(metadata.training),
         )
 
     def reset(self, scenario: Scenario) -> None:
@@ -122,4 +125,13 @@ class PPOController:
             "policy": self.source,
             "state": self.state_design,
             **({} if self.layout is None else {"action": self.layout.kind}),
+            **({"trained": self.trained} if self.trained else {}),
         }
+
+
+def _how_trained(training: dict[str, Any]) -> dict[str, Any]:
+    """What a result says of its policy's training: the plant, the episodes it had when saved,
+    the run's budget (a policy saved before its run reached the budget shows fewer: a partial
+    run, or a kept best), and the policy it was fine-tuned from."""
+    keys = ("plant", "episodes", "episodes_budget", "init_policy")
+    return {k: training[k] for k in keys if training.get(k) is not None}
