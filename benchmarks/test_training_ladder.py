@@ -177,7 +177,7 @@ def _paired_markdown(plant: str, tts: dict[str, dict[int, float]]) -> str:
 
 def _training_record(result: TrainResult) -> dict[str, Any]:
     return {
-        "plant": result.out_dir.name,
+        "folder": result.out_dir.name,
         "episodes": result.episodes,
         "budget_episodes": result.budget_episodes,
         "complete": result.complete,

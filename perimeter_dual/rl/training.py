@@ -1101,9 +1101,10 @@ class _Trainer:
             tensorboard_log=None if self.tb_dir is None else str(self.tb_dir),
         )
         self.episodes_done = int(saved["episodes"])
-        if saved["seed_generator_state"] is not None and isinstance(self.venv.unwrapped, BatchPlantVecEnv):
-            self.venv.unwrapped.set_rng_state(saved["seed_generator_state"])
-        elif not isinstance(self.venv.unwrapped, BatchPlantVecEnv):
+        if isinstance(self.venv.unwrapped, BatchPlantVecEnv):
+            if saved["seed_generator_state"] is not None:
+                self.venv.unwrapped.set_rng_state(saved["seed_generator_state"])
+        else:
             # SB3's load seeds the envs as at the run's start, so they would draw the replication
             # seeds of the first episodes again: the rest of the run draws from a seed of its own.
             self.venv.seed(resume_seed(self.run.seed, self.episodes_done))
