@@ -39,6 +39,7 @@ import numpy as np
 import pytest
 
 from macro.calibration_file import SHIPPED_CALIBRATION
+from micro.meso import shipped_meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
@@ -218,6 +219,7 @@ def test_training_ladder_on_micro(profile: str, run_dir: Path, write_result: Any
     record = {
         "scenario": DEFAULT_SCENARIO.to_dict(),
         "calibration": str(SHIPPED_CALIBRATION),
+        "meso_parameters": shipped_meso_parameters().to_dict(),
         "seeds": list(SEEDS),
         "meso_curve_seeds": list(VALIDATION_SEEDS),
         "selection_seeds": list(SELECTION_SEEDS),

@@ -19,6 +19,7 @@ import numpy as np
 
 from calibration.builders import Builders
 from calibration.fit import MFDSamples
+from micro.meso import MesoParameters
 from perimeter_dual.core.demand import sample_trips
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_episode
@@ -67,8 +68,11 @@ class LoadingPlan:
             raise ValueError(f"LoadingPlan.mode must be one of {_MODES}; got {self.mode!r}")
 
 
-def loading_jobs(scenario: Scenario, plan: LoadingPlan) -> list[dict[str, Any]]:
-    """One job per (scale, seed, controller); each job is a JSON-ready dict (its cache key)."""
+def loading_jobs(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters | None = None) -> list[dict[str, Any]]:
+    """One job per (scale, seed, controller); each job is a JSON-ready dict (its cache key).
+
+    ``meso``: a meso plan's parameters (None: the shipped ones, read only then).
+    """
     jobs = []
     for scale in plan.scales:
         variant = scenario.replace(demand_scale=scenario.demand_scale * scale).to_dict()
@@ -82,19 +86,22 @@ def loading_jobs(scenario: Scenario, plan: LoadingPlan) -> list[dict[str, Any]]:
                         "seed": int(seed),
                         "controller": "npc" if rate is None else "fixed",
                         "rate_veh_h": rate,
-                        **_plant_fields(plan.mode),
+                        **_plant_fields(plan.mode, meso),
                     }
                 )
     return jobs
 
 
-def _plant_fields(mode: str) -> dict[str, Any]:
-    """What keys a job by its plant beyond the mode: a meso job's parameters (the shipped ones)."""
+def _plant_fields(mode: str, meso: MesoParameters | None = None) -> dict[str, Any]:
+    """What keys a job by its plant beyond the mode: a meso job's parameters (``meso``, or the
+    shipped ones when None)."""
     if mode != "meso":
         return {}
-    from micro.meso import shipped_meso_parameters
+    if meso is None:
+        from micro.meso import shipped_meso_parameters
 
-    return {"meso": shipped_meso_parameters().to_dict()}
+        meso = shipped_meso_parameters()
+    return {"meso": meso.to_dict()}
 
 
 def pi_loading_jobs(scenario: Scenario, plan: LoadingPlan, setpoint_veh: float) -> list[dict[str, Any]]:

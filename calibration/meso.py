@@ -1,15 +1,20 @@
 """Calibrating SUMO's meso mode against micro: the middle rung between macro and micro.
 
 At SUMO's own meso parameters the default scenario barely congests (no control: about
-1,200-1,500 h on meso against 3,800-5,100 h on micro). Two factors are fitted, on SUMO's
-headways (:class:`micro.meso.MesoParameters`): ``free`` multiplies the free-free and free-jam
-headways (how fast uncongested traffic discharges: what PI meets) and ``jam`` the jam-free and
-jam-jam ones (how a jammed segment discharges: what no control meets). A grid search over both
-on the fitting seeds minimises the sum over no control and PI of the squared relative error of
-meso's mean TTS against micro's, the same trips on both. The held-out seeds judge the choice
-(target: each controller's mean within 10 %), and so does the MFD: meso's loading runs are fitted
-exactly as micro's are (:func:`calibration.fit.fit_all`) and its critical accumulation is
-compared with micro's, the shipped macro calibration's (target: within 10 %).
+1,200-1,500 h on meso against 3,800-5,100 h on micro). Three parameters are fitted
+(:class:`micro.meso.MesoParameters`): ``free`` multiplies SUMO's free-free and free-jam headways
+(how fast uncongested traffic discharges: what PI meets), ``jam`` the jam-free and jam-jam ones
+(how a jammed segment discharges: what no control meets), and ``jam_threshold`` is the occupancy
+above which a segment counts as jammed (SUMO's own speed rule, -1, counts segments jammed early:
+at the same headways an occupancy of 0.3 congests less than it does, and meso's critical
+accumulation under it is about 18 % below micro's).
+
+A grid search over the three on the fitting seeds minimises the sum of three squared relative
+errors: meso's mean TTS against micro's for no control and for PI (the same trips on both), and
+meso's critical accumulation against micro's (the shipped macro calibration's), meso's MFD fitted
+from its loading runs exactly as micro's is (:func:`calibration.fit.fit_all`). Held-out data judge
+the choice: the held-out seeds' mean TTS per controller (target: within 10 %), and the critical
+accumulation of loading runs on other seeds than the fit's (target: within 10 %).
 
 Every episode is a loading job (:mod:`calibration.loading`) cached on disk and keyed by
 everything that made it, the meso parameters included, so an interrupted calibration resumes
@@ -53,19 +58,25 @@ MESO_TARGET_NCRIT_ERROR = 0.10
 _CONTROLLERS = ("npc", "pi")
 #: Meso's loading runs for its MFD: no control and 150 veh/h at 0.75 and 1 x the demand, seeds 1-4 (4 held out).
 _MESO_LOADING = LoadingPlan(scales=(0.75, 1.0), seeds=(1, 2, 3, 4), heldout_seeds=(4,), mode="meso")
+#: The check of the chosen parameters' MFD: the same loading runs on seeds 5-8, none of them fitted.
+_MESO_CHECK_LOADING = LoadingPlan(scales=(0.75, 1.0), seeds=(5, 6, 7, 8), heldout_seeds=(8,), mode="meso")
 
 
 @dataclass(frozen=True)
 class MesoFitPlan:
-    """What the meso calibration runs: the grid of ``free_factors`` x ``jam_factors`` on
-    ``fit_seeds``, the held-out check on ``heldout_seeds`` (no control and PI on both plants),
-    and meso loading runs (``loading``: scales, seeds, fixed rates, held-out seeds) for its MFD."""
+    """What the meso calibration runs: the grid of ``free_factors`` x ``jam_factors`` x
+    ``jam_thresholds`` (occupancy in (0, 1), or -1: SUMO's speed rule), each point on
+    ``fit_seeds`` (no control and PI on both plants) and on meso loading runs (``loading``:
+    scales, seeds, fixed rates, held-out seeds) for its MFD; then the held-out check of the
+    chosen point: ``heldout_seeds`` and the loading runs of ``check_loading`` (other seeds)."""
 
     fit_seeds: tuple[int, ...] = (1, 2, 3, 4, 5)
     heldout_seeds: tuple[int, ...] = (6, 7, 8, 9, 10)
-    free_factors: tuple[float, ...] = (1.0, 1.05, 1.1, 1.15)
-    jam_factors: tuple[float, ...] = (1.2, 1.25, 1.3, 1.35)
+    free_factors: tuple[float, ...] = (1.0, 1.15)
+    jam_factors: tuple[float, ...] = (2.2, 2.4, 2.6, 2.8)
+    jam_thresholds: tuple[float, ...] = (0.4, 0.45)
     loading: LoadingPlan = field(default_factory=lambda: _MESO_LOADING)
+    check_loading: LoadingPlan = field(default_factory=lambda: _MESO_CHECK_LOADING)
 
     def __post_init__(self) -> None:
         for name in ("fit_seeds", "heldout_seeds"):
@@ -80,13 +91,26 @@ class MesoFitPlan:
             factors = getattr(self, name)
             if not factors or any(not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0) for f in factors):
                 raise ValueError(f"MesoFitPlan.{name} must be finite numbers > 0; got {factors!r}")
-        if self.loading.mode != "meso":
-            raise ValueError(f"MesoFitPlan.loading.mode must be 'meso'; got {self.loading.mode!r}")
+        if not self.jam_thresholds or any(
+            isinstance(t, bool) or not isinstance(t, (int, float)) or not (t == -1 or 0 < t < 1)
+            for t in self.jam_thresholds
+        ):
+            raise ValueError(f"MesoFitPlan.jam_thresholds must be -1 or in (0, 1); got {self.jam_thresholds!r}")
+        for name in ("loading", "check_loading"):
+            if getattr(self, name).mode != "meso":
+                raise ValueError(f"MesoFitPlan.{name}.mode must be 'meso'; got {getattr(self, name).mode!r}")
+        if set(self.loading.seeds) & set(self.check_loading.seeds):
+            raise ValueError(
+                f"MesoFitPlan: loading and check_loading seeds overlap: "
+                f"{self.loading.seeds}, {self.check_loading.seeds}"
+            )
 
 
-def meso_parameters(free: float, jam: float) -> MesoParameters:
-    """The grid's point (``free``, ``jam``): SUMO's own meso parameters with those headway factors."""
-    return SUMO_DEFAULTS.scaled_headways(free, jam)
+def meso_parameters(free: float, jam: float, jam_threshold: float = -1.0) -> MesoParameters:
+    """The grid's point: SUMO's own meso parameters with the headway factors ``free`` and ``jam``
+    and the segment's ``jam_threshold`` (occupancy; -1: SUMO's speed rule)."""
+    scaled = SUMO_DEFAULTS.scaled_headways(free, jam)
+    return MesoParameters(**{**scaled.to_dict(), "jam_threshold": jam_threshold})
 
 
 def _episode_jobs(
@@ -128,11 +152,34 @@ def _errors(meso: dict[str, dict[int, float]], micro: dict[str, dict[int, float]
 def meso_critical_accumulation(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters, run: Any) -> dict[str, Any]:
     """Meso's MFD from its loading runs (``plan``; ``run``: :func:`run_loading` with its cache
     bound), fitted and chosen as micro's is: its form, critical accumulation and run count."""
-    jobs = [{**job, "meso": meso.to_dict()} for job in loading_jobs(scenario, plan)]
+    jobs = loading_jobs(scenario, plan, meso)
     samples = samples_from_runs(run(None, jobs=jobs), scenario.control_cycle_s)
     heldout = sorted({g for g in samples.group if int(g.split("/")[1]) in plan.heldout_seeds})
     best = choose_model(fit_all(samples, heldout))
     return {"form": best.form, "critical_accumulation_veh": best.critical_accumulation_veh, "runs": len(jobs)}
+
+
+def _grid_point(
+    scenario: Scenario,
+    plan: MesoFitPlan,
+    point: tuple[float, float, float],
+    micro: dict[str, dict[int, float]],
+    setpoint_veh: float,
+    run: Any,
+) -> dict[str, Any]:
+    """The grid's ``point`` (free, jam, jam threshold) on the fitting data: its TTS errors, its
+    MFD's critical accumulation and error, and the loss (the sum of the three squared errors)."""
+    params = meso_parameters(*point)
+    tts = _tts_by_controller(run(None, jobs=_episode_jobs(scenario, "meso", plan.fit_seeds, setpoint_veh, params)))
+    errors = _errors(tts, micro)
+    ncrit = meso_critical_accumulation(scenario, plan.loading, params, run)["critical_accumulation_veh"]
+    errors["critical_accumulation"] = ncrit / setpoint_veh - 1.0
+    return {
+        **dict(zip(("free", "jam", "jam_threshold"), point, strict=True)),
+        "fit_errors": errors,
+        "critical_accumulation_veh": ncrit,
+        "loss": sum(e * e for e in errors.values()),
+    }
 
 
 def calibrate_meso(
@@ -145,8 +192,8 @@ def calibrate_meso(
     workers: int = 2,
     timeout_s: float | None = None,
 ) -> dict[str, Any]:
-    """Fit the meso factors (module docstring); returns the parameters, the grid, the held-out
-    errors, the MFD check and the verdicts (``write_meso_file`` ships them).
+    """Fit the meso parameters (module docstring); returns them, the grid, the held-out errors,
+    the MFD check and the verdicts (``write_meso_file`` ships them).
 
     ``micro_critical_accumulation_veh``: micro's (the shipped calibration's MFD): PI's set-point
     on both plants and the MFD target.
@@ -157,33 +204,29 @@ def calibrate_meso(
         run(None, jobs=_episode_jobs(scenario, "micro", (*plan.fit_seeds, *plan.heldout_seeds), setpoint, None))
     )
     grid = []
-    for free, jam in itertools.product(plan.free_factors, plan.jam_factors):
-        params = meso_parameters(free, jam)
-        errors = _errors(
-            _tts_by_controller(run(None, jobs=_episode_jobs(scenario, "meso", plan.fit_seeds, setpoint, params))), micro
-        )
-        grid.append({"free": free, "jam": jam, "fit_errors": errors, "loss": sum(e * e for e in errors.values())})
+    for point in itertools.product(plan.free_factors, plan.jam_factors, plan.jam_thresholds):
+        grid.append(_grid_point(scenario, plan, point, micro, setpoint, run))
     best = min(grid, key=lambda g: g["loss"])
-    params = meso_parameters(best["free"], best["jam"])
+    params = meso_parameters(best["free"], best["jam"], best["jam_threshold"])
     heldout_meso = _tts_by_controller(
         run(None, jobs=_episode_jobs(scenario, "meso", plan.heldout_seeds, setpoint, params))
     )
     heldout_errors = _errors(heldout_meso, micro)
-    mfd = meso_critical_accumulation(scenario, plan.loading, params, run)
-    ncrit_error = mfd["critical_accumulation_veh"] / micro_critical_accumulation_veh - 1.0
+    mfd = meso_critical_accumulation(scenario, plan.check_loading, params, run)
+    ncrit_error = mfd["critical_accumulation_veh"] / setpoint - 1.0
     verdicts = {
         **{f"heldout_tts_{c}": abs(e) <= MESO_TARGET_TTS_ERROR for c, e in heldout_errors.items()},
         "critical_accumulation": abs(ncrit_error) <= MESO_TARGET_NCRIT_ERROR,
     }
     return {
         "parameters": params.to_dict(),
-        "factors": {"free": best["free"], "jam": best["jam"]},
-        "plan": {**asdict(plan), "loading": asdict(plan.loading)},
+        "factors": {"free": best["free"], "jam": best["jam"], "jam_threshold": best["jam_threshold"]},
+        "plan": {**asdict(plan), "loading": asdict(plan.loading), "check_loading": asdict(plan.check_loading)},
         "grid": grid,
         "micro_tts_h": {c: {str(s): v for s, v in sorted(d.items())} for c, d in micro.items()},
         "heldout_meso_tts_h": {c: {str(s): v for s, v in sorted(d.items())} for c, d in heldout_meso.items()},
         "heldout_tts_error": heldout_errors,
-        "mfd": {**mfd, "micro_critical_accumulation_veh": micro_critical_accumulation_veh, "error": ncrit_error},
+        "mfd": {**mfd, "micro_critical_accumulation_veh": setpoint, "error": ncrit_error},
         "verdicts": verdicts,
         "scenario": scenario.to_dict(),
         "scenario_fingerprint": scenario.fingerprint(),
@@ -201,8 +244,10 @@ def meso_markdown(result: dict[str, Any]) -> str:
     """The calibration as tables: the held-out check and the MFD, then the grid."""
     f, e, m = result["factors"], result["heldout_tts_error"], result["mfd"]
     micro, meso = result["micro_tts_h"], result["heldout_meso_tts_h"]
+    seeds_text = ", ".join(str(s) for s in result["plan"]["check_loading"]["seeds"])
     lines = [
-        f"Meso factors: free {f['free']:g}, jam {f['jam']:g} (headways x SUMO's own).",
+        f"Meso parameters: headways x SUMO's own, free {f['free']:g} and jam {f['jam']:g}; "
+        f"jam threshold {_threshold(f['jam_threshold'])}.",
         "",
         "| held-out seeds | micro mean TTS [h] | meso mean TTS [h] | error | target |",
         "|---|---|---|---|---|",
@@ -214,14 +259,23 @@ def meso_markdown(result: dict[str, Any]) -> str:
             f"{np.mean([meso[c][s] for s in seeds]):,.0f} | {e[c]:+.1%} | within {MESO_TARGET_TTS_ERROR:.0%} |"
         )
     lines += [
-        f"| critical accumulation [veh] | {m['micro_critical_accumulation_veh']:,.0f} | "
+        f"| critical accumulation [veh], loading seeds {seeds_text} | {m['micro_critical_accumulation_veh']:,.0f} | "
         f"{m['critical_accumulation_veh']:,.0f} ({m['form']}, {m['runs']} loading runs) | {m['error']:+.1%} | "
         f"within {MESO_TARGET_NCRIT_ERROR:.0%} |",
         "",
-        "| free | jam | NPC error (fit seeds) | PI error (fit seeds) | loss |",
-        "|---|---|---|---|---|",
+        "Grid (fit seeds; the critical accumulation from the fitting loading runs):",
+        "",
+        "| free | jam | jam threshold | NPC error | PI error | critical accumulation [veh] | error | loss |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for g in result["grid"]:
         e = g["fit_errors"]
-        lines.append(f"| {g['free']:g} | {g['jam']:g} | {e['npc']:+.1%} | {e['pi']:+.1%} | {g['loss']:.4f} |")
+        lines.append(
+            f"| {g['free']:g} | {g['jam']:g} | {_threshold(g['jam_threshold'])} | {e['npc']:+.1%} | {e['pi']:+.1%} | "
+            f"{g['critical_accumulation_veh']:,.0f} | {e['critical_accumulation']:+.1%} | {g['loss']:.4f} |"
+        )
     return "\n".join(lines) + "\n"
+
+
+def _threshold(value: float) -> str:
+    return "SUMO's speed rule (-1)" if value == -1 else f"{value:g}"

@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 MESO_FILE_FORMAT = "perimeter-dual-meso"
-MESO_FILE_VERSION = 1
+MESO_FILE_VERSION = 2
 SHIPPED_MESO_FILE = Path(__file__).parent / "data" / "meso_default.json"
 
 
@@ -140,7 +140,7 @@ def read_meso_file(path: str | Path) -> tuple[MesoParameters, dict[str, Any]]:
     if data.get("format_version") != MESO_FILE_VERSION:
         raise ValueError(
             f"{path}: format_version must be {MESO_FILE_VERSION}; got {data.get('format_version')!r} "
-            "(recalibrate with `python -m calibration.meso`)"
+            "(recalibrate with `perimeter-dual calibrate-meso`)"
         )
     return MesoParameters.from_dict(data.get("parameters"), where=f"{path}: parameters"), data
 

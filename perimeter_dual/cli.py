@@ -34,6 +34,16 @@ def _positive_float(name: str):
     return parse
 
 
+def _jam_threshold(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--jam-threshold must be a number; got {text!r}") from None
+    if not (value == -1 or 0 < value < 1):
+        raise argparse.ArgumentTypeError(f"--jam-threshold must be -1 (SUMO's speed rule) or in (0, 1); got {text!r}")
+    return value
+
+
 def _integer_at_least(low: int, message: str):
     def parse(text: str) -> int:
         try:
@@ -232,7 +242,8 @@ def _add_calibrate_meso(sub: Any) -> None:
     plan = MesoFitPlan()
     cm = sub.add_parser(
         "calibrate-meso",
-        help="fit SUMO meso's headways so meso's TTS (no control, PI) matches micro's; writes a meso calibration file",
+        help="fit SUMO meso's headways and jam threshold so meso's TTS (no control, PI) and critical "
+        "accumulation match micro's; writes a meso calibration file",
     )
     cm.add_argument("--out", type=Path, required=True, help="the meso calibration file to write (JSON)")
     cm.add_argument("--cache", type=Path, default=None, help="episode cache (default: next to --out)")
@@ -242,6 +253,8 @@ def _add_calibrate_meso(sub: Any) -> None:
                     help="factors on SUMO's free-flow headways (tau_ff, tau_fj) to try")  # fmt: skip
     cm.add_argument("--jam", type=_positive_float("--jam"), nargs="+", default=list(plan.jam_factors),
                     help="factors on SUMO's jam headways (tau_jf, tau_jj) to try")  # fmt: skip
+    cm.add_argument("--jam-threshold", type=_jam_threshold, nargs="+", default=list(plan.jam_thresholds),
+                    help="segment occupancies above which a segment is jammed, to try (-1: SUMO's rule)")  # fmt: skip
     cm.add_argument("--workers", type=_workers, default=2)
     cm.add_argument("--timeout", type=_positive_float("--timeout"), default=None, help="wall-time limit per run [s]")
     _add_scenario_options(cm)
@@ -557,6 +570,7 @@ def _calibrate_meso(args: argparse.Namespace) -> int:
         heldout_seeds=tuple(args.heldout_seeds),
         free_factors=tuple(args.free),
         jam_factors=tuple(args.jam),
+        jam_thresholds=tuple(args.jam_threshold),
     )
     out = _output_file(args.out)
     cache = _cache_folder(args.cache, out)

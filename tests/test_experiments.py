@@ -243,6 +243,8 @@ def test_cli_evaluate_json(capsys):
         (["evaluate", "--workers", "0"], "--workers must be an integer >= 1"),
         (["evaluate", "--setpoint-fraction", "0"], "--setpoint-fraction must be a finite number > 0"),
         (["compare", "--state-designs", "3d"], "--state-designs: invalid choice: '3d'"),
+        (["calibrate-meso", "--out", "m.json", "--jam-threshold", "1"], "--jam-threshold must be -1 (SUMO's speed"),
+        (["calibrate-meso", "--out", "m.json", "--jam-threshold", "x"], "--jam-threshold must be a number; got 'x'"),
     ],
 )
 def test_cli_bad_arguments_name_the_option(argv, needle, capsys):

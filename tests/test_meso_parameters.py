@@ -43,8 +43,13 @@ def test_from_dict_refuses_unknown_fields_and_the_factors_scale_the_right_headwa
     assert p.tauff_s == pytest.approx(1.13 * 1.1) and p.taufj_s == pytest.approx(1.13 * 1.1)
     assert p.taujf_s == pytest.approx(1.73 * 1.3) and p.taujj_s == pytest.approx(1.4 * 1.3)
     assert p.fingerprint() == MesoParameters.from_dict(p.to_dict()).fingerprint() != SUMO_DEFAULTS.fingerprint()
+    assert p.jam_threshold == -1.0 and meso_parameters(1.1, 1.3, 0.4).jam_threshold == 0.4
     with pytest.raises(ValueError, match="overlap"):
         MesoFitPlan(fit_seeds=(1, 2), heldout_seeds=(2, 3))
+    with pytest.raises(ValueError, match=r"MesoFitPlan\.jam_thresholds must be -1 or in \(0, 1\); got \(1\.5,\)"):
+        MesoFitPlan(jam_thresholds=(1.5,))
+    with pytest.raises(ValueError, match="loading and check_loading seeds overlap"):
+        MesoFitPlan(check_loading=MesoFitPlan().loading)
 
 
 def test_the_meso_plant_hands_its_parameters_to_sumo_and_micro_ignores_them(tmp_path):
@@ -101,8 +106,8 @@ def test_the_shipped_meso_file_is_the_plants_default_and_a_recalibration_rekeys_
     [
         ("not json", "not a readable meso calibration file"),
         ('{"format": "perimeter-dual-calibration"}', "format must be 'perimeter-dual-meso'"),
-        ('{"format": "perimeter-dual-meso", "format_version": 0}', "format_version must be 1"),
-        ('{"format": "perimeter-dual-meso", "format_version": 1, "parameters": {"tauff_s": 0}}', "tauff_s must be > 0"),
+        ('{"format": "perimeter-dual-meso", "format_version": 1}', "format_version must be 2; got 1 (recalibrate"),
+        ('{"format": "perimeter-dual-meso", "format_version": 2, "parameters": {"tauff_s": 0}}', "tauff_s must be > 0"),
     ],
 )
 def test_a_meso_file_that_is_not_one_is_named(tmp_path, content, needle):
@@ -123,18 +128,25 @@ def test_the_meso_calibration_runs_end_to_end_on_real_plants_and_resumes_from_it
         fit_seeds=(1,),
         heldout_seeds=(2,),
         free_factors=(1.0,),
-        jam_factors=(1.0, 1.3),
+        jam_factors=(1.3,),
+        jam_thresholds=(-1.0, 0.4),
         loading=LoadingPlan(scales=(1.0, 2.0), seeds=(1, 2), heldout_seeds=(2,), mode="meso"),
+        check_loading=LoadingPlan(scales=(1.0, 2.0), seeds=(3, 4), heldout_seeds=(4,), mode="meso"),
     )
     kwargs = {"builders": BUILDERS, "micro_critical_accumulation_veh": 40.0, "cache_dir": tmp_path / "runs"}
     result = calibrate_meso(SMALL, plan, **kwargs)
-    assert [(g["free"], g["jam"]) for g in result["grid"]] == [(1.0, 1.0), (1.0, 1.3)]
-    best = min(result["grid"], key=lambda g: g["loss"])
-    assert result["factors"] == {"free": best["free"], "jam": best["jam"]}
+    grid = result["grid"]
+    assert [(g["free"], g["jam"], g["jam_threshold"]) for g in grid] == [(1.0, 1.3, -1.0), (1.0, 1.3, 0.4)]
+    # the jam threshold changes meso's dynamics, and each point's loss sums its three squared errors
+    assert grid[0]["fit_errors"] != grid[1]["fit_errors"]
+    assert all(g["loss"] == pytest.approx(sum(e * e for e in g["fit_errors"].values())) for g in grid)
+    best = min(grid, key=lambda g: g["loss"])
+    assert result["factors"] == {"free": best["free"], "jam": best["jam"], "jam_threshold": best["jam_threshold"]}
     assert set(result["heldout_tts_error"]) == {"npc", "pi"} and result["mfd"]["critical_accumulation_veh"] > 0
     assert result["verdicts"]["critical_accumulation"] == (abs(result["mfd"]["error"]) <= 0.10)
     parameters, doc = read_meso_file(write_meso_file(tmp_path / "meso.json", result, versions()))
-    assert parameters == meso_parameters(best["free"], best["jam"]) and doc["grid"] == result["grid"]
+    assert parameters == meso_parameters(best["free"], best["jam"], best["jam_threshold"])
+    assert doc["grid"] == result["grid"]
     assert "| critical accumulation [veh] |" in meso_markdown(result)
     capsys.readouterr()
     assert calibrate_meso(SMALL, plan, **kwargs) == result  # every episode from the cache
