@@ -13,18 +13,20 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from calibration.builders import Builders
 from calibration.fit import MFDSamples
-from micro.meso import MesoParameters
 from perimeter_dual.core.demand import sample_trips
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore
+
+if TYPE_CHECKING:
+    from micro.meso import MesoParameters
 
 __all__ = [
     "LoadingPlan",

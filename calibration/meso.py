@@ -37,7 +37,7 @@ import numpy as np
 from calibration.builders import Builders
 from calibration.fit import choose_model, fit_all
 from calibration.loading import LoadingPlan, loading_jobs, run_loading, samples_from_runs
-from micro.meso import MESO_FILE_FORMAT, MESO_FILE_VERSION, SUMO_DEFAULTS, MesoParameters
+from micro.meso import MESO_FILE_FORMAT, MESO_FILE_VERSION, SUMO_DEFAULTS, MesoParameters, is_jam_threshold
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_json
 
@@ -91,10 +91,7 @@ class MesoFitPlan:
             factors = getattr(self, name)
             if not factors or any(not (isinstance(f, (int, float)) and math.isfinite(f) and f > 0) for f in factors):
                 raise ValueError(f"MesoFitPlan.{name} must be finite numbers > 0; got {factors!r}")
-        if not self.jam_thresholds or any(
-            isinstance(t, bool) or not isinstance(t, (int, float)) or not (t == -1 or 0 < t < 1)
-            for t in self.jam_thresholds
-        ):
+        if not self.jam_thresholds or not all(is_jam_threshold(t) for t in self.jam_thresholds):
             raise ValueError(f"MesoFitPlan.jam_thresholds must be -1 or in (0, 1); got {self.jam_thresholds!r}")
         for name in ("loading", "check_loading"):
             if getattr(self, name).mode != "meso":

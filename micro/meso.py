@@ -27,6 +27,7 @@ __all__ = [
     "SHIPPED_MESO_FILE",
     "SUMO_DEFAULTS",
     "MesoParameters",
+    "is_jam_threshold",
     "read_meso_file",
     "shipped_meso_parameters",
 ]
@@ -34,6 +35,11 @@ __all__ = [
 MESO_FILE_FORMAT = "perimeter-dual-meso"
 MESO_FILE_VERSION = 2
 SHIPPED_MESO_FILE = Path(__file__).parent / "data" / "meso_default.json"
+
+
+def is_jam_threshold(value: Any) -> bool:
+    """Whether ``value`` is a meso jam threshold: -1 (SUMO's speed rule) or an occupancy in (0, 1)."""
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and (value == -1 or 0 < value < 1)
 
 
 @dataclass(frozen=True)
@@ -64,7 +70,7 @@ class MesoParameters:
         for name in ("tauff_s", "taufj_s", "taujf_s", "taujj_s", "edge_length_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MesoParameters.{name} must be > 0; got {getattr(self, name)!r}")
-        if not (self.jam_threshold == -1.0 or 0.0 < self.jam_threshold < 1.0):
+        if not is_jam_threshold(self.jam_threshold):
             raise ValueError(f"MesoParameters.jam_threshold must be -1 or in (0, 1); got {self.jam_threshold!r}")
         if self.tls_flow_penalty < 0 or self.minor_penalty_s < 0:
             raise ValueError(

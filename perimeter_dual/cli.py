@@ -39,7 +39,9 @@ def _jam_threshold(text: str) -> float:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--jam-threshold must be a number; got {text!r}") from None
-    if not (value == -1 or 0 < value < 1):
+    from micro.meso import is_jam_threshold
+
+    if not is_jam_threshold(value):
         raise argparse.ArgumentTypeError(f"--jam-threshold must be -1 (SUMO's speed rule) or in (0, 1); got {text!r}")
     return value
 
