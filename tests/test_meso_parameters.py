@@ -101,6 +101,24 @@ def test_the_shipped_meso_file_is_the_plants_default_and_a_recalibration_rekeys_
         shipped_meso_parameters.cache_clear()
 
 
+def test_a_meso_plans_loading_jobs_carry_the_parameters_tried_without_reading_the_shipped_file(tmp_path, monkeypatch):
+    from calibration.loading import loading_jobs
+
+    plan = MesoFitPlan().loading
+    bad = tmp_path / "old.json"
+    bad.write_text('{"format": "perimeter-dual-meso", "format_version": 1}')
+    monkeypatch.setattr(meso_module, "SHIPPED_MESO_FILE", bad)
+    shipped_meso_parameters.cache_clear()
+    try:
+        tried = meso_parameters(1.1, 1.3, 0.4)
+        jobs = loading_jobs(SMALL, plan, tried)
+        assert jobs and all(job["meso"] == tried.to_dict() for job in jobs)
+        with pytest.raises(ValueError, match="format_version must be 2"):
+            loading_jobs(SMALL, plan)  # without parameters a meso plan reads the shipped file
+    finally:
+        shipped_meso_parameters.cache_clear()
+
+
 @pytest.mark.parametrize(
     ("content", "needle"),
     [
