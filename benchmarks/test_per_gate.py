@@ -7,8 +7,10 @@ the exogenous total unchanged). Beside it, the uniform default scenario.
 1. Macro seeds 1-10, both scenarios: NPC, PI, queue-balanced PI (``pi-balanced``: PI's total
    split over the gates so that relative queues level out), the homogeneous MPC and the per-gate
    MPC (``mpc-gates``: one rate per class of gates, storage as a soft constraint), horizon 20.
-2. Micro (SUMO) seeds 1-10 on the skewed scenario: PI, ``pi-balanced`` and ``mpc-gates``
-   (``--profile full``: also on the uniform scenario, and the homogeneous MPC on the skewed one).
+2. Micro (SUMO) seeds 1-10 on the skewed scenario: PI, ``pi-balanced``, ``mpc-gates`` and
+   ``mpc-gates-sls``, the per-gate MPC whose prediction model is issue 15's state-matched one
+   (``docs/research/cal-sumo-like-states.json``) (``--profile full``: also on the uniform
+   scenario, and the homogeneous MPC on the skewed one).
 
 Every controller is paired against PI by seed with the 95 % interval, and Table IV (TTS, feeder
 delay, Gini and Jain indices, longest queue, spillback) is written per plant and scenario to
@@ -22,10 +24,11 @@ seed; the per-gate MPC's median solve (CPU time, horizon 20, over the macro epis
 than PI, and whether the whole paired interval is below zero.
 
 A second test trains PPO (train's default recipe, 2,400 macro episodes each, resumable) on the
-skewed macro scenario with each action design (``homogeneous``, ``per-class``, ``per-gate``),
-pairs each against PI on macro seeds 1-10, and runs the better per-gate design (by its macro
-mean) and the homogeneous one on SUMO seeds 1-10 (``per_gate_ppo.json``,
-``per_gate/table_iv_ppo.md``). About 1.5 h on this machine when the trainings have to run.
+skewed macro scenario with each action design (``homogeneous``, ``balanced``, ``per-class``,
+``per-gate``, ``pi-residual``), pairs each against PI on macro seeds 1-10, and runs
+:data:`PPO_ON_SUMO` on SUMO seeds 1-10, paired against PI and against pi-balanced
+(``per_gate_ppo.json``, ``per_gate/table_iv_ppo.md``). About 1.5 h on this machine when the
+trainings have to run.
 """
 
 from __future__ import annotations
@@ -52,9 +55,13 @@ SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
 SCENARIOS = {"skewed": SKEWED, "uniform": DEFAULT_SCENARIO}
 MACRO_CONTROLLERS = ("npc", "pi", "pi-balanced", "mpc", "mpc-gates")
 PER_GATE = ("pi-balanced", "mpc-gates")
+#: Labels that run a controller with another prediction model (SUMO only: on macro the
+#: calibration is the plant's model too): label -> (controller, calibration file).
+STATE_MATCHED = Path(__file__).resolve().parents[1] / "docs" / "research" / "cal-sumo-like-states.json"
+MODEL_VARIANTS = {"mpc-gates-sls": ("mpc-gates", str(STATE_MATCHED))}
 MICRO_RUNS = {
-    "quick": {"skewed": ("pi", *PER_GATE)},
-    "full": {"skewed": ("pi", *PER_GATE, "mpc"), "uniform": ("pi", *PER_GATE)},
+    "quick": {"skewed": ("pi", *PER_GATE, "mpc-gates-sls")},
+    "full": {"skewed": ("pi", *PER_GATE, "mpc-gates-sls", "mpc"), "uniform": ("pi", *PER_GATE)},
 }
 OPTIONS = {"mpc": {"horizon_cycles": 20}, "mpc-gates": {"horizon_cycles": 20}}
 #: The issue's bound on the per-gate MPC's median solve time at horizon 20 [ms] (CPU time: the
@@ -71,9 +78,15 @@ def run_dir(results_dir: Path) -> Path:
     return out
 
 
-def _records(plant: str, scenario: Scenario, controllers: tuple[str, ...], store: ResultStore) -> list[EpisodeRecord]:
-    specs = [RunSpec(plant, c, s, scenario.to_dict(), None, OPTIONS.get(c, {})) for c in controllers for s in SEEDS]
-    return run_specs(specs, workers=2, store=store)
+def _records(plant: str, scenario: Scenario, labels: tuple[str, ...], store: ResultStore) -> list[EpisodeRecord]:
+    """Every labelled controller on seeds 1-10, each record's controller replaced by its label."""
+    jobs = []
+    for label in labels:
+        controller, calibration = MODEL_VARIANTS.get(label, (label, None))
+        options = OPTIONS.get(controller, {})
+        jobs += [(label, RunSpec(plant, controller, s, scenario.to_dict(), calibration, options)) for s in SEEDS]
+    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
+    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
 
 
 def _section(records: list[EpisodeRecord], plant: str, controllers: tuple[str, ...]) -> dict[str, Any]:
@@ -110,7 +123,7 @@ def test_per_gate_control_against_homogeneous_pi(profile: str, run_dir: Path, wr
             markdown.append(to_markdown((header, rows), f"Table IV, {plant} plant, {name} scenario, seeds 1-10"))
             markdown.append(to_markdown(section["paired_table"], f"Against PI, {plant} plant, {name} scenario"))
     result["verdicts"] = {}
-    for c in PER_GATE:
+    for c in (*PER_GATE, "mpc-gates-sls"):
         micro = result["micro_skewed"]["paired_vs_pi"][c]
         result["verdicts"][f"micro skewed: {c} at least 5 % below PI (mean)"] = bool(micro["relative"] <= -MICRO_TARGET)
         result["verdicts"][f"micro skewed: {c}'s whole paired 95 % interval below zero"] = bool(micro["ci95_h"][1] < 0)
@@ -142,8 +155,13 @@ def _solve_times(records: list[EpisodeRecord]) -> dict[str, Any]:
     return out
 
 
-#: PPO's per-gate action designs (``train --action``), compared on macro; the better goes to SUMO.
-PPO_ACTIONS = ("homogeneous", "balanced", "per-class", "per-gate")
+#: PPO's action designs (``train --action``), compared on macro.
+PPO_ACTIONS = ("homogeneous", "balanced", "per-class", "per-gate", "pi-residual")
+#: The designs run on SUMO: the study's, and the two whose split is queue balancing. The macro
+#: mean does not pick for SUMO: per-class was the better of per-class and per-gate on macro
+#: (-2.2 %) and lost 39 % on SUMO (``docs/results/per-gate/per_gate_ppo_before_balanced.json``);
+#: per-gate does not reach PI on macro.
+PPO_ON_SUMO = ("homogeneous", "balanced", "pi-residual")
 
 
 def _train_policies(run_dir: Path) -> tuple[dict[str, str], dict[str, float]]:
@@ -166,8 +184,8 @@ def _train_policies(run_dir: Path) -> tuple[dict[str, str], dict[str, float]]:
 
 
 def _ppo_records(plant: str, policies: dict[str, str], store: ResultStore) -> list[EpisodeRecord]:
-    """PI and each policy on the skewed scenario, the policies labelled "ppo-<action>"."""
-    runs = [("pi", {}), *[("ppo", {"policy": p}) for p in policies.values()]]
+    """PI, pi-balanced and each policy on the skewed scenario, the policies labelled "ppo-<action>"."""
+    runs = [("pi", {}), ("pi-balanced", {}), *[("ppo", {"policy": p}) for p in policies.values()]]
     specs = [RunSpec(plant, c, s, SKEWED.to_dict(), None, o) for c, o in runs for s in SEEDS]
     labels = {p: f"ppo-{a}" for a, p in policies.items()}
     records = run_specs(specs, workers=2, store=store)
@@ -177,38 +195,45 @@ def _ppo_records(plant: str, policies: dict[str, str], store: ResultStore) -> li
 
 
 def test_per_gate_ppo_against_homogeneous_pi(run_dir: Path, write_result: Any) -> None:
-    """PPO with one rate for every meter, one per class of gates and one per gate, trained on the
-    skewed macro scenario; on macro seeds 1-10 each against PI, and on SUMO seeds 1-10 the better
-    of the two per-gate designs (by its macro mean) and the homogeneous policy, paired against PI.
+    """PPO with each action design trained on the skewed macro scenario; on macro seeds 1-10 each
+    against PI, and on SUMO seeds 1-10 :data:`PPO_ON_SUMO`, each paired against PI and pi-balanced.
 
     Asserted: every SUMO episode completed and each policy is paired with PI on all ten seeds on
-    both plants. Written as verdicts (issue 16's targets): on macro, the chosen per-gate policy's
-    whole paired interval below zero; on SUMO, its mean at least 5 % below PI's."""
+    both plants. Written as verdicts (issue 16's targets) for each per-gate design on SUMO: on
+    macro, its whole paired interval below zero; on SUMO, its mean at least 5 % below PI's."""
     store = ResultStore(run_dir / "store")
     policies, walls = _train_policies(run_dir)
     macro = _ppo_records("macro", policies, store)
-    labels = ["pi", *[f"ppo-{a}" for a in PPO_ACTIONS]]
+    labels = ["pi", "pi-balanced", *[f"ppo-{a}" for a in PPO_ACTIONS]]
     macro_section = _section(macro, "macro", tuple(labels))
-    macro_means = {a: float(np.mean(list(macro_section["tts_h"][f"ppo-{a}"].values()))) for a in PPO_ACTIONS[1:]}
-    chosen = min(macro_means, key=macro_means.get)
-    micro = _ppo_records("micro", {a: policies[a] for a in ("homogeneous", chosen)}, store)
-    micro_labels = ("pi", "ppo-homogeneous", f"ppo-{chosen}")
+    macro_means = {a: float(np.mean(list(macro_section["tts_h"][f"ppo-{a}"].values()))) for a in PPO_ACTIONS}
+    micro = _ppo_records("micro", {a: policies[a] for a in PPO_ON_SUMO}, store)
+    micro_labels = ("pi", "pi-balanced", *[f"ppo-{a}" for a in PPO_ON_SUMO])
     micro_section = _section(micro, "micro", micro_labels)
-    on_macro, on_micro = macro_section["paired_vs_pi"][f"ppo-{chosen}"], micro_section["paired_vs_pi"][f"ppo-{chosen}"]
+    verdicts = {}
+    for a in PPO_ON_SUMO[1:]:
+        on_macro, on_micro = macro_section["paired_vs_pi"][f"ppo-{a}"], micro_section["paired_vs_pi"][f"ppo-{a}"]
+        verdicts |= {
+            f"macro: ppo-{a}'s whole paired 95 % interval below zero": bool(on_macro["ci95_h"][1] < 0),
+            f"micro: ppo-{a} at least 5 % below PI (mean)": bool(on_micro["relative"] <= -MICRO_TARGET),
+            f"micro: ppo-{a}'s whole paired 95 % interval below zero": bool(on_micro["ci95_h"][1] < 0),
+        }
+    by = group_tts(micro)
+    vs_balanced = {
+        f"ppo-{a}": paired_difference(by[("micro", f"ppo-{a}")], by[("micro", "pi-balanced")]).to_dict()
+        for a in PPO_ON_SUMO
+    }
     result = {
         "seeds": list(SEEDS),
         "scenario": SKEWED.to_dict(),
         "policies": policies,
         "training_wall_s": walls,
         "macro_mean_tts_h": macro_means,
-        "chosen_per_gate_design": chosen,
+        "on_sumo": list(PPO_ON_SUMO),
         "macro_skewed": macro_section,
         "micro_skewed": micro_section,
-        "verdicts": {
-            f"macro: ppo-{chosen}'s whole paired 95 % interval below zero": bool(on_macro["ci95_h"][1] < 0),
-            f"micro: ppo-{chosen} at least 5 % below PI (mean)": bool(on_micro["relative"] <= -MICRO_TARGET),
-            f"micro: ppo-{chosen}'s whole paired 95 % interval below zero": bool(on_micro["ci95_h"][1] < 0),
-        },
+        "micro_paired_vs_pi_balanced": vs_balanced,
+        "verdicts": verdicts,
     }
     markdown = [
         to_markdown(tuple(macro_section["table_iv"].values()), "Table IV, PPO designs, macro plant, skewed scenario"),

@@ -12,13 +12,14 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from macro.plant import MacroPlant
-from perimeter_dual.cli import main
+from perimeter_dual.cli import build_parser, main
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.experiments.factory import build_controller, pi_gains_for
 from perimeter_dual.rl import PPOController, read_metadata, train
 from perimeter_dual.rl.env import PerimeterEnv
 from perimeter_dual.rl.plants import batch_macro_plant_factory, plant_factory
-from perimeter_dual.rl.spaces import ActionLayout
+from perimeter_dual.rl.spaces import ACTIONS, ActionLayout
 from perimeter_dual.rl.training import DEFAULT_RECIPE
 from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
@@ -83,16 +84,23 @@ def test_per_class_env_passes_check_env_and_keeps_each_class_total() -> None:
         env.step(np.array([0.1]))
 
 
-def test_batched_and_single_per_gate_envs_give_the_same_episode() -> None:
-    vec = BatchPlantVecEnv(batch_macro_plant_factory(SKEWED, "placeholder"), 1, state="2d", action="per-gate")
-    single = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="2d", action="per-gate")
+@pytest.mark.parametrize("action", ["per-gate", "pi-residual"])
+def test_batched_and_single_per_gate_envs_give_the_same_episode(action: str) -> None:
+    layout = ActionLayout.for_scenario(action, SKEWED, pi_gains_for(SKEWED, "placeholder"))
+    vec = BatchPlantVecEnv(batch_macro_plant_factory(SKEWED, "placeholder"), 1, state="2d", action=layout)
+    single = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="2d", action=layout)
     states = [vec.reset_with_seeds([7])[0]]
     single_states = [single.reset(options={"replication_seed": 7})[0]]
     rng = np.random.default_rng(0)
-    for _ in range(30):
-        action = rng.uniform(-1, 1, size=SKEWED.n_feeders)
-        states.append(vec.step(action[None, :])[0][0])
-        single_states.append(single.step(action)[0])
+    over = False
+    while not over:  # to the episode's end (the VecEnv's terminal state is in its info)
+        action = rng.uniform(-1, 1, size=layout.n_actions)
+        state, _, done, info = vec.step(action[None, :])
+        states.append(info[0]["terminal_observation"] if done[0] else state[0])
+        single_state, _, terminated, truncated, _ = single.step(action)
+        single_states.append(single_state)
+        over = terminated or truncated
+        assert bool(done[0]) == over
     np.testing.assert_allclose(np.array(states), np.array(single_states), rtol=1e-6, atol=1e-7)
 
 
@@ -114,6 +122,46 @@ def test_a_per_class_policy_trains_saves_and_acts_per_gate(tmp_path: Path) -> No
         _train(tmp_path / "run", "per-gate")  # resuming with another action design is refused
 
 
+def test_a_zero_pi_residual_is_pi_balanced_and_its_action_moves_pi_rate() -> None:
+    gains = pi_gains_for(SKEWED, "placeholder")
+    layout = ActionLayout.for_scenario("pi-residual", SKEWED, gains)
+    assert (layout.n_actions, layout.n_gate_features, layout.residual_veh_h) == (1, 1, 100.0)
+    assert ActionLayout.from_dict(json.loads(json.dumps(layout.to_dict()))) == layout
+    reference = run_episode(MacroPlant(SKEWED), build_controller("pi-balanced", SKEWED, calibration="placeholder"), 4)
+    env = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="6d", action=layout)
+    state, _ = env.reset(options={"replication_seed": 4})
+    assert state.shape == (7,) and state[-1] == 1.0  # PI's first command: every gate at the upper bound
+    rates_up = []
+    over = False
+    while not over:
+        rates_up.append(layout.rates(np.array([1.0]), env._observation, SKEWED, 50.0, 300.0, env._feedback).sum())
+        state, _, terminated, truncated, info = env.step(np.array([0.0]))
+        over = terminated or truncated
+    assert info["tts_h"] == reference.tts_h  # a = 0 throughout: pi-balanced exactly
+    pi_totals = [SKEWED.n_feeders * r for r in reference.series.metering_rate_veh_h]
+    assert all(up >= pi - 1e-6 for up, pi in zip(rates_up, pi_totals))
+    assert any(up > pi + 1.0 for up, pi in zip(rates_up, pi_totals))  # a = +1 lets in more where PI allows
+    with pytest.raises(ValueError, match="needs pi_gains"):
+        ActionLayout.for_scenario("pi-residual", SKEWED)
+    with pytest.raises(ValueError, match="only a pi-residual action layout has pi_gains"):
+        ActionLayout("balanced", layout.classes, pi_gains=gains)
+    with pytest.raises(ValueError, match="pi_gains must have the fields"):
+        ActionLayout.from_dict({**layout.to_dict(), "pi_gains": {"kp_per_h": 1.0}})
+    with pytest.raises(ValueError, match="needs the PIFeedback"):
+        layout.rates(np.array([0.0]), env._observation, SKEWED, 50.0, 300.0)
+
+
+def test_a_pi_residual_policy_trains_saves_and_records_its_pi(tmp_path: Path) -> None:
+    path = _train(tmp_path / "run", "pi-residual")
+    layout = read_metadata(path).action
+    assert layout is not None and layout.kind == "pi-residual"
+    assert layout.pi_gains == pi_gains_for(SKEWED, "placeholder")
+    first = run_episode(MacroPlant(SKEWED), PPOController.from_file(path), 2)
+    again = run_episode(MacroPlant(SKEWED), PPOController.from_file(path), 2)
+    assert first.summary == again.summary and first.controller_info["action"] == "pi-residual"
+    assert first.summary.status == "completed"
+
+
 def test_a_homogeneous_policy_file_keeps_format_1(tmp_path: Path) -> None:
     path = _train(tmp_path / "run", "homogeneous", scenario=SMALL)
     with zipfile.ZipFile(path) as archive:
@@ -127,3 +175,9 @@ def test_fine_tuning_keeps_the_source_action_design(tmp_path: Path, capsys: pyte
     args = ["train", "--plant", "macro", "--init", str(path), "--out", str(tmp_path / "ft"), "--no-progress"]
     assert main([*args, "--action", "per-gate"]) == 2
     assert "has action 'per-class'; --action is 'per-gate'" in capsys.readouterr().err
+
+
+def test_train_offers_every_action_design() -> None:
+    train_parser = build_parser()._subparsers._group_actions[0].choices["train"]  # type: ignore[union-attr]
+    action = next(a for a in train_parser._actions if a.dest == "action")
+    assert tuple(action.choices) == ACTIONS

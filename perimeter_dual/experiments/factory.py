@@ -8,7 +8,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from calibration.builders import Builders
-from perimeter_dual.controllers import FixedRate, NoControl, PIController, QueueBalancedPI, pi_gains_from_mfd
+from perimeter_dual.controllers import (
+    FixedRate,
+    NoControl,
+    PIController,
+    PIGains,
+    QueueBalancedPI,
+    pi_gains_from_mfd,
+)
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import run_key
 from perimeter_dual.core.types import BatchPlant, Controller, Plant
@@ -247,14 +254,7 @@ def build_controller(
         fraction = options.pop("setpoint_fraction", 1.0)
         pole = options.pop("closed_loop_pole", 0.8)
         _no_options(name, options)
-        if setpoint is None:  # the calibration's critical accumulation
-            setpoint = region_model_for(scenario, calibration).critical_accumulation_veh
-        gains = pi_gains_from_mfd(
-            float(setpoint),
-            scenario.control_cycle_s,
-            setpoint_fraction=fraction,
-            closed_loop_pole=pole,
-        )
+        gains = pi_gains_for(scenario, calibration, setpoint, setpoint_fraction=fraction, closed_loop_pole=pole)
         return PIController(gains) if name == "pi" else QueueBalancedPI(gains)
     if name == "bang-bang":
         _no_options(name, options)
@@ -287,6 +287,27 @@ def build_controller(
 
         return PPOController.from_file(policy)
     raise ValueError(f"unknown controller {name!r}; allowed: {', '.join(CONTROLLERS)}")
+
+
+def pi_gains_for(
+    scenario: Scenario,
+    calibration: CalibrationLike,
+    setpoint_veh: float | None = None,
+    *,
+    setpoint_fraction: float = 1.0,
+    closed_loop_pole: float = 0.8,
+) -> PIGains:
+    """PI's gains on ``scenario``: the set-point ``setpoint_veh`` or (None) the critical
+    accumulation of ``calibration``'s region model, by :func:`pi_gains_from_mfd` (the "pi" and
+    "pi-balanced" controllers, and the PI law a pi-residual policy corrects)."""
+    if setpoint_veh is None:
+        setpoint_veh = region_model_for(scenario, calibration).critical_accumulation_veh
+    return pi_gains_from_mfd(
+        float(setpoint_veh),
+        scenario.control_cycle_s,
+        setpoint_fraction=setpoint_fraction,
+        closed_loop_pole=closed_loop_pole,
+    )
 
 
 #: The composition root's builders, as calibration takes them (its loading runs and replays).

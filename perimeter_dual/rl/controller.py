@@ -12,7 +12,14 @@ from stable_baselines3.common.policies import BasePolicy
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 from perimeter_dual.rl.policy_io import ObservationNormaliser, read_metadata
-from perimeter_dual.rl.spaces import ActionLayout, ObservationScales, action_to_rate, policy_input, state_dimension
+from perimeter_dual.rl.spaces import (
+    ActionLayout,
+    ObservationScales,
+    PIFeedback,
+    action_to_rate,
+    policy_input,
+    state_dimension,
+)
 
 __all__ = ["PPOController"]
 
@@ -28,7 +35,8 @@ class PPOController:
     inputs, which its actor never reads. A policy of a per-gate design (``action``, an
     :class:`~perimeter_dual.rl.spaces.ActionLayout`: balanced, per-class, per-gate) sets one
     rate per class of gates, split over the class's gates by queue balancing, and per-class and
-    per-gate policies also see their classes' queues.
+    per-gate policies also see their classes' queues. A pi-residual policy corrects the PI law its
+    layout records, which runs beside it from each ``reset``.
     Build it with :meth:`from_file` (a saved ``.zip``) or from an in-memory policy.
     """
 
@@ -60,6 +68,7 @@ class PPOController:
         self.trained = dict(trained or {})
         self.layout = action if action is not None and action.kind != "homogeneous" else None
         self.scenario: Scenario | None = None
+        self._feedback: PIFeedback | None = None
 
     @classmethod
     def from_file(cls, policy_path: str | Path) -> PPOController:
@@ -84,6 +93,7 @@ class PPOController:
     def reset(self, scenario: Scenario) -> None:
         if self.layout is not None:
             self.layout.check_gates(scenario)
+            self._feedback = self.layout.feedback(scenario)  # pi-residual: PI beside the policy
         self.scenario = scenario
 
     def actions_for_inputs(self, inputs: np.ndarray) -> np.ndarray:
@@ -111,14 +121,18 @@ class PPOController:
     def act(self, observation: Observation) -> np.ndarray:
         if self.scenario is None:
             raise RuntimeError("reset(scenario) the controller before act()")
-        s = self.scenario
-        inputs = policy_input(observation, self.state_design, self.scales, s, critic_state=False, layout=self.layout)
+        s, feedback = self.scenario, self._feedback
+        if feedback is not None:
+            feedback.observe(observation)
+        inputs = policy_input(
+            observation, self.state_design, self.scales, s, critic_state=False, layout=self.layout, feedback=feedback
+        )
         if self.layout is None:
             rate = np.asarray(self.rate_for_states(inputs))
             return np.broadcast_to(rate[..., None], np.shape(observation.feeder_queue_veh)).copy()
         action = self.actions_for_inputs(inputs)
         action = action[0] if inputs.ndim == 1 else action
-        return self.layout.rates(action, observation, s, self.min_rate_veh_h, self.max_rate_veh_h)
+        return self.layout.rates(action, observation, s, self.min_rate_veh_h, self.max_rate_veh_h, feedback)
 
     def info(self) -> dict[str, Any]:
         return {

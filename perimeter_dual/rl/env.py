@@ -28,6 +28,7 @@ from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
     ActionLayout,
     ObservationScales,
+    PIFeedback,
     actor_dimension,
     policy_input,
     reward_from_completed,
@@ -92,6 +93,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=(self.layout.n_actions,), dtype=np.float32)
         self.replication_seed: int | None = None
         self._observation: Observation | None = None
+        self._feedback: PIFeedback | None = None
         self._cycle = 0
         self._episode_over = True
         self._plant_s = 0.0
@@ -116,6 +118,9 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         observation = self.plant.reset(self.replication_seed)
         self._plant_s = time.perf_counter() - start  # the plant's own time this episode [s]
         self._observation = observation
+        self._feedback = self.layout.feedback(self.scenario)  # pi-residual: PI beside the policy
+        if self._feedback is not None:
+            self._feedback.observe(observation)
         self._cycle = 0
         self._episode_over = False
         info = {"replication_seed": self.replication_seed, "time_s": float(observation.time_s)}
@@ -129,12 +134,14 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         if a.shape != (k,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {k} finite number(s) in [-1, 1]; got {action!r}")
         s = self.scenario
-        rates = self.layout.rates(a, self._observation, s, s.min_rate_veh_h, s.max_rate_veh_h)
+        rates = self.layout.rates(a, self._observation, s, s.min_rate_veh_h, s.max_rate_veh_h, self._feedback)
         rate_veh_h = float(np.mean(rates))
         start = time.perf_counter()
         observation = self.plant.step(rates)
         self._plant_s += time.perf_counter() - start
         self._observation = observation
+        if self._feedback is not None:
+            self._feedback.observe(observation)
         self._cycle += 1
         terminated = bool(observation.done)
         truncated = (not terminated) and (bool(observation.truncated) or self._cycle >= self.scenario.n_control_cycles)
@@ -156,7 +163,13 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
     def _input(self, observation: Observation) -> np.ndarray:
         critic = self.critic_state
         return policy_input(
-            observation, self.state_design, self.scales, self.scenario, critic_state=critic, layout=self.layout
+            observation,
+            self.state_design,
+            self.scales,
+            self.scenario,
+            critic_state=critic,
+            layout=self.layout,
+            feedback=self._feedback,
         )
 
     def close(self) -> None:

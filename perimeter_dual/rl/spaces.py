@@ -38,6 +38,13 @@ rate). The actor then also sees each class's meter queue, scaled like D_f by the
 of all exogenous trips of the training scenario (a hard bound), after the state design's
 variables (not for "balanced": its one class's queue is D_f).
 
+"pi-residual" is residual learning on PI (:class:`PIFeedback`): PI's law (the calibration's gains,
+recorded in the layout) runs beside the policy and commands a total; the one action moves it by
+up to ``residual_veh_h`` per gate (a = 0 is PI, a = +-1 is PI +- 100 veh/h per gate, clipped to
+the bounds), and the total is split over the gates by queue balancing, so a = 0 in every cycle is
+``pi-balanced`` exactly. The actor also sees PI's command, scaled to [0, 1] between the total
+bounds. PI's feedback corrects what the model got wrong; the policy learns only what to add.
+
 Critic-only features (:data:`CRITIC_FEATURES`, training only): the state design leaves the
 region partly observed (the inner trips waiting to be inserted, which decide how much room the
 feeders get, and the time, which the future demand gives only per demand interval). A critic
@@ -51,10 +58,11 @@ policy acts on the state design alone, on either plant.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from perimeter_dual.controllers.basic import PIController, PIGains
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile
 from perimeter_dual.core.scenario import VEHICLE_SPACING_AT_JAM_M, Scenario
@@ -64,9 +72,11 @@ __all__ = [
     "ACTIONS",
     "CRITIC_FEATURES",
     "JAM_SPACING_M",
+    "PI_RESIDUAL_VEH_H",
     "STATE_DESIGNS",
     "ActionLayout",
     "ObservationScales",
+    "PIFeedback",
     "action_to_rate",
     "action_to_rate_veh_h",
     "actor_dimension",
@@ -88,17 +98,25 @@ CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
 _FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
 
 
-ACTIONS: tuple[str, ...] = ("homogeneous", "balanced", "per-class", "per-gate")
+ACTIONS: tuple[str, ...] = ("homogeneous", "balanced", "per-class", "per-gate", "pi-residual")
+#: How far a pi-residual action moves PI's rate [veh/h per gate] at a = +-1 (40 % of the study's
+#: [50, 300] veh/h range).
+PI_RESIDUAL_VEH_H = 100.0
+#: The designs whose one action sets one total for all gates, split over them (no per-class queues).
+_ONE_TOTAL = ("homogeneous", "balanced", "pi-residual")
 
 
 @dataclass(frozen=True)
 class ActionLayout:
     """What a policy's actions set: ``kind`` (one of :data:`ACTIONS`) and ``classes``, the gates
-    (feeder indices) each action sets, in action order."""
+    (feeder indices) each action sets, in action order. A "pi-residual" layout also keeps the PI
+    law it corrects (``pi_gains``) and the reach of its action (``residual_veh_h``, veh/h per gate)."""
 
     kind: str
     classes: tuple[tuple[int, ...], ...]
     queue_scales_veh: tuple[float, ...] = ()
+    pi_gains: PIGains | None = None
+    residual_veh_h: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in ACTIONS:
@@ -106,17 +124,32 @@ class ActionLayout:
         gates = sorted(g for c in self.classes for g in c)
         if not self.classes or gates != list(range(len(gates))):
             raise ValueError(f"action classes must split the gates 0..n-1 into non-empty classes; got {self.classes}")
-        if self.kind not in ("homogeneous", "balanced") and (
+        if self.kind == "pi-residual":
+            self._check_residual()
+        elif self.pi_gains is not None or self.residual_veh_h != 0.0:
+            raise ValueError(f"only a pi-residual action layout has pi_gains and residual_veh_h; this is {self.kind!r}")
+        if self.kind not in _ONE_TOTAL and (
             len(self.queue_scales_veh) != len(self.classes) or not all(v > 0 for v in self.queue_scales_veh)
         ):
             raise ValueError(f"action layout needs one queue scale > 0 per class; got {self.queue_scales_veh}")
 
+    def _check_residual(self) -> None:
+        if len(self.classes) != 1:
+            raise ValueError(f"a pi-residual action layout has one class of all gates; got {len(self.classes)}")
+        if not isinstance(self.pi_gains, PIGains):
+            raise ValueError("a pi-residual action layout needs pi_gains (the PI law it corrects)")
+        if not (np.isfinite(self.residual_veh_h) and self.residual_veh_h > 0):
+            raise ValueError(f"action layout residual_veh_h must be a finite number > 0; got {self.residual_veh_h!r}")
+
     @classmethod
-    def for_scenario(cls, kind: str, scenario: Scenario) -> ActionLayout:
-        """The layout of ``kind`` on ``scenario``'s gates (its classes from its demand shares)."""
+    def for_scenario(cls, kind: str, scenario: Scenario, pi_gains: PIGains | None = None) -> ActionLayout:
+        """The layout of ``kind`` on ``scenario``'s gates (its classes from its demand shares);
+        "pi-residual" needs ``pi_gains``, the PI law it corrects."""
         if kind not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {kind!r}")
         gates = range(scenario.n_feeders)
+        if kind == "pi-residual":
+            return cls(kind, (tuple(gates),), pi_gains=pi_gains, residual_veh_h=PI_RESIDUAL_VEH_H)
         if kind in ("homogeneous", "balanced"):
             return cls(kind, (tuple(gates),))
         if kind == "per-gate":
@@ -133,8 +166,19 @@ class ActionLayout:
 
     @property
     def n_gate_features(self) -> int:
-        """The actor's inputs after the state design's: one queue per class (none when homogeneous)."""
-        return 0 if self.kind in ("homogeneous", "balanced") else self.n_actions
+        """The actor's inputs after the state design's: one queue per class (none with one total),
+        or PI's command (pi-residual)."""
+        if self.kind == "pi-residual":
+            return 1
+        return 0 if self.kind in _ONE_TOTAL else self.n_actions
+
+    def feedback(self, scenario: Scenario) -> PIFeedback | None:
+        """A new PI law to run beside the policy for one episode (batch) on ``scenario`` (pi-residual
+        only; None otherwise)."""
+        if self.kind != "pi-residual":
+            return None
+        assert self.pi_gains is not None
+        return PIFeedback(self.pi_gains, scenario)
 
     def check_gates(self, scenario: Scenario) -> None:
         """ValueError unless the layout's gates are ``scenario``'s."""
@@ -142,17 +186,30 @@ class ActionLayout:
         if n != scenario.n_feeders:
             raise ValueError(f"the policy's actions set {n} gates; the scenario has {scenario.n_feeders} feeders")
 
-    def gate_features(self, observation: Observation) -> np.ndarray:
+    def gate_features(self, observation: Observation, feedback: PIFeedback | None = None) -> np.ndarray:
         """Each class's meter queue by its scale (the class's exogenous trips in the training
-        scenario), shape (..., k), clipped to [0, 1]."""
+        scenario), shape (..., k), clipped to [0, 1]; pi-residual: PI's command (``feedback``, which
+        has observed ``observation``), shape (..., 1)."""
+        if self.kind == "pi-residual":
+            return _require(feedback).command_feature()
         queue = np.asarray(observation.feeder_queue_veh, dtype=float)
         columns = [queue[..., list(c)].sum(axis=-1) / v for c, v in zip(self.classes, self.queue_scales_veh)]
         return np.clip(np.stack(columns, axis=-1), 0.0, 1.0).astype(np.float32)
 
     def rates(
-        self, action: np.ndarray, observation: Observation, scenario: Scenario, low_veh_h: float, high_veh_h: float
+        self,
+        action: np.ndarray,
+        observation: Observation,
+        scenario: Scenario,
+        low_veh_h: float,
+        high_veh_h: float,
+        feedback: PIFeedback | None = None,
     ) -> np.ndarray:
-        """Rates per gate [veh/h], shape (..., n_feeders), of actions (..., k) in [-1, 1]."""
+        """Rates per gate [veh/h], shape (..., n_feeders), of actions (..., k) in [-1, 1]; a
+        pi-residual layout needs the ``feedback`` that has observed ``observation``."""
+        if self.kind == "pi-residual":
+            class_rate = _require(feedback).corrected_rate(action, self.residual_veh_h)
+            return split_class_rates(class_rate, (np.asarray(self.classes[0]),), observation, scenario)
         class_rate = action_to_rate(action, low_veh_h, high_veh_h)
         if self.kind == "homogeneous":
             return np.repeat(class_rate[..., :1], scenario.n_feeders, axis=-1)
@@ -160,18 +217,75 @@ class ActionLayout:
         return split_class_rates(class_rate, classes, observation, scenario)
 
     def to_dict(self) -> dict[str, object]:
-        return {
+        out: dict[str, object] = {
             "kind": self.kind,
             "classes": [list(c) for c in self.classes],
             "queue_scales_veh": list(self.queue_scales_veh),
         }
+        if self.pi_gains is not None:
+            out["pi_gains"] = asdict(self.pi_gains)
+            out["residual_veh_h"] = self.residual_veh_h
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, object]) -> ActionLayout:
         classes, scales = data.get("classes"), data.get("queue_scales_veh", [])
         if not isinstance(classes, list) or not isinstance(scales, list):
             raise ValueError("action layout: classes must be lists of gate indices, queue_scales_veh a list of numbers")
-        return cls(str(data.get("kind")), tuple(tuple(int(g) for g in c) for c in classes), tuple(map(float, scales)))
+        gains = data.get("pi_gains")
+        if gains is not None and (not isinstance(gains, dict) or set(gains) != {f.name for f in fields(PIGains)}):
+            raise ValueError(f"action layout: pi_gains must have the fields {[f.name for f in fields(PIGains)]}")
+        return cls(
+            str(data.get("kind")),
+            tuple(tuple(int(g) for g in c) for c in classes),
+            tuple(map(float, scales)),
+            pi_gains=None if gains is None else PIGains(**{k: float(v) for k, v in gains.items()}),
+            residual_veh_h=float(data.get("residual_veh_h", 0.0)),  # type: ignore[arg-type]
+        )
+
+
+class PIFeedback:
+    """PI's law (:class:`~perimeter_dual.controllers.basic.PIController`, unchanged) running beside a
+    pi-residual policy for one episode, or elementwise for a batch: :meth:`observe` each observation
+    once, in order; then :meth:`command_feature` is what the actor sees and :meth:`corrected_rate`
+    what the gates get. PI's own state follows its own commands (the policy's correction is not fed
+    back into PI's velocity form), so a = 0 throughout is PI exactly."""
+
+    def __init__(self, gains: PIGains, scenario: Scenario):
+        self.scenario = scenario
+        self._pi = PIController(gains)
+        self._pi.reset(scenario)
+        self._total_veh_h: np.ndarray | None = None
+
+    def observe(self, observation: Observation) -> None:
+        """PI's total [veh/h] for this observation's cycle (shape of its accumulation)."""
+        self._total_veh_h = np.asarray(self._pi.act(observation), dtype=float).sum(axis=-1)
+
+    def _total(self) -> np.ndarray:
+        if self._total_veh_h is None:
+            raise RuntimeError("PIFeedback.observe(observation) must come before its command is read")
+        return self._total_veh_h
+
+    def command_feature(self) -> np.ndarray:
+        """PI's total, 0 at the lower and 1 at the upper bound of all gates, shape (..., 1)."""
+        s = self.scenario
+        span = s.n_feeders * (s.max_rate_veh_h - s.min_rate_veh_h)
+        scaled = (self._total() - s.n_feeders * s.min_rate_veh_h) / max(span, 1e-9)
+        return np.clip(scaled, 0.0, 1.0).astype(np.float32)[..., None]
+
+    def corrected_rate(self, action: np.ndarray, residual_veh_h: float) -> np.ndarray:
+        """PI's rate per gate moved by ``action`` (..., 1) in [-1, 1] (clipped) times
+        ``residual_veh_h``, clipped to the rate bounds: shape (..., 1) [veh/h per gate]."""
+        s = self.scenario
+        a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
+        per_gate = self._total()[..., None] / s.n_feeders + residual_veh_h * a
+        return np.clip(per_gate, s.min_rate_veh_h, s.max_rate_veh_h)
+
+
+def _require(feedback: PIFeedback | None) -> PIFeedback:
+    if feedback is None:
+        raise ValueError("a pi-residual action layout needs the PIFeedback of its episode (ActionLayout.feedback)")
+    return feedback
 
 
 def actor_dimension(design: str, layout: ActionLayout | None = None) -> int:
@@ -283,12 +397,14 @@ def policy_input(
     *,
     critic_state: bool,
     layout: ActionLayout | None = None,
+    feedback: PIFeedback | None = None,
 ) -> np.ndarray:
     """What the policy network is fed: the state, the layout's gate features (per-class and
-    per-gate actions), then the critic-only features when ``critic_state``."""
+    per-gate actions; pi-residual: PI's command from ``feedback``), then the critic-only features
+    when ``critic_state``."""
     parts = [state_vector(observation, design, scales)]
     if layout is not None and layout.n_gate_features:
-        parts.append(layout.gate_features(observation))
+        parts.append(layout.gate_features(observation, feedback))
     if critic_state:
         parts.append(critic_features(observation, scenario))
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)

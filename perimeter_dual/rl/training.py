@@ -93,7 +93,7 @@ from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.factory import resolve_calibration
+from perimeter_dual.experiments.factory import pi_gains_for, resolve_calibration
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.env import PerimeterEnv, validate_replication_seeds
 from perimeter_dual.rl.plants import TRAINING_PLANTS, batch_macro_plant_factory, plant_factory
@@ -977,7 +977,11 @@ class _Trainer:
             if kind != run.action:
                 raise ValueError(f"init_policy {run.init_policy} has action {kind!r}; this run uses {run.action!r}")
             return source
-        return None if run.action == "homogeneous" else ActionLayout.for_scenario(run.action, run.scenario)
+        if run.action == "homogeneous":
+            return None
+        # pi-residual: the PI law of the calibration (on SUMO plants, the default one), as `pi` builds it
+        gains = pi_gains_for(run.scenario, self.calibration or run.calibration) if run.action == "pi-residual" else None
+        return ActionLayout.for_scenario(run.action, run.scenario, gains)
 
     def _effective_recipe(self) -> Recipe:
         """The recipe as this run applies it: an initial policy keeps its critic's design and,

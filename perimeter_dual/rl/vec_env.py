@@ -31,6 +31,7 @@ from perimeter_dual.rl.spaces import (
     CRITIC_FEATURES,
     ActionLayout,
     ObservationScales,
+    PIFeedback,
     actor_dimension,
     policy_input,
     reward_from_completed,
@@ -46,6 +47,7 @@ class _Cohort:
     replication_seeds: np.ndarray
     active: np.ndarray  # slot still holds its env's current episode
     observation: Observation  # the last one, at the start of the next cycle
+    feedback: PIFeedback | None  # pi-residual: PI beside the policy, for the cohort's batch
 
 
 class BatchPlantVecEnv(VecEnv):
@@ -124,14 +126,23 @@ class BatchPlantVecEnv(VecEnv):
         replications = [int(s) for s in seeds]
         observation = plant.reset(replications) if variants is None else plant.reset(replications, variants)
         slots = np.ones(members.size, bool)
-        self._cohorts.append(_Cohort(plant, members.copy(), seeds, slots, observation))
+        feedback = self.layout.feedback(self.scenario)
+        if feedback is not None:
+            feedback.observe(observation)
+        self._cohorts.append(_Cohort(plant, members.copy(), seeds, slots, observation, feedback))
         self.current_replication_seeds[members] = seeds
-        return self._input(observation)
+        return self._input(observation, feedback)
 
-    def _input(self, observation: Observation) -> np.ndarray:
+    def _input(self, observation: Observation, feedback: PIFeedback | None) -> np.ndarray:
         critic = self.critic_state
         return policy_input(
-            observation, self.state_design, self.scales, self.scenario, critic_state=critic, layout=self.layout
+            observation,
+            self.state_design,
+            self.scales,
+            self.scenario,
+            critic_state=critic,
+            layout=self.layout,
+            feedback=feedback,
         )
 
     # -- VecEnv -----------------------------------------------------------------------------
@@ -163,9 +174,11 @@ class BatchPlantVecEnv(VecEnv):
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         ended: list[int] = []
         for cohort in self._cohorts:
-            observation = cohort.plant.step(self._gate_rates(actions[cohort.members], cohort.observation))
+            observation = cohort.plant.step(self._gate_rates(actions[cohort.members], cohort))
             cohort.observation = observation
-            cohort_states = self._input(observation)
+            if cohort.feedback is not None:
+                cohort.feedback.observe(observation)
+            cohort_states = self._input(observation, cohort.feedback)
             live = cohort.active
             envs = cohort.members[live]
             states[envs] = cohort_states[live]
@@ -194,10 +207,10 @@ class BatchPlantVecEnv(VecEnv):
             states[members] = self._start_cohort(members)
         return states, rewards, dones, infos
 
-    def _gate_rates(self, actions: np.ndarray, observation: Observation) -> np.ndarray:
+    def _gate_rates(self, actions: np.ndarray, cohort: _Cohort) -> np.ndarray:
         """Rates per gate (B, n_feeders) of a cohort's actions (B, k), from the cycle's first observation."""
         s = self.scenario
-        return self.layout.rates(actions, observation, s, s.min_rate_veh_h, s.max_rate_veh_h)
+        return self.layout.rates(actions, cohort.observation, s, s.min_rate_veh_h, s.max_rate_veh_h, cohort.feedback)
 
     @property
     def n_cohorts(self) -> int:

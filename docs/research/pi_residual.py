@@ -1,0 +1,132 @@
+"""Residual learning on PI (``train --action pi-residual``): does a policy that only corrects PI transfer to SUMO?
+
+PPO's learned rate does not transfer (issues 15 and 16): on SUMO, PI's feedback total is robust to
+the macro-micro gap and a policy's learned total is not. A pi-residual policy keeps PI's law in the
+loop: PI commands a total, the policy moves it by up to 100 veh/h per gate, and queue balancing
+splits it over the gates (a = 0 throughout is ``pi-balanced`` exactly). Three policies, train's
+default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
+
+- ``skewed``: on the skewed scenario (``feeder_skew=3``, north), the shipped calibration;
+- ``skewed-sls``: the same on issue 15's state-matched model (``cal-sumo-like-states.json``);
+- ``uniform-ensemble``: on the default (uniform) scenario, across the ensemble of issue 15's
+  recalibration (``docs/results/calibration-ensemble/cal.json``, ``--randomise calibration``),
+  issue 15's zero-shot setting. All three calibrations have the same critical accumulation
+  (1,100.8 veh), so each policy's PI is the shipped PI.
+
+Each is paired by seed against PI (and on the skewed scenario against pi-balanced) on macro and on
+SUMO seeds 1-10. Run from the repository root; pass a store that holds the per-gate benchmark's
+and the training ladder's episodes so that PI's and pi-balanced's are read, not rerun::
+
+    python docs/research/pi_residual.py --store STORE --runs RUNS --out docs/research/pi_residual [--train NAME]
+
+``--train NAME`` only trains that policy (to run the trainings side by side). It writes
+``OUT.json`` and ``OUT.md`` atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
+from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
+from perimeter_dual.core.versions import versions
+from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.tables import fairness_table, paired_difference, paired_table, to_markdown
+from perimeter_dual.rl import train
+from perimeter_dual.rl.training import DEFAULT_RECIPE, TrainResult
+
+SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
+STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
+#: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
+ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
+SEEDS = tuple(range(1, 11))
+#: name: (scenario, calibration, randomise)
+POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
+    "skewed": (SKEWED, None, "none"),
+    "skewed-sls": (SKEWED, STATE_MATCHED, "none"),
+    "uniform-ensemble": (DEFAULT_SCENARIO, ENSEMBLE, "calibration"),
+}
+
+
+def _train(name: str, runs: Path) -> TrainResult:
+    scenario, calibration, randomise = POLICIES[name]
+    return train(
+        out_dir=runs / f"pi_residual_{name}",
+        scenario=scenario,
+        action="pi-residual",
+        recipe=DEFAULT_RECIPE,
+        calibration=calibration,
+        randomise=randomise,
+        progress_bar=False,
+        tensorboard=False,
+    )
+
+
+def _records(plant: str, scenario: Scenario, runs: dict[str, tuple[str, dict[str, Any]]], store: ResultStore):
+    """Every run on every seed (shipped calibration), each record's controller replaced by its label."""
+    jobs = [(label, RunSpec(plant, c, s, scenario.to_dict(), None, o)) for label, (c, o) in runs.items() for s in SEEDS]
+    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
+    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
+
+
+def _section(records: list[EpisodeRecord], labels: list[str]) -> dict[str, Any]:
+    by: dict[str, dict[int, float]] = {}
+    for r in records:
+        if r.is_complete:
+            by.setdefault(r.controller, {})[r.seed] = r.tts_h
+    baselines = [b for b in ("pi", "pi-balanced") if b in by]
+    return {
+        "tts_h": by,
+        "status": {k: [str(r.status) for r in records if r.controller == k] for k in labels},
+        "teleports": {k: [r.teleports for r in records if r.controller == k] for k in labels},
+        **{
+            f"paired_vs_{b}": {k: paired_difference(by[k], by[b]).to_dict() for k in labels if k in by and k != b}
+            for b in baselines
+        },
+    }
+
+
+def _evaluate(scenario_name: str, policies: dict[str, str], store: ResultStore, out: dict, markdown: list) -> None:
+    scenario = SKEWED if scenario_name == "skewed" else DEFAULT_SCENARIO
+    runs = {"pi": ("pi", {}), **({"pi-balanced": ("pi-balanced", {})} if scenario_name == "skewed" else {})}
+    runs |= {f"ppo-pi-residual-{n}": ("ppo", {"policy": p}) for n, p in policies.items()}
+    labels = list(runs)
+    for plant in ("macro", "micro"):
+        records = _records(plant, scenario, runs, store)
+        out[f"{plant}_{scenario_name}"] = _section(records, labels)
+        title = f"{plant} plant, {scenario_name} scenario, seeds 1-10"
+        markdown.append(to_markdown(paired_table(records, plant, labels), f"Against PI, {title}"))
+        markdown.append(to_markdown(fairness_table(records, plant, labels), f"Table IV, {title}"))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
+    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO trainings (resumed)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    parser.add_argument("--train", choices=tuple(POLICIES), help="only train this policy")
+    args = parser.parse_args()
+    if args.train:
+        _train(args.train, args.runs)
+        return
+    trained = {name: _train(name, args.runs) for name in POLICIES}
+    out: dict[str, Any] = {
+        "policies": {n: str(t.policy_path) for n, t in trained.items()},
+        "training_wall_s": {n: t.wall_s_total for n, t in trained.items()},
+        "versions": versions(),
+    }
+    store, markdown = ResultStore(args.store), []
+    paths = out["policies"]
+    _evaluate("skewed", {n: paths[n] for n in ("skewed", "skewed-sls")}, store, out, markdown)
+    _evaluate("uniform", {"uniform-ensemble": paths["uniform-ensemble"]}, store, out, markdown)
+    atomic_write_json(args.out.with_suffix(".json"), out)
+    atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
+
+
+if __name__ == "__main__":
+    main()
