@@ -49,6 +49,15 @@ with a warm start from the previous plan shifted by one cycle. A failed or timed
 never stops an episode: the controller applies the previous plan's next move, and once no
 plan is left a PI law that runs in the shadow from the start of the episode; both fallbacks
 are counted in :meth:`MPCController.info`.
+
+Offset-free prediction (``accumulation_correction`` alpha > 0). A calibrated model is wrong in
+ways its parameters cannot fix (on SUMO the region keeps filling after the meters cut, issue
+15). As in offset-free MPC (Muske and Badgwell 2002; Pannocchia and Rawlings 2003), the
+controller then estimates a disturbance: each cycle it predicts, with the model, the accumulation
+that the last cycle's applied rate should have given, and keeps a running estimate d of the
+error, d <- (1 - alpha) d + alpha (N measured - N predicted) [veh per cycle]. The prediction adds
+d to N at the end of every cycle of the horizon (kept >= 0). alpha = 0 (the default) builds the
+problem without the term, exactly as before.
 """
 
 from __future__ import annotations
@@ -136,7 +145,9 @@ class MPCOptions:
     ``max_wall_time_s``: IPOPT wall-clock limit per solve [s]. ``warm_start``: start each
     solve from the previous plan shifted by a cycle (else from a constant mid-range rate).
     ``shooting_substeps``: sub-steps per multiple-shooting interval (None = one interval per
-    control cycle); it must divide the sub-steps of a cycle.
+    control cycle); it must divide the sub-steps of a cycle. ``accumulation_correction``: the
+    weight alpha in [0, 1] of the latest one-cycle prediction error of N in the disturbance
+    estimate (see the module docstring; 0: no correction).
     """
 
     horizon_cycles: int = 20
@@ -152,6 +163,7 @@ class MPCOptions:
     max_wall_time_s: float = 1.0
     warm_start: bool = True
     shooting_substeps: int | None = None
+    accumulation_correction: float = 0.0
 
     def __post_init__(self) -> None:
         if isinstance(self.horizon_cycles, bool) or not isinstance(self.horizon_cycles, int) or self.horizon_cycles < 1:
@@ -180,6 +192,9 @@ class MPCOptions:
             )
         if not isinstance(self.warm_start, bool):
             raise ValueError(f"MPCOptions.warm_start must be a bool; got {self.warm_start!r}")
+        alpha = self.accumulation_correction
+        if isinstance(alpha, bool) or not (isinstance(alpha, (int, float)) and 0.0 <= alpha <= 1.0):
+            raise ValueError(f"MPCOptions.accumulation_correction must be a number in [0, 1]; got {alpha!r}")
 
 
 @dataclass(frozen=True)
@@ -413,6 +428,9 @@ class MPCController:
         self.fallback_previous_plan = 0
         self.fallback_pi = 0
         self.last_plan: MPCPlan | None = None
+        self.accumulation_error_veh = 0.0  # the disturbance estimate d [veh per cycle]
+        self._last_cycle: tuple[np.ndarray, Any, np.ndarray, np.ndarray] | None = None
+        self.accumulation_errors_veh: list[float] = []
 
     # -- the optimal control problem, built once ----------------------------------------
     def _build(self, scenario: Scenario) -> None:
@@ -437,6 +455,8 @@ class MPCController:
         p_endo = opti.parameter(s_per, h)
         p_exo = opti.parameter(s_per, h)
         p_u_prev = opti.parameter(n_rates)
+        # offset-free: the estimated model error on N per cycle (only when the option is on)
+        p_dn = opti.parameter() if o.accumulation_correction > 0 else None
 
         # ---- dynamics (multiple shooting, nodes every `per_node` sub-steps) and objective ----
         tts: Any = 0
@@ -450,7 +470,10 @@ class MPCController:
                     endo_veh=p_endo[rows, k],
                     exo_veh=p_exo[rows, k],
                 )
-                opti.subject_to(x_scaled[:, node + 1] == step["x_next"] / _STATE_SCALE_VEH)
+                x_next = step["x_next"]
+                if p_dn is not None and j == nodes_per_cycle - 1:  # the cycle's end: add d to N
+                    x_next = ca.vertcat(ops.maximum(x_next[0] + p_dn, 0.0), x_next[1:])
+                opti.subject_to(x_scaled[:, node + 1] == x_next / _STATE_SCALE_VEH)
                 tts = tts + step["vehicle_hours"]
         rate_changes = ca.diff(ca.horzcat(p_u_prev, u), 1, 1)
         objective = tts + o.rate_change_penalty_veh_h * ca.sumsqr(rate_changes)
@@ -476,6 +499,7 @@ class MPCController:
         self._opti = opti
         self._x_scaled, self._u = x_scaled, u
         self._p_x0, self._p_endo, self._p_exo, self._p_u_prev = p_x0, p_endo, p_exo, p_u_prev
+        self._p_dn = p_dn
         self._objective = objective
         self._cycle = cycle
 
@@ -516,6 +540,40 @@ class MPCController:
         return np.full(self.scenario.n_feeders, float(rate))
 
     # -- control ----------------------------------------------------------------------------
+    def _forecast(self, time_s: float, cycles: int) -> tuple[np.ndarray, np.ndarray]:
+        """The arrivals the controller expects per sub-step of the next ``cycles`` cycles from
+        ``time_s`` (endogenous, exogenous; shapes (cycles, S)), with the noisy forecast's factors."""
+        endo, exo = forecast_arrivals(self.profile, time_s, cycles, self.options.substep_s)
+        if self._forecast_factor is not None:
+            cycle0 = round(time_s / self.scenario.control_cycle_s)
+            factor = self._forecast_factor[cycle0 : cycle0 + cycles]
+            endo, exo = endo * factor[:, :1], exo * factor[:, 1:]
+        return endo, exo
+
+    def _predict_cycle(self, state: np.ndarray, rate: Any, endo: np.ndarray, exo: np.ndarray) -> np.ndarray:
+        """The model's state one cycle after ``state`` under ``rate`` and the arrivals (S,) (the
+        prediction's own transition, evaluated with numbers, without the disturbance)."""
+        x, per_node = np.asarray(state, dtype=float), self.substeps_per_node
+        for j in range(self.substeps_per_cycle // per_node):
+            rows = slice(j * per_node, (j + 1) * per_node)
+            out = self._cycle(x=x, rate_veh_h=np.atleast_1d(rate), endo_veh=endo[rows], exo_veh=exo[rows])
+            x = np.asarray(out["x_next"], dtype=float).ravel()
+        return x
+
+    def _update_accumulation_error(self, observation: Observation) -> None:
+        """Offset-free MPC: fold the last cycle's prediction error of N into the estimate d."""
+        alpha = self.options.accumulation_correction
+        if alpha <= 0:
+            return
+        state = self._initial_state(observation)
+        if self._last_cycle is not None and np.all(np.isfinite(state)):
+            predicted = self._predict_cycle(*self._last_cycle)
+            error = float(state[0] - predicted[0])
+            self.accumulation_error_veh = (1.0 - alpha) * self.accumulation_error_veh + alpha * error
+        self.accumulation_errors_veh.append(self.accumulation_error_veh)
+        endo, exo = self._forecast(float(observation.time_s), 1)
+        self._last_cycle = (state, None, endo[0], exo[0])  # the rate is set by act()
+
     def plan(self, observation: Observation) -> MPCPlan:
         """Solve the optimal control problem from this observation (does not advance the episode)."""
         if self.scenario is None:
@@ -524,11 +582,7 @@ class MPCController:
         low, high = s.min_rate_veh_h, s.max_rate_veh_h
         start, start_cpu = time.perf_counter(), time.process_time()
         state = self._initial_state(observation)
-        endo, exo = forecast_arrivals(self.profile, float(observation.time_s), o.horizon_cycles, o.substep_s)
-        if self._forecast_factor is not None:
-            cycle0 = round(float(observation.time_s) / s.control_cycle_s)
-            factor = self._forecast_factor[cycle0 : cycle0 + o.horizon_cycles]
-            endo, exo = endo * factor[:, :1], exo * factor[:, 1:]
+        endo, exo = self._forecast(float(observation.time_s), o.horizon_cycles)
         n_rates = int(self._u.shape[0])
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(endo)) and np.all(np.isfinite(exo))):
             elapsed = time.perf_counter() - start
@@ -546,6 +600,8 @@ class MPCController:
         opti.set_value(self._p_endo, endo.T)
         opti.set_value(self._p_exo, exo.T)
         opti.set_value(self._p_u_prev, (self._previous_rate_veh_h - low) / (high - low))
+        if self._p_dn is not None:
+            opti.set_value(self._p_dn, self.accumulation_error_veh)
         x0 = state[:, None] / _STATE_SCALE_VEH
         shift = self.substeps_per_cycle // self.substeps_per_node  # shooting nodes per cycle
         n_nodes = o.horizon_cycles * shift + 1
@@ -591,6 +647,7 @@ class MPCController:
             raise RuntimeError("reset() the controller before act()")
         s = self.scenario
         pi_rates = self._pi.act(observation)  # the shadow PI keeps its state current every cycle
+        self._update_accumulation_error(observation)
         result = self.plan(observation)
         self.last_plan = result
         self.solve_times_s.append(result.solve_s)
@@ -612,6 +669,9 @@ class MPCController:
                 rate = self._previous_rate_veh_h
         rate = np.clip(rate, s.min_rate_veh_h, s.max_rate_veh_h)
         self._previous_rate_veh_h = float(rate) if np.ndim(rate) == 0 else rate
+        if self._last_cycle is not None:
+            state, _, endo, exo = self._last_cycle
+            self._last_cycle = (state, self._previous_rate_veh_h, endo, exo)
         return self._gate_rates(self._previous_rate_veh_h, observation)
 
     def info(self) -> dict[str, Any]:
@@ -633,6 +693,17 @@ class MPCController:
             "solve_cpu_ms_p95": float(np.percentile(cpu_ms, 95)) if cpu_ms.size else math.nan,
             "iterations_mean": float(np.mean(iters)) if iters else math.nan,
             "statuses": dict(self.statuses),
+            **self._correction_info(),
+        }
+
+    def _correction_info(self) -> dict[str, Any]:
+        if self.options.accumulation_correction <= 0:
+            return {}
+        d = np.asarray(self.accumulation_errors_veh)
+        return {
+            "accumulation_correction": self.options.accumulation_correction,
+            "accumulation_error_veh_mean": float(d.mean()) if d.size else math.nan,
+            "accumulation_error_veh_max": float(d.max()) if d.size else math.nan,
         }
 
 

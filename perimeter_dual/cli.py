@@ -34,6 +34,19 @@ def _positive_float(name: str):
     return parse
 
 
+def _unit_interval(name: str):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not 0.0 <= value <= 1.0:
+            raise argparse.ArgumentTypeError(f"{name} must be a number in [0, 1]; got {text!r}")
+        return value
+
+    return parse
+
+
 def _jam_threshold(text: str) -> float:
     try:
         value = float(text)
@@ -131,8 +144,10 @@ def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
     opts: dict[str, dict[str, Any]] = {}
     if getattr(args, "rate", None) is not None:
         opts["fixed"] = {"rate_veh_h": args.rate}
-    if getattr(args, "horizon", None) is not None:
-        opts["mpc"] = opts["mpc-gates"] = {"horizon_cycles": args.horizon}
+    for option, key in (("horizon", "horizon_cycles"), ("accumulation_correction", "accumulation_correction")):
+        if getattr(args, option, None) is not None:
+            for mpc in ("mpc", "mpc-gates"):
+                opts.setdefault(mpc, {})[key] = getattr(args, option)
     if getattr(args, "setpoint_fraction", None) is not None:
         opts["pi"] = opts["pi-balanced"] = {"setpoint_fraction": args.setpoint_fraction}
     if getattr(args, "policy", None) is not None:
@@ -144,6 +159,13 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("controller options")
     g.add_argument("--rate", type=_positive_float("--rate"), default=None, help="fixed: rate [veh/h per meter]")
     g.add_argument("--horizon", type=int, default=None, help="mpc: prediction horizon [control cycles] (default 20)")
+    g.add_argument(
+        "--accumulation-correction",
+        type=_unit_interval("--accumulation-correction"),
+        default=None,
+        help="mpc, mpc-gates: offset-free prediction, the weight in [0, 1] of the last cycle's prediction error "
+        "of N in the disturbance the prediction adds each cycle (default 0: none)",
+    )
     g.add_argument(
         "--setpoint-fraction",
         type=_positive_float("--setpoint-fraction"),

@@ -8,8 +8,8 @@ import statistics
 
 import pytest
 
-from perimeter_dual.cli import main
-from perimeter_dual.core import Scenario
+from perimeter_dual.cli import _controller_options, build_parser, main
+from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.compare import PROFILES, STATE_DESIGNS, Profile, compare
@@ -245,6 +245,8 @@ def test_cli_evaluate_json(capsys):
         (["compare", "--state-designs", "3d"], "--state-designs: invalid choice: '3d'"),
         (["calibrate-meso", "--out", "m.json", "--jam-threshold", "1"], "--jam-threshold must be -1 (SUMO's speed"),
         (["calibrate-meso", "--out", "m.json", "--jam-threshold", "x"], "--jam-threshold must be a number; got 'x'"),
+        (["evaluate", "--accumulation-correction", "2"], "--accumulation-correction must be a number in [0, 1]"),
+        (["evaluate", "--accumulation-correction", "x"], "--accumulation-correction must be a number in [0, 1]"),
     ],
 )
 def test_cli_bad_arguments_name_the_option(argv, needle, capsys):
@@ -335,3 +337,11 @@ def test_a_policy_or_calibration_rewritten_in_place_is_a_new_run(tmp_path):
 
     shipped = hashlib.sha256(SHIPPED_CALIBRATION.read_bytes()).hexdigest()
     assert RunSpec("macro", "pi", 1, SMALL.to_dict()).store_spec()["file_sha256"] == {"calibration": shipped}
+
+
+def test_cli_mpc_options_reach_both_mpcs() -> None:
+    args = build_parser().parse_args(["evaluate", "--horizon", "8", "--accumulation-correction", "0.5"])
+    options = _controller_options(args)
+    assert options["mpc"] == options["mpc-gates"] == {"horizon_cycles": 8, "accumulation_correction": 0.5}
+    mpc = build_controller("mpc-gates", DEFAULT_SCENARIO, options=options["mpc-gates"], calibration="placeholder")
+    assert (mpc.options.horizon_cycles, mpc.options.accumulation_correction) == (8, 0.5)

@@ -369,6 +369,8 @@ def test_reset_reuses_the_problem_for_the_same_scenario_and_rebuilds_for_another
         {"rate_change_penalty_veh_h": -1.0},
         {"forecast_seed": -1},
         {"shooting_substeps": 0},
+        {"accumulation_correction": -0.1},
+        {"accumulation_correction": 1.5},
     ],
 )
 def test_options_refuse_bad_values(bad: dict[str, object]) -> None:
@@ -453,3 +455,27 @@ def test_piecewise_smoothing_stays_close_to_the_exact_curve() -> None:
     assert (
         np.max(np.abs(smooth.trip_completion_veh_h(n) - exact.trip_completion_veh_h(n))) <= slope_change * 10 / 2 + 1e-9
     )
+
+
+def test_offset_free_prediction_estimates_the_model_error_and_recovers_tts() -> None:
+    """A model whose MFD completes 25 % more trips than the plant's: the disturbance estimate of the
+    offset-free MPC turns positive (the region fills faster than predicted) and the corrected MPC
+    loses less against the MPC with the right model than the uncorrected one."""
+    s = SHORT.replace(demand_scale=0.35)
+    wrong = MODEL.with_mfd(MODEL.mfd.scaled(1.0, 1.25))
+
+    def episode(model: object, alpha: float) -> tuple[float, dict[str, object]]:
+        options = MPCOptions(horizon_cycles=10, accumulation_correction=alpha)
+        result = run_episode(MacroPlant(s, MODEL), MPCController(model=model, options=options), 1)
+        assert result.controller_info["solver_failures"] == 0
+        return result.tts_h, result.controller_info
+
+    right_h, _ = episode(MODEL, 0.0)
+    uncorrected_h, uncorrected = episode(wrong, 0.0)
+    corrected_h, corrected = episode(wrong, 0.5)
+    _, right_corrected = episode(MODEL, 0.5)
+    assert "accumulation_error_veh_mean" not in uncorrected  # alpha = 0: no estimate, the old problem
+    assert corrected["accumulation_error_veh_mean"] > 10.0
+    assert abs(right_corrected["accumulation_error_veh_mean"]) < corrected["accumulation_error_veh_mean"] / 3
+    assert right_h < uncorrected_h
+    assert corrected_h - right_h < 0.5 * (uncorrected_h - right_h)

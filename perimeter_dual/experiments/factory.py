@@ -240,7 +240,8 @@ def build_controller(
     Options: "fixed" ``rate_veh_h``; "pi" and "pi-balanced" (PI's total split over the gates by
     queue balancing) ``setpoint_veh`` (an absolute set-point instead of the calibration's critical
     accumulation), ``setpoint_fraction``, ``closed_loop_pole``; "mpc"
-    ``horizon_cycles``; "mpc-gates" ``horizon_cycles``, ``spillback_weight``; "ppo" ``policy`` (a file)."""
+    ``horizon_cycles``, ``accumulation_correction`` (offset-free prediction, see :mod:`macro.mpc`);
+    "mpc-gates" those and ``spillback_weight``; "ppo" ``policy`` (a file)."""
     options = dict(options or {})
     if name == "npc":
         _no_options(name, options)
@@ -262,20 +263,19 @@ def build_controller(
 
         return BangBangController(model=region_model_for(scenario, calibration))
     if name == "mpc":
-        from macro.mpc import MPCController, MPCOptions
+        from macro.mpc import MPCController
 
-        horizon = options.pop("horizon_cycles", MPCOptions().horizon_cycles)
+        mpc_options = _mpc_options(options)
         _no_options(name, options)
-        return MPCController(model=region_model_for(scenario, calibration), options=MPCOptions(horizon_cycles=horizon))
+        return MPCController(model=region_model_for(scenario, calibration), options=mpc_options)
     if name == "mpc-gates":
-        from macro.mpc import MPCOptions
         from macro.mpc_gates import GateClassMPC
 
-        horizon = options.pop("horizon_cycles", MPCOptions().horizon_cycles)
+        mpc_options = _mpc_options(options)
         weight = options.pop("spillback_weight", 1.0)
         _no_options(name, options)
         model = region_model_for(scenario, calibration)
-        return GateClassMPC(model=model, options=MPCOptions(horizon_cycles=horizon), spillback_weight=weight)
+        return GateClassMPC(model=model, options=mpc_options, spillback_weight=weight)
     if name == "ppo":
         policy = options.pop("policy", None)
         _no_options(name, options)
@@ -312,6 +312,18 @@ def pi_gains_for(
 
 #: The composition root's builders, as calibration takes them (its loading runs and replays).
 BUILDERS = Builders(plant=build_plant, batch_macro_plant=build_batch_macro_plant, controller=build_controller)
+
+
+def _mpc_options(options: dict[str, Any]) -> Any:
+    """The MPC's options from a controller's: ``horizon_cycles`` and ``accumulation_correction``
+    (taken out of ``options``; the rest of :class:`macro.mpc.MPCOptions` at its defaults)."""
+    from macro.mpc import MPCOptions
+
+    defaults = MPCOptions()
+    return MPCOptions(
+        horizon_cycles=options.pop("horizon_cycles", defaults.horizon_cycles),
+        accumulation_correction=options.pop("accumulation_correction", defaults.accumulation_correction),
+    )
 
 
 def _no_options(name: str, options: dict[str, Any]) -> None:
