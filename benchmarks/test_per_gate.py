@@ -19,9 +19,10 @@ delay, Gini and Jain indices, longest queue, spillback) is written per plant and
 Asserted: on macro, skewed, pi-balanced's and mpc-gates' TTS are lower than PI's with the whole
 paired 95 % interval below zero and their Gini index of feeder delay lower than PI's on every
 seed; the per-gate MPC's median solve (CPU time, horizon 20, over the macro episodes) is under
-100 ms; every SUMO episode completed and is paired with PI on all ten seeds. Written as verdicts
-(the targets of issue 16 for per-gate control): on micro, skewed, at least 5 % lower mean TTS
-than PI, and whether the whole paired interval is below zero.
+100 ms; every SUMO episode completed and is paired with PI on all ten seeds; on SUMO, skewed,
+pi-balanced's and mpc-gates-sls's mean TTS at least 5 % below PI's (issue 16's floor). Written
+as verdicts for every per-gate controller: the 5 % floor, and whether the whole paired interval
+is below zero (the shipped model's mpc-gates misses the floor: -3.6 %).
 
 A second test trains PPO (train's default recipe, 2,400 macro episodes each, resumable) on the
 skewed macro scenario with each action design (``homogeneous``, ``balanced``, ``per-class``,
@@ -136,6 +137,9 @@ def test_per_gate_control_against_homogeneous_pi(profile: str, run_dir: Path, wr
         gini_pi, gini = macro["gini"]["pi"], macro["gini"][c]
         assert all(gini[s] < gini_pi[s] for s in SEEDS), (c, gini_pi, gini)
     assert result["mpc_gates_solve_ms"]["cpu_median_of_episode_medians"] < SOLVE_TARGET_MS, result["mpc_gates_solve_ms"]
+    for c in ("pi-balanced", "mpc-gates-sls"):
+        paired = result["micro_skewed"]["paired_vs_pi"][c]
+        assert result["verdicts"][f"micro skewed: {c} at least 5 % below PI (mean)"], (c, paired)
     for name in MICRO_RUNS[profile]:
         section = result[f"micro_{name}"]
         assert all(s == "completed" for statuses in section["status"].values() for s in statuses), section["status"]
@@ -199,8 +203,8 @@ def test_per_gate_ppo_against_homogeneous_pi(run_dir: Path, write_result: Any) -
     against PI, and on SUMO seeds 1-10 :data:`PPO_ON_SUMO`, each paired against PI and pi-balanced.
 
     Asserted: every SUMO episode completed and each policy is paired with PI on all ten seeds on
-    both plants. Written as verdicts (issue 16's targets) for each per-gate design on SUMO: on
-    macro, its whole paired interval below zero; on SUMO, its mean at least 5 % below PI's."""
+    both plants; pi-residual's whole paired interval below zero on macro and its mean at least 5 %
+    below PI's on SUMO (issue 16's targets). Written as verdicts for each per-gate design on SUMO."""
     store = ResultStore(run_dir / "store")
     policies, walls = _train_policies(run_dir)
     macro = _ppo_records("macro", policies, store)
@@ -247,3 +251,5 @@ def test_per_gate_ppo_against_homogeneous_pi(run_dir: Path, write_result: Any) -
     assert all(s == "completed" for statuses in micro_section["status"].values() for s in statuses)
     for section in (macro_section, micro_section):
         assert all(len(d["seeds"]) == len(SEEDS) for d in section["paired_vs_pi"].values()), section["paired_vs_pi"]
+    assert verdicts["macro: ppo-pi-residual's whole paired 95 % interval below zero"], verdicts
+    assert verdicts["micro: ppo-pi-residual at least 5 % below PI (mean)"], micro_section["paired_vs_pi"]

@@ -10,8 +10,12 @@ default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
 - ``skewed-sls``: the same on issue 15's state-matched model (``cal-sumo-like-states.json``);
 - ``uniform-ensemble``: on the default (uniform) scenario, across the ensemble of issue 15's
   recalibration (``docs/results/calibration-ensemble/cal.json``, ``--randomise calibration``),
-  issue 15's zero-shot setting. All three calibrations have the same critical accumulation
-  (1,100.8 veh), so each policy's PI is the shipped PI.
+  issue 15's zero-shot setting;
+- ``uniform-ensemble-1.0``: the same at the study's own demand (``--demand-scale 1.0``), where PI
+  itself congests.
+
+All these calibrations have the same critical accumulation (1,100.8 veh), so each policy's PI is
+the shipped PI.
 
 Each is paired by seed against PI (and on the skewed scenario against pi-balanced) on macro and on
 SUMO seeds 1-10. Run from the repository root; pass a store that holds the per-gate benchmark's
@@ -45,11 +49,19 @@ STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json
 #: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
 ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
 SEEDS = tuple(range(1, 11))
+STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
+#: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
+EVALUATIONS: dict[str, tuple[Scenario, tuple[str, ...], tuple[str, ...]]] = {
+    "skewed": (SKEWED, ("pi", "pi-balanced"), ("skewed", "skewed-sls")),
+    "uniform": (DEFAULT_SCENARIO, ("pi",), ("uniform-ensemble",)),
+    "uniform-1.0": (STUDY_DEMAND, ("pi",), ("uniform-ensemble-1.0",)),
+}
 #: name: (scenario, calibration, randomise)
 POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
     "skewed": (SKEWED, None, "none"),
     "skewed-sls": (SKEWED, STATE_MATCHED, "none"),
     "uniform-ensemble": (DEFAULT_SCENARIO, ENSEMBLE, "calibration"),
+    "uniform-ensemble-1.0": (STUDY_DEMAND, ENSEMBLE, "calibration"),
 }
 
 
@@ -92,9 +104,9 @@ def _section(records: list[EpisodeRecord], labels: list[str]) -> dict[str, Any]:
 
 
 def _evaluate(scenario_name: str, policies: dict[str, str], store: ResultStore, out: dict, markdown: list) -> None:
-    scenario = SKEWED if scenario_name == "skewed" else DEFAULT_SCENARIO
-    runs = {"pi": ("pi", {}), **({"pi-balanced": ("pi-balanced", {})} if scenario_name == "skewed" else {})}
-    runs |= {f"ppo-pi-residual-{n}": ("ppo", {"policy": p}) for n, p in policies.items()}
+    scenario, baselines, names = EVALUATIONS[scenario_name]
+    runs: dict[str, tuple[str, dict[str, Any]]] = {b: (b, {}) for b in baselines}
+    runs |= {f"ppo-pi-residual-{n}": ("ppo", {"policy": policies[n]}) for n in names}
     labels = list(runs)
     for plant in ("macro", "micro"):
         records = _records(plant, scenario, runs, store)
@@ -121,9 +133,8 @@ def main() -> None:
         "versions": versions(),
     }
     store, markdown = ResultStore(args.store), []
-    paths = out["policies"]
-    _evaluate("skewed", {n: paths[n] for n in ("skewed", "skewed-sls")}, store, out, markdown)
-    _evaluate("uniform", {"uniform-ensemble": paths["uniform-ensemble"]}, store, out, markdown)
+    for name in EVALUATIONS:
+        _evaluate(name, out["policies"], store, out, markdown)
     atomic_write_json(args.out.with_suffix(".json"), out)
     atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
 
