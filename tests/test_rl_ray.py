@@ -105,9 +105,12 @@ def test_training_on_ray_gives_the_policy_of_training_in_worker_processes(tmp_pa
     ray_params, local_params = (_parameters(results[v].policy_path) for v in ("ray", "subprocess"))
     assert all(torch.equal(a, b) for a, b in zip(ray_params, local_params, strict=True))
     assert results["ray"].worker_events == [] and not (tmp_path / "ray" / WORKER_EVENTS_FILE).exists()
-    for result in results.values():  # where the wall time went: SUMO inside the rollouts, the updates
+    for result in results.values():  # where the wall time went: SUMO (2 envs side by side), the updates
         t = result.timing
-        assert 0 < t["plant_s"] / 2 <= t["collect_s"] <= result.wall_s and 0 < t["update_s"] < result.wall_s
+        # The first reset of each env runs in SB3's setup, before the first rollout: its SUMO time
+        # is in plant_s but not in collect_s (under load it can exceed the rollouts' own time).
+        assert 0 < t["plant_s"] / 2 <= result.wall_s and 0 < t["collect_s"] <= result.wall_s
+        assert 0 < t["update_s"] < result.wall_s
 
 
 def _ray_worker_pids() -> list[int]:
