@@ -12,7 +12,8 @@ default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
   recalibration (``docs/results/calibration-ensemble/cal.json``, ``--randomise calibration``),
   issue 15's zero-shot setting;
 - ``uniform-ensemble-1.0``: the same at the study's own demand (``--demand-scale 1.0``), where PI
-  itself congests.
+  itself congests;
+- ``uniform-sls``: on the default (uniform) scenario, on the state-matched model alone.
 
 All these calibrations have the same critical accumulation (1,100.8 veh), so each policy's PI is
 the shipped PI.
@@ -53,7 +54,7 @@ STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
 #: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
 EVALUATIONS: dict[str, tuple[Scenario, tuple[str, ...], tuple[str, ...]]] = {
     "skewed": (SKEWED, ("pi", "pi-balanced"), ("skewed", "skewed-sls")),
-    "uniform": (DEFAULT_SCENARIO, ("pi",), ("uniform-ensemble",)),
+    "uniform": (DEFAULT_SCENARIO, ("pi",), ("uniform-ensemble", "uniform-sls")),
     "uniform-1.0": (STUDY_DEMAND, ("pi",), ("uniform-ensemble-1.0",)),
 }
 #: name: (scenario, calibration, randomise)
@@ -62,6 +63,7 @@ POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
     "skewed-sls": (SKEWED, STATE_MATCHED, "none"),
     "uniform-ensemble": (DEFAULT_SCENARIO, ENSEMBLE, "calibration"),
     "uniform-ensemble-1.0": (STUDY_DEMAND, ENSEMBLE, "calibration"),
+    "uniform-sls": (DEFAULT_SCENARIO, STATE_MATCHED, "none"),
 }
 
 
