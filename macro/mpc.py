@@ -429,7 +429,8 @@ class MPCController:
         self.fallback_pi = 0
         self.last_plan: MPCPlan | None = None
         self.accumulation_error_veh = 0.0  # the disturbance estimate d [veh per cycle]
-        self._last_cycle: tuple[np.ndarray, Any, np.ndarray, np.ndarray] | None = None
+        # the last cycle's start: the state and the expected arrivals (its rate: _previous_rate_veh_h)
+        self._last_cycle: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.accumulation_errors_veh: list[float] = []
 
     # -- the optimal control problem, built once ----------------------------------------
@@ -567,12 +568,13 @@ class MPCController:
             return
         state = self._initial_state(observation)
         if self._last_cycle is not None and np.all(np.isfinite(state)):
-            predicted = self._predict_cycle(*self._last_cycle)
+            last_state, endo, exo = self._last_cycle
+            predicted = self._predict_cycle(last_state, self._previous_rate_veh_h, endo, exo)
             error = float(state[0] - predicted[0])
             self.accumulation_error_veh = (1.0 - alpha) * self.accumulation_error_veh + alpha * error
         self.accumulation_errors_veh.append(self.accumulation_error_veh)
         endo, exo = self._forecast(float(observation.time_s), 1)
-        self._last_cycle = (state, None, endo[0], exo[0])  # the rate is set by act()
+        self._last_cycle = (state, endo[0], exo[0])
 
     def plan(self, observation: Observation) -> MPCPlan:
         """Solve the optimal control problem from this observation (does not advance the episode)."""
@@ -669,9 +671,6 @@ class MPCController:
                 rate = self._previous_rate_veh_h
         rate = np.clip(rate, s.min_rate_veh_h, s.max_rate_veh_h)
         self._previous_rate_veh_h = float(rate) if np.ndim(rate) == 0 else rate
-        if self._last_cycle is not None:
-            state, _, endo, exo = self._last_cycle
-            self._last_cycle = (state, self._previous_rate_veh_h, endo, exo)
         return self._gate_rates(self._previous_rate_veh_h, observation)
 
     def info(self) -> dict[str, Any]:
