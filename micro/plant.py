@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import re
 import shutil
+import socket
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -39,6 +42,7 @@ __all__ = [
     "EpisodeFiles",
     "MicroOptions",
     "MicroPlant",
+    "remove_orphaned_episode_directories",
     "write_episode_files",
 ]
 
@@ -52,6 +56,9 @@ MODEL_VERSION = 1
 RECOVERING_DEMAND_SCALE = 0.8
 
 _MODES = ("micro", "meso")
+#: An episode's private directory: ``perimeter-dual-<mode>-<host>-<pid>-<random>`` in the system's
+#: temporary directory (kept files: ``perimeter-dual-<mode>-kept-<random>``, never swept).
+_EPISODE_DIR = "perimeter-dual-{mode}-{host}-"
 _TELEPORT_KINDS = ("jam", "yield", "wrongLane")
 _ACTIVE: list[str] = []
 #: SUMO's default passenger car, except lcKeepRight = 0: in town there is no keep-right rule,
@@ -335,7 +342,7 @@ class MicroPlant:
         s = self.scenario
         self._seed = seed
         self._trips = sample_trips(s, seed)
-        self._dir = Path(tempfile.mkdtemp(prefix=f"perimeter-dual-{self.mode}-"))
+        self._dir = _episode_directory(self.mode, keep=self.options.keep_files)
         self._files = write_episode_files(s, seed, mode=self.mode, options=self.options, directory=self._dir)
         self._network = build_network(s, timing=self.options.signal_timing, cache_dir=self.options.cache_dir)
         lay = self._network.layout
@@ -732,3 +739,47 @@ class MicroPlant:
     @property
     def episode_files(self) -> EpisodeFiles | None:
         return self._files
+
+
+def _host() -> str:
+    return re.sub(r"[^A-Za-z0-9.]", "_", socket.gethostname()) or "host"
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_orphaned_episode_directories(root: str | Path | None = None) -> list[Path]:
+    """Remove the episode directories in ``root`` (default: the system's temporary directory)
+    that a process on this host left behind when it died without closing its plant (a worker
+    killed at its timeout, a killed Ray actor, a SUMO crash); returns them.
+
+    A directory is removed only if its name carries this host and the pid of a process that no
+    longer runs; kept files (``MicroOptions.keep_files``) and other hosts' directories stay.
+    """
+    root = Path(tempfile.gettempdir() if root is None else root)
+    removed = []
+    for mode in _MODES:
+        prefix = _EPISODE_DIR.format(mode=mode, host=_host())
+        pattern = re.compile(re.escape(prefix) + r"(\d+)-[A-Za-z0-9_]+$")
+        for path in root.glob(prefix + "*"):
+            match = pattern.match(path.name)
+            if match and path.is_dir() and not _process_alive(int(match.group(1))):
+                shutil.rmtree(path, ignore_errors=True)
+                removed.append(path)
+    return removed
+
+
+def _episode_directory(mode: str, *, keep: bool) -> Path:
+    """A new private directory for one episode's files; first removes those of dead processes."""
+    remove_orphaned_episode_directories()
+    if keep:
+        return Path(tempfile.mkdtemp(prefix=f"perimeter-dual-{mode}-kept-"))
+    prefix = _EPISODE_DIR.format(mode=mode, host=_host())
+    return Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-"))

@@ -5,12 +5,17 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from micro import RECOVERING_DEMAND_SCALE, MicroOptions, MicroPlant, build_network, layout
 from micro.meters import meter_phases, release_counts
+from micro.plant import _EPISODE_DIR, _host, remove_orphaned_episode_directories
 from perimeter_dual.core import DEFAULT_SCENARIO, Observation, Plant, Scenario
 
 pytestmark = pytest.mark.micro
@@ -169,6 +174,48 @@ def test_one_simulation_per_process() -> None:
             b.reset(1)
     finally:
         a.close()
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_only_dead_processes_episode_directories_are_swept(tmp_path: Path) -> None:
+    dead, alive = _dead_pid(), os.getpid()
+    mine = _EPISODE_DIR.format(mode="micro", host=_host())
+    names = {
+        "dead": f"{mine}{dead}-abc_123",
+        "alive": f"{mine}{alive}-abc_123",
+        "kept": "perimeter-dual-micro-kept-abc_123",
+        "other host": f"perimeter-dual-micro-elsewhere-{dead}-abc_123",
+        "dead meso": _EPISODE_DIR.format(mode="meso", host=_host()) + f"{dead}-x",
+    }
+    for name in names.values():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "tripinfo.xml").write_text("<tripinfos/>")
+    removed = remove_orphaned_episode_directories(tmp_path)
+    assert sorted(p.name for p in removed) == sorted([names["dead"], names["dead meso"]])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([names["alive"], names["kept"], names["other host"]])
+
+
+def test_a_worker_killed_mid_episode_leaves_no_files_behind(tmp_path: Path) -> None:
+    # A process that dies without closing its plant (as a worker killed at its timeout does).
+    script = (
+        "import os, sys\n"
+        "from micro import MicroPlant\n"
+        "from perimeter_dual.core import Scenario\n"
+        f"plant = MicroPlant(Scenario.from_dict({SMALL.to_dict()!r}))\n"
+        "plant.reset(1); plant.step(None)\n"
+        "print(plant._dir, flush=True); os._exit(0)\n"
+    )
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+    left = Path(out.stdout.strip())
+    assert left.parent == tmp_path and (left / "episode.sumocfg").exists()
+    assert remove_orphaned_episode_directories(tmp_path) == [left]
+    assert not left.exists()
 
 
 def test_meso_mode_runs_the_same_network_and_meters() -> None:
