@@ -28,7 +28,13 @@ both models)::
     python docs/research/calibration_structures.py transfer --store BENCH_DIR/transfer_zero_shot/store \
         --point-policy BENCH_DIR/transfer_zero_shot/ppo_point-dfa1687dee/policy.zip --out OUT
 
-It writes ``OUT/state_matched_transfer.{json,md}`` (``..._<demand>`` with ``--demand-scale``: the
+``branches`` (the same cache, no SUMO run) bins SUMO's own completion rate by accumulation, per
+kind of run, before and after the run's peak accumulation (its loading and unloading branches), and
+writes ``docs/research/calibration_branches.{json,md}``: what one G(N) would have to fit::
+
+    python docs/research/calibration_structures.py branches --cache CACHE_DIR
+
+``transfer`` writes ``OUT/state_matched_transfer.{json,md}`` (``..._<demand>`` with ``--demand-scale``: the
 same policies on SUMO at another demand, as the benchmark's ``--profile full``) and the candidate's
 calibration file; the
 training and the SUMO episodes resume from ``OUT`` and the store. Everything is written atomically.
@@ -235,6 +241,57 @@ def score(args: argparse.Namespace) -> None:
     print(table)
 
 
+BRANCH_BIN_VEH = 250.0
+#: A bin's mean is reported from this many cycles up.
+BRANCH_MIN_CYCLES = 3
+
+
+def _branch_means(runs: list) -> dict[str, dict[str, dict[int, float]]]:
+    """{run kind: {"loading" | "unloading": {bin's upper edge [veh]: mean completion [veh/h]}}}."""
+    cycles: dict[str, dict[str, dict[int, list[float]]]] = {}
+    for job, record in runs:
+        series = record["series"]
+        rate = "" if job["rate_veh_h"] is None else f" {job['rate_veh_h']:g} veh/h"
+        kind = f"{job['controller']}{rate}, demand {job['scenario']['demand_scale']:g}"
+        n = np.asarray(series["accumulation_veh"], dtype=float)
+        g = np.asarray(series["completion_rate_veh_s"], dtype=float) * 3600.0
+        after_peak = np.arange(n.size) > int(np.argmax(n))
+        for branch, mask in (("loading", ~after_peak), ("unloading", after_peak)):
+            bins = cycles.setdefault(kind, {}).setdefault(branch, {})
+            for n_i, g_i in zip(n[mask], g[mask], strict=True):
+                bins.setdefault(int((n_i // BRANCH_BIN_VEH + 1) * BRANCH_BIN_VEH), []).append(float(g_i))
+    return {
+        kind: {b: {edge: float(np.mean(v)) for edge, v in sorted(d.items()) if len(v) >= BRANCH_MIN_CYCLES}
+               for b, d in branches.items()}
+        for kind, branches in sorted(cycles.items())
+    }  # fmt: skip
+
+
+def branches(args: argparse.Namespace) -> None:
+    """SUMO's completion rate by accumulation, per run kind and branch: the table and its JSON."""
+    data = read_calibration(CALIBRATION)
+    means = _branch_means(main_runs(Scenario.from_dict(data["scenario"]), data, args.cache))
+    edges = sorted({e for k in means.values() for b in k.values() for e in b})
+    lines = [
+        "| run kind (seeds 1-8) | branch | " + " | ".join(f"<{e:,}" for e in edges) + " |",
+        "|---|---|" + "---|" * len(edges),
+    ]
+    for kind, by_branch in means.items():
+        for branch, m in by_branch.items():
+            lines.append(f"| {kind} | {branch} | " + " | ".join(f"{m[e]:,.0f}" if e in m else "" for e in edges) + " |")
+    mfd = RegionModel.from_dict(data["region_model"]).mfd
+    model = [float(mfd.trip_completion_veh_h(e - BRANCH_BIN_VEH / 2)) for e in edges]
+    lines.append("| the file's G(N), at the bin's centre | | " + " | ".join(f"{g:,.0f}" for g in model) + " |")
+    caption = (
+        f"SUMO's completion rate [veh/h] by accumulation [veh] ({BRANCH_BIN_VEH:g} veh bins, means of "
+        f"{BRANCH_MIN_CYCLES}+ cycles), before (loading) and after (unloading) each run's peak accumulation"
+    )
+    table = "\n".join([f"**{caption}**", "", *lines]) + "\n"
+    atomic_write_json(HERE / "calibration_branches.json", {"versions": versions(), "caption": caption, "means": means})
+    (HERE / "calibration_branches.md").write_text(table)
+    print(table)
+
+
 def transfer(args: argparse.Namespace) -> None:
     """Train PPO on the candidate, run it zero-shot on SUMO seeds 1-10, pair it against PI and
     against the point-model policy (see the module docstring)."""
@@ -288,6 +345,8 @@ def main() -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("score", help="replay every candidate against the loading runs")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
+    p = sub.add_parser("branches", help="SUMO's completion rate by accumulation, loading and unloading branches")
+    p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
     p = sub.add_parser("transfer", help="PPO trained on the state-matched candidate, zero-shot on SUMO")
     p.add_argument("--store", type=Path, required=True, help="the zero-shot benchmark's result store")
     p.add_argument("--point-policy", type=Path, required=True, help="the benchmark's ppo_point policy.zip")
@@ -300,7 +359,7 @@ def main() -> None:
     )
     p.add_argument("--demand-scale", type=float, default=None, help="run SUMO at this demand (default: the file's)")
     args = parser.parse_args()
-    {"score": score, "transfer": transfer}[args.command](args)
+    {"score": score, "branches": branches, "transfer": transfer}[args.command](args)
 
 
 if __name__ == "__main__":
