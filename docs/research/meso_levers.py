@@ -1,9 +1,11 @@
-"""Meso's levers the calibration grid does not search: segment length and the signal flow penalty (issue 17).
+"""Meso's levers outside the calibration grid: segment length, signal flow penalty, meso's demand (issue 17).
 
 Each point is the meso calibration's (free-flow factor, jam factor, jam threshold) with SUMO's
-segment length ``edge_length_m`` and ``tls_flow_penalty`` (:class:`micro.meso.MesoParameters`),
-run with no control and PI (set-point 1,100.8 veh) on the fitting seeds 1-5 of
-``perimeter-dual calibrate-meso``; errors are against micro's mean TTS on the same seeds. Pass the
+segment length ``edge_length_m`` and ``tls_flow_penalty`` (:class:`micro.meso.MesoParameters`)
+and a factor on meso's demand (the scenario's ``demand_scale`` times it: the demand scale at which
+meso congests like micro), run with no control and PI (set-point 1,100.8 veh) on the fitting
+seeds 1-5 of ``perimeter-dual calibrate-meso``; errors are against micro's mean TTS on the same
+seeds, at micro's demand. Pass the
 calibration's cache (``--cache`` of ``calibrate-meso``) so that micro's runs are read, not rerun::
 
     python docs/research/meso_levers.py --cache CACHE --out docs/research/meso_levers
@@ -24,34 +26,49 @@ import numpy as np
 from calibration.loading import run_loading
 from calibration.meso import _episode_jobs, _errors, _tts_by_controller, meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import BUILDERS
 
 SETPOINT_VEH = 1100.8
 SEEDS = (1, 2, 3, 4, 5)
-#: (free, jam, jam threshold, segment length [m], signal flow penalty); the shipped point first.
-POINTS: tuple[tuple[float, float, float, float, float], ...] = (
-    (1.15, 2.4, 0.4, 98.0, 0.0),
-    (1.15, 2.4, 0.4, 50.0, 0.0),
-    (1.15, 3.0, 0.4, 50.0, 0.0),
-    (1.15, 3.5, 0.4, 50.0, 0.0),
-    (1.15, 2.4, 0.4, 75.0, 0.0),
-    (1.15, 2.8, 0.4, 75.0, 0.0),
-    (1.15, 2.4, 0.4, 170.0, 0.0),
-    (1.15, 2.8, 0.4, 170.0, 0.0),
-    (1.0, 2.8, 0.4, 170.0, 0.0),
-    (1.0, 3.0, 0.4, 170.0, 0.0),
-    (1.0, 3.2, 0.4, 170.0, 0.0),
-    (0.9, 3.0, 0.4, 170.0, 0.0),
-    (0.9, 3.4, 0.4, 170.0, 0.0),
-    (1.15, 2.4, 0.4, 98.0, 0.5),
-    (1.15, 2.4, 0.4, 98.0, 1.0),
+#: (free, jam, jam threshold, segment length [m], signal flow penalty, demand factor); the shipped point first.
+POINTS: tuple[tuple[float, float, float, float, float, float], ...] = (
+    (1.15, 2.4, 0.4, 98.0, 0.0, 1.0),
+    (1.15, 2.4, 0.4, 50.0, 0.0, 1.0),
+    (1.15, 3.0, 0.4, 50.0, 0.0, 1.0),
+    (1.15, 3.5, 0.4, 50.0, 0.0, 1.0),
+    (1.15, 2.4, 0.4, 75.0, 0.0, 1.0),
+    (1.15, 2.8, 0.4, 75.0, 0.0, 1.0),
+    (1.15, 2.4, 0.4, 170.0, 0.0, 1.0),
+    (1.15, 2.8, 0.4, 170.0, 0.0, 1.0),
+    (1.0, 2.8, 0.4, 170.0, 0.0, 1.0),
+    (1.0, 3.0, 0.4, 170.0, 0.0, 1.0),
+    (1.0, 3.2, 0.4, 170.0, 0.0, 1.0),
+    (0.9, 3.0, 0.4, 170.0, 0.0, 1.0),
+    (0.9, 3.4, 0.4, 170.0, 0.0, 1.0),
+    (1.15, 2.4, 0.4, 98.0, 0.5, 1.0),
+    (1.15, 2.4, 0.4, 98.0, 1.0, 1.0),
+    (1.15, 2.4, 0.4, 98.0, 0.0, 0.9),
+    (1.15, 2.4, 0.4, 98.0, 0.0, 1.1),
+    (1.15, 2.8, 0.4, 98.0, 0.0, 0.9),
+    (1.0, 2.8, 0.4, 170.0, 0.0, 0.9),
+    (1.0, 3.0, 0.4, 170.0, 0.0, 0.9),
+    (1.0, 3.2, 0.4, 170.0, 0.0, 0.9),
+    (1.0, 2.6, 0.4, 170.0, 0.0, 1.1),
+    (1.15, 2.0, 0.4, 98.0, 0.0, 1.1),
+    (1.0, 2.0, 0.4, 98.0, 0.0, 1.1),
+    (0.9, 2.0, 0.4, 98.0, 0.0, 1.1),
+    (1.0, 2.2, 0.4, 98.0, 0.0, 1.05),
+    (1.0, 2.4, 0.4, 98.0, 0.0, 1.05),
+    (1.0, 2.0, 0.4, 170.0, 0.0, 1.1),
+    (1.0, 2.2, 0.4, 170.0, 0.0, 1.05),
 )
 
 
-def _run(jobs: list[dict[str, Any]], cache: Path) -> dict[str, dict[int, float]]:
-    return _tts_by_controller(run_loading(DEFAULT_SCENARIO, None, builders=BUILDERS, cache_dir=cache, jobs=jobs))
+def _run(jobs: list[dict[str, Any]], cache: Path, scenario: Scenario = DEFAULT_SCENARIO) -> dict[str, dict[int, float]]:
+    return _tts_by_controller(run_loading(scenario, None, builders=BUILDERS, cache_dir=cache, jobs=jobs))
 
 
 def main() -> None:
@@ -62,9 +79,10 @@ def main() -> None:
     micro = _run(_episode_jobs(DEFAULT_SCENARIO, "micro", SEEDS, SETPOINT_VEH, None), args.cache)
     out: dict[str, Any] = {"seeds": list(SEEDS), "versions": versions(), "micro_mean_tts_h": {}, "points": []}
     out["micro_mean_tts_h"] = {c: float(np.mean(list(v.values()))) for c, v in micro.items()}
-    for free, jam, threshold, edge, penalty in POINTS:
+    for free, jam, threshold, edge, penalty, demand in POINTS:
         params = replace(meso_parameters(free, jam, threshold), edge_length_m=edge, tls_flow_penalty=penalty)
-        tts = _run(_episode_jobs(DEFAULT_SCENARIO, "meso", SEEDS, SETPOINT_VEH, params), args.cache)
+        scenario = replace(DEFAULT_SCENARIO, demand_scale=DEFAULT_SCENARIO.demand_scale * demand)
+        tts = _run(_episode_jobs(scenario, "meso", SEEDS, SETPOINT_VEH, params), args.cache, scenario)
         out["points"].append(
             {
                 "free": free,
@@ -72,6 +90,7 @@ def main() -> None:
                 "jam_threshold": threshold,
                 "edge_length_m": edge,
                 "tls_flow_penalty": penalty,
+                "demand_factor": demand,
                 "errors": _errors(tts, micro),
                 "tts_h": {c: [v[s] for s in SEEDS] for c, v in tts.items()},
             }
