@@ -51,8 +51,10 @@ PLACEHOLDER = "placeholder"
 CALIBRATION_FORMAT = "perimeter-dual-calibration"
 #: 2: the file holds the calibration's ``ensemble`` (region models refitted on bootstrap
 #: resamples of the fitting seeds). A version-1 file is read as one without an ensemble.
-CALIBRATION_FORMAT_VERSION = 2
-_READABLE_VERSIONS = (1, 2)
+#: 3: a region model may hold a ``hysteresis`` (its unloading branch, :class:`macro.ntm.Hysteresis`);
+#: a version-1 or -2 file holds none and is read as it was written.
+CALIBRATION_FORMAT_VERSION = 3
+_READABLE_VERSIONS = (1, 2, 3)
 
 
 def write_calibration(

@@ -289,13 +289,15 @@ def cycle_transition(
     substep_s: float,
     aggregate_model: RegionModel,
     ops: ArrayOps = NUMPY_OPS,
+    peak_accumulation_veh: Any = None,
 ) -> tuple[tuple[Any, Any, Any], Any]:
     """One control cycle of the aggregate NTM: ``ntm_substep`` once per sub-step.
 
     ``state`` = (N, Q, B) [veh]; ``total_rate_veh_h`` = M r [veh/h]; the arrivals are indexable
     by sub-step (length S). Returns the next state and the vehicle-hours of the cycle [veh h].
     Works with numpy (``NUMPY_OPS``; pass Q as an array of one meter, shape (1,)) and CasADi
-    symbols (``casadi_ops``).
+    symbols (``casadi_ops``). ``peak_accumulation_veh``: the peak of N observed so far, held over
+    the prediction (a model with a hysteresis puts N below it on the unloading branch).
     """
     n, q, b = state
     vehicle_hours: Any = 0.0
@@ -310,6 +312,7 @@ def cycle_transition(
             substep_s,
             aggregate_model,
             ops,
+            peak_accumulation_veh=peak_accumulation_veh,
         )
         n, q, b = out.accumulation_veh, out.feeder_queue_veh, out.inner_backlog_veh
         vehicle_hours = vehicle_hours + out.vehicle_hours_inside + out.vehicle_hours_outside
@@ -327,6 +330,7 @@ def horizon_cost(
     options: MPCOptions,
     previous_rate_veh_h: float,
     ops: ArrayOps = NUMPY_OPS,
+    peak_accumulation_veh: float | None = None,
 ) -> float:
     """The MPC objective of a rate sequence (one per-meter rate [veh/h] per cycle), in numpy.
 
@@ -347,6 +351,7 @@ def horizon_cost(
             options.substep_s,
             agg,
             ops,
+            peak_accumulation_veh,
         )
         total += float(vh)
     span = scenario.max_rate_veh_h - scenario.min_rate_veh_h
@@ -417,6 +422,7 @@ class MPCController:
         self._pi = PIController(pi_gains_from_mfd(self.model.critical_accumulation_veh, scenario.control_cycle_s))
         self._pi.reset(scenario)
         self._previous_rate_veh_h = scenario.max_rate_veh_h
+        self.peak_veh = 0.0  # the peak of the observed accumulation (a hysteresis' memory)
         self._plan: np.ndarray | None = None  # the last successful plan [veh/h per meter]
         self._plan_age = 0  # cycles since that plan was computed
         self._warm_x: np.ndarray | None = None
@@ -458,6 +464,8 @@ class MPCController:
         p_u_prev = opti.parameter(n_rates)
         # offset-free: the estimated model error on N per cycle (only when the option is on)
         p_dn = opti.parameter() if o.accumulation_correction > 0 else None
+        # a model with a hysteresis: the peak of N observed so far (held over the horizon)
+        p_peak = opti.parameter() if self.model.hysteresis is not None else None
 
         # ---- dynamics (multiple shooting, nodes every `per_node` sub-steps) and objective ----
         tts: Any = 0
@@ -470,6 +478,7 @@ class MPCController:
                     rate_veh_h=rate[:, k],
                     endo_veh=p_endo[rows, k],
                     exo_veh=p_exo[rows, k],
+                    peak_veh=0.0 if p_peak is None else p_peak,
                 )
                 x_next = step["x_next"]
                 if p_dn is not None and j == nodes_per_cycle - 1:  # the cycle's end: add d to N
@@ -500,7 +509,7 @@ class MPCController:
         self._opti = opti
         self._x_scaled, self._u = x_scaled, u
         self._p_x0, self._p_endo, self._p_exo, self._p_u_prev = p_x0, p_endo, p_exo, p_u_prev
-        self._p_dn = p_dn
+        self._p_dn, self._p_peak = p_dn, p_peak
         self._objective = objective
         self._cycle = cycle
 
@@ -516,14 +525,16 @@ class MPCController:
         rate_sym = ca.SX.sym("rate_veh_h")  # per meter
         endo_sym = ca.SX.sym("endo_veh", per_node)
         exo_sym = ca.SX.sym("exo_veh", per_node)
+        peak_sym = ca.SX.sym("peak_veh")  # read only by a model with a hysteresis
+        peak = peak_sym if agg.hysteresis is not None else None
         x_next, vehicle_hours = cycle_transition(
-            (x_sym[0], x_sym[1], x_sym[2]), m * rate_sym, endo_sym, exo_sym, self.options.substep_s, agg, ops
+            (x_sym[0], x_sym[1], x_sym[2]), m * rate_sym, endo_sym, exo_sym, self.options.substep_s, agg, ops, peak
         )
         cycle = ca.Function(
             "ntm_cycle",
-            [x_sym, rate_sym, endo_sym, exo_sym],
+            [x_sym, rate_sym, endo_sym, exo_sym, peak_sym],
             [ca.vertcat(*x_next), vehicle_hours],
-            ["x", "rate_veh_h", "endo_veh", "exo_veh"],
+            ["x", "rate_veh_h", "endo_veh", "exo_veh", "peak_veh"],
             ["x_next", "vehicle_hours"],
         )
         return cycle, 3, 1
@@ -557,7 +568,9 @@ class MPCController:
         x, per_node = np.asarray(state, dtype=float), self.substeps_per_node
         for j in range(self.substeps_per_cycle // per_node):
             rows = slice(j * per_node, (j + 1) * per_node)
-            out = self._cycle(x=x, rate_veh_h=np.atleast_1d(rate), endo_veh=endo[rows], exo_veh=exo[rows])
+            out = self._cycle(
+                x=x, rate_veh_h=np.atleast_1d(rate), endo_veh=endo[rows], exo_veh=exo[rows], peak_veh=self.peak_veh
+            )
             x = np.asarray(out["x_next"], dtype=float).ravel()
         return x
 
@@ -604,6 +617,8 @@ class MPCController:
         opti.set_value(self._p_u_prev, (self._previous_rate_veh_h - low) / (high - low))
         if self._p_dn is not None:
             opti.set_value(self._p_dn, self.accumulation_error_veh)
+        if self._p_peak is not None:
+            opti.set_value(self._p_peak, self.peak_veh)
         x0 = state[:, None] / _STATE_SCALE_VEH
         shift = self.substeps_per_cycle // self.substeps_per_node  # shooting nodes per cycle
         n_nodes = o.horizon_cycles * shift + 1
@@ -649,6 +664,9 @@ class MPCController:
             raise RuntimeError("reset() the controller before act()")
         s = self.scenario
         pi_rates = self._pi.act(observation)  # the shadow PI keeps its state current every cycle
+        n = float(estimate_state(observation).accumulation_veh)
+        if math.isfinite(n):
+            self.peak_veh = max(self.peak_veh, n)
         self._update_accumulation_error(observation)
         result = self.plan(observation)
         self.last_plan = result

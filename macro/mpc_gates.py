@@ -79,13 +79,24 @@ class GateClassMPC(MPCController):
         rate_sym = ca.SX.sym("rate_veh_h", n_classes)  # per gate of each class
         endo_sym = ca.SX.sym("endo_veh", per_node)
         exo_sym = ca.SX.sym("exo_veh", per_node)  # all feeders together
+        peak_sym = ca.SX.sym("peak_veh")  # read only by a model with a hysteresis
+        peak = peak_sym if self.model.hysteresis is not None else None
         dt_s = self.options.substep_s
         storage = sizes * scenario.feeder_storage_veh
         n, b, q = x_sym[0], x_sym[1], x_sym[2:]
         vehicle_hours: Any = 0.0
         for k in range(per_node):
             out = ntm_substep(
-                n, q, b, endo_sym[k], exo_sym[k] * class_shares, sizes * rate_sym, dt_s, self.model, lumped
+                n,
+                q,
+                b,
+                endo_sym[k],
+                exo_sym[k] * class_shares,
+                sizes * rate_sym,
+                dt_s,
+                self.model,
+                lumped,
+                peak_accumulation_veh=peak,
             )
             n, q, b = out.accumulation_veh, out.feeder_queue_veh, out.inner_backlog_veh
             excess = q - storage  # smoothed max(excess, 0), its corner a tenth of the storage wide
@@ -94,9 +105,9 @@ class GateClassMPC(MPCController):
             vehicle_hours = vehicle_hours + self.spillback_weight * spilled
         cycle = ca.Function(
             "ntm_gate_classes",
-            [x_sym, rate_sym, endo_sym, exo_sym],
+            [x_sym, rate_sym, endo_sym, exo_sym, peak_sym],
             [ca.vertcat(n, b, q), vehicle_hours],
-            ["x", "rate_veh_h", "endo_veh", "exo_veh"],
+            ["x", "rate_veh_h", "endo_veh", "exo_veh", "peak_veh"],
             ["x_next", "vehicle_hours"],
         )
         return cycle, 2 + n_classes, n_classes

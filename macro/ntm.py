@@ -17,7 +17,12 @@ trips B [veh] that could not yet enter the network at their inner origin. In one
   u_m = min(Q_m + arrivals_m, r_m dt, f(N) E_feeder dt), what is queued, the meter's rate r_m
   (the caller passes the feeder's entry capacity for an unmetered feeder) and the feeder's
   share of what the region accepts;
-- trips complete at G(N) dt, never more than are inside.
+- trips complete at G(N) dt, never more than are inside. With a :class:`Hysteresis`, G after
+  the accumulation has peaked at P (the running maximum of N, a fourth state the caller carries
+  when it passes ``peak_accumulation_veh``) follows the region's unloading branch: G(N) times
+  1 + w (phi(P) - 1), w = clip((P - N) / width, 0, 1), phi = 1 + shallow gain after a shallow peak
+  and 1 - deep loss after a deep one (SUMO's no-control runs unload far below their loading
+  branch, its PI runs above it: ``docs/research/calibration_branches.md``).
 
 Vehicle-hours inside count N; vehicle-hours outside count what waits to enter: the feeder
 queues and the endogenous backlog B (as the micro plant counts SUMO's insertion backlog and
@@ -37,13 +42,97 @@ from macro.mfd import GEROLIMINIS_2013, MFD, CubicMFD, mfd_from_dict
 from macro.ops import NUMPY_OPS, ArrayOps
 
 __all__ = [
+    "Hysteresis",
     "NTMStep",
     "RegionModel",
     "StackedRegionModel",
     "default_region_model",
+    "hysteresis_factor",
     "ntm_substep",
     "receiving_fraction",
 ]
+
+
+def hysteresis_factor(
+    shallow_gain: Any,
+    deep_loss: Any,
+    shallow_peak_veh: Any,
+    deep_peak_veh: Any,
+    width_veh: Any,
+    accumulation_veh: Any,
+    peak_accumulation_veh: Any,
+    ops: ArrayOps = NUMPY_OPS,
+) -> Any:
+    """The unloading branch's factor on G(N) (see :class:`Hysteresis`; parameters may be
+    per-episode arrays): 1 on the loading branch (N at its peak so far)."""
+    depth = ops.minimum(
+        ops.maximum((peak_accumulation_veh - shallow_peak_veh) / (deep_peak_veh - shallow_peak_veh), 0.0), 1.0
+    )
+    branch = 1.0 + shallow_gain - depth * (shallow_gain + deep_loss)
+    below_peak = ops.minimum(ops.maximum((peak_accumulation_veh - accumulation_veh) / width_veh, 0.0), 1.0)
+    return 1.0 + below_peak * (branch - 1.0)
+
+
+@dataclass(frozen=True)
+class Hysteresis:
+    """The region's unloading branch, by the depth of its peak (separate loading and unloading branches).
+
+    Once N has fallen below its peak P so far (by ``width_veh`` for the full effect), G(N) is
+    the MFD's times phi(P): 1 + ``shallow_gain`` after a peak up to ``shallow_peak_veh``,
+    1 - ``deep_loss`` after one from ``deep_peak_veh`` up, linear between. A shallow overload
+    recovers with a homogeneous network that discharges well (gain > 0); a deep one leaves a
+    gridlocked, heterogeneous network behind that discharges badly (loss > 0).
+    """
+
+    shallow_gain: float
+    deep_loss: float
+    shallow_peak_veh: float
+    deep_peak_veh: float
+    width_veh: float = 50.0
+
+    def __post_init__(self) -> None:
+        for f in ("shallow_gain", "deep_loss", "shallow_peak_veh", "deep_peak_veh", "width_veh"):
+            value = getattr(self, f)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"Hysteresis.{f} must be a finite number; got {value!r}")
+            object.__setattr__(self, f, float(value))
+        if not (self.shallow_gain > -1.0 and self.deep_loss < 1.0):
+            raise ValueError(
+                f"Hysteresis: need shallow_gain > -1 and deep_loss < 1 (G stays positive); "
+                f"got {self.shallow_gain!r}, {self.deep_loss!r}"
+            )
+        if not (0 < self.shallow_peak_veh < self.deep_peak_veh and self.width_veh > 0):
+            raise ValueError(
+                f"Hysteresis: need 0 < shallow_peak_veh < deep_peak_veh and width_veh > 0; got "
+                f"{self.shallow_peak_veh!r}, {self.deep_peak_veh!r}, {self.width_veh!r}"
+            )
+
+    def factor(self, accumulation_veh: Any, peak_accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
+        """The factor on G at accumulation N after the peak P so far."""
+        return hysteresis_factor(
+            *(getattr(self, f) for f in _HYSTERESIS_FIELDS), accumulation_veh, peak_accumulation_veh, ops
+        )
+
+    def to_dict(self) -> dict[str, float]:
+        return {f: getattr(self, f) for f in _HYSTERESIS_FIELDS}
+
+    @classmethod
+    def from_dict(cls, data: Any) -> Hysteresis:
+        if not isinstance(data, dict):
+            raise ValueError(f"region model: 'hysteresis' must be an object of {list(_HYSTERESIS_FIELDS)}")
+        unknown = sorted(set(data) - set(_HYSTERESIS_FIELDS))
+        missing = sorted(set(_HYSTERESIS_FIELDS[:4]) - set(data))
+        if unknown or missing:
+            raise ValueError(
+                f"region model: 'hysteresis' has unknown field(s) {unknown} / lacks {missing}; "
+                f"allowed: {list(_HYSTERESIS_FIELDS)}"
+            )
+        return cls(**data)
+
+
+_HYSTERESIS_FIELDS = ("shallow_gain", "deep_loss", "shallow_peak_veh", "deep_peak_veh", "width_veh")
+#: A member without hysteresis in a stacked batch: a factor of exactly 1.
+_NO_HYSTERESIS = Hysteresis(0.0, 0.0, 1.0, 2.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -59,6 +148,7 @@ class RegionModel:
     origins' own receiving fraction starts to fall and reaches zero (SUMO inserts a trip at an
     inner origin only where its lane has room, which need not follow the feeders' entry); None:
     the inner origins share the feeders' fraction f(N) (the "shared" receiving structure).
+    ``hysteresis``: the unloading branch (:class:`Hysteresis`); None: one G(N) for both.
     ``provenance``: where the numbers come from.
     """
 
@@ -71,6 +161,7 @@ class RegionModel:
     provenance: str = ""
     inner_receiving_onset_veh: float | None = None
     inner_jam_accumulation_veh: float | None = None
+    hysteresis: Hysteresis | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -107,8 +198,14 @@ class RegionModel:
     def critical_accumulation_veh(self) -> float:
         return self.mfd.critical_accumulation_veh
 
-    def trip_completion_veh_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
-        return self.mfd.trip_completion_veh_h(accumulation_veh, ops)
+    def trip_completion_veh_h(
+        self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS, peak_accumulation_veh: Any = None
+    ) -> Any:
+        """G(N) [veh/h]; with a hysteresis and the peak P so far, on the branch it puts N on."""
+        g = self.mfd.trip_completion_veh_h(accumulation_veh, ops)
+        if self.hysteresis is None or peak_accumulation_veh is None:
+            return g
+        return g * self.hysteresis.factor(accumulation_veh, peak_accumulation_veh, ops)
 
     def production_veh_km_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
         return self.trip_length_km * self.mfd.trip_completion_veh_h(accumulation_veh, ops)
@@ -142,6 +239,7 @@ class RegionModel:
                     "inner_jam_accumulation_veh": self.inner_jam_accumulation_veh,
                 }
             ),
+            **({} if self.hysteresis is None else {"hysteresis": self.hysteresis.to_dict()}),
         }
 
     @classmethod
@@ -157,6 +255,7 @@ class RegionModel:
             "inner_entry_capacity_veh_h",
             "inner_receiving_onset_veh",
             "inner_jam_accumulation_veh",
+            "hysteresis",
         }
         unknown = sorted(set(data) - required - optional)
         if unknown:
@@ -171,6 +270,7 @@ class RegionModel:
             provenance=str(data.get("provenance", "")),
             inner_receiving_onset_veh=data.get("inner_receiving_onset_veh"),
             inner_jam_accumulation_veh=data.get("inner_jam_accumulation_veh"),
+            hysteresis=None if data.get("hysteresis") is None else Hysteresis.from_dict(data["hysteresis"]),
         )
 
     def with_mfd(self, mfd: MFD) -> RegionModel:
@@ -212,6 +312,10 @@ class StackedRegionModel:
                 for m in models
             ]
         )
+        for f in _HYSTERESIS_FIELDS:  # members without one hold the neutral factor 1
+            values = [getattr(m.hysteresis or _NO_HYSTERESIS, f) for m in self.members]
+            setattr(self, f"hysteresis_{f}", np.array(values, dtype=float))
+        self.has_hysteresis = any(m.hysteresis is not None for m in self.members)
         separate = any(m.receiving_structure != "shared" for m in self.members)
         self.receiving_structure = "inner-separate" if separate else "shared"
         self.grid_step_veh = float(grid_step_veh)
@@ -228,13 +332,19 @@ class StackedRegionModel:
             self.inner_jam_accumulation_veh, self.inner_receiving_onset_veh, accumulation_veh, ops
         )
 
-    def trip_completion_veh_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
-        """G(N) of each episode's own member [veh/h], shape (B,)."""
+    def trip_completion_veh_h(
+        self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS, peak_accumulation_veh: Any = None
+    ) -> Any:
+        """G(N) of each episode's own member [veh/h], shape (B,) (on its branch, given the peaks)."""
         last = self._table.shape[1] - 1
         x = np.clip(np.asarray(accumulation_veh, dtype=float) / self.grid_step_veh, 0.0, last - 1e-9)
         i = x.astype(int)
         low = self._table[self._rows, i]
-        return low + (x - i) * (self._table[self._rows, i + 1] - low)
+        g = low + (x - i) * (self._table[self._rows, i + 1] - low)
+        if not self.has_hysteresis or peak_accumulation_veh is None:
+            return g
+        params = (getattr(self, f"hysteresis_{f}") for f in _HYSTERESIS_FIELDS)
+        return g * hysteresis_factor(*params, accumulation_veh, peak_accumulation_veh, ops)
 
 
 #: The parameters a stacked model holds per episode.
@@ -259,6 +369,7 @@ class NTMStep:
     trip_completion_veh_h: Any  # G(N) x completion_factor at the start of the sub-step
     vehicle_hours_inside: Any
     vehicle_hours_outside: Any
+    peak_accumulation_veh: Any = None  # the running maximum of N (when the caller carries it)
 
 
 def ntm_substep(
@@ -272,6 +383,7 @@ def ntm_substep(
     model: RegionModel | StackedRegionModel,
     ops: ArrayOps = NUMPY_OPS,
     completion_factor: Any = 1.0,
+    peak_accumulation_veh: Any = None,
 ) -> NTMStep:
     """Advance the region by one sub-step of ``dt_s`` seconds.
 
@@ -280,6 +392,8 @@ def ntm_substep(
     rate of each meter (the caller passes the entry capacity for an unmetered feeder).
     ``completion_factor`` multiplies G(N) (MFD scatter; 1 = the deterministic MFD). ``model``:
     one region model, or a :class:`StackedRegionModel` of one per episode (numpy).
+    ``peak_accumulation_veh``: the peak of N so far (..., ), for a model with a hysteresis; the
+    step returns the next one. None: G stays on the loading branch.
     """
     dt_h = dt_s / 3600.0
     n = accumulation_veh
@@ -290,7 +404,8 @@ def ntm_substep(
     waiting = feeder_queue_veh + exogenous_arrivals_veh
     feeder_share = ops.per_meter(accepted * (model.entry_capacity_veh_h * dt_h))
     inflow = ops.minimum(waiting, ops.minimum(meter_rate_veh_h * dt_h, feeder_share))
-    completion_rate = model.trip_completion_veh_h(n, ops) * completion_factor
+    peak = None if peak_accumulation_veh is None else ops.maximum(peak_accumulation_veh, n)
+    completion_rate = model.trip_completion_veh_h(n, ops, peak) * completion_factor
     completed = ops.minimum(completion_rate * dt_h, n)
     n_next = n + entered + ops.sum_meters(inflow) - completed
     queue_next = waiting - inflow
@@ -309,6 +424,7 @@ def ntm_substep(
         trip_completion_veh_h=completion_rate,
         vehicle_hours_inside=inside_h,
         vehicle_hours_outside=outside_h,
+        peak_accumulation_veh=None if peak is None else ops.maximum(peak, n_next),
     )
 
 

@@ -128,6 +128,7 @@ class BatchMacroPlant:
         self.accumulation = np.zeros(b)
         self.queue = np.zeros((b, m))
         self.inner_backlog = np.zeros(b)
+        self.peak_accumulation = np.zeros(b)  # the running maximum of N: the hysteresis' memory
         self.generated = np.zeros(b)
         self.completed = np.zeros(b)
         self.tts_inside_h = np.zeros(b)
@@ -236,10 +237,12 @@ class BatchMacroPlant:
                 dt,
                 model,
                 completion_factor=factor,
+                peak_accumulation_veh=self.peak_accumulation,
             )
             self.accumulation = np.where(active, np.maximum(out.accumulation_veh, 0.0), self.accumulation)
             self.queue = np.where(active[:, None], np.maximum(out.feeder_queue_veh, 0.0), self.queue)
             self.inner_backlog = np.where(active, np.maximum(out.inner_backlog_veh, 0.0), self.inner_backlog)
+            self.peak_accumulation = np.maximum(self.peak_accumulation, self.accumulation)
             self.generated += endo + exo.sum(axis=1)
             self.completed += out.completed_veh
             completed_cycle += out.completed_veh
