@@ -28,6 +28,12 @@ both models)::
     python docs/research/calibration_structures.py transfer --store BENCH_DIR/transfer_zero_shot/store \
         --point-policy BENCH_DIR/transfer_zero_shot/ppo_point-dfa1687dee/policy.zip --out OUT
 
+``fit-hysteresis --base NAME`` (the same cache, no SUMO run; about 2 minutes) fits candidate
+``NAME``'s unloading branch (:class:`macro.ntm.Hysteresis`: the four numbers of the ``+hysteresis``
+candidates) by Nelder-Mead on the fitting seeds' replay loss and prints its scores::
+
+    python docs/research/calibration_structures.py fit-hysteresis --cache CACHE_DIR --base sumo-like-states
+
 ``branches`` (the same cache, no SUMO run) bins SUMO's own completion rate by accumulation, per
 kind of run, before and after the run's peak accumulation (its loading and unloading branches), and
 writes ``docs/research/calibration_branches.{json,md}``: what one G(N) would have to fit::
@@ -55,7 +61,7 @@ from calibration.receiving import replay_loss
 from calibration.targets import heldout_fidelity, target_verdicts
 from macro.calibration_file import read_calibration, write_calibration
 from macro.mfd import PiecewiseLinearMFD
-from macro.ntm import RegionModel
+from macro.ntm import Hysteresis, RegionModel
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.core.versions import versions
@@ -80,6 +86,9 @@ def _interp(knots: list[float], factors: list[float]) -> Callable[[float], float
 def _two_level(uncongested: float, congested: float) -> Callable[[float], float]:
     return lambda rel: uncongested if rel <= 1.0 else congested
 
+
+#: How far below its peak N must fall for the unloading branch's full effect [veh] (not fitted).
+HYSTERESIS_WIDTH_VEH = 100.0
 
 #: name -> (what it is, MFD factor of N / N_crit or None for the file's MFD, receiving parameters)
 CANDIDATES: dict[str, tuple[str, Callable[[float], float] | None, dict[str, float]]] = {
@@ -126,6 +135,24 @@ CANDIDATES: dict[str, tuple[str, Callable[[float], float] | None, dict[str, floa
             inner_entry_capacity_veh_h=11000.0,
             inner_receiving_onset_veh=1300.0,
             inner_jam_accumulation_veh=2400.0,
+        ),
+    ),
+    "shipped+hysteresis": (
+        "the shipped model with an unloading branch (macro.ntm.Hysteresis); `fit-hysteresis --base shipped`",
+        None,
+        dict(hysteresis=Hysteresis(0.1406, 0.2434, 2133.2, 2156.4, HYSTERESIS_WIDTH_VEH)),
+    ),
+    "sumo-like-states+hysteresis": (
+        "sumo-like-states with an unloading branch; `fit-hysteresis --base sumo-like-states`",
+        _interp([0.5, 1.0, 1.25, 1.5, 2.0, 2.5], [1.0, 1.03, 1.15, 1.1, 0.93, 1.05]),
+        dict(
+            receiving_onset_veh=2400.0,
+            jam_accumulation_veh=3200.0,
+            entry_capacity_veh_h=1800.0,
+            inner_entry_capacity_veh_h=11000.0,
+            inner_receiving_onset_veh=1300.0,
+            inner_jam_accumulation_veh=2400.0,
+            hysteresis=Hysteresis(-0.1658, 0.5242, 2452.5, 2484.6, HYSTERESIS_WIDTH_VEH),
         ),
     ),
     "peaks-weight-0.1": (
@@ -188,7 +215,7 @@ def markdown(rows: dict[str, dict[str, Any]]) -> str:
             f"| {pi.sumo_peak_backlog_veh:,.0f} / {pi.macro_peak_backlog_veh:,.0f} "
             f"| {r['targets_met']} of {len(r['targets'])} |"
         )
-    lines += ["", *(f"- **{name}**: {CANDIDATES[name][0]}" for name in rows)]
+    lines += ["", *(f"- **{name}**: {CANDIDATES[name][0]}" for name in rows if name in CANDIDATES)]
     return "\n".join(lines) + "\n"
 
 
@@ -239,6 +266,38 @@ def score(args: argparse.Namespace) -> None:
     table = markdown(rows)
     (HERE / "calibration_structures.md").write_text(table)
     print(table)
+
+
+def _with_hysteresis(model: RegionModel, x: np.ndarray) -> RegionModel | None:
+    """``model`` with the hysteresis (shallow gain, deep loss, shallow peak, deep - shallow peak);
+    None where those are not a valid one."""
+    try:
+        h = Hysteresis(float(x[0]), float(x[1]), float(x[2]), float(x[2] + abs(x[3]) + 1.0), HYSTERESIS_WIDTH_VEH)
+    except ValueError:
+        return None
+    return replace(model, hysteresis=h)
+
+
+def fit_hysteresis(args: argparse.Namespace) -> None:
+    """Nelder-Mead over a candidate's unloading branch on the fitting seeds' replay loss (TTS
+    inside and outside); prints the end point and its held-out scores (the candidates'
+    ``+hysteresis`` values)."""
+    from scipy.optimize import minimize
+
+    data = read_calibration(CALIBRATION)
+    runs = main_runs(Scenario.from_dict(data["scenario"]), data, args.cache)
+    shipped = RegionModel.from_dict(data["region_model"])
+    base = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), args.base)
+
+    def loss(x: np.ndarray) -> float:
+        model = _with_hysteresis(base, x)
+        return 10.0 if model is None else replay_loss(model, runs, FIT_SEEDS, BUILDERS)
+
+    best = minimize(loss, x0=[0.08, 0.2, 1700.0, 800.0], method="Nelder-Mead", options={"maxfev": args.evaluations})
+    model = _with_hysteresis(base, best.x)
+    scores = evaluate(model, runs)
+    print(f"{args.base}: {model.hysteresis} after {best.nfev} replays of the fitting seeds")
+    print(markdown({f"{args.base}+hysteresis (fitted)": scores}).split("\n\n")[0])
 
 
 BRANCH_BIN_VEH = 250.0
@@ -345,6 +404,10 @@ def main() -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("score", help="replay every candidate against the loading runs")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
+    p = sub.add_parser("fit-hysteresis", help="fit a candidate's unloading branch on the fitting seeds")
+    p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
+    p.add_argument("--base", choices=sorted(CANDIDATES), default="shipped", help="the candidate it extends")
+    p.add_argument("--evaluations", type=int, default=150, help="Nelder-Mead's budget of replays")
     p = sub.add_parser("branches", help="SUMO's completion rate by accumulation, loading and unloading branches")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
     p = sub.add_parser("transfer", help="PPO trained on the state-matched candidate, zero-shot on SUMO")
@@ -359,7 +422,8 @@ def main() -> None:
     )
     p.add_argument("--demand-scale", type=float, default=None, help="run SUMO at this demand (default: the file's)")
     args = parser.parse_args()
-    {"score": score, "branches": branches, "transfer": transfer}[args.command](args)
+    commands = {"score": score, "fit-hysteresis": fit_hysteresis, "branches": branches, "transfer": transfer}
+    commands[args.command](args)
 
 
 if __name__ == "__main__":
