@@ -15,7 +15,7 @@ from calibration.builders import Builders
 from calibration.ensemble import EnsembleMember, fit_ensemble
 from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
-from calibration.receiving import ReceivingFit, fit_receiving_by_simulation, replay_loss
+from calibration.receiving import ReceivingFit, fit_hysteresis_by_simulation, fit_receiving_by_simulation, replay_loss
 from calibration.targets import heldout_fidelity, target_verdicts
 from macro.calibration_file import write_calibration
 from macro.mfd import mfd_from_dict
@@ -70,7 +70,9 @@ def calibrate(
     Stage 1: NPC and fixed-rate loading runs -> the MFD (form chosen by held-out error) and the
     trip length. Stage 2: PI runs at the fitted critical accumulation; then the receiving
     parameters and the MFD's level by replaying the fitting seeds' runs on the macro plant
-    (at most ``receiving_evaluations`` replays of all of them).
+    (at most ``receiving_evaluations`` replays of all of them), then an unloading branch
+    (:class:`macro.ntm.Hysteresis`, half as many replays); the held-out seeds' replay loss
+    chooses among the shared, inner-separate and hysteresis structures.
 
     ``builders``: the composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`),
     which build every plant and controller of the loading runs and the replays.
@@ -140,8 +142,9 @@ def _fit_receiving_structures(
     evaluations: int,
 ) -> tuple[ReceivingFit, dict[str, dict[str, float]]]:
     """Fit every receiving structure on the fitting seeds (inner-separate starting from the shared
-    fit) and keep the one whose replay of the held-out seeds' runs (NPC, fixed rate and PI
-    together) has the lowest loss; returns it and each structure's fit and held-out loss."""
+    fit; "hysteresis": the better of the two on the fitting seeds with an unloading branch) and
+    keep the one whose replay of the held-out seeds' runs (NPC, fixed rate and PI together) has
+    the lowest loss; returns it and each structure's fit and held-out loss."""
     fits = {
         "shared": fit_receiving_by_simulation(shape, runs, fit_seeds, builders=builders, max_evaluations=evaluations)
     }
@@ -154,6 +157,11 @@ def _fit_receiving_structures(
         structure="inner-separate",
         start=fits["shared"].model,
     )
+    base = min(fits.values(), key=lambda f: f.loss)
+    branch = fit_hysteresis_by_simulation(
+        base.model, runs, fit_seeds, builders=builders, max_evaluations=max(1, evaluations // 2)
+    )
+    fits["hysteresis"] = replace(branch, completion_factor=base.completion_factor)
     scores = {
         name: {"fit_loss": f.loss, "heldout_loss": replay_loss(f.model, runs, heldout_seeds, builders)}
         for name, f in fits.items()

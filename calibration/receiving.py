@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from calibration.builders import Builders
-from macro.ntm import RegionModel
+from macro.ntm import Hysteresis, RegionModel
 from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import Scenario
 
@@ -36,6 +36,7 @@ __all__ = [
     "RECEIVING_STRUCTURES",
     "ReceivingFit",
     "Replay",
+    "fit_hysteresis_by_simulation",
     "fit_receiving_by_simulation",
     "group_runs",
     "replay_loss",
@@ -86,6 +87,7 @@ class ReceivingFit:
             "entry_capacity_veh_h": m.entry_capacity_veh_h,
             "inner_receiving_onset_veh": m.inner_receiving_onset_veh,
             "inner_jam_accumulation_veh": m.inner_jam_accumulation_veh,
+            "hysteresis": None if m.hysteresis is None else m.hysteresis.to_dict(),
             "loss": self.loss,
             "evaluations": self.evaluations,
             "runs": self.runs,
@@ -251,6 +253,64 @@ def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]], build
                 }
             )
     return report
+
+
+#: Where the unloading branch's search starts, relative to the critical accumulation: shallow
+#: peaks up to 1.5 N_crit unload 5 % above the loading branch, deep ones from 2.2 N_crit 20 % below.
+_HYSTERESIS_START = (0.05, 0.2, 1.5, 0.7)
+#: How far below its peak N must fall for the unloading branch's full effect [veh] (not fitted).
+HYSTERESIS_WIDTH_VEH = 100.0
+
+
+def _with_hysteresis(model: RegionModel, x: Sequence[float]) -> RegionModel | None:
+    """``model`` with the unloading branch (shallow gain, deep loss, shallow peak [veh], deep minus
+    shallow peak [veh]); None where those make no valid :class:`Hysteresis`."""
+    gain, loss, shallow, span = (float(v) for v in x)
+    try:
+        h = Hysteresis(gain, loss, shallow, shallow + abs(span) + 1.0, HYSTERESIS_WIDTH_VEH)
+    except ValueError:
+        return None
+    return replace(model, hysteresis=h)
+
+
+def fit_hysteresis_by_simulation(
+    model: RegionModel,
+    runs: Sequence[tuple[dict[str, Any], dict[str, Any]]],
+    fit_seeds: Sequence[int],
+    *,
+    builders: Builders,
+    max_evaluations: int = 150,
+) -> ReceivingFit:
+    """Give ``model`` the unloading branch (:class:`macro.ntm.Hysteresis`) whose macro replay of
+    the fitting runs has the lowest :func:`replay_loss` (Nelder-Mead over its four numbers from
+    :data:`_HYSTERESIS_START`; the receiving parameters and the MFD stay ``model``'s)."""
+    groups = group_runs(runs, fit_seeds)
+    n_crit = model.critical_accumulation_veh
+    evaluations = 0
+
+    def loss(x: np.ndarray) -> float:
+        nonlocal evaluations
+        evaluations += 1
+        candidate = _with_hysteresis(model, x)
+        return 10.0 if candidate is None else float(np.mean(_residuals(candidate, groups, builders) ** 2))
+
+    gain, drop, shallow, span = _HYSTERESIS_START
+    result = minimize(
+        loss,
+        np.array([gain, drop, shallow * n_crit, span * n_crit]),
+        method="Nelder-Mead",
+        options={"maxfev": max_evaluations, "xatol": 1.0, "fatol": 1e-5},
+    )
+    fitted = _with_hysteresis(model, result.x)
+    if fitted is None or not math.isfinite(result.fun):
+        raise RuntimeError("the unloading branch's fit ended outside its bounds (non-finite or invalid)")
+    return ReceivingFit(
+        model=fitted,
+        completion_factor=1.0,
+        loss=float(result.fun),
+        evaluations=evaluations,
+        runs=_replay_report(fitted, groups, builders),
+    )
 
 
 def _coarse_grid(n_parameters: int) -> list[np.ndarray]:

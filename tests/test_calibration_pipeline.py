@@ -90,6 +90,12 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     assert len(doc["fit"]["loading_runs"]) == len(loading_jobs(s, plan)) + len(plan.seeds)  # + the PI runs
     # replaying its own runs, the receiving fit nearly reproduces them
     assert doc["fit"]["receiving"]["loss"] < 0.01
+    # the held-out replay loss chose among three structures, the unloading branch one of them
+    structures = doc["fit"]["receiving_structures"]
+    assert set(structures) == {"shared", "inner-separate", "hysteresis"}
+    assert sum(s["chosen"] for s in structures.values()) == 1
+    chosen = next(name for name, s in structures.items() if s["chosen"])
+    assert (doc["region_model"].get("hysteresis") is not None) == (chosen == "hysteresis")
     again = calibrate(
         s,
         plan,

@@ -159,3 +159,23 @@ def test_the_mpc_solves_on_a_model_with_hysteresis_and_tracks_the_peak() -> None
         seen.append(float(obs.accumulation_veh))
     assert mpc.peak_veh == pytest.approx(max(seen[:-1]))  # the peak of what it observed
     assert mpc.fallback_pi == 0 and mpc.fallback_previous_plan == 0
+
+
+def test_the_calibration_recovers_an_unloading_branch(tmp_path) -> None:
+    """Loading runs of a macro plant whose region unloads 35 % slower after a deep peak: the fit
+    of the unloading branch finds the loss and replays the runs far better than without one."""
+    from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs
+    from calibration.receiving import fit_hysteresis_by_simulation, replay_loss
+    from perimeter_dual.experiments.factory import BUILDERS
+
+    n_crit = SHIPPED.critical_accumulation_veh
+    truth = replace(SHIPPED, hysteresis=Hysteresis(0.0, 0.35, 1.3 * n_crit, 1.9 * n_crit, 100.0))
+    path = write_calibration(tmp_path / "truth.json", SHORT, truth, fit={}, versions={})
+    plan = LoadingPlan(scales=(1.0,), seeds=(1, 2), fixed_rates_veh_h=(150.0,), heldout_seeds=(2,), mode="macro")
+    jobs = [*loading_jobs(SHORT, plan), *pi_loading_jobs(SHORT, plan, n_crit)]
+    runs = [(job, loading_episode(job, BUILDERS)) for job in ({**j, "plant_calibration": str(path)} for j in jobs)]
+    without = replay_loss(SHIPPED, runs, [1, 2], BUILDERS)
+    fitted = fit_hysteresis_by_simulation(SHIPPED, runs, [1, 2], builders=BUILDERS, max_evaluations=80)
+    assert fitted.loss < 0.2 * without
+    assert fitted.model.hysteresis is not None and fitted.model.hysteresis.deep_loss > 0.15
+    assert replay_loss(fitted.model, runs, [1, 2], BUILDERS) == pytest.approx(fitted.loss)
