@@ -13,7 +13,9 @@ default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
   issue 15's zero-shot setting;
 - ``uniform-ensemble-1.0``: the same at the study's own demand (``--demand-scale 1.0``), where PI
   itself congests;
-- ``uniform-sls``: on the default (uniform) scenario, on the state-matched model alone.
+- ``uniform-sls``: on the default (uniform) scenario, on the state-matched model alone;
+- ``uniform-sls-hysteresis``: the same on the state-matched model with an unloading branch
+  (``cal-sumo-like-states+hysteresis.json``).
 
 All these calibrations have the same critical accumulation (1,100.8 veh), so each policy's PI is
 the shipped PI.
@@ -47,6 +49,8 @@ from perimeter_dual.rl.training import DEFAULT_RECIPE, TrainResult
 
 SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
 STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
+#: The same with an unloading branch (``calibration_structures.py``: 5 of the 8 held-out targets met).
+STATE_MATCHED_HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
 #: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
 ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
 SEEDS = tuple(range(1, 11))
@@ -54,7 +58,7 @@ STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
 #: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
 EVALUATIONS: dict[str, tuple[Scenario, tuple[str, ...], tuple[str, ...]]] = {
     "skewed": (SKEWED, ("pi", "pi-balanced"), ("skewed", "skewed-sls")),
-    "uniform": (DEFAULT_SCENARIO, ("pi",), ("uniform-ensemble", "uniform-sls")),
+    "uniform": (DEFAULT_SCENARIO, ("pi",), ("uniform-ensemble", "uniform-sls", "uniform-sls-hysteresis")),
     "uniform-1.0": (STUDY_DEMAND, ("pi",), ("uniform-ensemble-1.0",)),
 }
 #: name: (scenario, calibration, randomise)
@@ -64,6 +68,7 @@ POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
     "uniform-ensemble": (DEFAULT_SCENARIO, ENSEMBLE, "calibration"),
     "uniform-ensemble-1.0": (STUDY_DEMAND, ENSEMBLE, "calibration"),
     "uniform-sls": (DEFAULT_SCENARIO, STATE_MATCHED, "none"),
+    "uniform-sls-hysteresis": (DEFAULT_SCENARIO, STATE_MATCHED_HYSTERESIS, "none"),
 }
 
 

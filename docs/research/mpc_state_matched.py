@@ -1,0 +1,93 @@
+"""Issue 15's MPC target on the uniform scenario: is the MPC on a model matched to SUMO's states no worse than PI?
+
+On SUMO seeds 1-10 at the default demand (0.8) and at the study's (1.0), each paired by seed
+against PI (the shipped calibration's set-point and gains):
+
+- ``mpc``: the aggregate MPC (horizon 20) on the shipped calibration's model;
+- ``mpc-sls``: the same MPC on the "sumo-like-states" candidate of ``calibration_structures.py``
+  (``cal-sumo-like-states.json``: its PI peaks within 10 % of SUMO's, its TTS 16-24 % low);
+- ``mpc-gates-sls``: the per-gate MPC on that model (on the skewed scenario it is 5.9 % below PI,
+  ``per_gate_state_matched.md``);
+- ``mpc-sls-hysteresis``: the aggregate MPC on that model with an unloading branch
+  (``cal-sumo-like-states+hysteresis.json``), the peak of N it has observed held over its horizon.
+
+Run from the repository root; pass a store that holds PI's SUMO episodes (the per-gate benchmark's
+or ``pi_residual.py``'s) so that they are read, not rerun::
+
+    python docs/research/mpc_state_matched.py --store STORE --out docs/research/mpc_state_matched
+
+It writes ``OUT.json`` and ``OUT.md`` atomically; the episodes resume from the store.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
+from perimeter_dual.core.versions import versions
+from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.tables import paired_difference, paired_table, to_markdown
+
+CALIBRATION = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
+#: The same model with an unloading branch (``calibration_structures.py``: 5 of 8 held-out targets met).
+HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
+SEEDS = tuple(range(1, 11))
+MPC = {"horizon_cycles": 20}
+#: label: (controller, calibration, options)
+RUNS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
+    "pi": ("pi", None, {}),
+    "mpc": ("mpc", None, MPC),
+    "mpc-sls": ("mpc", CALIBRATION, MPC),
+    "mpc-gates-sls": ("mpc-gates", CALIBRATION, MPC),
+    "mpc-sls-hysteresis": ("mpc", HYSTERESIS, MPC),
+}
+DEMANDS = (0.8, 1.0)
+
+
+def _records(demand: float, store: ResultStore) -> list[EpisodeRecord]:
+    """Every run on every seed on SUMO at ``demand``, each record's controller replaced by its label."""
+    scenario = DEFAULT_SCENARIO.replace(demand_scale=demand).to_dict()
+    jobs = [(label, RunSpec("micro", c, s, scenario, cal, o)) for label, (c, cal, o) in RUNS.items() for s in SEEDS]
+    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
+    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
+
+
+def _section(records: list[EpisodeRecord]) -> dict[str, Any]:
+    by: dict[str, dict[int, float]] = {}
+    for r in records:
+        if r.is_complete:
+            by.setdefault(r.controller, {})[r.seed] = r.tts_h
+    return {
+        "tts_h": by,
+        "status": {k: [str(r.status) for r in records if r.controller == k] for k in RUNS},
+        "teleports": {k: [r.teleports for r in records if r.controller == k] for k in RUNS},
+        "paired_vs_pi": {k: paired_difference(by[k], by["pi"]).to_dict() for k in RUNS if k != "pi" and k in by},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="a store with PI's SUMO episodes (or a new folder)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    parser.add_argument("--demand", type=float, action="append", help="only these demand scales (default 0.8, 1.0)")
+    args = parser.parse_args()
+    store = ResultStore(args.store)
+    out: dict[str, Any] = {"calibrations": [CALIBRATION, HYSTERESIS], "versions": versions()}
+    markdown = []
+    for demand in args.demand or DEMANDS:
+        records = _records(demand, store)
+        out[f"demand {demand:g}"] = _section(records)
+        title = f"Against PI, micro plant (SUMO), uniform scenario, demand {demand:g}, seeds 1-10"
+        markdown.append(to_markdown(paired_table(records, "micro", list(RUNS)), title))
+    atomic_write_json(args.out.with_suffix(".json"), out)
+    atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
+
+
+if __name__ == "__main__":
+    main()
