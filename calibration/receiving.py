@@ -42,6 +42,7 @@ __all__ = [
     "replay_loss",
     "simulate_loading",
     "simulate_loading_tts",
+    "with_hysteresis",
 ]
 
 #: Search box of the fitted parameters: (name, low, high). The span is jam - onset [veh]; at
@@ -262,7 +263,7 @@ _HYSTERESIS_START = (0.05, 0.2, 1.5, 0.7)
 HYSTERESIS_WIDTH_VEH = 100.0
 
 
-def _with_hysteresis(model: RegionModel, x: Sequence[float]) -> RegionModel | None:
+def with_hysteresis(model: RegionModel, x: Sequence[float]) -> RegionModel | None:
     """``model`` with the unloading branch (shallow gain, deep loss, shallow peak [veh], deep minus
     shallow peak [veh]); None where those make no valid :class:`Hysteresis`."""
     gain, loss, shallow, span = (float(v) for v in x)
@@ -291,7 +292,7 @@ def fit_hysteresis_by_simulation(
     def loss(x: np.ndarray) -> float:
         nonlocal evaluations
         evaluations += 1
-        candidate = _with_hysteresis(model, x)
+        candidate = with_hysteresis(model, x)
         return 10.0 if candidate is None else float(np.mean(_residuals(candidate, groups, builders) ** 2))
 
     gain, drop, shallow, span = _HYSTERESIS_START
@@ -301,7 +302,7 @@ def fit_hysteresis_by_simulation(
         method="Nelder-Mead",
         options={"maxfev": max_evaluations, "xatol": 1.0, "fatol": 1e-5},
     )
-    fitted = _with_hysteresis(model, result.x)
+    fitted = with_hysteresis(model, result.x)
     if fitted is None or not math.isfinite(result.fun):
         raise RuntimeError("the unloading branch's fit ended outside its bounds (non-finite or invalid)")
     return ReceivingFit(

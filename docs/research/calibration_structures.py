@@ -34,6 +34,9 @@ candidates) by Nelder-Mead on the fitting seeds' replay loss and prints its scor
 
     python docs/research/calibration_structures.py fit-hysteresis --cache CACHE_DIR --base sumo-like-states
 
+``write --candidate NAME --out DIR [--cache CACHE_DIR]`` writes candidate ``NAME`` as the calibration
+file ``DIR/cal-NAME.json`` (with its held-out targets when given the cache).
+
 ``branches`` (the same cache, no SUMO run) bins SUMO's own completion rate by accumulation, per
 kind of run, before and after the run's peak accumulation (its loading and unloading branches), and
 writes ``docs/research/calibration_branches.{json,md}``: what one G(N) would have to fit::
@@ -57,7 +60,7 @@ from typing import Any
 import numpy as np
 
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading
-from calibration.receiving import replay_loss
+from calibration.receiving import HYSTERESIS_WIDTH_VEH, replay_loss, with_hysteresis
 from calibration.targets import heldout_fidelity, target_verdicts
 from macro.calibration_file import read_calibration, write_calibration
 from macro.mfd import PiecewiseLinearMFD
@@ -86,9 +89,6 @@ def _interp(knots: list[float], factors: list[float]) -> Callable[[float], float
 def _two_level(uncongested: float, congested: float) -> Callable[[float], float]:
     return lambda rel: uncongested if rel <= 1.0 else congested
 
-
-#: How far below its peak N must fall for the unloading branch's full effect [veh] (not fitted).
-HYSTERESIS_WIDTH_VEH = 100.0
 
 #: name -> (what it is, MFD factor of N / N_crit or None for the file's MFD, receiving parameters)
 CANDIDATES: dict[str, tuple[str, Callable[[float], float] | None, dict[str, float]]] = {
@@ -230,21 +230,22 @@ CANDIDATE = "sumo-like-states"
 SEEDS = tuple(range(1, 11))
 
 
-def write_candidate_calibration(out: Path, cache: Path | None) -> Path:
-    """The candidate as a calibration file (its fit record says where it comes from)."""
+def write_candidate_calibration(out: Path, cache: Path | None, name: str = CANDIDATE) -> Path:
+    """Candidate ``name`` as a calibration file ``OUT/cal-NAME.json`` (its fit record says where
+    it comes from; with ``cache``, its held-out targets too)."""
     data = read_calibration(CALIBRATION)
     scenario = Scenario.from_dict(data["scenario"])
     shipped = RegionModel.from_dict(data["region_model"])
-    model = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), CANDIDATE)
+    model = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), name)
     fit = {
-        "candidate": CANDIDATE,
+        "candidate": name,
         "from": str(CALIBRATION),
         "critical_accumulation_veh": model.critical_accumulation_veh,
     }
     if cache is not None:
         scores = evaluate(model, main_runs(scenario, data, cache))
         fit["targets"] = scores["targets"]
-    return write_calibration(out / f"cal-{CANDIDATE}.json", scenario, model, fit=fit, versions=versions())
+    return write_calibration(out / f"cal-{name}.json", scenario, model, fit=fit, versions=versions())
 
 
 def score(args: argparse.Namespace) -> None:
@@ -268,16 +269,6 @@ def score(args: argparse.Namespace) -> None:
     print(table)
 
 
-def _with_hysteresis(model: RegionModel, x: np.ndarray) -> RegionModel | None:
-    """``model`` with the hysteresis (shallow gain, deep loss, shallow peak, deep - shallow peak);
-    None where those are not a valid one."""
-    try:
-        h = Hysteresis(float(x[0]), float(x[1]), float(x[2]), float(x[2] + abs(x[3]) + 1.0), HYSTERESIS_WIDTH_VEH)
-    except ValueError:
-        return None
-    return replace(model, hysteresis=h)
-
-
 def fit_hysteresis(args: argparse.Namespace) -> None:
     """Nelder-Mead over a candidate's unloading branch on the fitting seeds' replay loss (TTS
     inside and outside); prints the end point and its held-out scores (the candidates'
@@ -290,11 +281,11 @@ def fit_hysteresis(args: argparse.Namespace) -> None:
     base = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), args.base)
 
     def loss(x: np.ndarray) -> float:
-        model = _with_hysteresis(base, x)
+        model = with_hysteresis(base, x)
         return 10.0 if model is None else replay_loss(model, runs, FIT_SEEDS, BUILDERS)
 
     best = minimize(loss, x0=[0.08, 0.2, 1700.0, 800.0], method="Nelder-Mead", options={"maxfev": args.evaluations})
-    model = _with_hysteresis(base, best.x)
+    model = with_hysteresis(base, best.x)
     scores = evaluate(model, runs)
     print(f"{args.base}: {model.hysteresis} after {best.nfev} replays of the fitting seeds")
     print(markdown({f"{args.base}+hysteresis (fitted)": scores}).split("\n\n")[0])
@@ -408,6 +399,10 @@ def main() -> None:
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
     p.add_argument("--base", choices=sorted(CANDIDATES), default="shipped", help="the candidate it extends")
     p.add_argument("--evaluations", type=int, default=150, help="Nelder-Mead's budget of replays")
+    p = sub.add_parser("write", help="write a candidate as a calibration file OUT/cal-NAME.json")
+    p.add_argument("--candidate", choices=sorted(CANDIDATES), required=True)
+    p.add_argument("--out", type=Path, required=True, help="the folder")
+    p.add_argument("--cache", type=Path, default=None, help="loading-run cache: record its held-out targets")
     p = sub.add_parser("branches", help="SUMO's completion rate by accumulation, loading and unloading branches")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
     p = sub.add_parser("transfer", help="PPO trained on the state-matched candidate, zero-shot on SUMO")
@@ -422,7 +417,13 @@ def main() -> None:
     )
     p.add_argument("--demand-scale", type=float, default=None, help="run SUMO at this demand (default: the file's)")
     args = parser.parse_args()
-    commands = {"score": score, "fit-hysteresis": fit_hysteresis, "branches": branches, "transfer": transfer}
+    commands = {
+        "score": score,
+        "fit-hysteresis": fit_hysteresis,
+        "write": lambda a: print(write_candidate_calibration(a.out, a.cache, a.candidate)),
+        "branches": branches,
+        "transfer": transfer,
+    }
     commands[args.command](args)
 
 
