@@ -84,9 +84,10 @@ def fit_ensemble(
 ) -> list[EnsembleMember]:
     """``members`` bootstrap refits (see the module docstring); ``samples`` and ``runs`` hold
     every seed's (the held-out ones are only scored on). ``start``: the point model, whose
-    receiving structure every member keeps and whose parameters start each member's search
-    (None: the shared structure from a coarse grid). A draw whose refit fails (too few samples
-    for the form) is replaced by the next draw, at most ``3 * members`` draws in all."""
+    receiving structure and unloading branch (not refitted) every member keeps and whose
+    parameters start each member's search (None: the shared structure from a coarse grid). A
+    draw whose refit fails (too few samples for the form) is replaced by the next draw, at most
+    ``3 * members`` draws in all."""
     if members < 0:
         raise ValueError(f"ensemble members must be >= 0; got {members}")
     out: list[EnsembleMember] = []
@@ -100,6 +101,8 @@ def fit_ensemble(
             shape = _member_shape(form, _resample(samples, drawn))
         except ValueError:
             continue
+        if start is not None:
+            shape = replace(shape, hysteresis=start.hysteresis)
         fit = fit_receiving_by_simulation(
             shape,
             runs,

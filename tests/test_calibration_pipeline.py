@@ -51,6 +51,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         assert set(member.heldout_error) == set(fit["heldout_tts_error"]) == {"fixed 100 veh/h", "npc", "pi"}
         assert member.model.critical_accumulation_veh == pytest.approx(truth.critical_accumulation_veh, rel=0.15)
         assert all(abs(e) < 0.15 for e in member.heldout_error.values()), member.heldout_error
+        assert member.model.hysteresis == result["model"].hysteresis  # the point model's unloading branch
     # every sim-to-sim target judged on the held-out seed, the mean errors those of heldout_tts_error
     verdicts = {(v["target"], v["kind"]): v for v in fit["heldout_targets"]}
     assert {t for t, _ in verdicts} == {t for t, *_ in TARGETS}
