@@ -1,0 +1,97 @@
+"""Issue 15 with the recalibration that chose an unloading branch: MPC and residual PPO across it, zero-shot on SUMO.
+
+``perimeter-dual calibrate`` (the issue-15 plan, the cache of ``docs/results/calibration-ensemble``)
+chooses among the shared, inner-separate and hysteresis structures by held-out replay loss; it chose
+the hysteresis (``docs/results/calibration-hysteresis/cal.json``, 8 ensemble members). On the
+default (uniform) scenario, SUMO seeds 1-10, each paired by seed against PI (the shipped
+calibration's set-point and gains, 1,100.8 veh: the new file's critical accumulation is the same):
+
+- ``mpc-hysteresis``: the aggregate MPC (horizon 20) on the new point model;
+- ``ppo-pi-residual-ensemble-hysteresis``: PPO with the pi-residual action (train's default recipe,
+  2,400 macro episodes, seed 1) trained across the new file's ensemble (``--randomise calibration``),
+  resumable from ``RUNS/pi_residual_ensemble_hysteresis``;
+
+and the same two on the macro plant (shipped model) for reference. Run from the repository root;
+pass a store with PI's SUMO episodes (``pi_residual.py``'s) so that they are read, not rerun::
+
+    python docs/research/hysteresis_transfer.py --store STORE --runs RUNS --out docs/research/hysteresis_transfer
+
+It writes ``OUT.json`` and ``OUT.md`` atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
+from perimeter_dual.core.versions import versions
+from perimeter_dual.experiments.executor import run_specs
+from perimeter_dual.experiments.factory import RunSpec
+from perimeter_dual.experiments.tables import paired_difference, paired_table, to_markdown
+from perimeter_dual.rl import train
+from perimeter_dual.rl.training import DEFAULT_RECIPE
+
+CALIBRATION = str(Path(__file__).resolve().parents[1] / "results" / "calibration-hysteresis" / "cal.json")
+SEEDS = tuple(range(1, 11))
+MPC = {"horizon_cycles": 20}
+
+
+def _records(plant: str, runs: dict[str, tuple[str, str | None, dict[str, Any]]], store: ResultStore):
+    """Every run on every seed, each record's controller replaced by its label."""
+    scenario = DEFAULT_SCENARIO.to_dict()
+    jobs = [(label, RunSpec(plant, c, s, scenario, cal, o)) for label, (c, cal, o) in runs.items() for s in SEEDS]
+    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
+    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
+
+
+def _section(records: list[EpisodeRecord], labels: list[str]) -> dict[str, Any]:
+    by: dict[str, dict[int, float]] = {}
+    for r in records:
+        if r.is_complete:
+            by.setdefault(r.controller, {})[r.seed] = r.tts_h
+    return {
+        "tts_h": by,
+        "status": {k: [str(r.status) for r in records if r.controller == k] for k in labels},
+        "teleports": {k: [r.teleports for r in records if r.controller == k] for k in labels},
+        "paired_vs_pi": {k: paired_difference(by[k], by["pi"]).to_dict() for k in labels if k != "pi" and k in by},
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="a store with PI's SUMO episodes (or a new folder)")
+    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO training (resumed)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    args = parser.parse_args()
+    trained = train(
+        out_dir=args.runs / "pi_residual_ensemble_hysteresis",
+        action="pi-residual",
+        recipe=DEFAULT_RECIPE,
+        calibration=CALIBRATION,
+        randomise="calibration",
+        progress_bar=False,
+        tensorboard=False,
+    )
+    policy = "ppo-pi-residual-ensemble-hysteresis"
+    out: dict[str, Any] = {"calibration": CALIBRATION, "policy": str(trained.policy_path), "versions": versions()}
+    out["training_wall_s"] = trained.wall_s_total
+    store, markdown = ResultStore(args.store), []
+    for plant in ("macro", "micro"):
+        runs = {"pi": ("pi", None, {}), policy: ("ppo", None, {"policy": str(trained.policy_path)})}
+        if plant == "micro":  # on macro a run's calibration is the plant's model too
+            runs["mpc-hysteresis"] = ("mpc", CALIBRATION, MPC)
+        records = _records(plant, runs, store)
+        out[plant] = _section(records, list(runs))
+        title = f"Against PI, {plant} plant, uniform scenario, demand 0.8, seeds 1-10"
+        markdown.append(to_markdown(paired_table(records, plant, list(runs)), title))
+    atomic_write_json(args.out.with_suffix(".json"), out)
+    atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
+
+
+if __name__ == "__main__":
+    main()
