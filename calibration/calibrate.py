@@ -64,15 +64,18 @@ def calibrate(
     figures_dir: str | Path | None = None,
     receiving_evaluations: int = 300,
     ensemble_members: int = 8,
+    hysteresis: bool = False,
 ) -> dict[str, Any]:
     """Run (or reuse) the loading runs, fit, choose, and write the calibration file ``out``.
 
     Stage 1: NPC and fixed-rate loading runs -> the MFD (form chosen by held-out error) and the
     trip length. Stage 2: PI runs at the fitted critical accumulation; then the receiving
     parameters and the MFD's level by replaying the fitting seeds' runs on the macro plant
-    (at most ``receiving_evaluations`` replays of all of them), then an unloading branch
-    (:class:`macro.ntm.Hysteresis`, half as many replays); the held-out seeds' replay loss
-    chooses among the shared, inner-separate and hysteresis structures.
+    (at most ``receiving_evaluations`` replays of all of them); with ``hysteresis``, also an
+    unloading branch (:class:`macro.ntm.Hysteresis`, half as many replays) on the better of the
+    two. The held-out seeds' replay loss chooses the structure. (The shipped calibration was made
+    without the unloading branch; with it the same plan chooses it: see
+    ``docs/results/calibration-hysteresis``.)
 
     ``builders``: the composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`),
     which build every plant and controller of the loading runs and the replays.
@@ -96,7 +99,7 @@ def calibrate(
     fit_seeds = [s for s in plan.seeds if s not in plan.heldout_seeds]
     shape = build_region_model(best, train, provenance="")
     receiving, structures = _fit_receiving_structures(
-        shape, all_runs, fit_seeds, plan.heldout_seeds, builders, receiving_evaluations
+        shape, all_runs, fit_seeds, plan.heldout_seeds, builders, receiving_evaluations, hysteresis
     )
     model = replace(receiving.model, provenance=_provenance(plan, len(all_runs)))
     fit = _fit_record(plan, results, best, model, receiving, samples, train, all_runs)
@@ -140,9 +143,10 @@ def _fit_receiving_structures(
     heldout_seeds: Sequence[int],
     builders: Builders,
     evaluations: int,
+    hysteresis: bool = False,
 ) -> tuple[ReceivingFit, dict[str, dict[str, float]]]:
     """Fit every receiving structure on the fitting seeds (inner-separate starting from the shared
-    fit; "hysteresis": the better of the two on the fitting seeds with an unloading branch) and
+    fit; with ``hysteresis``, "hysteresis": the better of the two with an unloading branch) and
     keep the one whose replay of the held-out seeds' runs (NPC, fixed rate and PI together) has
     the lowest loss; returns it and each structure's fit and held-out loss."""
     fits = {
@@ -157,11 +161,12 @@ def _fit_receiving_structures(
         structure="inner-separate",
         start=fits["shared"].model,
     )
-    base = min(fits.values(), key=lambda f: f.loss)
-    branch = fit_hysteresis_by_simulation(
-        base.model, runs, fit_seeds, builders=builders, max_evaluations=max(1, evaluations // 2)
-    )
-    fits["hysteresis"] = replace(branch, completion_factor=base.completion_factor)
+    if hysteresis:
+        base = min(fits.values(), key=lambda f: f.loss)
+        branch = fit_hysteresis_by_simulation(
+            base.model, runs, fit_seeds, builders=builders, max_evaluations=max(1, evaluations // 2)
+        )
+        fits["hysteresis"] = replace(branch, completion_factor=base.completion_factor)
     scores = {
         name: {"fit_loss": f.loss, "heldout_loss": replay_loss(f.model, runs, heldout_seeds, builders)}
         for name, f in fits.items()

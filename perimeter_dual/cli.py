@@ -252,6 +252,12 @@ def _add_calibrate(sub: Any) -> None:
         help="macro replays of the fitting runs per receiving structure (default 300; members: a third)",
     )
     cal.add_argument(
+        "--hysteresis",
+        action="store_true",
+        help="also fit an unloading branch as a third receiving structure (the held-out replay loss chooses; "
+        "the shipped calibration was made without it)",
+    )
+    cal.add_argument(
         "--ensemble-members",
         type=_integer_at_least(0, "--ensemble-members must be an integer >= 0"),
         default=8,
@@ -533,6 +539,7 @@ def _calibrate(args: argparse.Namespace) -> int:
         figures_dir=figures,
         ensemble_members=args.ensemble_members,
         receiving_evaluations=args.receiving_evaluations,
+        hysteresis=args.hysteresis,
     )
     print(f"calibration written to {result['path']} (figure {result['figure']})")
     print(fit_markdown(result["fit"], args.mode))

@@ -31,6 +31,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         figures_dir=tmp_path,
         receiving_evaluations=120,
         ensemble_members=2,
+        hysteresis=True,
     )
     truth = default_region_model()
     fit = result["fit"]
@@ -108,6 +109,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         receiving_evaluations=40,
     )
     assert again["fit"]["critical_accumulation_veh"] == fit["critical_accumulation_veh"]
+    assert set(again["fit"]["receiving_structures"]) == {"shared", "inner-separate"}  # as the shipped file was made
 
 
 def test_loading_plan_validation():

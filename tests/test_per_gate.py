@@ -237,7 +237,7 @@ def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
         out = ntm_substep(n, q, b, endo, exo_total * shares, rate, 12.0, default_region_model())
         n, b, q = out.accumulation_veh, out.inner_backlog_veh, out.feeder_queue_veh
     x0 = [1000.0, 50.0, *[queue[g].sum() for g in classes]]
-    x_next = np.asarray(fn(x0, rates, [endo] * 8, [exo_total] * 8)[0]).ravel()
+    x_next = np.asarray(fn(x0, rates, [endo] * 8, [exo_total] * 8, 0.0)[0]).ravel()  # no hysteresis: peak unread
     expected = [n, b, *[q[g].sum() for g in classes]]
     np.testing.assert_allclose(x_next, expected, rtol=0.02, atol=1.0)
     assert isinstance(fn, ca.Function)
