@@ -11,8 +11,9 @@ calibration's set-point and gains, 1,100.8 veh: the new file's critical accumula
   2,400 macro episodes, seed 1) trained across the new file's ensemble (``--randomise calibration``),
   resumable from ``RUNS/pi_residual_ensemble_hysteresis``;
 
-and the same two on the macro plant (shipped model) for reference. Run from the repository root;
-pass a store with PI's SUMO episodes (``pi_residual.py``'s) so that they are read, not rerun::
+and the policy on the macro plant, with the shipped model and with the new point model, for
+reference. Run from the repository root; pass a store with PI's SUMO episodes
+(``pi_residual.py``'s) so that they are read, not rerun::
 
     python docs/research/hysteresis_transfer.py --store STORE --runs RUNS --out docs/research/hysteresis_transfer
 
@@ -81,13 +82,15 @@ def main() -> None:
     out: dict[str, Any] = {"calibration": CALIBRATION, "policy": str(trained.policy_path), "versions": versions()}
     out["training_wall_s"] = trained.wall_s_total
     store, markdown = ResultStore(args.store), []
-    for plant in ("macro", "micro"):
-        runs = {"pi": ("pi", None, {}), policy: ("ppo", None, {"policy": str(trained.policy_path)})}
-        if plant == "micro":  # on macro a run's calibration is the plant's model too
+    # on macro a run's calibration is the plant's model too: the shipped one, then the new point model
+    for plant, model in (("macro", None), ("macro", CALIBRATION), ("micro", None)):
+        runs = {"pi": ("pi", model, {}), policy: ("ppo", model, {"policy": str(trained.policy_path)})}
+        if plant == "micro":
             runs["mpc-hysteresis"] = ("mpc", CALIBRATION, MPC)
         records = _records(plant, runs, store)
-        out[plant] = _section(records, list(runs))
-        title = f"Against PI, {plant} plant, uniform scenario, demand 0.8, seeds 1-10"
+        where = plant if model is None else f"{plant} (the new point model)"
+        out[where] = _section(records, list(runs))
+        title = f"Against PI, {where} plant, uniform scenario, demand 0.8, seeds 1-10"
         markdown.append(to_markdown(paired_table(records, plant, list(runs)), title))
     atomic_write_json(args.out.with_suffix(".json"), out)
     atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
