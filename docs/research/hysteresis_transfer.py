@@ -23,44 +23,20 @@ It writes ``OUT.json`` and ``OUT.md`` atomically.
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from paired_runs import Runs, labelled_records, paired_section
+
 from perimeter_dual.core import DEFAULT_SCENARIO
-from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.executor import run_specs
-from perimeter_dual.experiments.factory import RunSpec
-from perimeter_dual.experiments.tables import paired_difference, paired_table, to_markdown
+from perimeter_dual.experiments.tables import paired_table, to_markdown
 from perimeter_dual.rl import train
 from perimeter_dual.rl.training import DEFAULT_RECIPE
 
 CALIBRATION = str(Path(__file__).resolve().parents[1] / "results" / "calibration-hysteresis" / "cal.json")
-SEEDS = tuple(range(1, 11))
 MPC = {"horizon_cycles": 20}
-
-
-def _records(plant: str, runs: dict[str, tuple[str, str | None, dict[str, Any]]], store: ResultStore):
-    """Every run on every seed, each record's controller replaced by its label."""
-    scenario = DEFAULT_SCENARIO.to_dict()
-    jobs = [(label, RunSpec(plant, c, s, scenario, cal, o)) for label, (c, cal, o) in runs.items() for s in SEEDS]
-    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
-    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
-
-
-def _section(records: list[EpisodeRecord], labels: list[str]) -> dict[str, Any]:
-    by: dict[str, dict[int, float]] = {}
-    for r in records:
-        if r.is_complete:
-            by.setdefault(r.controller, {})[r.seed] = r.tts_h
-    return {
-        "tts_h": by,
-        "status": {k: [str(r.status) for r in records if r.controller == k] for k in labels},
-        "teleports": {k: [r.teleports for r in records if r.controller == k] for k in labels},
-        "paired_vs_pi": {k: paired_difference(by[k], by["pi"]).to_dict() for k in labels if k != "pi" and k in by},
-    }
 
 
 def main() -> None:
@@ -84,12 +60,12 @@ def main() -> None:
     store, markdown = ResultStore(args.store), []
     # on macro a run's calibration is the plant's model too: the shipped one, then the new point model
     for plant, model in (("macro", None), ("macro", CALIBRATION), ("micro", None)):
-        runs = {"pi": ("pi", model, {}), policy: ("ppo", model, {"policy": str(trained.policy_path)})}
+        runs: Runs = {"pi": ("pi", model, {}), policy: ("ppo", model, {"policy": str(trained.policy_path)})}
         if plant == "micro":
             runs["mpc-hysteresis"] = ("mpc", CALIBRATION, MPC)
-        records = _records(plant, runs, store)
+        records = labelled_records(plant, DEFAULT_SCENARIO.to_dict(), runs, store)
         where = plant if model is None else f"{plant} (the new point model)"
-        out[where] = _section(records, list(runs))
+        out[where] = paired_section(records, list(runs))
         title = f"Against PI, {where} plant, uniform scenario, demand 0.8, seeds 1-10"
         markdown.append(to_markdown(paired_table(records, plant, list(runs)), title))
     atomic_write_json(args.out.with_suffix(".json"), out)

@@ -22,25 +22,21 @@ It writes ``OUT.json`` and ``OUT.md`` atomically; the episodes resume from the s
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from paired_runs import Runs, labelled_records, paired_section
+
 from perimeter_dual.core import DEFAULT_SCENARIO
-from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.executor import run_specs
-from perimeter_dual.experiments.factory import RunSpec
-from perimeter_dual.experiments.tables import paired_difference, paired_table, to_markdown
+from perimeter_dual.experiments.tables import paired_table, to_markdown
 
 CALIBRATION = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
 #: The same model with an unloading branch (``calibration_structures.py``: 5 of 8 held-out targets met).
 HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
-SEEDS = tuple(range(1, 11))
 MPC = {"horizon_cycles": 20}
-#: label: (controller, calibration, options)
-RUNS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
+RUNS: Runs = {
     "pi": ("pi", None, {}),
     "mpc": ("mpc", None, MPC),
     "mpc-sls": ("mpc", CALIBRATION, MPC),
@@ -48,27 +44,6 @@ RUNS: dict[str, tuple[str, str | None, dict[str, Any]]] = {
     "mpc-sls-hysteresis": ("mpc", HYSTERESIS, MPC),
 }
 DEMANDS = (0.8, 1.0)
-
-
-def _records(demand: float, store: ResultStore) -> list[EpisodeRecord]:
-    """Every run on every seed on SUMO at ``demand``, each record's controller replaced by its label."""
-    scenario = DEFAULT_SCENARIO.replace(demand_scale=demand).to_dict()
-    jobs = [(label, RunSpec("micro", c, s, scenario, cal, o)) for label, (c, cal, o) in RUNS.items() for s in SEEDS]
-    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
-    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
-
-
-def _section(records: list[EpisodeRecord]) -> dict[str, Any]:
-    by: dict[str, dict[int, float]] = {}
-    for r in records:
-        if r.is_complete:
-            by.setdefault(r.controller, {})[r.seed] = r.tts_h
-    return {
-        "tts_h": by,
-        "status": {k: [str(r.status) for r in records if r.controller == k] for k in RUNS},
-        "teleports": {k: [r.teleports for r in records if r.controller == k] for k in RUNS},
-        "paired_vs_pi": {k: paired_difference(by[k], by["pi"]).to_dict() for k in RUNS if k != "pi" and k in by},
-    }
 
 
 def main() -> None:
@@ -81,8 +56,9 @@ def main() -> None:
     out: dict[str, Any] = {"calibrations": [CALIBRATION, HYSTERESIS], "versions": versions()}
     markdown = []
     for demand in args.demand or DEMANDS:
-        records = _records(demand, store)
-        out[f"demand {demand:g}"] = _section(records)
+        scenario = DEFAULT_SCENARIO.replace(demand_scale=demand).to_dict()
+        records = labelled_records("micro", scenario, RUNS, store)
+        out[f"demand {demand:g}"] = paired_section(records, list(RUNS))
         title = f"Against PI, micro plant (SUMO), uniform scenario, demand {demand:g}, seeds 1-10"
         markdown.append(to_markdown(paired_table(records, "micro", list(RUNS)), title))
     atomic_write_json(args.out.with_suffix(".json"), out)

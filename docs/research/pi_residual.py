@@ -33,17 +33,15 @@ and the training ladder's episodes so that PI's and pi-balanced's are read, not 
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from paired_runs import Runs, labelled_records, paired_section
+
 from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
-from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.executor import run_specs
-from perimeter_dual.experiments.factory import RunSpec
-from perimeter_dual.experiments.tables import fairness_table, paired_difference, paired_table, to_markdown
+from perimeter_dual.experiments.tables import fairness_table, paired_table, to_markdown
 from perimeter_dual.rl import train
 from perimeter_dual.rl.training import DEFAULT_RECIPE, TrainResult
 
@@ -53,7 +51,6 @@ STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json
 STATE_MATCHED_HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
 #: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
 ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
-SEEDS = tuple(range(1, 11))
 STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
 #: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
 EVALUATIONS: dict[str, tuple[Scenario, tuple[str, ...], tuple[str, ...]]] = {
@@ -86,38 +83,15 @@ def _train(name: str, runs: Path) -> TrainResult:
     )
 
 
-def _records(plant: str, scenario: Scenario, runs: dict[str, tuple[str, dict[str, Any]]], store: ResultStore):
-    """Every run on every seed (shipped calibration), each record's controller replaced by its label."""
-    jobs = [(label, RunSpec(plant, c, s, scenario.to_dict(), None, o)) for label, (c, o) in runs.items() for s in SEEDS]
-    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
-    return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
-
-
-def _section(records: list[EpisodeRecord], labels: list[str]) -> dict[str, Any]:
-    by: dict[str, dict[int, float]] = {}
-    for r in records:
-        if r.is_complete:
-            by.setdefault(r.controller, {})[r.seed] = r.tts_h
-    baselines = [b for b in ("pi", "pi-balanced") if b in by]
-    return {
-        "tts_h": by,
-        "status": {k: [str(r.status) for r in records if r.controller == k] for k in labels},
-        "teleports": {k: [r.teleports for r in records if r.controller == k] for k in labels},
-        **{
-            f"paired_vs_{b}": {k: paired_difference(by[k], by[b]).to_dict() for k in labels if k in by and k != b}
-            for b in baselines
-        },
-    }
-
-
 def _evaluate(scenario_name: str, policies: dict[str, str], store: ResultStore, out: dict, markdown: list) -> None:
     scenario, baselines, names = EVALUATIONS[scenario_name]
     runs: dict[str, tuple[str, dict[str, Any]]] = {b: (b, {}) for b in baselines}
     runs |= {f"ppo-pi-residual-{n}": ("ppo", {"policy": policies[n]}) for n in names}
     labels = list(runs)
+    labelled: Runs = {label: (c, None, o) for label, (c, o) in runs.items()}  # the shipped calibration
     for plant in ("macro", "micro"):
-        records = _records(plant, scenario, runs, store)
-        out[f"{plant}_{scenario_name}"] = _section(records, labels)
+        records = labelled_records(plant, scenario.to_dict(), labelled, store)
+        out[f"{plant}_{scenario_name}"] = paired_section(records, labels, ("pi", "pi-balanced"))
         title = f"{plant} plant, {scenario_name} scenario, seeds 1-10"
         markdown.append(to_markdown(paired_table(records, plant, labels), f"Against PI, {title}"))
         markdown.append(to_markdown(fairness_table(records, plant, labels), f"Table IV, {title}"))
