@@ -90,6 +90,17 @@ def _two_level(uncongested: float, congested: float) -> Callable[[float], float]
     return lambda rel: uncongested if rel <= 1.0 else congested
 
 
+#: The "sumo-like-states" candidate's MFD factors and receiving parameters (read off the overlays).
+_SLS_FACTOR = _interp([0.5, 1.0, 1.25, 1.5, 2.0, 2.5], [1.0, 1.03, 1.15, 1.1, 0.93, 1.05])
+_SLS_RECEIVING: dict[str, Any] = dict(
+    receiving_onset_veh=2400.0,
+    jam_accumulation_veh=3200.0,
+    entry_capacity_veh_h=1800.0,
+    inner_entry_capacity_veh_h=11000.0,
+    inner_receiving_onset_veh=1300.0,
+    inner_jam_accumulation_veh=2400.0,
+)
+
 #: name -> (what it is, MFD factor of N / N_crit or None for the file's MFD, receiving parameters)
 CANDIDATES: dict[str, tuple[str, Callable[[float], float] | None, dict[str, float]]] = {
     "shipped": ("the TTS-only fit, shared receiving (the file itself)", None, {}),
@@ -127,15 +138,8 @@ CANDIDATES: dict[str, tuple[str, Callable[[float], float] | None, dict[str, floa
     "sumo-like-states": (
         "by hand from the PI and NPC overlays: G lifted 3-15 % over 1-1.5 N_crit, inner entry "
         "11,000 veh/h falling 1,300-2,400 veh, feeders falling 2,400-3,200 veh",
-        _interp([0.5, 1.0, 1.25, 1.5, 2.0, 2.5], [1.0, 1.03, 1.15, 1.1, 0.93, 1.05]),
-        dict(
-            receiving_onset_veh=2400.0,
-            jam_accumulation_veh=3200.0,
-            entry_capacity_veh_h=1800.0,
-            inner_entry_capacity_veh_h=11000.0,
-            inner_receiving_onset_veh=1300.0,
-            inner_jam_accumulation_veh=2400.0,
-        ),
+        _SLS_FACTOR,
+        _SLS_RECEIVING,
     ),
     "shipped+hysteresis": (
         "the shipped model with an unloading branch (macro.ntm.Hysteresis); `fit-hysteresis --base shipped`",
@@ -144,16 +148,8 @@ CANDIDATES: dict[str, tuple[str, Callable[[float], float] | None, dict[str, floa
     ),
     "sumo-like-states+hysteresis": (
         "sumo-like-states with an unloading branch; `fit-hysteresis --base sumo-like-states`",
-        _interp([0.5, 1.0, 1.25, 1.5, 2.0, 2.5], [1.0, 1.03, 1.15, 1.1, 0.93, 1.05]),
-        dict(
-            receiving_onset_veh=2400.0,
-            jam_accumulation_veh=3200.0,
-            entry_capacity_veh_h=1800.0,
-            inner_entry_capacity_veh_h=11000.0,
-            inner_receiving_onset_veh=1300.0,
-            inner_jam_accumulation_veh=2400.0,
-            hysteresis=Hysteresis(-0.1658, 0.5242, 2452.5, 2484.6, HYSTERESIS_WIDTH_VEH),
-        ),
+        _SLS_FACTOR,
+        {**_SLS_RECEIVING, "hysteresis": Hysteresis(-0.1658, 0.5242, 2452.5, 2484.6, HYSTERESIS_WIDTH_VEH)},
     ),
     "peaks-weight-0.1": (
         "from sumo-like-states, Nelder-Mead on TTS + 0.1 x peaks (stopped after 175 iterations)",
