@@ -104,9 +104,7 @@ def calibrate(
     model = replace(receiving.model, provenance=_provenance(plan, len(all_runs)))
     fit = _fit_record(plan, results, best, model, receiving, samples, train, all_runs)
     fit["receiving_structures"] = structures
-    fidelity = heldout_fidelity(model, all_runs, plan.heldout_seeds, builders)
-    fit["heldout_tts_error"] = {kind: f.mean_error for kind, f in fidelity.items()}
-    fit["heldout_targets"] = target_verdicts(fidelity)
+    fit.update(_heldout_scores(model, all_runs, plan.heldout_seeds, builders))
     ensemble = fit_ensemble(
         scenario,
         best.form,
@@ -133,6 +131,18 @@ def calibrate(
         "fit": fit,
         "ensemble": ensemble,
         "figure": None if figure is None else str(figure),
+    }
+
+
+def _heldout_scores(
+    model: RegionModel, runs: Sequence[tuple[dict[str, Any], dict[str, Any]]], seeds: Sequence[int], builders: Builders
+) -> dict[str, Any]:
+    """The model's mean TTS error per run kind on the held-out seeds and its verdict on each
+    sim-to-sim target (:data:`calibration.targets.TARGETS`)."""
+    fidelity = heldout_fidelity(model, runs, seeds, builders)
+    return {
+        "heldout_tts_error": {kind: f.mean_error for kind, f in fidelity.items()},
+        "heldout_targets": target_verdicts(fidelity),
     }
 
 

@@ -91,7 +91,7 @@ class Hysteresis:
     width_veh: float = 50.0
 
     def __post_init__(self) -> None:
-        for f in ("shallow_gain", "deep_loss", "shallow_peak_veh", "deep_peak_veh", "width_veh"):
+        for f in _HYSTERESIS_FIELDS:
             value = getattr(self, f)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"Hysteresis.{f} must be a finite number; got {value!r}")

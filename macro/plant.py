@@ -153,6 +153,8 @@ class BatchMacroPlant:
             self._future = np.stack([by[sc] for sc in self._scenarios], axis=1)
         models = [v.model if v.model is not None else self.model for v in variants]
         self._step_model = self.model if all(mod is self.model for mod in models) else StackedRegionModel(models)
+        # the peak of N is carried only where a model's unloading branch reads it
+        self._carries_peak = any(mod.hysteresis is not None for mod in models)
 
     def _bin_demand(self, seeds: np.ndarray) -> None:
         """Each episode's arrivals per control cycle (its own scenario's trips, or expected rates)."""
@@ -237,12 +239,13 @@ class BatchMacroPlant:
                 dt,
                 model,
                 completion_factor=factor,
-                peak_accumulation_veh=self.peak_accumulation,
+                peak_accumulation_veh=self.peak_accumulation if self._carries_peak else None,
             )
             self.accumulation = np.where(active, np.maximum(out.accumulation_veh, 0.0), self.accumulation)
             self.queue = np.where(active[:, None], np.maximum(out.feeder_queue_veh, 0.0), self.queue)
             self.inner_backlog = np.where(active, np.maximum(out.inner_backlog_veh, 0.0), self.inner_backlog)
-            self.peak_accumulation = np.maximum(self.peak_accumulation, self.accumulation)
+            if self._carries_peak:
+                self.peak_accumulation = np.maximum(self.peak_accumulation, self.accumulation)
             self.generated += endo + exo.sum(axis=1)
             self.completed += out.completed_veh
             completed_cycle += out.completed_veh
