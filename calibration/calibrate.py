@@ -64,18 +64,18 @@ def calibrate(
     figures_dir: str | Path | None = None,
     receiving_evaluations: int = 300,
     ensemble_members: int = 8,
-    hysteresis: bool = False,
+    hysteresis: str | None = None,
 ) -> dict[str, Any]:
     """Run (or reuse) the loading runs, fit, choose, and write the calibration file ``out``.
 
     Stage 1: NPC and fixed-rate loading runs -> the MFD (form chosen by held-out error) and the
     trip length. Stage 2: PI runs at the fitted critical accumulation; then the receiving
     parameters and the MFD's level by replaying the fitting seeds' runs on the macro plant
-    (at most ``receiving_evaluations`` replays of all of them); with ``hysteresis``, also an
-    unloading branch (:class:`macro.ntm.Hysteresis`, half as many replays) on the better of the
-    two. The held-out seeds' replay loss chooses the structure. (The shipped calibration was made
-    without the unloading branch; with it the same plan chooses it: see
-    ``docs/results/calibration-hysteresis``.)
+    (at most ``receiving_evaluations`` replays of all of them); with ``hysteresis`` (its memory:
+    "peak" or "fading", :data:`calibration.receiving.HYSTERESIS_MEMORIES`), also an unloading
+    branch (:class:`macro.ntm.Hysteresis`, half as many replays) on the better of the two. The
+    held-out seeds' replay loss chooses the structure. (The shipped calibration was made without
+    the unloading branch; with it the same plan chooses it: see ``docs/results/calibration-hysteresis``.)
 
     ``builders``: the composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`),
     which build every plant and controller of the loading runs and the replays.
@@ -153,10 +153,11 @@ def _fit_receiving_structures(
     heldout_seeds: Sequence[int],
     builders: Builders,
     evaluations: int,
-    hysteresis: bool = False,
+    hysteresis: str | None = None,
 ) -> tuple[ReceivingFit, dict[str, dict[str, float]]]:
     """Fit every receiving structure on the fitting seeds (inner-separate starting from the shared
-    fit; with ``hysteresis``, "hysteresis": the better of the two with an unloading branch) and
+    fit; with ``hysteresis``, "hysteresis": the better of the two with an unloading branch whose
+    memory is ``hysteresis``) and
     keep the one whose replay of the held-out seeds' runs (NPC, fixed rate and PI together) has
     the lowest loss; returns it and each structure's fit and held-out loss."""
     fits = {
@@ -174,7 +175,7 @@ def _fit_receiving_structures(
     if hysteresis:
         base = min(fits.values(), key=lambda f: f.loss)
         branch = fit_hysteresis_by_simulation(
-            base.model, runs, fit_seeds, builders=builders, max_evaluations=max(1, evaluations // 2)
+            base.model, runs, fit_seeds, builders=builders, max_evaluations=max(1, evaluations // 2), memory=hysteresis
         )
         fits["hysteresis"] = replace(branch, completion_factor=base.completion_factor)
     scores = {

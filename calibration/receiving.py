@@ -32,6 +32,7 @@ from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
+    "HYSTERESIS_MEMORIES",
     "RECEIVING_BOUNDS",
     "RECEIVING_STRUCTURES",
     "ReceivingFit",
@@ -259,16 +260,22 @@ def _replay_report(fitted: RegionModel, groups: dict[str, dict[str, Any]], build
 #: Where the unloading branch's search starts, relative to the critical accumulation: shallow
 #: peaks up to 1.5 N_crit unload 5 % above the loading branch, deep ones from 2.2 N_crit 20 % below.
 _HYSTERESIS_START = (0.05, 0.2, 1.5, 0.7)
+#: Where a fading memory's search starts [s]: the peak relaxes over half an hour.
+_MEMORY_START_S = 1800.0
 #: How far below its peak N must fall for the unloading branch's full effect [veh] (not fitted).
 HYSTERESIS_WIDTH_VEH = 100.0
+#: The unloading branch's memory: "peak" (the episode's running peak) or "fading" (fitted time constant).
+HYSTERESIS_MEMORIES = ("peak", "fading")
 
 
 def with_hysteresis(model: RegionModel, x: Sequence[float]) -> RegionModel | None:
     """``model`` with the unloading branch (shallow gain, deep loss, shallow peak [veh], deep minus
-    shallow peak [veh]); None where those make no valid :class:`Hysteresis`."""
-    gain, loss, shallow, span = (float(v) for v in x)
+    shallow peak [veh], and optionally the memory's time constant [s]); None where those make no
+    valid :class:`Hysteresis`."""
+    gain, loss, shallow, span = (float(v) for v in x[:4])
+    memory = None if len(x) < 5 else abs(float(x[4])) + 60.0
     try:
-        h = Hysteresis(gain, loss, shallow, shallow + abs(span) + 1.0, HYSTERESIS_WIDTH_VEH)
+        h = Hysteresis(gain, loss, shallow, shallow + abs(span) + 1.0, HYSTERESIS_WIDTH_VEH, memory)
     except ValueError:
         return None
     return replace(model, hysteresis=h)
@@ -281,10 +288,14 @@ def fit_hysteresis_by_simulation(
     *,
     builders: Builders,
     max_evaluations: int = 150,
+    memory: str = "peak",
 ) -> ReceivingFit:
     """Give ``model`` the unloading branch (:class:`macro.ntm.Hysteresis`) whose macro replay of
     the fitting runs has the lowest :func:`replay_loss` (Nelder-Mead over its four numbers from
-    :data:`_HYSTERESIS_START`; the receiving parameters and the MFD stay ``model``'s)."""
+    :data:`_HYSTERESIS_START`, and with ``memory`` "fading" the memory's time constant from
+    :data:`_MEMORY_START_S`; the receiving parameters and the MFD stay ``model``'s)."""
+    if memory not in HYSTERESIS_MEMORIES:
+        raise ValueError(f"the unloading branch's memory must be one of {HYSTERESIS_MEMORIES}; got {memory!r}")
     groups = group_runs(runs, fit_seeds)
     n_crit = model.critical_accumulation_veh
     evaluations = 0
@@ -296,9 +307,10 @@ def fit_hysteresis_by_simulation(
         return 10.0 if candidate is None else float(np.mean(_residuals(candidate, groups, builders) ** 2))
 
     gain, drop, shallow, span = _HYSTERESIS_START
+    start = [gain, drop, shallow * n_crit, span * n_crit] + ([_MEMORY_START_S] if memory == "fading" else [])
     result = minimize(
         loss,
-        np.array([gain, drop, shallow * n_crit, span * n_crit]),
+        np.array(start),
         method="Nelder-Mead",
         options={"maxfev": max_evaluations, "xatol": 1.0, "fatol": 1e-5},
     )

@@ -81,7 +81,9 @@ class Hysteresis:
     the MFD's times phi(P): 1 + ``shallow_gain`` after a peak up to ``shallow_peak_veh``,
     1 - ``deep_loss`` after one from ``deep_peak_veh`` up, linear between. A shallow overload
     recovers with a homogeneous network that discharges well (gain > 0); a deep one leaves a
-    gridlocked, heterogeneous network behind that discharges badly (loss > 0).
+    gridlocked, heterogeneous network behind that discharges badly (loss > 0). ``memory_s``: the
+    time constant [s] over which the remembered peak relaxes toward N once N is below it (the
+    network forgets an old overload); None: it never fades (the episode's running maximum).
     """
 
     shallow_gain: float
@@ -89,8 +91,13 @@ class Hysteresis:
     shallow_peak_veh: float
     deep_peak_veh: float
     width_veh: float = 50.0
+    memory_s: float | None = None
 
     def __post_init__(self) -> None:
+        memory = self.memory_s
+        number = isinstance(memory, (int, float)) and not isinstance(memory, bool)
+        if memory is not None and not (number and math.isfinite(memory) and memory > 0):
+            raise ValueError(f"Hysteresis.memory_s must be a finite number > 0 [s] or None (no fading); got {memory!r}")
         for f in _HYSTERESIS_FIELDS:
             value = getattr(self, f)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -113,19 +120,24 @@ class Hysteresis:
             *(getattr(self, f) for f in _HYSTERESIS_FIELDS), accumulation_veh, peak_accumulation_veh, ops
         )
 
+    def relaxation(self, dt_s: float) -> float:
+        """The share of the gap between the peak and N that one step of ``dt_s`` forgets (0: none)."""
+        return 0.0 if self.memory_s is None else min(dt_s / self.memory_s, 1.0)
+
     def to_dict(self) -> dict[str, float]:
-        return {f: getattr(self, f) for f in _HYSTERESIS_FIELDS}
+        memory = {} if self.memory_s is None else {"memory_s": self.memory_s}
+        return {**{f: getattr(self, f) for f in _HYSTERESIS_FIELDS}, **memory}
 
     @classmethod
     def from_dict(cls, data: Any) -> Hysteresis:
         if not isinstance(data, dict):
             raise ValueError(f"region model: 'hysteresis' must be an object of {list(_HYSTERESIS_FIELDS)}")
-        unknown = sorted(set(data) - set(_HYSTERESIS_FIELDS))
+        unknown = sorted(set(data) - set(_HYSTERESIS_FIELDS) - {"memory_s"})
         missing = sorted(set(_HYSTERESIS_FIELDS[:4]) - set(data))
         if unknown or missing:
             raise ValueError(
                 f"region model: 'hysteresis' has unknown field(s) {unknown} / lacks {missing}; "
-                f"allowed: {list(_HYSTERESIS_FIELDS)}"
+                f"allowed: {[*_HYSTERESIS_FIELDS, 'memory_s']}"
             )
         return cls(**data)
 
@@ -206,6 +218,12 @@ class RegionModel:
         if self.hysteresis is None or peak_accumulation_veh is None:
             return g
         return g * self.hysteresis.factor(accumulation_veh, peak_accumulation_veh, ops)
+
+    def next_peak_veh(self, peak_accumulation_veh: Any, next_accumulation_veh: Any, dt_s: float, ops: ArrayOps) -> Any:
+        """The remembered peak after a sub-step that ends at N': N' if higher, else the peak
+        relaxed toward N' by the hysteresis' memory."""
+        a = 0.0 if self.hysteresis is None else self.hysteresis.relaxation(dt_s)
+        return _next_peak(peak_accumulation_veh, next_accumulation_veh, a, ops)
 
     def production_veh_km_h(self, accumulation_veh: Any, ops: ArrayOps = NUMPY_OPS) -> Any:
         return self.trip_length_km * self.mfd.trip_completion_veh_h(accumulation_veh, ops)
@@ -316,6 +334,7 @@ class StackedRegionModel:
             values = [getattr(m.hysteresis or _NO_HYSTERESIS, f) for m in self.members]
             setattr(self, f"hysteresis_{f}", np.array(values, dtype=float))
         self.has_hysteresis = any(m.hysteresis is not None for m in self.members)
+        self._memory_s = [None if m.hysteresis is None else m.hysteresis.memory_s for m in self.members]
         separate = any(m.receiving_structure != "shared" for m in self.members)
         self.receiving_structure = "inner-separate" if separate else "shared"
         self.grid_step_veh = float(grid_step_veh)
@@ -345,6 +364,16 @@ class StackedRegionModel:
             return g
         params = (getattr(self, f"hysteresis_{f}") for f in _HYSTERESIS_FIELDS)
         return g * hysteresis_factor(*params, accumulation_veh, peak_accumulation_veh, ops)
+
+    def next_peak_veh(self, peak_accumulation_veh: Any, next_accumulation_veh: Any, dt_s: float, ops: ArrayOps) -> Any:
+        """Each episode's remembered peak after the sub-step (see :meth:`RegionModel.next_peak_veh`)."""
+        a = np.array([0.0 if m is None else min(dt_s / m, 1.0) for m in self._memory_s])
+        return _next_peak(peak_accumulation_veh, next_accumulation_veh, a, ops)
+
+
+def _next_peak(peak: Any, n_next: Any, relaxation: Any, ops: ArrayOps) -> Any:
+    """max(N', P - a (P - N')): N' where it is higher, else P relaxed toward N' by the share a."""
+    return ops.maximum(n_next, peak - relaxation * (peak - n_next))
 
 
 #: The parameters a stacked model holds per episode.
@@ -424,7 +453,7 @@ def ntm_substep(
         trip_completion_veh_h=completion_rate,
         vehicle_hours_inside=inside_h,
         vehicle_hours_outside=outside_h,
-        peak_accumulation_veh=None if peak is None else ops.maximum(peak, n_next),
+        peak_accumulation_veh=None if peak is None else model.next_peak_veh(peak, n_next, dt_s, ops),
     )
 
 

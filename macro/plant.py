@@ -244,8 +244,8 @@ class BatchMacroPlant:
             self.accumulation = np.where(active, np.maximum(out.accumulation_veh, 0.0), self.accumulation)
             self.queue = np.where(active[:, None], np.maximum(out.feeder_queue_veh, 0.0), self.queue)
             self.inner_backlog = np.where(active, np.maximum(out.inner_backlog_veh, 0.0), self.inner_backlog)
-            if self._carries_peak:
-                self.peak_accumulation = np.maximum(self.peak_accumulation, self.accumulation)
+            if self._carries_peak:  # the model's own update (a fading memory relaxes it)
+                self.peak_accumulation = np.where(active, out.peak_accumulation_veh, self.peak_accumulation)
             self.generated += endo + exo.sum(axis=1)
             self.completed += out.completed_veh
             completed_cycle += out.completed_veh

@@ -253,9 +253,12 @@ def _add_calibrate(sub: Any) -> None:
     )
     cal.add_argument(
         "--hysteresis",
-        action="store_true",
-        help="also fit an unloading branch as a third receiving structure (the held-out replay loss chooses; "
-        "the shipped calibration was made without it)",
+        nargs="?",
+        const="peak",
+        choices=("peak", "fading"),
+        help="also fit an unloading branch as a third receiving structure, remembering the episode's running "
+        "peak ('peak', the default) or a peak that fades ('fading'); the held-out replay loss chooses (the "
+        "shipped calibration was made without it)",
     )
     cal.add_argument(
         "--ensemble-members",

@@ -31,7 +31,7 @@ def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
         figures_dir=tmp_path,
         receiving_evaluations=120,
         ensemble_members=2,
-        hysteresis=True,
+        hysteresis="fading",
     )
     truth = default_region_model()
     fit = result["fit"]

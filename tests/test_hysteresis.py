@@ -43,6 +43,9 @@ def test_the_factor_is_one_on_the_loading_branch_and_follows_the_peak_below_it()
         ({"shallow_peak_veh": 2600.0}, "shallow_peak_veh < deep_peak_veh"),
         ({"width_veh": 0.0}, "width_veh > 0"),
         ({"deep_loss": float("nan")}, "Hysteresis.deep_loss must be a finite number"),
+        ({"memory_s": 0.0}, "Hysteresis.memory_s must be a finite number > 0"),
+        ({"memory_s": float("inf")}, "Hysteresis.memory_s must be a finite number > 0"),
+        ({"memory_s": True}, "Hysteresis.memory_s must be a finite number > 0"),
     ],
 )
 def test_bad_hysteresis_is_refused_naming_the_field(fields: dict, named: str) -> None:
@@ -50,9 +53,31 @@ def test_bad_hysteresis_is_refused_naming_the_field(fields: dict, named: str) ->
         replace(HYSTERESIS, **fields)
 
 
+def test_a_fading_memory_relaxes_the_peak_toward_n() -> None:
+    fading = replace(HYSTERESIS, memory_s=600.0)
+    assert fading.relaxation(12.0) == pytest.approx(0.02) and HYSTERESIS.relaxation(12.0) == 0.0
+    m = 3
+    args = (np.zeros(m), 0.0, 0.0, np.zeros(m), np.full(m, 400.0), 12.0)
+    for h, expected in ((HYSTERESIS, 3000.0), (fading, None)):
+        out = ntm_substep(1000.0, *args, replace(SHIPPED, hysteresis=h), peak_accumulation_veh=3000.0)
+        n_next = float(out.accumulation_veh)
+        expected = 3000.0 if expected else 3000.0 - 0.02 * (3000.0 - n_next)
+        assert float(out.peak_accumulation_veh) == pytest.approx(expected)
+    inflow = (np.zeros(m), 0.0, 500.0, np.zeros(m), np.full(m, 400.0), 12.0)  # inner trips fill the region
+    rising = ntm_substep(300.0, *inflow, replace(SHIPPED, hysteresis=fading), peak_accumulation_veh=200.0)
+    assert float(rising.accumulation_veh) > 300.0
+    assert float(rising.peak_accumulation_veh) == pytest.approx(float(rising.accumulation_veh))  # a new peak
+    stacked = StackedRegionModel([replace(SHIPPED, hysteresis=fading), SHIPPED])
+    peaks = stacked.next_peak_veh(np.array([3000.0, 3000.0]), np.array([1000.0, 1000.0]), 12.0, NUMPY_OPS)
+    assert peaks == pytest.approx([2960.0, 3000.0])
+
+
 def test_a_model_with_hysteresis_round_trips_and_one_without_writes_as_before(tmp_path) -> None:
     model = replace(SHIPPED, hysteresis=HYSTERESIS)
     assert RegionModel.from_dict(json.loads(json.dumps(model.to_dict()))) == model
+    fading = replace(SHIPPED, hysteresis=replace(HYSTERESIS, memory_s=900.0))
+    assert RegionModel.from_dict(json.loads(json.dumps(fading.to_dict()))) == fading
+    assert "memory_s" not in model.to_dict()["hysteresis"]  # a file without one reads as it was written
     assert "hysteresis" not in SHIPPED.to_dict()
     path = write_calibration(tmp_path / "cal.json", Scenario(), model, fit={}, versions={})
     assert json.loads(path.read_text())["format_version"] == CALIBRATION_FORMAT_VERSION == 3
