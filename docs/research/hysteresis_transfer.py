@@ -17,7 +17,8 @@ reference. Run from the repository root; pass a store with PI's SUMO episodes
 
     python docs/research/hysteresis_transfer.py --store STORE --runs RUNS --out docs/research/hysteresis_transfer
 
-It writes ``OUT.json`` and ``OUT.md`` atomically.
+It writes ``OUT.json`` and ``OUT.md`` atomically. ``--calibration calibration-hysteresis-fading``
+does the same for the recalibration whose remembered peak fades (``calibrate --hysteresis fading``).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from perimeter_dual.experiments.tables import paired_table, to_markdown
 from perimeter_dual.rl import train
 from perimeter_dual.rl.training import DEFAULT_RECIPE
 
-CALIBRATION = str(Path(__file__).resolve().parents[1] / "results" / "calibration-hysteresis" / "cal.json")
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 MPC = {"horizon_cycles": 20}
 
 
@@ -44,25 +45,33 @@ def main() -> None:
     parser.add_argument("--store", type=Path, required=True, help="a store with PI's SUMO episodes (or a new folder)")
     parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO training (resumed)")
     parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    parser.add_argument(
+        "--calibration",
+        default="calibration-hysteresis",
+        choices=("calibration-hysteresis", "calibration-hysteresis-fading"),
+        help="the recalibration (a folder of docs/results): the running peak, or a peak that fades",
+    )
     args = parser.parse_args()
+    calibration = str(RESULTS / args.calibration / "cal.json")
+    name = args.calibration.removeprefix("calibration-")
     trained = train(
-        out_dir=args.runs / "pi_residual_ensemble_hysteresis",
+        out_dir=args.runs / f"pi_residual_ensemble_{name}",
         action="pi-residual",
         recipe=DEFAULT_RECIPE,
-        calibration=CALIBRATION,
+        calibration=calibration,
         randomise="calibration",
         progress_bar=False,
         tensorboard=False,
     )
-    policy = "ppo-pi-residual-ensemble-hysteresis"
-    out: dict[str, Any] = {"calibration": CALIBRATION, "policy": str(trained.policy_path), "versions": versions()}
+    policy = f"ppo-pi-residual-ensemble-{name}"
+    out: dict[str, Any] = {"calibration": calibration, "policy": str(trained.policy_path), "versions": versions()}
     out["training_wall_s"] = trained.wall_s_total
     store, markdown = ResultStore(args.store), []
     # on macro a run's calibration is the plant's model too: the shipped one, then the new point model
-    for plant, model in (("macro", None), ("macro", CALIBRATION), ("micro", None)):
+    for plant, model in (("macro", None), ("macro", calibration), ("micro", None)):
         runs: Runs = {"pi": ("pi", model, {}), policy: ("ppo", model, {"policy": str(trained.policy_path)})}
         if plant == "micro":
-            runs["mpc-hysteresis"] = ("mpc", CALIBRATION, MPC)
+            runs[f"mpc-{name}"] = ("mpc", calibration, MPC)
         records = labelled_records(plant, DEFAULT_SCENARIO.to_dict(), runs, store)
         where = plant if model is None else f"{plant} (the new point model)"
         out[where] = paired_section(records, list(runs))
