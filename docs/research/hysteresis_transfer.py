@@ -18,7 +18,8 @@ reference. Run from the repository root; pass a store with PI's SUMO episodes
     python docs/research/hysteresis_transfer.py --store STORE --runs RUNS --out docs/research/hysteresis_transfer
 
 It writes ``OUT.json`` and ``OUT.md`` atomically. ``--calibration calibration-hysteresis-fading``
-does the same for the recalibration whose remembered peak fades (``calibrate --hysteresis fading``).
+does the same for the recalibration whose remembered peak fades (``calibrate --hysteresis fading``;
+``--out docs/research/hysteresis_transfer_fading``).
 """
 
 from __future__ import annotations
