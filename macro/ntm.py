@@ -334,7 +334,8 @@ class StackedRegionModel:
             values = [getattr(m.hysteresis or _NO_HYSTERESIS, f) for m in self.members]
             setattr(self, f"hysteresis_{f}", np.array(values, dtype=float))
         self.has_hysteresis = any(m.hysteresis is not None for m in self.members)
-        self._memory_s = [None if m.hysteresis is None else m.hysteresis.memory_s for m in self.members]
+        memory = [None if m.hysteresis is None else m.hysteresis.memory_s for m in self.members]
+        self._memory_s = np.array([np.inf if t is None else t for t in memory], dtype=float)  # inf: never fades
         separate = any(m.receiving_structure != "shared" for m in self.members)
         self.receiving_structure = "inner-separate" if separate else "shared"
         self.grid_step_veh = float(grid_step_veh)
@@ -367,7 +368,7 @@ class StackedRegionModel:
 
     def next_peak_veh(self, peak_accumulation_veh: Any, next_accumulation_veh: Any, dt_s: float, ops: ArrayOps) -> Any:
         """Each episode's remembered peak after the sub-step (see :meth:`RegionModel.next_peak_veh`)."""
-        a = np.array([0.0 if m is None else min(dt_s / m, 1.0) for m in self._memory_s])
+        a = np.minimum(dt_s / self._memory_s, 1.0)
         return _next_peak(peak_accumulation_veh, next_accumulation_veh, a, ops)
 
 
