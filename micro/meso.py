@@ -50,7 +50,11 @@ class MesoParameters:
     free-jam, jam-free, jam-jam; ``jam_threshold``: occupancy above which a segment is jammed
     (-1: speed-dependent); ``edge_length_m``: segment length; ``tls_flow_penalty``: headway
     penalty at signals (0: none; signals are simulated with junction control);
-    ``minor_penalty_s``: time penalty on minor links (0: none).
+    ``minor_penalty_s``: time penalty on minor links (0: none). ``lane_queue``: one queue per
+    lane on every segment (``--meso-lane-queue``; SUMO's default, False, keeps one queue per
+    segment and one per direction on an edge's last segment). At its default it is left out of
+    :meth:`to_dict` and so of every key: a file or a stored run from before the field existed
+    ran exactly these options.
     """
 
     tauff_s: float = 1.13
@@ -61,9 +65,12 @@ class MesoParameters:
     edge_length_m: float = 98.0
     tls_flow_penalty: float = 0.0
     minor_penalty_s: float = 0.0
+    lane_queue: bool = False
 
     def __post_init__(self) -> None:
-        for f in fields(self):
+        if not isinstance(self.lane_queue, bool):
+            raise ValueError(f"MesoParameters.lane_queue must be true or false; got {self.lane_queue!r}")
+        for f in _numeric_fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ValueError(f"MesoParameters.{f.name} must be a finite number; got {value!r}")
@@ -77,11 +84,12 @@ class MesoParameters:
                 f"MesoParameters.tls_flow_penalty and minor_penalty_s must be >= 0; got "
                 f"{self.tls_flow_penalty!r}, {self.minor_penalty_s!r}"
             )
-        for f in fields(self):
+        for f in _numeric_fields(self):
             object.__setattr__(self, f.name, float(getattr(self, f.name)))
 
     def sumo_args(self) -> list[str]:
         """The options SUMO's meso model reads (with ``--mesosim``)."""
+        lane_queue = ["--meso-lane-queue", "true"] if self.lane_queue else []
         return [
             "--meso-tauff", f"{self.tauff_s:g}",
             "--meso-taufj", f"{self.taufj_s:g}",
@@ -91,10 +99,15 @@ class MesoParameters:
             "--meso-edgelength", f"{self.edge_length_m:g}",
             "--meso-tls-flow-penalty", f"{self.tls_flow_penalty:g}",
             "--meso-minor-penalty", f"{self.minor_penalty_s:g}",
+            *lane_queue,
         ]  # fmt: skip
 
-    def to_dict(self) -> dict[str, float]:
-        return asdict(self)
+    def to_dict(self) -> dict[str, Any]:
+        """The fields; ``lane_queue`` only where it is set (see the class)."""
+        out = asdict(self)
+        if not self.lane_queue:
+            del out["lane_queue"]
+        return out
 
     @classmethod
     def from_dict(cls, data: Any, *, where: str = "meso parameters") -> MesoParameters:
@@ -122,10 +135,14 @@ class MesoParameters:
                 isinstance(factor, (int, float)) and math.isfinite(factor) and factor > 0
             ):
                 raise ValueError(f"{name} must be a finite number > 0; got {factor!r}")
-        d = self.to_dict()
+        d = asdict(self)
         d.update(tauff_s=d["tauff_s"] * free, taufj_s=d["taufj_s"] * free)
         d.update(taujf_s=d["taujf_s"] * jam, taujj_s=d["taujj_s"] * jam)
         return MesoParameters(**d)
+
+
+def _numeric_fields(params: MesoParameters) -> list[Any]:
+    return [f for f in fields(params) if f.name != "lane_queue"]
 
 
 #: SUMO's own values (SUMO 1.28): meso at these barely congests the default scenario.

@@ -27,6 +27,7 @@ SMALL = Scenario(name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_
         ({"jam_threshold": 1.5}, "jam_threshold must be -1 or in (0, 1)"),
         ({"minor_penalty_s": -2.0}, "minor_penalty_s must be >= 0"),
         ({"edge_length_m": True}, "edge_length_m must be a finite number"),
+        ({"lane_queue": 1}, "lane_queue must be true or false; got 1"),
     ],
 )
 def test_bad_meso_parameters_name_the_field(changes, needle):
@@ -61,6 +62,18 @@ def test_the_meso_plant_hands_its_parameters_to_sumo_and_micro_ignores_them(tmp_
     assert "--meso-taujj" not in micro_args
     default_args = write_episode_files(SMALL, 1, mode="meso", directory=tmp_path / "d").sumo_args
     assert default_args[default_args.index("--meso-tauff") + 1] == f"{shipped_meso_parameters().tauff_s:g}"
+
+
+def test_lane_queues_reach_sumo_only_where_set_and_key_only_those_runs(tmp_path):
+    lanes = MesoParameters(lane_queue=True)
+    args = write_episode_files(SMALL, 1, mode="meso", options=MicroOptions(meso=lanes), directory=tmp_path / "l")
+    assert args.sumo_args[args.sumo_args.index("--meso-lane-queue") + 1] == "true"
+    default_args = write_episode_files(SMALL, 1, mode="meso", directory=tmp_path / "d").sumo_args
+    assert "--meso-lane-queue" not in default_args
+    assert "lane_queue" not in SUMO_DEFAULTS.to_dict() and lanes.to_dict()["lane_queue"] is True
+    assert MesoParameters.from_dict(lanes.to_dict()) == lanes
+    assert lanes.fingerprint() != SUMO_DEFAULTS.fingerprint()
+    assert lanes.scaled_headways(1.2, 1.0).lane_queue
 
 
 def test_slower_meso_headways_make_a_slower_meso_episode():

@@ -1,12 +1,14 @@
-"""Meso's levers outside the calibration grid: segment length, signal flow penalty, meso's demand (issue 17).
+"""Meso's levers outside the calibration grid: segment length, signal flow penalty, meso's demand,
+lane queues (issue 17).
 
 Each point is the meso calibration's (free-flow factor, jam factor, jam threshold) with SUMO's
 segment length ``edge_length_m`` and ``tls_flow_penalty`` (:class:`micro.meso.MesoParameters`)
 and a factor on meso's demand (the scenario's ``demand_scale`` times it: the demand scale at which
-meso congests like micro), run with no control and PI (set-point 1,100.8 veh) on the fitting
-seeds 1-5 of ``perimeter-dual calibrate-meso``; errors are against micro's mean TTS on the same
-seeds, at micro's demand. Pass the
-calibration's cache (``--cache`` of ``calibrate-meso``) so that micro's runs are read, not rerun::
+meso congests like micro); the points of ``LANE_QUEUE_POINTS`` also give every lane of a segment
+its own queue (``lane_queue``, SUMO's ``--meso-lane-queue``). Each is run with no control and PI
+(set-point 1,100.8 veh) on the fitting seeds 1-5 of ``perimeter-dual calibrate-meso``; errors are
+against micro's mean TTS on the same seeds, at micro's demand. Pass the calibration's cache
+(``--cache`` of ``calibrate-meso``) so that micro's runs are read, not rerun::
 
     python docs/research/meso_levers.py --cache CACHE --out docs/research/meso_levers
 
@@ -65,6 +67,12 @@ POINTS: tuple[tuple[float, float, float, float, float, float], ...] = (
     (1.0, 2.0, 0.4, 170.0, 0.0, 1.1),
     (1.0, 2.2, 0.4, 170.0, 0.0, 1.05),
 )
+#: The same kind of points, run with one queue per lane.
+LANE_QUEUE_POINTS: tuple[tuple[float, float, float, float, float, float], ...] = (
+    (1.15, 2.4, 0.4, 98.0, 0.0, 1.0),
+    (1.15, 2.7, 0.4, 98.0, 0.0, 1.0),
+    (1.15, 3.0, 0.4, 98.0, 0.0, 1.0),
+)
 
 
 def _run(jobs: list[dict[str, Any]], cache: Path, scenario: Scenario = DEFAULT_SCENARIO) -> dict[str, dict[int, float]]:
@@ -79,8 +87,11 @@ def main() -> None:
     micro = _run(_episode_jobs(DEFAULT_SCENARIO, "micro", SEEDS, SETPOINT_VEH, None), args.cache)
     out: dict[str, Any] = {"seeds": list(SEEDS), "versions": versions(), "micro_mean_tts_h": {}, "points": []}
     out["micro_mean_tts_h"] = {c: float(np.mean(list(v.values()))) for c, v in micro.items()}
-    for free, jam, threshold, edge, penalty, demand in POINTS:
-        params = replace(meso_parameters(free, jam, threshold), edge_length_m=edge, tls_flow_penalty=penalty)
+    points = [(*point, False) for point in POINTS] + [(*point, True) for point in LANE_QUEUE_POINTS]
+    for free, jam, threshold, edge, penalty, demand, lane_queue in points:
+        params = replace(
+            meso_parameters(free, jam, threshold), edge_length_m=edge, tls_flow_penalty=penalty, lane_queue=lane_queue
+        )
         scenario = replace(DEFAULT_SCENARIO, demand_scale=DEFAULT_SCENARIO.demand_scale * demand)
         tts = _run(_episode_jobs(scenario, "meso", SEEDS, SETPOINT_VEH, params), args.cache, scenario)
         out["points"].append(
@@ -91,10 +102,12 @@ def main() -> None:
                 "edge_length_m": edge,
                 "tls_flow_penalty": penalty,
                 "demand_factor": demand,
+                "lane_queue": lane_queue,
                 "errors": _errors(tts, micro),
                 "tts_h": {c: [v[s] for s in SEEDS] for c, v in tts.items()},
             }
         )
+        print(f"{out['points'][-1]['errors']} {free} {jam} {edge} {demand} {lane_queue}", flush=True)
     atomic_write_json(args.out.with_suffix(".json"), out)
 
 
