@@ -357,11 +357,12 @@ def _add_train(sub: Any) -> None:
     )
     tr.add_argument(
         "--action",
-        choices=("homogeneous", "balanced", "per-class", "per-gate", "pi-residual"),
+        choices=("homogeneous", "balanced", "per-class", "per-gate", "pi-residual", "pi-residual-homogeneous"),
         default="homogeneous",
         help="one rate for every meter (the study's); one rate whose total is split over the gates by "
         "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate; "
-        "a correction of PI's rate (up to +-100 veh/h per gate), split by queue balancing as pi-balanced",
+        "a correction of PI's rate (up to +-100 veh/h per gate), split by queue balancing as pi-balanced; "
+        "the same correction with every gate at the corrected rate (a = 0 is PI)",
     )
     tr.add_argument(
         "--envs",

@@ -84,7 +84,7 @@ def test_per_class_env_passes_check_env_and_keeps_each_class_total() -> None:
         env.step(np.array([0.1]))
 
 
-@pytest.mark.parametrize("action", ["per-gate", "pi-residual"])
+@pytest.mark.parametrize("action", ["per-gate", "pi-residual", "pi-residual-homogeneous"])
 def test_batched_and_single_per_gate_envs_give_the_same_episode(action: str) -> None:
     layout = ActionLayout.for_scenario(action, SKEWED, pi_gains_for(SKEWED, "placeholder"))
     vec = BatchPlantVecEnv(batch_macro_plant_factory(SKEWED, "placeholder"), 1, state="2d", action=layout)
@@ -149,6 +149,27 @@ def test_a_zero_pi_residual_is_pi_balanced_and_its_action_moves_pi_rate() -> Non
         ActionLayout.from_dict({**layout.to_dict(), "pi_gains": {"kp_per_h": 1.0}})
     with pytest.raises(ValueError, match="needs the PIFeedback"):
         layout.rates(np.array([0.0]), env._observation, SKEWED, 50.0, 300.0)
+
+
+def test_a_zero_homogeneous_pi_residual_is_pi_and_its_action_moves_every_gate_alike() -> None:
+    gains = pi_gains_for(SKEWED, "placeholder")
+    layout = ActionLayout.for_scenario("pi-residual-homogeneous", SKEWED, gains)
+    assert (layout.n_actions, layout.n_gate_features) == (1, 1)
+    assert ActionLayout.from_dict(json.loads(json.dumps(layout.to_dict()))) == layout
+    reference = run_episode(MacroPlant(SKEWED), build_controller("pi", SKEWED, calibration="placeholder"), 4)
+    balanced = run_episode(MacroPlant(SKEWED), build_controller("pi-balanced", SKEWED, calibration="placeholder"), 4)
+    env = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="6d", action=layout)
+    env.reset(options={"replication_seed": 4})
+    over, moved = False, []
+    while not over:
+        down = layout.rates(np.array([-0.5]), env._observation, SKEWED, 50.0, 300.0, env._feedback)
+        assert np.all(down == down[0])  # one rate for every gate
+        moved.append(float(down[0]))
+        _, _, terminated, truncated, info = env.step(np.array([0.0]))
+        over = terminated or truncated
+    assert info["tts_h"] == reference.tts_h != balanced.tts_h  # a = 0 throughout: pi exactly
+    pi_rates = reference.series.metering_rate_veh_h
+    assert all(m == pytest.approx(max(r - 50.0, 50.0)) for m, r in zip(moved, pi_rates))
 
 
 def test_a_pi_residual_policy_trains_saves_and_records_its_pi(tmp_path: Path) -> None:

@@ -42,8 +42,11 @@ variables (not for "balanced": its one class's queue is D_f).
 recorded in the layout) runs beside the policy and commands a total; the one action moves it by
 up to ``residual_veh_h`` per gate (a = 0 is PI, a = +-1 is PI +- 100 veh/h per gate, clipped to
 the bounds), and the total is split over the gates by queue balancing, so a = 0 in every cycle is
-``pi-balanced`` exactly. The actor also sees PI's command, scaled to [0, 1] between the total
-bounds. PI's feedback corrects what the model got wrong; the policy learns only what to add.
+``pi-balanced`` exactly. "pi-residual-homogeneous" is the same correction with PI's own split,
+every gate at the corrected rate, so a = 0 in every cycle is ``pi`` exactly (on a uniform
+scenario queue balancing is itself a change of PI on SUMO). The actor also sees PI's command,
+scaled to [0, 1] between the total bounds. PI's feedback corrects what the model got wrong; the
+policy learns only what to add.
 
 Critic-only features (:data:`CRITIC_FEATURES`, training only): the state design leaves the
 region partly observed (the inner trips waiting to be inserted, which decide how much room the
@@ -72,6 +75,7 @@ __all__ = [
     "ACTIONS",
     "CRITIC_FEATURES",
     "JAM_SPACING_M",
+    "PI_RESIDUAL_ACTIONS",
     "PI_RESIDUAL_VEH_H",
     "STATE_DESIGNS",
     "ActionLayout",
@@ -98,18 +102,27 @@ CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
 _FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
 
 
-ACTIONS: tuple[str, ...] = ("homogeneous", "balanced", "per-class", "per-gate", "pi-residual")
+ACTIONS: tuple[str, ...] = (
+    "homogeneous",
+    "balanced",
+    "per-class",
+    "per-gate",
+    "pi-residual",
+    "pi-residual-homogeneous",
+)
+#: The designs that correct PI's law (split by queue balancing, or as PI splits it).
+PI_RESIDUAL_ACTIONS: tuple[str, ...] = ("pi-residual", "pi-residual-homogeneous")
 #: How far a pi-residual action moves PI's rate [veh/h per gate] at a = +-1 (40 % of the study's
 #: [50, 300] veh/h range).
 PI_RESIDUAL_VEH_H = 100.0
 #: The designs whose one action sets one total for all gates, split over them (no per-class queues).
-_ONE_TOTAL = ("homogeneous", "balanced", "pi-residual")
+_ONE_TOTAL = ("homogeneous", "balanced", *PI_RESIDUAL_ACTIONS)
 
 
 @dataclass(frozen=True)
 class ActionLayout:
     """What a policy's actions set: ``kind`` (one of :data:`ACTIONS`) and ``classes``, the gates
-    (feeder indices) each action sets, in action order. A "pi-residual" layout also keeps the PI
+    (feeder indices) each action sets, in action order. A pi-residual layout also keeps the PI
     law it corrects (``pi_gains``) and the reach of its action (``residual_veh_h``, veh/h per gate)."""
 
     kind: str
@@ -124,7 +137,7 @@ class ActionLayout:
         gates = sorted(g for c in self.classes for g in c)
         if not self.classes or gates != list(range(len(gates))):
             raise ValueError(f"action classes must split the gates 0..n-1 into non-empty classes; got {self.classes}")
-        if self.kind == "pi-residual":
+        if self.kind in PI_RESIDUAL_ACTIONS:
             self._check_residual()
         elif self.pi_gains is not None or self.residual_veh_h != 0.0:
             raise ValueError(f"only a pi-residual action layout has pi_gains and residual_veh_h; this is {self.kind!r}")
@@ -144,11 +157,11 @@ class ActionLayout:
     @classmethod
     def for_scenario(cls, kind: str, scenario: Scenario, pi_gains: PIGains | None = None) -> ActionLayout:
         """The layout of ``kind`` on ``scenario``'s gates (its classes from its demand shares);
-        "pi-residual" needs ``pi_gains``, the PI law it corrects."""
+        a pi-residual kind needs ``pi_gains``, the PI law it corrects."""
         if kind not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {kind!r}")
         gates = range(scenario.n_feeders)
-        if kind == "pi-residual":
+        if kind in PI_RESIDUAL_ACTIONS:
             return cls(kind, (tuple(gates),), pi_gains=pi_gains, residual_veh_h=PI_RESIDUAL_VEH_H)
         if kind in ("homogeneous", "balanced"):
             return cls(kind, (tuple(gates),))
@@ -168,14 +181,14 @@ class ActionLayout:
     def n_gate_features(self) -> int:
         """The actor's inputs after the state design's: one queue per class (none with one total),
         or PI's command (pi-residual)."""
-        if self.kind == "pi-residual":
+        if self.kind in PI_RESIDUAL_ACTIONS:
             return 1
         return 0 if self.kind in _ONE_TOTAL else self.n_actions
 
     def feedback(self, scenario: Scenario) -> PIFeedback | None:
         """A new PI law to run beside the policy for one episode (batch) on ``scenario`` (pi-residual
         only; None otherwise)."""
-        if self.kind != "pi-residual":
+        if self.kind not in PI_RESIDUAL_ACTIONS:
             return None
         assert self.pi_gains is not None
         return PIFeedback(self.pi_gains, scenario)
@@ -190,7 +203,7 @@ class ActionLayout:
         """Each class's meter queue by its scale (the class's exogenous trips in the training
         scenario), shape (..., k), clipped to [0, 1]; pi-residual: PI's command (``feedback``, which
         has observed ``observation``), shape (..., 1)."""
-        if self.kind == "pi-residual":
+        if self.kind in PI_RESIDUAL_ACTIONS:
             return _require(feedback).command_feature()
         queue = np.asarray(observation.feeder_queue_veh, dtype=float)
         columns = [queue[..., list(c)].sum(axis=-1) / v for c, v in zip(self.classes, self.queue_scales_veh)]
@@ -207,9 +220,11 @@ class ActionLayout:
     ) -> np.ndarray:
         """Rates per gate [veh/h], shape (..., n_feeders), of actions (..., k) in [-1, 1]; a
         pi-residual layout needs the ``feedback`` that has observed ``observation``."""
-        if self.kind == "pi-residual":
-            class_rate = _require(feedback).corrected_rate(action, self.residual_veh_h)
-            return split_class_rates(class_rate, (np.asarray(self.classes[0]),), observation, scenario)
+        if self.kind in PI_RESIDUAL_ACTIONS:
+            rate = _require(feedback).corrected_rate(action, self.residual_veh_h)
+            if self.kind == "pi-residual-homogeneous":  # PI's own split: every gate the same rate
+                return np.repeat(rate, scenario.n_feeders, axis=-1)
+            return split_class_rates(rate, (np.asarray(self.classes[0]),), observation, scenario)
         class_rate = action_to_rate(action, low_veh_h, high_veh_h)
         if self.kind == "homogeneous":
             return np.repeat(class_rate[..., :1], scenario.n_feeders, axis=-1)

@@ -109,6 +109,7 @@ from perimeter_dual.rl.randomise import RANDOMISE, Randomisation
 from perimeter_dual.rl.spaces import (
     ACTIONS,
     CRITIC_FEATURES,
+    PI_RESIDUAL_ACTIONS,
     ActionLayout,
     ObservationScales,
     actor_dimension,
@@ -980,7 +981,8 @@ class _Trainer:
         if run.action == "homogeneous":
             return None
         # pi-residual: the PI law of the calibration (on SUMO plants, the default one), as `pi` builds it
-        gains = pi_gains_for(run.scenario, self.calibration or run.calibration) if run.action == "pi-residual" else None
+        residual = run.action in PI_RESIDUAL_ACTIONS
+        gains = pi_gains_for(run.scenario, self.calibration or run.calibration) if residual else None
         return ActionLayout.for_scenario(run.action, run.scenario, gains)
 
     def _effective_recipe(self) -> Recipe:
