@@ -37,6 +37,13 @@ candidates) by Nelder-Mead on the fitting seeds' replay loss and prints its scor
 ``write --candidate NAME --out DIR [--cache CACHE_DIR]`` writes candidate ``NAME`` as the calibration
 file ``DIR/cal-NAME.json`` (with its held-out targets when given the cache).
 
+``span --out DIR [--cache CACHE_DIR]`` writes ``DIR/cal-structure-span.json``: an ensemble that
+spans the two structures, the TTS-fitted recalibration and ``sumo-like-states``, as the blends
+(1 - w) x one + w x the other, field by field, at ``SPAN_WEIGHTS`` (the point model: w = 0.5),
+each member with its held-out errors when given the cache. Training across it asks for a policy
+that holds on every model between the one that matches SUMO's TTS and the one that matches its
+states.
+
 ``branches`` (the same cache, no SUMO run) bins SUMO's own completion rate by accumulation, per
 kind of run, before and after the run's peak accumulation (its loading and unloading branches), and
 writes ``docs/research/calibration_branches.{json,md}``: what one G(N) would have to fit::
@@ -244,6 +251,72 @@ def write_candidate_calibration(out: Path, cache: Path | None, name: str = CANDI
     return write_calibration(out / f"cal-{name}.json", scenario, model, fit=fit, versions=versions())
 
 
+#: The blend weights of ``span``'s members: 0 the recalibration, 1 ``sumo-like-states``.
+SPAN_WEIGHTS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+
+
+def blend(a: RegionModel, b: RegionModel, w: float) -> RegionModel:
+    """(1 - w) a + w b, field by field (the MFDs knot by knot, on the same knots); a shared
+    model's inner receiving terms are its feeders'. Neither may carry an unloading branch."""
+    if a.hysteresis is not None or b.hysteresis is not None:
+        raise ValueError("blend: models with an unloading branch are not blended")
+    if not (isinstance(a.mfd, PiecewiseLinearMFD) and isinstance(b.mfd, PiecewiseLinearMFD)):
+        raise ValueError("blend: both MFDs must be piecewise linear")
+    if a.mfd.accumulation_knots_veh != b.mfd.accumulation_knots_veh:
+        raise ValueError("blend: the MFDs must share their knots")
+
+    def mix(x: float, y: float) -> float:
+        return (1.0 - w) * x + w * y
+
+    def inner(m: RegionModel) -> tuple[float, float]:
+        if m.inner_receiving_onset_veh is None or m.inner_jam_accumulation_veh is None:
+            return m.receiving_onset_veh, m.jam_accumulation_veh
+        return m.inner_receiving_onset_veh, m.inner_jam_accumulation_veh
+
+    completion = tuple(mix(x, y) for x, y in zip(a.mfd.completion_knots_veh_h, b.mfd.completion_knots_veh_h))
+    (onset_a, jam_a), (onset_b, jam_b) = inner(a), inner(b)
+    return RegionModel(
+        mfd=replace(a.mfd, completion_knots_veh_h=completion),
+        trip_length_km=mix(a.trip_length_km, b.trip_length_km),
+        jam_accumulation_veh=mix(a.jam_accumulation_veh, b.jam_accumulation_veh),
+        receiving_onset_veh=mix(a.receiving_onset_veh, b.receiving_onset_veh),
+        entry_capacity_veh_h=mix(a.entry_capacity_veh_h, b.entry_capacity_veh_h),
+        inner_entry_capacity_veh_h=mix(a.inner_entry_capacity_veh_h, b.inner_entry_capacity_veh_h),
+        inner_receiving_onset_veh=mix(onset_a, onset_b),
+        inner_jam_accumulation_veh=mix(jam_a, jam_b),
+        provenance=f"blend {1.0 - w:g} x recalibration + {w:g} x {CANDIDATE}",
+    )
+
+
+def write_span_calibration(out: Path, cache: Path | None) -> Path:
+    """``OUT/cal-structure-span.json``: the blends of the recalibration and ``sumo-like-states`` at
+    :data:`SPAN_WEIGHTS` as its ensemble, the midpoint as its point model."""
+    data = read_calibration(CALIBRATION)
+    scenario = Scenario.from_dict(data["scenario"])
+    fitted = RegionModel.from_dict(data["region_model"])
+    states = candidate_model(fitted, float(data["fit"]["receiving"]["completion_factor"]), CANDIDATE)
+    runs = main_runs(scenario, data, cache) if cache is not None else None
+    members = []
+    for w in SPAN_WEIGHTS:
+        model = blend(fitted, states, w)
+        member: dict[str, Any] = {"region_model": model.to_dict(), "blend_weight": w}
+        if runs is not None:
+            fidelity = heldout_fidelity(model, runs, HELDOUT_SEEDS, BUILDERS)
+            member["heldout_error"] = {kind: f.mean_error for kind, f in fidelity.items()}
+        members.append(member)
+    point = blend(fitted, states, 0.5)
+    fit = {
+        "candidate": "structure-span",
+        "from": [str(CALIBRATION), CANDIDATE],
+        "blend_weights": list(SPAN_WEIGHTS),
+        "critical_accumulation_veh": point.critical_accumulation_veh,
+    }
+    if runs is not None:
+        fit["targets"] = evaluate(point, runs)["targets"]
+    path = out / "cal-structure-span.json"
+    return write_calibration(path, scenario, point, fit=fit, versions=versions(), ensemble=members)
+
+
 def score(args: argparse.Namespace) -> None:
     """Every candidate replayed against the loading runs: the table and its JSON."""
     data = read_calibration(CALIBRATION)
@@ -399,6 +472,9 @@ def main() -> None:
     p.add_argument("--candidate", choices=sorted(CANDIDATES), required=True)
     p.add_argument("--out", type=Path, required=True, help="the folder")
     p.add_argument("--cache", type=Path, default=None, help="loading-run cache: record its held-out targets")
+    p = sub.add_parser("span", help="write the ensemble of blends between two structures, OUT/cal-structure-span.json")
+    p.add_argument("--out", type=Path, required=True, help="the folder")
+    p.add_argument("--cache", type=Path, default=None, help="loading-run cache: record held-out errors")
     p = sub.add_parser("branches", help="SUMO's completion rate by accumulation, loading and unloading branches")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
     p = sub.add_parser("transfer", help="PPO trained on the state-matched candidate, zero-shot on SUMO")
@@ -417,6 +493,7 @@ def main() -> None:
         "score": score,
         "fit-hysteresis": fit_hysteresis,
         "write": lambda a: print(write_candidate_calibration(a.out, a.cache, a.candidate)),
+        "span": lambda a: print(write_span_calibration(a.out, a.cache)),
         "branches": branches,
         "transfer": transfer,
     }

@@ -3,7 +3,7 @@
 PPO's learned rate does not transfer (issues 15 and 16): on SUMO, PI's feedback total is robust to
 the macro-micro gap and a policy's learned total is not. A pi-residual policy keeps PI's law in the
 loop: PI commands a total, the policy moves it by up to 100 veh/h per gate, and queue balancing
-splits it over the gates (a = 0 throughout is ``pi-balanced`` exactly). Three policies, train's
+splits it over the gates (a = 0 throughout is ``pi-balanced`` exactly). The policies, train's
 default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
 
 - ``skewed``: on the skewed scenario (``feeder_skew=3``, north), the shipped calibration;
@@ -15,12 +15,19 @@ default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
   itself congests;
 - ``uniform-sls``: on the default (uniform) scenario, on the state-matched model alone;
 - ``uniform-sls-hysteresis``: the same on the state-matched model with an unloading branch
-  (``cal-sumo-like-states+hysteresis.json``).
+  (``cal-sumo-like-states+hysteresis.json``);
+- ``uniform-span``: across the blends of the recalibration and the state-matched model
+  (``cal-structure-span.json``, ``calibration_structures.py span``, ``--randomise calibration``);
+- ``uniform-ensemble-homogeneous``, ``uniform-sls-homogeneous``, ``uniform-span-homogeneous``: the
+  same three uniform settings with ``--action pi-residual-homogeneous``: the correction applied to
+  every gate alike, as PI does, so that a = 0 is PI itself. On the uniform scenario queue balancing
+  is a change of PI in its own right (the per-gate benchmark, ``docs/results/per-gate/``, found
+  pi-balanced worse than PI on SUMO); these ask whether what the policies learned holds without it.
 
 All these calibrations have the same critical accumulation (1,100.8 veh), so each policy's PI is
 the shipped PI.
 
-Each is paired by seed against PI (and on the skewed scenario against pi-balanced) on macro and on
+Each is paired by seed against PI and against pi-balanced on macro and on
 SUMO seeds 1-10. Run from the repository root; pass a store that holds the per-gate benchmark's
 and the training ladder's episodes so that PI's and pi-balanced's are read, not rerun::
 
@@ -50,15 +57,30 @@ STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json
 #: The same with an unloading branch (``calibration_structures.py``: 5 of the 8 held-out targets met).
 STATE_MATCHED_HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
 #: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
+#: Blends between the recalibration (TTS) and the state-matched model (states) as an ensemble.
+STRUCTURE_SPAN = str(Path(__file__).resolve().parent / "cal-structure-span.json")
 ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
 STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
 #: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
 EVALUATIONS: dict[str, tuple[Scenario, tuple[str, ...], tuple[str, ...]]] = {
     "skewed": (SKEWED, ("pi", "pi-balanced"), ("skewed", "skewed-sls")),
-    "uniform": (DEFAULT_SCENARIO, ("pi",), ("uniform-ensemble", "uniform-sls", "uniform-sls-hysteresis")),
+    "uniform": (
+        DEFAULT_SCENARIO,
+        ("pi", "pi-balanced"),
+        (
+            "uniform-ensemble",
+            "uniform-sls",
+            "uniform-sls-hysteresis",
+            "uniform-span",
+            "uniform-ensemble-homogeneous",
+            "uniform-sls-homogeneous",
+            "uniform-span-homogeneous",
+        ),
+    ),
     "uniform-1.0": (STUDY_DEMAND, ("pi",), ("uniform-ensemble-1.0",)),
 }
-#: name: (scenario, calibration, randomise)
+#: name: (scenario, calibration, randomise); a name ending in "-homogeneous" trains
+#: ``--action pi-residual-homogeneous`` (a = 0 is PI), the others ``pi-residual`` (a = 0 is pi-balanced).
 POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
     "skewed": (SKEWED, None, "none"),
     "skewed-sls": (SKEWED, STATE_MATCHED, "none"),
@@ -66,6 +88,10 @@ POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
     "uniform-ensemble-1.0": (STUDY_DEMAND, ENSEMBLE, "calibration"),
     "uniform-sls": (DEFAULT_SCENARIO, STATE_MATCHED, "none"),
     "uniform-sls-hysteresis": (DEFAULT_SCENARIO, STATE_MATCHED_HYSTERESIS, "none"),
+    "uniform-span": (DEFAULT_SCENARIO, STRUCTURE_SPAN, "calibration"),
+    "uniform-ensemble-homogeneous": (DEFAULT_SCENARIO, ENSEMBLE, "calibration"),
+    "uniform-sls-homogeneous": (DEFAULT_SCENARIO, STATE_MATCHED, "none"),
+    "uniform-span-homogeneous": (DEFAULT_SCENARIO, STRUCTURE_SPAN, "calibration"),
 }
 
 
@@ -74,7 +100,7 @@ def _train(name: str, runs: Path) -> TrainResult:
     return train(
         out_dir=runs / f"pi_residual_{name}",
         scenario=scenario,
-        action="pi-residual",
+        action="pi-residual-homogeneous" if name.endswith("-homogeneous") else "pi-residual",
         recipe=DEFAULT_RECIPE,
         calibration=calibration,
         randomise=randomise,
