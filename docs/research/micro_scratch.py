@@ -8,8 +8,9 @@ run's own evaluations on seeds 11-13 (outside the judged seeds)::
 
     python docs/research/micro_scratch.py --runs RUNS --store STORE --stop-after N --out docs/research/micro_scratch
 
-Each piece of 96 episodes takes about 50 minutes on this 2-core machine. It writes ``OUT.json`` and
-``OUT.md`` atomically; they say how many of the 1,200 episodes the judged policy had.
+Each piece of 96 episodes takes about 50 minutes on this 2-core machine. It writes
+``OUT_<episodes>.json`` and ``.md`` atomically (one pair per piece, named by the episodes the judged
+policy had).
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, required=True, help="the training run's folder (resumed)")
     parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
     parser.add_argument("--stop-after", type=int, default=None, help="episodes in total this call trains to")
-    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    parser.add_argument("--out", type=Path, required=True, help="OUT_<episodes>.json and .md are written")
     args = parser.parse_args()
     result = _train(args.runs, args.stop_after)
     label = f"ppo-micro-scratch-{result.episodes}"
@@ -72,8 +73,9 @@ def main() -> None:
     }
     title = f"PPO from scratch on micro after {result.episodes} of {BUDGET_EPISODES} episodes, micro seeds 1-10"
     markdown = to_markdown(paired_table(records, "micro", list(runs)), f"Against PI, {title}")
-    atomic_write_json(args.out.with_suffix(".json"), out)
-    atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())
+    stem = args.out.with_name(f"{args.out.name}_{result.episodes}")
+    atomic_write_json(stem.with_suffix(".json"), out)
+    atomic_write_bytes(stem.with_suffix(".md"), markdown.encode())
     print(markdown)
 
 

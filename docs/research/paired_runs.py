@@ -21,9 +21,11 @@ SEEDS = tuple(range(1, 11))
 Runs = dict[str, tuple[str, str | None, dict[str, Any]]]
 
 
-def labelled_records(plant: str, scenario: dict[str, Any], runs: Runs, store: ResultStore) -> list[EpisodeRecord]:
-    """Every run on every seed of :data:`SEEDS` on ``plant``, each record's controller replaced by its label."""
-    jobs = [(label, RunSpec(plant, c, s, scenario, cal, o)) for label, (c, cal, o) in runs.items() for s in SEEDS]
+def labelled_records(
+    plant: str, scenario: dict[str, Any], runs: Runs, store: ResultStore, seeds: tuple[int, ...] = SEEDS
+) -> list[EpisodeRecord]:
+    """Every run on every one of ``seeds`` on ``plant``, each record's controller replaced by its label."""
+    jobs = [(label, RunSpec(plant, c, s, scenario, cal, o)) for label, (c, cal, o) in runs.items() for s in seeds]
     records = run_specs([spec for _, spec in jobs], workers=2, store=store)
     return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
 

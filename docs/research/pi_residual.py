@@ -27,9 +27,10 @@ default recipe (6D, 2,400 macro episodes, seed 1), resumable under ``RUNS``:
 All these calibrations have the same critical accumulation (1,100.8 veh), so each policy's PI is
 the shipped PI.
 
-Each is paired by seed against PI and against pi-balanced on macro and on
-SUMO seeds 1-10. Run from the repository root; pass a store that holds the per-gate benchmark's
-and the training ladder's episodes so that PI's and pi-balanced's are read, not rerun::
+Each is paired by seed against PI and against pi-balanced on macro and on SUMO seeds 1-10; the two
+lowest on SUMO (``CONFIRM``) also on SUMO seeds 1-20. Run from the repository root; pass a store
+that holds the per-gate benchmark's and the training ladder's episodes so that PI's and
+pi-balanced's are read, not rerun::
 
     python docs/research/pi_residual.py --store STORE --runs RUNS --out docs/research/pi_residual [--train NAME]
 
@@ -123,6 +124,21 @@ def _evaluate(scenario_name: str, policies: dict[str, str], store: ResultStore, 
         markdown.append(to_markdown(fairness_table(records, plant, labels), f"Table IV, {title}"))
 
 
+#: The policies whose SUMO means came out lowest on seeds 1-10, run again on seeds 1-20 (PI too):
+#: ten seeds give an interval of about +-45 h, as wide as the differences between the policies.
+CONFIRM = ("uniform-span", "uniform-ensemble-homogeneous")
+CONFIRM_SEEDS = tuple(range(1, 21))
+
+
+def _confirm(policies: dict[str, str], store: ResultStore, out: dict, markdown: list) -> None:
+    runs: Runs = {"pi": ("pi", None, {})}
+    runs |= {f"ppo-pi-residual-{n}": ("ppo", None, {"policy": policies[n]}) for n in CONFIRM}
+    records = labelled_records("micro", DEFAULT_SCENARIO.to_dict(), runs, store, CONFIRM_SEEDS)
+    out["micro_uniform_seeds_1_20"] = paired_section(records, list(runs))
+    title = "Against PI, micro plant, uniform scenario, seeds 1-20"
+    markdown.append(to_markdown(paired_table(records, "micro", list(runs)), title))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
@@ -142,6 +158,7 @@ def main() -> None:
     store, markdown = ResultStore(args.store), []
     for name in EVALUATIONS:
         _evaluate(name, out["policies"], store, out, markdown)
+    _confirm(out["policies"], store, out, markdown)
     atomic_write_json(args.out.with_suffix(".json"), out)
     atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
 
