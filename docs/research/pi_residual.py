@@ -57,9 +57,9 @@ SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
 STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
 #: The same with an unloading branch (``calibration_structures.py``: 5 of the 8 held-out targets met).
 STATE_MATCHED_HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
-#: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
 #: Blends between the recalibration (TTS) and the state-matched model (states) as an ensemble.
 STRUCTURE_SPAN = str(Path(__file__).resolve().parent / "cal-structure-span.json")
+#: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
 ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
 STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
 #: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
