@@ -56,6 +56,8 @@ __all__ = [
 MESO_TARGET_TTS_ERROR = 0.10
 MESO_TARGET_NCRIT_ERROR = 0.10
 _CONTROLLERS = ("npc", "pi")
+#: A grid point's coordinates, in :func:`meso_parameters`'s order.
+_FACTORS = ("free", "jam", "jam_threshold", "recheck_s")
 #: Meso's loading runs for its MFD: no control and 150 veh/h at 0.75 and 1 x the demand, seeds 1-4 (4 held out).
 _MESO_LOADING = LoadingPlan(scales=(0.75, 1.0), seeds=(1, 2, 3, 4), heldout_seeds=(4,), mode="meso")
 #: The check of the chosen parameters' MFD: the same loading runs on seeds 5-8, none of them fitted.
@@ -65,7 +67,8 @@ _MESO_CHECK_LOADING = LoadingPlan(scales=(0.75, 1.0), seeds=(5, 6, 7, 8), heldou
 @dataclass(frozen=True)
 class MesoFitPlan:
     """What the meso calibration runs: the grid of ``free_factors`` x ``jam_factors`` x
-    ``jam_thresholds`` (occupancy in (0, 1), or -1: SUMO's speed rule), each point on
+    ``jam_thresholds`` (occupancy in (0, 1), or -1: SUMO's speed rule) x ``rechecks_s`` (meso's
+    retry interval after a full segment [s], 0: SUMO's default), each point on
     ``fit_seeds`` (no control and PI on both plants) and on meso loading runs (``loading``:
     scales, seeds, fixed rates, held-out seeds) for its MFD; then the held-out check of the
     chosen point: ``heldout_seeds`` and the loading runs of ``check_loading`` (other seeds)."""
@@ -75,6 +78,7 @@ class MesoFitPlan:
     free_factors: tuple[float, ...] = (1.0, 1.15)
     jam_factors: tuple[float, ...] = (2.2, 2.4, 2.6, 2.8)
     jam_thresholds: tuple[float, ...] = (0.4, 0.45)
+    rechecks_s: tuple[float, ...] = (0.0,)
     loading: LoadingPlan = field(default_factory=lambda: _MESO_LOADING)
     check_loading: LoadingPlan = field(default_factory=lambda: _MESO_CHECK_LOADING)
 
@@ -93,6 +97,11 @@ class MesoFitPlan:
                 raise ValueError(f"MesoFitPlan.{name} must be finite numbers > 0; got {factors!r}")
         if not self.jam_thresholds or not all(is_jam_threshold(t) for t in self.jam_thresholds):
             raise ValueError(f"MesoFitPlan.jam_thresholds must be -1 or in (0, 1); got {self.jam_thresholds!r}")
+        if not self.rechecks_s or any(
+            isinstance(r, bool) or not (isinstance(r, (int, float)) and math.isfinite(r) and r >= 0)
+            for r in self.rechecks_s
+        ):
+            raise ValueError(f"MesoFitPlan.rechecks_s must be finite numbers >= 0; got {self.rechecks_s!r}")
         for name in ("loading", "check_loading"):
             if getattr(self, name).mode != "meso":
                 raise ValueError(f"MesoFitPlan.{name}.mode must be 'meso'; got {getattr(self, name).mode!r}")
@@ -103,11 +112,11 @@ class MesoFitPlan:
             )
 
 
-def meso_parameters(free: float, jam: float, jam_threshold: float = -1.0) -> MesoParameters:
-    """The grid's point: SUMO's own meso parameters with the headway factors ``free`` and ``jam``
-    and the segment's ``jam_threshold`` (occupancy; -1: SUMO's speed rule)."""
+def meso_parameters(free: float, jam: float, jam_threshold: float = -1.0, recheck_s: float = 0.0) -> MesoParameters:
+    """The grid's point: SUMO's own meso parameters with the headway factors ``free`` and ``jam``,
+    the segment's ``jam_threshold`` (occupancy; -1: SUMO's speed rule) and ``recheck_s``."""
     scaled = SUMO_DEFAULTS.scaled_headways(free, jam)
-    return MesoParameters(**{**scaled.to_dict(), "jam_threshold": jam_threshold})
+    return MesoParameters(**{**scaled.to_dict(), "jam_threshold": jam_threshold, "recheck_s": recheck_s})
 
 
 def _episode_jobs(
@@ -159,12 +168,12 @@ def meso_critical_accumulation(scenario: Scenario, plan: LoadingPlan, meso: Meso
 def _grid_point(
     scenario: Scenario,
     plan: MesoFitPlan,
-    point: tuple[float, float, float],
+    point: tuple[float, float, float, float],
     micro: dict[str, dict[int, float]],
     setpoint_veh: float,
     run: Any,
 ) -> dict[str, Any]:
-    """The grid's ``point`` (free, jam, jam threshold) on the fitting data: its TTS errors, its
+    """The grid's ``point`` (free, jam, jam threshold, recheck) on the fitting data: its TTS errors, its
     MFD's critical accumulation and error, and the loss (the sum of the three squared errors)."""
     params = meso_parameters(*point)
     tts = _tts_by_controller(run(None, jobs=_episode_jobs(scenario, "meso", plan.fit_seeds, setpoint_veh, params)))
@@ -172,7 +181,7 @@ def _grid_point(
     ncrit = meso_critical_accumulation(scenario, plan.loading, params, run)["critical_accumulation_veh"]
     errors["critical_accumulation"] = ncrit / setpoint_veh - 1.0
     return {
-        **dict(zip(("free", "jam", "jam_threshold"), point, strict=True)),
+        **dict(zip(_FACTORS, point, strict=True)),
         "fit_errors": errors,
         "critical_accumulation_veh": ncrit,
         "loss": sum(e * e for e in errors.values()),
@@ -201,10 +210,10 @@ def calibrate_meso(
         run(None, jobs=_episode_jobs(scenario, "micro", (*plan.fit_seeds, *plan.heldout_seeds), setpoint, None))
     )
     grid = []
-    for point in itertools.product(plan.free_factors, plan.jam_factors, plan.jam_thresholds):
+    for point in itertools.product(plan.free_factors, plan.jam_factors, plan.jam_thresholds, plan.rechecks_s):
         grid.append(_grid_point(scenario, plan, point, micro, setpoint, run))
     best = min(grid, key=lambda g: g["loss"])
-    params = meso_parameters(best["free"], best["jam"], best["jam_threshold"])
+    params = meso_parameters(*(best[name] for name in _FACTORS))
     heldout_meso = _tts_by_controller(
         run(None, jobs=_episode_jobs(scenario, "meso", plan.heldout_seeds, setpoint, params))
     )
@@ -217,7 +226,7 @@ def calibrate_meso(
     }
     return {
         "parameters": params.to_dict(),
-        "factors": {"free": best["free"], "jam": best["jam"], "jam_threshold": best["jam_threshold"]},
+        "factors": {name: best[name] for name in _FACTORS},
         "plan": {**asdict(plan), "loading": asdict(plan.loading), "check_loading": asdict(plan.check_loading)},
         "grid": grid,
         "micro_tts_h": {c: {str(s): v for s, v in sorted(d.items())} for c, d in micro.items()},
@@ -244,7 +253,7 @@ def meso_markdown(result: dict[str, Any]) -> str:
     seeds_text = ", ".join(str(s) for s in result["plan"]["check_loading"]["seeds"])
     lines = [
         f"Meso parameters: headways x SUMO's own, free {f['free']:g} and jam {f['jam']:g}; "
-        f"jam threshold {_threshold(f['jam_threshold'])}.",
+        f"jam threshold {_threshold(f['jam_threshold'])}; recheck {f.get('recheck_s', 0.0):g} s.",
         "",
         "| held-out seeds | micro mean TTS [h] | meso mean TTS [h] | error | target |",
         "|---|---|---|---|---|",
@@ -262,13 +271,15 @@ def meso_markdown(result: dict[str, Any]) -> str:
         "",
         "Grid (fit seeds; the critical accumulation from the fitting loading runs):",
         "",
-        "| free | jam | jam threshold | NPC error | PI error | critical accumulation [veh] | error | loss |",
-        "|---|---|---|---|---|---|---|---|",
+        "| free | jam | jam threshold | recheck [s] | NPC error | PI error | critical accumulation [veh] | error "
+        "| loss |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for g in result["grid"]:
         e = g["fit_errors"]
         lines.append(
-            f"| {g['free']:g} | {g['jam']:g} | {_threshold(g['jam_threshold'])} | {e['npc']:+.1%} | {e['pi']:+.1%} | "
+            f"| {g['free']:g} | {g['jam']:g} | {_threshold(g['jam_threshold'])} | {g.get('recheck_s', 0.0):g} | "
+            f"{e['npc']:+.1%} | {e['pi']:+.1%} | "
             f"{g['critical_accumulation_veh']:,.0f} | {e['critical_accumulation']:+.1%} | {g['loss']:.4f} |"
         )
     return "\n".join(lines) + "\n"

@@ -24,6 +24,7 @@ from typing import Any
 __all__ = [
     "MESO_FILE_FORMAT",
     "MESO_FILE_VERSION",
+    "OMITTED_AT_DEFAULT",
     "SHIPPED_MESO_FILE",
     "SUMO_DEFAULTS",
     "MesoParameters",
@@ -52,9 +53,11 @@ class MesoParameters:
     penalty at signals (0: none; signals are simulated with junction control);
     ``minor_penalty_s``: time penalty on minor links (0: none). ``lane_queue``: one queue per
     lane on every segment (``--meso-lane-queue``; SUMO's default, False, keeps one queue per
-    segment and one per direction on an edge's last segment). At its default it is left out of
-    :meth:`to_dict` and so of every key: a file or a stored run from before the field existed
-    ran exactly these options.
+    segment and one per direction on an edge's last segment). ``recheck_s``: how long a vehicle
+    that found the next segment full waits before it tries again (``--meso-recheck``; SUMO's
+    default, 0, retries as soon as a vehicle leaves that segment). Each field of
+    :data:`OMITTED_AT_DEFAULT` is left out of :meth:`to_dict`, and so of every key, while it is at
+    its default: a file or a stored run from before the field existed ran exactly these options.
     """
 
     tauff_s: float = 1.13
@@ -66,6 +69,7 @@ class MesoParameters:
     tls_flow_penalty: float = 0.0
     minor_penalty_s: float = 0.0
     lane_queue: bool = False
+    recheck_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.lane_queue, bool):
@@ -79,17 +83,16 @@ class MesoParameters:
                 raise ValueError(f"MesoParameters.{name} must be > 0; got {getattr(self, name)!r}")
         if not is_jam_threshold(self.jam_threshold):
             raise ValueError(f"MesoParameters.jam_threshold must be -1 or in (0, 1); got {self.jam_threshold!r}")
-        if self.tls_flow_penalty < 0 or self.minor_penalty_s < 0:
-            raise ValueError(
-                f"MesoParameters.tls_flow_penalty and minor_penalty_s must be >= 0; got "
-                f"{self.tls_flow_penalty!r}, {self.minor_penalty_s!r}"
-            )
+        for name in ("tls_flow_penalty", "minor_penalty_s", "recheck_s"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"MesoParameters.{name} must be >= 0; got {getattr(self, name)!r}")
         for f in _numeric_fields(self):
             object.__setattr__(self, f.name, float(getattr(self, f.name)))
 
     def sumo_args(self) -> list[str]:
         """The options SUMO's meso model reads (with ``--mesosim``)."""
         lane_queue = ["--meso-lane-queue", "true"] if self.lane_queue else []
+        recheck = ["--meso-recheck", f"{self.recheck_s:g}"] if self.recheck_s else []
         return [
             "--meso-tauff", f"{self.tauff_s:g}",
             "--meso-taufj", f"{self.taufj_s:g}",
@@ -100,13 +103,15 @@ class MesoParameters:
             "--meso-tls-flow-penalty", f"{self.tls_flow_penalty:g}",
             "--meso-minor-penalty", f"{self.minor_penalty_s:g}",
             *lane_queue,
+            *recheck,
         ]  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
-        """The fields; ``lane_queue`` only where it is set (see the class)."""
+        """The fields; those of :data:`OMITTED_AT_DEFAULT` only where they differ from it (see the class)."""
         out = asdict(self)
-        if not self.lane_queue:
-            del out["lane_queue"]
+        for name, default in OMITTED_AT_DEFAULT.items():
+            if out[name] == default:
+                del out[name]
         return out
 
     @classmethod
@@ -139,6 +144,10 @@ class MesoParameters:
         d.update(tauff_s=d["tauff_s"] * free, taufj_s=d["taufj_s"] * free)
         d.update(taujf_s=d["taujf_s"] * jam, taujj_s=d["taujj_s"] * jam)
         return MesoParameters(**d)
+
+
+#: The fields added after meso files and stored runs existed, with the default that leaves them out of keys.
+OMITTED_AT_DEFAULT: dict[str, Any] = {"lane_queue": False, "recheck_s": 0.0}
 
 
 def _numeric_fields(params: MesoParameters) -> list[Any]:

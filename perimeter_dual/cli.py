@@ -21,17 +21,28 @@ if TYPE_CHECKING:
 __all__ = ["build_parser", "main"]
 
 
-def _positive_float(name: str):
+def _bounded_float(name: str, *, zero_allowed: bool):
+    """A parser of finite numbers > 0 (>= 0 where ``zero_allowed``) naming the option ``name``."""
+    bound = ">= 0" if zero_allowed else "> 0"
+
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be a number; got {text!r}") from None
-        if not (math.isfinite(value) and value > 0):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number > 0; got {text!r}")
+        if not (math.isfinite(value) and (value > 0 or (zero_allowed and value == 0))):
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number {bound}; got {text!r}")
         return value
 
     return parse
+
+
+def _positive_float(name: str):
+    return _bounded_float(name, zero_allowed=False)
+
+
+def _non_negative_float(name: str):
+    return _bounded_float(name, zero_allowed=True)
 
 
 def _unit_interval(name: str):
@@ -288,6 +299,8 @@ def _add_calibrate_meso(sub: Any) -> None:
                     help="factors on SUMO's jam headways (tau_jf, tau_jj) to try")  # fmt: skip
     cm.add_argument("--jam-threshold", type=_jam_threshold, nargs="+", default=list(plan.jam_thresholds),
                     help="segment occupancies above which a segment is jammed, to try (-1: SUMO's rule)")  # fmt: skip
+    cm.add_argument("--recheck", type=_non_negative_float("--recheck"), nargs="+", default=list(plan.rechecks_s),
+                    help="meso's retry intervals after a full segment [s] to try (0: SUMO's default)")  # fmt: skip
     cm.add_argument("--workers", type=_workers, default=2)
     cm.add_argument("--timeout", type=_positive_float("--timeout"), default=None, help="wall-time limit per run [s]")
     _add_scenario_options(cm)
@@ -607,6 +620,7 @@ def _calibrate_meso(args: argparse.Namespace) -> int:
         free_factors=tuple(args.free),
         jam_factors=tuple(args.jam),
         jam_thresholds=tuple(args.jam_threshold),
+        rechecks_s=tuple(args.recheck),
     )
     out = _output_file(args.out)
     cache = _cache_folder(args.cache, out)

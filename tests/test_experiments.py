@@ -245,6 +245,7 @@ def test_cli_evaluate_json(capsys):
         (["compare", "--state-designs", "3d"], "--state-designs: invalid choice: '3d'"),
         (["calibrate-meso", "--out", "m.json", "--jam-threshold", "1"], "--jam-threshold must be -1 (SUMO's speed"),
         (["calibrate-meso", "--out", "m.json", "--jam-threshold", "x"], "--jam-threshold must be a number; got 'x'"),
+        (["calibrate-meso", "--out", "m.json", "--recheck", "-1"], "--recheck must be a finite number >= 0; got '-1'"),
         (["evaluate", "--accumulation-correction", "2"], "--accumulation-correction must be a number in [0, 1]"),
         (["evaluate", "--accumulation-correction", "x"], "--accumulation-correction must be a number in [0, 1]"),
     ],

@@ -28,6 +28,7 @@ SMALL = Scenario(name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_
         ({"minor_penalty_s": -2.0}, "minor_penalty_s must be >= 0"),
         ({"edge_length_m": True}, "edge_length_m must be a finite number"),
         ({"lane_queue": 1}, "lane_queue must be true or false; got 1"),
+        ({"recheck_s": -1.0}, "recheck_s must be >= 0; got -1.0"),
     ],
 )
 def test_bad_meso_parameters_name_the_field(changes, needle):
@@ -49,6 +50,9 @@ def test_from_dict_refuses_unknown_fields_and_the_factors_scale_the_right_headwa
         MesoFitPlan(fit_seeds=(1, 2), heldout_seeds=(2, 3))
     with pytest.raises(ValueError, match=r"MesoFitPlan\.jam_thresholds must be -1 or in \(0, 1\); got \(1\.5,\)"):
         MesoFitPlan(jam_thresholds=(1.5,))
+    with pytest.raises(ValueError, match=r"MesoFitPlan\.rechecks_s must be finite numbers >= 0; got \(-1\.0,\)"):
+        MesoFitPlan(rechecks_s=(-1.0,))
+    assert meso_parameters(1.1, 1.3, 0.4, 2.0).recheck_s == 2.0 and meso_parameters(1.1, 1.3).recheck_s == 0.0
     with pytest.raises(ValueError, match="loading and check_loading seeds overlap"):
         MesoFitPlan(check_loading=MesoFitPlan().loading)
 
@@ -74,6 +78,18 @@ def test_lane_queues_reach_sumo_only_where_set_and_key_only_those_runs(tmp_path)
     assert MesoParameters.from_dict(lanes.to_dict()) == lanes
     assert lanes.fingerprint() != SUMO_DEFAULTS.fingerprint()
     assert lanes.scaled_headways(1.2, 1.0).lane_queue
+
+
+def test_a_recheck_reaches_sumo_only_where_set_and_keys_only_those_runs(tmp_path):
+    recheck = MesoParameters(recheck_s=2.0)
+    args = write_episode_files(SMALL, 1, mode="meso", options=MicroOptions(meso=recheck), directory=tmp_path / "r")
+    assert args.sumo_args[args.sumo_args.index("--meso-recheck") + 1] == "2"
+    default_args = write_episode_files(SMALL, 1, mode="meso", directory=tmp_path / "d").sumo_args
+    assert "--meso-recheck" not in default_args
+    assert "recheck_s" not in SUMO_DEFAULTS.to_dict() and recheck.to_dict()["recheck_s"] == 2.0
+    assert MesoParameters.from_dict(recheck.to_dict()) == recheck
+    assert len({recheck.fingerprint(), SUMO_DEFAULTS.fingerprint(), MesoParameters(recheck_s=1).fingerprint()}) == 3
+    assert recheck.scaled_headways(1.2, 1.0).recheck_s == 2.0
 
 
 def test_slower_meso_headways_make_a_slower_meso_episode():
@@ -161,22 +177,25 @@ def test_the_meso_calibration_runs_end_to_end_on_real_plants_and_resumes_from_it
         free_factors=(1.0,),
         jam_factors=(1.3,),
         jam_thresholds=(-1.0, 0.4),
+        rechecks_s=(0.0, 2.0),
         loading=LoadingPlan(scales=(1.0, 2.0), seeds=(1, 2), heldout_seeds=(2,), mode="meso"),
         check_loading=LoadingPlan(scales=(1.0, 2.0), seeds=(3, 4), heldout_seeds=(4,), mode="meso"),
     )
     kwargs = {"builders": BUILDERS, "micro_critical_accumulation_veh": 40.0, "cache_dir": tmp_path / "runs"}
     result = calibrate_meso(SMALL, plan, **kwargs)
     grid = result["grid"]
-    assert [(g["free"], g["jam"], g["jam_threshold"]) for g in grid] == [(1.0, 1.3, -1.0), (1.0, 1.3, 0.4)]
+    points = [(g["free"], g["jam"], g["jam_threshold"], g["recheck_s"]) for g in grid]
+    assert points == [(1.0, 1.3, -1.0, 0.0), (1.0, 1.3, -1.0, 2.0), (1.0, 1.3, 0.4, 0.0), (1.0, 1.3, 0.4, 2.0)]
     # the jam threshold changes meso's dynamics, and each point's loss sums its three squared errors
-    assert grid[0]["fit_errors"] != grid[1]["fit_errors"]
+    assert grid[0]["fit_errors"] != grid[2]["fit_errors"]
     assert all(g["loss"] == pytest.approx(sum(e * e for e in g["fit_errors"].values())) for g in grid)
     best = min(grid, key=lambda g: g["loss"])
-    assert result["factors"] == {"free": best["free"], "jam": best["jam"], "jam_threshold": best["jam_threshold"]}
+    factors = ("free", "jam", "jam_threshold", "recheck_s")
+    assert result["factors"] == {name: best[name] for name in factors}
     assert set(result["heldout_tts_error"]) == {"npc", "pi"} and result["mfd"]["critical_accumulation_veh"] > 0
     assert result["verdicts"]["critical_accumulation"] == (abs(result["mfd"]["error"]) <= 0.10)
     parameters, doc = read_meso_file(write_meso_file(tmp_path / "meso.json", result, versions()))
-    assert parameters == meso_parameters(best["free"], best["jam"], best["jam_threshold"])
+    assert parameters == meso_parameters(*(best[name] for name in factors))
     assert doc["grid"] == result["grid"]
     assert "| critical accumulation [veh] |" in meso_markdown(result)
     capsys.readouterr()
