@@ -47,6 +47,8 @@ SHIPPED_CALIBRATION = Path(__file__).parent / "data" / "calibration_default.json
 DEFAULT_CALIBRATION = "default"
 #: The uncalibrated placeholder model (:func:`macro.ntm.default_region_model`), by name.
 PLACEHOLDER = "placeholder"
+#: The calibrations given by name; anything else is a file's path.
+CALIBRATION_NAMES = (DEFAULT_CALIBRATION, "shipped", PLACEHOLDER)
 
 CALIBRATION_FORMAT = "perimeter-dual-calibration"
 #: 2: the file holds the calibration's ``ensemble`` (region models refitted on bootstrap

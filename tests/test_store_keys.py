@@ -59,6 +59,31 @@ def test_rewriting_the_shipped_calibration_changes_the_key_and_reruns_compare(sh
     assert all(r.key in {s.name[:-5] for s in (out / "store" / "runs").iterdir()} for r in rerun["records"])
 
 
+def test_a_file_moved_or_copied_keeps_its_runs_and_other_bytes_make_new_ones(tmp_path):
+    (tmp_path / "a").mkdir()
+    calibrations = [tmp_path / "a" / "cal.json", tmp_path / "copy.json"]
+    policies = [tmp_path / "a" / "policy.zip", tmp_path / "policy-copy.zip"]
+    for path in calibrations:
+        shutil.copyfile(calibration_file.SHIPPED_CALIBRATION, path)
+    for path in policies:
+        path.write_bytes(b"the same policy bytes")
+
+    def key(calibration, policy):
+        return RunSpec("macro", "ppo", 1, SMALL.to_dict(), str(calibration), {"policy": str(policy)}).key()
+
+    here, moved = (calibrations[0], policies[0]), (calibrations[1], policies[1])
+    before = key(*here)
+    assert key(*moved) == before == key(calibrations[1], policies[0]) == key(calibrations[0], policies[1])
+    spec = RunSpec("macro", "ppo", 1, SMALL.to_dict(), str(calibrations[0]), {"policy": str(policies[0])})
+    assert str(tmp_path) not in json.dumps(spec.store_spec())
+    _rewrite(calibrations[1])
+    assert key(*moved) != before == key(calibrations[0], policies[1])
+    policies[1].write_bytes(b"another policy")
+    assert key(calibrations[0], policies[1]) != before
+    # a named calibration keeps its name in the key
+    assert RunSpec("macro", "pi", 1, SMALL.to_dict(), "shipped").store_spec()["calibration"] == "shipped"
+
+
 def test_a_bumped_model_version_invalidates_exactly_that_plants_runs(monkeypatch, tmp_path):
     macro_spec = RunSpec("macro", "npc", 1, SMALL.to_dict())
     micro_spec = RunSpec("micro", "npc", 1, SMALL.to_dict())

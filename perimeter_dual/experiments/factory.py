@@ -45,6 +45,8 @@ __all__ = [
 ]
 
 PLANTS = ("macro", "micro", "meso")
+#: What a key holds in place of a file's path: the file is keyed by its SHA-256 alone.
+FILE_IN_KEY = "<file: keyed by its sha256>"
 CONTROLLERS = ("npc", "fixed", "pi", "pi-balanced", "bang-bang", "mpc", "mpc-gates", "ppo")
 
 
@@ -87,15 +89,22 @@ class RunSpec:
         return out
 
     def store_spec(self) -> dict[str, Any]:
-        """What the results store keys this run by: :meth:`to_dict`, the SHA-256 of the files it
-        reads (the calibration as resolved, "shipped" included; a PPO policy), and the versions
-        that shape its numbers (:func:`result_versions`). A file rewritten in place, a new
-        package version or a bumped plant model version makes a new run."""
+        """What the results store keys this run by: :meth:`to_dict` with each file's path replaced
+        by :data:`FILE_IN_KEY`, the SHA-256 of the files it reads (the calibration as resolved,
+        "shipped" included; a PPO policy), and the versions that shape its numbers
+        (:func:`result_versions`). A file rewritten in place, a new package version or a bumped
+        plant model version makes a new run; a file moved or copied elsewhere keeps its runs."""
+        from macro.calibration_file import CALIBRATION_NAMES
+
         hashes = {"calibration": _calibration_sha256(self.calibration, self.scenario_spec)}
+        spec = self.to_dict()
+        if self.calibration is not None and str(self.calibration) not in CALIBRATION_NAMES:
+            spec["calibration"] = FILE_IN_KEY
         policy = self.controller_options.get("policy")
         if policy is not None:
             hashes["policy"] = _file_sha256(policy)
-        return {**self.to_dict(), "file_sha256": hashes, "versions": result_versions(self.plant, self.controller)}
+            spec["controller_options"] = {**self.controller_options, "policy": FILE_IN_KEY}
+        return {**spec, "file_sha256": hashes, "versions": result_versions(self.plant, self.controller)}
 
     def key(self) -> str:
         """The store key of this run (see :meth:`store_spec`)."""
