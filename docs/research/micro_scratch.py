@@ -6,7 +6,11 @@ all 1,200 episodes): each call goes on from the run's checkpoint to N episodes i
 partial policy runs on micro seeds 1-10, paired by seed against PI. The learning curve is the
 run's own evaluations on seeds 11-13 (outside the judged seeds)::
 
-    python docs/research/micro_scratch.py --runs RUNS --store STORE --stop-after N --out docs/research/micro_scratch
+    python docs/research/micro_scratch.py --store STORE --stop-after N --out docs/research/micro_scratch
+
+The run's folder (``--runs``) is by default :data:`RUN_DIR`, inside the repository: its checkpoint is
+committed at the end of a session, so that the next session goes on from it (the machine keeps
+nothing else between sessions; a first run kept outside was lost after 260 episodes).
 
 Each piece of 96 episodes takes about 50 minutes on this 2-core machine. It writes
 ``OUT_<episodes>.json`` and ``.md`` atomically (one pair per piece, named by the episodes the judged
@@ -30,6 +34,8 @@ from perimeter_dual.rl.training import DEFAULT_RECIPE, TrainResult
 
 BUDGET_EPISODES = 1200
 SELECTION_SEEDS = (11, 12, 13)
+#: The run's folder: checkpoint, evaluations, partial policy (committed; see the module docstring).
+RUN_DIR = Path(__file__).parent / "runs" / "micro-scratch"
 
 
 def _train(runs: Path, stop_after: int | None) -> TrainResult:
@@ -51,7 +57,7 @@ def _curve(result: TrainResult) -> list[dict[str, Any]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=Path, required=True, help="the training run's folder (resumed)")
+    parser.add_argument("--runs", type=Path, default=RUN_DIR, help="the training run's folder (resumed)")
     parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
     parser.add_argument("--stop-after", type=int, default=None, help="episodes in total this call trains to")
     parser.add_argument("--out", type=Path, required=True, help="OUT_<episodes>.json and .md are written")
