@@ -71,27 +71,45 @@ class LoadingPlan:
 
 
 def loading_jobs(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters | None = None) -> list[dict[str, Any]]:
-    """One job per (scale, seed, controller); each job is a JSON-ready dict (its cache key).
+    """One job per (scale, seed, controller): no control and each fixed rate (see :func:`loading_job`).
 
     ``meso``: a meso plan's parameters (None: the shipped ones, read only then).
     """
     jobs = []
     for scale in plan.scales:
-        variant = scenario.replace(demand_scale=scenario.demand_scale * scale).to_dict()
+        variant = scenario.replace(demand_scale=scenario.demand_scale * scale)
         for seed in plan.seeds:
             for rate in (None, *plan.fixed_rates_veh_h):
-                jobs.append(
-                    {
-                        "kind": "loading-run",
-                        "mode": plan.mode,
-                        "scenario": variant,
-                        "seed": int(seed),
-                        "controller": "npc" if rate is None else "fixed",
-                        "rate_veh_h": rate,
-                        **_plant_fields(plan.mode, meso),
-                    }
-                )
+                controller = "npc" if rate is None else "fixed"
+                jobs.append(loading_job(variant, plan.mode, seed, controller, rate_veh_h=rate, meso=meso))
     return jobs
+
+
+def loading_job(
+    scenario: Scenario,
+    mode: str,
+    seed: int,
+    controller: str,
+    *,
+    rate_veh_h: float | None = None,
+    pi_setpoint_veh: float | None = None,
+    meso: MesoParameters | None = None,
+) -> dict[str, Any]:
+    """One loading run: a JSON-ready dict, its own cache key. ``pi_setpoint_veh`` only for "pi"
+    (rounded to 0.1 veh so that the key is stable); ``meso``: a meso job's parameters (None: the
+    shipped ones). The same run asked for by two plans is one job."""
+    job = {
+        "kind": "loading-run",
+        "mode": mode,
+        "scenario": scenario.to_dict(),
+        "seed": int(seed),
+        "controller": controller,
+        "rate_veh_h": rate_veh_h,
+        **_plant_fields(mode, meso),
+    }
+    if controller == "pi":
+        job["pi_setpoint_veh"] = round(float(pi_setpoint_veh), 1)
+    return job
 
 
 def _plant_fields(mode: str, meso: MesoParameters | None = None) -> dict[str, Any]:
@@ -113,19 +131,7 @@ def pi_loading_jobs(scenario: Scenario, plan: LoadingPlan, setpoint_veh: float) 
     the cache key is stable) and enter the receiving fit (fitting seeds) and the validation
     (held-out seeds).
     """
-    return [
-        {
-            "kind": "loading-run",
-            "mode": plan.mode,
-            "scenario": scenario.to_dict(),
-            "seed": int(seed),
-            "controller": "pi",
-            "rate_veh_h": None,
-            "pi_setpoint_veh": round(float(setpoint_veh), 1),
-            **_plant_fields(plan.mode),
-        }
-        for seed in plan.seeds
-    ]
+    return [loading_job(scenario, plan.mode, seed, "pi", pi_setpoint_veh=setpoint_veh) for seed in plan.seeds]
 
 
 def loading_episode(job: dict[str, Any], builders: Builders) -> dict[str, Any]:

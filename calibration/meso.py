@@ -36,7 +36,7 @@ import numpy as np
 
 from calibration.builders import Builders
 from calibration.fit import choose_model, fit_all
-from calibration.loading import LoadingPlan, loading_jobs, run_loading, samples_from_runs
+from calibration.loading import LoadingPlan, loading_job, loading_jobs, run_loading, samples_from_runs
 from micro.meso import MESO_FILE_FORMAT, MESO_FILE_VERSION, SUMO_DEFAULTS, MesoParameters, is_jam_threshold
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_json
@@ -122,22 +122,12 @@ def meso_parameters(free: float, jam: float, jam_threshold: float = -1.0, rechec
 def _episode_jobs(
     scenario: Scenario, mode: str, seeds: Sequence[int], setpoint_veh: float, meso: MesoParameters | None
 ) -> list[dict[str, Any]]:
-    """No control and PI (at ``setpoint_veh``) on ``seeds``: loading jobs, keyed by the meso parameters."""
-    jobs = []
-    for controller, seed in itertools.product(_CONTROLLERS, seeds):
-        job = {
-            "kind": "loading-run",
-            "mode": mode,
-            "scenario": scenario.to_dict(),
-            "seed": int(seed),
-            "controller": controller,
-            "rate_veh_h": None,
-            "pi_setpoint_veh": round(float(setpoint_veh), 1) if controller == "pi" else None,
-        }
-        if meso is not None:
-            job["meso"] = meso.to_dict()
-        jobs.append(job)
-    return jobs
+    """No control and PI (at ``setpoint_veh``) on ``seeds``: loading jobs, keyed by the meso parameters
+    (a no-control episode is the loading run at scale 1 of the same seed: one job)."""
+    return [
+        loading_job(scenario, mode, seed, controller, pi_setpoint_veh=setpoint_veh, meso=meso)
+        for controller, seed in itertools.product(_CONTROLLERS, seeds)
+    ]
 
 
 def _tts_by_controller(runs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, dict[int, float]]:
