@@ -108,6 +108,8 @@ def loading_job(
         **_plant_fields(mode, meso),
     }
     if controller == "pi":
+        if pi_setpoint_veh is None:
+            raise ValueError("loading_job: controller 'pi' needs pi_setpoint_veh")
         job["pi_setpoint_veh"] = round(float(pi_setpoint_veh), 1)
     return job
 
