@@ -321,6 +321,11 @@ def _add_sweep(sub: Any) -> None:
     _add_scenario_options(sw)
 
 
+#: train's pi-residual action designs (rl.spaces.PI_RESIDUAL_ACTIONS, named here so the CLI starts
+#: without importing torch; a test keeps the two equal).
+_PI_RESIDUAL_ACTIONS = ("pi-residual", "pi-residual-homogeneous")
+
+
 def _add_train(sub: Any) -> None:
     from perimeter_dual.experiments.factory import PLANTS
 
@@ -374,8 +379,17 @@ def _add_train(sub: Any) -> None:
         default="homogeneous",
         help="one rate for every meter (the study's); one rate whose total is split over the gates by "
         "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate; "
-        "a correction of PI's rate (up to +-100 veh/h per gate), split by queue balancing as pi-balanced; "
+        "a correction of PI's rate (up to +-100 veh/h per gate, --residual-reach), split by queue balancing "
+        "as pi-balanced; "
         "the same correction with every gate at the corrected rate (a = 0 is PI)",
+    )
+    tr.add_argument(
+        "--residual-reach",
+        type=_positive_float("--residual-reach"),
+        default=None,
+        metavar="VEH_H",
+        help="pi-residual actions: how far a = +-1 moves PI's rate [veh/h per gate] (default 100); a smaller "
+        "reach keeps the policy near PI",
     )
     tr.add_argument(
         "--envs",
@@ -668,6 +682,11 @@ def _train(args: argparse.Namespace) -> int:
     }
     if args.address is not None and args.executor != "ray":
         raise ValueError("--address names a Ray cluster: use it with --executor ray")
+    if args.residual_reach is not None and (args.action not in _PI_RESIDUAL_ACTIONS or args.init is not None):
+        raise ValueError(
+            f"--residual-reach is the reach of a new {' or '.join(_PI_RESIDUAL_ACTIONS)} policy (--action); "
+            "a fine-tuned one keeps its source's"
+        )
     if args.randomise != "none" and (args.plant != "macro" or args.init is not None):
         raise ValueError("--randomise draws per episode on the macro plant: use it with --plant macro, without --init")
     if args.init is not None:
@@ -681,7 +700,14 @@ def _train(args: argparse.Namespace) -> int:
         result = fine_tune(init_policy=args.init, recipe=recipe, **common)
     else:
         recipe = DEFAULT_RECIPE.replace(**changes)
-        result = train(state=args.state, recipe=recipe, randomise=args.randomise, action=args.action, **common)
+        result = train(
+            state=args.state,
+            recipe=recipe,
+            randomise=args.randomise,
+            action=args.action,
+            residual_veh_h=args.residual_reach,
+            **common,
+        )
     print(
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"

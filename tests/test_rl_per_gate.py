@@ -12,14 +12,14 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from macro.plant import MacroPlant
-from perimeter_dual.cli import build_parser, main
+from perimeter_dual.cli import _PI_RESIDUAL_ACTIONS, build_parser, main
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.experiments.factory import build_controller, pi_gains_for
 from perimeter_dual.rl import PPOController, read_metadata, train
 from perimeter_dual.rl.env import PerimeterEnv
 from perimeter_dual.rl.plants import batch_macro_plant_factory, plant_factory
-from perimeter_dual.rl.spaces import ACTIONS, ActionLayout
+from perimeter_dual.rl.spaces import ACTIONS, PI_RESIDUAL_ACTIONS, ActionLayout
 from perimeter_dual.rl.training import DEFAULT_RECIPE
 from perimeter_dual.rl.vec_env import BatchPlantVecEnv
 
@@ -202,3 +202,51 @@ def test_train_offers_every_action_design() -> None:
     train_parser = build_parser()._subparsers._group_actions[0].choices["train"]  # type: ignore[union-attr]
     action = next(a for a in train_parser._actions if a.dest == "action")
     assert tuple(action.choices) == ACTIONS
+    assert _PI_RESIDUAL_ACTIONS == PI_RESIDUAL_ACTIONS
+
+
+def test_a_narrower_residual_reach_moves_pi_less_and_is_kept(tmp_path: Path) -> None:
+    gains = pi_gains_for(SKEWED, "placeholder")
+    narrow = ActionLayout.for_scenario("pi-residual-homogeneous", SKEWED, gains, residual_veh_h=25.0)
+    env = PerimeterEnv(plant_factory("macro", SKEWED, "placeholder"), state="6d", action=narrow)
+    env.reset(options={"replication_seed": 4})
+    for _ in range(12):
+        env.step(np.array([0.0]))
+    pi_rate = narrow.rates(np.array([0.0]), env._observation, SKEWED, 50.0, 300.0, env._feedback)[0]
+    down = narrow.rates(np.array([-1.0]), env._observation, SKEWED, 50.0, 300.0, env._feedback)[0]
+    assert down == pytest.approx(max(pi_rate - 25.0, 50.0)) and down < pi_rate
+    path = _train(tmp_path / "run", "pi-residual-homogeneous", residual_veh_h=25.0)
+    layout = read_metadata(path).action
+    assert layout is not None and layout.residual_veh_h == 25.0
+    with zipfile.ZipFile(path) as archive:
+        assert json.loads(archive.read("perimeter_dual.json"))["training"]["residual_veh_h"] == 25.0
+    with pytest.raises(ValueError, match=r"trained with residual_veh_h=25\.0, this call asks for 50\.0"):
+        _train(tmp_path / "run", "pi-residual-homogeneous", residual_veh_h=50.0)
+    default = _train(tmp_path / "default", "pi-residual-homogeneous")
+    with zipfile.ZipFile(default) as archive:  # the default reach leaves the record as it was
+        assert "residual_veh_h" not in json.loads(archive.read("perimeter_dual.json"))["training"]
+
+
+@pytest.mark.parametrize(
+    ("reach", "action", "message"),
+    [
+        (0.0, "pi-residual", "residual_veh_h must be a finite number > 0"),
+        (float("nan"), "pi-residual", "residual_veh_h must be a finite number > 0"),
+        (25.0, "per-gate", "residual_veh_h is the reach of a pi-residual action"),
+    ],
+)
+def test_a_bad_residual_reach_is_refused(tmp_path: Path, reach: float, action: str, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        _train(tmp_path / "run", action, residual_veh_h=reach)
+
+
+def test_the_cli_refuses_a_residual_reach_without_a_pi_residual_action(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["train", "--plant", "macro", "--out", str(tmp_path / "run"), "--no-progress"]
+    assert main([*args, "--residual-reach", "25"]) == 2
+    refused = "--residual-reach is the reach of a new pi-residual or pi-residual-homogeneous policy"
+    assert refused in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*args, "--action", "pi-residual", "--residual-reach", "-1"])
+    assert "--residual-reach must be a finite number > 0; got '-1'" in capsys.readouterr().err

@@ -40,12 +40,13 @@ variables (not for "balanced": its one class's queue is D_f).
 
 "pi-residual" is residual learning on PI (:class:`PIFeedback`): PI's law (the calibration's gains,
 recorded in the layout) runs beside the policy and commands a total; the one action moves it by
-up to ``residual_veh_h`` per gate (a = 0 is PI, a = +-1 is PI +- 100 veh/h per gate, clipped to
-the bounds), and the total is split over the gates by queue balancing, so a = 0 in every cycle is
-``pi-balanced`` exactly. "pi-residual-homogeneous" is the same correction with PI's own split,
-every gate at the corrected rate, so a = 0 in every cycle is ``pi`` exactly (on a uniform
-scenario queue balancing is itself a change of PI on SUMO). The actor also sees PI's command,
-scaled to [0, 1] between the total bounds. PI's feedback corrects what the model got wrong; the
+up to ``residual_veh_h`` per gate (a = 0 is PI, a = +-1 is PI +- ``residual_veh_h``, by default
+:data:`PI_RESIDUAL_VEH_H` = 100 veh/h per gate, clipped to the bounds; ``train --residual-reach``
+narrows it, to keep the policy near PI), and the total is split over the gates by queue balancing,
+so a = 0 in every cycle is ``pi-balanced`` exactly. "pi-residual-homogeneous" is the same
+correction with PI's own split, every gate at the corrected rate, so a = 0 in every cycle is
+``pi`` exactly (on a uniform scenario queue balancing is itself a change of PI on SUMO). The actor
+also sees PI's command, scaled to [0, 1] between the total bounds. PI's feedback corrects what the model got wrong; the
 policy learns only what to add.
 
 Critic-only features (:data:`CRITIC_FEATURES`, training only): the state design leaves the
@@ -155,14 +156,21 @@ class ActionLayout:
             raise ValueError(f"action layout residual_veh_h must be a finite number > 0; got {self.residual_veh_h!r}")
 
     @classmethod
-    def for_scenario(cls, kind: str, scenario: Scenario, pi_gains: PIGains | None = None) -> ActionLayout:
+    def for_scenario(
+        cls,
+        kind: str,
+        scenario: Scenario,
+        pi_gains: PIGains | None = None,
+        residual_veh_h: float = PI_RESIDUAL_VEH_H,
+    ) -> ActionLayout:
         """The layout of ``kind`` on ``scenario``'s gates (its classes from its demand shares);
-        a pi-residual kind needs ``pi_gains``, the PI law it corrects."""
+        a pi-residual kind needs ``pi_gains``, the PI law it corrects, and moves PI's rate by up to
+        ``residual_veh_h`` per gate (ignored by the other kinds)."""
         if kind not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {kind!r}")
         gates = range(scenario.n_feeders)
         if kind in PI_RESIDUAL_ACTIONS:
-            return cls(kind, (tuple(gates),), pi_gains=pi_gains, residual_veh_h=PI_RESIDUAL_VEH_H)
+            return cls(kind, (tuple(gates),), pi_gains=pi_gains, residual_veh_h=residual_veh_h)
         if kind in ("homogeneous", "balanced"):
             return cls(kind, (tuple(gates),))
         if kind == "per-gate":

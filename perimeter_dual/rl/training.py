@@ -110,6 +110,7 @@ from perimeter_dual.rl.spaces import (
     ACTIONS,
     CRITIC_FEATURES,
     PI_RESIDUAL_ACTIONS,
+    PI_RESIDUAL_VEH_H,
     ActionLayout,
     ObservationScales,
     actor_dimension,
@@ -753,6 +754,7 @@ class _Run:
     action: str = "homogeneous"
     ray_address: str | None = None
     stop_after_episodes: int | None = None
+    residual_veh_h: float | None = None
 
     def resolved(self, recipe: Recipe) -> _Run:
         if self.plant not in TRAINING_PLANTS:
@@ -761,6 +763,7 @@ class _Run:
         if self.action not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {self.action!r}")
         _check_int("checkpoint_every_updates", self.checkpoint_every_updates)
+        self._check_residual()
         if self.stop_after_episodes is not None:
             _check_int("stop_after_episodes", self.stop_after_episodes)
         if self.vectorisation not in VECTORISATIONS:
@@ -789,6 +792,19 @@ class _Run:
         _check_int("rollout_cycles_per_env", rollout)
         return replace(self, vectorisation=vectorisation, n_envs=n_envs, rollout_cycles_per_env=rollout)
 
+    def _check_residual(self) -> None:
+        """``residual_veh_h`` belongs to a pi-residual action and is a finite number > 0."""
+        reach = self.residual_veh_h
+        if reach is None:
+            return
+        if self.action not in PI_RESIDUAL_ACTIONS:
+            raise ValueError(
+                f"residual_veh_h is the reach of a pi-residual action ({', '.join(PI_RESIDUAL_ACTIONS)}); "
+                f"action is {self.action!r}"
+            )
+        if isinstance(reach, bool) or not isinstance(reach, int | float) or not (math.isfinite(reach) and reach > 0):
+            raise ValueError(f"residual_veh_h must be a finite number > 0 [veh/h per gate]; got {reach!r}")
+
 
 def train(
     *,
@@ -814,6 +830,7 @@ def train(
     action: str = "homogeneous",
     ray_address: str | None = None,
     stop_after_episodes: int | None = None,
+    residual_veh_h: float | None = None,
 ) -> TrainResult:
     """Train a PPO policy with ``recipe`` on ``plant`` and save it as ``out_dir/policy.zip`` (see the module
     docstring and :class:`Recipe`).
@@ -837,6 +854,9 @@ def train(
     (one rate for every meter, the study's), "balanced" (one rate whose total is split over the gates by queue
     balancing), "per-class" (one rate per class of gates of equal demand share) or "per-gate" (one per gate);
     see :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
+    ``residual_veh_h``: a pi-residual action's reach, how far a = +-1 moves PI's rate [veh/h per gate]
+    (None: :data:`~perimeter_dual.rl.spaces.PI_RESIDUAL_VEH_H`; a resumed or fine-tuned run keeps its
+    checkpoint's or source's, and refuses another).
     ``stop_after_episodes``: run in pieces: stop at the first update after this many episodes in total,
     checkpoint and save the partial policy (the schedules stay those of ``recipe.episodes``; the result's
     ``complete`` is False); the next call with a larger value, or without it, goes on from there.
@@ -866,6 +886,7 @@ def train(
         action=action,
         ray_address=ray_address,
         stop_after_episodes=stop_after_episodes,
+        residual_veh_h=residual_veh_h,
     ).resolved(recipe)
     return _Trainer(run, recipe).train()
 
@@ -888,6 +909,7 @@ _RESUME_KEYS = (
     "privileged_critic",
     "randomise",
     "action",
+    "residual_veh_h",
 )
 
 
@@ -971,19 +993,30 @@ class _Trainer:
                     f"cannot resume {self.checkpoint_path}: it was trained with action={kind!r}, this call asks for "
                     f"{run.action!r} (use another out_dir or resume=False)"
                 )
-            return saved
+            return self._same_reach(saved, f"cannot resume {self.checkpoint_path}")
         if self.init_metadata is not None:
             source = self.init_metadata.action
             kind = "homogeneous" if source is None else source.kind
             if kind != run.action:
                 raise ValueError(f"init_policy {run.init_policy} has action {kind!r}; this run uses {run.action!r}")
-            return source
+            return self._same_reach(source, f"init_policy {run.init_policy}")
         if run.action == "homogeneous":
             return None
+        if run.action not in PI_RESIDUAL_ACTIONS:
+            return ActionLayout.for_scenario(run.action, run.scenario)
         # pi-residual: the PI law of the calibration (on SUMO plants, the default one), as `pi` builds it
-        residual = run.action in PI_RESIDUAL_ACTIONS
-        gains = pi_gains_for(run.scenario, self.calibration or run.calibration) if residual else None
-        return ActionLayout.for_scenario(run.action, run.scenario, gains)
+        gains = pi_gains_for(run.scenario, self.calibration or run.calibration)
+        reach = PI_RESIDUAL_VEH_H if run.residual_veh_h is None else float(run.residual_veh_h)
+        return ActionLayout.for_scenario(run.action, run.scenario, gains, reach)
+
+    def _same_reach(self, layout: ActionLayout | None, what: str) -> ActionLayout | None:
+        """``layout`` (a checkpoint's or a source policy's), unless the run asks for another reach."""
+        asked = self.run.residual_veh_h
+        if asked is not None and layout is not None and float(asked) != layout.residual_veh_h:
+            raise ValueError(
+                f"{what}: it was trained with residual_veh_h={layout.residual_veh_h!r}, this call asks for {asked!r}"
+            )
+        return layout
 
     def _effective_recipe(self) -> Recipe:
         """The recipe as this run applies it: an initial policy keeps its critic's design and,
@@ -1035,7 +1068,15 @@ class _Trainer:
             "versions": versions(),
             # written only for the per-gate designs: a homogeneous run's record is unchanged
             **({} if self.layout is None else {"action": self.layout.kind}),
+            # written only for a pi-residual reach other than the default: earlier records are unchanged
+            **self._reach_record(),
         }
+
+    def _reach_record(self) -> dict[str, float]:
+        layout = self.layout
+        if layout is None or layout.kind not in PI_RESIDUAL_ACTIONS or layout.residual_veh_h == PI_RESIDUAL_VEH_H:
+            return {}
+        return {"residual_veh_h": layout.residual_veh_h}
 
     # -- the model --------------------------------------------------------------------------
     def build_model(self) -> None:
