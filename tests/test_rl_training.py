@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import tempfile
+import zipfile
 from pathlib import Path
 
 import gymnasium as gym
@@ -27,6 +28,7 @@ from perimeter_dual.rl import (
     train,
 )
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
+from perimeter_dual.rl.policy_io import METADATA_MEMBER
 from perimeter_dual.rl.spaces import policy_input
 from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe, actor_parameters
 
@@ -150,9 +152,77 @@ def test_a_run_in_pieces_stops_between_updates_and_goes_on_to_its_budget(tmp_pat
         _train(tmp_path / "bad", 16, stop_after_episodes=0, **run)
 
 
-def test_a_resumed_sumo_style_run_draws_new_replication_seeds(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Envs in worker processes (here in-process, "serial") are seeded again by SB3's load: a
-    resumed run must not replay the first piece's replication seeds."""
+def _parameters(path: Path) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in PPO.load(path, device="cpu").policy.parameters()]
+
+
+def test_a_sumo_style_run_in_pieces_is_the_uninterrupted_run(tmp_path: Path) -> None:
+    """Envs in worker processes (here in-process, "serial"): the checkpoint keeps every env's
+    running episode, and the resumed run replays it and goes on with the same random draws, so
+    that stopping anywhere gives the policy of the run that never stopped."""
+    run = {"state": "1d", "tensorboard": False, "vectorisation": "serial", "n_envs": 2, "eval_seeds": (1,)}
+    whole = _train(tmp_path / "whole", 10, eval_every_updates=2, **run)
+    first = _train(tmp_path / "pieces", 10, stop_after_episodes=3, eval_every_updates=2, **run)
+    state = json.loads((tmp_path / "pieces" / "checkpoint.json").read_text())
+    assert len(state["envs_in_flight"]) == 2 and any(r["actions"] for r in state["envs_in_flight"])  # mid-episode
+    assert state["timesteps"] == first.timesteps and state["episodes"] == first.episodes
+    pieces = _train(tmp_path / "pieces", 10, eval_every_updates=2, **run)
+    assert pieces.resumed and (pieces.episodes, pieces.timesteps, pieces.updates) == (
+        whole.episodes,
+        whole.timesteps,
+        whole.updates,
+    )
+    for a, b in zip(_parameters(whole.policy_path), _parameters(pieces.policy_path), strict=True):
+        assert torch.equal(a, b)
+    assert [e["mean_tts_h"] for e in pieces.evaluations] == [e["mean_tts_h"] for e in whole.evaluations]
+
+
+def test_an_env_resumes_its_episode_from_its_record() -> None:
+    from perimeter_dual.rl.env import PerimeterEnv
+    from perimeter_dual.rl.plants import plant_factory
+
+    def env() -> PerimeterEnv:
+        return PerimeterEnv(plant_factory("macro", SMALL, "placeholder"), replication_seeds=range(1001, 1050))
+
+    original = env()
+    original.reset(seed=7)
+    for a in (0.5, -0.25, 1.0):
+        where = original.step(np.array([a], dtype=np.float32))[0]
+    record = json.loads(json.dumps(original.in_flight()))
+    copy = env()
+    observation, _ = copy.reset(seed=99, options={"resume": record})
+    np.testing.assert_array_equal(observation, where)
+    assert copy.replication_seed == original.replication_seed and copy.in_flight() == original.in_flight()
+    for a in (-1.0, 0.0):
+        mine, theirs = copy.step(np.array([a])), original.step(np.array([a]))
+        np.testing.assert_array_equal(mine[0], theirs[0])
+        assert mine[1:4] == theirs[1:4]
+    copy.reset(), original.reset()  # the generators go on alike: the next episode is the same
+    assert copy.replication_seed == original.replication_seed
+    with pytest.raises(ValueError, match="must be an in_flight"):
+        copy.reset(options={"resume": {"replication_seed": 3}})
+    with pytest.raises(ValueError, match="takes no other option"):
+        copy.reset(options={"resume": record, "replication_seed": 3})
+
+
+def _forget_episodes_in_flight(checkpoint: Path) -> None:
+    """Make ``checkpoint`` one of an earlier version: without its envs' episodes."""
+    with zipfile.ZipFile(checkpoint) as archive:
+        members = {name: archive.read(name) for name in archive.namelist()}
+    doc = json.loads(members[METADATA_MEMBER])
+    for key in ("envs_in_flight", "running_returns", "random_generators"):
+        del doc["training"]["checkpoint"][key]
+    members[METADATA_MEMBER] = json.dumps(doc).encode()
+    with zipfile.ZipFile(checkpoint, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+
+
+def test_a_resumed_run_of_an_earlier_checkpoint_draws_new_replication_seeds(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A checkpoint without its envs' episodes (an earlier version's): SB3's load seeds the envs
+    again, and a resumed run must not replay the first piece's replication seeds."""
     from perimeter_dual.rl.env import PerimeterEnv
 
     drawn: list[int] = []
@@ -167,6 +237,7 @@ def test_a_resumed_sumo_style_run_draws_new_replication_seeds(tmp_path: Path, mo
     run = {"state": "1d", "tensorboard": False, "vectorisation": "serial", "n_envs": 2}
     first = _train(tmp_path / "run", 12, stop_after_episodes=2, **run)
     first_seeds, drawn[:] = list(drawn), []
+    _forget_episodes_in_flight(tmp_path / "run" / "checkpoint.zip")
     _train(tmp_path / "run", 12, stop_after_episodes=first.episodes + 2, **run)
     assert drawn[:2] != first_seeds[:2], (first_seeds, drawn)
 

@@ -12,6 +12,13 @@ Seeding: ``reset(seed=s)`` seeds the env's generator, which draws the replicatio
 plant (from ``replication_seeds`` when given, otherwise from [0, 2**31 - 1)); the same seed
 gives the same episode. ``reset(options={"replication_seed": k})`` runs replication k itself
 (the plant's trips are those of ``run_episode(plant, controller, k)``).
+
+Resuming an episode: :meth:`PerimeterEnv.in_flight` is the running episode as a JSON-able record
+(its replication seed, the actions so far, the generator's state), and
+``reset(options={"resume": record})`` takes the env back to where it was: the plants are
+deterministic for a replication seed and the actions, so replaying them reaches the same state.
+A training run's checkpoint keeps its envs' records, so that a resumed run goes on with the
+episodes it was running.
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ __all__ = ["MAX_REPLICATION_SEED", "PerimeterEnv", "validate_replication_seeds"]
 
 #: Replication seeds drawn without a pool lie in [0, MAX_REPLICATION_SEED).
 MAX_REPLICATION_SEED = 2**31 - 1
-_RESET_OPTIONS = ("replication_seed",)
+_RESET_OPTIONS = ("replication_seed", "resume")
 
 
 def validate_replication_seeds(seeds: Sequence[int] | None) -> tuple[int, ...] | None:
@@ -97,6 +104,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         self._cycle = 0
         self._episode_over = True
         self._plant_s = 0.0
+        self._actions: list[list[float]] = []  # this episode's, as step() took them
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -106,6 +114,10 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         unknown = sorted(set(options) - set(_RESET_OPTIONS))
         if unknown:
             raise ValueError(f"unknown reset option(s) {unknown}; allowed: {list(_RESET_OPTIONS)}")
+        if "resume" in options:
+            if len(options) > 1:
+                raise ValueError(f"reset option 'resume' takes no other option; got {sorted(options)}")
+            return self._resume(options["resume"])
         if "replication_seed" in options:
             replication = validate_replication_seeds([options["replication_seed"]])
             assert replication is not None
@@ -123,6 +135,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
             self._feedback.observe(observation)
         self._cycle = 0
         self._episode_over = False
+        self._actions = []
         info = {"replication_seed": self.replication_seed, "time_s": float(observation.time_s)}
         return self._input(observation), info
 
@@ -133,6 +146,7 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
         k = self.layout.n_actions
         if a.shape != (k,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action must be {k} finite number(s) in [-1, 1]; got {action!r}")
+        self._actions.append(a.tolist())
         s = self.scenario
         rates = self.layout.rates(a, self._observation, s, s.min_rate_veh_h, s.max_rate_veh_h, self._feedback)
         rate_veh_h = float(np.mean(rates))
@@ -159,6 +173,34 @@ class PerimeterEnv(gym.Env[np.ndarray, np.ndarray]):
             info["plant_s"] = self._plant_s
         reward = float(reward_from_completed(observation.trips_completed_veh, self.scales))
         return self._input(observation), reward, terminated, truncated, info
+
+    def in_flight(self) -> dict[str, Any] | None:
+        """The running episode as ``reset(options={"resume": ...})`` takes it back: its replication
+        seed, the actions so far and the generator's state (None when no episode runs)."""
+        if self._episode_over:
+            return None
+        return {
+            "replication_seed": self.replication_seed,
+            "actions": [list(a) for a in self._actions],
+            "generator_state": self.np_random.bit_generator.state,
+        }
+
+    def _resume(self, record: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        """Run ``record``'s replication again with its actions (:meth:`in_flight`), then restore the
+        generator: the env is where it was when the record was made."""
+        keys = ("replication_seed", "actions", "generator_state")
+        if not isinstance(record, dict) or sorted(record) != sorted(keys):
+            raise ValueError(f"reset option 'resume' must be an in_flight() record with the keys {list(keys)}")
+        observation, info = self.reset(options={"replication_seed": record["replication_seed"]})
+        for action in record["actions"]:
+            observation, _, terminated, truncated, info = self.step(np.asarray(action, dtype=float))
+            if terminated or truncated:
+                raise ValueError(
+                    f"reset option 'resume': replication {record['replication_seed']} ended before its last "
+                    "recorded action (a record of another plant or scenario?)"
+                )
+        self.np_random.bit_generator.state = record["generator_state"]
+        return observation, info
 
     def _input(self, observation: Observation) -> np.ndarray:
         critic = self.critic_state

@@ -56,8 +56,13 @@ seed generator's state), ``evaluations.json`` (deterministic evaluations on ``ev
 ``best.zip`` + ``best.json`` (with ``keep_best``: the best evaluated policy and its
 evaluation), ``tensorboard/``. Calling :func:`train` again with ``resume=True`` continues from the
 checkpoint (its hyperparameters, normaliser and seed generator; this call's budget): the step
-and episode counts go on; episodes that were running when the checkpoint was written are lost
-(the envs start new ones).
+and episode counts go on. With envs in worker processes (SUMO) the checkpoint also keeps each
+env's running episode (its replication seed and actions so far, replayed on resume), the running
+returns and the random generators, so a run stopped at any update and resumed gives the policy of
+the run that never stopped (tested); a checkpoint of an earlier version lacks them, and its
+resumed run starts new episodes instead. Evaluations and checkpoints fall on the run's update
+count, wherever it was resumed. The batched macro plant keeps its seed generator only: episodes
+running at its checkpoint are lost.
 
 Vectorisation: ``"batch"`` steps all envs in one :class:`BatchPlantVecEnv` (macro only; the
 default there); ``"subprocess"`` runs one ``PerimeterEnv`` per worker process (the default for
@@ -70,9 +75,11 @@ give the same trajectories, and the same policy, for the same seeds.
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 import math
+import random
 import time
 import warnings
 from collections.abc import Sequence
@@ -345,19 +352,23 @@ class _TrainingCallback(BaseCallback):
         # Every rollout after this call's first follows an update: evaluate and checkpoint it.
         self._rollouts += 1
         if self._rollouts > 1:
-            self._after_update()
             stop = self.stop_after_episodes
-            if stop is not None and self.episodes_done >= stop:
-                # A stop between updates: the next step ends this call (no rollout is cut).
+            stopping = stop is not None and self.episodes_done >= stop
+            self._after_update(checkpoint=stopping)
+            if stopping:
+                # A stop between updates, checkpointed here: the next step ends this call, and
+                # neither it nor what it finishes counts (the resumed run takes that step again).
                 self.stopped_at_timesteps = int(self.model.num_timesteps)
         self._enter_phase("collect_s")
 
-    def _after_update(self) -> None:
+    def _after_update(self, checkpoint: bool = False) -> None:
+        """Evaluate and checkpoint on the run's update count (not this call's), so that a run
+        resumed anywhere evaluates where the uninterrupted run does."""
         self.updates_this_call += 1
         updates = _updates_done(self.model)
-        if self.eval_seeds and self.updates_this_call % self.eval_every_updates == 0:
+        if self.eval_seeds and updates % self.eval_every_updates == 0:
             self.evaluate()
-        if self.updates_this_call % self.checkpoint_every_updates == 0:
+        if checkpoint or updates % self.checkpoint_every_updates == 0:
             self.checkpoint(updates)
 
     def _on_rollout_end(self) -> None:
@@ -423,11 +434,18 @@ class _TrainingCallback(BaseCallback):
         return record
 
     def checkpoint(self, updates: int) -> None:
-        """Write ``checkpoint.zip`` atomically, with the run's state inside (``checkpoint.json`` is a copy to read)."""
+        """Write ``checkpoint.zip`` atomically, with the run's state inside (``checkpoint.json`` is a copy to read).
+
+        Envs in worker processes (SUMO): the state also holds each env's running episode
+        (:meth:`PerimeterEnv.in_flight`), the return normaliser's running returns and the random
+        generators of torch, numpy and Python, so that a resumed run goes on as if it had not stopped."""
         env = self.model.get_env()
-        rng_state = None
+        rng_state, in_flight = None, None
         if env is not None and isinstance(env.unwrapped, BatchPlantVecEnv):
             rng_state = env.unwrapped.rng_state()
+        elif env is not None:
+            records = env.env_method("in_flight")
+            in_flight = records if all(r is not None for r in records) else None
         state = {
             "episodes": self.episodes_done,
             "timesteps": int(self.model.num_timesteps),
@@ -435,6 +453,10 @@ class _TrainingCallback(BaseCallback):
             "wall_s_total": self.wall_s_total,
             "seed_generator_state": rng_state,
         }
+        if in_flight is not None:
+            state["envs_in_flight"] = in_flight
+            state["running_returns"] = [float(x) for x in self._normalizer().returns]
+            state["random_generators"] = random_generator_states()
         self._snapshot(self.out_dir / CHECKPOINT_FILE, {**self.training, "checkpoint": state})
         atomic_write_json(self.out_dir / CHECKPOINT_STATE_FILE, {**state, "training": self.training})
         self.write_worker_events()
@@ -451,6 +473,8 @@ class _TrainingCallback(BaseCallback):
         return everything
 
     def _on_step(self) -> bool:
+        if self.stopped_at_timesteps is not None:
+            return False  # the step after a stop (see _on_rollout_start) is not the run's
         dones, infos = self.locals["dones"], self.locals["infos"]
         # a lost episode (its Ray worker failed past its retries) is not one of the budget's
         finished = sum(1 for done, info in zip(dones, infos) if done and not info.get("lost_episode"))
@@ -475,6 +499,28 @@ class _TrainingCallback(BaseCallback):
         if self._phase is not None:
             self.timing[self._phase[0]] += now - self._phase[1]
         self._phase = None if phase is None else (phase, now)
+
+
+def random_generator_states() -> dict[str, Any]:
+    """The states of torch's, numpy's and Python's global generators, as JSON (PPO samples its
+    actions with torch and shuffles its minibatches with numpy)."""
+    name, keys, position, has_gauss, gauss = np.random.get_state()  # noqa: NPY002 (the global generator SB3 draws from)
+    version, python_state, python_gauss = random.getstate()
+    return {
+        "torch": base64.b64encode(torch.get_rng_state().numpy().tobytes()).decode("ascii"),
+        "numpy": [name, [int(k) for k in keys], int(position), int(has_gauss), float(gauss)],
+        "python": [version, list(python_state), python_gauss],
+    }
+
+
+def set_random_generator_states(states: dict[str, Any]) -> None:
+    """Restore what :func:`random_generator_states` recorded."""
+    torch_state = np.frombuffer(base64.b64decode(states["torch"]), dtype=np.uint8).copy()
+    torch.set_rng_state(torch.from_numpy(torch_state))
+    name, keys, position, has_gauss, gauss = states["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), position, has_gauss, gauss))  # noqa: NPY002 (as above)
+    version, python_state, python_gauss = states["python"]
+    random.setstate((version, tuple(python_state), python_gauss))
 
 
 def resume_seed(seed: int, episodes_done: int) -> int:
@@ -1151,9 +1197,12 @@ class _Trainer:
         if isinstance(self.venv.unwrapped, BatchPlantVecEnv):
             if saved["seed_generator_state"] is not None:
                 self.venv.unwrapped.set_rng_state(saved["seed_generator_state"])
+        elif saved.get("envs_in_flight") is not None:
+            self._resume_episodes_in_flight(saved)
         else:
-            # SB3's load seeds the envs as at the run's start, so they would draw the replication
-            # seeds of the first episodes again: the rest of the run draws from a seed of its own.
+            # A checkpoint of an earlier version, without its envs' episodes: SB3's load seeds the
+            # envs as at the run's start, so they would draw the replication seeds of the first
+            # episodes again; the rest of the run draws from a seed of its own.
             self.venv.seed(resume_seed(self.run.seed, self.episodes_done))
         self.wall_s_before = float(saved["wall_s_total"])
         evaluations_file = self.run.out / EVALUATIONS_FILE
@@ -1162,6 +1211,20 @@ class _Trainer:
             self.evaluations = [
                 e for e in json.loads(evaluations_file.read_text()) if e["timesteps"] <= int(saved["timesteps"])
             ]
+
+    def _resume_episodes_in_flight(self, saved: dict[str, Any]) -> None:
+        """Take every env back into the episode it was running at the checkpoint (replayed from its
+        record), with the normaliser, the running returns and the random generators of that moment:
+        the rest of the run is the one an uninterrupted run would have had."""
+        records = saved["envs_in_flight"]
+        self.venv.set_options([{"resume": record} for record in records])
+        self.venv.training = False  # the replayed states were counted in the normaliser already
+        observation = self.venv.reset()
+        self.venv.training = True
+        self.venv.returns = np.asarray(saved["running_returns"], dtype=np.float64)
+        self.model._last_obs = observation  # type: ignore[assignment]
+        self.model._last_episode_starts = np.array([not record["actions"] for record in records])
+        set_random_generator_states(saved["random_generators"])
 
     # -- learn and save ---------------------------------------------------------------------
     def learn(self) -> None:
@@ -1207,15 +1270,17 @@ class _Trainer:
     def save(self) -> TrainResult:
         run, model, callback = self.run, self.model, self.callback
         updates = _updates_done(model)
+        stopped = callback.stopped_at_timesteps
         if self.learned:
             # A resumed run that had already reached its budget has nothing new to evaluate or keep.
             evaluations = self.evaluations
-            evaluated = (model.num_timesteps, callback.stopped_at_timesteps)
+            evaluated = (model.num_timesteps, stopped)
             if run.eval_seeds and (not evaluations or evaluations[-1]["timesteps"] not in evaluated):
                 callback.evaluate()
-            callback.checkpoint(updates)
+            if stopped is None:  # a stop was checkpointed where it stopped
+                callback.checkpoint(updates)
         self.training["episodes"] = callback.episodes_done
-        self.training["timesteps"] = int(model.num_timesteps)
+        self.training["timesteps"] = int(model.num_timesteps if stopped is None else stopped)
         policy_path = run.out / POLICY_FILE
         # A run that had already reached its budget keeps its policy file byte for byte: stored
         # results are keyed by the file's SHA-256, and rewriting the same policy would rerun them.
@@ -1237,7 +1302,7 @@ class _Trainer:
             policy_path=policy_path,
             out_dir=run.out,
             episodes=callback.episodes_done,
-            timesteps=int(model.num_timesteps),
+            timesteps=int(self.training["timesteps"]),
             updates=updates,
             wall_s=time.perf_counter() - self.start,
             wall_s_total=callback.wall_s_total,
