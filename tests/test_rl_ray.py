@@ -105,6 +105,15 @@ def test_training_on_ray_gives_the_policy_of_training_in_worker_processes(tmp_pa
     ray_params, local_params = (_parameters(results[v].policy_path) for v in ("ray", "subprocess"))
     assert all(torch.equal(a, b) for a, b in zip(ray_params, local_params, strict=True))
     assert results["ray"].worker_events == [] and not (tmp_path / "ray" / WORKER_EVENTS_FILE).exists()
+    # Stopped after its first update and resumed, on Ray: SUMO replays the episodes that were
+    # running, and the run ends with the same policy.
+    pieces = {"out_dir": tmp_path / "pieces", "plant": "micro", "vectorisation": "ray", **TINY}
+    first = train(recipe=TINY_RECIPE.replace(episodes=4), stop_after_episodes=1, **pieces)
+    in_flight = json.loads((tmp_path / "pieces" / "checkpoint.json").read_text())["envs_in_flight"]
+    assert first.updates < results["ray"].updates and any(r["actions"] for r in in_flight)
+    rest = train(recipe=TINY_RECIPE.replace(episodes=4), **pieces)
+    assert rest.resumed and rest.updates == results["ray"].updates
+    assert all(torch.equal(a, b) for a, b in zip(_parameters(rest.policy_path), local_params, strict=True))
     for result in results.values():  # where the wall time went: SUMO (2 envs side by side), the updates
         t = result.timing
         # The first reset of each env runs in SB3's setup, before the first rollout: its SUMO time
