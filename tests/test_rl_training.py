@@ -177,6 +177,24 @@ def test_a_sumo_style_run_in_pieces_is_the_uninterrupted_run(tmp_path: Path) -> 
     assert [e["mean_tts_h"] for e in pieces.evaluations] == [e["mean_tts_h"] for e in whole.evaluations]
 
 
+def test_a_policy_file_behind_its_checkpoint_is_rewritten(tmp_path: Path) -> None:
+    run = {"state": "1d", "tensorboard": False}
+    first = _train(tmp_path / "run", 16, stop_after_episodes=4, **run)
+    older = first.policy_path.read_bytes()
+    second = _train(tmp_path / "run", 16, stop_after_episodes=8, **run)
+    first.policy_path.write_bytes(older)  # as if the second call had been killed after its checkpoint
+    again = _train(tmp_path / "run", 16, stop_after_episodes=8, **run)
+    assert (again.episodes, again.timesteps) == (second.episodes, second.timesteps)
+    assert read_metadata(again.policy_path).training["timesteps"] == second.timesteps
+    assert not torch.equal(_parameters(again.policy_path)[0], _parameters_of(older, tmp_path)[0])
+
+
+def _parameters_of(policy_bytes: bytes, folder: Path) -> list[torch.Tensor]:
+    path = folder / "older.zip"
+    path.write_bytes(policy_bytes)
+    return _parameters(path)
+
+
 def test_an_env_resumes_its_episode_from_its_record() -> None:
     from perimeter_dual.rl.env import PerimeterEnv
     from perimeter_dual.rl.plants import plant_factory

@@ -10,7 +10,10 @@ run's own evaluations on seeds 11-13 (outside the judged seeds)::
 
 The run's folder (``--runs``) is by default :data:`RUN_DIR`, inside the repository: its checkpoint is
 committed at the end of a session, so that the next session goes on from it (the machine keeps
-nothing else between sessions; a first run kept outside was lost after 260 episodes).
+nothing else between sessions; a first run kept outside was lost after 260 episodes). From its
+checkpoint at 208 episodes on, the checkpoint keeps the episodes running in its worker processes,
+so a piece may stop anywhere: the run is the one that never stopped. (Its earlier resumes, at 130, 156
+and 208, started new episodes: the run differs from the lost one from 156 on.)
 
 Each piece of 96 episodes takes about 50 minutes on this 2-core machine. It writes
 ``OUT_<episodes>.json`` and ``.md`` atomically (one pair per piece, named by the episodes the judged

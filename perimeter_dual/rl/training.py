@@ -501,6 +501,11 @@ class _TrainingCallback(BaseCallback):
         self._phase = None if phase is None else (phase, now)
 
 
+def _behind(policy_path: Path, timesteps: int) -> bool:
+    """Whether the policy file at ``policy_path`` was saved at another step count than ``timesteps``."""
+    return read_metadata(policy_path).training.get("timesteps") != timesteps
+
+
 def random_generator_states() -> dict[str, Any]:
     """The states of torch's, numpy's and Python's global generators, as JSON (PPO samples its
     actions with torch and shuffles its minibatches with numpy)."""
@@ -1198,7 +1203,8 @@ class _Trainer:
             if saved["seed_generator_state"] is not None:
                 self.venv.unwrapped.set_rng_state(saved["seed_generator_state"])
         elif saved.get("envs_in_flight") is not None:
-            self._resume_episodes_in_flight(saved)
+            if self.episodes_done < self._episodes_until():  # else nothing to learn: no replay
+                self._resume_episodes_in_flight(saved)
         else:
             # A checkpoint of an earlier version, without its envs' episodes: SB3's load seeds the
             # envs as at the run's start, so they would draw the replication seeds of the first
@@ -1211,6 +1217,11 @@ class _Trainer:
             self.evaluations = [
                 e for e in json.loads(evaluations_file.read_text()) if e["timesteps"] <= int(saved["timesteps"])
             ]
+
+    def _episodes_until(self) -> int:
+        """The episode count this call trains to: the budget, or the stop before it."""
+        stop, budget = self.run.stop_after_episodes, self.recipe.episodes
+        return budget if stop is None else min(budget, stop)
 
     def _resume_episodes_in_flight(self, saved: dict[str, Any]) -> None:
         """Take every env back into the episode it was running at the checkpoint (replayed from its
@@ -1254,8 +1265,7 @@ class _Trainer:
             stop_after_episodes=run.stop_after_episodes,
         )
         self.start = time.perf_counter()
-        until = r.episodes if run.stop_after_episodes is None else min(r.episodes, run.stop_after_episodes)
-        self.learned = self.episodes_done < until
+        self.learned = self.episodes_done < self._episodes_until()
         if not self.learned:
             return
         remaining = r.episodes - self.episodes_done
@@ -1284,7 +1294,8 @@ class _Trainer:
         policy_path = run.out / POLICY_FILE
         # A run that had already reached its budget keeps its policy file byte for byte: stored
         # results are keyed by the file's SHA-256, and rewriting the same policy would rerun them.
-        if self.learned or not policy_path.is_file():
+        # A policy file behind the checkpoint (a call stopped by a kill, not at its stop) is rewritten.
+        if self.learned or not policy_path.is_file() or _behind(policy_path, self.training["timesteps"]):
             metadata = _policy_metadata(
                 model,
                 self.venv,
