@@ -366,31 +366,7 @@ def _add_train(sub: Any) -> None:
     tr.add_argument(
         "--gamma", type=_positive_float("--gamma"), default=0.9, help="discount (the study: 0.95, 0.9, 0.85)"
     )
-    tr.add_argument(
-        "--randomise",
-        choices=("none", "calibration", "demand", "both"),
-        default="none",
-        help="macro: what each training episode draws: a member of the calibration's ensemble, a demand "
-        "(factor 0.8..1.2 of --demand-scale, peakedness 1..3), or both (default none)",
-    )
-    tr.add_argument(
-        "--action",
-        choices=("homogeneous", "balanced", "per-class", "per-gate", "pi-residual", "pi-residual-homogeneous"),
-        default="homogeneous",
-        help="one rate for every meter (the study's); one rate whose total is split over the gates by "
-        "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate; "
-        "a correction of PI's rate (up to +-100 veh/h per gate, --residual-reach), split by queue balancing "
-        "as pi-balanced; "
-        "the same correction with every gate at the corrected rate (a = 0 is PI)",
-    )
-    tr.add_argument(
-        "--residual-reach",
-        type=_positive_float("--residual-reach"),
-        default=None,
-        metavar="VEH_H",
-        help="pi-residual actions: how far a = +-1 moves PI's rate [veh/h per gate] (default 100); a smaller "
-        "reach keeps the policy near PI",
-    )
+    _add_train_designs(tr)
     tr.add_argument(
         "--envs",
         type=_workers,
@@ -407,6 +383,34 @@ def _add_train(sub: Any) -> None:
     tr.add_argument("--address", default=None, help="with --executor ray: the cluster (default: a local Ray)")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_scenario_options(tr)
+
+
+def _add_train_designs(tr: Any) -> None:
+    """train's choices of what a policy is trained across and what its actions set."""
+    tr.add_argument(
+        "--randomise",
+        choices=("none", "calibration", "demand", "both"),
+        default="none",
+        help="macro: what each training episode draws: a member of the calibration's ensemble, a demand "
+        "(factor 0.8..1.2 of --demand-scale, peakedness 1..3), or both (default none)",
+    )
+    tr.add_argument(
+        "--action",
+        choices=("homogeneous", "balanced", "per-class", "per-gate", "pi-residual", "pi-residual-homogeneous"),
+        default="homogeneous",
+        help="one rate for every meter (the study's); one rate whose total is split over the gates by "
+        "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate; "
+        "a correction of PI's rate (up to +-100 veh/h per gate, --residual-reach), split by queue balancing "
+        "as pi-balanced; the same correction with every gate at the corrected rate (a = 0 is PI)",
+    )
+    tr.add_argument(
+        "--residual-reach",
+        type=_positive_float("--residual-reach"),
+        default=None,
+        metavar="VEH_H",
+        help="pi-residual actions: how far a = +-1 moves PI's rate [veh/h per gate] (default 100); a smaller "
+        "reach keeps the policy near PI",
+    )
 
 
 def _add_report(sub: Any) -> None:

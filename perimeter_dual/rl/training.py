@@ -901,13 +901,10 @@ def train(
     ``torch_threads``: torch's thread count for the run (None leaves it as it is). ``randomise`` (macro,
     batched): what each training episode draws (:class:`~perimeter_dual.rl.randomise.Randomisation`):
     "calibration" a member of the calibration's ensemble, "demand" a demand factor and peakedness, "both"; the
-    evaluations during training stay on the point model and the scenario's demand. ``action``: "homogeneous"
-    (one rate for every meter, the study's), "balanced" (one rate whose total is split over the gates by queue
-    balancing), "per-class" (one rate per class of gates of equal demand share) or "per-gate" (one per gate);
-    see :class:`~perimeter_dual.rl.spaces.ActionLayout`. A fine-tuned policy keeps its source's.
-    ``residual_veh_h``: a pi-residual action's reach, how far a = +-1 moves PI's rate [veh/h per gate]
-    (None: :data:`~perimeter_dual.rl.spaces.PI_RESIDUAL_VEH_H`; a resumed or fine-tuned run keeps its
-    checkpoint's or source's, and refuses another).
+    evaluations during training stay on the point model and the scenario's demand. ``action``: one of
+    :data:`~perimeter_dual.rl.spaces.ACTIONS` (see :class:`~perimeter_dual.rl.spaces.ActionLayout`; the
+    study's is "homogeneous"), whose pi-residual kinds move PI's rate by up to ``residual_veh_h`` [veh/h per
+    gate] (None: ``PI_RESIDUAL_VEH_H``); a resumed or fine-tuned run keeps its source's design and reach.
     ``stop_after_episodes``: run in pieces: stop at the first update after this many episodes in total,
     checkpoint and save the partial policy (the schedules stay those of ``recipe.episodes``; the result's
     ``complete`` is False); the next call with a larger value, or without it, goes on from there.
