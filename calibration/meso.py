@@ -38,6 +38,7 @@ from calibration.builders import Builders
 from calibration.fit import choose_model, fit_all
 from calibration.loading import LoadingPlan, loading_job, loading_jobs, run_loading, samples_from_runs
 from micro.meso import MESO_FILE_FORMAT, MESO_FILE_VERSION, SUMO_DEFAULTS, MesoParameters, is_jam_threshold
+from perimeter_dual.core.paired import paired_difference
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_json
 
@@ -46,6 +47,7 @@ __all__ = [
     "MESO_TARGET_TTS_ERROR",
     "MesoFitPlan",
     "calibrate_meso",
+    "error_interval",
     "meso_critical_accumulation",
     "meso_markdown",
     "meso_parameters",
@@ -143,6 +145,13 @@ def _errors(meso: dict[str, dict[int, float]], micro: dict[str, dict[int, float]
         c: float(np.mean([meso[c][s] for s in meso[c]]) / np.mean([micro[c][s] for s in meso[c]]) - 1.0)
         for c in _CONTROLLERS
     }
+
+
+def error_interval(meso: dict[Any, float], micro: dict[Any, float]) -> tuple[float, float]:
+    """The 95 % interval of meso's relative TTS error against micro's on the seeds meso ran: their
+    difference paired by seed (Student t) as a share of micro's mean there; NaN with one seed."""
+    d = paired_difference({int(s): v for s, v in meso.items()}, {int(s): micro[s] for s in meso})
+    return d.low_h / d.reference_mean_h, d.high_h / d.reference_mean_h
 
 
 def meso_critical_accumulation(scenario: Scenario, plan: LoadingPlan, meso: MesoParameters, run: Any) -> dict[str, Any]:
@@ -245,18 +254,20 @@ def meso_markdown(result: dict[str, Any]) -> str:
         f"Meso parameters: headways x SUMO's own, free {f['free']:g} and jam {f['jam']:g}; "
         f"jam threshold {_threshold(f['jam_threshold'])}; recheck {f.get('recheck_s', 0.0):g} s.",
         "",
-        "| held-out seeds | micro mean TTS [h] | meso mean TTS [h] | error | target |",
-        "|---|---|---|---|---|",
+        "| held-out seeds | micro mean TTS [h] | meso mean TTS [h] | error | 95 % interval (paired by seed) | target |",
+        "|---|---|---|---|---|---|",
     ]
     for c in _CONTROLLERS:
         seeds = sorted(meso[c], key=int)
+        interval = _interval(error_interval(meso[c], micro[c]))
         lines.append(
             f"| {c} ({', '.join(seeds)}) | {np.mean([micro[c][s] for s in seeds]):,.0f} | "
-            f"{np.mean([meso[c][s] for s in seeds]):,.0f} | {e[c]:+.1%} | within {MESO_TARGET_TTS_ERROR:.0%} |"
+            f"{np.mean([meso[c][s] for s in seeds]):,.0f} | {e[c]:+.1%} | {interval} | "
+            f"within {MESO_TARGET_TTS_ERROR:.0%} |"
         )
     lines += [
         f"| critical accumulation [veh], loading seeds {seeds_text} | {m['micro_critical_accumulation_veh']:,.0f} | "
-        f"{m['critical_accumulation_veh']:,.0f} ({m['form']}, {m['runs']} loading runs) | {m['error']:+.1%} | "
+        f"{m['critical_accumulation_veh']:,.0f} ({m['form']}, {m['runs']} loading runs) | {m['error']:+.1%} | - | "
         f"within {MESO_TARGET_NCRIT_ERROR:.0%} |",
         "",
         "Grid (fit seeds; the critical accumulation from the fitting loading runs):",
@@ -273,6 +284,13 @@ def meso_markdown(result: dict[str, Any]) -> str:
             f"{g['critical_accumulation_veh']:,.0f} | {e['critical_accumulation']:+.1%} | {g['loss']:.4f} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _interval(bounds: tuple[float, float]) -> str:
+    """``[low, high]`` as percentages; "-" with one seed."""
+    if not all(math.isfinite(b) for b in bounds):
+        return "-"
+    return f"[{bounds[0]:+.1%}, {bounds[1]:+.1%}]"
 
 
 def _threshold(value: float) -> str:

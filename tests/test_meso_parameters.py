@@ -227,3 +227,15 @@ def test_the_committed_meso_tables_are_the_shipped_files():
     assert committed.read_text() == meso_markdown(read_meso_file(SHIPPED_MESO_FILE)[1]), (
         "regenerate docs/results/meso/meso_calibration.md with the command in docs/results/README.md"
     )
+
+
+def test_the_held_out_error_interval_is_the_seed_paired_difference_over_micros_mean():
+    import math
+
+    from calibration.meso import error_interval
+
+    micro = {"1": 100.0, "2": 100.0, "3": 100.0, "4": 500.0}  # seed 4: meso did not run it
+    low, high = error_interval({"1": 110.0, "2": 90.0, "3": 130.0}, micro)
+    half = 4.302652729911275 * 20.0 / math.sqrt(3.0)  # t(0.975, 2 dof) x sd of (+10, -10, +30) / sqrt(3)
+    assert (low, high) == pytest.approx(((10.0 - half) / 100.0, (10.0 + half) / 100.0))
+    assert all(math.isnan(b) for b in error_interval({"1": 110.0}, micro))
