@@ -9,7 +9,10 @@ meso episodes come from the calibration's cache where they are there::
 
     python docs/research/meso_recheck.py --cache CACHE --out docs/research/meso_recheck_heldout
 
-It writes ``OUT.json`` and ``OUT.md`` atomically (about 5 minutes on one core from an empty cache).
+``--calibration FILE`` judges another calibration's grid the same way (its own fitting and
+held-out seeds). Each held-out error comes with its 95 % interval (meso's difference from micro
+paired by seed, as a share of micro's mean). It writes ``OUT.json`` and ``OUT.md`` atomically
+(about 5 minutes on one core from an empty cache).
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from calibration.loading import run_loading
-from calibration.meso import _episode_jobs, _errors, _tts_by_controller, meso_parameters
+from calibration.meso import _episode_jobs, _errors, _tts_by_controller, error_interval, meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
@@ -41,29 +44,45 @@ def _point(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers
         run_loading(DEFAULT_SCENARIO, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
     )
     micro = {c: {int(s): v for s, v in per_seed.items()} for c, per_seed in doc["micro_tts_h"].items()}
+    npc_by_seed = [[plant["npc"][s] for s in seeds] for plant in (meso, micro)]
     return {
         **{name: grid_point[name] for name in FACTORS},
         "fit_errors": grid_point["fit_errors"],
         "heldout_errors": _errors(meso, micro),
+        "heldout_errors_ci95": {c: list(error_interval(meso[c], micro[c])) for c in meso},
         "heldout_meso_tts_h": {c: [meso[c][s] for s in seeds] for c in meso},
         "heldout_npc_sd_h": float(np.std([meso["npc"][s] for s in seeds], ddof=1)),
+        "heldout_npc_correlation": float(np.corrcoef(*npc_by_seed)[0, 1]),
     }
 
 
-def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float) -> str:
+def _seeds(seeds: list[int]) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else ", ".join(map(str, seeds))
+
+
+def _held_out(p: dict[str, Any], controller: str) -> str:
+    """The held-out error with its interval (files written before the interval was kept: the error alone)."""
+    cell = f"{p['heldout_errors'][controller]:+.1%}"
+    low, high = p.get("heldout_errors_ci95", {}).get(controller, (np.nan, np.nan))
+    return cell + (f" [{low:+.1%}, {high:+.1%}]" if np.isfinite(low) else "")
+
+
+def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float, plan: dict[str, Any]) -> str:
     lines = [
-        f"Each point of the retry-interval grid, fitting seeds 1-5 and held-out seeds 6-10 (micro's no-control "
-        f"standard deviation on the held-out seeds: {micro_npc_sd_h:,.0f} h).",
+        f"Each point of the grid, fitting seeds {_seeds(plan['fit_seeds'])} and held-out seeds "
+        f"{_seeds(plan['heldout_seeds'])} (micro's no-control standard deviation on the held-out seeds: "
+        f"{micro_npc_sd_h:,.0f} h). Held out: the error and its 95 % interval, paired by seed.",
         "",
         "| free | jam | jam threshold | recheck [s] | no control, fit | no control, held out | PI, fit | "
-        "PI, held out | held-out no-control sd [h] |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "PI, held out | held-out no-control sd [h] | no control: meso's and micro's correlation by seed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in points:
-        f, h = p["fit_errors"], p["heldout_errors"]
+        f = p["fit_errors"]
         lines.append(
             f"| {p['free']:g} | {p['jam']:g} | {p['jam_threshold']:g} | {p['recheck_s']:g} | {f['npc']:+.1%} | "
-            f"{h['npc']:+.1%} | {f['pi']:+.1%} | {h['pi']:+.1%} | {p['heldout_npc_sd_h']:,.0f} |"
+            f"{_held_out(p, 'npc')} | {f['pi']:+.1%} | {_held_out(p, 'pi')} | {p['heldout_npc_sd_h']:,.0f} | "
+            f"{p.get('heldout_npc_correlation', np.nan):+.2f} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -73,19 +92,20 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, required=True, help="the calibration's cache (runs read, not rerun)")
     parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
     parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--calibration", type=Path, default=CALIBRATION, help="a calibrate-meso file")
     args = parser.parse_args()
-    doc = json.loads(CALIBRATION.read_text())
+    doc = json.loads(args.calibration.read_text())
     points = [_point(doc, g, args.cache, args.workers) for g in doc["grid"]]
     heldout = [str(s) for s in doc["plan"]["heldout_seeds"]]
     micro_sd = float(np.std([doc["micro_tts_h"]["npc"][s] for s in heldout], ddof=1))
     out = {
-        "calibration": str(CALIBRATION.name),
+        "calibration": str(args.calibration.name),
         "points": points,
         "micro_heldout_npc_sd_h": micro_sd,
         "versions": versions(),
     }
     atomic_write_json(args.out.with_suffix(".json"), out)
-    markdown = _markdown(points, micro_sd)
+    markdown = _markdown(points, micro_sd, doc["plan"])
     atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())
     print(markdown)
 
