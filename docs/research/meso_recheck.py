@@ -10,9 +10,10 @@ meso episodes come from the calibration's cache where they are there::
     python docs/research/meso_recheck.py --cache CACHE --out docs/research/meso_recheck_heldout
 
 ``--calibration FILE`` judges another calibration's grid the same way (its own fitting and
-held-out seeds). Each held-out error comes with its 95 % interval (meso's difference from micro
-paired by seed, as a share of micro's mean). It writes ``OUT.json`` and ``OUT.md`` atomically
-(about 5 minutes on one core from an empty cache).
+held-out seeds); ``--chosen-only`` only its chosen point (from the cache: no new runs). Each
+held-out error comes with its 95 % interval (meso's difference from micro paired by seed, as a
+share of micro's mean). It writes ``OUT.json`` and ``OUT.md`` atomically (about 5 minutes on one
+core from an empty cache).
 """
 
 from __future__ import annotations
@@ -33,18 +34,28 @@ from perimeter_dual.experiments.factory import BUILDERS
 
 CALIBRATION = Path(__file__).parent / "meso_recheck.json"
 FACTORS = ("free", "jam", "jam_threshold", "recheck_s")
+#: A no-control run this far over micro's on its seed counts as one of meso's outliers (a run that locks up).
+GRIDLOCK_RATIO = 1.5
+
+
+def _meso_tts(doc: dict[str, Any], params: Any, seeds: tuple[int, ...], cache: Path, workers: int) -> Any:
+    """Meso's TTS per controller and seed (from the cache where the calibration ran them)."""
+    jobs = _episode_jobs(DEFAULT_SCENARIO, "meso", seeds, doc["mfd"]["micro_critical_accumulation_veh"], params)
+    return _tts_by_controller(
+        run_loading(DEFAULT_SCENARIO, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
+    )
 
 
 def _point(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers: int) -> dict[str, Any]:
-    """One grid point on the held-out seeds: its errors against micro and meso's per-seed TTS."""
+    """One grid point on the held-out seeds: its errors against micro and meso's per-seed TTS, and
+    without control meso's ratio to micro on every seed (fitting and held out)."""
     seeds = tuple(doc["plan"]["heldout_seeds"])
     params = meso_parameters(*(grid_point[name] for name in FACTORS))
-    jobs = _episode_jobs(DEFAULT_SCENARIO, "meso", seeds, doc["mfd"]["micro_critical_accumulation_veh"], params)
-    meso = _tts_by_controller(
-        run_loading(DEFAULT_SCENARIO, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
-    )
+    meso = _meso_tts(doc, params, seeds, cache, workers)
     micro = {c: {int(s): v for s, v in per_seed.items()} for c, per_seed in doc["micro_tts_h"].items()}
+    fit = _meso_tts(doc, params, tuple(doc["plan"]["fit_seeds"]), cache, workers)
     npc_by_seed = [[plant["npc"][s] for s in seeds] for plant in (meso, micro)]
+    ratios = {s: v / micro["npc"][s] for s, v in {**fit["npc"], **meso["npc"]}.items()}
     return {
         **{name: grid_point[name] for name in FACTORS},
         "fit_errors": grid_point["fit_errors"],
@@ -53,7 +64,17 @@ def _point(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers
         "heldout_meso_tts_h": {c: [meso[c][s] for s in seeds] for c in meso},
         "heldout_npc_sd_h": float(np.std([meso["npc"][s] for s in seeds], ddof=1)),
         "heldout_npc_correlation": float(np.corrcoef(*npc_by_seed)[0, 1]),
+        "npc_ratio_by_seed": {str(s): r for s, r in sorted(ratios.items())},
     }
+
+
+def _ratio_cells(p: dict[str, Any]) -> str:
+    """The median of meso's no-control ratio to micro over the seeds, and the seeds far over micro."""
+    ratios = p.get("npc_ratio_by_seed")
+    if not ratios:
+        return "- | -"
+    over = [s for s, r in ratios.items() if r > GRIDLOCK_RATIO]
+    return f"{np.median(list(ratios.values())):.2f} | {len(over)} of {len(ratios)} ({', '.join(over) or 'none'})"
 
 
 def _seeds(seeds: list[int]) -> str:
@@ -74,15 +95,16 @@ def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float, plan: dict[st
         f"{micro_npc_sd_h:,.0f} h). Held out: the error and its 95 % interval, paired by seed.",
         "",
         "| free | jam | jam threshold | recheck [s] | no control, fit | no control, held out | PI, fit | "
-        "PI, held out | held-out no-control sd [h] | no control: meso's and micro's correlation by seed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "PI, held out | held-out no-control sd [h] | no control: meso's and micro's correlation by seed | "
+        f"no control, meso / micro by seed: median (all seeds) | seeds with meso over {GRIDLOCK_RATIO:g}x micro |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in points:
         f = p["fit_errors"]
         lines.append(
             f"| {p['free']:g} | {p['jam']:g} | {p['jam_threshold']:g} | {p['recheck_s']:g} | {f['npc']:+.1%} | "
             f"{_held_out(p, 'npc')} | {f['pi']:+.1%} | {_held_out(p, 'pi')} | {p['heldout_npc_sd_h']:,.0f} | "
-            f"{p.get('heldout_npc_correlation', np.nan):+.2f} |"
+            f"{p.get('heldout_npc_correlation', np.nan):+.2f} | {_ratio_cells(p)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -93,9 +115,13 @@ def main() -> None:
     parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--calibration", type=Path, default=CALIBRATION, help="a calibrate-meso file")
+    parser.add_argument(
+        "--chosen-only", action="store_true", help="only the calibration's chosen point (its held-out runs are cached)"
+    )
     args = parser.parse_args()
     doc = json.loads(args.calibration.read_text())
-    points = [_point(doc, g, args.cache, args.workers) for g in doc["grid"]]
+    grid = [g for g in doc["grid"] if not args.chosen_only or all(g[n] == doc["factors"][n] for n in FACTORS)]
+    points = [_point(doc, g, args.cache, args.workers) for g in grid]
     heldout = [str(s) for s in doc["plan"]["heldout_seeds"]]
     micro_sd = float(np.std([doc["micro_tts_h"]["npc"][s] for s in heldout], ddof=1))
     out = {
