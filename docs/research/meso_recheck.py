@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from calibration.loading import run_loading
-from calibration.meso import _episode_jobs, _errors, _tts_by_controller, error_interval, meso_parameters
+from calibration.meso import _episode_jobs, _errors, _interval, _tts_by_controller, error_interval, meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
@@ -70,9 +70,7 @@ def _point(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers
 
 def _ratio_cells(p: dict[str, Any]) -> str:
     """The median of meso's no-control ratio to micro over the seeds, and the seeds far over micro."""
-    ratios = p.get("npc_ratio_by_seed")
-    if not ratios:
-        return "- | -"
+    ratios = p["npc_ratio_by_seed"]
     over = [s for s, r in ratios.items() if r > GRIDLOCK_RATIO]
     return f"{np.median(list(ratios.values())):.2f} | {len(over)} of {len(ratios)} ({', '.join(over) or 'none'})"
 
@@ -82,15 +80,14 @@ def _seeds(seeds: list[int]) -> str:
 
 
 def _held_out(p: dict[str, Any], controller: str) -> str:
-    """The held-out error with its interval (files written before the interval was kept: the error alone)."""
-    cell = f"{p['heldout_errors'][controller]:+.1%}"
-    low, high = p.get("heldout_errors_ci95", {}).get(controller, (np.nan, np.nan))
-    return cell + (f" [{low:+.1%}, {high:+.1%}]" if np.isfinite(low) else "")
+    """The held-out error with its 95 % interval."""
+    return f"{p['heldout_errors'][controller]:+.1%} {_interval(p['heldout_errors_ci95'][controller])}"
 
 
 def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float, plan: dict[str, Any]) -> str:
+    which = "Each point" if len(points) > 1 else "The chosen point"
     lines = [
-        f"Each point of the grid, fitting seeds {_seeds(plan['fit_seeds'])} and held-out seeds "
+        f"{which} of the grid, fitting seeds {_seeds(plan['fit_seeds'])} and held-out seeds "
         f"{_seeds(plan['heldout_seeds'])} (micro's no-control standard deviation on the held-out seeds: "
         f"{micro_npc_sd_h:,.0f} h). Held out: the error and its 95 % interval, paired by seed.",
         "",
@@ -104,7 +101,7 @@ def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float, plan: dict[st
         lines.append(
             f"| {p['free']:g} | {p['jam']:g} | {p['jam_threshold']:g} | {p['recheck_s']:g} | {f['npc']:+.1%} | "
             f"{_held_out(p, 'npc')} | {f['pi']:+.1%} | {_held_out(p, 'pi')} | {p['heldout_npc_sd_h']:,.0f} | "
-            f"{p.get('heldout_npc_correlation', np.nan):+.2f} | {_ratio_cells(p)} |"
+            f"{p['heldout_npc_correlation']:+.2f} | {_ratio_cells(p)} |"
         )
     return "\n".join(lines) + "\n"
 
