@@ -55,7 +55,9 @@ class MesoParameters:
     lane on every segment (``--meso-lane-queue``; SUMO's default, False, keeps one queue per
     segment and one per direction on an edge's last segment). ``recheck_s``: how long a vehicle
     that found the next segment full waits before it tries again (``--meso-recheck``; SUMO's
-    default, 0, retries as soon as a vehicle leaves that segment). Each field of
+    default, 0, retries as soon as a vehicle leaves that segment). ``time_to_teleport_s``: meso's
+    own teleport time [s] (a vehicle stuck that long jumps ahead, counted in the run's teleports;
+    None: the plant's, :attr:`micro.plant.MicroOptions.time_to_teleport_s`). Each field of
     :data:`OMITTED_AT_DEFAULT` is left out of :meth:`to_dict`, and so of every key, while it is at
     its default: a file or a stored run from before the field existed ran exactly these options.
     """
@@ -70,6 +72,7 @@ class MesoParameters:
     minor_penalty_s: float = 0.0
     lane_queue: bool = False
     recheck_s: float = 0.0
+    time_to_teleport_s: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.lane_queue, bool):
@@ -86,6 +89,8 @@ class MesoParameters:
         for name in ("tls_flow_penalty", "minor_penalty_s", "recheck_s"):
             if getattr(self, name) < 0:
                 raise ValueError(f"MesoParameters.{name} must be >= 0; got {getattr(self, name)!r}")
+        if self.time_to_teleport_s is not None and not self.time_to_teleport_s > 0:
+            raise ValueError(f"MesoParameters.time_to_teleport_s must be > 0 s or None; got {self.time_to_teleport_s}")
         for f in _numeric_fields(self):
             object.__setattr__(self, f.name, float(getattr(self, f.name)))
 
@@ -147,11 +152,15 @@ class MesoParameters:
 
 
 #: The fields added after meso files and stored runs existed, with the default that leaves them out of keys.
-OMITTED_AT_DEFAULT: dict[str, Any] = {"lane_queue": False, "recheck_s": 0.0}
+OMITTED_AT_DEFAULT: dict[str, Any] = {"lane_queue": False, "recheck_s": 0.0, "time_to_teleport_s": None}
 
 
 def _numeric_fields(params: MesoParameters) -> list[Any]:
-    return [f for f in fields(params) if f.name != "lane_queue"]
+    """The fields that must be finite numbers (the teleport time where it is set)."""
+    return [
+        f for f in fields(params)
+        if f.name != "lane_queue" and not (f.name == "time_to_teleport_s" and params.time_to_teleport_s is None)
+    ]  # fmt: skip
 
 
 #: SUMO's own values (SUMO 1.28): meso at these barely congests the default scenario.

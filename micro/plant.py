@@ -193,6 +193,10 @@ def _write_detectors(
 def _sumo_args(
     scenario: Scenario, options: MicroOptions, mode: str, network: NetworkFiles, directory: Path, seed: int
 ) -> list[str]:
+    meso = (options.meso if options.meso is not None else shipped_meso_parameters()) if mode == "meso" else None
+    teleport_s = options.time_to_teleport_s
+    if meso is not None and meso.time_to_teleport_s is not None:
+        teleport_s = meso.time_to_teleport_s
     args = [
         "--net-file", str(network.net),
         "--route-files", str(directory / "routes.rou.xml"),
@@ -201,7 +205,7 @@ def _sumo_args(
         "--step-length", f"{options.step_length_s:g}",
         "--seed", str(_routing_seed(scenario, seed)),
         "--weights.random-factor", f"{options.routing_random_factor:g}",
-        "--time-to-teleport", f"{options.time_to_teleport_s:g}" if options.time_to_teleport_s > 0 else "-1",
+        "--time-to-teleport", f"{teleport_s:g}" if teleport_s > 0 else "-1",
         "--time-to-impatience", f"{options.time_to_impatience_s:g}",
         "--tripinfo-output", str(directory / "tripinfo.xml"),
         "--tripinfo-output.write-unfinished", "true",
@@ -218,8 +222,7 @@ def _sumo_args(
             "--device.rerouting.adaptation-interval", "10",
             "--device.rerouting.adaptation-steps", "18",
         ]  # fmt: skip
-    if mode == "meso":
-        meso = options.meso if options.meso is not None else shipped_meso_parameters()
+    if meso is not None:
         args += ["--mesosim", "true", "--meso-junction-control", "true", *meso.sumo_args()]
     return args
 

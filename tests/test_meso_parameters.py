@@ -92,6 +92,24 @@ def test_a_recheck_reaches_sumo_only_where_set_and_keys_only_those_runs(tmp_path
     assert recheck.scaled_headways(1.2, 1.0).recheck_s == 2.0
 
 
+def test_a_meso_teleport_time_reaches_sumo_only_in_meso_and_keys_only_those_runs(tmp_path):
+    quick = MesoParameters(time_to_teleport_s=90.0)
+    options = MicroOptions(meso=quick, time_to_teleport_s=300.0)
+    args = write_episode_files(SMALL, 1, mode="meso", options=options, directory=tmp_path / "t").sumo_args
+    assert args[args.index("--time-to-teleport") + 1] == "90"
+    micro_args = write_episode_files(SMALL, 1, mode="micro", options=options, directory=tmp_path / "u").sumo_args
+    assert micro_args[micro_args.index("--time-to-teleport") + 1] == "300"
+    plain = MicroOptions(meso=SUMO_DEFAULTS)
+    plain_args = write_episode_files(SMALL, 1, mode="meso", options=plain, directory=tmp_path / "p").sumo_args
+    assert plain_args[plain_args.index("--time-to-teleport") + 1] == "300"
+    assert "time_to_teleport_s" not in SUMO_DEFAULTS.to_dict() and quick.to_dict()["time_to_teleport_s"] == 90.0
+    assert MesoParameters.from_dict(quick.to_dict()) == quick and quick.fingerprint() != SUMO_DEFAULTS.fingerprint()
+    assert quick.scaled_headways(1.2, 1.0).time_to_teleport_s == 90.0
+    for bad in (0.0, -5.0, float("nan"), "60"):
+        with pytest.raises(ValueError, match="time_to_teleport_s must be"):
+            MesoParameters(time_to_teleport_s=bad)
+
+
 def test_slower_meso_headways_make_a_slower_meso_episode():
     pi = build_controller("pi", SMALL)
     tts = {}
