@@ -106,12 +106,19 @@ def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float, plan: dict[st
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cache", type=Path, required=True, help="the calibration's cache (runs read, not rerun)")
+def calibration_parser(description: str, calibration: Path) -> argparse.ArgumentParser:
+    """The options every script that judges meso against a calibration file takes: its run cache,
+    the output stem, the worker count and the file (``calibration`` by default)."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--cache", type=Path, required=True, help="a run cache (finished runs read, not rerun)")
     parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
     parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--calibration", type=Path, default=CALIBRATION, help="a calibrate-meso file")
+    parser.add_argument("--calibration", type=Path, default=calibration, help="a calibrate-meso file")
+    return parser
+
+
+def main() -> None:
+    parser = calibration_parser(__doc__.splitlines()[0], CALIBRATION)
     parser.add_argument(
         "--chosen-only", action="store_true", help="only the calibration's chosen point (its held-out runs are cached)"
     )

@@ -12,24 +12,23 @@ is the calibration file's (the same trips, not rerun)::
     python docs/research/meso_teleport.py --cache CACHE --out docs/research/meso_teleport \\
         --point 1.0 2.1 0.4 2 0 --point 1.0 2.1 0.4 2 120
 
-``--mfd`` also fits each point's MFD on the calibration's check loading runs (16 meso runs a
-point) for its critical accumulation. It writes ``OUT.json`` and ``OUT.md`` atomically after
-every point (a rerun reads the finished runs from the cache).
+It writes ``OUT.json`` and ``OUT.md`` atomically after every point (a rerun reads the finished
+runs from the cache). The critical accumulation is not judged here: the teleport times tried
+already fail the no-control target (see the research log).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from meso_recheck import GRIDLOCK_RATIO, _seeds
+from meso_recheck import GRIDLOCK_RATIO, _seeds, calibration_parser
 
-from calibration.loading import LoadingPlan, run_loading
-from calibration.meso import _episode_jobs, _interval, error_interval, meso_critical_accumulation, meso_parameters
+from calibration.loading import run_loading
+from calibration.meso import _episode_jobs, _interval, error_interval, meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
@@ -57,7 +56,7 @@ def _errors(meso: dict[int, float], micro: dict[int, float]) -> dict[str, Any]:
     return {"error": error, "ci95": list(error_interval(meso, micro))}
 
 
-def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int, mfd: bool) -> dict[str, Any]:
+def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -> dict[str, Any]:
     free, jam, threshold, recheck, teleport = point
     params = replace(meso_parameters(free, jam, threshold, recheck), time_to_teleport_s=teleport or None)
     setpoint = doc["mfd"]["micro_critical_accumulation_veh"]
@@ -75,13 +74,6 @@ def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int, m
     out["npc_ratio_by_seed"] = {str(s): v / micro["npc"][s] for s, v in sorted(every.items())}
     seeds = sorted(every)
     out["npc_correlation"] = float(np.corrcoef([every[s] for s in seeds], [micro["npc"][s] for s in seeds])[0, 1])
-    if mfd:
-        plan = doc["plan"]["check_loading"]
-        loading = LoadingPlan(**{k: tuple(v) if isinstance(v, list) else v for k, v in plan.items()})
-        run = lambda _plan, jobs: _runs(list(jobs), cache, workers)  # noqa: E731
-        check = meso_critical_accumulation(DEFAULT_SCENARIO, loading, params, run)
-        out["critical_accumulation_veh"] = check["critical_accumulation_veh"]
-        out["critical_accumulation_error"] = check["critical_accumulation_veh"] / setpoint - 1.0
     return out
 
 
@@ -96,41 +88,34 @@ def _markdown(points: list[dict[str, Any]], plan: dict[str, Any]) -> str:
         "",
         "| free | jam | threshold | retry [s] | meso teleport [s] | no control, fit | no control, held out | PI, fit | "
         f"PI, held out | no control, meso / micro: median, range | seeds over {GRIDLOCK_RATIO:g}x | "
-        "teleports per no-control run (median) | correlation by seed | critical accumulation |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "teleports per no-control run (median) | correlation by seed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for p in points:
         ratios = p["npc_ratio_by_seed"]
         over = [s for s, r in ratios.items() if r > GRIDLOCK_RATIO]
         teleports = [v for part in ("fit", "heldout") for v in p[part]["teleports"]["npc"].values()]
-        ncrit = p.get("critical_accumulation_error")
         lines.append(
             f"| {p['free']:g} | {p['jam']:g} | {p['jam_threshold']:g} | {p['recheck_s']:g} | "
             f"{p['time_to_teleport_s'] or 'plant (300)'} | {_cell(p['fit'], 'npc')} | {_cell(p['heldout'], 'npc')} | "
             f"{_cell(p['fit'], 'pi')} | {_cell(p['heldout'], 'pi')} | {np.median(list(ratios.values())):.2f}, "
             f"{min(ratios.values()):.2f}-{max(ratios.values()):.2f} | {', '.join(over) or 'none'} | "
-            f"{np.median(teleports):.0f} | {p['npc_correlation']:+.2f} | "
-            f"{'not run' if ncrit is None else f'{ncrit:+.1%}'} |"
+            f"{np.median(teleports):.0f} | {p['npc_correlation']:+.2f} |"
         )
     return "\n".join(lines) + "\n"
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cache", type=Path, required=True, help="a run cache (finished runs read, not rerun)")
-    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--calibration", type=Path, default=CALIBRATION, help="a calibrate-meso file (micro, seeds)")
+    parser = calibration_parser(__doc__.splitlines()[0], CALIBRATION)
     parser.add_argument(
         "--point", type=float, nargs=5, action="append", required=True,
         metavar=("FREE", "JAM", "THRESHOLD", "RECHECK", "TELEPORT"), help="a meso point (TELEPORT 0: the plant's)",
     )  # fmt: skip
-    parser.add_argument("--mfd", action="store_true", help="also each point's critical accumulation (16 runs)")
     args = parser.parse_args()
     doc = json.loads(args.calibration.read_text())
     out: dict[str, Any] = {"calibration": args.calibration.name, "points": [], "versions": versions()}
     for point in args.point:
-        out["points"].append(_point(doc, point, args.cache, args.workers, args.mfd))
+        out["points"].append(_point(doc, point, args.cache, args.workers))
         atomic_write_json(args.out.with_suffix(".json"), out)
         markdown = _markdown(out["points"], doc["plan"])
         atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())
