@@ -80,7 +80,8 @@ class MicroOptions:
     congestion.
 
     ``time_to_teleport_s``: a vehicle stuck that long is teleported (counted, never hidden);
-    <= 0 disables teleports. ``meter_green_s``: green per release slot [s] (one vehicle per
+    <= 0 disables teleports (in meso, :attr:`~micro.meso.MesoParameters.time_to_teleport_s`
+    replaces it where set). ``meter_green_s``: green per release slot [s] (one vehicle per
     lane). ``stall_cycles``: the episode ends with status STALLED after that many control
     cycles without any arrival while vehicles are present. ``cache_dir``: network cache (default
     ``~/.cache/perimeter-dual`` or ``$PERIMETER_DUAL_CACHE``). ``keep_files``: keep the episode's
