@@ -28,7 +28,7 @@ import numpy as np
 from meso_recheck import GRIDLOCK_RATIO, _seeds, calibration_parser
 
 from calibration.loading import run_loading
-from calibration.meso import _episode_jobs, _interval, error_interval, meso_parameters
+from calibration.meso import _episode_jobs, _errors, _interval, error_interval, meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
@@ -50,12 +50,6 @@ def _by_seed(runs: list[tuple[dict[str, Any], dict[str, Any]]], field: str) -> d
     return out
 
 
-def _errors(meso: dict[int, float], micro: dict[int, float]) -> dict[str, Any]:
-    """Meso's relative TTS error against micro's on meso's seeds, with its paired 95 % interval."""
-    error = float(np.mean(list(meso.values())) / np.mean([micro[s] for s in meso]) - 1.0)
-    return {"error": error, "ci95": list(error_interval(meso, micro))}
-
-
 def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -> dict[str, Any]:
     free, jam, threshold, recheck, teleport = point
     params = replace(meso_parameters(free, jam, threshold, recheck), time_to_teleport_s=teleport or None)
@@ -67,7 +61,8 @@ def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -
         seeds = tuple(doc["plan"][f"{part}_seeds"])
         runs = _runs(_episode_jobs(DEFAULT_SCENARIO, "meso", seeds, setpoint, params), cache, workers)
         tts, teleports = _by_seed(runs, "tts_h"), _by_seed(runs, "teleports")
-        out[part] = {c: _errors(tts[c], micro[c]) for c in CONTROLLERS}
+        errors = _errors(tts, micro)
+        out[part] = {c: {"error": errors[c], "ci95": list(error_interval(tts[c], micro[c]))} for c in CONTROLLERS}
         out[part]["meso_tts_h"] = {c: {str(s): v for s, v in sorted(tts[c].items())} for c in CONTROLLERS}
         out[part]["teleports"] = {c: {str(s): int(v) for s, v in sorted(teleports[c].items())} for c in CONTROLLERS}
     every = {int(s): v for part in ("fit", "heldout") for s, v in out[part]["meso_tts_h"]["npc"].items()}
