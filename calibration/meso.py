@@ -47,10 +47,14 @@ __all__ = [
     "MESO_TARGET_TTS_ERROR",
     "MesoFitPlan",
     "calibrate_meso",
+    "episode_jobs",
     "error_interval",
+    "format_interval",
     "meso_critical_accumulation",
     "meso_markdown",
     "meso_parameters",
+    "tts_by_controller",
+    "tts_errors",
     "write_meso_file",
 ]
 
@@ -121,26 +125,31 @@ def meso_parameters(free: float, jam: float, jam_threshold: float = -1.0, rechec
     return MesoParameters(**{**scaled.to_dict(), "jam_threshold": jam_threshold, "recheck_s": recheck_s})
 
 
-def _episode_jobs(
+def episode_jobs(
     scenario: Scenario, mode: str, seeds: Sequence[int], setpoint_veh: float, meso: MesoParameters | None
 ) -> list[dict[str, Any]]:
-    """No control and PI (at ``setpoint_veh``) on ``seeds``: loading jobs, keyed by the meso parameters
-    (a no-control episode is the loading run at scale 1 of the same seed: one job)."""
+    """The calibration's TTS episodes as loading jobs (:func:`calibration.loading.loading_job`): no
+    control and PI (at ``setpoint_veh`` [veh]) on each of ``seeds``, on plant ``mode`` ("micro" or
+    "meso"), keyed by the meso parameters ``meso`` (None: the plant's own). A no-control episode is
+    the loading run at scale 1 of the same seed: one job. Run them with :func:`run_loading`."""
     return [
         loading_job(scenario, mode, seed, controller, pi_setpoint_veh=setpoint_veh, meso=meso)
         for controller, seed in itertools.product(_CONTROLLERS, seeds)
     ]
 
 
-def _tts_by_controller(runs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, dict[int, float]]:
+def tts_by_controller(runs: Sequence[tuple[dict[str, Any], dict[str, Any]]]) -> dict[str, dict[int, float]]:
+    """The TTS [h] of :func:`episode_jobs`' runs (``(job, record)`` pairs, as :func:`run_loading`
+    returns them), per controller ("npc", "pi") and seed."""
     out: dict[str, dict[int, float]] = {c: {} for c in _CONTROLLERS}
     for job, record in runs:
         out[job["controller"]][int(job["seed"])] = float(record["tts_h"])
     return out
 
 
-def _errors(meso: dict[str, dict[int, float]], micro: dict[str, dict[int, float]]) -> dict[str, float]:
-    """Relative error of meso's mean TTS against micro's, per controller, on the seeds meso ran."""
+def tts_errors(meso: dict[str, dict[int, float]], micro: dict[str, dict[int, float]]) -> dict[str, float]:
+    """The relative error of meso's mean TTS against micro's, per controller ("npc", "pi"), on the
+    seeds meso ran (both as :func:`tts_by_controller` returns them; micro must hold those seeds)."""
     return {
         c: float(np.mean([meso[c][s] for s in meso[c]]) / np.mean([micro[c][s] for s in meso[c]]) - 1.0)
         for c in _CONTROLLERS
@@ -175,8 +184,8 @@ def _grid_point(
     """The grid's ``point`` (free, jam, jam threshold, recheck) on the fitting data: its TTS errors, its
     MFD's critical accumulation and error, and the loss (the sum of the three squared errors)."""
     params = meso_parameters(*point)
-    tts = _tts_by_controller(run(None, jobs=_episode_jobs(scenario, "meso", plan.fit_seeds, setpoint_veh, params)))
-    errors = _errors(tts, micro)
+    tts = tts_by_controller(run(None, jobs=episode_jobs(scenario, "meso", plan.fit_seeds, setpoint_veh, params)))
+    errors = tts_errors(tts, micro)
     ncrit = meso_critical_accumulation(scenario, plan.loading, params, run)["critical_accumulation_veh"]
     errors["critical_accumulation"] = ncrit / setpoint_veh - 1.0
     return {
@@ -205,18 +214,18 @@ def calibrate_meso(
     """
     run = partial(run_loading, scenario, builders=builders, cache_dir=cache_dir, workers=workers, timeout_s=timeout_s)
     setpoint = micro_critical_accumulation_veh
-    micro = _tts_by_controller(
-        run(None, jobs=_episode_jobs(scenario, "micro", (*plan.fit_seeds, *plan.heldout_seeds), setpoint, None))
+    micro = tts_by_controller(
+        run(None, jobs=episode_jobs(scenario, "micro", (*plan.fit_seeds, *plan.heldout_seeds), setpoint, None))
     )
     grid = []
     for point in itertools.product(plan.free_factors, plan.jam_factors, plan.jam_thresholds, plan.rechecks_s):
         grid.append(_grid_point(scenario, plan, point, micro, setpoint, run))
     best = min(grid, key=lambda g: g["loss"])
     params = meso_parameters(*(best[name] for name in _FACTORS))
-    heldout_meso = _tts_by_controller(
-        run(None, jobs=_episode_jobs(scenario, "meso", plan.heldout_seeds, setpoint, params))
+    heldout_meso = tts_by_controller(
+        run(None, jobs=episode_jobs(scenario, "meso", plan.heldout_seeds, setpoint, params))
     )
-    heldout_errors = _errors(heldout_meso, micro)
+    heldout_errors = tts_errors(heldout_meso, micro)
     mfd = meso_critical_accumulation(scenario, plan.check_loading, params, run)
     ncrit_error = mfd["critical_accumulation_veh"] / setpoint - 1.0
     verdicts = {
@@ -259,7 +268,7 @@ def meso_markdown(result: dict[str, Any]) -> str:
     ]
     for c in _CONTROLLERS:
         seeds = sorted(meso[c], key=int)
-        interval = _interval(error_interval(meso[c], micro[c]))
+        interval = format_interval(error_interval(meso[c], micro[c]))
         lines.append(
             f"| {c} ({', '.join(seeds)}) | {np.mean([micro[c][s] for s in seeds]):,.0f} | "
             f"{np.mean([meso[c][s] for s in seeds]):,.0f} | {e[c]:+.1%} | {interval} | "
@@ -286,8 +295,9 @@ def meso_markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _interval(bounds: tuple[float, float]) -> str:
-    """``[low, high]`` as percentages; "-" with one seed."""
+def format_interval(bounds: tuple[float, float]) -> str:
+    """An interval of relative errors (as :func:`error_interval` returns it) as text,
+    ``[low, high]`` in percent with a sign; "-" when a bound is not finite (one seed)."""
     if not all(math.isfinite(b) for b in bounds):
         return "-"
     return f"[{bounds[0]:+.1%}, {bounds[1]:+.1%}]"

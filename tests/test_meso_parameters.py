@@ -168,12 +168,12 @@ def test_a_meso_plans_loading_jobs_carry_the_parameters_tried_without_reading_th
 
 def test_a_calibration_episode_without_control_is_the_loading_run_at_scale_one_one_job():
     from calibration.loading import LoadingPlan, loading_job, loading_jobs
-    from calibration.meso import _episode_jobs
+    from calibration.meso import episode_jobs
 
     tried = meso_parameters(1.1, 1.3, 0.4, 2.0)
     plan = LoadingPlan(scales=(1.0,), seeds=(1, 2), heldout_seeds=(2,), mode="meso")
     loading = loading_jobs(SMALL, plan, tried)
-    npc, pi = _episode_jobs(SMALL, "meso", (1,), 900.04, tried)
+    npc, pi = episode_jobs(SMALL, "meso", (1,), 900.04, tried)
     assert npc == next(j for j in loading if j["seed"] == 1 and j["controller"] == "npc")
     assert "pi_setpoint_veh" not in npc and pi["pi_setpoint_veh"] == 900.0 and pi["meso"] == tried.to_dict()
     with pytest.raises(ValueError, match="controller 'pi' needs pi_setpoint_veh"):
