@@ -9,7 +9,10 @@ The file is JSON::
 
 A calibration holds for every scenario with the same network fingerprint (geometry and
 signals; demand and control bounds may differ). Anything else is refused with a message that
-says what is wrong: a corrupted or truncated file never becomes a wrong plant.
+says what is wrong: a corrupted or truncated file never becomes a wrong plant. Every region
+model in the file (and the scenario it names, whose network fingerprint must be the file's) is
+checked against the schema of :mod:`macro.calibration_schema` where the file is read: one line
+naming the file, the field, what was found and what is allowed.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from macro.calibration_schema import check_region_model, check_scenario_fingerprint
 from macro.ntm import RegionModel, default_region_model
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_bytes
@@ -122,6 +126,13 @@ def _check_document(text: str, sha256: str, path: Path | str = "") -> dict[str, 
     ensemble = doc.get("ensemble")
     if not isinstance(ensemble, list) or not all(isinstance(m, dict) and "region_model" in m for m in ensemble):
         raise ValueError(f"{where}: 'ensemble' must be a list of {{'region_model': ...}} objects")
+    try:  # the schema: every field of every region model, and the network it was fitted on
+        check_scenario_fingerprint(doc)
+        check_region_model(doc["region_model"])
+        for k, member in enumerate(ensemble):
+            check_region_model(member["region_model"], f"ensemble[{k}].region_model")
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
     return doc
 
 
