@@ -3,13 +3,16 @@
 The archive is the one ``PPO.save`` writes plus one member, ``perimeter_dual.json``: the state
 design, the observation scales, the action bounds, the VecNormalize statistics (as numbers,
 not a pickle) and what the policy was trained on. ``PPO.load`` ignores the extra member, so
-the file stays a plain SB3 model.
+the file stays a plain SB3 model. :func:`read_metadata` checks every number it loads (finite,
+the normalisers' variances >= 0, the rate bounds those of the recorded training scenario) and
+names the file and the field it refuses.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import math
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +23,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 
+from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.rl.spaces import CRITIC_FEATURES, ActionLayout, ObservationScales, actor_dimension
 
@@ -91,14 +95,26 @@ class ObservationNormaliser:
         }
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ObservationNormaliser:
-        return cls(
-            mean=tuple(float(v) for v in data["mean"]),
-            var=tuple(float(v) for v in data["var"]),
-            count=float(data["count"]),
-            clip_obs=float(data["clip_obs"]),
-            epsilon=float(data["epsilon"]),
-        )
+    def from_dict(cls, data: dict[str, Any], where: str = "normaliser") -> ObservationNormaliser:
+        """The statistics of a JSON object, checked: finite means, variances >= 0 (with epsilon > 0
+        in all), count >= 0, clip > 0; ValueError naming the field (``where`` and its own name)."""
+        if not isinstance(data, dict):
+            _refuse(where, data, "an object of mean, var, count, clip_obs and epsilon")
+        mean = _numbers(f"{where}.mean", data["mean"])
+        var = _numbers(f"{where}.var", data["var"], low=0.0)
+        if len(var) != len(mean):
+            raise ValueError(
+                f"{where}.var has {len(var)} values and {where}.mean {len(mean)}; allowed: as many of each"
+            )
+        epsilon = _number(f"{where}.epsilon", data["epsilon"], low=0.0)
+        for i, v in enumerate(var):
+            if not v + epsilon > 0:
+                _refuse(f"{where}.var[{i}]", v, f"a variance that with epsilon ({epsilon!r}) is > 0")
+        clip = data["clip_obs"]
+        if not (_is_real(clip) and clip > 0):  # infinite: no clipping
+            _refuse(f"{where}.clip_obs", clip, "a number > 0")
+        count = _number(f"{where}.count", data["count"], low=0.0)
+        return cls(mean=mean, var=var, count=count, clip_obs=float(clip), epsilon=epsilon)
 
 
 @dataclass(frozen=True)
@@ -161,20 +177,91 @@ class PolicyMetadata:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyMetadata:
+        """The metadata of a policy file, checked field by field (numbers real and finite, the
+        normalisers' variances >= 0, the rate bounds those of the training scenario it records)."""
         if data.get("format") not in _FORMATS:
             raise ValueError(f"unsupported policy metadata format {data.get('format')!r}; expected one of {_FORMATS}")
-        rn = [float(v) for v in data["return_normaliser"]]
+        rn = _numbers("return_normaliser", data["return_normaliser"])
+        if len(rn) != 3:
+            _refuse("return_normaliser", data["return_normaliser"], "[mean, var, count], 3 finite numbers")
+        for i, name in ((1, "var"), (2, "count")):
+            if rn[i] < 0:
+                _refuse(f"return_normaliser[{i}]", rn[i], f"a finite number >= 0 (its {name})")
+        training = data["training"]
+        if not isinstance(training, dict):
+            _refuse("training", training, "an object (what the policy was trained on)")
+        low, high = _rate_bounds(data, training)
         return cls(
             state=str(data["state"]),
-            scales=ObservationScales.from_dict(data["scales"]),
-            min_rate_veh_h=float(data["min_rate_veh_h"]),
-            max_rate_veh_h=float(data["max_rate_veh_h"]),
+            scales=ObservationScales.from_dict(_checked_scales(data["scales"])),
+            min_rate_veh_h=low,
+            max_rate_veh_h=high,
             normaliser=ObservationNormaliser.from_dict(data["normaliser"]),
             return_normaliser=(rn[0], rn[1], rn[2]),
-            training=dict(data["training"]),
+            training=dict(training),
             critic_features=tuple(str(f) for f in data.get("critic_features", [])),
             action=ActionLayout.from_dict(data["action"]) if "action" in data else None,
         )
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
+
+
+def _refuse(field: str, found: Any, allowed: str) -> None:
+    shown = "NaN" if isinstance(found, float) and math.isnan(found) else repr(found)
+    raise ValueError(f"{field} is {shown}; allowed: {allowed}")
+
+
+def _number(field: str, value: Any, *, low: float | None = None) -> float:
+    """A real, finite JSON number (not a bool, not a string), >= ``low`` where given."""
+    if not (_is_real(value) and math.isfinite(value)) or (low is not None and value < low):
+        _refuse(field, value, "a finite number" + ("" if low is None else f" >= {low:g}"))
+    return float(value)
+
+
+def _numbers(field: str, values: Any, *, low: float | None = None) -> tuple[float, ...]:
+    if not isinstance(values, list):
+        _refuse(field, values, "a list of finite numbers")
+    return tuple(_number(f"{field}[{i}]", v, low=low) for i, v in enumerate(values))
+
+
+def _checked_scales(scales: Any) -> Any:
+    """The observation scales' numbers: densities and the reward scale > 0, future demand >= 0."""
+    if not isinstance(scales, dict):
+        _refuse("scales", scales, "an object of the observation scales")
+    for name in ("inner_density_veh_km", "feeder_density_veh_km", "reward_veh"):
+        if name in scales and _number(f"scales.{name}", scales[name]) <= 0:
+            _refuse(f"scales.{name}", scales[name], "a finite number > 0")
+    if "future_demand_veh" in scales:
+        _numbers("scales.future_demand_veh", scales["future_demand_veh"], low=0.0)
+    return scales
+
+
+def _rate_bounds(data: dict[str, Any], training: dict[str, Any]) -> tuple[float, float]:
+    """The action mapping's bounds [veh/h]: finite, 0 < min <= max, and the bounds of the
+    training scenario the file records (``training.scenario``, itself the scenario of the
+    recorded ``training.scenario_fingerprint``), so an edited bound is refused."""
+    low = _number("min_rate_veh_h", data["min_rate_veh_h"])
+    high = _number("max_rate_veh_h", data["max_rate_veh_h"])
+    if not 0 < low <= high:
+        _refuse("min_rate_veh_h", low, f"a rate > 0 and <= max_rate_veh_h ({high!r})")
+    recorded = training.get("scenario")
+    if recorded is None:  # a policy file that records no training scenario: nothing to compare
+        return low, high
+    try:
+        scenario = Scenario.from_dict(recorded)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"training.scenario: {exc}") from None
+    fingerprint = training.get("scenario_fingerprint")
+    if fingerprint is not None and fingerprint != scenario.fingerprint():
+        _refuse("training.scenario_fingerprint", fingerprint, f"{scenario.fingerprint()!r}, that of training.scenario")
+    for name, value in (("min_rate_veh_h", low), ("max_rate_veh_h", high)):
+        if value != getattr(scenario, name):
+            _refuse(
+                name, value, f"{getattr(scenario, name)!r}, training.scenario.{name} (the bounds it was trained with)"
+            )
+    return low, high
 
 
 def save_policy(path: Path, model: PPO, metadata: PolicyMetadata) -> Path:
@@ -211,4 +298,4 @@ def read_metadata(path: Path | str) -> PolicyMetadata:
     except KeyError as exc:
         raise ValueError(f"policy file {path}: its metadata lacks the field {exc.args[0]!r}") from None
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"policy file {path}: invalid metadata ({exc})") from None
+        raise ValueError(f"policy file {path}: {METADATA_MEMBER}: {exc}") from None
