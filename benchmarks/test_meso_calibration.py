@@ -28,11 +28,12 @@ from calibration.meso import (
     error_interval,
     meso_critical_accumulation,
 )
+from macro.builders import resolve_calibration
 from micro.meso import SUMO_DEFAULTS, shipped_meso_parameters
 from perimeter_dual.core import DEFAULT_SCENARIO
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
-from perimeter_dual.experiments.factory import BUILDERS, RunSpec, resolve_calibration
+from perimeter_dual.experiments.factory import BUILDERS, RunSpec
 
 pytestmark = [pytest.mark.micro, pytest.mark.slow]
 

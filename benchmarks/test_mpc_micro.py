@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from macro.mpc import MPCController, MPCOptions
 from macro.ntm import default_region_model
 from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
+from perimeter_dual.controllers.mpc import MPCController, MPCOptions
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
 

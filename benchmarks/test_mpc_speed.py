@@ -13,10 +13,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from macro.mpc import BangBangController, MPCController, MPCOptions
 from macro.ntm import RegionModel, default_region_model
 from macro.plant import MacroPlant
+from perimeter_dual.controllers.bang_bang import BangBangController
 from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
+from perimeter_dual.controllers.mpc import MPCController, MPCOptions
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import EpisodeResult, run_episode
 

@@ -1,8 +1,8 @@
 """What calibration needs built, handed down by the composition root.
 
-Calibration sits below the composition root (:mod:`perimeter_dual.experiments.factory`), the only
-place that turns names into plants and controllers. Its loading runs, PI runs and macro replays
-therefore take a :class:`Builders`: the root's own builders
+Calibration sits below the composition root (:mod:`perimeter_dual.experiments.factory`), which
+hands it the registry's builders. Its loading runs, PI runs and macro replays therefore take a
+:class:`Builders`: the root's own builders
 (:data:`perimeter_dual.experiments.factory.BUILDERS`), so a loading run builds its plant and its
 controller exactly as ``compare`` does.
 """
@@ -22,7 +22,8 @@ __all__ = ["Builders"]
 class Builders:
     """The composition root's builders (module-level functions, so worker processes can take them).
 
-    ``plant(name, scenario, *, calibration=None)``: "macro", "micro" or "meso".
+    ``plant(name, scenario, *, calibration=None, options=None)``: "macro", "micro" or "meso"
+    (options: the plant's own, ``{"meso": ...}`` on "meso").
     ``batch_macro_plant(scenario, calibration)``: the batched macro plant; ``calibration`` may be
     a region model itself (a candidate under fit).
     ``controller(name, scenario, *, calibration=None, options=None)``: "npc", "fixed" (option

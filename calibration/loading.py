@@ -145,8 +145,8 @@ def loading_episode(job: dict[str, Any], builders: Builders) -> dict[str, Any]:
     scenario = Scenario.from_dict(job["scenario"])
     controller = builders.loading_controller(job)
     calibration = (job.get("plant_calibration") or "placeholder") if job["mode"] == "macro" else None
-    meso = {"meso": job["meso"]} if job.get("meso") is not None else {}  # a meso job's own parameters
-    plant = builders.plant(job["mode"], scenario, calibration=calibration, **meso)
+    meso = {"meso": job["meso"]} if job.get("meso") is not None else None  # a meso job's own parameters
+    plant = builders.plant(job["mode"], scenario, calibration=calibration, options=meso)
     try:
         result = run_episode(plant, controller, int(job["seed"]))
     finally:

@@ -163,7 +163,30 @@ def _controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         opts["pi"] = opts["pi-balanced"] = {"setpoint_fraction": args.setpoint_fraction}
     if getattr(args, "policy", None) is not None:
         opts["ppo"] = {"policy": str(args.policy)}
+    _refuse_unused_options(args, opts)
     return opts
+
+
+#: Each controller option's flag, by the key the builders take.
+_OPTION_FLAGS = {
+    "rate_veh_h": "--rate",
+    "horizon_cycles": "--horizon",
+    "accumulation_correction": "--accumulation-correction",
+    "setpoint_fraction": "--setpoint-fraction",
+    "policy": "--policy",
+}
+
+
+def _refuse_unused_options(args: argparse.Namespace, opts: dict[str, dict[str, Any]]) -> None:
+    """A controller option none of the command's controllers takes is refused, not ignored."""
+    chosen = getattr(args, "controller", None) or getattr(args, "controllers", None)
+    if not chosen:  # compare's default: every controller
+        return
+    for key, flag in _OPTION_FLAGS.items():
+        takers = sorted(c for c, o in opts.items() if key in o)
+        if takers and not set(takers) & set(chosen):
+            raise ValueError(f"{flag} is an option of {' / '.join(takers)}; none of the controllers {chosen} takes it")
+
 
 
 def _add_controller_options(p: argparse.ArgumentParser) -> None:
@@ -186,6 +209,13 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--policy", type=Path, default=None, help="ppo: a policy .zip saved by `perimeter-dual train`")
 
 
+def _names(kind: str) -> tuple[str, ...]:
+    """The registry's names of ``kind``: every choice list of the CLI."""
+    from perimeter_dual.core.registry import REGISTRY
+
+    return REGISTRY.names(kind)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -195,11 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_evaluate(sub: Any) -> None:
-    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
-
     ev = sub.add_parser("evaluate", help="run controllers on a plant for some seeds")
-    ev.add_argument("--plant", choices=PLANTS, default="macro")
-    ev.add_argument("--controller", choices=CONTROLLERS, nargs="+", default=["pi"], help="one or more controllers")
+    ev.add_argument("--plant", choices=_names("plant"), default="macro")
+    ev.add_argument("--controller", choices=_names("controller"), nargs="+", default=["pi"], help="one or more")
     ev.add_argument("--seeds", type=_seed, nargs="+", default=[1, 2, 3])
     _add_controller_options(ev)
     _add_executor_options(ev)
@@ -209,23 +237,20 @@ def _add_evaluate(sub: Any) -> None:
 
 
 def _add_compare(sub: Any) -> None:
-    from perimeter_dual.experiments.compare import STATE_DESIGNS
-    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
-
     cmp_ = sub.add_parser("compare", help="every controller on every plant: tables and figures in one folder")
     cmp_.add_argument("--out", type=Path, default=Path("results/compare"))
     cmp_.add_argument("--profile", choices=("quick", "full"), default="quick")
-    cmp_.add_argument("--plants", choices=PLANTS, nargs="+", default=None, help="default: every plant installed")
+    cmp_.add_argument("--plants", choices=_names("plant"), nargs="+", default=None, help="default: every one installed")
     cmp_.add_argument(
         "--controllers",
-        choices=CONTROLLERS,
+        choices=_names("controller"),
         nargs="+",
         default=None,
         help="default: all; ppo uses --policy (a 6D policy), or trains a 6D policy on macro first (resumable)",
     )
     cmp_.add_argument(
         "--state-designs",
-        choices=STATE_DESIGNS,
+        choices=_names("state"),
         nargs="*",
         default=None,
         help=(
@@ -307,13 +332,11 @@ def _add_calibrate_meso(sub: Any) -> None:
 
 
 def _add_sweep(sub: Any) -> None:
-    from perimeter_dual.experiments.factory import CONTROLLERS, PLANTS
-
     sw = sub.add_parser("sweep", help="generalisation test: mean TTS vs demand scale or peakedness")
     sw.add_argument("parameter", choices=("demand_scale", "peakedness"))
     sw.add_argument("--values", type=_positive_float("--values"), nargs="+", default=None, help="default: the study's")
-    sw.add_argument("--plant", choices=PLANTS, default="macro")
-    sw.add_argument("--controllers", choices=CONTROLLERS, nargs="+", default=["npc", "pi"])
+    sw.add_argument("--plant", choices=_names("plant"), default="macro")
+    sw.add_argument("--controllers", choices=_names("controller"), nargs="+", default=["npc", "pi"])
     _add_controller_options(sw)
     sw.add_argument("--seeds", type=_seed, nargs="+", default=list(range(1, 11)))
     sw.add_argument("--out", type=Path, default=Path("results/sweeps"))
@@ -327,14 +350,12 @@ _PI_RESIDUAL_ACTIONS = ("pi-residual", "pi-residual-homogeneous")
 
 
 def _add_train(sub: Any) -> None:
-    from perimeter_dual.experiments.factory import PLANTS
-
     tr = sub.add_parser(
         "train",
         help="train PPO (stable-baselines3) on a plant (macro: the calibrated model by default); saves DIR/policy.zip",
     )
-    tr.add_argument("--plant", choices=PLANTS, default="macro")
-    tr.add_argument("--state", choices=("1d", "2d", "6d"), default="6d", help="state design of the study")
+    tr.add_argument("--plant", choices=_names("plant"), default="macro")
+    tr.add_argument("--state", choices=_names("state"), default="6d", help="state design of the study")
     tr.add_argument(
         "--episodes", type=int, default=None, help="training episodes in total (default: 2400, twice the study's 1200)"
     )
@@ -396,7 +417,7 @@ def _add_train_designs(tr: Any) -> None:
     )
     tr.add_argument(
         "--action",
-        choices=("homogeneous", "balanced", "per-class", "per-gate", "pi-residual", "pi-residual-homogeneous"),
+        choices=_names("action"),
         default="homogeneous",
         help="one rate for every meter (the study's); one rate whose total is split over the gates by "
         "queue balancing; one per class of gates of equal demand share (see --feeder-skew); one per gate; "
@@ -523,7 +544,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 def _compare(args: argparse.Namespace) -> int:
     from perimeter_dual.experiments.compare import PROFILES, available_plants, compare
-    from perimeter_dual.experiments.factory import CONTROLLERS
 
     scenario = _scenario_from(args)
     profile = PROFILES[args.profile]
@@ -531,7 +551,7 @@ def _compare(args: argparse.Namespace) -> int:
         _output_folder(args.out),
         scenario=scenario,
         plants=args.plants or available_plants(profile),
-        controllers=args.controllers or list(CONTROLLERS),
+        controllers=args.controllers or list(_names("controller")),
         profile=profile,
         workers=args.workers,
         calibration=_calibration_from(args, scenario),
@@ -628,8 +648,9 @@ def _sweep(args: argparse.Namespace) -> int:
 
 def _calibrate_meso(args: argparse.Namespace) -> int:
     from calibration.meso import MesoFitPlan, calibrate_meso, meso_markdown, write_meso_file
+    from macro.builders import resolve_calibration
     from perimeter_dual.core.versions import versions
-    from perimeter_dual.experiments.factory import BUILDERS, resolve_calibration
+    from perimeter_dual.experiments.factory import BUILDERS
 
     scenario = _scenario_from(args)
     plan = MesoFitPlan(

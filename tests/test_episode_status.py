@@ -102,9 +102,9 @@ def test_a_stalled_sumo_episode_is_truncated_in_the_env_and_flagged_in_table_ii(
 
 def test_ctrl_c_stops_an_mpc_run_and_stores_nothing(tmp_path, monkeypatch):
     """CasADi swallows a Ctrl-C inside IPOPT; the MPC delivers it when the solve returns."""
-    import macro.mpc
+    import perimeter_dual.controllers.mpc
 
-    original = macro.mpc.MPCController.plan
+    original = perimeter_dual.controllers.mpc.MPCController.plan
     calls = []
 
     def plan_then_interrupt(self, observation):
@@ -113,7 +113,7 @@ def test_ctrl_c_stops_an_mpc_run_and_stores_nothing(tmp_path, monkeypatch):
             threading.Timer(0.002, os.kill, (os.getpid(), signal.SIGINT)).start()
         return original(self, observation)
 
-    monkeypatch.setattr(macro.mpc.MPCController, "plan", plan_then_interrupt)
+    monkeypatch.setattr(perimeter_dual.controllers.mpc.MPCController, "plan", plan_then_interrupt)
     store = ResultStore(tmp_path)
     spec = RunSpec("macro", "mpc", 1, Scenario().to_dict(), controller_options={"horizon_cycles": 40})
     with pytest.raises(KeyboardInterrupt):

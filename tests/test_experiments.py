@@ -68,9 +68,9 @@ def test_bad_controller_options_fail_before_any_worker_starts():
 
 
 def test_run_spec_and_factory_validation():
-    with pytest.raises(ValueError, match="controller must be one of"):
+    with pytest.raises(ValueError, match=r"unknown controller 'ppo2'; allowed: npc"):
         RunSpec("macro", "ppo2", 1, SMALL.to_dict())
-    with pytest.raises(ValueError, match="plant must be one of"):
+    with pytest.raises(ValueError, match=r"unknown plant 'aimsun'; allowed: macro, micro, meso"):
         RunSpec("aimsun", "pi", 1, SMALL.to_dict())
     with pytest.raises(ValueError, match="takes no option"):
         build_controller("npc", SMALL, options={"rate_veh_h": 1})
@@ -341,7 +341,8 @@ def test_a_policy_or_calibration_rewritten_in_place_is_a_new_run(tmp_path):
 
 
 def test_cli_mpc_options_reach_both_mpcs() -> None:
-    args = build_parser().parse_args(["evaluate", "--horizon", "8", "--accumulation-correction", "0.5"])
+    argv = ["evaluate", "--controller", "mpc", "mpc-gates", "--horizon", "8", "--accumulation-correction", "0.5"]
+    args = build_parser().parse_args(argv)
     options = _controller_options(args)
     assert options["mpc"] == options["mpc-gates"] == {"horizon_cycles": 8, "accumulation_correction": 0.5}
     mpc = build_controller("mpc-gates", DEFAULT_SCENARIO, options=options["mpc-gates"], calibration="placeholder")

@@ -9,15 +9,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from macro.builders import resolve_calibration
 from macro.calibration_file import CALIBRATION_FORMAT_VERSION, load_region_model, write_calibration
-from macro.mpc import MPCController, MPCOptions, cycle_transition, horizon_cost
 from macro.ntm import Hysteresis, RegionModel, StackedRegionModel, ntm_substep
 from macro.ops import NUMPY_OPS, casadi_ops
 from macro.plant import BatchMacroPlant, EpisodeVariant, MacroPlant
 from perimeter_dual.controllers import NoControl
+from perimeter_dual.controllers.mpc import MPCController, MPCOptions, cycle_transition, horizon_cost
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
-from perimeter_dual.experiments.factory import resolve_calibration
 
 SHIPPED = resolve_calibration(None, Scenario()).model
 #: A shallow overload unloads 10 % above the loading branch, a deep one 40 % below.
@@ -168,7 +168,7 @@ def test_the_mpc_predicts_on_the_branch_of_the_observed_peak() -> None:
 
 
 def _agg(state: np.ndarray):
-    from macro.mpc import AggregateState
+    from perimeter_dual.controllers.mpc import AggregateState
 
     return AggregateState(*map(float, state))
 

@@ -1,4 +1,5 @@
-"""The package's layers (DESIGN.md): imports point down, and only the composition root builds plants."""
+"""The package's layers (DESIGN.md): imports point down (inside functions too), and only the
+registered builders build plants."""
 
 from __future__ import annotations
 
@@ -9,12 +10,20 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PLANT_CLASSES = {"MacroPlant", "BatchMacroPlant", "MicroPlant"}
-#: package -> what it must never import (above it, or its sibling plant)
+_CORE, _CONTROLLERS, _RL = "perimeter_dual.core", "perimeter_dual.controllers", "perimeter_dual.rl"
+_EXPERIMENTS, _CLI = "perimeter_dual.experiments", "perimeter_dual.cli"
+#: Every layer above each package (DESIGN.md's order: core; macro and micro; controllers;
+#: calibration; rl; experiments and the CLI), its sibling plant, and the research code on top.
+_ABOVE_PLANTS = (_CONTROLLERS, "calibration", _RL, _EXPERIMENTS, _CLI, "research")
+#: package -> what it must never import, at the top of a module or inside a function
 FORBIDDEN = {
-    "macro": ("micro", "calibration", "perimeter_dual.experiments", "perimeter_dual.cli", "perimeter_dual.rl"),
-    "micro": ("macro", "calibration", "perimeter_dual.experiments", "perimeter_dual.cli", "perimeter_dual.rl"),
-    "calibration": ("perimeter_dual.experiments", "perimeter_dual.cli", "perimeter_dual.rl"),
-    "perimeter_dual/core": ("macro", "micro", "calibration", "perimeter_dual.experiments", "perimeter_dual.cli"),
+    "perimeter_dual/core": ("macro", "micro", *_ABOVE_PLANTS),
+    "macro": ("micro", *_ABOVE_PLANTS),
+    "micro": ("macro", *_ABOVE_PLANTS),
+    "perimeter_dual/controllers": ("micro", "calibration", _RL, _EXPERIMENTS, _CLI, "research"),
+    "calibration": (_RL, _EXPERIMENTS, _CLI, "research"),
+    "perimeter_dual/rl": (_EXPERIMENTS, _CLI, "research"),
+    "perimeter_dual/experiments": (_CLI, "research"),
 }
 
 
@@ -53,22 +62,29 @@ def _plant_constructions(path: Path) -> list[str]:
     return found
 
 
-def test_only_the_composition_root_builds_plants():
-    factory = ROOT / "perimeter_dual" / "experiments" / "factory.py"
-    macro_plant = ROOT / "macro" / "plant.py"  # MacroPlant is a batch of one: it holds a BatchMacroPlant
+def test_only_the_registered_builders_build_plants():
+    """A plant is built only by the builder the registry names for it (and MacroPlant, a batch of
+    one, holds a BatchMacroPlant)."""
+    from perimeter_dual.core.registry import REGISTRY
+
+    builders = {
+        ROOT / (entry.entry_point.partition(":")[0].replace(".", "/") + ".py")
+        for entry in REGISTRY.entries("plant")
+    }
+    macro_plant = ROOT / "macro" / "plant.py"
     found = [
         hit
         for folder in ("perimeter_dual", "calibration", "macro", "micro")
         for path in _modules(folder)
-        if path not in (factory, macro_plant)
+        if path not in builders | {macro_plant}
         for hit in _plant_constructions(path)
     ]
     assert not found, found
-    assert _plant_constructions(factory), "the factory builds the plants"
+    assert all(_plant_constructions(path) for path in builders), "each registered builder builds its plant"
 
 
 def test_the_checks_can_fail(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text("from micro import MicroPlant\nplant = MicroPlant(None)\n")
-    assert _imports(bad) == ["micro"]
+    bad.write_text("from micro import MicroPlant\nplant = MicroPlant(None)\n\n\ndef f():\n    import macro.plant\n")
+    assert _imports(bad) == ["micro", "macro.plant"]
     assert _plant_constructions(bad) == ["bad.py:2 builds MicroPlant"]

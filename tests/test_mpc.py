@@ -10,8 +10,12 @@ import numpy as np
 import pytest
 
 from macro.mfd import TrapezoidMFD
-from macro.mpc import (
-    BangBangController,
+from macro.ntm import default_region_model, ntm_substep
+from macro.ops import NUMPY_OPS, casadi_ops
+from macro.plant import MacroPlant
+from perimeter_dual.controllers.bang_bang import BangBangController
+from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
+from perimeter_dual.controllers.mpc import (
     MPCController,
     MPCOptions,
     MPCPlan,
@@ -22,10 +26,6 @@ from macro.mpc import (
     horizon_cost,
     scaled_casadi_ops,
 )
-from macro.ntm import default_region_model, ntm_substep
-from macro.ops import NUMPY_OPS, casadi_ops
-from macro.plant import MacroPlant
-from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
 from perimeter_dual.core import DemandProfile, Observation, Scenario
 from perimeter_dual.core.runner import run_episode
 

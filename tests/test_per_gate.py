@@ -211,16 +211,16 @@ def test_gate_classes_follow_the_demand_shares() -> None:
 def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
     """With equal queues and rates inside each class, one cycle of the MPC's class prediction is
     the plant's per-meter NTM summed over each class (up to the smoothing)."""
-    from macro.mpc_gates import GateClassMPC
     from macro.ntm import default_region_model, ntm_substep
     from perimeter_dual.controllers import gate_classes
+    from perimeter_dual.controllers.mpc_gates import GateClassMPC
 
     controller = GateClassMPC(spillback_weight=0.0)
     controller.reset(SKEWED)
     classes = gate_classes(SKEWED)
     import casadi as ca
 
-    from macro.mpc import scaled_casadi_ops
+    from perimeter_dual.controllers.mpc import scaled_casadi_ops
 
     fn, n_states, n_rates = controller._prediction(SKEWED, scaled_casadi_ops(0.03, 0.01), 8)
     assert (n_states, n_rates) == (4, 2)
@@ -244,8 +244,8 @@ def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
 
 
 def test_mpc_gates_plans_per_class_and_acts_per_gate_on_a_skewed_scenario() -> None:
-    from macro.mpc import MPCOptions
-    from macro.mpc_gates import GateClassMPC
+    from perimeter_dual.controllers.mpc import MPCOptions
+    from perimeter_dual.controllers.mpc_gates import GateClassMPC
 
     controller = GateClassMPC(options=MPCOptions(horizon_cycles=5))
     result = run_episode(MacroPlant(SKEWED), controller, 2)

@@ -13,9 +13,10 @@ from gymnasium.utils.env_checker import check_env
 
 from macro.plant import MacroPlant
 from perimeter_dual.cli import _PI_RESIDUAL_ACTIONS, build_parser, main
+from perimeter_dual.controllers.builders import pi_gains_for
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
-from perimeter_dual.experiments.factory import build_controller, pi_gains_for
+from perimeter_dual.experiments.factory import build_controller
 from perimeter_dual.rl import PPOController, read_metadata, train
 from perimeter_dual.rl.env import PerimeterEnv
 from perimeter_dual.rl.plants import batch_macro_plant_factory, plant_factory

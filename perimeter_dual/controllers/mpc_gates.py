@@ -7,7 +7,7 @@ converge in 100 iterations; the issue's bound is 100 ms. What the controller can
 gates ahead of time is the demand definition: gates with the same share of the exogenous demand
 (:meth:`~perimeter_dual.core.scenario.Scenario.feeder_demand_shares`) expect the same arrivals,
 so the prediction lumps each such class of gates into one queue, exactly as the homogeneous MPC
-lumps all of them (:mod:`macro.mpc`): a class of n gates is a meter with n times one gate's
+lumps all of them (:mod:`perimeter_dual.controllers.mpc`): a class of n gates is a meter with n times one gate's
 entry capacity and rate. On the uniform scenario that is one class (the homogeneous MPC with its
 storage penalty); on a skewed one, two (the skewed side and the rest).
 
@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from macro.mpc import MPCController, MPCOptions, estimate_state
 from macro.ntm import RegionModel, ntm_substep
 from macro.ops import ArrayOps
+from perimeter_dual.controllers.mpc import MPCController, MPCOptions, estimate_state
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation

@@ -188,6 +188,12 @@ class Scenario:
         return self.n_inner_links * self.link_length_m / 1000.0
 
     @property
+    def region_storage_veh(self) -> float:
+        """Vehicles the region's links hold at jam [veh]: the physical bound of any accumulation
+        (a set-point past it is refused)."""
+        return self.inner_link_length_km * 1000.0 * self.lanes_per_link / VEHICLE_SPACING_AT_JAM_M
+
+    @property
     def feeder_link_length_km(self) -> float:
         """Total length of the feeder links [km] (denominator of D_f)."""
         return self.n_feeders * self.link_length_m / 1000.0

@@ -218,7 +218,10 @@ def validate_action(
     """
     if metering_rate_veh_h is None:
         return None, 0
-    rate = np.asarray(metering_rate_veh_h, dtype=float)
+    raw = np.asarray(metering_rate_veh_h)
+    if raw.dtype.kind not in "iuf":  # complex, bool, strings, objects: not a rate
+        raise ValueError(f"metering_rate_veh_h must be real numbers [veh/h]; got {raw.dtype} values {raw.ravel()[:3]}")
+    rate = raw.astype(float)
     if rate.ndim == 0:
         rate = np.full(scenario.n_feeders, float(rate))
     if rate.shape[-1] != scenario.n_feeders:

@@ -9,14 +9,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from macro.builders import region_model_for
 from perimeter_dual.core.fidelity import plot_trajectory_overlay
 from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.registry import REGISTRY
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json, read_json_object, run_key
 from perimeter_dual.core.types import EpisodeStatus
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import print_progress, run_specs, stored_record
-from perimeter_dual.experiments.factory import PLANTS, RunSpec, region_model_for
+from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_meter_queues, plot_mfd, plot_time_series, plot_tts_per_seed
 from perimeter_dual.experiments.tables import (
     STUDY_STATE_DESIGN,
@@ -53,9 +55,8 @@ __all__ = [
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "perimeter-dual-compare-1"
 
-#: PPO's state designs (Table I), as in :data:`perimeter_dual.rl.spaces.STATE_DESIGNS`; named
-#: here so that reading a profile does not import torch.
-STATE_DESIGNS: tuple[str, ...] = ("1d", "2d", "6d")
+#: PPO's state designs (Table I): the registry's (reading a profile imports no torch).
+STATE_DESIGNS: tuple[str, ...] = REGISTRY.names("state")
 
 
 def _check_state_designs(field_name: str, designs: Sequence[str]) -> None:
@@ -98,8 +99,9 @@ class Profile:
                 f"Profile.state_design_plants must be a sequence of plants; got {self.state_design_plants!r}"
             )
         for plant in self.state_design_plants:
-            if plant not in PLANTS:
-                raise ValueError(f"Profile.state_design_plants: unknown plant {plant!r}; allowed: {', '.join(PLANTS)}")
+            if plant not in REGISTRY.names("plant"):
+                allowed = ", ".join(REGISTRY.names("plant"))
+                raise ValueError(f"Profile.state_design_plants: unknown plant {plant!r}; allowed: {allowed}")
 
 
 PROFILES = {

@@ -14,6 +14,7 @@ from typing import Any
 
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.registry import REGISTRY, Entry
 from perimeter_dual.core.runner import run_episode
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.core.types import EpisodeStatus
@@ -55,7 +56,8 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
     """
     scenario = spec.scenario_spec
-    plant = build_plant(spec.plant, scenario, calibration=spec.calibration, meso=spec.plant_options.get("meso"))
+    calibration = spec.calibration if REGISTRY.entry("plant", spec.plant).calibrated else None
+    plant = build_plant(spec.plant, scenario, calibration=calibration, options=spec.plant_options or None)
     try:
         controller = build_controller(
             spec.controller, scenario, calibration=spec.calibration, options=spec.controller_options
@@ -101,8 +103,16 @@ def stored_record(store: ResultStore, spec: RunSpec) -> EpisodeRecord | None:
         return None
 
 
-def _run_spec_job(spec_dict: dict[str, Any]) -> EpisodeRecord:
-    return run_spec(RunSpec(**spec_dict))
+def _run_spec_job(job: dict[str, Any]) -> EpisodeRecord:
+    """A worker's episode: the registry's added entries first (a spawned process has only the
+    built-ins), then the spec."""
+    REGISTRY.restore(job["registered"])
+    return run_spec(RunSpec(**job["spec"]))
+
+
+def _worker_jobs(specs: Sequence[RunSpec]) -> list[dict[str, Any]]:
+    registered: tuple[Entry, ...] = REGISTRY.added()
+    return [{"spec": spec.to_dict(), "registered": registered} for spec in specs]
 
 
 def run_specs(
@@ -162,7 +172,7 @@ def run_specs(
         from perimeter_dual.experiments.ray_executor import run_on_ray
 
         for j, (status, payload) in run_on_ray(
-            _run_spec_job, [specs[i].to_dict() for i in todo], address=address, workers=workers
+            _run_spec_job, _worker_jobs([specs[i] for i in todo]), address=address, workers=workers
         ):
             spec = specs[todo[j]]
             finish(todo[j], payload if status == "ok" else failed_record(spec, payload))
@@ -180,6 +190,6 @@ def run_specs(
         finish(todo[j], payload if status == "ok" else failed_record(spec, payload))
 
     run_in_processes(
-        _run_spec_job, [specs[i].to_dict() for i in todo], workers=workers, timeout_s=timeout_s, on_done=worker_done
+        _run_spec_job, _worker_jobs([specs[i] for i in todo]), workers=workers, timeout_s=timeout_s, on_done=worker_done
     )
     return [results[i] for i in range(total)]

@@ -17,12 +17,12 @@ from perimeter_dual.rl.figures import (
 from perimeter_dual.rl.plants import (
     MACRO_ENV_ID,
     MICRO_ENV_ID,
-    TRAINING_PLANTS,
     batch_macro_plant_factory,
     make_macro_env,
     make_micro_env,
     plant_factory,
     register_envs,
+    training_plants,
 )
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.policy_io import ObservationNormaliser, PolicyMetadata, read_metadata, save_policy
@@ -64,7 +64,6 @@ __all__ = [
     "MICRO_FINE_TUNING",
     "STATE_DESIGNS",
     "STUDY_RECIPE",
-    "TRAINING_PLANTS",
     "BatchPlant",
     "BatchPlantVecEnv",
     "ObservationNormaliser",
@@ -97,4 +96,5 @@ __all__ = [
     "state_dimension",
     "state_vector",
     "train",
+    "training_plants",
 ]

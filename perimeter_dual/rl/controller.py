@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.policies import BasePolicy
 
+from perimeter_dual.core.registry import take_options
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 from perimeter_dual.rl.policy_io import ObservationNormaliser, read_metadata
@@ -21,7 +22,7 @@ from perimeter_dual.rl.spaces import (
     state_dimension,
 )
 
-__all__ = ["PPOController"]
+__all__ = ["PPOController", "build_ppo"]
 
 
 class PPOController:
@@ -149,3 +150,15 @@ def _how_trained(training: dict[str, Any]) -> dict[str, Any]:
     run, or a kept best), and the policy it was fine-tuned from."""
     keys = ("plant", "episodes", "episodes_budget", "init_policy")
     return {k: training[k] for k in keys if training.get(k) is not None}
+
+
+def build_ppo(scenario: Scenario, *, calibration: Any = None, options: dict[str, Any] | None = None) -> PPOController:
+    """The registry's "ppo": ``options`` ``{"policy": FILE}`` (a policy saved by ``perimeter-dual
+    train``). The policy carries its own scales and, for pi-residual designs, its PI law: the
+    run's calibration does not enter it."""
+    policy = take_options("ppo", options, {"policy": None})["policy"]
+    if policy is None:
+        raise ValueError("controller 'ppo' needs a policy file: --policy FILE (made by `perimeter-dual train`)")
+    if not isinstance(policy, (str, Path)) or not Path(policy).is_file():
+        raise ValueError(f"--policy {policy}: no such file")
+    return PPOController.from_file(policy)

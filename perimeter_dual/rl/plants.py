@@ -1,9 +1,9 @@
-"""The RL package's plants (through the composition root's factory) and the registered gymnasium ids.
+"""The RL package's plants (through the registry) and the registered gymnasium ids.
 
-The plants are built by :func:`perimeter_dual.experiments.factory.build_plant`, the one place
-that turns names into plants; the plant packages are imported when a plant is first built, so
-importing :mod:`perimeter_dual.rl` imports neither SUMO nor the macro model.
-``TRAINING_PLANTS`` names the plants ``train`` accepts (of the factory's ``PLANTS``).
+The plants are built by :func:`perimeter_dual.core.registry.build_plant`, the one place that
+turns names into plants; the plant packages are imported when a plant is first built, so
+importing :mod:`perimeter_dual.rl` imports neither SUMO nor the macro model. ``train`` accepts
+every registered plant (:func:`training_plants`).
 """
 
 from __future__ import annotations
@@ -15,41 +15,49 @@ from typing import Any
 
 import gymnasium as gym
 
+from perimeter_dual.core.registry import REGISTRY, build_plant
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.types import Plant
-from perimeter_dual.experiments.factory import build_batch_macro_plant, build_plant, resolve_calibration
 from perimeter_dual.rl.env import PerimeterEnv
 from perimeter_dual.rl.vec_env import BatchPlant
 
 __all__ = [
     "MACRO_ENV_ID",
     "MICRO_ENV_ID",
-    "TRAINING_PLANTS",
     "batch_macro_plant_factory",
     "make_macro_env",
     "make_micro_env",
     "plant_factory",
     "register_envs",
+    "training_plants",
 ]
 
 MACRO_ENV_ID = "perimeter_dual/Macro-v0"
 MICRO_ENV_ID = "perimeter_dual/Micro-v0"
-TRAINING_PLANTS: tuple[str, ...] = ("macro", "micro", "meso")
+
+
+def training_plants() -> tuple[str, ...]:
+    """The plants ``train`` accepts: every registered one."""
+    return REGISTRY.names("plant")
 
 
 def plant_factory(plant: str, scenario: Scenario, calibration: Any = None) -> Callable[[], Plant]:
     """A picklable function that builds a fresh plant ("macro" with ``calibration``'s model, a
     name or an already resolved calibration, None: the default; "micro" / "meso": SUMO in that mode);
     the calibration is resolved here, once."""
-    if plant not in TRAINING_PLANTS:
-        raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {plant!r}")
-    resolved = resolve_calibration(calibration, scenario) if plant == "macro" else None
-    return functools.partial(build_plant, plant, scenario, calibration=resolved)
+    entry = REGISTRY.entry("plant", plant)
+    if not entry.calibrated:
+        return functools.partial(build_plant, plant, scenario)
+    from macro.builders import resolve_calibration
+
+    return functools.partial(build_plant, plant, scenario, calibration=resolve_calibration(calibration, scenario))
 
 
 def batch_macro_plant_factory(scenario: Scenario, calibration: Any = None) -> Callable[[], BatchPlant]:
     """A picklable function that builds an empty batched macro plant for ``scenario`` with
     ``calibration``'s model (a name or a resolved calibration; None: the default)."""
+    from macro.builders import build_batch_macro_plant, resolve_calibration
+
     return functools.partial(build_batch_macro_plant, scenario, resolve_calibration(calibration, scenario))
 
 

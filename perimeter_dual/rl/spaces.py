@@ -69,6 +69,7 @@ import numpy as np
 from perimeter_dual.controllers.basic import PIController, PIGains
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile
+from perimeter_dual.core.registry import REGISTRY
 from perimeter_dual.core.scenario import VEHICLE_SPACING_AT_JAM_M, Scenario
 from perimeter_dual.core.types import Observation
 
@@ -96,21 +97,16 @@ __all__ = [
 #: Lane length one stopped vehicle occupies [m] (jam density = 1000 / 7.5 veh/km per lane): the
 #: scenario's, which also sizes the feeders' storage.
 JAM_SPACING_M = VEHICLE_SPACING_AT_JAM_M
-STATE_DESIGNS: tuple[str, ...] = ("1d", "2d", "6d")
+#: The state designs of the study (Table I), as the registry names them.
+STATE_DESIGNS: tuple[str, ...] = REGISTRY.names("state")
 #: What the critic sees besides the state in training (see the module docstring).
 CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
 #: Where n12, n22, n21, n11 sit in the OD_CLASSES order of Observation.future_demand_veh.
 _FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
 
 
-ACTIONS: tuple[str, ...] = (
-    "homogeneous",
-    "balanced",
-    "per-class",
-    "per-gate",
-    "pi-residual",
-    "pi-residual-homogeneous",
-)
+#: What a policy's actions set (see :class:`ActionLayout`), as the registry names them.
+ACTIONS: tuple[str, ...] = REGISTRY.names("action")
 #: The designs that correct PI's law (split by queue balancing, or as PI splits it).
 PI_RESIDUAL_ACTIONS: tuple[str, ...] = ("pi-residual", "pi-residual-homogeneous")
 #: How far a pi-residual action moves PI's rate [veh/h per gate] at a = +-1 (40 % of the study's

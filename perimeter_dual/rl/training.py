@@ -96,14 +96,15 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.utils import FloatSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor, VecNormalize
 
+from macro.builders import resolve_calibration
+from perimeter_dual.controllers.builders import pi_gains_for
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.runner import run_batch_episodes
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.factory import pi_gains_for, resolve_calibration
 from perimeter_dual.rl.controller import PPOController
 from perimeter_dual.rl.env import PerimeterEnv, validate_replication_seeds
-from perimeter_dual.rl.plants import TRAINING_PLANTS, batch_macro_plant_factory, plant_factory
+from perimeter_dual.rl.plants import batch_macro_plant_factory, plant_factory, training_plants
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
 from perimeter_dual.rl.policy_io import (
     ObservationNormaliser,
@@ -808,8 +809,8 @@ class _Run:
     residual_veh_h: float | None = None
 
     def resolved(self, recipe: Recipe) -> _Run:
-        if self.plant not in TRAINING_PLANTS:
-            raise ValueError(f"plant must be one of {TRAINING_PLANTS}; got {self.plant!r}")
+        if self.plant not in training_plants():
+            raise ValueError(f"plant must be one of {training_plants()}; got {self.plant!r}")
         state_dimension(self.state)
         if self.action not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {self.action!r}")

@@ -1,0 +1,281 @@
+"""The one registry: names to the builders of plants and controllers, and the names of PPO's
+state and action designs.
+
+Each entry holds its builder as an *entry point*, ``"package.module:attribute"``, imported on
+first use (as Gymnasium's ``register``/``make``), so this module sits at the bottom of the
+stack and imports nothing above it. The CLI's choices, the composition root
+(:mod:`perimeter_dual.experiments.factory`), RL training, ``compare`` and the tables all read it.
+
+A researcher adds a controller in one call::
+
+    from perimeter_dual.core.registry import register_controller
+    register_controller("my-pi", "mypackage.control:build_my_pi", summary="PI with a twist")
+
+after which ``evaluate --controller my-pi`` (with ``--register mypackage.control``, see the CLI),
+``compare`` and the tables know it. A builder is called as
+
+- plant: ``builder(scenario, *, calibration, options) -> Plant`` (nothing starts until ``reset``);
+- controller: ``builder(scenario, *, calibration, options) -> Controller``,
+
+where ``calibration`` is what :mod:`macro.calibration_file` resolves (a name, a file, a resolved
+calibration or a region model; None: the default) and ``options`` a dict the builder checks,
+refusing any key it does not know (:func:`take_options`).
+
+Entries registered after import (anything but the built-ins) travel to worker processes with
+the jobs (:meth:`Registry.added` and :meth:`Registry.restore`), so a spawned worker knows them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from perimeter_dual.core.scenario import Scenario
+    from perimeter_dual.core.types import Controller, Plant
+
+__all__ = [
+    "KINDS",
+    "REGISTRY",
+    "Entry",
+    "Registry",
+    "build_controller",
+    "build_plant",
+    "register_controller",
+    "register_plant",
+    "take_options",
+]
+
+#: What the registry holds: plants, controllers, PPO's state designs and its action designs.
+KINDS: tuple[str, ...] = ("plant", "controller", "state", "action")
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One registered name.
+
+    ``entry_point``: ``"package.module:attribute"`` (imported on first use) or the object itself
+    (a builder for plants and controllers; None for state and action designs, which
+    :mod:`perimeter_dual.rl.spaces` implements). ``summary``: one line for the CLI's help and the
+    docs. ``libraries``: the distributions whose versions shape this entry's numbers (a run's key
+    holds them). ``model_version``: a plant's ``"package.module:ATTRIBUTE"`` holding an int its
+    package bumps when the plant's dynamics change. ``extras``: the pip extras it needs.
+    ``calibrated``: a plant that reads a calibration (the macro model); the others take none.
+    ``builtin``: shipped with the package (its key holds no entry point).
+    """
+
+    kind: str
+    name: str
+    entry_point: str | Callable[..., Any] | None
+    summary: str
+    libraries: tuple[str, ...] = ()
+    model_version: str | None = None
+    extras: tuple[str, ...] = ()
+    calibrated: bool = False
+    builtin: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"registry kind must be one of {', '.join(KINDS)}; got {self.kind!r}")
+        if not isinstance(self.name, str) or not self.name or self.name != self.name.strip():
+            raise ValueError(f"a registered {self.kind} name must be a non-empty string; got {self.name!r}")
+        if isinstance(self.entry_point, str) and ":" not in self.entry_point:
+            raise ValueError(
+                f"{self.kind} {self.name!r}: entry point must be 'package.module:attribute'; got {self.entry_point!r}"
+            )
+        if self.kind in ("plant", "controller") and self.entry_point is None:
+            raise ValueError(f"{self.kind} {self.name!r} needs a builder (an entry point)")
+        if not isinstance(self.summary, str) or not self.summary:
+            raise ValueError(f"{self.kind} {self.name!r}: summary must be a non-empty string")
+
+    def load(self) -> Any:
+        """The builder (importing its module on first use)."""
+        return _load(self.entry_point) if isinstance(self.entry_point, str) else self.entry_point
+
+    def load_model_version(self) -> int:
+        """A plant's model version (0 where the entry names none)."""
+        return 0 if self.model_version is None else int(_load(self.model_version))
+
+    @property
+    def key_entry_point(self) -> str | None:
+        """What a run's key holds of this entry: nothing for a built-in (its keys stay as they
+        were), the entry point for an added one (a builder registered under the same name
+        elsewhere makes other runs)."""
+        if self.builtin:
+            return None
+        ep = self.entry_point
+        return ep if isinstance(ep, str) else f"{getattr(ep, '__module__', '?')}:{getattr(ep, '__qualname__', ep)}"
+
+
+def _load(entry_point: str) -> Any:
+    module, _, attribute = entry_point.partition(":")
+    target: Any = importlib.import_module(module)
+    for part in attribute.split("."):
+        target = getattr(target, part)
+    return target
+
+
+class Registry:
+    """Names to :class:`Entry`, by kind, in the order they were registered."""
+
+    def __init__(self) -> None:
+        self._entries: dict[str, dict[str, Entry]] = {kind: {} for kind in KINDS}
+
+    def register(self, entry: Entry, *, replace: bool = False) -> Entry:
+        """Add ``entry``; a name already taken is refused unless ``replace``."""
+        taken = self._entries[entry.kind]
+        if entry.name in taken and not replace and taken[entry.name] != entry:
+            raise ValueError(f"{entry.kind} {entry.name!r} is already registered (pass replace=True to replace it)")
+        taken[entry.name] = entry
+        return entry
+
+    def unregister(self, kind: str, name: str) -> None:
+        """Remove an added entry (a built-in stays)."""
+        entry = self.entry(kind, name)
+        if entry.builtin:
+            raise ValueError(f"{kind} {name!r} is built in and cannot be removed")
+        del self._entries[kind][name]
+
+    def names(self, kind: str) -> tuple[str, ...]:
+        """Every registered name of ``kind``, in registration order."""
+        return tuple(self._kind(kind))
+
+    def entry(self, kind: str, name: str) -> Entry:
+        """The entry ``name`` of ``kind``; an unknown name is refused with the allowed ones."""
+        entries = self._kind(kind)
+        if not isinstance(name, str) or name not in entries:
+            raise ValueError(f"unknown {kind} {name!r}; allowed: {', '.join(entries)}")
+        return entries[name]
+
+    def entries(self, kind: str) -> tuple[Entry, ...]:
+        return tuple(self._kind(kind).values())
+
+    def added(self) -> tuple[Entry, ...]:
+        """The entries registered after import (not built in): what a worker process needs."""
+        return tuple(e for kind in KINDS for e in self._entries[kind].values() if not e.builtin)
+
+    def restore(self, entries: tuple[Entry, ...]) -> None:
+        """Register ``entries`` (from :meth:`added` in another process) where they are missing."""
+        for entry in entries:
+            self.register(entry, replace=True)
+
+    def _kind(self, kind: str) -> dict[str, Entry]:
+        if kind not in self._entries:
+            raise ValueError(f"registry kind must be one of {', '.join(KINDS)}; got {kind!r}")
+        return self._entries[kind]
+
+
+def take_options(name: str, options: Mapping[str, Any] | None, defaults: Mapping[str, Any]) -> dict[str, Any]:
+    """``defaults`` updated by ``options``; a key ``defaults`` lacks is refused with one line
+    naming the builder ``name`` and what it takes (python-control's rule: no keyword ignored)."""
+    given = dict(options or {})
+    unknown = sorted(set(given) - set(defaults))
+    if unknown:
+        allowed = ", ".join(sorted(defaults)) or "none"
+        raise ValueError(f"{name!r} takes no option(s) {unknown}; allowed: {allowed}")
+    return {**defaults, **given}
+
+
+def build_plant(
+    name: str, scenario: Scenario, *, calibration: Any = None, options: dict[str, Any] | None = None
+) -> Plant:
+    """The registered plant ``name`` for ``scenario`` (nothing starts until ``reset``).
+    ``calibration``: the macro model's (None: the default); a plant that reads none refuses one.
+    ``options``: the plant's own (e.g. ``{"meso": MesoParameters fields}`` on "meso")."""
+    builder = REGISTRY.entry("plant", name).load()
+    return builder(scenario, calibration=calibration, options=options)
+
+
+def build_controller(
+    name: str, scenario: Scenario, *, calibration: Any = None, options: dict[str, Any] | None = None
+) -> Controller:
+    """The registered controller ``name`` with its ``options`` (each builder lists and checks its
+    own; unknown ones are refused); PI's set-point, the MPC's and bang-bang's model come from
+    ``calibration`` (None: the default calibration). See
+    :mod:`perimeter_dual.controllers.builders` and :func:`perimeter_dual.rl.controller.build_ppo`."""
+    if options is not None and not isinstance(options, dict):
+        raise ValueError(f"controller {name!r}: options must be an object; got {options!r}")
+    controller = REGISTRY.entry("controller", name).load()(scenario, calibration=calibration, options=options)
+    label = getattr(controller, "name", name)
+    if not isinstance(label, str) or not label:
+        raise ValueError(f"controller {name!r}: its name must be a non-empty string; got {label!r}")
+    return controller
+
+
+def register_controller(
+    name: str,
+    entry_point: str | Callable[..., Any],
+    *,
+    summary: str,
+    libraries: tuple[str, ...] = (),
+    replace: bool = False,
+) -> Entry:
+    """Register a controller builder (see the module docstring) in :data:`REGISTRY`."""
+    return REGISTRY.register(Entry("controller", name, entry_point, summary, libraries=libraries), replace=replace)
+
+
+def register_plant(
+    name: str,
+    entry_point: str | Callable[..., Any],
+    *,
+    summary: str,
+    libraries: tuple[str, ...] = (),
+    model_version: str | None = None,
+    calibrated: bool = False,
+    replace: bool = False,
+) -> Entry:
+    """Register a plant builder (see the module docstring) in :data:`REGISTRY`; ``calibrated``: it
+    reads the run's calibration."""
+    entry = Entry(
+        "plant", name, entry_point, summary, libraries=libraries, model_version=model_version, calibrated=calibrated
+    )
+    return REGISTRY.register(entry, replace=replace)
+
+
+_SUMO = ("eclipse-sumo", "libsumo")
+#: The built-ins: (kind, name, entry point, summary, libraries, model version, extras).
+_BUILTINS: tuple[tuple[str, str, str | None, str, tuple[str, ...], str | None, tuple[str, ...]], ...] = (
+    ("plant", "macro", "macro.builders:build_macro_plant", "the MFD/NTM model calibrated from SUMO", (),
+     "macro.plant:MODEL_VERSION", ()),
+    ("plant", "micro", "micro.builders:build_micro_plant", "SUMO, microscopic (libsumo)", _SUMO,
+     "micro.plant:MODEL_VERSION", ("sumo",)),
+    ("plant", "meso", "micro.builders:build_meso_plant", "SUMO's mesoscopic mode", _SUMO,
+     "micro.plant:MODEL_VERSION", ("sumo",)),
+    ("controller", "npc", "perimeter_dual.controllers.builders:build_npc", "no perimeter control", (), None, ()),
+    ("controller", "fixed", "perimeter_dual.controllers.builders:build_fixed", "one fixed rate", (), None, ()),
+    ("controller", "pi", "perimeter_dual.controllers.builders:build_pi", "PI feedback gating", (), None, ()),
+    ("controller", "pi-balanced", "perimeter_dual.controllers.builders:build_pi_balanced",
+     "PI's total split over the gates by queue balancing", (), None, ()),
+    ("controller", "bang-bang", "perimeter_dual.controllers.builders:build_bang_bang",
+     "all open below the critical accumulation, all shut above", ("casadi",), None, ()),
+    ("controller", "mpc", "perimeter_dual.controllers.builders:build_mpc", "CasADi MPC on the NTM",
+     ("casadi",), None, ("mpc",)),
+    ("controller", "mpc-gates", "perimeter_dual.controllers.builders:build_mpc_gates",
+     "MPC with one rate per class of gates", ("casadi",), None, ("mpc",)),
+    ("controller", "ppo", "perimeter_dual.rl.controller:build_ppo", "a PPO policy file",
+     ("stable-baselines3", "torch"), None, ("rl",)),
+    ("state", "1d", None, "[D_p]", (), None, ()),
+    ("state", "2d", None, "[D_p, D_f]", (), None, ()),
+    ("state", "6d", None, "[D_p, D_f, n12, n22, n21, n11]", (), None, ()),
+    ("action", "homogeneous", None, "one rate for every gate", (), None, ()),
+    ("action", "balanced", None, "one total, split by queue balancing", (), None, ()),
+    ("action", "per-class", None, "one rate per class of gates", (), None, ()),
+    ("action", "per-gate", None, "one rate per gate", (), None, ()),
+    ("action", "pi-residual", None, "PI's rate corrected, split by queue balancing", (), None, ()),
+    ("action", "pi-residual-homogeneous", None, "PI's rate corrected, split as PI splits it", (), None, ()),
+)  # fmt: skip
+
+
+def _with_builtins() -> Registry:
+    registry = Registry()
+    for kind, name, entry_point, summary, libraries, model_version, extras in _BUILTINS:
+        calibrated = (kind, name) == ("plant", "macro")
+        entry = Entry(kind, name, entry_point, summary, libraries, model_version, extras, calibrated, builtin=True)
+        registry.register(entry)
+    return registry
+
+
+#: The package's registry (the built-ins, then whatever is registered at run time).
+REGISTRY = _with_builtins()
