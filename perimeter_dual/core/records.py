@@ -212,12 +212,15 @@ class EpisodeRecord:
         controller = _text("controller", doc["controller"])
         info = _object("controller_info", doc.get("controller_info"))
         design = doc.get("state_design") or (info.get("state") if controller == "ppo" else None)
+        status = EpisodeStatus.parse(doc["status"])
+        numbers = {k: _number(k, doc.get(k)) for k in _FLOATS}
+        _check_tts(status, numbers)
         return cls(
             plant=_text("plant", doc["plant"]),
             controller=controller,
             seed=_count("seed", doc["seed"]),
-            status=EpisodeStatus.parse(doc["status"]),
-            **{k: _number(k, doc.get(k)) for k in _FLOATS},
+            status=status,
+            **numbers,
             teleports=_count("teleports", doc.get("teleports", 0)),
             message=_text("message", doc.get("message") or ""),
             teleports_by_kind=_counts("teleports_by_kind", doc.get("teleports_by_kind")),
@@ -232,6 +235,24 @@ class EpisodeRecord:
             controller_options=_object("controller_options", doc.get("controller_options")),
             state_design=_text("state_design", design, optional=True),
             feeder_fairness=_fairness(doc.get("feeder_fairness")),
+        )
+
+
+def _check_tts(status: EpisodeStatus, numbers: dict[str, float]) -> None:
+    """A record's TTS as its status promises: a completed, truncated or stalled episode has a
+    finite TTS >= 0 (a failed one may have none), its parts are >= 0 where kept, and the total is
+    their sum (a TTS edited by hand, or NaN beside "completed", is refused)."""
+    tts, inside, outside = numbers["tts_h"], numbers["tts_inside_h"], numbers["tts_outside_h"]
+    if status is EpisodeStatus.FAILED:
+        return
+    if not (math.isfinite(tts) and tts >= 0):
+        raise ValueError(f"tts_h is {'null/NaN' if math.isnan(tts) else tts}; a {status} episode has a finite TTS >= 0")
+    for name, part in (("tts_inside_h", inside), ("tts_outside_h", outside)):
+        if not (math.isnan(part) or (math.isfinite(part) and part >= 0)):
+            raise ValueError(f"{name} is {part}; allowed: a finite number >= 0 or null")
+    if math.isfinite(inside) and math.isfinite(outside) and abs(tts - (inside + outside)) > 1e-6 * max(1.0, tts):
+        raise ValueError(
+            f"tts_h is {tts}, not tts_inside_h + tts_outside_h = {inside + outside} (a TTS edited by hand?)"
         )
 
 

@@ -15,7 +15,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ResultStore", "atomic_write_bytes", "atomic_write_json", "read_json_object", "run_key", "strict_json"]
+__all__ = [
+    "ResultStore",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "read_json_object",
+    "record_sha256",
+    "run_key",
+    "strict_json",
+]
 
 
 def run_key(spec: dict[str, Any]) -> str:
@@ -77,12 +85,28 @@ def read_json_object(path: Path) -> dict[str, Any]:
     return doc
 
 
-class ResultStore:
-    """A folder of ``runs/<key>.json`` files, each ``{"spec": ..., "record": ...}``.
+def record_sha256(record: dict[str, Any]) -> str:
+    """The SHA-256 of a record's canonical strict JSON: what a run file holds of its record, so
+    that a record edited by hand no longer matches."""
+    canonical = json.dumps(strict_json(record), sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(canonical.encode()).hexdigest()
 
-    A run file that cannot be used (unreadable, not UTF-8, not JSON, not an object, another
-    spec) is never skipped in silence: :meth:`get` names it on stderr and reports the run as
-    missing, so it is run again and the file replaced.
+
+#: The record fields that repeat the spec's (a run file whose record says another seed, another
+#: controller or another scenario than its spec is another run's record, or edited by hand).
+_SPEC_FIELDS = ("plant", "controller", "seed", "scenario")
+
+
+class ResultStore:
+    """A folder of ``runs/<key>.json`` files, each ``{"spec": ..., "record": ..., "record_sha256": ...}``.
+
+    A run file that cannot be used (unreadable, not UTF-8, not JSON, not an object, a folder,
+    another spec, or a record that does not match what the file claims: its key, its spec's
+    plant, controller, seed and scenario, the SHA-256 of the record as written) is never skipped
+    in silence: :meth:`get` names it on stderr and reports the run as missing, so it is run
+    again and the file replaced. Files written before ``record_sha256`` was kept are checked
+    for everything else. A store whose ``runs`` is a file, or a run file that is a folder, is
+    refused with a ValueError naming it (the store never deletes what it did not write).
     """
 
     def __init__(self, root: str | Path):
@@ -97,7 +121,10 @@ class ResultStore:
 
     def get(self, spec: dict[str, Any]) -> dict[str, Any] | None:
         """The stored record of a run, or None if it has not run (or its file is unusable: said on stderr)."""
+        self._check_runs_dir()
         path = self.path_for(spec)
+        if path.is_dir():  # refused before the run, not after it: the store never deletes a folder
+            raise ValueError(f"{path}: a folder where the run file belongs; move it away and rerun (nothing is lost)")
         if not path.exists():
             return None
         try:
@@ -107,7 +134,17 @@ class ResultStore:
             return None
 
     def put(self, spec: dict[str, Any], record: dict[str, Any]) -> Path:
-        return atomic_write_json(self.path_for(spec), {"spec": spec, "record": record})
+        """Store a run's record under its spec's key (atomically), with the record's SHA-256."""
+        self._check_runs_dir()
+        path = self.path_for(spec)
+        if path.is_dir():
+            raise ValueError(f"{path}: a folder where the run file belongs; move it away and rerun (nothing is lost)")
+        return atomic_write_json(path, {"spec": spec, "record": record, "record_sha256": record_sha256(record)})
+
+    def _check_runs_dir(self) -> None:
+        for folder in (self.root, self.runs_dir):
+            if folder.exists() and not folder.is_dir():
+                raise ValueError(f"{folder}: a file where the results store's folder belongs; move it away")
 
     def keys(self) -> list[str]:
         """The keys of every run file in the store (usable or not)."""
@@ -133,10 +170,29 @@ class ResultStore:
 
     @staticmethod
     def _record(path: Path, expected_spec: dict[str, Any] | None = None) -> dict[str, Any]:
+        if path.is_dir():
+            raise ValueError(f"{path}: a folder, not a run file")
         doc = read_json_object(path)
-        record = doc.get("record")
-        if not isinstance(record, dict) or not isinstance(doc.get("spec"), dict):
+        record, spec = doc.get("record"), doc.get("spec")
+        if not isinstance(record, dict) or not isinstance(spec, dict):
             raise ValueError(f"{path}: a run file holds {{'spec': {{...}}, 'record': {{...}}}}")
-        if expected_spec is not None and doc["spec"] != expected_spec:
+        if expected_spec is not None and spec != expected_spec:
             raise ValueError(f"{path}: holds another run's spec (a key collision or a hand edit)")
+        if run_key(spec) != path.stem:
+            raise ValueError(f"{path}: its spec has key {run_key(spec)}, not the file's (renamed or edited by hand)")
+        _check_matches_spec(path, record, spec)
+        if "record_sha256" in doc and doc["record_sha256"] != record_sha256(record):
+            raise ValueError(f"{path}: its record is not the one written (record_sha256 differs: edited by hand?)")
         return record
+
+
+def _check_matches_spec(path: Path, record: dict[str, Any], spec: dict[str, Any]) -> None:
+    """A record says what its spec says (plant, controller, seed, scenario) and carries the file's key."""
+    key = record.get("key")
+    if isinstance(key, str) and key != path.stem:
+        raise ValueError(f"{path}: record.key is {key!r}, not the file's key (another run's record?)")
+    for name in _SPEC_FIELDS:
+        if name in record and name in spec and record[name] != spec[name]:
+            raise ValueError(
+                f"{path}: record.{name} is {record[name]!r} but its spec says {spec[name]!r} (edited by hand?)"
+            )

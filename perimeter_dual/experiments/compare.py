@@ -20,6 +20,7 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import print_progress, run_specs, stored_record
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_meter_queues, plot_mfd, plot_time_series, plot_tts_per_seed
+from perimeter_dual.experiments.manifest import LAYOUT_FIELDS, check_manifest
 from perimeter_dual.experiments.tables import (
     STUDY_STATE_DESIGN,
     Table,
@@ -421,12 +422,12 @@ def load_comparison(folder: str | Path) -> StoredComparison:
     when it is stale (made from other inputs than the files and versions of today: its key has
     changed; the note names what changed) or missing from the store (or its file unusable).
 
-    Raises ValueError naming the file when the folder holds no readable manifest.
+    Raises ValueError naming the file when the folder holds no readable manifest, or one of the
+    wrong shape (:func:`~perimeter_dual.experiments.manifest.check_manifest`).
     """
     folder = Path(folder)
     manifest = read_json_object(folder / MANIFEST)
-    if manifest.get("format") != MANIFEST_FORMAT or not isinstance(manifest.get("runs"), list):
-        raise ValueError(f"{folder / MANIFEST}: 'format' must be {MANIFEST_FORMAT!r} with a list of 'runs'")
+    check_manifest(manifest, folder / MANIFEST, MANIFEST_FORMAT, STATE_DESIGNS)
     store = ResultStore(folder / "store")
     records, stale, missing = [], [], []
     for run in manifest["runs"]:
@@ -450,10 +451,7 @@ def load_comparison(folder: str | Path) -> StoredComparison:
         notes.append(f"**{len(stale)} stale run(s) left out** (made from other inputs; {rerun}): {'; '.join(stale)}")
     if missing:
         notes.append(f"**{len(missing)} run(s) missing or unreadable, left out** ({rerun}): {'; '.join(missing)}")
-    missing_keys = [k for k in ("plants", "controllers", "profile", "state_designs") if k not in manifest]
-    if missing_keys:
-        raise ValueError(f"{folder / MANIFEST}: missing field(s) {missing_keys}; rerun compare")
-    layout = {k: manifest[k] for k in ("plants", "controllers", "profile", "state_designs")}
+    layout = {k: manifest[k] for k in LAYOUT_FIELDS}
     return StoredComparison(records, layout, notes, left_out=len(stale) + len(missing))
 
 

@@ -1,0 +1,66 @@
+"""A comparison's ``manifest.json`` checked where ``report`` reads it.
+
+The manifest says which tables a comparison has (its plants, controllers, profile and state
+designs) and which runs fill them (each with its key and spec). A manifest of the wrong shape
+(``"controllers": "pi"``, ``"plants": []``, a run without its key) would make empty or partial
+tables in silence, or a traceback: :func:`check_manifest` refuses it with one line naming the
+file, the field, what was found and what is allowed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["LAYOUT_FIELDS", "check_manifest"]
+
+#: The manifest's fields that :func:`~perimeter_dual.experiments.compare.write_report` takes.
+LAYOUT_FIELDS = ("plants", "controllers", "profile", "state_designs")
+
+
+def _refuse(where: Path, field: str, found: Any, allowed: str) -> None:
+    raise ValueError(f"{where}: {field} is {found!r}; allowed: {allowed} (rerun compare to write it again)")
+
+
+def _names(where: Path, field: str, value: Any, *, known: Sequence[str] | None = None, empty: bool = True) -> None:
+    """``value`` is a list of distinct non-empty strings (from ``known`` where given; not empty unless ``empty``)."""
+    allowed = "a list of distinct names" + ("" if known is None else f" from {list(known)}")
+    allowed += "" if empty else ", at least one"
+    if not isinstance(value, list) or (not value and not empty):
+        _refuse(where, field, value, allowed)
+    for i, name in enumerate(value):
+        if not isinstance(name, str) or not name or (known is not None and name not in known):
+            _refuse(where, f"{field}[{i}]", name, allowed)
+    if len(set(value)) != len(value):
+        _refuse(where, field, value, allowed)
+
+
+def check_manifest(manifest: dict[str, Any], where: Path, manifest_format: str, state_designs: Sequence[str]) -> None:
+    """Check a manifest's format, layout and runs; ValueError naming the first field that is wrong.
+
+    The layout: ``plants`` a non-empty list of plant names, ``controllers`` a list of controller
+    names, ``profile`` a name, ``state_designs`` a list from ``state_designs``. Each run: an
+    object with a ``key`` (a string) and a ``spec`` (an object) whose plant is one of ``plants``
+    (a run of another plant would be in no table).
+    """
+    if manifest.get("format") != manifest_format:
+        _refuse(where, "format", manifest.get("format"), repr(manifest_format))
+    missing = [k for k in (*LAYOUT_FIELDS, "runs") if k not in manifest]
+    if missing:
+        raise ValueError(f"{where}: missing field(s) {missing}; rerun compare")
+    _names(where, "plants", manifest["plants"], empty=False)
+    _names(where, "controllers", manifest["controllers"])
+    _names(where, "state_designs", manifest["state_designs"], known=state_designs)
+    if not isinstance(manifest["profile"], str) or not manifest["profile"]:
+        _refuse(where, "profile", manifest["profile"], "a profile's name")
+    runs = manifest["runs"]
+    if not isinstance(runs, list):
+        _refuse(where, "runs", type(runs).__name__, "a list of {'key': ..., 'spec': {...}} objects")
+    for i, run in enumerate(runs):
+        if not isinstance(run, dict) or not isinstance(run.get("key"), str) or not isinstance(run.get("spec"), dict):
+            shown = sorted(run) if isinstance(run, dict) else run
+            _refuse(where, f"runs[{i}]", shown, "an object with a 'key' (a string) and a 'spec' (an object)")
+        plant = run["spec"].get("plant")
+        if plant not in manifest["plants"]:
+            _refuse(where, f"runs[{i}].spec.plant", plant, f"one of the manifest's plants {manifest['plants']}")

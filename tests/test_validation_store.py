@@ -1,0 +1,151 @@
+"""Issue 33, rows 7-9: a store that checks what it reads, and a manifest of the right shape.
+
+A run file whose record no longer matches what the file claims (its key, its spec's seed,
+controller and scenario, the record's SHA-256 as written; or, in a file written before the
+SHA-256 was kept, a TTS that is not inside + outside) is named and rerun by ``compare``, left
+out by ``report``, never tabulated. A damaged store (a run file that is a folder, ``runs/``
+that is a file, a NaN or null TTS beside "completed", a manifest run without its key) and a
+manifest of the wrong shape are one line, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from perimeter_dual.cli import main
+from perimeter_dual.core import Scenario
+from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.experiments.compare import Profile, compare, load_comparison
+
+SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
+PROFILE = Profile("test", macro_seeds=(1, 2, 3), sumo_seeds=())
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    """A comparison folder of npc and pi on macro seeds 1-3, as compare writes it."""
+    out = tmp_path_factory.mktemp("stored") / "cmp"
+    compare(out, scenario=SMALL, plants=["macro"], controllers=["npc", "pi"], profile=PROFILE)
+    return out
+
+
+@pytest.fixture
+def folder(stored, tmp_path):
+    copy = tmp_path / "cmp"
+    shutil.copytree(stored, copy)
+    return copy
+
+
+def _pi_seed_2(folder):
+    """The run file of pi on seed 2 and its document."""
+    for path in sorted((folder / "store" / "runs").glob("*.json")):
+        doc = json.loads(path.read_text())
+        if doc["record"]["controller"] == "pi" and doc["record"]["seed"] == 2:
+            return path, doc
+    raise AssertionError("no pi seed 2 run")
+
+
+def _edit(folder, field, value, *, old_format=False):
+    path, doc = _pi_seed_2(folder)
+    doc["record"][field] = value
+    if old_format:  # a file written before the record's SHA-256 was kept
+        doc.pop("record_sha256", None)
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _report(folder, capsys):
+    capsys.readouterr()
+    code = main(["report", str(folder)])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "old_format", "why"),
+    [
+        ("seed", 7, False, "record.seed is 7 but its spec says 2"),
+        ("controller", "npc", False, "record.controller is 'npc' but its spec says 'pi'"),
+        ("tts_h", 1.0, False, "record_sha256 differs"),
+        ("seed", 7, True, "record.seed is 7 but its spec says 2"),
+        ("tts_h", 1.0, True, "tts_h is 1.0, not tts_inside_h + tts_outside_h"),
+        ("tts_h", None, True, "tts_h is null/NaN; a completed episode has a finite TTS"),
+        ("key", "0" * 20, True, "record.key is '00000000000000000000', not the file's key"),
+    ],
+)
+def test_a_run_file_edited_by_hand_is_named_and_left_out_never_tabulated(folder, capsys, field, value, old_format, why):
+    path = _edit(folder, field, value, old_format=old_format)
+    code, out, err = _report(folder, capsys)
+    assert code == 1 and path.name in err and why in err, err
+    assert "1 run(s) missing or unreadable, left out" in out and "macro/pi/seed 2" in out
+    records = load_comparison(folder).records
+    assert len(records) == 5 and not any(r.controller == "pi" and r.seed == 2 for r in records)
+
+
+def test_compare_runs_an_edited_run_again_and_replaces_its_file(folder, capsys):
+    path = _edit(folder, "tts_h", 1.0)
+    before = {r.key: r.tts_h for r in load_comparison(folder).records}
+    capsys.readouterr()
+    result = compare(folder, scenario=SMALL, plants=["macro"], controllers=["npc", "pi"], profile=PROFILE)
+    assert result["simulated"] == 1 and "runs again" in capsys.readouterr().err
+    pi2 = [r for r in result["records"] if r.controller == "pi" and r.seed == 2]
+    assert pi2[0].tts_h > 1000 and json.loads(path.read_text())["record"]["tts_h"] == pi2[0].tts_h
+    assert all(before[r.key] == r.tts_h for r in result["records"] if r.key in before)
+
+
+def test_a_run_file_that_is_a_folder_is_one_line(folder, capsys):
+    path, _ = _pi_seed_2(folder)
+    path.unlink()
+    path.mkdir()
+    code, _, err = _report(folder, capsys)
+    assert code == 2 and err.count("\n") == 1 and f"{path}: a folder where the run file belongs" in err
+    with pytest.raises(ValueError, match="a folder where the run file belongs"):
+        compare(folder, scenario=SMALL, plants=["macro"], controllers=["npc", "pi"], profile=PROFILE)
+    assert path.is_dir()  # nothing deleted
+
+
+def test_a_store_whose_runs_is_a_file_is_one_line(folder, capsys):
+    runs = folder / "store" / "runs"
+    shutil.rmtree(runs)
+    runs.write_text("not a folder")
+    code, _, err = _report(folder, capsys)
+    assert code == 2 and err.count("\n") == 1 and f"{runs}: a file where the results store's folder belongs" in err
+    with pytest.raises(ValueError, match="a file where the results store's folder belongs"):
+        compare(folder, scenario=SMALL, plants=["macro"], controllers=["npc", "pi"], profile=PROFILE)
+
+
+@pytest.mark.parametrize("value", [None, float("nan")])
+def test_a_completed_record_without_a_finite_tts_is_refused(value):
+    doc = {"plant": "macro", "controller": "pi", "seed": 1, "status": "completed", "tts_h": value}
+    with pytest.raises(ValueError, match="tts_h is null/NaN; a completed episode has a finite TTS"):
+        EpisodeRecord.from_json(doc)
+    assert EpisodeRecord.from_json({**doc, "status": "failed"}).status == "failed"
+
+
+def _manifest(folder, edit):
+    path = folder / "manifest.json"
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(
+    ("edit", "why"),
+    [
+        (lambda m: m["runs"][0].pop("key"), "runs[0] is ['spec']; allowed: an object with a 'key'"),
+        (lambda m: m.update(controllers="pi"), "controllers is 'pi'; allowed: a list of distinct names"),
+        (lambda m: m.update(plants="macro"), "plants is 'macro'; allowed: a list of distinct names, at least one"),
+        (lambda m: m.update(plants=[]), "plants is []; allowed: a list of distinct names, at least one"),
+        (lambda m: m.update(plants=["micro"]), "runs[0].spec.plant is 'macro'; allowed: one of the manifest's plants"),
+        (lambda m: m.update(state_designs=["7d"]), "state_designs[0] is '7d'"),
+        (lambda m: m.update(runs={}), "runs is 'dict'"),
+    ],
+)
+def test_a_manifest_of_the_wrong_shape_is_refused_in_one_line(folder, capsys, edit, why):
+    _manifest(folder, edit)
+    code, out, err = _report(folder, capsys)
+    assert code == 2 and err.count("\n") == 1 and "manifest.json" in err and why in err, err
+    assert out == ""
