@@ -12,6 +12,12 @@ cohort's other members is still stepped with them, at no cost in correctness.
 Each new episode's replication seed is drawn from ``replication_seeds`` by a generator
 seeded with ``seed`` (:meth:`seed` re-seeds it), so a VecEnv run is reproducible, and the env
 with replication seed k sees exactly what ``PerimeterEnv`` sees with ``replication_seed=k``.
+
+Resuming the running episodes: :meth:`BatchPlantVecEnv.in_flight` is every cohort as a JSON-able
+record (its envs, replication seeds, the generator's state its variants were drawn from and the
+actions it was stepped with), and :meth:`BatchPlantVecEnv.resume_in_flight` replays them: the
+plants are deterministic for their seeds, variants and actions, so a training checkpoint that
+keeps the record resumes with the episodes the interrupted run was running.
 """
 
 from __future__ import annotations
@@ -48,6 +54,8 @@ class _Cohort:
     active: np.ndarray  # slot still holds its env's current episode
     observation: Observation  # the last one, at the start of the next cycle
     feedback: PIFeedback | None  # pi-residual: PI beside the policy, for the cohort's batch
+    variant_rng_state: dict[str, Any] | None  # the generator before the cohort's variants were drawn
+    actions: list[list[list[float]]]  # per step, the (B, k) actions the cohort was stepped with
 
 
 class BatchPlantVecEnv(VecEnv):
@@ -121,17 +129,79 @@ class BatchPlantVecEnv(VecEnv):
 
     def _start_cohort(self, members: np.ndarray, seeds: np.ndarray | None = None) -> np.ndarray:
         seeds = self._draw_seeds(members.size) if seeds is None else np.asarray(seeds, dtype=np.int64)
+        variant_state = None if self._draw_variants is None else self._rng.bit_generator.state
+        cohort = self._new_cohort(members, seeds, self._rng)
+        cohort.variant_rng_state = variant_state
+        self._cohorts.append(cohort)
+        self.current_replication_seeds[members] = seeds
+        return self._input(cohort.observation, cohort.feedback)
+
+    def _new_cohort(self, members: np.ndarray, seeds: np.ndarray, rng: np.random.Generator) -> _Cohort:
+        """A fresh batch plant reset for ``seeds`` (its variants drawn from ``rng``)."""
         plant = self._factory()
-        variants = None if self._draw_variants is None else self._draw_variants(self._rng, members.size, self.scenario)
+        variants = None if self._draw_variants is None else self._draw_variants(rng, members.size, self.scenario)
         replications = [int(s) for s in seeds]
         observation = plant.reset(replications) if variants is None else plant.reset(replications, variants)
         slots = np.ones(members.size, bool)
         feedback = self.layout.feedback(self.scenario)
         if feedback is not None:
             feedback.observe(observation)
-        self._cohorts.append(_Cohort(plant, members.copy(), seeds, slots, observation, feedback))
-        self.current_replication_seeds[members] = seeds
-        return self._input(observation, feedback)
+        return _Cohort(plant, members.copy(), seeds, slots, observation, feedback, None, [])
+
+    # -- resuming the running episodes --------------------------------------------------------
+    def in_flight(self) -> dict[str, Any]:
+        """Every cohort as :meth:`resume_in_flight` takes it back (JSON-able)."""
+        return {
+            "cohorts": [
+                {
+                    "members": [int(m) for m in c.members],
+                    "replication_seeds": [int(s) for s in c.replication_seeds],
+                    "active": [bool(a) for a in c.active],
+                    "variant_rng_state": c.variant_rng_state,
+                    "actions": c.actions,
+                }
+                for c in self._cohorts
+            ]
+        }
+
+    def resume_in_flight(self, record: dict[str, Any]) -> np.ndarray:
+        """Rebuild the cohorts of ``record`` (:meth:`in_flight`) by replaying their actions; the
+        states of every env, as :meth:`step_wait` last returned them. The seed generator is not
+        touched (restore it with :meth:`set_rng_state`)."""
+        self.close()
+        states = np.zeros((self.num_envs, self._dim), dtype=np.float32)
+        covered = np.zeros(self.num_envs, dtype=bool)
+        for saved in record["cohorts"]:
+            rng = np.random.default_rng()
+            if saved["variant_rng_state"] is not None:
+                rng.bit_generator.state = saved["variant_rng_state"]
+            members = np.asarray(saved["members"], dtype=np.int64)
+            seeds = np.asarray(saved["replication_seeds"], dtype=np.int64)
+            cohort = self._new_cohort(members, seeds, rng)
+            cohort.variant_rng_state = saved["variant_rng_state"]
+            for actions in saved["actions"]:
+                cohort.actions.append(actions)
+                cohort.observation = cohort.plant.step(self._gate_rates(np.asarray(actions, dtype=float), cohort))
+                if cohort.feedback is not None:
+                    cohort.feedback.observe(cohort.observation)
+            cohort.active = np.asarray(saved["active"], dtype=bool)
+            live = members[cohort.active]
+            states[live] = self._input(cohort.observation, cohort.feedback)[cohort.active]
+            covered[live] = True
+            self.current_replication_seeds[live] = seeds[cohort.active]
+            self._cohorts.append(cohort)
+        if not covered.all():
+            raise ValueError(
+                f"a batch in-flight record must hold every env's episode; envs {np.nonzero(~covered)[0]} lack one"
+            )
+        return states
+
+    def episode_starts(self) -> np.ndarray:
+        """Per env: whether its running episode has not been stepped yet."""
+        starts = np.zeros(self.num_envs, dtype=bool)
+        for cohort in self._cohorts:
+            starts[cohort.members[cohort.active]] = not cohort.actions
+        return starts
 
     def _input(self, observation: Observation, feedback: PIFeedback | None) -> np.ndarray:
         critic = self.critic_state
@@ -174,6 +244,7 @@ class BatchPlantVecEnv(VecEnv):
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
         ended: list[int] = []
         for cohort in self._cohorts:
+            cohort.actions.append(actions[cohort.members].tolist())
             observation = cohort.plant.step(self._gate_rates(actions[cohort.members], cohort))
             cohort.observation = observation
             if cohort.feedback is not None:
