@@ -188,7 +188,6 @@ def _refuse_unused_options(args: argparse.Namespace, opts: dict[str, dict[str, A
             raise ValueError(f"{flag} is an option of {' / '.join(takers)}; none of the controllers {chosen} takes it")
 
 
-
 def _add_controller_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("controller options")
     g.add_argument("--rate", type=_positive_float("--rate"), default=None, help="fixed: rate [veh/h per meter]")
@@ -679,60 +678,74 @@ def _calibrate_meso(args: argparse.Namespace) -> int:
     return EXIT_OK if all(result["verdicts"].values()) else EXIT_INCOMPLETE
 
 
-def _train(args: argparse.Namespace) -> int:
-    from perimeter_dual.rl.policy_io import read_metadata
-    from perimeter_dual.rl.training import DEFAULT_RECIPE, MESO_FINE_TUNING, MICRO_FINE_TUNING, fine_tune, train
+#: The flag of each TrainConfig field (and phrase) the train command sets: a refused value is
+#: named by its flag (rl.config.TrainConfigError.render). A new training option: a TrainConfig
+#: field, its flag in _add_train, its line here and in _train_config.
+TRAIN_FLAGS = {
+    "out_dir": "--out",
+    "plant": "--plant",
+    "state": "--state",
+    "episodes": "--episodes",
+    "gamma": "--gamma",
+    "init_policy": "--init",
+    "seed": "--seed",
+    "eval_seeds": "--eval-seeds",
+    "n_envs": "--envs",
+    "vectorisation": "--executor",
+    "vectorisation=ray": "--executor ray",
+    "ray_address": "--address",
+    "stop_after_episodes": "--stop-after",
+    "randomise": "--randomise",
+    "the batched macro plant": "--plant macro",
+    "action": "--action",
+    "residual_veh_h": "--residual-reach",
+    "a pi-residual action": f"new {' or '.join(_PI_RESIDUAL_ACTIONS)} policy (--action)",
+}
+
+
+def _train_config(args: argparse.Namespace) -> Any:
+    """The parsed train options as a TrainConfig (which validates them; with --init the
+    fine-tuning recipe and validation seeds are the defaults)."""
+    from perimeter_dual.rl.training import (
+        DEFAULT_RECIPE,
+        MESO_FINE_TUNING,
+        MICRO_FINE_TUNING,
+        VALIDATION_SEEDS,
+        TrainConfig,
+    )
 
     scenario = _scenario_from(args)
-    for option, value in (("--episodes", args.episodes), ("--stop-after", args.stop_after)):
-        if value is not None and value < 1:
-            raise ValueError(f"{option} must be an integer >= 1; got {value}")
-    if args.init is not None and not args.init.is_file():
-        raise ValueError(f"--init {args.init}: no such file")
-    changes: dict[str, Any] = {"gamma": args.gamma}
-    if args.episodes is not None:
-        changes["episodes"] = args.episodes
-    common: dict[str, Any] = {
-        "out_dir": _output_folder(args.out),
-        "plant": args.plant,
-        "scenario": scenario,
-        **({} if args.eval_seeds is None else {"eval_seeds": tuple(args.eval_seeds)}),
-        "seed": args.seed,
-        "progress_bar": not args.no_progress,
-        "calibration": _calibration_from(args, scenario) if args.plant == "macro" else None,
-        "vectorisation": "ray" if args.executor == "ray" else "auto",
-        "ray_address": args.address,
-        **({} if args.envs is None else {"n_envs": args.envs}),
-        "stop_after_episodes": args.stop_after,
-    }
-    if args.address is not None and args.executor != "ray":
-        raise ValueError("--address names a Ray cluster: use it with --executor ray")
-    if args.residual_reach is not None and (args.action not in _PI_RESIDUAL_ACTIONS or args.init is not None):
-        raise ValueError(
-            f"--residual-reach is the reach of a new {' or '.join(_PI_RESIDUAL_ACTIONS)} policy (--action); "
-            "a fine-tuned one keeps its source's"
-        )
-    if args.randomise != "none" and (args.plant != "macro" or args.init is not None):
-        raise ValueError("--randomise draws per episode on the macro plant: use it with --plant macro, without --init")
-    if args.init is not None:
-        init = read_metadata(args.init)
-        if init.state != args.state:
-            raise ValueError(f"--init {args.init} has state {init.state!r}; --state is {args.state!r}")
-        init_action = "homogeneous" if init.action is None else init.action.kind
-        if init_action != args.action:
-            raise ValueError(f"--init {args.init} has action {init_action!r}; --action is {args.action!r}")
-        recipe = (MESO_FINE_TUNING if args.plant == "meso" else MICRO_FINE_TUNING).replace(**changes)
-        result = fine_tune(init_policy=args.init, recipe=recipe, **common)
-    else:
-        recipe = DEFAULT_RECIPE.replace(**changes)
-        result = train(
-            state=args.state,
-            recipe=recipe,
-            randomise=args.randomise,
-            action=args.action,
-            residual_veh_h=args.residual_reach,
-            **common,
-        )
+    base = DEFAULT_RECIPE if args.init is None else (MESO_FINE_TUNING if args.plant == "meso" else MICRO_FINE_TUNING)
+    recipe = base.replace(gamma=args.gamma, **({} if args.episodes is None else {"episodes": args.episodes}))
+    eval_seeds = args.eval_seeds if args.eval_seeds is not None else (() if args.init is None else VALIDATION_SEEDS)
+    return TrainConfig(
+        out_dir=_output_folder(args.out),
+        plant=args.plant,
+        state=args.state,
+        scenario=scenario,
+        recipe=recipe,
+        calibration=_calibration_from(args, scenario) if args.plant == "macro" else None,
+        init_policy=args.init,
+        seed=args.seed,
+        eval_seeds=tuple(eval_seeds),
+        n_envs=args.envs,
+        vectorisation="ray" if args.executor == "ray" else "auto",
+        ray_address=args.address,
+        stop_after_episodes=args.stop_after,
+        progress_bar=not args.no_progress,
+        randomise=args.randomise,
+        action=args.action,
+        residual_veh_h=args.residual_reach,
+    )
+
+
+def _train(args: argparse.Namespace) -> int:
+    from perimeter_dual.rl.training import Trainer, TrainConfigError
+
+    try:
+        result = Trainer(_train_config(args)).train()
+    except TrainConfigError as exc:
+        raise ValueError(exc.render(TRAIN_FLAGS)) from None
     print(
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"
