@@ -5,9 +5,10 @@ Public API: :class:`MicroPlant` (the Plant), :class:`MicroOptions`, :func:`build
 :func:`shipped_meso_parameters` (the meso mode's calibrated parameters). Nothing starts at import.
 """
 
+from micro.episode import EpisodeFiles, MicroOptions, write_episode_files
 from micro.meso import MesoParameters, shipped_meso_parameters
 from micro.network import NetworkFiles, NetworkLayout, SignalTiming, build_network, layout
-from micro.plant import RECOVERING_DEMAND_SCALE, EpisodeFiles, MicroOptions, MicroPlant, write_episode_files
+from micro.plant import RECOVERING_DEMAND_SCALE, MicroPlant
 from micro.sumo_tools import SumoNotFoundError
 
 __all__ = [

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from micro.episode import MicroOptions
 from micro.meso import MesoParameters
-from micro.plant import MicroOptions, MicroPlant
+from micro.plant import MicroPlant
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = ["build_meso_plant", "build_micro_plant"]

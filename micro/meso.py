@@ -57,7 +57,7 @@ class MesoParameters:
     that found the next segment full waits before it tries again (``--meso-recheck``; SUMO's
     default, 0, retries as soon as a vehicle leaves that segment). ``time_to_teleport_s``: meso's
     own teleport time [s] (a vehicle stuck that long jumps ahead, counted in the run's teleports;
-    None: the plant's, :attr:`micro.plant.MicroOptions.time_to_teleport_s`). Each field of
+    None: the plant's, :attr:`micro.episode.MicroOptions.time_to_teleport_s`). Each field of
     :data:`OMITTED_AT_DEFAULT` is left out of :meth:`to_dict`, and so of every key, while it is at
     its default: a file or a stored run from before the field existed ran exactly these options.
     """

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from micro import RECOVERING_DEMAND_SCALE, MicroOptions, MicroPlant, build_network, layout
+from micro.episode import _EPISODE_DIR, _host, remove_orphaned_episode_directories
 from micro.meters import meter_phases, release_counts
-from micro.plant import _EPISODE_DIR, _host, remove_orphaned_episode_directories
 from perimeter_dual.core import DEFAULT_SCENARIO, Observation, Plant, Scenario
 
 pytestmark = pytest.mark.micro
