@@ -360,6 +360,7 @@ def _add_train(sub: Any) -> None:
     )
     tr.add_argument(
         "--init",
+        dest="init_policy",
         type=Path,
         default=None,
         help="fine-tune a saved policy (transfer; e.g. a macro policy on --plant micro) with the fine-tuning "
@@ -368,6 +369,7 @@ def _add_train(sub: Any) -> None:
     )
     tr.add_argument(
         "--stop-after",
+        dest="stop_after_episodes",
         type=int,
         default=None,
         metavar="N",
@@ -381,14 +383,20 @@ def _add_train(sub: Any) -> None:
         default=None,
         help="validation seeds evaluated during training (with --init: default 4 5 6, the best policy is kept)",
     )
-    tr.add_argument("--out", type=Path, required=True, help="output folder (checkpoints, logs, policy.zip)")
+    tr.add_argument(
+        "--out", dest="out_dir", type=Path, required=True, help="output folder (checkpoints, logs, policy.zip)"
+    )
     tr.add_argument("--seed", type=_seed, default=1, help="seed of PPO and of the training replications")
     tr.add_argument(
-        "--gamma", type=_positive_float("--gamma"), default=0.9, help="discount (the study: 0.95, 0.9, 0.85)"
+        "--gamma",
+        type=_positive_float("--gamma"),
+        default=None,
+        help="discount (default 0.9; the study: 0.95, 0.9, 0.85)",
     )
     _add_train_designs(tr)
     tr.add_argument(
         "--envs",
+        dest="n_envs",
         type=_workers,
         default=None,
         help="parallel envs (default: 2 SUMO worker processes or Ray actors; on macro the batch of 25)",
@@ -400,8 +408,10 @@ def _add_train(sub: Any) -> None:
         help="local: SUMO envs in worker processes (macro: one batched plant); ray: each env a Ray actor that "
         "owns one SUMO process (a dead or hung worker is replaced and its episode replayed)",
     )
-    tr.add_argument("--address", default=None, help="with --executor ray: the cluster (default: a local Ray)")
-    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.add_argument(
+        "--address", dest="ray_address", default=None, help="with --executor ray: the cluster (default: a local Ray)"
+    )
+    tr.add_argument("--no-progress", dest="progress_bar", action="store_false", help="no progress bar")
     _add_scenario_options(tr)
 
 
@@ -425,6 +435,7 @@ def _add_train_designs(tr: Any) -> None:
     )
     tr.add_argument(
         "--residual-reach",
+        dest="residual_veh_h",
         type=_positive_float("--residual-reach"),
         default=None,
         metavar="VEH_H",
@@ -678,74 +689,65 @@ def _calibrate_meso(args: argparse.Namespace) -> int:
     return EXIT_OK if all(result["verdicts"].values()) else EXIT_INCOMPLETE
 
 
-#: The flag of each TrainConfig field (and phrase) the train command sets: a refused value is
-#: named by its flag (rl.config.TrainConfigError.render). A new training option: a TrainConfig
-#: field, its flag in _add_train, its line here and in _train_config.
-TRAIN_FLAGS = {
-    "out_dir": "--out",
-    "plant": "--plant",
-    "state": "--state",
-    "episodes": "--episodes",
-    "gamma": "--gamma",
-    "init_policy": "--init",
-    "seed": "--seed",
-    "eval_seeds": "--eval-seeds",
-    "n_envs": "--envs",
+#: How train's errors name what is not one flag (the flags themselves are read from the parser).
+_TRAIN_PHRASES = {
     "vectorisation": "--executor",
     "vectorisation=ray": "--executor ray",
-    "ray_address": "--address",
-    "stop_after_episodes": "--stop-after",
-    "randomise": "--randomise",
     "the batched macro plant": "--plant macro",
-    "action": "--action",
-    "residual_veh_h": "--residual-reach",
     "a pi-residual action": f"new {' or '.join(_PI_RESIDUAL_ACTIONS)} policy (--action)",
 }
 
 
+def _train_flags() -> dict[str, str]:
+    """The flag of each TrainConfig (or Recipe) field the train command sets, by the field's name
+    (each flag's ``dest`` is its field), for TrainConfigError.render."""
+    train_parser = build_parser()._subparsers._group_actions[0].choices["train"]  # type: ignore[union-attr]
+    flags = {a.dest: a.option_strings[0] for a in train_parser._actions if a.option_strings}
+    return {**flags, **_TRAIN_PHRASES}
+
+
 def _train_config(args: argparse.Namespace) -> Any:
-    """The parsed train options as a TrainConfig (which validates them; with --init the
-    fine-tuning recipe and validation seeds are the defaults)."""
+    """The parsed train options as a TrainConfig, which validates them. Every flag whose ``dest``
+    is a field of TrainConfig or of its Recipe goes there as given (a new training option is a
+    field and its flag, nothing here); with --init the fine-tuning recipe and validation seeds
+    are the defaults; --executor names the vectorisation."""
+    from dataclasses import fields
+
     from perimeter_dual.rl.training import (
         DEFAULT_RECIPE,
         MESO_FINE_TUNING,
         MICRO_FINE_TUNING,
         VALIDATION_SEEDS,
+        Recipe,
         TrainConfig,
     )
 
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    special = {"out_dir", "scenario", "recipe", "calibration", "vectorisation", "eval_seeds"}
+    options = {k: v for k, v in given.items() if k in {f.name for f in fields(TrainConfig)} - special}
+    fine_tuning = args.init_policy is not None
+    base = DEFAULT_RECIPE if not fine_tuning else (MESO_FINE_TUNING if args.plant == "meso" else MICRO_FINE_TUNING)
+    recipe = base.replace(**{k: v for k, v in given.items() if k in {f.name for f in fields(Recipe)}})
     scenario = _scenario_from(args)
-    base = DEFAULT_RECIPE if args.init is None else (MESO_FINE_TUNING if args.plant == "meso" else MICRO_FINE_TUNING)
-    recipe = base.replace(gamma=args.gamma, **({} if args.episodes is None else {"episodes": args.episodes}))
-    eval_seeds = args.eval_seeds if args.eval_seeds is not None else (() if args.init is None else VALIDATION_SEEDS)
+    eval_seeds = args.eval_seeds if args.eval_seeds is not None else (VALIDATION_SEEDS if fine_tuning else ())
     return TrainConfig(
-        out_dir=_output_folder(args.out),
-        plant=args.plant,
-        state=args.state,
+        **options,
+        out_dir=_output_folder(args.out_dir),
         scenario=scenario,
         recipe=recipe,
         calibration=_calibration_from(args, scenario) if args.plant == "macro" else None,
-        init_policy=args.init,
-        seed=args.seed,
-        eval_seeds=tuple(eval_seeds),
-        n_envs=args.envs,
         vectorisation="ray" if args.executor == "ray" else "auto",
-        ray_address=args.address,
-        stop_after_episodes=args.stop_after,
-        progress_bar=not args.no_progress,
-        randomise=args.randomise,
-        action=args.action,
-        residual_veh_h=args.residual_reach,
+        eval_seeds=tuple(eval_seeds),
     )
 
 
 def _train(args: argparse.Namespace) -> int:
-    from perimeter_dual.rl.training import Trainer, TrainConfigError
+    from perimeter_dual.rl.training import TrainConfigError, Trainer
 
     try:
         result = Trainer(_train_config(args)).train()
     except TrainConfigError as exc:
-        raise ValueError(exc.render(TRAIN_FLAGS)) from None
+        raise ValueError(exc.render(_train_flags())) from None
     print(
         f"policy: {result.policy_path} ({result.episodes} episodes, {result.updates} updates, "
         f"{result.wall_s_total:.0f} s of training)"

@@ -36,6 +36,8 @@ __all__ = [
     "Recipe",
     "TrainConfig",
     "TrainConfigError",
+    "config_differences",
+    "env_kind",
 ]
 
 DEFAULT_TRAINING_SEEDS: range = range(1001, 2001)
@@ -473,15 +475,16 @@ class TrainConfig:
         return replace(self, **changes)
 
     def record(self) -> dict[str, Any]:
-        """The config as JSON (``train_config.json``): derived values resolved, the recipe's fields
-        flat beside the run's (a recipe field and a run field never share a name)."""
+        """The config as JSON (``train_config.json``): derived values resolved, the scenario by its
+        fingerprint, the recipe's fields flat beside the run's (a recipe field and a run field never
+        share a name)."""
         out: dict[str, Any] = {}
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "recipe":
                 out.update({k: list(v) if isinstance(v, tuple) else v for k, v in asdict(value).items()})
             elif f.name == "scenario":
-                out["scenario"] = value.to_dict()
+                out["scenario"] = value.fingerprint()  # by content: canonical values, as the store keys it
             elif isinstance(value, Path):
                 out[f.name] = str(value)
             elif isinstance(value, tuple):
@@ -490,7 +493,7 @@ class TrainConfig:
                 out[f.name] = value
         out["training_seeds"] = None if self.training_seeds is None else _seed_pool(self.training_seeds)
         out.update(
-            vectorisation=_env_kind(self.resolved_vectorisation),
+            vectorisation=env_kind(self.resolved_vectorisation),
             n_envs=self.resolved_n_envs,
             rollout_cycles_per_env=self.resolved_rollout_cycles_per_env,
         )
@@ -504,7 +507,7 @@ def _seed_pool(seeds: tuple[int, ...]) -> list[int] | dict[str, int]:
     return list(seeds)
 
 
-def _env_kind(vectorisation: str) -> str:
+def env_kind(vectorisation: str) -> str:
     """Vectorisations that give the same trajectories are one kind (SUMO envs in worker processes or Ray actors)."""
     return "workers" if vectorisation in ("subprocess", "ray") else vectorisation
 

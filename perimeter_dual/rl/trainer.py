@@ -53,7 +53,7 @@ from perimeter_dual.rl.checkpoint import (
     resume_seed,
     set_random_generator_states,
 )
-from perimeter_dual.rl.config import MICRO_FINE_TUNING, VALIDATION_SEEDS, Recipe, TrainConfig
+from perimeter_dual.rl.config import MICRO_FINE_TUNING, VALIDATION_SEEDS, Recipe, TrainConfig, env_kind
 from perimeter_dual.rl.env import PerimeterEnv
 from perimeter_dual.rl.plants import batch_macro_plant_factory, plant_factory
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
@@ -183,7 +183,9 @@ def make_venv(
 #: Training-record keys a checkpoint must share with the call that resumes it, where the folder
 #: has no ``train_config.json`` (a folder of an earlier version): all but these.
 _RECORD_KEYS_FREE = ("episodes_budget", "episodes", "timesteps", "checkpoint", "versions", "init_policy")
-_RECORD_KEYS_FREE += ("calibration", "vectorisation")
+#: (The calibration, the scenario and the vectorisation are compared as calibration_sha256,
+#: scenario_fingerprint and the env kind.)
+_RECORD_KEYS_FREE += ("calibration", "scenario", "vectorisation")
 
 
 class Trainer:
@@ -427,6 +429,11 @@ class Trainer:
     def _check_record(self, stored: dict[str, Any]) -> None:
         """The checkpoint's training record against this call's (what a folder of an earlier
         version, without ``train_config.json``, is checked by)."""
+        kinds = [env_kind(str(record.get("vectorisation"))) for record in (stored, self.training)]
+        if kinds[0] != kinds[1]:
+            raise ValueError(
+                f"cannot resume {self.checkpoint_path}: its envs ran as {kinds[0]!r}, this call's as {kinds[1]!r}"
+            )
         for key in sorted((set(stored) | set(self.training)) - set(_RECORD_KEYS_FREE)):
             if stored.get(key) != self.training.get(key):
                 raise ValueError(
