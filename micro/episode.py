@@ -219,7 +219,12 @@ def write_episode_files(
     tripinfo, edgedata = directory / "tripinfo.xml", directory / "feeders.edgedata.xml"
     _write_routes(routes, sample_trips(scenario, seed), network, options.inner_origin)
     _write_detectors(
-        detectors, network, scenario.lanes_per_link, scenario.control_cycle_s, edgedata, induction_loops=mode == "micro"
+        detectors,
+        network,
+        scenario.site.feeder_lanes,
+        scenario.control_cycle_s,
+        edgedata,
+        induction_loops=mode == "micro",
     )
     args = _sumo_args(scenario, options, mode, network, directory, seed)
     if meter_programmes is not None:

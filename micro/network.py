@@ -136,13 +136,13 @@ class _NetworkXML:
 
 def layout(scenario: Scenario) -> NetworkLayout:
     """The plain-XML network of a scenario; ValueError if the scenario cannot be represented."""
-    n = scenario.intersections_per_side
+    n = scenario.site.intersections_per_side
     if n < 2:
-        raise ValueError(f"Scenario.grid_blocks must be >= 1 for a grid; got {scenario.grid_blocks}")
+        raise ValueError(f"Scenario.grid_blocks must be >= 1 for a grid; got {scenario.site.grid_blocks}")
     links = _directed_links(n)
     hosted = _host_od_points(scenario, links)
     xml = _NetworkXML()
-    length = float(scenario.link_length_m)
+    length = float(scenario.site.link_length_m)
     for i in range(n):
         for j in range(n):
             x, y = i * length, j * length
@@ -155,7 +155,7 @@ def layout(scenario: Scenario) -> NetworkLayout:
     def wrap(tag: str, items: list[str]) -> str:
         return f'<?xml version="1.0" encoding="UTF-8"?>\n<{tag}>\n  ' + "\n  ".join(items) + f"\n</{tag}>\n"
 
-    n_od = scenario.n_inner_od_points
+    n_od = scenario.site.n_inner_od_points
     return NetworkLayout(
         grid_edges=tuple(xml.grid_edges),
         connector_edges=tuple(e for p in range(n_od) for e in (xml.od_in[p], xml.od_out[p])),
@@ -188,7 +188,11 @@ def _directed_links(n: int) -> list[Link]:
 
 def _host_od_points(scenario: Scenario, links: list[Link]) -> dict[int, list[int]]:
     """{link index: the OD points whose connectors it hosts}; ValueError where they do not fit."""
-    n, n_od, length = scenario.intersections_per_side, scenario.n_inner_od_points, float(scenario.link_length_m)
+    n, n_od, length = (
+        scenario.site.intersections_per_side,
+        scenario.site.n_inner_od_points,
+        float(scenario.site.link_length_m),
+    )
     per_link_max = 2
     if n_od > per_link_max * len(links):
         raise ValueError(
@@ -213,7 +217,7 @@ def _host_od_points(scenario: Scenario, links: list[Link]) -> dict[int, list[int
 def _add_grid_link(xml: _NetworkXML, scenario: Scenario, link: Link, here: list[int]) -> None:
     """One directed grid link, split where the OD points ``here`` connect, with their connectors."""
     a, b = link
-    length, lanes = float(scenario.link_length_m), scenario.lanes_per_link
+    length, lanes = float(scenario.site.link_length_m), scenario.site.lanes_per_link
     dx, dy = b[0] - a[0], b[1] - a[1]
     rx, ry = dy, -dx  # right-hand normal
     k = len(here)
@@ -254,7 +258,7 @@ def _add_grid_link(xml: _NetworkXML, scenario: Scenario, link: Link, here: list[
         xml.od_in[p], xml.od_out[p] = ein, eout
         for eid, frm, to in ((ein, f"O{p}", mid), (eout, mid, f"O{p}")):
             xml.edges.append(
-                f'<edge id="{eid}" from="{frm}" to="{to}" numLanes="{scenario.connector_lanes}" '
+                f'<edge id="{eid}" from="{frm}" to="{to}" numLanes="{scenario.site.connector_lanes}" '
                 f'speed="{CONNECTOR_SPEED_M_S}" priority="1"/>'
             )
         upstream, downstream = pieces[slot], pieces[slot + 1]
@@ -265,7 +269,11 @@ def _add_grid_link(xml: _NetworkXML, scenario: Scenario, link: Link, here: list[
 
 def _add_feeders(xml: _NetworkXML, scenario: Scenario) -> tuple[list[str], list[str], list[str]]:
     """The feeder links, each split by its meter; returns the up / down edges and the meter ids."""
-    n, length, lanes = scenario.intersections_per_side, float(scenario.link_length_m), scenario.lanes_per_link
+    n, length, lanes = (
+        scenario.site.intersections_per_side,
+        float(scenario.site.link_length_m),
+        scenario.site.lanes_per_link,
+    )
     feeder_up: list[str] = []
     feeder_dn: list[str] = []
     meters: list[str] = []
@@ -312,7 +320,7 @@ def _add_turning_movements(xml: _NetworkXML, scenario: Scenario) -> tuple[list[s
     movements); the boundary intersections keep their lefts and run split phases (one green
     per approach), again without conflicting movements.
     """
-    n, lanes = scenario.intersections_per_side, scenario.lanes_per_link
+    n, lanes = scenario.site.intersections_per_side, scenario.site.lanes_per_link
     boundary = {_node((i, j)) for i in range(n) for j in range(n) if i in (0, n - 1) or j in (0, n - 1)}
     split_junctions: list[str] = []
     axis: dict[str, str] = {}
@@ -356,7 +364,7 @@ def _signal_programmes(net_path: Path, scenario: Scenario, lay: NetworkLayout, t
     import sumolib
 
     net = sumolib.net.readNet(str(net_path), withPrograms=False)
-    cycle = float(scenario.signal_cycle_s)
+    cycle = float(scenario.site.signal_cycle_s)
     out: list[str] = []
     for tls_id in lay.intersections:
         tls = net.getTLS(tls_id)

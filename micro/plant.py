@@ -81,7 +81,7 @@ class MicroPlant:
         self.options = options or MicroOptions()
         if (
             self.options.meter_green_s
-            * math.ceil(scenario.max_rate_veh_h * scenario.control_cycle_s / 3600.0 / scenario.lanes_per_link + 1)
+            * math.ceil(scenario.max_rate_veh_h * scenario.control_cycle_s / 3600.0 / scenario.site.feeder_lanes + 1)
             > scenario.control_cycle_s
         ):
             raise ValueError("meter_green_s is too long for max_rate_veh_h within one control cycle")
@@ -126,7 +126,7 @@ class MicroPlant:
         self.status = EpisodeStatus.RUNNING
         self._wall_start = time.perf_counter()
         self._t = 0.0
-        lanes = s.lanes_per_link
+        lanes = s.site.feeder_lanes
         self._meter_det = [[f"m{f}_{lane}" for lane in range(lanes)] for f in range(s.n_feeders)]
         self._prod_det: list[str] = []
         self._prod_len_km: list[float] = []
@@ -206,7 +206,7 @@ class MicroPlant:
     def _program_meters(self, rate: np.ndarray | None) -> np.ndarray | None:
         """Set every meter's programme for the next cycle; the vehicles each may release (None: NPC)."""
         s = self.scenario
-        cycle, lanes = s.control_cycle_s, s.lanes_per_link
+        cycle, lanes = s.control_cycle_s, s.site.feeder_lanes
         lay = self._network.layout
         if rate is None:
             if self._npc_state is not True:

@@ -10,11 +10,12 @@ import pytest
 from macro.calibration_file import load_region_model
 from macro.plant import MacroPlant
 from perimeter_dual.core import EpisodeStatus, Observation, PlantContractError, PlantSummary, Scenario, check_plant
+from perimeter_dual.core.site import GridSite
 from perimeter_dual.core.types import validate_action
 
 SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
 SMALL_GRID = Scenario(
-    name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0
+    name="micro-test", site=GridSite(grid_blocks=2, n_inner_od_points=10), demand_scale=0.05, episode_cap_s=3 * 3600.0
 )
 
 
@@ -33,6 +34,7 @@ class ToyPlant:
         edges = np.arange(self.scenario.n_control_cycles + 1) * self.scenario.control_cycle_s
         self._arrivals = np.histogram(trips.depart_s, bins=edges)[0].astype(float)
         self.k, self.inside, self.generated, self.finished, self.clipped = 0, 0.0, 0.0, 0.0, 0
+        self.tts_h = 0.0  # every vehicle spends the cycle after the one it arrives in inside
         self.status = EpisodeStatus.RUNNING
         return self._observe(0.0)
 
@@ -40,6 +42,7 @@ class ToyPlant:
         _, clipped = validate_action(metering_rate_veh_h, self.scenario)
         self.clipped += clipped
         completed = self.inside
+        self.tts_h += self.inside * self.scenario.control_cycle_s / 3600.0
         self.finished += completed
         self.inside = self._arrivals[self.k]
         self.generated += self.inside
@@ -68,7 +71,7 @@ class ToyPlant:
 
     def summary(self) -> PlantSummary:
         return PlantSummary(
-            0.0, 0.0, 0.0, self.generated, self.finished, self.k * 96.0, self.clipped, status=self.status
+            self.tts_h, self.tts_h, 0.0, self.generated, self.finished, self.k * 96.0, self.clipped, status=self.status
         )
 
     def close(self) -> None:

@@ -57,7 +57,7 @@ def test_sampled_trips_follow_the_profile_and_vary_by_seed():
         assert np.all(trips.origin[exo] < s.n_feeders)
         endo = trips.kind == ENDOGENOUS
         assert np.all(trips.origin[endo] != trips.destination[endo])
-        assert np.all(trips.destination < s.n_inner_od_points)
+        assert np.all(trips.destination < s.site.n_inner_od_points)
         assert abs(trips.n_exogenous - 6000) < 4 * np.sqrt(6000)
         assert abs(trips.n_endogenous - 11000) < 4 * np.sqrt(11000)
     assert len(set(totals)) > 1

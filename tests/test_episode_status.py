@@ -14,6 +14,7 @@ from perimeter_dual.controllers import NoControl
 from perimeter_dual.core import EpisodeStatus, PlantSummary, Scenario
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.core.site import GridSite
 from perimeter_dual.core.store import ResultStore
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
@@ -82,7 +83,10 @@ def test_a_stalled_sumo_episode_is_truncated_in_the_env_and_flagged_in_table_ii(
     from perimeter_dual.rl.env import PerimeterEnv
 
     small = Scenario(
-        name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0
+        name="micro-test",
+        site=GridSite(grid_blocks=2, n_inner_od_points=10),
+        demand_scale=0.05,
+        episode_cap_s=3 * 3600.0,
     )
     # The first cycle has vehicles present and no arrival yet: with stall_cycles=1 SUMO stalls.
     env = PerimeterEnv(

@@ -14,9 +14,12 @@ from micro import MesoParameters, MicroOptions, MicroPlant, shipped_meso_paramet
 from micro.meso import SHIPPED_MESO_FILE, SUMO_DEFAULTS, read_meso_file
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.core.site import GridSite
 from perimeter_dual.experiments.factory import RunSpec, build_controller
 
-SMALL = Scenario(name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0)
+SMALL = Scenario(
+    name="micro-test", site=GridSite(grid_blocks=2, n_inner_od_points=10), demand_scale=0.05, episode_cap_s=3 * 3600.0
+)
 
 
 @pytest.mark.parametrize(
@@ -57,6 +60,7 @@ def test_from_dict_refuses_unknown_fields_and_the_factors_scale_the_right_headwa
         MesoFitPlan(check_loading=MesoFitPlan().loading)
 
 
+@pytest.mark.micro
 def test_the_meso_plant_hands_its_parameters_to_sumo_and_micro_ignores_them(tmp_path):
     p = meso_parameters(1.2, 1.4)
     options = MicroOptions(meso=p)
@@ -68,6 +72,7 @@ def test_the_meso_plant_hands_its_parameters_to_sumo_and_micro_ignores_them(tmp_
     assert default_args[default_args.index("--meso-tauff") + 1] == f"{shipped_meso_parameters().tauff_s:g}"
 
 
+@pytest.mark.micro
 def test_lane_queues_reach_sumo_only_where_set_and_key_only_those_runs(tmp_path):
     lanes = MesoParameters(lane_queue=True)
     args = write_episode_files(SMALL, 1, mode="meso", options=MicroOptions(meso=lanes), directory=tmp_path / "l")
@@ -80,6 +85,7 @@ def test_lane_queues_reach_sumo_only_where_set_and_key_only_those_runs(tmp_path)
     assert lanes.scaled_headways(1.2, 1.0).lane_queue
 
 
+@pytest.mark.micro
 def test_a_recheck_reaches_sumo_only_where_set_and_keys_only_those_runs(tmp_path):
     recheck = MesoParameters(recheck_s=2.0)
     args = write_episode_files(SMALL, 1, mode="meso", options=MicroOptions(meso=recheck), directory=tmp_path / "r")
@@ -92,6 +98,7 @@ def test_a_recheck_reaches_sumo_only_where_set_and_keys_only_those_runs(tmp_path
     assert recheck.scaled_headways(1.2, 1.0).recheck_s == 2.0
 
 
+@pytest.mark.micro
 def test_a_meso_teleport_time_reaches_sumo_only_in_meso_and_keys_only_those_runs(tmp_path):
     quick = MesoParameters(time_to_teleport_s=90.0)
     options = MicroOptions(meso=quick, time_to_teleport_s=300.0)
@@ -110,6 +117,7 @@ def test_a_meso_teleport_time_reaches_sumo_only_in_meso_and_keys_only_those_runs
             MesoParameters(time_to_teleport_s=bad)
 
 
+@pytest.mark.micro
 def test_slower_meso_headways_make_a_slower_meso_episode():
     pi = build_controller("pi", SMALL)
     tts = {}

@@ -16,6 +16,7 @@ from macro import (
 )
 from macro.calibration_file import load_region_model, write_calibration
 from perimeter_dual.core import Scenario
+from perimeter_dual.core.site import GridSite
 
 
 def test_geroliminis_cubic_numbers():
@@ -84,7 +85,7 @@ def test_calibration_file_round_trip_and_refusals(tmp_path):
     path = write_calibration(tmp_path / "cal.json", s, m, fit={"r2": 0.9}, versions={"x": "1"})
     assert load_region_model(path, s.replace(demand_scale=1.2)) == m
     with pytest.raises(ValueError, match="fitted on network"):
-        load_region_model(path, Scenario(grid_blocks=3))
+        load_region_model(path, Scenario(site=GridSite(grid_blocks=3)))
     text = path.read_text()
     (tmp_path / "trunc.json").write_text(text[: len(text) // 2])
     with pytest.raises(ValueError, match="not valid JSON"):

@@ -17,10 +17,13 @@ from micro import RECOVERING_DEMAND_SCALE, MicroOptions, MicroPlant, build_netwo
 from micro.episode import _EPISODE_DIR, _host, remove_orphaned_episode_directories
 from micro.meters import meter_phases, release_counts
 from perimeter_dual.core import DEFAULT_SCENARIO, Observation, Plant, Scenario
+from perimeter_dual.core.site import GridSite
 
 pytestmark = pytest.mark.micro
 
-SMALL = Scenario(name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0)
+SMALL = Scenario(
+    name="micro-test", site=GridSite(grid_blocks=2, n_inner_od_points=10), demand_scale=0.05, episode_cap_s=3 * 3600.0
+)
 #: Heavy feeder demand on the small grid so that meters hold queues.
 QUEUED = SMALL.replace(exogenous_trips=60000.0, demand_scale=0.05, demand_duration_s=1800.0, n_demand_intervals=1)
 
@@ -53,7 +56,7 @@ def test_meter_phases_release_the_count_and_fill_the_cycle(count: int) -> None:
 
 
 def test_unrepresentable_scenarios_are_refused() -> None:
-    too_many = Scenario(grid_blocks=1, n_inner_od_points=17)  # 1 block: 8 directed links, 16 connectors
+    too_many = Scenario(site=GridSite(grid_blocks=1, n_inner_od_points=17))  # 1 block: 8 directed links, 16 connectors
     with pytest.raises(ValueError, match="n_inner_od_points"):
         layout(too_many)
     with pytest.raises(ValueError, match="mode"):
@@ -78,11 +81,11 @@ def test_network_is_cached_and_has_split_phase_signals(tmp_path: object) -> None
     assert a.net == b.net and a.net.is_file()
     net = sumolib.net.readNet(str(a.net))
     for edge in a.layout.grid_edges + a.layout.feeder_up_edges:
-        assert net.getEdge(edge).getLaneNumber() == SMALL.lanes_per_link
+        assert net.getEdge(edge).getLaneNumber() == SMALL.site.lanes_per_link
     for edge in a.layout.od_in_edges:
-        assert net.getEdge(edge).getLaneNumber() == SMALL.connector_lanes
+        assert net.getEdge(edge).getLaneNumber() == SMALL.site.connector_lanes
     programmes = a.signals.read_text()
-    assert programmes.count('programID="fixed"') == SMALL.n_intersections
+    assert programmes.count('programID="fixed"') == SMALL.site.n_intersections
 
 
 def test_plant_protocol_and_episode_accounting() -> None:

@@ -17,6 +17,7 @@ from perimeter_dual.core.demand import EXOGENOUS, sample_trips
 from perimeter_dual.core.fairness import FeederFairness, feeder_fairness, gini_index, jain_index
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.core.site import GridSite
 from perimeter_dual.core.store import strict_json
 from perimeter_dual.experiments.factory import build_controller
 from perimeter_dual.experiments.tables import fairness_table
@@ -53,7 +54,7 @@ def test_bad_skew_names_the_field(changes: dict, needle: str) -> None:
 
 def test_feeder_shares_and_storage_come_from_the_scenario() -> None:
     shares = np.asarray(SKEWED.feeder_demand_shares())
-    n = SKEWED.intersections_per_side
+    n = SKEWED.site.intersections_per_side
     assert shares.sum() == pytest.approx(1.0)
     east = shares[n : 2 * n]
     assert np.allclose(east / np.delete(shares, np.s_[n : 2 * n]).mean(), 3.0)
@@ -63,7 +64,7 @@ def test_feeder_shares_and_storage_come_from_the_scenario() -> None:
 
 
 def test_skewed_trips_follow_the_shares_and_keep_the_total() -> None:
-    n = DEFAULT_SCENARIO.intersections_per_side
+    n = DEFAULT_SCENARIO.site.intersections_per_side
     skewed = DEFAULT_SCENARIO.replace(feeder_skew=3.0)  # north: feeders 2n .. 3n-1
     counts = np.zeros(DEFAULT_SCENARIO.n_feeders)
     totals = []
@@ -203,7 +204,7 @@ def test_gate_classes_follow_the_demand_shares() -> None:
     from perimeter_dual.controllers import gate_classes
 
     assert [c.tolist() for c in gate_classes(SMALL)] == [list(range(SMALL.n_feeders))]
-    n = SKEWED.intersections_per_side
+    n = SKEWED.site.intersections_per_side
     heavy, light = gate_classes(SKEWED)
     assert heavy.tolist() == list(range(n, 2 * n)) and len(light) == SKEWED.n_feeders - n
 
@@ -274,7 +275,10 @@ def test_skewed_demand_and_balanced_pi_on_sumo() -> None:
     from micro import MicroPlant
 
     small = Scenario(
-        name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0
+        name="micro-test",
+        site=GridSite(grid_blocks=2, n_inner_od_points=10),
+        demand_scale=0.05,
+        episode_cap_s=3 * 3600.0,
     ).replace(exogenous_trips=60000.0, demand_duration_s=1800.0, n_demand_intervals=1, feeder_skew=4.0)
     plant = MicroPlant(small)
     result = run_episode(plant, build_controller("pi-balanced", small, calibration="placeholder"), 2)
@@ -283,7 +287,7 @@ def test_skewed_demand_and_balanced_pi_on_sumo() -> None:
     assert s.status == "completed" and s.trips_completed == s.trips_generated
     trips = sample_trips(small, 2)
     per_feeder = np.bincount(trips.origin[trips.kind == EXOGENOUS], minlength=small.n_feeders)
-    n = small.intersections_per_side
+    n = small.site.intersections_per_side
     north = slice(2 * n, 3 * n)
     assert per_feeder[north].mean() > 2.5 * np.delete(per_feeder, np.s_[north]).mean()
     released = plant.meter_released_veh.sum(axis=0)

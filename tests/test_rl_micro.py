@@ -13,13 +13,14 @@ from gymnasium.utils.env_checker import check_env
 from micro import MicroPlant
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
+from perimeter_dual.core.site import GridSite
 from perimeter_dual.rl import PerimeterEnv, PPOController, plant_factory, read_metadata, train
 from perimeter_dual.rl.training import DEFAULT_RECIPE, micro_tts_h
 
 pytestmark = pytest.mark.micro
 
 MICRO_SMALL = Scenario(
-    name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0
+    name="micro-test", site=GridSite(grid_blocks=2, n_inner_od_points=10), demand_scale=0.05, episode_cap_s=3 * 3600.0
 )
 TINY = {"scenario": MICRO_SMALL, "state": "2d", "n_envs": 2, "rollout_cycles_per_env": 24}
 TINY.update(progress_bar=False, tensorboard=False)

@@ -43,7 +43,7 @@ def _train(out: Path, action: str, **changes: object) -> Path:
 
 
 def test_layouts_of_the_action_designs() -> None:
-    n = SKEWED.intersections_per_side
+    n = SKEWED.site.intersections_per_side
     homogeneous = ActionLayout.for_scenario("homogeneous", SKEWED)
     per_class = ActionLayout.for_scenario("per-class", SKEWED)
     per_gate = ActionLayout.for_scenario("per-gate", SKEWED)

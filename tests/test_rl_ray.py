@@ -16,6 +16,7 @@ import torch
 from stable_baselines3.common.vec_env import SubprocVecEnv
 
 from perimeter_dual.core import Scenario
+from perimeter_dual.core.site import GridSite
 from perimeter_dual.rl import PPOController, train
 from perimeter_dual.rl.ray_vec_env import RayVecEnv
 from perimeter_dual.rl.spaces import ObservationScales
@@ -23,7 +24,9 @@ from perimeter_dual.rl.training import DEFAULT_RECIPE, WORKER_EVENTS_FILE, _EnvF
 
 pytestmark = pytest.mark.micro
 
-SMALL = Scenario(name="micro-test", grid_blocks=2, n_inner_od_points=10, demand_scale=0.05, episode_cap_s=3 * 3600.0)
+SMALL = Scenario(
+    name="micro-test", site=GridSite(grid_blocks=2, n_inner_od_points=10), demand_scale=0.05, episode_cap_s=3 * 3600.0
+)
 TINY = {"scenario": SMALL, "state": "2d", "n_envs": 2, "rollout_cycles_per_env": 24, "progress_bar": False}
 TINY_RECIPE = DEFAULT_RECIPE.replace(episodes_per_batch=2, net_arch=(16, 16), n_epochs=2, minibatch_size=16)
 
@@ -53,6 +56,7 @@ def _rollout(venv, steps: int, kill_at: int | None = None, hang_at: int | None =
     return np.array(observations), np.array(rewards), np.array(dones)
 
 
+@pytest.mark.ray
 def test_ray_steps_as_worker_processes_do_and_a_killed_worker_is_replayed_or_its_episode_lost() -> None:
     steps = 100  # the 2x2 scenario's episodes end in about 85 cycles: an automatic reset included
     local = SubprocVecEnv(_env_fns(), start_method="spawn")
@@ -95,6 +99,7 @@ def _parameters(policy_path: Path) -> list[torch.Tensor]:
     return [p.detach().clone() for p in PPOController.from_file(policy_path).policy.parameters()]
 
 
+@pytest.mark.ray
 def test_training_on_ray_gives_the_policy_of_training_in_worker_processes(tmp_path: Path) -> None:
     results = {
         v: train(out_dir=tmp_path / v, plant="micro", recipe=TINY_RECIPE.replace(episodes=4), vectorisation=v, **TINY)
@@ -148,6 +153,7 @@ def _kill_one_worker_once_stepping(killed: list[int], timeout_s: float = 120.0) 
         time.sleep(0.2)
 
 
+@pytest.mark.ray
 def test_training_survives_a_worker_killed_mid_episode_and_reports_it(tmp_path: Path) -> None:
     killed: list[int] = []
     killer = threading.Thread(target=_kill_one_worker_once_stepping, args=(killed,), daemon=True)

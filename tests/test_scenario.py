@@ -6,13 +6,14 @@ import math
 import pytest
 
 from perimeter_dual.core import Scenario
+from perimeter_dual.core.site import GridSite
 
 
 def test_default_scenario_is_the_study_testbed():
     s = Scenario()
-    assert s.intersections_per_side == 6
+    assert s.site.intersections_per_side == 6
     assert s.n_feeders == 24
-    assert s.n_inner_links == 120
+    assert s.site.n_inner_links == 120
     assert s.inner_link_length_km == pytest.approx(20.4)
     assert s.total_trips == pytest.approx(0.8 * 17000)  # the SUMO testbed's recovering demand
     assert s.replace(demand_scale=1.0).total_trips == pytest.approx(17000)  # the study's
@@ -60,4 +61,4 @@ def test_fingerprints_separate_network_from_demand():
     a, b = Scenario(), Scenario(demand_scale=1.2, peakedness=3.0)
     assert a.fingerprint() != b.fingerprint()
     assert a.network_fingerprint() == b.network_fingerprint()
-    assert a.network_fingerprint() != Scenario(grid_blocks=3).network_fingerprint()
+    assert a.network_fingerprint() != Scenario(site=GridSite(grid_blocks=3)).network_fingerprint()

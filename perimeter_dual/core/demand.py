@@ -182,7 +182,7 @@ def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:
         kind.append(np.full(start.shape[0], code, dtype=np.int8))
     depart_s = np.concatenate(depart)
     kinds = np.concatenate(kind)
-    n_inner = scenario.n_inner_od_points
+    n_inner = scenario.site.n_inner_od_points
     origin = np.where(
         kinds == EXOGENOUS,
         _feeder_origins(scenario, rng, kinds.shape[0]),

@@ -1,7 +1,9 @@
-"""The scenario: one frozen spec of the protected region, its demand and its control.
+"""The scenario: a site (the network, its region and its gates) and the settings run on it —
+demand, control bounds and cycle, the episode.
 
-Every number of the study's testbed is a field with its unit; variants are made with
-:func:`dataclasses.replace` (or :meth:`Scenario.replace`), which validates again.
+Every number is a field with its unit; variants are made with :meth:`Scenario.replace` (a site's
+field routes to the site), which validates again. The study's testbed is the default: the grid
+site :class:`~perimeter_dual.core.site.GridSite` with the study's demand and control.
 """
 
 from __future__ import annotations
@@ -10,60 +12,47 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
+
+from perimeter_dual.core.site import (
+    FEEDER_SIDES,
+    GRID_FIELDS,
+    METER_POSITION,
+    VEHICLE_SPACING_AT_JAM_M,
+    GridSite,
+    canonical_float,
+    canonical_numbers,
+)
+from perimeter_dual.core.site import require as _require
 
 __all__ = [
     "DEFAULT_SCENARIO",
     "FEEDER_SIDES",
     "METER_POSITION",
     "VEHICLE_SPACING_AT_JAM_M",
+    "GridSite",
     "Scenario",
     "canonical_float",
 ]
 
-_INT_FIELDS = ("grid_blocks", "lanes_per_link", "connector_lanes", "n_inner_od_points", "n_demand_intervals")
-_TEXT_FIELDS = ("name", "skewed_side")
-#: The sides of the region in feeder index order: feeders 0 .. n-1 enter from the south, then
-#: east, north and west (n = intersections per side), as the micro network numbers them.
-FEEDER_SIDES = ("south", "east", "north", "west")
-#: Share of a feeder link upstream of its meter: the feeder's queue storage (the rest lies between
-#: meter and region, so that released vehicles clear the meter).
-METER_POSITION = 0.6
-#: Road length one queued vehicle takes at jam [m] (SUMO's default car: 5 m long, 2.5 m gap).
-VEHICLE_SPACING_AT_JAM_M = 7.5
+_INT_FIELDS = ("n_demand_intervals",)
+_TEXT_FIELDS = ("name", "skewed_side", "site")
 #: Fields added after 0.2 with the value that every earlier scenario had: a scenario at that value
 #: leaves them out of :meth:`Scenario.to_dict`, so its fingerprint, its draws and the store keys of
 #: its results stay what they were.
 _ADDED_LATER = {"feeder_skew": 1.0, "skewed_side": "north"}
-#: Significant digits a scenario's float keeps: what a user can type, not a product's rounding error.
-_SIGNIFICANT_DIGITS = 12
-
-
-def canonical_float(value: float) -> float:
-    """``value`` as a float rounded to 12 significant digits (0.8 * 0.9 -> 0.72, 2 -> 2.0)."""
-    return float(f"{float(value):.{_SIGNIFICANT_DIGITS}g}")
-
-
-def _require(condition: bool, field: str, allowed: str, value: object) -> None:
-    if not condition:
-        raise ValueError(f"Scenario.{field} must be {allowed}; got {value!r}")
 
 
 @dataclass(frozen=True)
 class Scenario:
     """The study's testbed (Li et al., ITSC 2023), every number a parameter.
 
-    Geometry
-        ``grid_blocks``: blocks per side of the protected region (5 -> 6x6 signalised
-        intersections). ``link_length_m``: length of every grid and feeder link [m].
-        ``lanes_per_link``: lanes of grid and feeder links. ``connector_lanes``: lanes of the
-        links that connect an inner origin/destination point. ``n_inner_od_points``: origin and
-        destination points inside the region.
-    Signals and control
-        ``signal_cycle_s``: fixed-time cycle of the inner signals [s]. ``control_cycle_s``: the
-        control step T [s]. ``min_rate_veh_h`` / ``max_rate_veh_h``: bounds of the metering rate
-        of one meter [veh/h].
+    Site
+        ``site``: the network, its region and its gates (:class:`GridSite`: the study's grid).
+    Control
+        ``control_cycle_s``: the control step T [s]. ``min_rate_veh_h`` / ``max_rate_veh_h``:
+        bounds of the metering rate of one meter [veh/h].
     Demand
         ``demand_duration_s``: length of the demand profile [s], split into
         ``n_demand_intervals`` equal intervals with weights ``peakedness`` ** [0, 1, .., 4, .., 0].
@@ -83,12 +72,7 @@ class Scenario:
     """
 
     name: str = "study-5x5"
-    grid_blocks: int = 5
-    link_length_m: float = 170.0
-    lanes_per_link: int = 2
-    connector_lanes: int = 1
-    n_inner_od_points: int = 100
-    signal_cycle_s: float = 96.0
+    site: GridSite = field(default_factory=GridSite)
     control_cycle_s: float = 96.0
     min_rate_veh_h: float = 50.0
     max_rate_veh_h: float = 300.0
@@ -104,34 +88,10 @@ class Scenario:
 
     def __post_init__(self) -> None:
         _require(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
+        _require(isinstance(self.site, GridSite), "site", "a GridSite", self.site)
         _require(self.skewed_side in FEEDER_SIDES, "skewed_side", f"one of {', '.join(FEEDER_SIDES)}", self.skewed_side)
-        for f in dataclasses.fields(self):
-            if f.name in _TEXT_FIELDS:
-                continue
-            value = getattr(self, f.name)
-            _require(
-                isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value),
-                f.name,
-                "a finite number",
-                value,
-            )
-        for f in dataclasses.fields(self):
-            if f.name in _TEXT_FIELDS:
-                continue
-            value = getattr(self, f.name)
-            if f.name in _INT_FIELDS:
-                _require(float(value).is_integer(), f.name, "an integer", value)
-                object.__setattr__(self, f.name, int(value))
-            else:
-                # Canonical values: 2 and 2.0 are one scenario (equal fingerprints, equal draws),
-                # and 0.8 * 0.9 is the 0.72 a user types (12 significant digits).
-                object.__setattr__(self, f.name, canonical_float(value))
-        _require(1 <= self.grid_blocks <= 50, "grid_blocks", "an integer in [1, 50]", self.grid_blocks)
-        _require(self.link_length_m >= 20.0, "link_length_m", ">= 20 m", self.link_length_m)
-        _require(1 <= self.lanes_per_link <= 6, "lanes_per_link", "an integer in [1, 6]", self.lanes_per_link)
-        _require(1 <= self.connector_lanes <= 6, "connector_lanes", "an integer in [1, 6]", self.connector_lanes)
-        _require(self.n_inner_od_points >= 2, "n_inner_od_points", ">= 2", self.n_inner_od_points)
-        _require(self.signal_cycle_s > 0, "signal_cycle_s", "> 0 s", self.signal_cycle_s)
+        # canonical values: 2 and 2.0 are one scenario (equal fingerprints, equal draws)
+        canonical_numbers(self, _TEXT_FIELDS, _INT_FIELDS)
         _require(self.control_cycle_s > 0, "control_cycle_s", "> 0 s", self.control_cycle_s)
         _require(self.min_rate_veh_h > 0, "min_rate_veh_h", "> 0 veh/h", self.min_rate_veh_h)
         _require(
@@ -161,61 +121,42 @@ class Scenario:
         if self.feeder_skew == 1.0:  # uniform: the side plays no part, so it takes one value
             object.__setattr__(self, "skewed_side", _ADDED_LATER["skewed_side"])
 
-    # -- derived geometry -------------------------------------------------------------
-    @property
-    def intersections_per_side(self) -> int:
-        """Signalised intersections per side of the region (blocks + 1)."""
-        return self.grid_blocks + 1
-
-    @property
-    def n_intersections(self) -> int:
-        return self.intersections_per_side**2
-
+    # -- the site's geometry, as the settings see it -------------------------------------
     @property
     def n_feeders(self) -> int:
-        """Feeder links: one inbound stub per boundary intersection side (corners have two)."""
-        return 4 * self.intersections_per_side
-
-    @property
-    def n_inner_links(self) -> int:
-        """Directed grid links inside the region (both directions of every block side)."""
-        n = self.intersections_per_side
-        return 2 * 2 * n * (n - 1)
+        """The site's gates (:attr:`GridSite.n_feeders`)."""
+        return self.site.n_feeders
 
     @property
     def inner_link_length_km(self) -> float:
-        """Total length of the directed grid links inside the region [km] (denominator of D_p)."""
-        return self.n_inner_links * self.link_length_m / 1000.0
-
-    @property
-    def region_storage_veh(self) -> float:
-        """Vehicles the region's links hold at jam [veh]: the physical bound of any accumulation
-        (a set-point past it is refused)."""
-        return self.inner_link_length_km * 1000.0 * self.lanes_per_link / VEHICLE_SPACING_AT_JAM_M
+        """The site's region link length [km] (:attr:`GridSite.inner_link_length_km`)."""
+        return self.site.inner_link_length_km
 
     @property
     def feeder_link_length_km(self) -> float:
-        """Total length of the feeder links [km] (denominator of D_f)."""
-        return self.n_feeders * self.link_length_m / 1000.0
+        """The site's gate link length [km] (:attr:`GridSite.feeder_link_length_km`)."""
+        return self.site.feeder_link_length_km
 
     @property
     def feeder_storage_veh(self) -> float:
-        """Vehicles one feeder holds upstream of its meter at jam [veh]: what a meter's queue may
-        reach before it spills back past the feeder (into SUMO's insertion backlog on micro)."""
-        return METER_POSITION * self.link_length_m * self.lanes_per_link / VEHICLE_SPACING_AT_JAM_M
+        """What one gate holds at jam [veh] (:attr:`GridSite.feeder_storage_veh`)."""
+        return self.site.feeder_storage_veh
+
+    @property
+    def region_storage_veh(self) -> float:
+        """What the region holds at jam [veh] (:attr:`GridSite.region_storage_veh`)."""
+        return self.site.region_storage_veh
+
+    def network_fingerprint(self) -> str:
+        """The site's fingerprint (:meth:`GridSite.fingerprint`): a calibration holds for every
+        scenario with the same one."""
+        return self.site.fingerprint()
 
     def feeder_demand_shares(self) -> tuple[float, ...]:
         """Each feeder's share of the exogenous demand, in feeder index order (they sum to 1)."""
-        n = self.intersections_per_side
-        heavy = FEEDER_SIDES.index(self.skewed_side)
-        weights = [self.feeder_skew if f // n == heavy else 1.0 for f in range(self.n_feeders)]
+        weights = [self.feeder_skew if side == self.skewed_side else 1.0 for side in self.site.feeder_sides()]
         total = sum(weights)
         return tuple(w / total for w in weights)
-
-    @property
-    def max_inner_od_points(self) -> int:
-        """OD points the grid can host: two connectors per directed grid link at most."""
-        return 2 * self.n_inner_links
 
     # -- derived demand and control ---------------------------------------------------
     @property
@@ -243,9 +184,11 @@ class Scenario:
 
     # -- identity ---------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        """Every field, except those added after 0.2 while they hold the value every earlier
+        """Every field, the site's beside the settings (one flat object, as before the site had a
+        type of its own), except those added after 0.2 while they hold the value every earlier
         scenario had (so that scenario's identity is unchanged)."""
-        out = dataclasses.asdict(self)
+        out = {"name": self.name, **self.site.to_dict()}
+        out.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("name", "site")})
         if self.feeder_skew == _ADDED_LATER["feeder_skew"]:
             for name in _ADDED_LATER:
                 del out[name]
@@ -253,42 +196,37 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Scenario:
+        """The scenario of a :meth:`to_dict` object; unknown fields are refused with the allowed ones."""
         if not isinstance(data, dict):
             raise ValueError(f"a scenario must be a JSON object; got {type(data).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown scenario field(s) {unknown}; allowed: {sorted(known)}")
-        return cls(**data)
+        _check_known(data)
+        site = GridSite(**{k: v for k, v in data.items() if k in GRID_FIELDS})
+        return cls(site=site, **{k: v for k, v in data.items() if k not in GRID_FIELDS})
 
     def replace(self, **changes: Any) -> Scenario:
-        """A variant of this scenario; unknown fields are refused, values validated."""
-        known = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - known)
-        if unknown:
-            raise ValueError(f"unknown scenario field(s) {unknown}; allowed: {sorted(known)}")
-        return dataclasses.replace(self, **changes)
+        """A variant of this scenario (a site field changes the site); unknown fields are refused,
+        values validated."""
+        _check_known(changes)
+        site_changes = {k: v for k, v in changes.items() if k in GRID_FIELDS}
+        rest = {k: v for k, v in changes.items() if k not in GRID_FIELDS}
+        if site_changes:
+            rest["site"] = dataclasses.replace(rest.get("site", self.site), **site_changes)
+        return dataclasses.replace(self, **rest)
 
     def fingerprint(self) -> str:
         """A content hash of every field (hex, 16 chars): identifies results and calibrations."""
         canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
 
-    def network_fingerprint(self) -> str:
-        """A hash of the fields that shape the network and the MFD (not demand or control bounds).
 
-        A calibration holds for every scenario with the same network fingerprint.
-        """
-        fields = (
-            "grid_blocks",
-            "link_length_m",
-            "lanes_per_link",
-            "connector_lanes",
-            "n_inner_od_points",
-            "signal_cycle_s",
-        )
-        canonical = json.dumps({k: getattr(self, k) for k in fields}, sort_keys=True)
-        return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+def _known_fields() -> list[str]:
+    return sorted({f.name for f in dataclasses.fields(Scenario)} | set(GRID_FIELDS))
+
+
+def _check_known(data: dict[str, Any]) -> None:
+    unknown = sorted(set(data) - set(_known_fields()))
+    if unknown:
+        raise ValueError(f"unknown scenario field(s) {unknown}; allowed: {_known_fields()}")
 
 
 DEFAULT_SCENARIO = Scenario()

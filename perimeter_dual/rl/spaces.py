@@ -350,7 +350,7 @@ class ObservationScales:
     def for_scenario(cls, scenario: Scenario) -> ObservationScales:
         peak = DemandProfile(scenario).peak_future_demand()
         return cls(
-            inner_density_veh_km=scenario.lanes_per_link * 1000.0 / JAM_SPACING_M,
+            inner_density_veh_km=scenario.site.inner_jam_density_veh_km,
             feeder_density_veh_km=scenario.total_exogenous_trips / scenario.feeder_link_length_km,
             future_demand_veh=(float(peak[0]), float(peak[1]), float(peak[2]), float(peak[3])),
             reward_veh=float(peak.sum()),
