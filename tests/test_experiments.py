@@ -8,7 +8,8 @@ import statistics
 
 import pytest
 
-from perimeter_dual.cli import _controller_options, build_parser, main
+from perimeter_dual.cli import build_parser, main
+from perimeter_dual.cli.options import controller_options
 from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore
@@ -288,6 +289,7 @@ def test_cli_value_errors_are_clean(capsys):
     assert "grid_blocks" in capsys.readouterr().err
 
 
+@pytest.mark.ray
 def test_ray_executor_gives_the_same_results_as_local(tmp_path):
     specs = _specs([1, 2])
     local = run_specs(specs, workers=1)
@@ -343,7 +345,7 @@ def test_a_policy_or_calibration_rewritten_in_place_is_a_new_run(tmp_path):
 def test_cli_mpc_options_reach_both_mpcs() -> None:
     argv = ["evaluate", "--controller", "mpc", "mpc-gates", "--horizon", "8", "--accumulation-correction", "0.5"]
     args = build_parser().parse_args(argv)
-    options = _controller_options(args)
+    options = controller_options(args)
     assert options["mpc"] == options["mpc-gates"] == {"horizon_cycles": 8, "accumulation_correction": 0.5}
     mpc = build_controller("mpc-gates", DEFAULT_SCENARIO, options=options["mpc-gates"], calibration="placeholder")
     assert (mpc.options.horizon_cycles, mpc.options.accumulation_correction) == (8, 0.5)

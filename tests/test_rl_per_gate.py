@@ -12,7 +12,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from macro.plant import MacroPlant
-from perimeter_dual.cli import _PI_RESIDUAL_ACTIONS, build_parser, main
+from perimeter_dual.cli import build_parser, main
+from perimeter_dual.cli.train import PI_RESIDUAL_ACTIONS as CLI_PI_RESIDUAL_ACTIONS
 from perimeter_dual.controllers.builders import pi_gains_for
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
@@ -203,7 +204,7 @@ def test_train_offers_every_action_design() -> None:
     train_parser = build_parser()._subparsers._group_actions[0].choices["train"]  # type: ignore[union-attr]
     action = next(a for a in train_parser._actions if a.dest == "action")
     assert tuple(action.choices) == ACTIONS
-    assert _PI_RESIDUAL_ACTIONS == PI_RESIDUAL_ACTIONS
+    assert CLI_PI_RESIDUAL_ACTIONS == PI_RESIDUAL_ACTIONS
 
 
 def test_a_narrower_residual_reach_moves_pi_less_and_is_kept(tmp_path: Path) -> None:

@@ -1,0 +1,51 @@
+"""The `perimeter-dual` command line.
+
+Progress goes to stderr; tables (or, with --json, one JSON object per episode) go to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from perimeter_dual.cli.calibrate import add_calibrate, add_calibrate_meso, calibrate, calibrate_meso
+from perimeter_dual.cli.options import EXIT_ERROR, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK
+from perimeter_dual.cli.runs import add_compare, add_evaluate, add_report, add_sweep, compare, evaluate, report, sweep
+from perimeter_dual.cli.train import add_train, train
+
+__all__ = ["EXIT_ERROR", "EXIT_FAILED", "EXIT_INCOMPLETE", "EXIT_OK", "build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (add_evaluate, add_compare, add_calibrate, add_calibrate_meso, add_sweep, add_train, add_report):
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; exit status 0 on success, 2 (one line on stderr) on bad input, and
+    for evaluate 1 when an episode failed or 3 when one was truncated or stalled."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return _HANDLERS[args.command](args)
+    except (ValueError, RuntimeError) as exc:
+        print(f"perimeter-dual: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except MemoryError:
+        print("perimeter-dual: error: out of memory (is the demand scale or the grid far too large?)", file=sys.stderr)
+        return EXIT_ERROR
+
+
+_HANDLERS = {
+    "evaluate": evaluate,
+    "compare": compare,
+    "calibrate": calibrate,
+    "calibrate-meso": calibrate_meso,
+    "sweep": sweep,
+    "train": train,
+    "report": report,
+}

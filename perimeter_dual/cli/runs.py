@@ -1,0 +1,182 @@
+"""`evaluate`, `compare`, `sweep` and `report`: episodes, comparisons and generalisation sweeps."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from perimeter_dual.cli.options import (
+    EXIT_FAILED,
+    EXIT_OK,
+    add_controller_options,
+    add_executor_options,
+    add_scenario_options,
+    calibration_from,
+    controller_options,
+    episodes_exit_status,
+    output_folder,
+    positive_float,
+    print_table,
+    registry_names,
+    scenario_from,
+    seed_number,
+)
+
+if TYPE_CHECKING:
+    from perimeter_dual.core.records import EpisodeRecord
+
+
+def add_evaluate(sub: Any) -> None:
+    ev = sub.add_parser("evaluate", help="run controllers on a plant for some seeds")
+    ev.add_argument("--plant", choices=registry_names("plant"), default="macro")
+    ev.add_argument("--controller", choices=registry_names("controller"), nargs="+", default=["pi"], help="one or more")
+    ev.add_argument("--seeds", type=seed_number, nargs="+", default=[1, 2, 3])
+    add_controller_options(ev)
+    add_executor_options(ev)
+    ev.add_argument("--json", action="store_true", help="one JSON object per episode on stdout")
+    ev.add_argument("--series", action="store_true", help="with --json: include the time series")
+    add_scenario_options(ev)
+
+
+def add_compare(sub: Any) -> None:
+    cmp_ = sub.add_parser("compare", help="every controller on every plant: tables and figures in one folder")
+    cmp_.add_argument("--out", type=Path, default=Path("results/compare"))
+    cmp_.add_argument("--profile", choices=("quick", "full"), default="quick")
+    cmp_.add_argument(
+        "--plants", choices=registry_names("plant"), nargs="+", default=None, help="default: every one installed"
+    )
+    cmp_.add_argument(
+        "--controllers",
+        choices=registry_names("controller"),
+        nargs="+",
+        default=None,
+        help="default: all; ppo uses --policy (a 6D policy), or trains a 6D policy on macro first (resumable)",
+    )
+    cmp_.add_argument(
+        "--state-designs",
+        choices=registry_names("state"),
+        nargs="*",
+        default=None,
+        help=(
+            "PPO state designs of Table I, each a policy trained on macro with the profile's budget into OUT/ppo "
+            "(6D), OUT/ppo-1d, OUT/ppo-2d and run on the profile's state-design plants (default: the profile's; "
+            "quick: 1d 6d on macro, full: 1d 2d 6d on macro and micro); the option alone: no Table I"
+        ),
+    )
+    add_controller_options(cmp_)
+    add_executor_options(cmp_)
+    add_scenario_options(cmp_)
+
+
+def add_sweep(sub: Any) -> None:
+    sw = sub.add_parser("sweep", help="generalisation test: mean TTS vs demand scale or peakedness")
+    sw.add_argument("parameter", choices=("demand_scale", "peakedness"))
+    sw.add_argument("--values", type=positive_float("--values"), nargs="+", default=None, help="default: the study's")
+    sw.add_argument("--plant", choices=registry_names("plant"), default="macro")
+    sw.add_argument("--controllers", choices=registry_names("controller"), nargs="+", default=["npc", "pi"])
+    add_controller_options(sw)
+    sw.add_argument("--seeds", type=seed_number, nargs="+", default=list(range(1, 11)))
+    sw.add_argument("--out", type=Path, default=Path("results/sweeps"))
+    add_executor_options(sw)
+    add_scenario_options(sw)
+
+
+def add_report(sub: Any) -> None:
+    rep = sub.add_parser("report", help="rewrite the tables and figures of a comparison folder from its stored results")
+    rep.add_argument("folder", type=Path)
+
+
+def evaluate(args: argparse.Namespace) -> int:
+    from perimeter_dual.core.store import strict_json
+    from perimeter_dual.experiments.executor import run_specs
+    from perimeter_dual.experiments.factory import RunSpec
+
+    scenario = scenario_from(args)
+    opts = controller_options(args)
+    calibration = calibration_from(args, scenario)
+    specs = [
+        RunSpec(args.plant, c, seed, scenario.to_dict(), calibration, opts.get(c, {}))
+        for c in args.controller
+        for seed in args.seeds
+    ]
+
+    def progress(spec: RunSpec, record: EpisodeRecord, done: int, total: int) -> None:
+        print(
+            f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.tts_h:.0f} h ({record.status})",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
+    if args.json:
+        for r in records:
+            print(json.dumps(strict_json(r.to_json(with_series=args.series)), sort_keys=True, allow_nan=False))
+    else:
+        print_table(records)
+    return episodes_exit_status(records)
+
+
+def compare(args: argparse.Namespace) -> int:
+    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare
+
+    scenario = scenario_from(args)
+    profile = PROFILES[args.profile]
+    result = compare(
+        output_folder(args.out),
+        scenario=scenario,
+        plants=args.plants or available_plants(profile),
+        controllers=args.controllers or list(registry_names("controller")),
+        profile=profile,
+        workers=args.workers,
+        calibration=calibration_from(args, scenario),
+        controller_options=controller_options(args),
+        executor=args.executor,
+        address=args.address,
+        state_designs=args.state_designs,
+    )
+    print(result["summary"])
+    print(f"tables and figures in {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def sweep(args: argparse.Namespace) -> int:
+    from perimeter_dual.experiments.sweeps import sweep
+
+    scenario = scenario_from(args)
+    result = sweep(
+        output_folder(args.out),
+        scenario=scenario,
+        plant=args.plant,
+        parameter=args.parameter,
+        values=args.values,
+        controllers=args.controllers,
+        seeds=args.seeds,
+        workers=args.workers,
+        calibration=calibration_from(args, scenario),
+        controller_options=controller_options(args),
+        executor=args.executor,
+        address=args.address,
+    )
+    print(result["markdown"])
+    print(f"figure: {result['figure']}", file=sys.stderr)
+    return EXIT_OK
+
+
+def report(args: argparse.Namespace) -> int:
+    """Rebuild a comparison's tables from the runs its manifest lists; 1 when some are left out."""
+    from perimeter_dual.experiments.compare import MANIFEST, load_comparison, write_report
+
+    if not (args.folder / MANIFEST).is_file():
+        raise ValueError(
+            f"{args.folder}: no {MANIFEST} (not a comparison folder, or one written before version 0.2); "
+            f"run `perimeter-dual compare --out {args.folder}` (it reuses what is stored)"
+        )
+    stored = load_comparison(args.folder)
+    result = write_report(args.folder, stored.records, notes=stored.notes, **stored.layout)
+    print(result["summary"])
+    for note in stored.notes:
+        print(f"perimeter-dual: {note}", file=sys.stderr)
+    return EXIT_FAILED if stored.left_out else EXIT_OK
