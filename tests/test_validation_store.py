@@ -78,11 +78,20 @@ def _report(folder, capsys):
 )
 def test_a_run_file_edited_by_hand_is_named_and_left_out_never_tabulated(folder, capsys, field, value, old_format, why):
     path = _edit(folder, field, value, old_format=old_format)
+    capsys.readouterr()
+    stored = load_comparison(folder)
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and path.name in err and why in err, err
+    assert stored.left_out == 1 and "1 run(s) missing or unreadable, left out" in stored.notes[-1]
+    assert "macro/pi/seed 2" in stored.notes[-1]
+    assert len(stored.records) == 5 and not any(r.controller == "pi" and r.seed == 2 for r in stored.records)
+
+
+def test_report_names_an_edited_run_and_exits_1(folder, capsys):
+    path = _edit(folder, "seed", 7)
     code, out, err = _report(folder, capsys)
-    assert code == 1 and path.name in err and why in err, err
-    assert "1 run(s) missing or unreadable, left out" in out and "macro/pi/seed 2" in out
-    records = load_comparison(folder).records
-    assert len(records) == 5 and not any(r.controller == "pi" and r.seed == 2 for r in records)
+    assert code == 1 and f"{path}: record.seed is 7 but its spec says 2" in err
+    assert "1 run(s) missing or unreadable, left out" in out and "| - |" in out  # pi seed 2: no TTS shown
 
 
 def test_compare_runs_an_edited_run_again_and_replaces_its_file(folder, capsys):
