@@ -137,7 +137,7 @@ def test_a_budget_too_small_for_one_update_is_refused(tmp_path: Path, capsys: py
         ({"n_envs": 2.0}, "n_envs must be an integer >= 1; got 2.0"),
         ({"progress_bar": 1}, "progress_bar must be True or False; got 1"),
         ({"plant": "mezzo"}, "plant must be one of"),
-        ({"eval_seeds": (1, -2)}, "eval_seeds must be integers >= 0"),
+        ({"eval_seeds": (1, -2)}, "eval_seeds must be a non-empty sequence of integers >= 0"),
         ({"recipe": RECIPE.replace(keep_best=True)}, "keep_best selects by the evaluations on eval_seeds"),
         ({"stop_after_episodes": 0}, "stop_after_episodes must be an integer >= 1; got 0"),
     ],

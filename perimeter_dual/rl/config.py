@@ -20,6 +20,7 @@ from typing import Any
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.rl.env import validate_replication_seeds
 from perimeter_dual.rl.plants import training_plants
+from perimeter_dual.rl.policy_io import read_metadata
 from perimeter_dual.rl.randomise import RANDOMISE
 from perimeter_dual.rl.spaces import ACTIONS, PI_RESIDUAL_ACTIONS, STATE_DESIGNS
 
@@ -101,6 +102,17 @@ def _is_number(value: Any) -> bool:
 def _check_bool(name: str, value: Any) -> None:
     if not isinstance(value, bool):
         raise _refuse(name, lambda n: f"{n(name)} must be True or False; got {value!r}")
+
+
+def _seeds(name: str, value: Any) -> tuple[int, ...]:
+    """A non-empty sequence of integer seeds >= 0 as a tuple."""
+    try:
+        seeds = validate_replication_seeds(value)
+    except (TypeError, ValueError):  # not a sequence, or not of integers >= 0
+        seeds = None
+    if not seeds:
+        raise _refuse(name, lambda n: f"{n(name)} must be a non-empty sequence of integers >= 0; got {value!r}")
+    return seeds
 
 
 def _check_choice(name: str, value: Any, choices: Sequence[str]) -> None:
@@ -340,17 +352,11 @@ class TrainConfig:
                     "init_policy", lambda n: f"{n('init_policy')} must be a file's path; got {self.init_policy!r}"
                 )
             set_(self, "init_policy", Path(self.init_policy))
-        for name in ("training_seeds", "eval_seeds"):
-            value = getattr(self, name)
-            if value is None or (name == "eval_seeds" and isinstance(value, (tuple, list, range)) and not value):
-                set_(self, name, None if value is None and name == "training_seeds" else ())
-                continue
-            try:
-                set_(self, name, validate_replication_seeds(value))
-            except (TypeError, ValueError):
-                raise _refuse(
-                    name, lambda n, name=name, v=value: f"{n(name)} must be integers >= 0; got {v!r}"
-                ) from None
+        pool = self.training_seeds
+        set_(self, "training_seeds", None if pool is None else _seeds("training_seeds", pool))
+        evaluated = self.eval_seeds
+        empty = evaluated is None or (isinstance(evaluated, (tuple, list, range)) and len(evaluated) == 0)
+        set_(self, "eval_seeds", () if empty else _seeds("eval_seeds", evaluated))
 
     def _check_pairs(self) -> None:
         """Options that need another option."""
@@ -405,8 +411,6 @@ class TrainConfig:
             return
         if not path.is_file():
             raise _refuse("init_policy", lambda n: f"{n('init_policy')} {path}: no such file")
-        from perimeter_dual.rl.policy_io import read_metadata  # torch and SB3: only for a fine-tuning
-
         source = read_metadata(path)
         if source.state != self.state:
             raise _refuse(
