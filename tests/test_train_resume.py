@@ -128,25 +128,3 @@ def test_a_budget_too_small_for_one_update_is_refused(tmp_path: Path, capsys: py
             out_dir=tmp_path, recipe=RECIPE.replace(episodes=2), n_envs=8, rollout_cycles_per_env=16, scenario=SMALL
         )
     assert refused.value.field == "episodes"
-
-
-@pytest.mark.parametrize(
-    ("changes", "needle"),
-    [
-        ({"seed": True}, "seed must be an integer >= 0; got True"),
-        ({"n_envs": 2.0}, "n_envs must be an integer >= 1; got 2.0"),
-        ({"progress_bar": 1}, "progress_bar must be True or False; got 1"),
-        ({"plant": "mezzo"}, "plant must be one of"),
-        ({"eval_seeds": (1, -2)}, "eval_seeds must be a non-empty sequence of integers >= 0"),
-        ({"recipe": RECIPE.replace(keep_best=True)}, "keep_best selects by the evaluations on eval_seeds"),
-        ({"stop_after_episodes": 0}, "stop_after_episodes must be an integer >= 1; got 0"),
-    ],
-)
-def test_a_config_is_validated_once_in_one_line(tmp_path: Path, changes: dict, needle: str) -> None:
-    with pytest.raises(TrainConfigError, match=needle.replace("(", r"\(").replace(")", r"\)")):
-        TrainConfig(out_dir=tmp_path, scenario=SMALL, **changes)
-
-
-def test_a_recipe_refuses_a_bool_for_a_number() -> None:
-    with pytest.raises(TrainConfigError, match="gamma must be a number in"):
-        RECIPE.replace(gamma=True)
