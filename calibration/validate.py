@@ -16,7 +16,7 @@ from typing import Any
 
 from calibration.builders import Builders
 from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs, run_loading
-from macro.calibration_file import load_region_model, read_calibration, resolve_calibration
+from macro.calibration_file import load_region_model, read_calibration, calibration_path
 from perimeter_dual.core.fidelity import (
     TrajectoryGap,
     gap_cells,
@@ -51,7 +51,7 @@ def validate(
     plants under the same controller and trips, one panel per controller. ``builders``: the
     composition root's (:data:`perimeter_dual.experiments.factory.BUILDERS`).
     """
-    calibration = str(resolve_calibration(calibration).resolve())
+    calibration = str(calibration_path(calibration).resolve())
     doc = read_calibration(calibration)
     setpoint = load_region_model(calibration, scenario).critical_accumulation_veh
     plan = LoadingPlan(scales=(1.0,), seeds=tuple(seeds), fixed_rates_veh_h=(), heldout_seeds=(), mode=mode)

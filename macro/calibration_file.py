@@ -89,7 +89,7 @@ def write_calibration(
     return path
 
 
-def resolve_calibration(name: str | Path) -> Path:
+def calibration_path(name: str | Path) -> Path:
     """A calibration path; the name "shipped" is the calibration that ships with the package."""
     if str(name) == "shipped":
         if not SHIPPED_CALIBRATION.is_file():
@@ -100,7 +100,7 @@ def resolve_calibration(name: str | Path) -> Path:
 
 def read_calibration(path: str | Path) -> dict[str, Any]:
     """Read and check a calibration file's structure; raises ValueError naming the problem."""
-    path = resolve_calibration(path)
+    path = calibration_path(path)
     text, sha256 = _read(path)
     return _check_document(text, sha256, path)
 
@@ -177,7 +177,7 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
         name_to_load = name
     if name_to_load == PLACEHOLDER:
         return ResolvedCalibration(name, None, PLACEHOLDER, default_region_model())
-    path = resolve_calibration(name_to_load)
+    path = calibration_path(name_to_load)
     text, sha256 = _read(path)
     doc = _document(path, text, sha256)
     model = _region_model(doc, path, scenario)

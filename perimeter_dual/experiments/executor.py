@@ -56,11 +56,12 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
     """
     scenario = spec.scenario_spec
-    calibration = spec.calibration if REGISTRY.entry("plant", spec.plant).calibrated else None
-    plant = build_plant(spec.plant, scenario, calibration=calibration, options=spec.plant_options or None)
+    calibration = spec.resolved_calibration()  # once for the run: its plant and its controller
+    plant_calibration = calibration if REGISTRY.entry("plant", spec.plant).calibrated else None
+    plant = build_plant(spec.plant, scenario, calibration=plant_calibration, options=spec.plant_options or None)
     try:
         controller = build_controller(
-            spec.controller, scenario, calibration=spec.calibration, options=spec.controller_options
+            spec.controller, scenario, calibration=calibration, options=spec.controller_options
         )
         result = run_episode(plant, controller, spec.seed)
     finally:

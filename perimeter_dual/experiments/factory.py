@@ -5,6 +5,7 @@ here for the experiments)."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -12,7 +13,7 @@ from typing import Any
 
 from calibration.builders import Builders
 from macro.builders import build_batch_macro_plant, resolve_calibration
-from macro.calibration_file import CALIBRATION_NAMES
+from macro.calibration_file import CALIBRATION_NAMES, ResolvedCalibration
 from perimeter_dual.core.registry import REGISTRY, build_controller, build_plant
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import run_key
@@ -74,7 +75,7 @@ class RunSpec:
         "shipped" included; a PPO policy), and the versions that shape its numbers
         (:func:`result_versions`). A file rewritten in place, a new package version or a bumped
         plant model version makes a new run; a file moved or copied elsewhere keeps its runs."""
-        hashes = {"calibration": _calibration_sha256(self.calibration, self.scenario_spec)}
+        hashes = {"calibration": self._calibration_sha256()}
         spec = self.to_dict()
         if self.calibration is not None and str(self.calibration) not in CALIBRATION_NAMES:
             spec["calibration"] = FILE_IN_KEY
@@ -88,9 +89,24 @@ class RunSpec:
         """The store key of this run (see :meth:`store_spec`)."""
         return run_key(self.store_spec())
 
-    @property
+    @functools.cached_property
     def scenario_spec(self) -> Scenario:
+        """The scenario as a value (built once)."""
         return Scenario.from_dict(self.scenario)
+
+    def resolved_calibration(self) -> ResolvedCalibration:
+        """The run's calibration resolved now (read from disk: a file rewritten in place is seen),
+        for its key, or once for its plant and its controller (ValueError when it cannot be read)."""
+        return resolve_calibration(self.calibration, self.scenario_spec)
+
+    def _calibration_sha256(self) -> str:
+        """The SHA-256 of the calibration as resolved for the scenario ("default" and "shipped"
+        included; "placeholder" for the placeholder model); of the file's bytes when it cannot be
+        resolved, or "missing" without a file (the run will say why)."""
+        try:
+            return self.resolved_calibration().sha256
+        except ValueError:  # not a usable calibration: key it by its bytes, if it has any
+            return _file_sha256(str(self.calibration))
 
 
 def _canonical_plant_options(plant: str, options: Any) -> dict[str, Any]:
@@ -113,16 +129,6 @@ def _file_sha256(path: str) -> str:
         return hashlib.sha256(Path(path).read_bytes()).hexdigest()
     except OSError:
         return "missing"
-
-
-def _calibration_sha256(calibration: str | None, scenario: Scenario) -> str:
-    """The SHA-256 of the calibration as resolved for ``scenario`` ("default" and "shipped" included;
-    "placeholder" for the placeholder model); of the file's bytes when it cannot be resolved, or
-    "missing" without a file (the run will say why)."""
-    try:
-        return resolve_calibration(calibration, scenario).sha256
-    except ValueError:  # not a usable calibration: key it by its bytes, if it has any
-        return _file_sha256(str(calibration))
 
 
 def plant_model_version(plant: str) -> int:
