@@ -16,7 +16,7 @@ from typing import Any
 
 from calibration.builders import Builders
 from calibration.loading import LoadingPlan, loading_episode, loading_jobs, pi_loading_jobs, run_loading
-from macro.calibration_file import load_region_model, read_calibration, calibration_path
+from macro.calibration_file import calibration_path, load_region_model, read_calibration
 from perimeter_dual.core.fidelity import (
     TrajectoryGap,
     gap_cells,
