@@ -151,3 +151,26 @@ def test_an_option_no_chosen_controller_takes_is_refused(capsys):
     assert "--rate is an option of fixed; none of the controllers ['pi'] takes it" in capsys.readouterr().err
     assert main([*base, "--policy", "/nonexistent.zip"]) == 2
     assert "--policy is an option of ppo" in capsys.readouterr().err
+
+
+def test_a_controller_an_installed_package_declares_runs_from_the_command_line(tmp_path, monkeypatch, capsys):
+    """A distribution's entry point (group perimeter_dual.controllers) is all the CLI needs."""
+    (tmp_path / "toy_gating.py").write_text(
+        "import numpy as np\n\n\n"
+        "class Shut:\n    name = 'shut'\n\n    def reset(self, scenario):\n        self.s = scenario\n\n"
+        "    def act(self, observation):\n        return np.full(self.s.n_feeders, self.s.min_rate_veh_h)\n\n\n"
+        "def build(scenario, *, calibration=None, options=None):\n    return Shut()\n"
+    )
+    info = tmp_path / "toy_gating-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: toy-gating\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text("[perimeter_dual.controllers]\nall-shut = toy_gating:build\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    try:
+        argv = ["evaluate", "--plant", "macro", "--controller", "all-shut", "--seeds", "1", "--json"]
+        assert main([*argv, "--demand-scale", "0.25", "--calibration", "placeholder"]) == 0
+        [row] = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+        assert row["controller"] == "all-shut" and row["status"] == "completed"
+        assert REGISTRY.entry("controller", "all-shut").summary == "from toy-gating"
+    finally:
+        REGISTRY.unregister("controller", "all-shut")

@@ -28,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; exit status 0 on success, 2 (one line on stderr) on bad input, and
     for evaluate 1 when an episode failed or 3 when one was truncated or stalled."""
+    from perimeter_dual.core.registry import REGISTRY
+
+    REGISTRY.load_installed()  # plants and controllers other installed packages declare
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

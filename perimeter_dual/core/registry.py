@@ -11,8 +11,10 @@ A researcher adds a controller in one call::
     from perimeter_dual.core.registry import register_controller
     register_controller("my-pi", "mypackage.control:build_my_pi", summary="PI with a twist")
 
-after which ``evaluate --controller my-pi`` (with ``--register mypackage.control``, see the CLI),
-``compare`` and the tables know it. A builder is called as
+after which ``compare``, ``run_specs`` and the tables know it. For the command line, a package
+declares it as an entry point (:data:`ENTRY_POINT_GROUPS`; the CLI reads them at start, see
+:meth:`Registry.load_installed`), and ``perimeter-dual evaluate --controller my-pi`` runs it.
+A builder is called as
 
 - plant: ``builder(scenario, *, calibration, options) -> Plant`` (nothing starts until ``reset``);
 - controller: ``builder(scenario, *, calibration, options) -> Controller``,
@@ -37,6 +39,7 @@ if TYPE_CHECKING:
     from perimeter_dual.core.types import Controller, Plant
 
 __all__ = [
+    "ENTRY_POINT_GROUPS",
     "KINDS",
     "REGISTRY",
     "Entry",
@@ -50,6 +53,8 @@ __all__ = [
 
 #: What the registry holds: plants, controllers, PPO's state designs and its action designs.
 KINDS: tuple[str, ...] = ("plant", "controller", "state", "action")
+#: The entry-point groups where other distributions declare plants and controllers.
+ENTRY_POINT_GROUPS = {"plant": "perimeter_dual.plants", "controller": "perimeter_dual.controllers"}
 
 
 @dataclass(frozen=True)
@@ -160,6 +165,22 @@ class Registry:
         """Register ``entries`` (from :meth:`added` in another process) where they are missing."""
         for entry in entries:
             self.register(entry, replace=True)
+
+    def load_installed(self) -> tuple[Entry, ...]:
+        """Register what other installed distributions declare under the entry-point groups
+        :data:`ENTRY_POINT_GROUPS` (``[project.entry-points."perimeter_dual.controllers"]
+        my-pi = "mypackage.control:build_my_pi"`` in their pyproject), where the name is free;
+        nothing is imported until first use. Returns the entries added."""
+        from importlib.metadata import entry_points
+
+        added = []
+        for kind, group in ENTRY_POINT_GROUPS.items():
+            for point in entry_points(group=group):
+                if point.name in self._entries[kind]:
+                    continue
+                source = point.dist.name if point.dist is not None else "an installed package"
+                added.append(self.register(Entry(kind, point.name, point.value, f"from {source}")))
+        return tuple(added)
 
     def _kind(self, kind: str) -> dict[str, Entry]:
         if kind not in self._entries:

@@ -71,8 +71,14 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
 
 
 def _provenance(spec: RunSpec) -> dict[str, Any]:
-    """What the experiment adds to a record: the run's key, calibration and options."""
-    return {"key": spec.key(), "calibration": spec.calibration, "controller_options": dict(spec.controller_options)}
+    """What the experiment adds to a record: the run's key, calibration and options, and the
+    controller's registered name (whatever its object calls itself)."""
+    return {
+        "key": spec.key(),
+        "controller": spec.controller,
+        "calibration": spec.calibration,
+        "controller_options": dict(spec.controller_options),
+    }
 
 
 def failed_record(spec: RunSpec, message: str) -> EpisodeRecord:
