@@ -7,9 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from macro.calibration_file import load_region_model
-from macro.plant import MacroPlant
 from perimeter_dual.core import EpisodeStatus, Observation, PlantContractError, PlantSummary, Scenario, check_plant
+from perimeter_dual.core.registry import REGISTRY, build_plant
 from perimeter_dual.core.site import GridSite
 from perimeter_dual.core.types import validate_action
 
@@ -110,19 +109,17 @@ class NotDeterministic(ToyPlant):
         return dataclasses.replace(super()._observe(completed), production_veh_km_h=float(self.resets))
 
 
-def _micro(mode: str):
-    from micro import MicroPlant
-
-    return MicroPlant(SMALL_GRID, mode=mode)
-
-
-PLANTS = {
-    "macro placeholder": lambda: MacroPlant(SMALL),
-    "macro calibrated": lambda: MacroPlant(Scenario(), load_region_model("shipped", Scenario())),
+PLANTS = {  # every registered plant through its registered builder, and a toy with a known answer
+    "macro": lambda: build_plant("macro", SMALL, calibration="placeholder"),
+    "macro calibrated": lambda: build_plant("macro", Scenario(), calibration="shipped"),
     "toy": lambda: ToyPlant(SMALL),
-    "micro": lambda: _micro("micro"),
-    "meso": lambda: _micro("meso"),
+    "micro": lambda: build_plant("micro", SMALL_GRID),
+    "meso": lambda: build_plant("meso", SMALL_GRID),
 }
+
+
+def test_every_registered_plant_is_checked():
+    assert set(REGISTRY.names("plant")) <= set(PLANTS)
 
 
 @pytest.mark.parametrize(
