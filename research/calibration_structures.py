@@ -6,14 +6,14 @@ N / N_crit of the fitted sample curve, i.e. the file's MFD divided by its comple
 the receiving parameters of :class:`macro.ntm.RegionModel`. The parameter values are the end
 points of this session's searches (Nelder-Mead over the replay loss, a random search, hand
 settings read off the validation figures); the searches are described in
-``docs/research-log.md``. For each candidate the macro plant replays the loading runs of the
+``docs/research/calibration.md``. For each candidate the macro plant replays the loading runs of the
 fitting seeds (1-5) and the held-out seeds (6-8) under the same controller and trips as SUMO.
 
 ``score`` (run from the repository root; reuses the calibration's loading-run cache, a missing
 run is simulated, 40 runs in all, about 35 minutes on 2 cores) writes
-``docs/research/calibration_structures.{json,md}``::
+``docs/research/calibration_structures.{json,md}`` (``--out DIR``: ``DIR/...`` instead)::
 
-    python docs/research/calibration_structures.py score --cache CACHE_DIR
+    python -m research.calibration_structures score --cache CACHE_DIR
 
 ``transfer`` asks whether a model that matches SUMO's states under PI trains a PPO policy that
 transfers better: the "sumo-like-states" candidate (its PI peaks within 10 % of SUMO's, its TTS
@@ -25,14 +25,14 @@ whose SUMO episodes the zero-shot benchmark (``benchmarks/test_transfer_zero_sho
 so they are read, not rerun (PI's set-point is the same critical accumulation, 1,101 veh, under
 both models)::
 
-    python docs/research/calibration_structures.py transfer --store BENCH_DIR/transfer_zero_shot/store \
+    python -m research.calibration_structures transfer --store BENCH_DIR/transfer_zero_shot/store \
         --point-policy BENCH_DIR/transfer_zero_shot/ppo_point-dfa1687dee/policy.zip --out OUT
 
 ``fit-hysteresis --base NAME`` (the same cache, no SUMO run; about 2 minutes) fits candidate
 ``NAME``'s unloading branch (:class:`macro.ntm.Hysteresis`: the four numbers of the ``+hysteresis``
 candidates) by Nelder-Mead on the fitting seeds' replay loss and prints its scores::
 
-    python docs/research/calibration_structures.py fit-hysteresis --cache CACHE_DIR --base sumo-like-states
+    python -m research.calibration_structures fit-hysteresis --cache CACHE_DIR --base sumo-like-states
 
 ``write --candidate NAME --out DIR [--cache CACHE_DIR]`` writes candidate ``NAME`` as the calibration
 file ``DIR/cal-NAME.json`` (with its held-out targets when given the cache).
@@ -46,25 +46,30 @@ states.
 
 ``branches`` (the same cache, no SUMO run) bins SUMO's own completion rate by accumulation, per
 kind of run, before and after the run's peak accumulation (its loading and unloading branches), and
-writes ``docs/research/calibration_branches.{json,md}``: what one G(N) would have to fit::
+writes ``docs/research/calibration_branches.{json,md}`` (``--out DIR``: ``DIR/...``): what one G(N)
+would have to fit::
 
-    python docs/research/calibration_structures.py branches --cache CACHE_DIR
+    python -m research.calibration_structures branches --cache CACHE_DIR
 
 ``transfer`` writes ``OUT/state_matched_transfer.{json,md}`` (``..._<demand>`` with ``--demand-scale``: the
 same policies on SUMO at another demand, as the benchmark's ``--profile full``) and the candidate's
 calibration file; the
 training and the SUMO episodes resume from ``OUT`` and the store. Everything is written atomically.
+
+Every command reads the inputs of :class:`Search` (the calibration file, the loading plan, the
+scenario, ``transfer``'s seeds and recipe); the command line runs :data:`SEARCH`, the defaults.
 """
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Callable
-from dataclasses import asdict, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.optimize import minimize
 
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading
 from calibration.receiving import HYSTERESIS_WIDTH_VEH, replay_loss, with_hysteresis
@@ -79,14 +84,44 @@ from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import BUILDERS, RunSpec
 from perimeter_dual.experiments.tables import paired_difference
 from perimeter_dual.rl import train
-from perimeter_dual.rl.training import DEFAULT_RECIPE
+from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe
+from research import DOCS_RESULTS, RESULTS_DIR
 
-HERE = Path(__file__).parent
-CALIBRATION = (HERE.parent / "results" / "calibration-ensemble" / "cal.json").resolve()
+CALIBRATION = DOCS_RESULTS / "calibration-ensemble" / "cal.json"
 FIT_SEEDS, HELDOUT_SEEDS = (1, 2, 3, 4, 5), (6, 7, 8)
 PLAN = LoadingPlan(
     scales=(0.75, 1.0), seeds=FIT_SEEDS + HELDOUT_SEEDS, fixed_rates_veh_h=(150.0,), heldout_seeds=HELDOUT_SEEDS
 )
+CANDIDATE = "sumo-like-states"
+SEEDS = tuple(range(1, 11))
+
+
+@dataclass(frozen=True)
+class Search:
+    """What the search reads and runs: ``calibration``, the file every candidate starts from;
+    ``plan``, the loading runs the candidates replay (its held-out seeds judge them, the others
+    are the fitting seeds); ``scenario``, the scenario of those runs and of ``transfer``'s SUMO
+    episodes (None: the file's); ``seeds`` and ``recipe``: ``transfer``'s SUMO seeds and PPO
+    recipe."""
+
+    calibration: Path = CALIBRATION
+    plan: LoadingPlan = PLAN
+    scenario: Scenario | None = None
+    seeds: tuple[int, ...] = SEEDS
+    recipe: Recipe = field(default=DEFAULT_RECIPE)
+
+    @property
+    def fit_seeds(self) -> tuple[int, ...]:
+        return tuple(s for s in self.plan.seeds if s not in self.plan.heldout_seeds)
+
+    def read(self) -> tuple[dict[str, Any], Scenario]:
+        """The calibration file's document and the search's scenario."""
+        data = read_calibration(self.calibration)
+        return data, self.scenario or Scenario.from_dict(data["scenario"])
+
+
+#: The search of the committed results.
+SEARCH = Search()
 
 
 def _interp(knots: list[float], factors: list[float]) -> Callable[[float], float]:
@@ -190,13 +225,14 @@ def candidate_model(shipped: RegionModel, completion_factor: float, name: str) -
     return replace(model, mfd=replace(mfd, completion_knots_veh_h=tuple(completion)))
 
 
-def evaluate(model: RegionModel, runs: list) -> dict[str, Any]:
+def evaluate(model: RegionModel, runs: list, search: Search = SEARCH) -> dict[str, Any]:
     """Replay losses (fitting and held-out seeds), held-out fidelity per run kind, target verdicts."""
-    fidelity = heldout_fidelity(model, runs, HELDOUT_SEEDS, BUILDERS)
+    heldout = search.plan.heldout_seeds
+    fidelity = heldout_fidelity(model, runs, heldout, BUILDERS)
     return {
         "fidelity": fidelity,
-        "fit_loss": replay_loss(model, runs, FIT_SEEDS, BUILDERS),
-        "heldout_loss": replay_loss(model, runs, HELDOUT_SEEDS, BUILDERS),
+        "fit_loss": replay_loss(model, runs, search.fit_seeds, BUILDERS),
+        "heldout_loss": replay_loss(model, runs, heldout, BUILDERS),
         "targets": target_verdicts(fidelity),
         "targets_met": sum(bool(v["met"]) for v in target_verdicts(fidelity)),
     }
@@ -222,31 +258,31 @@ def markdown(rows: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main_runs(scenario: Scenario, data: dict[str, Any], cache: Path) -> list:
+def main_runs(scenario: Scenario, data: dict[str, Any], cache: Path, plan: LoadingPlan = PLAN) -> list:
     """The plan's loading runs and its PI runs at the file's critical accumulation (from ``cache``)."""
-    runs = [*run_loading(scenario, PLAN, builders=BUILDERS, cache_dir=cache)]
-    pi_jobs = pi_loading_jobs(scenario, PLAN, data["fit"]["critical_accumulation_veh"])
+    runs = [*run_loading(scenario, plan, builders=BUILDERS, cache_dir=cache)]
+    pi_jobs = pi_loading_jobs(scenario, plan, data["fit"]["critical_accumulation_veh"])
     return runs + run_loading(scenario, None, jobs=pi_jobs, builders=BUILDERS, cache_dir=cache)
 
 
-CANDIDATE = "sumo-like-states"
-SEEDS = tuple(range(1, 11))
+def _candidate(data: dict[str, Any], name: str) -> RegionModel:
+    """Candidate ``name`` built on the file's region model."""
+    shipped = RegionModel.from_dict(data["region_model"])
+    return candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), name)
 
 
-def write_candidate_calibration(out: Path, cache: Path | None, name: str = CANDIDATE) -> Path:
+def write_candidate_calibration(out: Path, cache: Path | None, name: str = CANDIDATE, search: Search = SEARCH) -> Path:
     """Candidate ``name`` as a calibration file ``OUT/cal-NAME.json`` (its fit record says where
     it comes from; with ``cache``, its held-out targets too)."""
-    data = read_calibration(CALIBRATION)
-    scenario = Scenario.from_dict(data["scenario"])
-    shipped = RegionModel.from_dict(data["region_model"])
-    model = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), name)
+    data, scenario = search.read()
+    model = _candidate(data, name)
     fit = {
         "candidate": name,
-        "from": str(CALIBRATION),
+        "from": str(search.calibration),
         "critical_accumulation_veh": model.critical_accumulation_veh,
     }
     if cache is not None:
-        scores = evaluate(model, main_runs(scenario, data, cache))
+        scores = evaluate(model, main_runs(scenario, data, cache, search.plan), search)
         fit["targets"] = scores["targets"]
     return write_calibration(out / f"cal-{name}.json", scenario, model, fit=fit, versions=versions())
 
@@ -288,43 +324,40 @@ def blend(a: RegionModel, b: RegionModel, w: float) -> RegionModel:
     )
 
 
-def write_span_calibration(out: Path, cache: Path | None) -> Path:
+def write_span_calibration(out: Path, cache: Path | None, search: Search = SEARCH) -> Path:
     """``OUT/cal-structure-span.json``: the blends of the recalibration and ``sumo-like-states`` at
     :data:`SPAN_WEIGHTS` as its ensemble, the midpoint as its point model."""
-    data = read_calibration(CALIBRATION)
-    scenario = Scenario.from_dict(data["scenario"])
+    data, scenario = search.read()
     fitted = RegionModel.from_dict(data["region_model"])
-    states = candidate_model(fitted, float(data["fit"]["receiving"]["completion_factor"]), CANDIDATE)
-    runs = main_runs(scenario, data, cache) if cache is not None else None
+    states = _candidate(data, CANDIDATE)
+    runs = main_runs(scenario, data, cache, search.plan) if cache is not None else None
     members = []
     for w in SPAN_WEIGHTS:
         model = blend(fitted, states, w)
         member: dict[str, Any] = {"region_model": model.to_dict(), "blend_weight": w}
         if runs is not None:
-            fidelity = heldout_fidelity(model, runs, HELDOUT_SEEDS, BUILDERS)
+            fidelity = heldout_fidelity(model, runs, search.plan.heldout_seeds, BUILDERS)
             member["heldout_error"] = {kind: f.mean_error for kind, f in fidelity.items()}
         members.append(member)
     point = blend(fitted, states, 0.5)
     fit = {
         "candidate": "structure-span",
-        "from": [str(CALIBRATION), CANDIDATE],
+        "from": [str(search.calibration), CANDIDATE],
         "blend_weights": list(SPAN_WEIGHTS),
         "critical_accumulation_veh": point.critical_accumulation_veh,
     }
     if runs is not None:
-        fit["targets"] = evaluate(point, runs)["targets"]
+        fit["targets"] = evaluate(point, runs, search)["targets"]
     path = out / "cal-structure-span.json"
     return write_calibration(path, scenario, point, fit=fit, versions=versions(), ensemble=members)
 
 
-def score(args: argparse.Namespace) -> None:
-    """Every candidate replayed against the loading runs: the table and its JSON."""
-    data = read_calibration(CALIBRATION)
-    scenario = Scenario.from_dict(data["scenario"])
-    shipped = RegionModel.from_dict(data["region_model"])
-    factor = float(data["fit"]["receiving"]["completion_factor"])
-    runs = main_runs(scenario, data, args.cache)
-    rows = {name: evaluate(candidate_model(shipped, factor, name), runs) for name in CANDIDATES}
+def score(cache: Path, out: Path = RESULTS_DIR, search: Search = SEARCH) -> str:
+    """Every candidate replayed against the loading runs: ``OUT/calibration_structures.{json,md}``;
+    returns the table."""
+    data, scenario = search.read()
+    runs = main_runs(scenario, data, cache, search.plan)
+    rows = {name: evaluate(_candidate(data, name), runs, search) for name in CANDIDATES}
     stored = {
         name: {
             **{k: v for k, v in r.items() if k != "fidelity"},
@@ -332,32 +365,31 @@ def score(args: argparse.Namespace) -> None:
         }
         for name, r in rows.items()
     }
-    atomic_write_json(HERE / "calibration_structures.json", {"versions": versions(), "candidates": stored})
+    atomic_write_json(out / "calibration_structures.json", {"versions": versions(), "candidates": stored})
     table = markdown(rows)
-    (HERE / "calibration_structures.md").write_text(table)
-    print(table)
+    (out / "calibration_structures.md").write_text(table)
+    return table
 
 
-def fit_hysteresis(args: argparse.Namespace) -> None:
-    """Nelder-Mead over a candidate's unloading branch on the fitting seeds' replay loss (TTS
-    inside and outside); prints the end point and its held-out scores (the candidates'
-    ``+hysteresis`` values)."""
-    from scipy.optimize import minimize
-
-    data = read_calibration(CALIBRATION)
-    runs = main_runs(Scenario.from_dict(data["scenario"]), data, args.cache)
-    shipped = RegionModel.from_dict(data["region_model"])
-    base = candidate_model(shipped, float(data["fit"]["receiving"]["completion_factor"]), args.base)
+def fit_hysteresis(cache: Path, base_name: str, evaluations: int, search: Search = SEARCH) -> tuple[RegionModel, str]:
+    """Nelder-Mead over candidate ``base_name``'s unloading branch on the fitting seeds' replay
+    loss (TTS inside and outside) within ``evaluations`` replays: the fitted model and a report of
+    its end point and its held-out scores (the candidates' ``+hysteresis`` values)."""
+    data, scenario = search.read()
+    runs = main_runs(scenario, data, cache, search.plan)
+    base = _candidate(data, base_name)
 
     def loss(x: np.ndarray) -> float:
         model = with_hysteresis(base, x)
-        return 10.0 if model is None else replay_loss(model, runs, FIT_SEEDS, BUILDERS)
+        return 10.0 if model is None else replay_loss(model, runs, search.fit_seeds, BUILDERS)
 
-    best = minimize(loss, x0=[0.08, 0.2, 1700.0, 800.0], method="Nelder-Mead", options={"maxfev": args.evaluations})
+    best = minimize(loss, x0=[0.08, 0.2, 1700.0, 800.0], method="Nelder-Mead", options={"maxfev": evaluations})
     model = with_hysteresis(base, best.x)
-    scores = evaluate(model, runs)
-    print(f"{args.base}: {model.hysteresis} after {best.nfev} replays of the fitting seeds")
-    print(markdown({f"{args.base}+hysteresis (fitted)": scores}).split("\n\n")[0])
+    if model is None:
+        raise ValueError(f"fit-hysteresis: Nelder-Mead ended at an invalid branch {best.x} (more --evaluations?)")
+    scores = evaluate(model, runs, search)
+    report = f"{base_name}: {model.hysteresis} after {best.nfev} replays of the fitting seeds\n"
+    return model, report + markdown({f"{base_name}+hysteresis (fitted)": scores}).split("\n\n")[0]
 
 
 BRANCH_BIN_VEH = 250.0
@@ -386,10 +418,11 @@ def _branch_means(runs: list) -> dict[str, dict[str, dict[int, float]]]:
     }  # fmt: skip
 
 
-def branches(args: argparse.Namespace) -> None:
-    """SUMO's completion rate by accumulation, per run kind and branch: the table and its JSON."""
-    data = read_calibration(CALIBRATION)
-    means = _branch_means(main_runs(Scenario.from_dict(data["scenario"]), data, args.cache))
+def branches(cache: Path, out: Path = RESULTS_DIR, search: Search = SEARCH) -> str:
+    """SUMO's completion rate by accumulation, per run kind and branch:
+    ``OUT/calibration_branches.{json,md}``; returns the table."""
+    data, scenario = search.read()
+    means = _branch_means(main_runs(scenario, data, cache, search.plan))
     edges = sorted({e for k in means.values() for b in k.values() for e in b})
     lines = [
         "| run kind (seeds 1-8) | branch | " + " | ".join(f"<{e:,}" for e in edges) + " |",
@@ -406,42 +439,44 @@ def branches(args: argparse.Namespace) -> None:
         f"{BRANCH_MIN_CYCLES}+ cycles), before (loading) and after (unloading) each run's peak accumulation"
     )
     table = "\n".join([f"**{caption}**", "", *lines]) + "\n"
-    atomic_write_json(HERE / "calibration_branches.json", {"versions": versions(), "caption": caption, "means": means})
-    (HERE / "calibration_branches.md").write_text(table)
-    print(table)
+    atomic_write_json(out / "calibration_branches.json", {"versions": versions(), "caption": caption, "means": means})
+    (out / "calibration_branches.md").write_text(table)
+    return table
 
 
-def transfer(args: argparse.Namespace) -> None:
-    """Train PPO on the candidate, run it zero-shot on SUMO seeds 1-10, pair it against PI and
-    against the point-model policy (see the module docstring)."""
-    args.out.mkdir(parents=True, exist_ok=True)
-    calibration = str(write_candidate_calibration(args.out, args.cache))
+def transfer(
+    store: ResultStore,
+    point_policy: Path,
+    out: Path,
+    *,
+    cache: Path | None = None,
+    pi_calibration: str = str(CALIBRATION),
+    demand_scale: float | None = None,
+    search: Search = SEARCH,
+) -> str:
+    """Train PPO on the candidate, run it zero-shot on SUMO, pair it against PI and against the
+    point-model policy ``point_policy`` (see the module docstring): ``OUT/state_matched_transfer*``;
+    returns the table."""
+    out.mkdir(parents=True, exist_ok=True)
+    calibration = str(write_candidate_calibration(out, cache, search=search))
+    _, scenario = search.read()
     trained = train(
-        out_dir=args.out / f"ppo-{CANDIDATE}",
+        out_dir=out / f"ppo-{CANDIDATE}",
+        scenario=scenario,
         randomise="none",
-        recipe=DEFAULT_RECIPE,
+        recipe=search.recipe,
         calibration=calibration,
         progress_bar=False,
         tensorboard=False,
     )
-    scenario = Scenario.from_dict(read_calibration(CALIBRATION)["scenario"])
-    if args.demand_scale is not None:  # the policies were trained at the calibration's demand
-        scenario = scenario.replace(demand_scale=args.demand_scale)
-    scenario = scenario.to_dict()
-    specs = [RunSpec("micro", "pi", s, scenario, args.pi_calibration, {}) for s in SEEDS]
-    policies = {"ppo_point": str(args.point_policy), f"ppo_{CANDIDATE}": str(trained.policy_path)}
-    for policy in policies.values():
-        specs += [RunSpec("micro", "ppo", s, scenario, args.pi_calibration, {"policy": policy}) for s in SEEDS]
-    records = run_specs(specs, workers=2, store=ResultStore(args.store))
-    by = {policy: {} for policy in ("pi", *policies)}
-    names = {p: name for name, p in policies.items()}
-    for r in records:
-        if r.is_complete:
-            by["pi" if r.controller == "pi" else names[r.controller_options["policy"]]][r.seed] = r.tts_h
+    if demand_scale is not None:  # the policies were trained at the calibration's demand
+        scenario = scenario.replace(demand_scale=demand_scale)
+    policies = {"ppo_point": str(point_policy), f"ppo_{CANDIDATE}": str(trained.policy_path)}
+    by = _transfer_tts(store, scenario.to_dict(), pi_calibration, policies, search.seeds)
     result = {
         "versions": versions(),
         "calibration": calibration,
-        "demand_scale": scenario["demand_scale"],
+        "demand_scale": scenario.demand_scale,
         "training_wall_s": trained.wall_s_total,
         "tts_h": by,
         "paired": {
@@ -449,21 +484,42 @@ def transfer(args: argparse.Namespace) -> None:
             for a, b in ((f"ppo_{CANDIDATE}", "pi"), ("ppo_point", "pi"), (f"ppo_{CANDIDATE}", "ppo_point"))
         },
     }
-    stem = "state_matched_transfer" + ("" if args.demand_scale is None else f"_{args.demand_scale:g}")
-    atomic_write_json(args.out / f"{stem}.json", result)
+    stem = "state_matched_transfer" + ("" if demand_scale is None else f"_{demand_scale:g}")
+    atomic_write_json(out / f"{stem}.json", result)
     lines = ["| difference | seeds | mean [h] | 95 % interval [h] |", "|---|---|---|---|"]
     for difference, d in result["paired"].items():
         low, high = d["ci95_h"]
         lines.append(f"| {difference} | {len(d['seeds'])} | {d['mean_h']:+.0f} | [{low:+.0f}, {high:+.0f}] |")
-    (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    return "\n".join(lines)
 
 
-def main() -> None:
+def _transfer_tts(
+    store: ResultStore,
+    scenario: dict[str, Any],
+    pi_calibration: str,
+    policies: dict[str, str],
+    seeds: tuple[int, ...],
+) -> dict[str, dict[int, float]]:
+    """PI and each policy ({name: path}) on SUMO ``seeds``: the TTS of each complete episode."""
+    specs = [RunSpec("micro", "pi", s, scenario, pi_calibration, {}) for s in seeds]
+    for policy in policies.values():
+        specs += [RunSpec("micro", "ppo", s, scenario, pi_calibration, {"policy": policy}) for s in seeds]
+    records = run_specs(specs, workers=2, store=store)
+    by: dict[str, dict[int, float]] = {name: {} for name in ("pi", *policies)}
+    names = {p: name for name, p in policies.items()}
+    for r in records:
+        if r.is_complete:
+            by["pi" if r.controller == "pi" else names[r.controller_options["policy"]]][r.seed] = r.tts_h
+    return by
+
+
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("score", help="replay every candidate against the loading runs")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
+    p.add_argument("--out", type=Path, default=RESULTS_DIR, help="the folder (default: docs/research)")
     p = sub.add_parser("fit-hysteresis", help="fit a candidate's unloading branch on the fitting seeds")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
     p.add_argument("--base", choices=sorted(CANDIDATES), default="shipped", help="the candidate it extends")
@@ -477,6 +533,7 @@ def main() -> None:
     p.add_argument("--cache", type=Path, default=None, help="loading-run cache: record held-out errors")
     p = sub.add_parser("branches", help="SUMO's completion rate by accumulation, loading and unloading branches")
     p.add_argument("--cache", type=Path, required=True, help="the calibration's loading-run cache")
+    p.add_argument("--out", type=Path, default=RESULTS_DIR, help="the folder (default: docs/research)")
     p = sub.add_parser("transfer", help="PPO trained on the state-matched candidate, zero-shot on SUMO")
     p.add_argument("--store", type=Path, required=True, help="the zero-shot benchmark's result store")
     p.add_argument("--point-policy", type=Path, required=True, help="the benchmark's ppo_point policy.zip")
@@ -488,16 +545,27 @@ def main() -> None:
         help="the calibration path the benchmark's runs name (the store keys a run by it)",
     )
     p.add_argument("--demand-scale", type=float, default=None, help="run SUMO at this demand (default: the file's)")
-    args = parser.parse_args()
-    commands = {
-        "score": score,
-        "fit-hysteresis": fit_hysteresis,
-        "write": lambda a: print(write_candidate_calibration(a.out, a.cache, a.candidate)),
-        "span": lambda a: print(write_span_calibration(a.out, a.cache)),
-        "branches": branches,
-        "transfer": transfer,
+    return parser
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = _parser().parse_args(argv)
+    commands: dict[str, Callable[[argparse.Namespace], object]] = {
+        "score": lambda a: score(a.cache, a.out),
+        "fit-hysteresis": lambda a: fit_hysteresis(a.cache, a.base, a.evaluations)[1],
+        "write": lambda a: write_candidate_calibration(a.out, a.cache, a.candidate),
+        "span": lambda a: write_span_calibration(a.out, a.cache),
+        "branches": lambda a: branches(a.cache, a.out),
+        "transfer": lambda a: transfer(
+            ResultStore(a.store),
+            a.point_policy,
+            a.out,
+            cache=a.cache,
+            pi_calibration=a.pi_calibration,
+            demand_scale=a.demand_scale,
+        ),
     }
-    commands[args.command](args)
+    print(commands[args.command](args))
 
 
 if __name__ == "__main__":

@@ -5,9 +5,10 @@ point of its grid on fitting seeds 1-5 and checked only that one on held-out see
 every point of that grid with no control and PI on the held-out seeds too, so that the fit and the
 held-out errors of each can be set side by side, with the spread of meso's no-control TTS across
 seeds (the retry makes it wander). Micro's TTS is the calibration file's own (the same trips); the
-meso episodes come from the calibration's cache where they are there::
+meso episodes come from the calibration's cache where they are there. The scenario is the
+calibration file's own (the committed files': the default scenario)::
 
-    python docs/research/meso_recheck.py --cache CACHE --out docs/research/meso_recheck_heldout
+    python -m research.meso_recheck --cache CACHE --out docs/research/meso_recheck_heldout
 
 ``--calibration FILE`` judges another calibration's grid the same way (its own fitting and
 held-out seeds); ``--chosen-only`` only its chosen point (from the cache: no new runs). Each
@@ -26,29 +27,41 @@ from typing import Any
 import numpy as np
 
 from calibration.loading import run_loading
-from calibration.meso import _episode_jobs, _errors, _interval, _tts_by_controller, error_interval, meso_parameters
-from perimeter_dual.core import DEFAULT_SCENARIO
+from calibration.meso import (
+    episode_jobs,
+    error_interval,
+    format_interval,
+    meso_parameters,
+    tts_by_controller,
+    tts_errors,
+)
+from perimeter_dual.core import Scenario
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import BUILDERS
+from research import RESULTS_DIR
+from research.paired_runs import seed_text
 
-CALIBRATION = Path(__file__).parent / "meso_recheck.json"
+CALIBRATION = RESULTS_DIR / "meso_recheck.json"
 FACTORS = ("free", "jam", "jam_threshold", "recheck_s")
 #: A no-control run this far over micro's on its seed counts as one of meso's outliers (a run that locks up).
 GRIDLOCK_RATIO = 1.5
 
 
 def _meso_tts(doc: dict[str, Any], params: Any, seeds: tuple[int, ...], cache: Path, workers: int) -> Any:
-    """Meso's TTS per controller and seed (from the cache where the calibration ran them)."""
-    jobs = _episode_jobs(DEFAULT_SCENARIO, "meso", seeds, doc["mfd"]["micro_critical_accumulation_veh"], params)
-    return _tts_by_controller(
-        run_loading(DEFAULT_SCENARIO, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
+    """Meso's TTS per controller and seed on the calibration's scenario (from the cache where the
+    calibration ran them)."""
+    scenario = Scenario.from_dict(doc["scenario"])
+    jobs = episode_jobs(scenario, "meso", seeds, doc["mfd"]["micro_critical_accumulation_veh"], params)
+    return tts_by_controller(
+        run_loading(scenario, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
     )
 
 
-def _point(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers: int) -> dict[str, Any]:
-    """One grid point on the held-out seeds: its errors against micro and meso's per-seed TTS, and
-    without control meso's ratio to micro on every seed (fitting and held out)."""
+def grid_point_heldout(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers: int) -> dict[str, Any]:
+    """One grid point of calibration ``doc`` (a ``calibrate-meso`` file) on its held-out seeds: its
+    errors against micro and meso's per-seed TTS, and without control meso's ratio to micro on
+    every seed (fitting and held out)."""
     seeds = tuple(doc["plan"]["heldout_seeds"])
     params = meso_parameters(*(grid_point[name] for name in FACTORS))
     meso = _meso_tts(doc, params, seeds, cache, workers)
@@ -59,7 +72,7 @@ def _point(doc: dict[str, Any], grid_point: dict[str, Any], cache: Path, workers
     return {
         **{name: grid_point[name] for name in FACTORS},
         "fit_errors": grid_point["fit_errors"],
-        "heldout_errors": _errors(meso, micro),
+        "heldout_errors": tts_errors(meso, micro),
         "heldout_errors_ci95": {c: list(error_interval(meso[c], micro[c])) for c in meso},
         "heldout_meso_tts_h": {c: [meso[c][s] for s in seeds] for c in meso},
         "heldout_npc_sd_h": float(np.std([meso["npc"][s] for s in seeds], ddof=1)),
@@ -75,20 +88,16 @@ def _ratio_cells(p: dict[str, Any]) -> str:
     return f"{np.median(list(ratios.values())):.2f} | {len(over)} of {len(ratios)} ({', '.join(over) or 'none'})"
 
 
-def _seeds(seeds: list[int]) -> str:
-    return f"{seeds[0]}-{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) else ", ".join(map(str, seeds))
-
-
 def _held_out(p: dict[str, Any], controller: str) -> str:
     """The held-out error with its 95 % interval."""
-    return f"{p['heldout_errors'][controller]:+.1%} {_interval(p['heldout_errors_ci95'][controller])}"
+    return f"{p['heldout_errors'][controller]:+.1%} {format_interval(p['heldout_errors_ci95'][controller])}"
 
 
 def _markdown(points: list[dict[str, Any]], micro_npc_sd_h: float, plan: dict[str, Any]) -> str:
     which = "Each point" if len(points) > 1 else "The chosen point"
     lines = [
-        f"{which} of the grid, fitting seeds {_seeds(plan['fit_seeds'])} and held-out seeds "
-        f"{_seeds(plan['heldout_seeds'])} (micro's no-control standard deviation on the held-out seeds: "
+        f"{which} of the grid, fitting seeds {seed_text(plan['fit_seeds'])} and held-out seeds "
+        f"{seed_text(plan['heldout_seeds'])} (micro's no-control standard deviation on the held-out seeds: "
         f"{micro_npc_sd_h:,.0f} h). Held out: the error and its 95 % interval, paired by seed.",
         "",
         "| free | jam | jam threshold | recheck [s] | no control, fit | no control, held out | PI, fit | "
@@ -117,15 +126,15 @@ def calibration_parser(description: str, calibration: Path) -> argparse.Argument
     return parser
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = calibration_parser(__doc__.splitlines()[0], CALIBRATION)
     parser.add_argument(
         "--chosen-only", action="store_true", help="only the calibration's chosen point (its held-out runs are cached)"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     doc = json.loads(args.calibration.read_text())
     grid = [g for g in doc["grid"] if not args.chosen_only or all(g[n] == doc["factors"][n] for n in FACTORS)]
-    points = [_point(doc, g, args.cache, args.workers) for g in grid]
+    points = [grid_point_heldout(doc, g, args.cache, args.workers) for g in grid]
     heldout = [str(s) for s in doc["plan"]["heldout_seeds"]]
     micro_sd = float(np.std([doc["micro_tts_h"]["npc"][s] for s in heldout], ddof=1))
     out = {

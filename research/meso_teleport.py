@@ -7,9 +7,9 @@ while the rest run light (median 0.82x). A vehicle stuck for the plant's ``time_
 (:attr:`micro.meso.MesoParameters.time_to_teleport_s`) may clear the locked runs, so that the grid
 can raise the light ones. Each ``--point FREE JAM THRESHOLD RECHECK TELEPORT`` (TELEPORT 0: the
 plant's) runs with no control and PI on the calibration's fitting and held-out seeds; micro's TTS
-is the calibration file's (the same trips, not rerun)::
+is the calibration file's (the same trips, not rerun; the scenario is the file's too)::
 
-    python docs/research/meso_teleport.py --cache CACHE --out docs/research/meso_teleport \\
+    python -m research.meso_teleport --cache CACHE --out docs/research/meso_teleport \\
         --point 1.0 2.1 0.4 2 0 --point 1.0 2.1 0.4 2 120
 
 It writes ``OUT.json`` and ``OUT.md`` atomically after every point (a rerun reads the finished
@@ -25,21 +25,25 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from meso_recheck import GRIDLOCK_RATIO, _seeds, calibration_parser
 
 from calibration.loading import run_loading
-from calibration.meso import _episode_jobs, _errors, _interval, error_interval, meso_parameters
-from perimeter_dual.core import DEFAULT_SCENARIO
+from calibration.meso import episode_jobs, error_interval, format_interval, meso_parameters, tts_errors
+from perimeter_dual.core import Scenario
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import BUILDERS
+from research import RESULTS_DIR, meso_recheck
+from research.paired_runs import seed_text
 
-CALIBRATION = Path(__file__).parent / "meso_recheck_20.json"
+CALIBRATION = RESULTS_DIR / "meso_recheck_20.json"
+GRIDLOCK_RATIO = meso_recheck.GRIDLOCK_RATIO
 CONTROLLERS = ("npc", "pi")
 
 
-def _runs(jobs: list[dict[str, Any]], cache: Path, workers: int) -> list[tuple[dict[str, Any], dict[str, Any]]]:
-    return run_loading(DEFAULT_SCENARIO, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
+def _runs(
+    scenario: Scenario, jobs: list[dict[str, Any]], cache: Path, workers: int
+) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    return run_loading(scenario, None, builders=BUILDERS, cache_dir=cache, workers=workers, jobs=jobs)
 
 
 def _by_seed(runs: list[tuple[dict[str, Any], dict[str, Any]]], field: str) -> dict[str, dict[int, float]]:
@@ -50,8 +54,13 @@ def _by_seed(runs: list[tuple[dict[str, Any], dict[str, Any]]], field: str) -> d
     return out
 
 
-def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -> dict[str, Any]:
+def teleport_point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -> dict[str, Any]:
+    """One meso ``point`` (free, jam, threshold, recheck [s], teleport [s]; 0: the plant's) with no
+    control and PI on the fitting and held-out seeds of calibration ``doc`` (a ``calibrate-meso``
+    file, on its scenario): each error against micro's TTS in the file with its 95 % interval,
+    meso's TTS and teleports per seed, and without control meso's ratio to micro by seed."""
     free, jam, threshold, recheck, teleport = point
+    scenario = Scenario.from_dict(doc["scenario"])
     params = replace(meso_parameters(free, jam, threshold, recheck), time_to_teleport_s=teleport or None)
     setpoint = doc["mfd"]["micro_critical_accumulation_veh"]
     micro = {c: {int(s): v for s, v in per_seed.items()} for c, per_seed in doc["micro_tts_h"].items()}
@@ -59,9 +68,9 @@ def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -
     out["time_to_teleport_s"] = teleport or None
     for part in ("fit", "heldout"):
         seeds = tuple(doc["plan"][f"{part}_seeds"])
-        runs = _runs(_episode_jobs(DEFAULT_SCENARIO, "meso", seeds, setpoint, params), cache, workers)
+        runs = _runs(scenario, episode_jobs(scenario, "meso", seeds, setpoint, params), cache, workers)
         tts, teleports = _by_seed(runs, "tts_h"), _by_seed(runs, "teleports")
-        errors = _errors(tts, micro)
+        errors = tts_errors(tts, micro)
         out[part] = {c: {"error": errors[c], "ci95": list(error_interval(tts[c], micro[c]))} for c in CONTROLLERS}
         out[part]["meso_tts_h"] = {c: {str(s): v for s, v in sorted(tts[c].items())} for c in CONTROLLERS}
         out[part]["teleports"] = {c: {str(s): int(v) for s, v in sorted(teleports[c].items())} for c in CONTROLLERS}
@@ -73,12 +82,12 @@ def _point(doc: dict[str, Any], point: list[float], cache: Path, workers: int) -
 
 
 def _cell(part: dict[str, Any], controller: str) -> str:
-    return f"{part[controller]['error']:+.1%} {_interval(tuple(part[controller]['ci95']))}"
+    return f"{part[controller]['error']:+.1%} {format_interval(tuple(part[controller]['ci95']))}"
 
 
 def _markdown(points: list[dict[str, Any]], plan: dict[str, Any]) -> str:
     lines = [
-        f"Fitting seeds {_seeds(plan['fit_seeds'])}, held-out seeds {_seeds(plan['heldout_seeds'])}; "
+        f"Fitting seeds {seed_text(plan['fit_seeds'])}, held-out seeds {seed_text(plan['heldout_seeds'])}; "
         "each error is meso's mean TTS against micro's, with its 95 % interval paired by seed.",
         "",
         "| free | jam | threshold | retry [s] | meso teleport [s] | no control, fit | no control, held out | PI, fit | "
@@ -100,17 +109,17 @@ def _markdown(points: list[dict[str, Any]], plan: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main() -> None:
-    parser = calibration_parser(__doc__.splitlines()[0], CALIBRATION)
+def main(argv: list[str] | None = None) -> None:
+    parser = meso_recheck.calibration_parser(__doc__.splitlines()[0], CALIBRATION)
     parser.add_argument(
         "--point", type=float, nargs=5, action="append", required=True,
         metavar=("FREE", "JAM", "THRESHOLD", "RECHECK", "TELEPORT"), help="a meso point (TELEPORT 0: the plant's)",
     )  # fmt: skip
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     doc = json.loads(args.calibration.read_text())
     out: dict[str, Any] = {"calibration": args.calibration.name, "points": [], "versions": versions()}
     for point in args.point:
-        out["points"].append(_point(doc, point, args.cache, args.workers))
+        out["points"].append(teleport_point(doc, point, args.cache, args.workers))
         atomic_write_json(args.out.with_suffix(".json"), out)
         markdown = _markdown(out["points"], doc["plan"])
         atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())

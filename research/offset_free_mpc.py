@@ -2,10 +2,10 @@
 
 On the skewed scenario (the default with ``feeder_skew=3`` on the north side), SUMO seeds 11-13
 (seeds 1-10 are kept for a final claim): PI, pi-balanced and ``mpc-gates`` (horizon 20) with
-``accumulation_correction`` alpha = 0 (as shipped), 0.3 and 0.7 (see :mod:`macro.mpc`). Run from
+``accumulation_correction`` alpha = 0 (as shipped), 0.3 and 0.7 (``MPCOptions``). Run from
 the repository root::
 
-    python docs/research/offset_free_mpc.py --store STORE --out docs/research/offset_free_mpc
+    python -m research.offset_free_mpc --store STORE --out docs/research/offset_free_mpc
 
 It writes ``OUT.json`` atomically: TTS per seed, each run's status and the episode mean of the
 disturbance estimate d [veh per cycle].
@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import run_specs
@@ -30,20 +30,25 @@ SEEDS = (11, 12, 13)
 ALPHAS = (0.0, 0.3, 0.7)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
-    parser.add_argument("--out", type=Path, required=True, help="OUT.json is written")
-    args = parser.parse_args()
+def offset_free_runs(
+    store: ResultStore,
+    *,
+    scenario: Scenario = SKEWED,
+    seeds: tuple[int, ...] = SEEDS,
+    alphas: tuple[float, ...] = ALPHAS,
+    workers: int = 2,
+) -> dict[str, Any]:
+    """PI, pi-balanced and mpc-gates at each correction alpha on SUMO ``seeds``: TTS per seed, each
+    run's status and the episode mean of the disturbance estimate."""
     runs: list[tuple[str, str, dict[str, Any]]] = [("pi", "pi", {}), ("pi-balanced", "pi-balanced", {})]
-    for alpha in ALPHAS:
+    for alpha in alphas:
         options = {"horizon_cycles": 20, "accumulation_correction": alpha}
         runs.append((f"mpc-gates, alpha {alpha}", "mpc-gates", options))
-    specs = [RunSpec("micro", c, s, SKEWED.to_dict(), None, o) for _, c, o in runs for s in SEEDS]
-    records = run_specs(specs, workers=2, store=ResultStore(args.store))
-    out: dict[str, Any] = {"seeds": list(SEEDS), "scenario": SKEWED.to_dict(), "versions": versions(), "runs": {}}
+    specs = [RunSpec("micro", c, s, scenario.to_dict(), None, o) for _, c, o in runs for s in seeds]
+    records = run_specs(specs, workers=workers, store=store)
+    out: dict[str, Any] = {"seeds": list(seeds), "scenario": scenario.to_dict(), "versions": versions(), "runs": {}}
     for i, (label, _, options) in enumerate(runs):
-        chunk = records[i * len(SEEDS) : (i + 1) * len(SEEDS)]
+        chunk = records[i * len(seeds) : (i + 1) * len(seeds)]
         out["runs"][label] = {
             "options": options,
             "tts_h": [r.tts_h for r in chunk],
@@ -53,7 +58,15 @@ def main() -> None:
                 (r.controller_info or {}).get("accumulation_error_veh_mean") for r in chunk
             ],
         }
-    atomic_write_json(args.out.with_suffix(".json"), out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json is written")
+    args = parser.parse_args(argv)
+    atomic_write_json(args.out.with_suffix(".json"), offset_free_runs(ResultStore(args.store)))
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ runs every one on every seed (reading what the store holds) and relabels each re
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -21,12 +22,26 @@ SEEDS = tuple(range(1, 11))
 Runs = dict[str, tuple[str, str | None, dict[str, Any]]]
 
 
+def seed_text(seeds: Sequence[int]) -> str:
+    """Seeds as a title says them: ``1-10`` for a run of consecutive seeds, else ``1, 3, 5``."""
+    seeds = list(seeds)
+    if len(seeds) > 1 and seeds == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ", ".join(map(str, seeds))
+
+
 def labelled_records(
-    plant: str, scenario: dict[str, Any], runs: Runs, store: ResultStore, seeds: tuple[int, ...] = SEEDS
+    plant: str,
+    scenario: dict[str, Any],
+    runs: Runs,
+    store: ResultStore,
+    seeds: tuple[int, ...] = SEEDS,
+    workers: int = 2,
 ) -> list[EpisodeRecord]:
-    """Every run on every one of ``seeds`` on ``plant``, each record's controller replaced by its label."""
+    """Every run on every one of ``seeds`` on ``plant`` (in ``workers`` processes), each record's
+    controller replaced by its label."""
     jobs = [(label, RunSpec(plant, c, s, scenario, cal, o)) for label, (c, cal, o) in runs.items() for s in seeds]
-    records = run_specs([spec for _, spec in jobs], workers=2, store=store)
+    records = run_specs([spec for _, spec in jobs], workers=workers, store=store)
     return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
 
 

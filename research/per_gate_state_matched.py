@@ -12,7 +12,7 @@ beside PI, pi-balanced and mpc-gates with the shipped calibration, each paired b
 and against pi-balanced. Run from the repository root; pass the per-gate benchmark's store
 (``BENCH_DIR/per_gate/store``) so its episodes are read, not rerun::
 
-    python docs/research/per_gate_state_matched.py --store BENCH_DIR/per_gate/store --runs BENCH_DIR/per_gate \
+    python -m research.per_gate_state_matched --store BENCH_DIR/per_gate/store --runs BENCH_DIR/per_gate \
         --out docs/research/per_gate_state_matched
 
 It writes ``OUT.json`` and ``OUT.md`` atomically. On the macro plant a run's calibration is the
@@ -27,7 +27,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
@@ -35,10 +35,12 @@ from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.tables import fairness_table, paired_difference, paired_table, to_markdown
 from perimeter_dual.rl import train
-from perimeter_dual.rl.training import DEFAULT_RECIPE
+from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe
+from research import RESULTS_DIR
+from research.paired_runs import seed_text
 
 SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
-CALIBRATION = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
+CALIBRATION = str(RESULTS_DIR / "cal-sumo-like-states.json")
 SEEDS = tuple(range(1, 11))
 MPC = {"horizon_cycles": 20}
 
@@ -55,17 +57,21 @@ def _runs(policy: str) -> dict[str, tuple[str, str | None, dict[str, Any]]]:
 
 
 def _records(
-    plant: str, runs: dict[str, tuple[str, str | None, dict[str, Any]]], store: ResultStore
+    plant: str,
+    runs: dict[str, tuple[str, str | None, dict[str, Any]]],
+    store: ResultStore,
+    scenario: Scenario,
+    seeds: tuple[int, ...],
 ) -> list[EpisodeRecord]:
     """Every run on every seed, each record's controller replaced by its label."""
     jobs = [
-        (label, RunSpec(plant, c, s, SKEWED.to_dict(), cal, o)) for label, (c, cal, o) in runs.items() for s in SEEDS
+        (label, RunSpec(plant, c, s, scenario.to_dict(), cal, o)) for label, (c, cal, o) in runs.items() for s in seeds
     ]
     records = run_specs([spec for _, spec in jobs], workers=2, store=store)
     return [replace(r, controller=label) for (label, _), r in zip(jobs, records)]
 
 
-def _section(records: list[EpisodeRecord], plant: str, labels: list[str]) -> dict[str, Any]:
+def _section(records: list[EpisodeRecord], labels: list[str]) -> dict[str, Any]:
     by: dict[str, dict[int, float]] = {}
     for r in records:
         if r.is_complete:
@@ -84,35 +90,48 @@ def _section(records: list[EpisodeRecord], plant: str, labels: list[str]) -> dic
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--store", type=Path, required=True, help="the per-gate benchmark's store (or a new folder)")
-    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO training (resumed)")
-    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
-    args = parser.parse_args()
+def study(
+    store: ResultStore,
+    runs_dir: Path,
+    *,
+    scenario: Scenario = SKEWED,
+    seeds: tuple[int, ...] = SEEDS,
+    recipe: Recipe = DEFAULT_RECIPE,
+) -> tuple[dict[str, Any], str]:
+    """Train PPO balanced on the state-matched model (resumed from ``runs_dir``), then run every
+    controller on macro and SUMO ``seeds``: the record and its tables (markdown)."""
     trained = train(
-        out_dir=args.runs / "ppo_balanced_sls",
-        scenario=SKEWED,
+        out_dir=runs_dir / "ppo_balanced_sls",
+        scenario=scenario,
         action="balanced",
-        recipe=DEFAULT_RECIPE,
+        recipe=recipe,
         calibration=CALIBRATION,
         progress_bar=False,
         tensorboard=False,
     )
     runs = _runs(str(trained.policy_path))
-    store = ResultStore(args.store)
     out: dict[str, Any] = {"calibration": CALIBRATION, "policy": str(trained.policy_path), "versions": versions()}
     out["training_wall_s"] = trained.wall_s_total
     markdown = []
     for plant in ("macro", "micro"):
         labels = [k for k in runs if not (plant == "macro" and k == "mpc-gates-sls")]
-        records = _records(plant, {k: runs[k] for k in labels}, store)
-        out[plant] = _section(records, plant, labels)
-        title = f"{plant} plant, skewed scenario, seeds 1-10"
+        records = _records(plant, {k: runs[k] for k in labels}, store, scenario, seeds)
+        out[plant] = _section(records, labels)
+        title = f"{plant} plant, skewed scenario, seeds {seed_text(seeds)}"
         markdown.append(to_markdown(paired_table(records, plant, labels), f"Against PI, {title}"))
         markdown.append(to_markdown(fairness_table(records, plant, labels), f"Table IV, {title}"))
+    return out, "\n".join(markdown)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="the per-gate benchmark's store (or a new folder)")
+    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO training (resumed)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    args = parser.parse_args(argv)
+    out, markdown = study(ResultStore(args.store), args.runs)
     atomic_write_json(args.out.with_suffix(".json"), out)
-    atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
+    atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())
 
 
 if __name__ == "__main__":

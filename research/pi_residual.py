@@ -32,7 +32,7 @@ lowest on SUMO (``CONFIRM``) also on SUMO seeds 1-20. Run from the repository ro
 that holds the per-gate benchmark's and the training ladder's episodes so that PI's and
 pi-balanced's are read, not rerun::
 
-    python docs/research/pi_residual.py --store STORE --runs RUNS --out docs/research/pi_residual [--train NAME]
+    python -m research.pi_residual --store STORE --runs RUNS --out docs/research/pi_residual [--train NAME]
 
 ``--train NAME`` only trains that policy (to run the trainings side by side). It writes
 ``OUT.json`` and ``OUT.md`` atomically.
@@ -44,26 +44,28 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from paired_runs import Runs, labelled_records, paired_section
-
 from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.tables import fairness_table, paired_table, to_markdown
 from perimeter_dual.rl import train
-from perimeter_dual.rl.training import DEFAULT_RECIPE, TrainResult
+from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe, TrainResult
+from research import DOCS_RESULTS, RESULTS_DIR, paired_runs
+from research.paired_runs import Runs
 
 SKEWED = DEFAULT_SCENARIO.replace(feeder_skew=3.0, skewed_side="north")
-STATE_MATCHED = str(Path(__file__).resolve().parent / "cal-sumo-like-states.json")
+STATE_MATCHED = str(RESULTS_DIR / "cal-sumo-like-states.json")
 #: The same with an unloading branch (``calibration_structures.py``: 5 of the 8 held-out targets met).
-STATE_MATCHED_HYSTERESIS = str(Path(__file__).resolve().parent / "cal-sumo-like-states+hysteresis.json")
+STATE_MATCHED_HYSTERESIS = str(RESULTS_DIR / "cal-sumo-like-states+hysteresis.json")
 #: Blends between the recalibration (TTS) and the state-matched model (states) as an ensemble.
-STRUCTURE_SPAN = str(Path(__file__).resolve().parent / "cal-structure-span.json")
+STRUCTURE_SPAN = str(RESULTS_DIR / "cal-structure-span.json")
 #: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
-ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
+ENSEMBLE = str(DOCS_RESULTS / "calibration-ensemble" / "cal.json")
 STUDY_DEMAND = DEFAULT_SCENARIO.replace(demand_scale=1.0)
+#: An evaluation: (scenario, its baselines, the policies judged on it).
+Evaluation = tuple[Scenario, tuple[str, ...], tuple[str, ...]]
 #: The scenarios of the evaluation: name: (scenario, its baselines, the policies judged on it).
-EVALUATIONS: dict[str, tuple[Scenario, tuple[str, ...], tuple[str, ...]]] = {
+EVALUATIONS: dict[str, Evaluation] = {
     "skewed": (SKEWED, ("pi", "pi-balanced"), ("skewed", "skewed-sls")),
     "uniform": (
         DEFAULT_SCENARIO,
@@ -96,13 +98,17 @@ POLICIES: dict[str, tuple[Scenario, str | None, str]] = {
 }
 
 
-def _train(name: str, runs: Path) -> TrainResult:
-    scenario, calibration, randomise = POLICIES[name]
+def train_policy(
+    name: str, runs: Path, policy: tuple[Scenario, str | None, str], recipe: Recipe = DEFAULT_RECIPE
+) -> TrainResult:
+    """Train (or resume) policy ``name`` in ``runs/pi_residual_NAME``; ``policy``: its (scenario,
+    calibration, randomise), as :data:`POLICIES` holds them."""
+    scenario, calibration, randomise = policy
     return train(
         out_dir=runs / f"pi_residual_{name}",
         scenario=scenario,
         action="pi-residual-homogeneous" if name.endswith("-homogeneous") else "pi-residual",
-        recipe=DEFAULT_RECIPE,
+        recipe=recipe,
         calibration=calibration,
         randomise=randomise,
         progress_bar=False,
@@ -110,16 +116,24 @@ def _train(name: str, runs: Path) -> TrainResult:
     )
 
 
-def _evaluate(scenario_name: str, policies: dict[str, str], store: ResultStore, out: dict, markdown: list) -> None:
-    scenario, baselines, names = EVALUATIONS[scenario_name]
+def _evaluate(
+    scenario_name: str,
+    evaluation: Evaluation,
+    policies: dict[str, str],
+    store: ResultStore,
+    seeds: tuple[int, ...],
+    out: dict,
+    markdown: list,
+) -> None:
+    scenario, baselines, names = evaluation
     runs: dict[str, tuple[str, dict[str, Any]]] = {b: (b, {}) for b in baselines}
     runs |= {f"ppo-pi-residual-{n}": ("ppo", {"policy": policies[n]}) for n in names}
     labels = list(runs)
     labelled: Runs = {label: (c, None, o) for label, (c, o) in runs.items()}  # the shipped calibration
     for plant in ("macro", "micro"):
-        records = labelled_records(plant, scenario.to_dict(), labelled, store)
-        out[f"{plant}_{scenario_name}"] = paired_section(records, labels, ("pi", "pi-balanced"))
-        title = f"{plant} plant, {scenario_name} scenario, seeds 1-10"
+        records = paired_runs.labelled_records(plant, scenario.to_dict(), labelled, store, seeds)
+        out[f"{plant}_{scenario_name}"] = paired_runs.paired_section(records, labels, ("pi", "pi-balanced"))
+        title = f"{plant} plant, {scenario_name} scenario, seeds {paired_runs.seed_text(seeds)}"
         markdown.append(to_markdown(paired_table(records, plant, labels), f"Against PI, {title}"))
         markdown.append(to_markdown(fairness_table(records, plant, labels), f"Table IV, {title}"))
 
@@ -130,37 +144,63 @@ CONFIRM = ("uniform-span", "uniform-ensemble-homogeneous")
 CONFIRM_SEEDS = tuple(range(1, 21))
 
 
-def _confirm(policies: dict[str, str], store: ResultStore, out: dict, markdown: list) -> None:
+def _confirm(
+    scenario: Scenario,
+    names: tuple[str, ...],
+    policies: dict[str, str],
+    store: ResultStore,
+    seeds: tuple[int, ...],
+    out: dict,
+    markdown: list,
+) -> None:
     runs: Runs = {"pi": ("pi", None, {})}
-    runs |= {f"ppo-pi-residual-{n}": ("ppo", None, {"policy": policies[n]}) for n in CONFIRM}
-    records = labelled_records("micro", DEFAULT_SCENARIO.to_dict(), runs, store, CONFIRM_SEEDS)
-    out["micro_uniform_seeds_1_20"] = paired_section(records, list(runs))
-    title = "Against PI, micro plant, uniform scenario, seeds 1-20"
+    runs |= {f"ppo-pi-residual-{n}": ("ppo", None, {"policy": policies[n]}) for n in names}
+    records = paired_runs.labelled_records("micro", scenario.to_dict(), runs, store, seeds)
+    out[f"micro_uniform_seeds_{seeds[0]}_{seeds[-1]}"] = paired_runs.paired_section(records, list(runs))
+    title = f"Against PI, micro plant, uniform scenario, seeds {paired_runs.seed_text(seeds)}"
     markdown.append(to_markdown(paired_table(records, "micro", list(runs)), title))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
-    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO trainings (resumed)")
-    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
-    parser.add_argument("--train", choices=tuple(POLICIES), help="only train this policy")
-    args = parser.parse_args()
-    if args.train:
-        _train(args.train, args.runs)
-        return
-    trained = {name: _train(name, args.runs) for name in POLICIES}
+def study(
+    store: ResultStore,
+    runs_dir: Path,
+    *,
+    policies: dict[str, tuple[Scenario, str | None, str]] = POLICIES,
+    evaluations: dict[str, Evaluation] = EVALUATIONS,
+    confirm: tuple[str, ...] = CONFIRM,
+    seeds: tuple[int, ...] = paired_runs.SEEDS,
+    confirm_seeds: tuple[int, ...] = CONFIRM_SEEDS,
+    recipe: Recipe = DEFAULT_RECIPE,
+) -> tuple[dict[str, Any], str]:
+    """Train every policy (resumed from ``runs_dir``), judge them on each evaluation's scenario on
+    macro and SUMO ``seeds``, and the ``confirm`` ones against PI on SUMO ``confirm_seeds`` on the
+    scenario of ``evaluations["uniform"]``: the record and its tables (markdown)."""
+    trained = {name: train_policy(name, runs_dir, policy, recipe) for name, policy in policies.items()}
     out: dict[str, Any] = {
         "policies": {n: str(t.policy_path) for n, t in trained.items()},
         "training_wall_s": {n: t.wall_s_total for n, t in trained.items()},
         "versions": versions(),
     }
-    store, markdown = ResultStore(args.store), []
-    for name in EVALUATIONS:
-        _evaluate(name, out["policies"], store, out, markdown)
-    _confirm(out["policies"], store, out, markdown)
+    markdown: list[str] = []
+    for name, evaluation in evaluations.items():
+        _evaluate(name, evaluation, out["policies"], store, seeds, out, markdown)
+    _confirm(evaluations["uniform"][0], confirm, out["policies"], store, confirm_seeds, out, markdown)
+    return out, "\n".join(markdown)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
+    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO trainings (resumed)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    parser.add_argument("--train", choices=tuple(POLICIES), help="only train this policy")
+    args = parser.parse_args(argv)
+    if args.train:
+        train_policy(args.train, args.runs, POLICIES[args.train])
+        return
+    out, markdown = study(ResultStore(args.store), args.runs)
     atomic_write_json(args.out.with_suffix(".json"), out)
-    atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
+    atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())
 
 
 if __name__ == "__main__":

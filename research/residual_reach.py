@@ -16,7 +16,7 @@ on macro and on SUMO seeds 1-10. Reach 100 is the earlier policy, retrained. **C
 SUMO run: reach 25 (a quarter) is the claim; the others show the trend.** Run from the repository
 root::
 
-    python docs/research/residual_reach.py --store STORE --runs RUNS --out docs/research/residual_reach [--seeds ...]
+    python -m research.residual_reach --store STORE --runs RUNS --out docs/research/residual_reach [--seeds ...]
 
 ``--seeds`` (default 1-10) judges on other SUMO seeds (for a confirmation on seeds that chose
 nothing). It writes ``OUT.json`` and ``OUT.md`` atomically.
@@ -28,29 +28,29 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from paired_runs import SEEDS, Runs, labelled_records, paired_section
-
-from perimeter_dual.core import DEFAULT_SCENARIO
+from perimeter_dual.core import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.tables import paired_table, to_markdown
 from perimeter_dual.rl import train
-from perimeter_dual.rl.training import DEFAULT_RECIPE, TrainResult
+from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe, TrainResult
+from research import DOCS_RESULTS, paired_runs
+from research.paired_runs import Runs
 
 #: The recalibration with its ensemble of region models (issue 15; the shipped file holds none).
-ENSEMBLE = str(Path(__file__).resolve().parents[1] / "results" / "calibration-ensemble" / "cal.json")
+ENSEMBLE = str(DOCS_RESULTS / "calibration-ensemble" / "cal.json")
 #: The reaches trained [veh/h per gate]; CLAIM is the one chosen before any SUMO run.
 REACHES = (25.0, 50.0, 100.0)
 CLAIM = 25.0
 
 
-def _train(reach: float, runs: Path) -> TrainResult:
+def _train(reach: float, runs: Path, scenario: Scenario, recipe: Recipe) -> TrainResult:
     return train(
         out_dir=runs / f"residual_reach_{reach:g}",
-        scenario=DEFAULT_SCENARIO,
+        scenario=scenario,
         action="pi-residual-homogeneous",
         residual_veh_h=reach,
-        recipe=DEFAULT_RECIPE,
+        recipe=recipe,
         calibration=ENSEMBLE,
         randomise="calibration",
         progress_bar=False,
@@ -62,15 +62,18 @@ def _label(reach: float) -> str:
     return f"ppo-reach-{reach:g}"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
-    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO trainings (resumed)")
-    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
-    parser.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), help="SUMO and macro seeds judged")
-    args = parser.parse_args()
-    trained = {reach: _train(reach, args.runs) for reach in REACHES}
-    seeds = tuple(args.seeds)
+def reach_study(
+    store: ResultStore,
+    runs_dir: Path,
+    seeds: tuple[int, ...] = paired_runs.SEEDS,
+    *,
+    reaches: tuple[float, ...] = REACHES,
+    scenario: Scenario = DEFAULT_SCENARIO,
+    recipe: Recipe = DEFAULT_RECIPE,
+) -> tuple[dict[str, Any], str]:
+    """Train a policy at each of ``reaches`` (resumed from ``runs_dir``), then pair each against PI
+    on macro and SUMO ``seeds``: the record and its tables (markdown)."""
+    trained = {reach: _train(reach, runs_dir, scenario, recipe) for reach in reaches}
     runs: Runs = {"pi": ("pi", None, {})}
     runs |= {_label(r): ("ppo", None, {"policy": str(t.policy_path)}) for r, t in trained.items()}
     labels = list(runs)
@@ -81,15 +84,28 @@ def main() -> None:
         "training_wall_s": {_label(r): t.wall_s_total for r, t in trained.items()},
         "versions": versions(),
     }
-    store, markdown = ResultStore(args.store), []
+    markdown = []
     span = f"seeds {min(seeds)}-{max(seeds)}" if seeds == tuple(range(min(seeds), max(seeds) + 1)) else "seeds"
     for plant in ("macro", "micro"):
-        records = labelled_records(plant, DEFAULT_SCENARIO.to_dict(), runs, store, seeds)
-        out[plant] = paired_section(records, labels)
+        records = paired_runs.labelled_records(plant, scenario.to_dict(), runs, store, seeds)
+        out[plant] = paired_runs.paired_section(records, labels)
         title = f"Against PI, {plant} plant, uniform scenario, {span} (claim: {_label(CLAIM)})"
         markdown.append(to_markdown(paired_table(records, plant, labels), title))
+    return out, "\n".join(markdown)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", type=Path, required=True, help="a result store (episodes read, not rerun)")
+    parser.add_argument("--runs", type=Path, required=True, help="folder of the PPO trainings (resumed)")
+    parser.add_argument("--out", type=Path, required=True, help="OUT.json and OUT.md are written")
+    parser.add_argument(
+        "--seeds", type=int, nargs="+", default=list(paired_runs.SEEDS), help="SUMO and macro seeds judged"
+    )
+    args = parser.parse_args(argv)
+    out, markdown = reach_study(ResultStore(args.store), args.runs, tuple(args.seeds))
     atomic_write_json(args.out.with_suffix(".json"), out)
-    atomic_write_bytes(args.out.with_suffix(".md"), "\n".join(markdown).encode())
+    atomic_write_bytes(args.out.with_suffix(".md"), markdown.encode())
 
 
 if __name__ == "__main__":
