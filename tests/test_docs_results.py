@@ -10,6 +10,7 @@ committed fidelity table.
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -39,3 +40,34 @@ def test_the_readme_headline_table_is_the_committed_fidelity_table():
     assert start in readme and end in readme
     block = readme.split(start, 1)[1].split(end, 1)[0].strip()
     assert block == (RESULTS / "tables" / "fidelity.md").read_text().strip()
+
+
+def _docs_pages() -> list[Path]:
+    return [ROOT / "README.md", ROOT / "docs" / "research-log.md", *sorted((ROOT / "docs").rglob("*.md"))]
+
+
+def test_every_link_in_the_docs_resolves():
+    """A relative markdown link ``[text](path)`` in the README or under docs/ names a file that exists."""
+    links = [
+        (page, target)
+        for page in _docs_pages()
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text())
+        if "://" not in target
+    ]
+    assert any(target == "research/meso.md" for _, target in links), "the research log links its topic pages"
+    broken = [f"{page.relative_to(ROOT)}: {target}" for page, target in links if not (page.parent / target).exists()]
+    assert not broken, broken
+
+
+def test_every_research_script_the_docs_name_exists():
+    """``python -m research.NAME`` and ``research/NAME.py`` in the README or under docs/ name a module of research/."""
+    named = {
+        module or path
+        for page in _docs_pages()
+        for module, path in re.findall(
+            r"python -m research\.([a-z_]+)|(?<![\w/.-])research/([a-z_]+)\.py", page.read_text()
+        )
+    }
+    assert named, "the docs name the research scripts"
+    missing = sorted(name for name in named if not (ROOT / "research" / f"{name}.py").is_file())
+    assert not missing, missing
