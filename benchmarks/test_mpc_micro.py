@@ -18,7 +18,8 @@ import pytest
 
 from macro.ntm import default_region_model
 from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
-from perimeter_dual.controllers.mpc import MPCController, MPCOptions
+from perimeter_dual.controllers.mpc import MPCController
+from perimeter_dual.controllers.mpc_model import MPCOptions
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
 

@@ -17,7 +17,8 @@ from macro.ntm import RegionModel, default_region_model
 from macro.plant import MacroPlant
 from perimeter_dual.controllers.bang_bang import BangBangController
 from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
-from perimeter_dual.controllers.mpc import MPCController, MPCOptions
+from perimeter_dual.controllers.mpc import MPCController
+from perimeter_dual.controllers.mpc_model import MPCOptions
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import EpisodeResult, run_episode
 

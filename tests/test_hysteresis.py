@@ -15,7 +15,8 @@ from macro.ntm import Hysteresis, RegionModel, StackedRegionModel, ntm_substep
 from macro.ops import NUMPY_OPS, casadi_ops
 from macro.plant import BatchMacroPlant, EpisodeVariant, MacroPlant
 from perimeter_dual.controllers import NoControl
-from perimeter_dual.controllers.mpc import MPCController, MPCOptions, cycle_transition, horizon_cost
+from perimeter_dual.controllers.mpc import MPCController
+from perimeter_dual.controllers.mpc_model import MPCOptions, cycle_transition, horizon_cost
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
 
@@ -168,7 +169,7 @@ def test_the_mpc_predicts_on_the_branch_of_the_observed_peak() -> None:
 
 
 def _agg(state: np.ndarray):
-    from perimeter_dual.controllers.mpc import AggregateState
+    from perimeter_dual.controllers.mpc_model import AggregateState
 
     return AggregateState(*map(float, state))
 

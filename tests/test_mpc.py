@@ -15,8 +15,8 @@ from macro.ops import NUMPY_OPS, casadi_ops
 from macro.plant import MacroPlant
 from perimeter_dual.controllers.bang_bang import BangBangController
 from perimeter_dual.controllers.basic import NoControl, PIController, pi_gains_from_mfd
-from perimeter_dual.controllers.mpc import (
-    MPCController,
+from perimeter_dual.controllers.mpc import MPCController
+from perimeter_dual.controllers.mpc_model import (
     MPCOptions,
     MPCPlan,
     aggregate_region_model,

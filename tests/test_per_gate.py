@@ -221,7 +221,7 @@ def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
     classes = gate_classes(SKEWED)
     import casadi as ca
 
-    from perimeter_dual.controllers.mpc import scaled_casadi_ops
+    from perimeter_dual.controllers.mpc_model import scaled_casadi_ops
 
     fn, n_states, n_rates = controller._prediction(SKEWED, scaled_casadi_ops(0.03, 0.01), 8)
     assert (n_states, n_rates) == (4, 2)
@@ -245,8 +245,8 @@ def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
 
 
 def test_mpc_gates_plans_per_class_and_acts_per_gate_on_a_skewed_scenario() -> None:
-    from perimeter_dual.controllers.mpc import MPCOptions
     from perimeter_dual.controllers.mpc_gates import GateClassMPC
+    from perimeter_dual.controllers.mpc_model import MPCOptions
 
     controller = GateClassMPC(options=MPCOptions(horizon_cycles=5))
     result = run_episode(MacroPlant(SKEWED), controller, 2)

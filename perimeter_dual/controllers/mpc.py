@@ -78,32 +78,19 @@ from macro.ntm import RegionModel, default_region_model
 from macro.ops import ArrayOps
 from perimeter_dual.controllers.basic import PIController, pi_gains_from_mfd
 from perimeter_dual.controllers.mpc_model import (
-    AggregateState,
     MPCOptions,
     MPCPlan,
     aggregate_region_model,
     cycle_transition,
     estimate_state,
     forecast_arrivals,
-    horizon_cost,
     scaled_casadi_ops,
 )
 from perimeter_dual.core.demand import DemandProfile, replication_rng
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 
-__all__ = [
-    "AggregateState",
-    "MPCController",
-    "MPCOptions",
-    "MPCPlan",
-    "aggregate_region_model",
-    "cycle_transition",
-    "estimate_state",
-    "forecast_arrivals",
-    "horizon_cost",
-    "scaled_casadi_ops",
-]
+__all__ = ["MPCController"]
 
 #: IPOPT return statuses that count as a usable solution.
 _SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")

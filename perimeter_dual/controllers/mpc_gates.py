@@ -33,7 +33,8 @@ import numpy as np
 
 from macro.ntm import RegionModel, ntm_substep
 from macro.ops import ArrayOps
-from perimeter_dual.controllers.mpc import MPCController, MPCOptions, estimate_state
+from perimeter_dual.controllers.mpc import MPCController
+from perimeter_dual.controllers.mpc_model import MPCOptions, estimate_state
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
