@@ -10,11 +10,11 @@ import sys
 from collections.abc import Sequence
 
 from perimeter_dual.cli.calibrate import add_calibrate, add_calibrate_meso, calibrate, calibrate_meso
-from perimeter_dual.cli.options import EXIT_ERROR, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_OK
+from perimeter_dual.cli.options import EXIT_ERROR, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK
 from perimeter_dual.cli.runs import add_compare, add_evaluate, add_report, add_sweep, compare, evaluate, report, sweep
 from perimeter_dual.cli.train import add_train, train
 
-__all__ = ["EXIT_ERROR", "EXIT_FAILED", "EXIT_INCOMPLETE", "EXIT_OK", "build_parser", "main"]
+__all__ = ["EXIT_ERROR", "EXIT_FAILED", "EXIT_INCOMPLETE", "EXIT_INTERRUPTED", "EXIT_OK", "build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,6 +41,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MemoryError:
         print("perimeter-dual: error: out of memory (is the demand scale or the grid far too large?)", file=sys.stderr)
         return EXIT_ERROR
+    except OSError as exc:  # a disk full, a folder that is read-only: one line naming the path
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"perimeter-dual: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print(
+            f"perimeter-dual: {args.command} interrupted; what finished is kept (stored runs, checkpoints, "
+            "calibration caches), and the same command again goes on from there",
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
 
 
 _HANDLERS = {

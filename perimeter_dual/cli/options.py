@@ -228,6 +228,8 @@ _TABLE_COLUMNS = (
 #: evaluate's exit status: every episode completed / one failed / usage or input error / none
 #: failed but one was truncated or stalled (its TTS a lower bound).
 EXIT_OK, EXIT_FAILED, EXIT_ERROR, EXIT_INCOMPLETE = 0, 1, 2, 3
+#: Ctrl-C (SIGINT): the shell's 128 + 2.
+EXIT_INTERRUPTED = 130
 
 
 def print_table(records: Sequence[EpisodeRecord]) -> None:

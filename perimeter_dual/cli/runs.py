@@ -103,19 +103,29 @@ def evaluate(args: argparse.Namespace) -> int:
         for seed in args.seeds
     ]
 
+    finished: list[EpisodeRecord] = []
+
     def progress(spec: RunSpec, record: EpisodeRecord, done: int, total: int) -> None:
+        finished.append(record)
         print(
             f"[{done}/{total}] {spec.controller} seed {spec.seed}: TTS {record.tts_h:.0f} h ({record.status})",
             file=sys.stderr,
             flush=True,
         )
 
-    records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
-    if args.json:
-        for r in records:
-            print(json.dumps(strict_json(r.to_json(with_series=args.series)), sort_keys=True, allow_nan=False))
-    else:
-        print_table(records)
+    def show(records: list[EpisodeRecord]) -> None:
+        if args.json:
+            for r in records:
+                print(json.dumps(strict_json(r.to_json(with_series=args.series)), sort_keys=True, allow_nan=False))
+        else:
+            print_table(records)
+
+    try:
+        records = run_specs(specs, workers=args.workers, on_done=progress, executor=args.executor, address=args.address)
+    except KeyboardInterrupt:  # the episodes finished before it are shown, then main says it stopped
+        show(finished)
+        raise
+    show(records)
     return episodes_exit_status(records)
 
 

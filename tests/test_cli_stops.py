@@ -1,0 +1,50 @@
+"""Clean stops (issue 33, rows 17-18): Ctrl-C ends a command with one line that says what was kept,
+evaluate first shows the episodes it finished; a disk error is one line naming the path."""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import perimeter_dual.cli as cli
+from perimeter_dual.cli import EXIT_ERROR, EXIT_INTERRUPTED, main
+
+
+def test_a_disk_error_is_one_line_naming_the_path(monkeypatch, capsys):
+    def full_disk(args):
+        raise OSError(errno.ENOSPC, "No space left on device", "/results/compare/runs/x.json")
+
+    monkeypatch.setitem(cli._HANDLERS, "evaluate", full_disk)
+    assert main(["evaluate", "--seeds", "1"]) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err == "perimeter-dual: error: /results/compare/runs/x.json: No space left on device\n"
+
+
+def test_ctrl_c_in_evaluate_shows_what_finished_and_says_so_in_one_line(tmp_path):
+    """A real SIGINT to a real `perimeter-dual evaluate` (MPC episodes on macro, a few seconds each)."""
+    argv = [sys.executable, "-m", "perimeter_dual.cli", "evaluate", "--plant", "macro", "--controller", "mpc"]
+    argv += ["--seeds", *map(str, range(1, 41)), "--demand-scale", "0.25", "--horizon", "5"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    lines = []
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:  # wait for the first finished episode
+        line = proc.stderr.readline()
+        lines.append(line)
+        if line.startswith("[1/40]"):
+            break
+    else:
+        proc.kill()
+        pytest.fail(f"no episode finished: {lines}")
+    os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == EXIT_INTERRUPTED, (out, err)
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    assert "perimeter-dual: evaluate interrupted; what finished is kept" in err
+    rows = [r for r in out.splitlines() if r.split()[:2] == ["macro", "mpc"]]
+    assert 1 <= len(rows) < 40 and all(r.split()[-1] == "completed" for r in rows)
