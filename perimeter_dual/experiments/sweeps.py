@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -64,6 +65,8 @@ def sweep(
         raise ValueError(f"parameter must be one of {sorted(SWEEP_PARAMETERS)}; got {parameter!r}")
     values = tuple(SWEEP_PARAMETERS[parameter] if values is None else values)
     out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _refuse_another_base(out / f"sweep_{parameter}_{plant}.json", scenario)  # before any run
     specs, where = [], []
     for value in values:
         if parameter == "demand_scale":
@@ -95,10 +98,29 @@ def sweep(
         rows.append(row)
     table = (header, rows)
     name = f"sweep_{parameter}_{plant}"
-    out.mkdir(parents=True, exist_ok=True)
-    md = to_markdown(table, f"Mean TTS [h] vs {_LABELS[parameter]}, {plant} plant, seeds {list(seeds)}")
+    base = {"base_scenario": scenario.to_dict(), "base_scenario_fingerprint": scenario.fingerprint()}
+    title = f"Mean TTS [h] vs {_LABELS[parameter]}, {plant} plant, seeds {list(seeds)}"
+    md = to_markdown(table, f"{title}; base scenario {scenario.name} ({scenario.fingerprint()})")
     (out / f"{name}.md").write_text(md)
     (out / f"{name}.csv").write_text(to_csv(table))
     figure = plot_generalisation(points, _LABELS[parameter], f"{plant} plant", out / f"{name}.png")
-    atomic_write_json(out / f"{name}.json", {"parameter": parameter, "plant": plant, "points": points})
+    made_by = {"calibration": calibration, "seeds": list(seeds), "controllers": list(controllers)}
+    document = {"parameter": parameter, "plant": plant, **base, **made_by, "points": points}
+    atomic_write_json(out / f"{name}.json", document)
     return {"markdown": md, "figure": str(figure), "points": points, "records": records}
+
+
+def _refuse_another_base(path: Path, scenario: Scenario) -> None:
+    """A sweep's outputs belong to its base scenario: ``path`` (its JSON) written for another base
+    is refused, not overwritten (a file from before bases were recorded is taken as this one's)."""
+    if not path.is_file():
+        return
+    try:
+        stored = json.loads(path.read_text()).get("base_scenario_fingerprint")
+    except (OSError, ValueError, AttributeError):
+        raise ValueError(f"{path}: not a sweep's JSON (damaged?); move it away or choose another --out") from None
+    if stored is not None and stored != scenario.fingerprint():
+        raise ValueError(
+            f"{path}: holds the sweep of another base scenario ({stored}; this one is {scenario.fingerprint()}); "
+            "choose another --out, or move it away"
+        )
