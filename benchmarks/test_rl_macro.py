@@ -197,7 +197,7 @@ def test_ppo_1d_policy_has_the_study_shape(
     s = DEFAULT_SCENARIO
     result = trained[next(j for j in JOBS["quick"] if j[0] == "1d")]
     controller = PPOController.from_file(result.policy_path)
-    critical_density = _model().critical_accumulation_veh / s.inner_link_length_km
+    critical_density = _model().critical_accumulation_veh / s.site.inner_link_length_km
     # The rate matters only where the meters hold a queue: from the lowest density at which a
     # queue of more than QUEUED_VEH_PER_METER waits at the meters (seeds 1..10), past the
     # threshold to 1.5 x the critical density. Elsewhere no queued vehicle sees the rate.
@@ -206,7 +206,7 @@ def test_ppo_1d_policy_has_the_study_shape(
     queued = np.concatenate(
         [
             np.asarray(e.series.inner_density_veh_km)[
-                np.asarray(e.series.feeder_queue_veh) > QUEUED_VEH_PER_METER * s.n_feeders
+                np.asarray(e.series.feeder_queue_veh) > QUEUED_VEH_PER_METER * s.site.n_feeders
             ]
             for e in episodes
         ]

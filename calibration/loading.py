@@ -154,7 +154,7 @@ def loading_episode(job: dict[str, Any], builders: Builders) -> dict[str, Any]:
     record = result.record(with_series=True).to_json()  # the loading-run cache holds JSON
     n_cycles = len(result.series.time_s)
     _, exogenous = sample_trips(scenario, int(job["seed"]), sort=False).counts_per_bin(
-        scenario.control_cycle_s, max(n_cycles, 1), scenario.n_feeders
+        scenario.control_cycle_s, max(n_cycles, 1), scenario.site.n_feeders
     )
     record["exogenous_arrivals_per_cycle"] = exogenous.sum(axis=1).tolist()
     return record

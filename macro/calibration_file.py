@@ -78,7 +78,7 @@ def write_calibration(
     doc = {
         "format": CALIBRATION_FORMAT,
         "format_version": CALIBRATION_FORMAT_VERSION,
-        "network_fingerprint": scenario.network_fingerprint(),
+        "network_fingerprint": scenario.site.fingerprint(),
         "scenario": scenario.to_dict(),
         "region_model": model.to_dict(),
         "ensemble": list(ensemble or []),
@@ -170,7 +170,7 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
     name = DEFAULT_CALIBRATION if name is None else str(name)
     if name == DEFAULT_CALIBRATION:
         fits = SHIPPED_CALIBRATION.is_file() and (
-            _document(SHIPPED_CALIBRATION)["network_fingerprint"] == scenario.network_fingerprint()
+            _document(SHIPPED_CALIBRATION)["network_fingerprint"] == scenario.site.fingerprint()
         )
         name_to_load = "shipped" if fits else PLACEHOLDER
     else:
@@ -217,11 +217,11 @@ def load_region_model(path: str | Path, scenario: Scenario) -> RegionModel:
 
 
 def _region_model(doc: dict[str, Any], path: Path, scenario: Scenario) -> RegionModel:
-    if doc["network_fingerprint"] != scenario.network_fingerprint():
+    if doc["network_fingerprint"] != scenario.site.fingerprint():
         raise ValueError(
             f"calibration file {path} was fitted on network {doc['network_fingerprint']} "
             f"({_describe(doc['scenario'])}), not on this scenario's network "
-            f"{scenario.network_fingerprint()} ({_describe(scenario.to_dict())}); run `perimeter-dual calibrate`"
+            f"{scenario.site.fingerprint()} ({_describe(scenario.to_dict())}); run `perimeter-dual calibrate`"
         )
     try:
         return RegionModel.from_dict(doc["region_model"])

@@ -158,8 +158,8 @@ def check_scenario_fingerprint(doc: dict[str, Any]) -> None:
         scenario = Scenario.from_dict(doc["scenario"])
     except (TypeError, ValueError) as exc:
         raise ValueError(f"scenario: {exc}") from None
-    if scenario.network_fingerprint() != fingerprint:
+    if scenario.site.fingerprint() != fingerprint:
         raise ValueError(
             f"network_fingerprint is {fingerprint!r}, but the file's scenario has network fingerprint "
-            f"{scenario.network_fingerprint()!r}; allowed: the fingerprint of the scenario it was fitted on"
+            f"{scenario.site.fingerprint()!r}; allowed: the fingerprint of the scenario it was fitted on"
         )

@@ -104,7 +104,7 @@ class BatchMacroPlant:
         seeds = np.asarray(seeds)
         if seeds.ndim != 1 or seeds.size == 0:
             raise ValueError(f"seeds must be a non-empty 1-D list of integers; got shape {seeds.shape}")
-        s, b, m = self.scenario, seeds.size, self.scenario.n_feeders
+        s, b, m = self.scenario, seeds.size, self.scenario.site.n_feeders
         self._set_variants(variants, b)
         # Arrivals are binned per control cycle and spread evenly over its sub-steps, and only
         # over the cycles that have demand (memory stays small for large batches).
@@ -158,7 +158,7 @@ class BatchMacroPlant:
 
     def _bin_demand(self, seeds: np.ndarray) -> None:
         """Each episode's arrivals per control cycle (its own scenario's trips, or expected rates)."""
-        b, m, cycle_s = seeds.size, self.scenario.n_feeders, self.scenario.control_cycle_s
+        b, m, cycle_s = seeds.size, self.scenario.site.n_feeders, self.scenario.control_cycle_s
         # cycle-major, so each cycle's slice is contiguous (same sums for any batch size)
         self._endo = np.zeros((self.n_demand_cycles, b))
         self._exo = np.zeros((self.n_demand_cycles, b, m))
@@ -198,21 +198,17 @@ class BatchMacroPlant:
             raise RuntimeError("reset() the plant before step()")
         if self.truncated:
             raise RuntimeError(f"the episode reached its cap ({self.scenario.episode_cap_s} s); reset() first")
-        s, b = self.scenario, self.batch_size
+        s, b, m = self.scenario, self.batch_size, self.scenario.site.n_feeders
         model = self._step_model
-        entry_capacity = np.broadcast_to(
-            np.asarray(model.entry_capacity_veh_h, dtype=float)[..., None], (b, s.n_feeders)
-        )
+        entry_capacity = np.broadcast_to(np.asarray(model.entry_capacity_veh_h, dtype=float)[..., None], (b, m))
         if metering_rate_veh_h is None:
             effective = entry_capacity.copy()
         else:
             rate, _ = validate_action(metering_rate_veh_h, s)
             if rate.ndim > 2 or (rate.ndim == 2 and rate.shape[0] not in (1, b)):
-                raise ValueError(
-                    f"metering_rate_veh_h must have shape ({s.n_feeders},) or ({b}, {s.n_feeders}); got {rate.shape}"
-                )
-            raw = np.broadcast_to(np.asarray(metering_rate_veh_h, dtype=float), (b, s.n_feeders))
-            rate = np.broadcast_to(rate, (b, s.n_feeders))
+                raise ValueError(f"metering_rate_veh_h must have shape ({m},) or ({b}, {m}); got {rate.shape}")
+            raw = np.broadcast_to(np.asarray(metering_rate_veh_h, dtype=float), (b, m))
+            rate = np.broadcast_to(rate, (b, m))
             self.clipped_actions += np.count_nonzero(
                 (raw < s.min_rate_veh_h - 1e-9) | (raw > s.max_rate_veh_h + 1e-9), axis=1
             )
@@ -266,8 +262,8 @@ class BatchMacroPlant:
         return Observation(
             time_s=self.time_s,
             accumulation_veh=self.accumulation.copy(),
-            inner_density_veh_km=self.accumulation / s.inner_link_length_km,
-            feeder_density_veh_km=self.queue.sum(axis=1) / s.feeder_link_length_km,
+            inner_density_veh_km=self.accumulation / s.site.inner_link_length_km,
+            feeder_density_veh_km=self.queue.sum(axis=1) / s.site.feeder_link_length_km,
             feeder_queue_veh=self.queue.copy(),
             trips_completed_veh=completed_cycle,
             production_veh_km_h=production,

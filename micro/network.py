@@ -308,7 +308,7 @@ def _add_feeders(xml: _NetworkXML, scenario: Scenario) -> tuple[list[str], list[
             feeder_dn.append(dn)
             meters.append(f"G{f}")
             f += 1
-    assert f == scenario.n_feeders and len(sides) == len(FEEDER_SIDES)
+    assert f == scenario.site.n_feeders and len(sides) == len(FEEDER_SIDES)
     return feeder_up, feeder_dn, meters
 
 
@@ -411,7 +411,7 @@ def _content_hash(scenario: Scenario, timing: SignalTiming, lay: NetworkLayout) 
     payload = json.dumps(
         {
             "layout_version": LAYOUT_VERSION,
-            "network": scenario.network_fingerprint(),
+            "network": scenario.site.fingerprint(),
             "timing": [timing.yellow_s, timing.all_red_s],
             "sumo": sumo_version(),
             "xml": hashlib.sha256((lay.nodes_xml + lay.edges_xml + lay.connections_xml).encode()).hexdigest(),

@@ -127,7 +127,7 @@ class MicroPlant:
         self._wall_start = time.perf_counter()
         self._t = 0.0
         lanes = s.site.feeder_lanes
-        self._meter_det = [[f"m{f}_{lane}" for lane in range(lanes)] for f in range(s.n_feeders)]
+        self._meter_det = [[f"m{f}_{lane}" for lane in range(lanes)] for f in range(s.site.n_feeders)]
         self._prod_det: list[str] = []
         self._prod_len_km: list[float] = []
         for edge in lay.grid_edges:
@@ -137,10 +137,10 @@ class MicroPlant:
                 self._prod_len_km.append(length_km)
         self._prod_len = np.asarray(self._prod_len_km)
         self._feeder_edges = lay.feeder_up_edges + lay.feeder_dn_edges
-        self._remainder = np.zeros(s.n_feeders)
+        self._remainder = np.zeros(s.site.n_feeders)
         self._lane_rotation = 0
-        self._commanded_veh = np.zeros(s.n_feeders)
-        self._released_veh = np.zeros(s.n_feeders)
+        self._commanded_veh = np.zeros(s.site.n_feeders)
+        self._released_veh = np.zeros(s.site.n_feeders)
         self._metered_cycles = 0
         self._clipped = 0
         self._arrived = 0
@@ -151,10 +151,10 @@ class MicroPlant:
         self._max_accumulation = 0.0
         self._max_backlog = 0.0
         self._meter_log: list[np.ndarray] = []
-        self._programmes: list[list[tuple[float, str]]] = [[] for _ in range(s.n_feeders)]
+        self._programmes: list[list[tuple[float, str]]] = [[] for _ in range(s.site.n_feeders)]
         exo = self._trips.kind == EXOGENOUS
-        self._feeder_departs = [self._trips.depart_s[exo & (self._trips.origin == f)] for f in range(s.n_feeders)]
-        self._passed_prev = np.zeros(s.n_feeders)
+        self._feeder_departs = [self._trips.depart_s[exo & (self._trips.origin == f)] for f in range(s.site.n_feeders)]
+        self._passed_prev = np.zeros(s.site.n_feeders)
         return self._observe(trips_completed=0.0, production=0.0)
 
     def close(self) -> None:
@@ -213,7 +213,7 @@ class MicroPlant:
                 for tls in lay.meter_tls:
                     self._set_programme(tls, npc_phases(cycle, lanes))
                 self._npc_state = True
-            for f in range(s.n_feeders):
+            for f in range(s.site.n_feeders):
                 self._programmes[f].extend(npc_phases(cycle, lanes))
             return None
         counts, self._remainder = release_counts(rate, cycle, self._remainder)
@@ -313,8 +313,8 @@ class MicroPlant:
         return Observation(
             time_s=t,
             accumulation_veh=accumulation,
-            inner_density_veh_km=accumulation / s.inner_link_length_km,
-            feeder_density_veh_km=float(feeder_queue.sum()) / s.feeder_link_length_km,
+            inner_density_veh_km=accumulation / s.site.inner_link_length_km,
+            feeder_density_veh_km=float(feeder_queue.sum()) / s.site.feeder_link_length_km,
             feeder_queue_veh=feeder_queue,
             trips_completed_veh=trips_completed,
             production_veh_km_h=production,
@@ -374,7 +374,7 @@ class MicroPlant:
         outside_s = outside_delay_s + feeder_s
         commanded = self._commanded_veh.sum()
         cycles_h = self._metered_cycles * self.scenario.control_cycle_s / 3600.0
-        n_feeders = self.scenario.n_feeders
+        n_feeders = self.scenario.site.n_feeders
         extra = {
             # Independent of tripinfo: the integral of vehicles present (running + waiting to
             # enter) over SUMO's per-step summary.
@@ -489,7 +489,7 @@ class MicroPlant:
     @property
     def meter_released_veh(self) -> np.ndarray:
         """Vehicles each meter released in every cycle so far, shape (cycles, n_feeders)."""
-        return np.array(self._meter_log).reshape(-1, self.scenario.n_feeders)
+        return np.array(self._meter_log).reshape(-1, self.scenario.site.n_feeders)
 
     def write_meter_programmes(self, path: Path) -> Path:
         """The meter programmes applied so far as one static ``tlLogic`` per meter (an additional

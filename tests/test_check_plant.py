@@ -57,9 +57,9 @@ class ToyPlant:
         return Observation(
             time_s=self.k * s.control_cycle_s,
             accumulation_veh=self.inside,
-            inner_density_veh_km=self.inside / s.inner_link_length_km,
+            inner_density_veh_km=self.inside / s.site.inner_link_length_km,
             feeder_density_veh_km=0.0,
-            feeder_queue_veh=np.zeros(s.n_feeders),
+            feeder_queue_veh=np.zeros(s.site.n_feeders),
             trips_completed_veh=completed,
             production_veh_km_h=0.0,
             future_demand_veh=np.zeros(4),

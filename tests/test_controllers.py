@@ -20,7 +20,7 @@ class IntegratorRegion:
         self.scenario, self.outflow_veh_h, self.n0 = scenario, outflow_veh_h, n0
 
     def _obs(self) -> Observation:
-        m = self.scenario.n_feeders
+        m = self.scenario.site.n_feeders
         return Observation(self.t, self.n, self.n / 20.4, 0.0, np.zeros(m), 0.0, 0.0, np.zeros(4), 0.0, 0.0, False)
 
     def reset(self, seed: int) -> Observation:
@@ -47,7 +47,7 @@ def test_pi_reaches_its_setpoint_on_an_integrator():
     n = np.asarray(result.series.accumulation_veh)
     assert abs(n[-50:] - 1000.0).max() < 1.0
     # at equilibrium the commanded inflow equals the outflow
-    assert np.mean(result.series.metering_rate_veh_h[-10:]) * s.n_feeders == pytest.approx(3000.0, rel=1e-3)
+    assert np.mean(result.series.metering_rate_veh_h[-10:]) * s.site.n_feeders == pytest.approx(3000.0, rel=1e-3)
 
 
 def test_pi_antiwindup_recovers_quickly_from_saturation():

@@ -54,7 +54,7 @@ def test_sampled_trips_follow_the_profile_and_vary_by_seed():
         assert np.all(np.diff(trips.depart_s) >= 0)
         assert trips.depart_s.min() >= 0 and trips.depart_s.max() < s.demand_duration_s
         exo = trips.kind == EXOGENOUS
-        assert np.all(trips.origin[exo] < s.n_feeders)
+        assert np.all(trips.origin[exo] < s.site.n_feeders)
         endo = trips.kind == ENDOGENOUS
         assert np.all(trips.origin[endo] != trips.destination[endo])
         assert np.all(trips.destination < s.site.n_inner_od_points)
@@ -78,7 +78,7 @@ def test_trip_sampling_is_seeded_by_scenario_and_seed():
 def test_counts_per_bin_conserve_trips():
     s = Scenario(demand_scale=0.3)
     trips = sample_trips(s, 3)
-    endo, exo = trips.counts_per_bin(12.0, 1500, s.n_feeders)
+    endo, exo = trips.counts_per_bin(12.0, 1500, s.site.n_feeders)
     assert endo.sum() == trips.n_endogenous
     assert exo.sum() == trips.n_exogenous
-    assert exo.shape == (1500, s.n_feeders)
+    assert exo.shape == (1500, s.site.n_feeders)

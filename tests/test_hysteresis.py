@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -19,6 +18,8 @@ from perimeter_dual.controllers.mpc import MPCController
 from perimeter_dual.controllers.mpc_model import MPCOptions, cycle_transition, horizon_cost
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.runner import run_episode
+
+ca = pytest.importorskip("casadi")  # the mpc extra
 
 SHIPPED = resolve_calibration(None, Scenario()).model
 #: A shallow overload unloads 10 % above the loading branch, a deep one 40 % below.
@@ -148,11 +149,11 @@ def test_the_mpc_predicts_on_the_branch_of_the_observed_peak() -> None:
         mpc.peak_veh = peak
         (n, _, _), _ = cycle_transition(
             (state[0], np.array([state[1]]), state[2]),
-            SHORT.n_feeders * 200.0,
+            SHORT.site.n_feeders * 200.0,
             endo,
             exo,
             mpc.options.substep_s,
-            replace(mpc.model, entry_capacity_veh_h=mpc.model.entry_capacity_veh_h * SHORT.n_feeders),
+            replace(mpc.model, entry_capacity_veh_h=mpc.model.entry_capacity_veh_h * SHORT.site.n_feeders),
             NUMPY_OPS,
             peak,
         )

@@ -31,7 +31,7 @@ def test_vehicles_are_conserved_at_every_step(seed, scale, r, substep, unmetered
     plant.reset([seed, seed + 1, seed + 2])
     rng = np.random.default_rng(seed)
     while not plant.truncated:
-        action = None if unmetered and rng.random() < 0.3 else rng.uniform(0, 400, size=(3, s.n_feeders))
+        action = None if unmetered and rng.random() < 0.3 else rng.uniform(0, 400, size=(3, s.site.n_feeders))
         obs = plant.step(action)
         assert np.all(np.abs(_conservation_error(plant)) < 1e-6 * max(1.0, s.total_trips))
         for arr in (plant.accumulation, plant.queue, plant.inner_backlog, obs.trips_completed_veh):
@@ -44,12 +44,12 @@ def test_unmetered_and_metered_rates_respect_the_bound():
     s = SMALL
     plant = MacroPlant(s)
     plant.reset(1)
-    obs = plant.step(np.full(s.n_feeders, 50.0))
+    obs = plant.step(np.full(s.site.n_feeders, 50.0))
     # exogenous trips generated in the cycle minus those still queued = those that entered
     exogenous = obs.trips_generated_veh - plant._batch._endo[0].sum() * plant._batch.substeps_per_cycle
     entered = exogenous - obs.feeder_queue_veh.sum()
     assert entered > 0
-    assert entered <= s.n_feeders * 50.0 * s.control_cycle_s / 3600.0 + 1e-9
+    assert entered <= s.site.n_feeders * 50.0 * s.control_cycle_s / 3600.0 + 1e-9
 
 
 def test_npc_shows_the_mechanism_and_pi_lowers_tts():
@@ -86,7 +86,7 @@ def test_batch_equals_single_episodes():
     batch = BatchMacroPlant(SMALL)
     batch.reset(seeds)
     while not batch.truncated and not np.all(batch.finished):
-        batch.step(np.full(SMALL.n_feeders, 150.0))
+        batch.step(np.full(SMALL.site.n_feeders, 150.0))
     for seed, summary in zip(seeds, batch.summaries()):
         single = run_episode(MacroPlant(SMALL), FixedRate(150), seed).summary
         assert summary.tts_h == pytest.approx(single.tts_h, rel=1e-12)
@@ -113,9 +113,9 @@ def test_bad_input_gets_clear_errors():
         plant.reset(-3)
     plant.reset(1)
     with pytest.raises(ValueError, match="finite"):
-        plant.step(np.full(SMALL.n_feeders, np.nan))
+        plant.step(np.full(SMALL.site.n_feeders, np.nan))
     with pytest.raises(ValueError, match="finite"):
-        plant.step(np.full(SMALL.n_feeders, np.inf))
+        plant.step(np.full(SMALL.site.n_feeders, np.inf))
     with pytest.raises(ValueError, match="one rate per meter"):
         plant.step(np.full(3, 100.0))
 
@@ -123,7 +123,7 @@ def test_bad_input_gets_clear_errors():
 def test_out_of_bounds_actions_are_clipped_and_counted():
     plant = MacroPlant(SMALL)
     plant.reset(1)
-    rates = np.full(SMALL.n_feeders, 100.0)
+    rates = np.full(SMALL.site.n_feeders, 100.0)
     rates[:5] = 1000.0
     rates[5:7] = 1.0
     plant.step(rates)

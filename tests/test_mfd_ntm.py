@@ -108,7 +108,7 @@ def test_the_shipped_calibration_fits_the_default_network():
     from macro.calibration_file import SHIPPED_CALIBRATION, read_calibration
 
     doc = read_calibration("shipped")
-    assert doc["network_fingerprint"] == Scenario().network_fingerprint()
+    assert doc["network_fingerprint"] == Scenario().site.fingerprint()
     assert "micro" in doc["region_model"]["provenance"]
     model = load_region_model(SHIPPED_CALIBRATION, Scenario())
     fit = doc["fit"]

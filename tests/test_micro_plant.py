@@ -133,7 +133,7 @@ def test_same_seed_same_summary_and_other_seed_differs() -> None:
 def test_meters_release_the_commanded_count() -> None:
     rate = 120.0  # veh/h per meter: 3.2 vehicles per 96 s cycle
     plant = MicroPlant(QUEUED)
-    obs = run(plant, seed=1, action=np.full(QUEUED.n_feeders, rate), max_cycles=15)
+    obs = run(plant, seed=1, action=np.full(QUEUED.site.n_feeders, rate), max_cycles=15)
     released = plant.meter_released_veh
     plant.close()
     queued = np.array([o.feeder_queue_veh for o in obs[:-1]])  # queue at the start of each cycle
@@ -149,7 +149,7 @@ def test_restrictive_metering_holds_vehicles_on_the_feeders() -> None:
     free = run(npc, seed=2, max_cycles=12)
     npc.close()
     metered = MicroPlant(QUEUED)
-    held = run(metered, seed=2, action=np.full(QUEUED.n_feeders, QUEUED.min_rate_veh_h), max_cycles=12)
+    held = run(metered, seed=2, action=np.full(QUEUED.site.n_feeders, QUEUED.min_rate_veh_h), max_cycles=12)
     metered.close()
     assert held[-1].feeder_queue_total_veh > 2 * free[-1].feeder_queue_total_veh
     assert held[-1].accumulation_veh < free[-1].accumulation_veh
@@ -159,11 +159,11 @@ def test_bad_actions_are_refused_or_clipped() -> None:
     plant = MicroPlant(SMALL)
     plant.reset(1)
     with pytest.raises(ValueError, match="finite"):
-        plant.step(np.full(SMALL.n_feeders, np.nan))
+        plant.step(np.full(SMALL.site.n_feeders, np.nan))
     with pytest.raises(ValueError, match="one rate per meter"):
         plant.step(np.ones(3))
-    plant.step(np.full(SMALL.n_feeders, 1e6))
-    assert plant.summary().clipped_actions == SMALL.n_feeders
+    plant.step(np.full(SMALL.site.n_feeders, 1e6))
+    assert plant.summary().clipped_actions == SMALL.site.n_feeders
     plant.close()
     with pytest.raises(RuntimeError, match="reset"):
         plant.step(None)
@@ -239,7 +239,8 @@ def test_missing_sumo_binary_names_it(monkeypatch: pytest.MonkeyPatch) -> None:
         tools.sumo_binary("netconvert")
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # the default 5x5-block network: about 70 s
+@pytest.mark.timeout(1200)
 def test_full_size_episode_congests_and_recovers() -> None:
     """The default network at the documented demand, no control: past critical, capacity drop,
     recovery, every trip completed within the cap, teleports at most 1 % of trips (micro)."""

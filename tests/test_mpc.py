@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 
-import casadi as ca
 import numpy as np
 import pytest
 
@@ -29,6 +28,8 @@ from perimeter_dual.controllers.mpc_model import (
 from perimeter_dual.core import DemandProfile, Observation, Scenario
 from perimeter_dual.core.runner import run_episode
 
+ca = pytest.importorskip("casadi")  # the mpc extra
+
 MODEL = default_region_model()
 #: A short, congesting scenario: 30 min of demand at a quarter of the study's totals.
 SHORT = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, demand_scale=0.25)
@@ -37,12 +38,12 @@ SHORT = Scenario(demand_duration_s=1800.0, episode_cap_s=3600.0, demand_scale=0.
 def _observation(
     scenario: Scenario, time_s: float, accumulation_veh: float, queue_veh: float, backlog_veh: float = 0.0
 ) -> Observation:
-    m = scenario.n_feeders
+    m = scenario.site.n_feeders
     return Observation(
         time_s=time_s,
         accumulation_veh=accumulation_veh,
-        inner_density_veh_km=accumulation_veh / scenario.inner_link_length_km,
-        feeder_density_veh_km=queue_veh / scenario.feeder_link_length_km,
+        inner_density_veh_km=accumulation_veh / scenario.site.inner_link_length_km,
+        feeder_density_veh_km=queue_veh / scenario.site.feeder_link_length_km,
         feeder_queue_veh=np.full(m, queue_veh / m),
         trips_completed_veh=0.0,
         production_veh_km_h=0.0,
@@ -400,7 +401,7 @@ def test_bang_bang_switches_between_the_bounds_at_the_threshold() -> None:
     controller.reset(s)
     below = controller.act(_observation(s, 0.0, 1000.0, 0.0))
     above = controller.act(_observation(s, 0.0, 1300.0, 0.0))
-    assert below.shape == (s.n_feeders,) and np.all(below == s.max_rate_veh_h)
+    assert below.shape == (s.site.n_feeders,) and np.all(below == s.max_rate_veh_h)
     assert np.all(above == s.min_rate_veh_h)
     with pytest.raises(ValueError, match="threshold_veh"):
         BangBangController(threshold_veh=-5.0)
@@ -416,7 +417,6 @@ def test_bang_bang_beats_no_control_on_the_macro_plant() -> None:
 # -- the reference on the default scenario --------------------------------------------------
 
 
-@pytest.mark.slow
 def test_mpc_reaches_a_lower_tts_than_pi_on_the_macro_plant() -> None:
     s = Scenario()
     mpc = run_episode(MacroPlant(s), MPCController(model=MODEL), 1)

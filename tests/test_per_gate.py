@@ -58,20 +58,20 @@ def test_feeder_shares_and_storage_come_from_the_scenario() -> None:
     assert shares.sum() == pytest.approx(1.0)
     east = shares[n : 2 * n]
     assert np.allclose(east / np.delete(shares, np.s_[n : 2 * n]).mean(), 3.0)
-    assert np.allclose(np.asarray(SMALL.feeder_demand_shares()), 1 / SMALL.n_feeders)
+    assert np.allclose(np.asarray(SMALL.feeder_demand_shares()), 1 / SMALL.site.n_feeders)
     # 60 % of a 170 m two-lane feeder at 7.5 m per queued vehicle
-    assert DEFAULT_SCENARIO.feeder_storage_veh == pytest.approx(0.6 * 170 * 2 / 7.5)
+    assert DEFAULT_SCENARIO.site.feeder_storage_veh == pytest.approx(0.6 * 170 * 2 / 7.5)
 
 
 def test_skewed_trips_follow_the_shares_and_keep_the_total() -> None:
     n = DEFAULT_SCENARIO.site.intersections_per_side
     skewed = DEFAULT_SCENARIO.replace(feeder_skew=3.0)  # north: feeders 2n .. 3n-1
-    counts = np.zeros(DEFAULT_SCENARIO.n_feeders)
+    counts = np.zeros(DEFAULT_SCENARIO.site.n_feeders)
     totals = []
     for seed in range(1, 6):
         trips = sample_trips(skewed, seed)
         exo = trips.kind == EXOGENOUS
-        counts += np.bincount(trips.origin[exo], minlength=skewed.n_feeders)
+        counts += np.bincount(trips.origin[exo], minlength=skewed.site.n_feeders)
         totals.append(trips.n_exogenous)
     north = counts[2 * n : 3 * n].mean()
     others = np.delete(counts, np.s_[2 * n : 3 * n]).mean()
@@ -118,11 +118,11 @@ def test_feeder_fairness_of_a_hand_series() -> None:
 def test_every_episode_record_says_who_waited_and_survives_json() -> None:
     result = run_episode(MacroPlant(SKEWED), PIController(GAINS), 3)
     record = result.record(with_series=True)
-    assert len(record.series.meter_queue_veh[0]) == SKEWED.n_feeders
+    assert len(record.series.meter_queue_veh[0]) == SKEWED.site.n_feeders
     fairness = record.fairness
     trips = sample_trips(SKEWED, 3)
-    per_feeder = np.bincount(trips.origin[trips.kind == EXOGENOUS], minlength=SKEWED.n_feeders)
-    queue = np.vstack([np.zeros(SKEWED.n_feeders), np.asarray(record.series.meter_queue_veh)])
+    per_feeder = np.bincount(trips.origin[trips.kind == EXOGENOUS], minlength=SKEWED.site.n_feeders)
+    queue = np.vstack([np.zeros(SKEWED.site.n_feeders), np.asarray(record.series.meter_queue_veh)])
     veh_min = 0.5 * (queue[1:] + queue[:-1]).sum(axis=0) * SKEWED.control_cycle_s / 60.0
     assert np.allclose(fairness.delay_min, veh_min / per_feeder)
     back = EpisodeRecord.from_json(json.loads(json.dumps(strict_json(record.to_json()))))
@@ -171,7 +171,7 @@ def test_balanced_pi_commands_pi_total_and_conserves_vehicles_on_a_batch() -> No
     obs = plant.reset([1, 2, 3])
     while not plant.truncated and not np.all(plant.finished):
         rate = balanced.act(obs)
-        assert rate.shape == (3, SKEWED.n_feeders)
+        assert rate.shape == (3, SKEWED.site.n_feeders)
         assert np.allclose(rate.sum(axis=1), pi.act(obs).sum(axis=1))
         obs = plant.step(rate)
         assert np.all(np.abs(plant.generated - plant.completed - plant.remaining_veh) < 1e-6 * SKEWED.total_trips)
@@ -203,10 +203,10 @@ def test_the_cli_takes_a_skew_and_refuses_a_bad_one(capsys: pytest.CaptureFixtur
 def test_gate_classes_follow_the_demand_shares() -> None:
     from perimeter_dual.controllers import gate_classes
 
-    assert [c.tolist() for c in gate_classes(SMALL)] == [list(range(SMALL.n_feeders))]
+    assert [c.tolist() for c in gate_classes(SMALL)] == [list(range(SMALL.site.n_feeders))]
     n = SKEWED.site.intersections_per_side
     heavy, light = gate_classes(SKEWED)
-    assert heavy.tolist() == list(range(n, 2 * n)) and len(light) == SKEWED.n_feeders - n
+    assert heavy.tolist() == list(range(n, 2 * n)) and len(light) == SKEWED.site.n_feeders - n
 
 
 def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
@@ -227,8 +227,8 @@ def test_the_lumped_class_prediction_is_the_per_meter_ntm() -> None:
     assert (n_states, n_rates) == (4, 2)
     per_gate_queue = {0: 40.0, 1: 10.0}
     rates = np.array([300.0, 120.0])
-    queue = np.empty(SKEWED.n_feeders)
-    rate = np.empty(SKEWED.n_feeders)
+    queue = np.empty(SKEWED.site.n_feeders)
+    rate = np.empty(SKEWED.site.n_feeders)
     for i, gates in enumerate(classes):
         queue[gates], rate[gates] = per_gate_queue[i], rates[i]
     exo_total, endo = 20.0, 30.0
@@ -286,7 +286,7 @@ def test_skewed_demand_and_balanced_pi_on_sumo() -> None:
     s = result.summary
     assert s.status == "completed" and s.trips_completed == s.trips_generated
     trips = sample_trips(small, 2)
-    per_feeder = np.bincount(trips.origin[trips.kind == EXOGENOUS], minlength=small.n_feeders)
+    per_feeder = np.bincount(trips.origin[trips.kind == EXOGENOUS], minlength=small.site.n_feeders)
     n = small.site.intersections_per_side
     north = slice(2 * n, 3 * n)
     assert per_feeder[north].mean() > 2.5 * np.delete(per_feeder, np.s_[north]).mean()
@@ -294,5 +294,5 @@ def test_skewed_demand_and_balanced_pi_on_sumo() -> None:
     assert released.sum() == pytest.approx(per_feeder.sum(), abs=0.5)  # every exogenous trip passed a meter
     assert released[north].mean() > 2.5 * np.delete(released, np.s_[north]).mean()
     fairness = result.fairness
-    assert fairness is not None and len(fairness.delay_min) == small.n_feeders
+    assert fairness is not None and len(fairness.delay_min) == small.site.n_feeders
     assert all(np.isfinite(fairness.delay_min)) and fairness.max_feeder_queue_veh > 0

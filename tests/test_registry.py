@@ -30,7 +30,7 @@ class HalfOpen:
 
     def act(self, observation):
         s = self.scenario
-        return np.full(s.n_feeders, 0.5 * (s.min_rate_veh_h + s.max_rate_veh_h))
+        return np.full(s.site.n_feeders, 0.5 * (s.min_rate_veh_h + s.max_rate_veh_h))
 
 
 def build_half_open(scenario, *, calibration=None, options=None):
@@ -140,9 +140,9 @@ def test_complex_rates_are_refused_by_the_plant():
     from perimeter_dual.core.types import validate_action
 
     with pytest.raises(ValueError, match="must be real numbers"):
-        validate_action(np.full(SMALL.n_feeders, 100 + 1j), SMALL)
+        validate_action(np.full(SMALL.site.n_feeders, 100 + 1j), SMALL)
     with pytest.raises(ValueError, match="must be real numbers"):
-        validate_action(np.full(SMALL.n_feeders, True), SMALL)
+        validate_action(np.full(SMALL.site.n_feeders, True), SMALL)
 
 
 def test_an_option_no_chosen_controller_takes_is_refused(capsys):
@@ -158,7 +158,7 @@ def test_a_controller_an_installed_package_declares_runs_from_the_command_line(t
     (tmp_path / "toy_gating.py").write_text(
         "import numpy as np\n\n\n"
         "class Shut:\n    name = 'shut'\n\n    def reset(self, scenario):\n        self.s = scenario\n\n"
-        "    def act(self, observation):\n        return np.full(self.s.n_feeders, self.s.min_rate_veh_h)\n\n\n"
+        "    def act(self, observation):\n        return np.full(self.s.site.n_feeders, self.s.min_rate_veh_h)\n\n\n"
         "def build(scenario, *, calibration=None, options=None):\n    return Shut()\n"
     )
     info = tmp_path / "toy_gating-0.1.dist-info"

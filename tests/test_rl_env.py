@@ -74,14 +74,14 @@ def test_state_vector_order_and_scales() -> None:
     s = DEFAULT_SCENARIO
     scales = ObservationScales.for_scenario(s)
     assert scales.inner_density_veh_km == pytest.approx(2 * 1000 / 7.5)
-    assert scales.feeder_density_veh_km == pytest.approx(6000 * s.demand_scale / s.feeder_link_length_km)
+    assert scales.feeder_density_veh_km == pytest.approx(6000 * s.demand_scale / s.site.feeder_link_length_km)
     peak = DemandProfile(s).peak_future_demand()
     obs = Observation(
         time_s=0.0,
         accumulation_veh=0.0,
         inner_density_veh_km=scales.inner_density_veh_km / 4,
         feeder_density_veh_km=scales.feeder_density_veh_km * 3,  # saturates at 1
-        feeder_queue_veh=np.zeros(s.n_feeders),
+        feeder_queue_veh=np.zeros(s.site.n_feeders),
         trips_completed_veh=0.0,
         production_veh_km_h=0.0,
         future_demand_veh=np.array([0.0, peak[1] / 2, 0.0, peak[3] / 5]),

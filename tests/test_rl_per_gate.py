@@ -50,7 +50,7 @@ def test_layouts_of_the_action_designs() -> None:
     per_gate = ActionLayout.for_scenario("per-gate", SKEWED)
     assert (homogeneous.n_actions, homogeneous.n_gate_features) == (1, 0)
     assert per_class.n_actions == 2 and per_class.classes[0] == tuple(range(2 * n, 3 * n))  # north first
-    assert per_gate.n_actions == per_gate.n_gate_features == SKEWED.n_feeders
+    assert per_gate.n_actions == per_gate.n_gate_features == SKEWED.site.n_feeders
     assert ActionLayout.from_dict(json.loads(json.dumps(per_class.to_dict()))) == per_class
     assert ActionLayout.for_scenario("per-class", SMALL).n_actions == 1  # uniform: one class
     balanced = ActionLayout.for_scenario("balanced", SKEWED)
@@ -60,7 +60,7 @@ def test_layouts_of_the_action_designs() -> None:
     for _ in range(20):
         env.step(np.array([-1.0]))
     rates = balanced.rates(np.array([0.0]), env._observation, SKEWED, 50.0, 300.0)
-    assert rates.sum() == pytest.approx(SKEWED.n_feeders * 175.0)  # the total of a = 0, split by the queues
+    assert rates.sum() == pytest.approx(SKEWED.site.n_feeders * 175.0)  # the total of a = 0, split by the queues
     assert rates[2 * n : 3 * n].mean() > rates.mean()  # the north queues get more
     with pytest.raises(ValueError, match="action must be one of homogeneous, balanced, per-class, per-gate"):
         ActionLayout.for_scenario("per-side", SKEWED)
@@ -140,7 +140,7 @@ def test_a_zero_pi_residual_is_pi_balanced_and_its_action_moves_pi_rate() -> Non
         state, _, terminated, truncated, info = env.step(np.array([0.0]))
         over = terminated or truncated
     assert info["tts_h"] == reference.tts_h  # a = 0 throughout: pi-balanced exactly
-    pi_totals = [SKEWED.n_feeders * r for r in reference.series.metering_rate_veh_h]
+    pi_totals = [SKEWED.site.n_feeders * r for r in reference.series.metering_rate_veh_h]
     assert all(up >= pi - 1e-6 for up, pi in zip(rates_up, pi_totals))
     assert any(up > pi + 1.0 for up, pi in zip(rates_up, pi_totals))  # a = +1 lets in more where PI allows
     with pytest.raises(ValueError, match="needs pi_gains"):

@@ -92,14 +92,14 @@ def test_ppo_controller_runs_an_episode_deterministically(trained: TrainResult) 
     plant = MacroPlant(SMALL)
     obs = plant.reset(1)
     for _ in range(5):
-        obs = plant.step(np.full(SMALL.n_feeders, 100.0))
+        obs = plant.step(np.full(SMALL.site.n_feeders, 100.0))
     # With the observation's own critic features (the controller pads zeros: the actor ignores them).
     x = metadata.normaliser.apply(policy_input(obs, "6d", metadata.scales, SMALL, critic_state=True)[None])
     with torch.no_grad():
         mean_action = model.policy.get_distribution(torch.as_tensor(x)).distribution.mean.numpy()[0, 0]
     controller.reset(SMALL)
     expected = 50.0 + 0.5 * (np.clip(mean_action, -1, 1) + 1.0) * 250.0
-    np.testing.assert_allclose(controller.act(obs), np.full(SMALL.n_feeders, expected), rtol=1e-5)
+    np.testing.assert_allclose(controller.act(obs), np.full(SMALL.site.n_feeders, expected), rtol=1e-5)
 
 
 def test_resume_continues_the_step_and_episode_counts(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -12,9 +12,9 @@ from perimeter_dual.core.site import GridSite
 def test_default_scenario_is_the_study_testbed():
     s = Scenario()
     assert s.site.intersections_per_side == 6
-    assert s.n_feeders == 24
+    assert s.site.n_feeders == 24
     assert s.site.n_inner_links == 120
-    assert s.inner_link_length_km == pytest.approx(20.4)
+    assert s.site.inner_link_length_km == pytest.approx(20.4)
     assert s.total_trips == pytest.approx(0.8 * 17000)  # the SUMO testbed's recovering demand
     assert s.replace(demand_scale=1.0).total_trips == pytest.approx(17000)  # the study's
     assert s.control_cycle_s == 96
@@ -60,5 +60,5 @@ def test_frozen_and_round_trip():
 def test_fingerprints_separate_network_from_demand():
     a, b = Scenario(), Scenario(demand_scale=1.2, peakedness=3.0)
     assert a.fingerprint() != b.fingerprint()
-    assert a.network_fingerprint() == b.network_fingerprint()
-    assert a.network_fingerprint() != Scenario(site=GridSite(grid_blocks=3)).network_fingerprint()
+    assert a.site.fingerprint() == b.site.fingerprint()
+    assert a.site.fingerprint() != Scenario(site=GridSite(grid_blocks=3)).site.fingerprint()

@@ -30,7 +30,7 @@ GENERATOR = {ROOT / "micro" / "network.py", ROOT / "perimeter_dual" / "core" / "
 def test_the_default_scenario_keeps_its_identity():
     """Golden values from before the split: every stored key and calibration stays valid."""
     assert DEFAULT_SCENARIO.fingerprint() == "d7cb8cde57bea8c4"
-    assert DEFAULT_SCENARIO.network_fingerprint() == "e6ccd27c48a0a04e"
+    assert DEFAULT_SCENARIO.site.fingerprint() == "e6ccd27c48a0a04e"
     assert Scenario().replace(grid_blocks=2).fingerprint() == "20e6c6febad181a4"
     assert Scenario(feeder_skew=3).fingerprint() == "43825aa4b1b110f7"
     assert set(GRID_FIELDS) <= set(DEFAULT_SCENARIO.to_dict())
@@ -41,10 +41,10 @@ def test_the_site_is_a_value_of_its_own():
     assert Scenario.from_dict(small.to_dict()) == small
     assert small.replace(grid_blocks=3).site == GridSite(grid_blocks=3, n_inner_od_points=10)
     assert small.replace(demand_scale=0.5).site is small.site
-    assert small.site.n_feeders == small.n_feeders == 12
-    assert small.site.fingerprint() == small.network_fingerprint() != DEFAULT_SCENARIO.network_fingerprint()
+    assert small.site.n_feeders == small.site.n_feeders == 12
+    assert small.site.fingerprint() == small.site.fingerprint() != DEFAULT_SCENARIO.site.fingerprint()
     # the demand settings do not move the site
-    assert DEFAULT_SCENARIO.replace(demand_scale=1.0).network_fingerprint() == DEFAULT_SCENARIO.network_fingerprint()
+    assert DEFAULT_SCENARIO.replace(demand_scale=1.0).site.fingerprint() == DEFAULT_SCENARIO.site.fingerprint()
 
 
 def test_bad_sites_and_fields_are_refused_in_one_line():

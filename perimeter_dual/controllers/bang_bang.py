@@ -38,4 +38,4 @@ class BangBangController:
         s = self.scenario
         n = np.asarray(observation.accumulation_veh, dtype=float)
         rate = np.where(n < self.threshold_veh, s.max_rate_veh_h, s.min_rate_veh_h)
-        return np.repeat(np.asarray(rate)[..., None], s.n_feeders, axis=-1)
+        return np.repeat(np.asarray(rate)[..., None], s.site.n_feeders, axis=-1)

@@ -126,7 +126,7 @@ class PIController:
     def act(self, observation: Observation) -> np.ndarray:
         s, g = self.scenario, self.gains
         n = np.asarray(observation.accumulation_veh, dtype=float)
-        m = s.n_feeders
+        m = s.site.n_feeders
         low, high = m * s.min_rate_veh_h, m * s.max_rate_veh_h
         if self._previous_total_veh_h is None:
             total = np.full(n.shape, high)

@@ -73,7 +73,7 @@ _PI_DEFAULTS = {"setpoint_veh": None, "setpoint_fraction": 1.0, "closed_loop_pol
 
 def _pi_gains(name: str, scenario: Scenario, calibration: CalibrationLike, options: Options) -> PIGains:
     o = take_options(name, options, _PI_DEFAULTS)
-    storage = scenario.region_storage_veh
+    storage = scenario.site.region_storage_veh
     setpoint = o["setpoint_veh"]
     if setpoint is not None:
         setpoint = real_option(name, "setpoint_veh", setpoint, low=0.0, high=storage, low_open=True)

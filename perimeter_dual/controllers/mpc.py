@@ -284,7 +284,7 @@ class MPCController:
         here the aggregate NTM (N, Q, B) and one rate for every meter."""
         import casadi as ca
 
-        m = scenario.n_feeders
+        m = scenario.site.n_feeders
         agg = aggregate_region_model(self.model, m)
         x_sym = ca.SX.sym("x", 3)  # N, Q, B [veh]
         rate_sym = ca.SX.sym("rate_veh_h")  # per meter
@@ -314,7 +314,7 @@ class MPCController:
 
     def _gate_rates(self, rate: Any, observation: Observation) -> np.ndarray:
         """The action of a planned rate: here the same rate at every meter."""
-        return np.full(self.scenario.n_feeders, float(rate))
+        return np.full(self.scenario.site.n_feeders, float(rate))
 
     # -- control ----------------------------------------------------------------------------
     def _forecast(self, time_s: float, cycles: int) -> tuple[np.ndarray, np.ndarray]:

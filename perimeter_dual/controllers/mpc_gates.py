@@ -15,7 +15,7 @@ Prediction state: N, the inner backlog B and one queue per class Q_c [veh]; one 
 each class per cycle. The NTM is :func:`macro.ntm.ntm_substep` itself, with ``per_meter`` lifting
 a gate's entry capacity to its class's. Objective: the homogeneous MPC's (vehicle-hours and rate
 changes) plus ``spillback_weight`` times the vehicle-hours each class's queue holds beyond its
-gates' storage (n x :attr:`~perimeter_dual.core.scenario.Scenario.feeder_storage_veh`), its
+gates' storage (n x :attr:`~perimeter_dual.core.scenario.Scenario.site.feeder_storage_veh`), its
 corner smoothed over a tenth of the storage.
 
 Action: the first cycle's class rate times the class's gates is that class's inflow, split over
@@ -83,7 +83,7 @@ class GateClassMPC(MPCController):
         peak_sym = ca.SX.sym("peak_veh")  # read only by a model with a hysteresis
         peak = peak_sym if self.model.hysteresis is not None else None
         dt_s = self.options.substep_s
-        storage = sizes * scenario.feeder_storage_veh
+        storage = sizes * scenario.site.feeder_storage_veh
         n, b, q = x_sym[0], x_sym[1], x_sym[2:]
         vehicle_hours: Any = 0.0
         for k in range(per_node):

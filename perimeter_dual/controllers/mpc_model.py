@@ -246,14 +246,14 @@ def horizon_cost(
     check a plan against brute force and to compare plans.
     """
     rates = np.asarray(rates_veh_h, dtype=float)
-    agg = aggregate_region_model(model, scenario.n_feeders)
+    agg = aggregate_region_model(model, scenario.site.n_feeders)
     # numpy: the lumped queue keeps a meter axis of length 1, as the NTM's per-meter arrays do
     x: tuple[Any, Any, Any] = (state.accumulation_veh, np.array([state.feeder_queue_veh]), state.inner_backlog_veh)
     total = 0.0
     for k, rate in enumerate(rates):
         x, vh = cycle_transition(
             x,
-            scenario.n_feeders * float(rate),
+            scenario.site.n_feeders * float(rate),
             endogenous_arrivals_veh[k],
             exogenous_arrivals_veh[k],
             options.substep_s,

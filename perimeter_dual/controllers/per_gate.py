@@ -84,7 +84,7 @@ def split_class_rates(
             rate[..., c] * len(gates),
             queue[..., gates],
             arrivals[..., gates],
-            s.feeder_storage_veh,
+            s.site.feeder_storage_veh,
             s.control_cycle_s,
             (s.min_rate_veh_h, s.max_rate_veh_h),
         )
@@ -105,7 +105,7 @@ class QueueBalancedPI:
     def reset(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self._pi.reset(scenario)
-        self._all_gates = (np.arange(scenario.n_feeders),)
+        self._all_gates = (np.arange(scenario.site.n_feeders),)
 
     def act(self, observation: Observation) -> np.ndarray:
         per_gate = self._pi.act(observation).mean(axis=-1, keepdims=True)  # PI's total over the gates

@@ -91,8 +91,8 @@ def _action(plant: Plant, cycle: int) -> np.ndarray | None:
     if cycle == 0:
         return None
     if cycle == 1:
-        return np.full(s.n_feeders, s.max_rate_veh_h + 50.0)
-    return np.full(s.n_feeders, 0.5 * (s.min_rate_veh_h + s.max_rate_veh_h))
+        return np.full(s.site.n_feeders, s.max_rate_veh_h + 50.0)
+    return np.full(s.site.n_feeders, 0.5 * (s.min_rate_veh_h + s.max_rate_veh_h))
 
 
 def _run(plant: Plant, seed: int, *, cycles: int, departs: np.ndarray) -> list[Observation]:
@@ -189,7 +189,7 @@ def _check_tts_so_far(
 
 
 def _check_nan_refused(plant: Plant) -> None:
-    bad = np.full(plant.scenario.n_feeders, math.nan)
+    bad = np.full(plant.scenario.site.n_feeders, math.nan)
     try:
         plant.step(bad)
     except ValueError:
@@ -201,7 +201,8 @@ def _check_observation(plant: Plant, obs: Observation, previous: Observation | N
     s = plant.scenario
     where = f"cycle {k}"
     _require(
-        np.shape(obs.feeder_queue_veh) == (s.n_feeders,), f"{where}: feeder_queue_veh must have shape ({s.n_feeders},)"
+        np.shape(obs.feeder_queue_veh) == (s.site.n_feeders,),
+        f"{where}: feeder_queue_veh must have shape ({s.site.n_feeders},)",
     )
     _require(np.shape(obs.future_demand_veh) == (4,), f"{where}: future_demand_veh must have shape (4,)")
     counts = {
@@ -260,8 +261,8 @@ def _check_summary(plant: Plant, observations: list[Observation], summary, seed:
         value = getattr(summary, name)
         _require(abs(value - seen) <= _COUNT_TOLERANCE_VEH, f"summary().{name} = {value}, last observation {seen}")
     _require(
-        summary.clipped_actions == plant.scenario.n_feeders,
-        f"one cycle of rates above the bound on {plant.scenario.n_feeders} meters: clipped_actions = "
+        summary.clipped_actions == plant.scenario.site.n_feeders,
+        f"one cycle of rates above the bound on {plant.scenario.site.n_feeders} meters: clipped_actions = "
         f"{summary.clipped_actions}",
     )
     if last.done:

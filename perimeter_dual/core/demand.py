@@ -155,8 +155,8 @@ def _feeder_origins(scenario: Scenario, rng: np.random.Generator, size: int) -> 
     """Feeder indices of ``size`` exogenous trips: uniform, or by the scenario's feeder shares
     when its demand is skewed (a uniform scenario keeps the draws it always had)."""
     if scenario.feeder_skew == 1.0:
-        return rng.integers(0, scenario.n_feeders, size=size)
-    return rng.choice(scenario.n_feeders, size=size, p=np.asarray(scenario.feeder_demand_shares()))
+        return rng.integers(0, scenario.site.n_feeders, size=size)
+    return rng.choice(scenario.site.n_feeders, size=size, p=np.asarray(scenario.feeder_demand_shares()))
 
 
 def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:

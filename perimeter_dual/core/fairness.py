@@ -12,7 +12,7 @@ queue of that meter) and the exogenous trips each feeder generated.
   feeder carries all the waiting. **Jain's index** (sum x)^2 / (n sum x^2): 1 when all are
   equal, 1/n when one feeder carries it all.
 - **Spillback**: the part of a meter's queue beyond the feeder's storage
-  (:attr:`~perimeter_dual.core.scenario.Scenario.feeder_storage_veh`): its peak over feeders and
+  (:attr:`~perimeter_dual.core.scenario.Scenario.site.feeder_storage_veh`): its peak over feeders and
   cycles [veh] and its vehicle-hours summed over feeders [veh h].
 
 Feeders that generated no trip have no mean delay and are left out of both indices.

@@ -112,8 +112,10 @@ def episode_fairness(scenario: Scenario, seed: int, series: TimeSeries, simulate
         return None
     trips = sample_trips(scenario, seed, sort=False)
     exogenous = (trips.kind == EXOGENOUS) & (trips.depart_s <= simulated_s)
-    per_feeder = np.bincount(trips.origin[exogenous], minlength=scenario.n_feeders)
-    return feeder_fairness(series.meter_queue_veh, scenario.control_cycle_s, per_feeder, scenario.feeder_storage_veh)
+    per_feeder = np.bincount(trips.origin[exogenous], minlength=scenario.site.n_feeders)
+    return feeder_fairness(
+        series.meter_queue_veh, scenario.control_cycle_s, per_feeder, scenario.site.feeder_storage_veh
+    )
 
 
 def run_batch_episodes(

@@ -121,37 +121,6 @@ class Scenario:
         if self.feeder_skew == 1.0:  # uniform: the side plays no part, so it takes one value
             object.__setattr__(self, "skewed_side", _ADDED_LATER["skewed_side"])
 
-    # -- the site's geometry, as the settings see it -------------------------------------
-    @property
-    def n_feeders(self) -> int:
-        """The site's gates (:attr:`GridSite.n_feeders`)."""
-        return self.site.n_feeders
-
-    @property
-    def inner_link_length_km(self) -> float:
-        """The site's region link length [km] (:attr:`GridSite.inner_link_length_km`)."""
-        return self.site.inner_link_length_km
-
-    @property
-    def feeder_link_length_km(self) -> float:
-        """The site's gate link length [km] (:attr:`GridSite.feeder_link_length_km`)."""
-        return self.site.feeder_link_length_km
-
-    @property
-    def feeder_storage_veh(self) -> float:
-        """What one gate holds at jam [veh] (:attr:`GridSite.feeder_storage_veh`)."""
-        return self.site.feeder_storage_veh
-
-    @property
-    def region_storage_veh(self) -> float:
-        """What the region holds at jam [veh] (:attr:`GridSite.region_storage_veh`)."""
-        return self.site.region_storage_veh
-
-    def network_fingerprint(self) -> str:
-        """The site's fingerprint (:meth:`GridSite.fingerprint`): a calibration holds for every
-        scenario with the same one."""
-        return self.site.fingerprint()
-
     def feeder_demand_shares(self) -> tuple[float, ...]:
         """Each feeder's share of the exogenous demand, in feeder index order (they sum to 1)."""
         weights = [self.feeder_skew if side == self.skewed_side else 1.0 for side in self.site.feeder_sides()]

@@ -223,10 +223,11 @@ def validate_action(
         raise ValueError(f"metering_rate_veh_h must be real numbers [veh/h]; got {raw.dtype} values {raw.ravel()[:3]}")
     rate = raw.astype(float)
     if rate.ndim == 0:
-        rate = np.full(scenario.n_feeders, float(rate))
-    if rate.shape[-1] != scenario.n_feeders:
+        rate = np.full(scenario.site.n_feeders, float(rate))
+    if rate.shape[-1] != scenario.site.n_feeders:
         raise ValueError(
-            f"metering_rate_veh_h must have one rate per meter (last axis {scenario.n_feeders}); got shape {rate.shape}"
+            f"metering_rate_veh_h must have one rate per meter (last axis {scenario.site.n_feeders}); "
+            f"got shape {rate.shape}"
         )
     if not np.all(np.isfinite(rate)):
         raise ValueError(

@@ -164,7 +164,7 @@ class ActionLayout:
         ``residual_veh_h`` per gate (ignored by the other kinds)."""
         if kind not in ACTIONS:
             raise ValueError(f"action must be one of {', '.join(ACTIONS)}; got {kind!r}")
-        gates = range(scenario.n_feeders)
+        gates = range(scenario.site.n_feeders)
         if kind in PI_RESIDUAL_ACTIONS:
             return cls(kind, (tuple(gates),), pi_gains=pi_gains, residual_veh_h=residual_veh_h)
         if kind in ("homogeneous", "balanced"):
@@ -200,8 +200,8 @@ class ActionLayout:
     def check_gates(self, scenario: Scenario) -> None:
         """ValueError unless the layout's gates are ``scenario``'s."""
         n = sum(len(c) for c in self.classes)
-        if n != scenario.n_feeders:
-            raise ValueError(f"the policy's actions set {n} gates; the scenario has {scenario.n_feeders} feeders")
+        if n != scenario.site.n_feeders:
+            raise ValueError(f"the policy's actions set {n} gates; the scenario has {scenario.site.n_feeders} feeders")
 
     def gate_features(self, observation: Observation, feedback: PIFeedback | None = None) -> np.ndarray:
         """Each class's meter queue by its scale (the class's exogenous trips in the training
@@ -227,11 +227,11 @@ class ActionLayout:
         if self.kind in PI_RESIDUAL_ACTIONS:
             rate = _require(feedback).corrected_rate(action, self.residual_veh_h)
             if self.kind == "pi-residual-homogeneous":  # PI's own split: every gate the same rate
-                return np.repeat(rate, scenario.n_feeders, axis=-1)
+                return np.repeat(rate, scenario.site.n_feeders, axis=-1)
             return split_class_rates(rate, (np.asarray(self.classes[0]),), observation, scenario)
         class_rate = action_to_rate(action, low_veh_h, high_veh_h)
         if self.kind == "homogeneous":
-            return np.repeat(class_rate[..., :1], scenario.n_feeders, axis=-1)
+            return np.repeat(class_rate[..., :1], scenario.site.n_feeders, axis=-1)
         classes = tuple(np.asarray(c) for c in self.classes)
         return split_class_rates(class_rate, classes, observation, scenario)
 
@@ -288,8 +288,8 @@ class PIFeedback:
     def command_feature(self) -> np.ndarray:
         """PI's total, 0 at the lower and 1 at the upper bound of all gates, shape (..., 1)."""
         s = self.scenario
-        span = s.n_feeders * (s.max_rate_veh_h - s.min_rate_veh_h)
-        scaled = (self._total() - s.n_feeders * s.min_rate_veh_h) / max(span, 1e-9)
+        span = s.site.n_feeders * (s.max_rate_veh_h - s.min_rate_veh_h)
+        scaled = (self._total() - s.site.n_feeders * s.min_rate_veh_h) / max(span, 1e-9)
         return np.clip(scaled, 0.0, 1.0).astype(np.float32)[..., None]
 
     def corrected_rate(self, action: np.ndarray, residual_veh_h: float) -> np.ndarray:
@@ -297,7 +297,7 @@ class PIFeedback:
         ``residual_veh_h``, clipped to the rate bounds: shape (..., 1) [veh/h per gate]."""
         s = self.scenario
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-        per_gate = self._total()[..., None] / s.n_feeders + residual_veh_h * a
+        per_gate = self._total()[..., None] / s.site.n_feeders + residual_veh_h * a
         return np.clip(per_gate, s.min_rate_veh_h, s.max_rate_veh_h)
 
 
@@ -351,7 +351,7 @@ class ObservationScales:
         peak = DemandProfile(scenario).peak_future_demand()
         return cls(
             inner_density_veh_km=scenario.site.inner_jam_density_veh_km,
-            feeder_density_veh_km=scenario.total_exogenous_trips / scenario.feeder_link_length_km,
+            feeder_density_veh_km=scenario.total_exogenous_trips / scenario.site.feeder_link_length_km,
             future_demand_veh=(float(peak[0]), float(peak[1]), float(peak[2]), float(peak[3])),
             reward_veh=float(peak.sum()),
         )
