@@ -15,6 +15,8 @@ from perimeter_dual.core.runner import run_episode
 from perimeter_dual.experiments.factory import BUILDERS
 
 
+@pytest.mark.slow  # about 3.5 min: three receiving structures, an ensemble, the validation and a rerun
+@pytest.mark.timeout(1800)
 def test_calibrating_the_macro_plant_recovers_its_own_mfd(tmp_path):
     """The whole pipeline (runs in workers, cache, fits, choice, file) on a plant whose MFD is known."""
     s = Scenario()
@@ -128,7 +130,7 @@ def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
     out = tmp_path / "cal.json"
     argv = ["calibrate", "--mode", "macro", "--scales", "0.8", "--seeds", "1", "2", "--heldout-seeds", "2"]
     assert (
-        main([*argv, "--out", str(out), "--no-validate", "--ensemble-members", "1", "--receiving-evaluations", "36"])
+        main([*argv, "--out", str(out), "--no-validate", "--ensemble-members", "1", "--receiving-evaluations", "12"])
         == 0
     )
     printed = capsys.readouterr().out

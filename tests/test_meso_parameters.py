@@ -205,6 +205,9 @@ def test_a_meso_file_that_is_not_one_is_named(tmp_path, content, needle):
     assert needle in str(info.value)
 
 
+@pytest.mark.micro
+@pytest.mark.slow  # about 50 SUMO meso episodes
+@pytest.mark.timeout(1200)
 def test_the_meso_calibration_runs_end_to_end_on_real_plants_and_resumes_from_its_cache(tmp_path, capsys):
     from calibration.loading import LoadingPlan
     from calibration.meso import calibrate_meso, meso_markdown, write_meso_file
