@@ -89,3 +89,11 @@ def test_the_checks_can_fail():
     assert readme_commands(text) == [["evaluate", "--plant", "macro"], ["train", "--out", "a"]]
     with pytest.raises(SystemExit):
         build_parser().parse_args(["evaluate", "--plant", "aimsun"])
+
+
+def test_the_readme_python_runs_as_written(capsys):
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
+    assert blocks, "the README shows the Python API"
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), {})
+    assert "completed" in capsys.readouterr().out
