@@ -8,6 +8,8 @@ import zipfile
 
 import pytest
 
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 from perimeter_dual.cli import EXIT_ERROR, main
 from perimeter_dual.rl.policy_io import FORMAT_VERSION, METADATA_MEMBER
 

@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 from calibration.loading import LoadingPlan
 from macro.calibration_file import read_calibration
 from perimeter_dual.core import DEFAULT_SCENARIO

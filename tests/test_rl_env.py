@@ -6,9 +6,12 @@ import subprocess
 import sys
 import warnings
 
-import gymnasium as gym
 import numpy as np
 import pytest
+
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
+import gymnasium as gym
 from gymnasium.utils.env_checker import check_env
 
 from perimeter_dual.controllers import FixedRate

@@ -8,6 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 from gymnasium.utils.env_checker import check_env
 
 from micro import MicroPlant

@@ -9,6 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 from macro.calibration_file import SHIPPED_CALIBRATION, resolve
 from perimeter_dual.cli import main
 from perimeter_dual.core import Scenario

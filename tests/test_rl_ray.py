@@ -12,6 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 import torch
 from stable_baselines3.common.vec_env import SubprocVecEnv
 

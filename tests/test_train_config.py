@@ -7,6 +7,8 @@ from pathlib import Path
 
 import pytest
 
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 from perimeter_dual.cli import build_parser
 from perimeter_dual.core import Scenario
 from perimeter_dual.rl.config import DEFAULT_RECIPE, Recipe, TrainConfig, TrainConfigError

@@ -9,6 +9,9 @@ import multiprocessing
 from pathlib import Path
 
 import pytest
+
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
 import torch
 from stable_baselines3 import PPO
 

@@ -11,9 +11,12 @@ import json
 import math
 import zipfile
 
-import gymnasium as gym
 import numpy as np
 import pytest
+
+pytest.importorskip("stable_baselines3")  # the rl extra: the imports below need it
+
+import gymnasium as gym
 from stable_baselines3 import PPO
 
 from perimeter_dual.cli import main
