@@ -268,7 +268,7 @@ def test_cli_ppo_needs_an_existing_policy(capsys, tmp_path):
 def test_cli_trains_and_fine_tunes_keeping_the_best_policy(capsys, tmp_path):
     source = tmp_path / "macro"
     assert (
-        main(["train", "--plant", "macro", "--state", "2d", "--episodes", "4", "--out", str(source), "--no-progress"])
+        main(["train", "--plant", "macro", "--state", "2d", "--episodes", "25", "--out", str(source), "--no-progress"])
         == 0
     )
     assert (source / "policy.zip").is_file()

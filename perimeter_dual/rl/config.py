@@ -5,8 +5,8 @@ hyperparameters and schedules as a field of its :class:`Recipe`), with its unit 
 docstring, and validated once, in ``__post_init__``: a refused value raises
 :class:`TrainConfigError`, one line that names the field, what was found and what is allowed
 (a bool is not a number). Adding a training option is one field here and its flag in
-``perimeter_dual/cli.py`` (``_add_train``, and its name in ``TRAIN_FLAGS`` so that the
-CLI's errors name the flag); nothing in between re-declares it.
+``perimeter_dual/cli/train.py`` (``add_train``, the flag's ``dest`` the field's name, so that
+the CLI's errors name the flag); nothing in between re-declares it.
 """
 
 from __future__ import annotations
