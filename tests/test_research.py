@@ -114,6 +114,7 @@ def test_meso_recheck_and_teleport_judge_a_grid_point_on_the_same_meso_runs(tmp_
 
 
 @pytest.mark.micro
+@pytest.mark.slow
 def test_meso_levers_score_each_point_against_micro(tmp_path: Path) -> None:
     points = [(meso_levers.POINTS[0], False), (meso_levers.LANE_QUEUE_POINTS[1], True)]
     out = meso_levers.lever_points(tmp_path / "cache", points, scenario=TINY, seeds=(1,), setpoint_veh=60.0)
