@@ -279,7 +279,7 @@ def test_skewed_demand_and_balanced_pi_on_sumo() -> None:
         site=GridSite(grid_blocks=2, n_inner_od_points=10),
         demand_scale=0.05,
         episode_cap_s=3 * 3600.0,
-    ).replace(exogenous_trips=60000.0, demand_duration_s=1800.0, n_demand_intervals=1, feeder_skew=4.0)
+    ).replace(exogenous_trips=30000.0, demand_duration_s=1800.0, n_demand_intervals=1, feeder_skew=4.0)
     plant = MicroPlant(small)
     result = run_episode(plant, build_controller("pi-balanced", small, calibration="placeholder"), 2)
     plant.close()

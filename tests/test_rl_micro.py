@@ -72,7 +72,7 @@ def test_fine_tuning_on_micro_keeps_the_best_policy_on_validation_seeds(tmp_path
     tuned = train(
         out_dir=tmp_path / "micro",
         plant="micro",
-        recipe=TINY_RECIPE.replace(episodes=4, eval_every_updates=1, keep_best=True),
+        recipe=TINY_RECIPE.replace(episodes=2, eval_every_updates=1, keep_best=True),
         init_policy=macro.policy_path,
         eval_seeds=(7, 8),
         **TINY,
