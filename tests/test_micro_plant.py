@@ -130,6 +130,7 @@ def test_same_seed_same_summary_and_other_seed_differs() -> None:
     assert other is not None and other.tts_h != s1.tts_h
 
 
+@pytest.mark.slow  # the queued scenario, 60,000 exogenous trips on the small grid (35 s here under load)
 def test_meters_release_the_commanded_count() -> None:
     rate = 120.0  # veh/h per meter: 3.2 vehicles per 96 s cycle
     plant = MicroPlant(QUEUED)
@@ -144,6 +145,7 @@ def test_meters_release_the_commanded_count() -> None:
     assert realised_veh_h == pytest.approx(rate, rel=0.05)
 
 
+@pytest.mark.slow  # two episodes of the queued scenario (51 s here under load)
 def test_restrictive_metering_holds_vehicles_on_the_feeders() -> None:
     npc = MicroPlant(QUEUED)
     free = run(npc, seed=2, max_cycles=12)

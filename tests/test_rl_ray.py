@@ -60,6 +60,8 @@ def _rollout(venv, steps: int, kill_at: int | None = None, hang_at: int | None =
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # four 100-step rollouts, a killed and a hung worker waited out (107 s here under load)
+@pytest.mark.timeout(1200)
 def test_ray_steps_as_worker_processes_do_and_a_killed_worker_is_replayed_or_its_episode_lost() -> None:
     steps = 100  # the 2x2 scenario's episodes end in about 85 cycles: an automatic reset included
     local = SubprocVecEnv(_env_fns(), start_method="spawn")
@@ -157,6 +159,8 @@ def _kill_one_worker_once_stepping(killed: list[int], timeout_s: float = 120.0) 
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # a Ray training with a worker killed and its episode replayed (28 s here under load)
+@pytest.mark.timeout(1200)
 def test_training_survives_a_worker_killed_mid_episode_and_reports_it(tmp_path: Path) -> None:
     killed: list[int] = []
     killer = threading.Thread(target=_kill_one_worker_once_stepping, args=(killed,), daemon=True)
