@@ -429,24 +429,35 @@ def load_comparison(folder: str | Path) -> StoredComparison:
     manifest = read_json_object(folder / MANIFEST)
     check_manifest(manifest, folder / MANIFEST, MANIFEST_FORMAT, STATE_DESIGNS)
     store = ResultStore(folder / "store")
-    records, stale, missing = [], [], []
+    records, stale, missing, moved = [], [], [], []
     for run in manifest["runs"]:
         try:
             spec = RunSpec(**run["spec"])
         except (TypeError, KeyError, ValueError) as exc:
             raise ValueError(f"{folder / MANIFEST}: a run that is not a run spec ({exc}); rerun compare") from None
         label = f"{spec.plant}/{spec.controller}/seed {spec.seed}"
+        record = None
         if spec.key() != run["key"]:
             old = store.stored_spec(run["key"]) or {}
-            stale.append(f"{label} ({', '.join(_changed_fields(old, spec.store_spec())) or 'inputs changed'})")
-            continue
-        record = stored_record(store, spec)
+            changed = _changed_fields(old, spec.store_spec())
+            if not _moved_files_only(changed, spec.store_spec()):
+                stale.append(f"{label} ({', '.join(changed) or 'inputs changed'})")
+                continue
+            moved.append(label)  # the run is what it was: read it by the content it was run with
+            record = _record_of(store, old)
+        else:
+            record = stored_record(store, spec)
         if record is None:
             missing.append(label)
         else:
             records.append(record)
     notes = _other_runs_note(store, {run["key"] for run in manifest["runs"]})
     rerun = f"rerun `perimeter-dual compare --out {folder}` (it runs only these)"
+    if moved:
+        notes.append(
+            f"{len(moved)} run(s) read a file that is no longer at the path they name (moved, or a relative path "
+            "read from another folder); they are tabulated by the content they were run with"
+        )
     if stale:
         notes.append(f"**{len(stale)} stale run(s) left out** (made from other inputs; {rerun}): {'; '.join(stale)}")
     if missing:
@@ -477,6 +488,20 @@ def _write_trajectory_fidelity(
             title = f"{c}: {reference} (solid) and macro (dashed), same trips"
             written[path.stem] = str(plot_trajectory_overlay(pairs[c], title, path, (reference, "macro")))
     return [md]
+
+
+def _moved_files_only(changed: Sequence[str], new: dict[str, Any]) -> bool:
+    """Whether a run's key changed only because a file it read is not found where its spec names
+    it (its hash reads "missing"): a moved folder or file, not another input."""
+    files = new.get("file_sha256", {})
+    return bool(changed) and all(
+        name.startswith("file_sha256.") and files.get(name.split(".", 1)[1]) == "missing" for name in changed
+    )
+
+
+def _record_of(store: ResultStore, stored_spec: dict[str, Any]) -> EpisodeRecord | None:
+    doc = store.get(stored_spec)
+    return None if doc is None else EpisodeRecord.from_json(doc)
 
 
 def _changed_fields(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
