@@ -67,6 +67,8 @@ def test_macro_policy_transfers_to_micro_and_fine_tunes_in_worker_processes(tmp_
     assert metadata.scales == read_metadata(macro.policy_path).scales
 
 
+@pytest.mark.slow  # 77 s here: eight small SUMO episodes with evaluations between updates
+@pytest.mark.timeout(1200)
 def test_fine_tuning_on_micro_keeps_the_best_policy_on_validation_seeds(tmp_path: Path) -> None:
     macro = train(out_dir=tmp_path / "macro", plant="macro", recipe=TINY_RECIPE.replace(episodes=4), **TINY)
     tuned = train(

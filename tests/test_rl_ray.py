@@ -105,6 +105,8 @@ def _parameters(policy_path: Path) -> list[torch.Tensor]:
 
 
 @pytest.mark.ray
+@pytest.mark.slow  # 49 s here: four small SUMO trainings, two of them on Ray
+@pytest.mark.timeout(1200)
 def test_training_on_ray_gives_the_policy_of_training_in_worker_processes(tmp_path: Path) -> None:
     results = {
         v: train(out_dir=tmp_path / v, plant="micro", recipe=TINY_RECIPE.replace(episodes=4), vectorisation=v, **TINY)
