@@ -80,8 +80,8 @@ def test_a_file_moved_or_copied_keeps_its_runs_and_other_bytes_make_new_ones(tmp
     assert key(*moved) != before == key(calibrations[0], policies[1])
     policies[1].write_bytes(b"another policy")
     assert key(calibrations[0], policies[1]) != before
-    # a named calibration keeps its name in the key
-    assert RunSpec("macro", "pi", 1, SMALL.to_dict(), "shipped").store_spec()["calibration"] == "shipped"
+    # a calibration is keyed by content, not by its name: "shipped" is the default here (issue 33, row 11)
+    assert RunSpec("macro", "pi", 1, SMALL.to_dict(), "shipped").store_spec()["calibration"] is None
 
 
 def test_a_bumped_model_version_invalidates_exactly_that_plants_runs(monkeypatch, tmp_path):

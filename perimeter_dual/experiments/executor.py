@@ -67,18 +67,13 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     finally:
         plant.close()
     design = getattr(controller, "state_design", None) if spec.controller == "ppo" else None
-    return replace(result.record(with_series=with_series), **_provenance(spec), state_design=design)
+    record = result.record(with_series=with_series)
+    return replace(record, **_provenance(spec), controller=spec.controller, state_design=design)  # its registered name
 
 
 def _provenance(spec: RunSpec) -> dict[str, Any]:
-    """What the experiment adds to a record: the run's key, calibration and options, and the
-    controller's registered name (whatever its object calls itself)."""
-    return {
-        "key": spec.key(),
-        "controller": spec.controller,
-        "calibration": spec.calibration,
-        "controller_options": dict(spec.controller_options),
-    }
+    """What the experiment adds to a record: the run's key, calibration and options."""
+    return {"key": spec.key(), "calibration": spec.calibration, "controller_options": dict(spec.controller_options)}
 
 
 def failed_record(spec: RunSpec, message: str) -> EpisodeRecord:

@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from calibration.builders import Builders
 from macro.builders import build_batch_macro_plant, resolve_calibration
-from macro.calibration_file import CALIBRATION_NAMES, ResolvedCalibration
+from macro.calibration_file import CALIBRATION_NAMES, PLACEHOLDER, ResolvedCalibration
 from perimeter_dual.core.registry import REGISTRY, build_controller, build_plant
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import run_key
@@ -74,11 +75,12 @@ class RunSpec:
         by :data:`FILE_IN_KEY`, the SHA-256 of the files it reads (the calibration as resolved,
         "shipped" included; a PPO policy), and the versions that shape its numbers
         (:func:`result_versions`). A file rewritten in place, a new package version or a bumped
-        plant model version makes a new run; a file moved or copied elsewhere keeps its runs."""
-        hashes = {"calibration": self._calibration_sha256()}
+        plant model version makes a new run; a file moved or copied elsewhere keeps its runs. A
+        calibration named otherwise ("shipped", its file's path, "placeholder") that resolves to the
+        default's content keys as the default: one calibration, one key."""
         spec = self.to_dict()
-        if self.calibration is not None and str(self.calibration) not in CALIBRATION_NAMES:
-            spec["calibration"] = FILE_IN_KEY
+        spec["calibration"], calibration_sha256 = self._calibration_in_key()
+        hashes = {"calibration": calibration_sha256}
         policy = self.controller_options.get("policy")
         if policy is not None:
             hashes["policy"] = _file_sha256(policy)
@@ -99,14 +101,23 @@ class RunSpec:
         for its key, or once for its plant and its controller (ValueError when it cannot be read)."""
         return resolve_calibration(self.calibration, self.scenario_spec)
 
-    def _calibration_sha256(self) -> str:
-        """The SHA-256 of the calibration as resolved for the scenario ("default" and "shipped"
-        included; "placeholder" for the placeholder model); of the file's bytes when it cannot be
-        resolved, or "missing" without a file (the run will say why)."""
+    def _calibration_in_key(self) -> tuple[str | None, str]:
+        """How the key names the run's calibration, and its hash: by content, never by name or
+        path. The default's content (the shipped file where it fits the network, else the
+        placeholder), however it is named or indented, keys as the default (None, and the shipped
+        file's SHA-256 as ever); another file by the SHA-256 of its canonical JSON; one that cannot
+        be resolved by its bytes ("missing" without a file: the run will say why)."""
         try:
-            return self.resolved_calibration().sha256
+            resolved = self.resolved_calibration()
         except ValueError:  # not a usable calibration: key it by its bytes, if it has any
-            return _file_sha256(str(self.calibration))
+            name = self.calibration if self.calibration in CALIBRATION_NAMES else FILE_IN_KEY
+            return name, _file_sha256(str(self.calibration))
+        default = _default_calibration(self.scenario_spec)
+        if default is not None and _content_sha256(resolved) == _content_sha256(default):
+            return None, default.sha256
+        if resolved.path is None:
+            return PLACEHOLDER, resolved.sha256
+        return FILE_IN_KEY, _content_sha256(resolved)
 
 
 def _canonical_plant_options(plant: str, options: Any) -> dict[str, Any]:
@@ -121,6 +132,29 @@ def _canonical_plant_options(plant: str, options: Any) -> dict[str, Any]:
     from micro.meso import MesoParameters
 
     return {"meso": MesoParameters.from_dict(options["meso"], where="plant_options.meso").to_dict()}
+
+
+def _default_calibration(scenario: Scenario) -> ResolvedCalibration | None:
+    """The default calibration for ``scenario`` (None when the shipped file is unusable)."""
+    try:
+        return resolve_calibration(None, scenario)
+    except ValueError:
+        return None
+
+
+def _content_sha256(calibration: ResolvedCalibration) -> str:
+    """The SHA-256 of a calibration file's canonical JSON (keys sorted, no white space): the
+    same content re-indented is the same calibration ("placeholder" for the placeholder)."""
+    if calibration.path is None:
+        return calibration.sha256
+    return _canonical_json_sha256(str(calibration.path), calibration.sha256)
+
+
+@functools.lru_cache(maxsize=64)
+def _canonical_json_sha256(path: str, file_sha256: str) -> str:
+    """(cached by the file's bytes' hash, which the caller has just read)"""
+    canonical = json.dumps(json.loads(Path(path).read_text()), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
 
 
 def _file_sha256(path: str) -> str:
