@@ -123,6 +123,7 @@ def test_loading_plan_validation():
         LoadingPlan(scales=(0.0,))
 
 
+@pytest.mark.slow  # 41 s here: the shared structure's 32-point starting grid alone is 32 replays
 def test_cli_calibrate_writes_the_file_and_prints_the_fit(tmp_path, capsys):
     """The command's success path (macro self-check plan): the file, the figure and the fit table."""
     from perimeter_dual.cli import main

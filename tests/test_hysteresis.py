@@ -202,7 +202,7 @@ def test_the_calibration_recovers_an_unloading_branch(tmp_path) -> None:
     jobs = [*loading_jobs(SHORT, plan), *pi_loading_jobs(SHORT, plan, n_crit)]
     runs = [(job, loading_episode(job, BUILDERS)) for job in ({**j, "plant_calibration": str(path)} for j in jobs)]
     without = replay_loss(SHIPPED, runs, [1, 2], BUILDERS)
-    fitted = fit_hysteresis_by_simulation(SHIPPED, runs, [1, 2], builders=BUILDERS, max_evaluations=40)
+    fitted = fit_hysteresis_by_simulation(SHIPPED, runs, [1, 2], builders=BUILDERS, max_evaluations=20)
     assert fitted.loss < 0.2 * without
     assert fitted.model.hysteresis is not None and fitted.model.hysteresis.deep_loss > 0.15
     assert replay_loss(fitted.model, runs, [1, 2], BUILDERS) == pytest.approx(fitted.loss)
