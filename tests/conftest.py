@@ -45,6 +45,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             continue
         if item.get_closest_marker("timeout") is None:
             item.add_marker(pytest.mark.timeout(TIMEOUT_S))
+        if item.get_closest_marker("ray") is not None:  # one local Ray cluster at a time
+            item.add_marker(pytest.mark.xdist_group("ray"))
         slow = item.get_closest_marker("slow") is not None
         (kept if lane == "all" or slow == (lane == "slow") else dropped).append(item)
     if dropped:

@@ -27,9 +27,9 @@ def test_a_disk_error_is_one_line_naming_the_path(monkeypatch, capsys):
 
 
 def test_ctrl_c_in_evaluate_shows_what_finished_and_says_so_in_one_line(tmp_path):
-    """A real SIGINT to a real `perimeter-dual evaluate` (MPC episodes on macro, a few seconds each)."""
+    """A real SIGINT to a real `perimeter-dual evaluate` (40 MPC episodes on macro, a second or more each)."""
     argv = [sys.executable, "-m", "perimeter_dual.cli", "evaluate", "--plant", "macro", "--controller", "mpc"]
-    argv += ["--seeds", *map(str, range(1, 41)), "--demand-scale", "0.25", "--horizon", "5"]
+    argv += ["--seeds", *map(str, range(1, 41)), "--demand-scale", "0.5", "--horizon", "10"]  # a second or more each
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     lines = []
     deadline = time.monotonic() + 240
