@@ -1,4 +1,4 @@
-"""Tests of the CasADi MPC reference controller and the bang-bang baseline (macro/mpc.py)."""
+"""Tests of the CasADi MPC reference controller and the bang-bang baseline (perimeter_dual/controllers/)."""
 
 from __future__ import annotations
 
