@@ -45,6 +45,20 @@ def test_ctrl_c_in_evaluate_shows_what_finished_and_says_so_in_one_line(tmp_path
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == EXIT_INTERRUPTED, (out, err)
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
-    assert "perimeter-dual: evaluate interrupted; what finished is kept" in err
+    assert "perimeter-dual: evaluate interrupted; the episodes that finished are shown above" in err
     rows = [r for r in out.splitlines() if r.split()[:2] == ["macro", "mpc"]]
     assert 1 <= len(rows) < 40 and all(r.split()[-1] == "completed" for r in rows)
+
+
+@pytest.mark.parametrize(
+    ("flags", "needle"),
+    [
+        (["--controller", "pi", "--address", "1.2.3.4:6379"], "--address names a Ray cluster"),
+        (["--controller", "pi", "--executor", "local", "--address", "x:1"], "--address names a Ray cluster"),
+        (["--controller", "npc", "--series"], "--series adds the time series to --json"),
+        (["--controller", "npc", "--skewed-side", "south"], "--skewed-side names the side --feeder-skew weights"),
+    ],
+)
+def test_a_flag_that_needs_another_is_refused_without_it(flags, needle, capsys):
+    assert main(["evaluate", "--plant", "macro", "--seeds", "1", *flags]) == EXIT_ERROR
+    assert needle in capsys.readouterr().err

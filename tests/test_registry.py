@@ -174,3 +174,23 @@ def test_a_controller_an_installed_package_declares_runs_from_the_command_line(t
         assert REGISTRY.entry("controller", "all-shut").summary == "from toy-gating"
     finally:
         REGISTRY.unregister("controller", "all-shut")
+
+
+def test_what_is_not_a_builder_or_its_product_is_refused():
+    with pytest.raises(ValueError, match=r"needs a builder: 'package\.module:attribute' or a callable; got 5"):
+        register_controller("q2", 5, summary="x")  # type: ignore[arg-type]
+    register_controller("returns-none", lambda s, calibration=None, options=None: None, summary="x")
+    try:
+        with pytest.raises(ValueError, match="its builder returned None, not a Controller"):
+            build_controller("returns-none", SMALL)
+    finally:
+        REGISTRY.unregister("controller", "returns-none")
+    with pytest.raises(ValueError, match="scenario must be a Scenario; got dict"):
+        build_plant("macro", SMALL.to_dict())  # type: ignore[arg-type]
+
+
+def test_a_pi_set_point_past_the_calibrations_jam_is_refused(capsys):
+    with pytest.raises(ValueError, match=r"at or past the calibration's jam accumulation .*setpoint_fraction < "):
+        build_controller("pi", Scenario(), options={"setpoint_fraction": 3.0})
+    assert main(["evaluate", "--plant", "macro", "--controller", "pi-balanced", "--setpoint-fraction", "50"]) == 2
+    assert "past the calibration's jam" in capsys.readouterr().err

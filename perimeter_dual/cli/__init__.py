@@ -10,7 +10,14 @@ import sys
 from collections.abc import Sequence
 
 from perimeter_dual.cli.calibrate import add_calibrate, add_calibrate_meso, calibrate, calibrate_meso
-from perimeter_dual.cli.options import EXIT_ERROR, EXIT_FAILED, EXIT_INCOMPLETE, EXIT_INTERRUPTED, EXIT_OK
+from perimeter_dual.cli.options import (
+    EXIT_ERROR,
+    EXIT_FAILED,
+    EXIT_INCOMPLETE,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    refuse_idle_flags,
+)
 from perimeter_dual.cli.runs import add_compare, add_evaluate, add_report, add_sweep, compare, evaluate, report, sweep
 from perimeter_dual.cli.train import add_train, train
 
@@ -34,6 +41,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        refuse_idle_flags(args)
         return _HANDLERS[args.command](args)
     except (ValueError, RuntimeError) as exc:
         print(f"perimeter-dual: error: {exc}", file=sys.stderr)
@@ -46,13 +54,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"perimeter-dual: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
-        print(
-            f"perimeter-dual: {args.command} interrupted; what finished is kept (stored runs, checkpoints, "
-            "calibration caches), and the same command again goes on from there",
-            file=sys.stderr,
-        )
+        print(f"perimeter-dual: {args.command} interrupted; {_KEPT[args.command]}", file=sys.stderr)
         return EXIT_INTERRUPTED
 
+
+#: What an interrupted command kept, in the line Ctrl-C ends it with.
+_KEPT = {
+    "evaluate": "the episodes that finished are shown above (evaluate stores nothing)",
+    "compare": "its finished runs are stored: the same command again runs only the rest",
+    "sweep": "its finished runs are stored: the same command again runs only the rest",
+    "calibrate": "its finished loading runs are cached: the same command again runs only the rest",
+    "calibrate-meso": "its finished runs are cached: the same command again runs only the rest",
+    "train": "its last checkpoint is kept: the same command again goes on from there",
+    "report": "nothing was changed",
+}
 
 _HANDLERS = {
     "evaluate": evaluate,

@@ -136,6 +136,16 @@ def scenario_from(args: argparse.Namespace) -> Scenario:
     return Scenario().replace(**changes)
 
 
+def refuse_idle_flags(args: argparse.Namespace) -> None:
+    """A flag that only means something beside another is refused without it, not ignored."""
+    if getattr(args, "address", None) is not None and getattr(args, "executor", "ray") != "ray":
+        raise ValueError("--address names a Ray cluster: use it with --executor ray")
+    if getattr(args, "series", False) and not getattr(args, "json", False):
+        raise ValueError("--series adds the time series to --json's lines: use it with --json")
+    if getattr(args, "skewed_side", None) is not None and getattr(args, "feeder_skew", None) is None:
+        raise ValueError("--skewed-side names the side --feeder-skew weights: use it with --feeder-skew")
+
+
 def add_executor_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=worker_count, default=2, help="parallel worker processes (or local Ray CPUs)")
     p.add_argument("--executor", choices=("local", "ray"), default="local", help="local worker processes or Ray")

@@ -79,7 +79,15 @@ def _pi_gains(name: str, scenario: Scenario, calibration: CalibrationLike, optio
         setpoint = real_option(name, "setpoint_veh", setpoint, low=0.0, high=storage, low_open=True)
     fraction = real_option(name, "setpoint_fraction", o["setpoint_fraction"], low=0.0, low_open=True)
     pole = real_option(name, "closed_loop_pole", o["closed_loop_pole"], low=0.0, high=0.999999)
-    return pi_gains_for(scenario, calibration, setpoint, setpoint_fraction=fraction, closed_loop_pole=pole)
+    model = region_model_for(scenario, calibration)
+    gains = pi_gains_for(scenario, model, setpoint, setpoint_fraction=fraction, closed_loop_pole=pole)
+    if gains.setpoint_veh >= model.jam_accumulation_veh:
+        raise ValueError(
+            f"controller {name!r}: set-point {gains.setpoint_veh:.0f} veh is at or past the calibration's jam "
+            f"accumulation ({model.jam_accumulation_veh:.0f} veh); allowed: setpoint_fraction < "
+            f"{model.jam_accumulation_veh / model.critical_accumulation_veh:.2f} of the critical accumulation"
+        )
+    return gains
 
 
 def build_pi(scenario: Scenario, *, calibration: CalibrationLike = None, options: Options = None) -> PIController:

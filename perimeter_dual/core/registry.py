@@ -34,8 +34,9 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+from perimeter_dual.core.scenario import Scenario
+
 if TYPE_CHECKING:
-    from perimeter_dual.core.scenario import Scenario
     from perimeter_dual.core.types import Controller, Plant
 
 __all__ = [
@@ -90,8 +91,13 @@ class Entry:
             raise ValueError(
                 f"{self.kind} {self.name!r}: entry point must be 'package.module:attribute'; got {self.entry_point!r}"
             )
-        if self.kind in ("plant", "controller") and self.entry_point is None:
-            raise ValueError(f"{self.kind} {self.name!r} needs a builder (an entry point)")
+        if self.kind in ("plant", "controller") and not (
+            isinstance(self.entry_point, str) or callable(self.entry_point)
+        ):
+            raise ValueError(
+                f"{self.kind} {self.name!r} needs a builder: 'package.module:attribute' or a callable; "
+                f"got {self.entry_point!r}"
+            )
         if not isinstance(self.summary, str) or not self.summary:
             raise ValueError(f"{self.kind} {self.name!r}: summary must be a non-empty string")
 
@@ -205,8 +211,12 @@ def build_plant(
     """The registered plant ``name`` for ``scenario`` (nothing starts until ``reset``).
     ``calibration``: the macro model's (None: the default); a plant that reads none refuses one.
     ``options``: the plant's own (e.g. ``{"meso": MesoParameters fields}`` on "meso")."""
+    _check_scenario(scenario)
     builder = REGISTRY.entry("plant", name).load()
-    return builder(scenario, calibration=calibration, options=options)
+    plant = builder(scenario, calibration=calibration, options=options)
+    if not all(callable(getattr(plant, method, None)) for method in ("reset", "step", "summary", "close")):
+        raise ValueError(f"plant {name!r}: its builder returned {plant!r}, not a Plant (reset, step, summary, close)")
+    return plant
 
 
 def build_controller(
@@ -216,13 +226,21 @@ def build_controller(
     own; unknown ones are refused); PI's set-point, the MPC's and bang-bang's model come from
     ``calibration`` (None: the default calibration). See
     :mod:`perimeter_dual.controllers.builders` and :func:`perimeter_dual.rl.controller.build_ppo`."""
+    _check_scenario(scenario)
     if options is not None and not isinstance(options, dict):
         raise ValueError(f"controller {name!r}: options must be an object; got {options!r}")
     controller = REGISTRY.entry("controller", name).load()(scenario, calibration=calibration, options=options)
+    if not all(callable(getattr(controller, method, None)) for method in ("reset", "act")):
+        raise ValueError(f"controller {name!r}: its builder returned {controller!r}, not a Controller (reset, act)")
     label = getattr(controller, "name", name)
     if not isinstance(label, str) or not label:
         raise ValueError(f"controller {name!r}: its name must be a non-empty string; got {label!r}")
     return controller
+
+
+def _check_scenario(scenario: Any) -> None:
+    if not isinstance(scenario, Scenario):
+        raise ValueError(f"scenario must be a Scenario; got {type(scenario).__name__} (Scenario.from_dict makes one)")
 
 
 def register_controller(
