@@ -141,13 +141,20 @@ def _manifest(folder, edit):
     path.write_text(json.dumps(doc))
 
 
+PLANT_NAMES = "a list of distinct names from ['macro', 'micro', 'meso']"
+
+
 @pytest.mark.parametrize(
     ("edit", "why"),
     [
         (lambda m: m["runs"][0].pop("key"), "runs[0] is ['spec']; allowed: an object with a 'key'"),
         (lambda m: m.update(controllers="pi"), "controllers is 'pi'; allowed: a list of distinct names"),
-        (lambda m: m.update(plants="macro"), "plants is 'macro'; allowed: a list of distinct names, at least one"),
-        (lambda m: m.update(plants=[]), "plants is []; allowed: a list of distinct names, at least one"),
+        (lambda m: m.update(plants="macro"), f"plants is 'macro'; allowed: {PLANT_NAMES}, at least one"),
+        (lambda m: m.update(plants=[]), f"plants is []; allowed: {PLANT_NAMES}, at least one"),
+        (lambda m: m.update(runs=[]), "runs is []; allowed: a non-empty list"),
+        (lambda m: m["controllers"].append("foo"), "controllers[2] is 'foo'"),
+        (lambda m: m["controllers"].append("mpc"), "mpc on macro has no run for seed(s) [1, 2, 3]"),
+        (lambda m: m["runs"].pop(0), "has no run for seed(s) [1] that the other controllers have"),
         (lambda m: m.update(plants=["micro"]), "runs[0].spec.plant is 'macro'; allowed: one of the manifest's plants"),
         (lambda m: m.update(state_designs=["7d"]), "state_designs[0] is '7d'"),
         (lambda m: m.update(runs={}), "runs is 'dict'"),

@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from perimeter_dual.core.registry import REGISTRY
+
 __all__ = ["LAYOUT_FIELDS", "check_manifest"]
 
 #: The manifest's fields that :func:`~perimeter_dual.experiments.compare.write_report` takes.
@@ -49,14 +51,15 @@ def check_manifest(manifest: dict[str, Any], where: Path, manifest_format: str, 
     missing = [k for k in (*LAYOUT_FIELDS, "runs") if k not in manifest]
     if missing:
         raise ValueError(f"{where}: missing field(s) {missing}; rerun compare")
-    _names(where, "plants", manifest["plants"], empty=False)
-    _names(where, "controllers", manifest["controllers"])
+    _names(where, "plants", manifest["plants"], known=REGISTRY.names("plant"), empty=False)
+    _names(where, "controllers", manifest["controllers"], known=REGISTRY.names("controller"), empty=False)
     _names(where, "state_designs", manifest["state_designs"], known=state_designs)
     if not isinstance(manifest["profile"], str) or not manifest["profile"]:
         _refuse(where, "profile", manifest["profile"], "a profile's name")
     runs = manifest["runs"]
-    if not isinstance(runs, list):
-        _refuse(where, "runs", type(runs).__name__, "a list of {'key': ..., 'spec': {...}} objects")
+    if not isinstance(runs, list) or not runs:
+        shown = type(runs).__name__ if not isinstance(runs, list) else runs
+        _refuse(where, "runs", shown, "a non-empty list of {'key': ..., 'spec': {...}} objects")
     for i, run in enumerate(runs):
         if not isinstance(run, dict) or not isinstance(run.get("key"), str) or not isinstance(run.get("spec"), dict):
             shown = sorted(run) if isinstance(run, dict) else run
@@ -64,3 +67,25 @@ def check_manifest(manifest: dict[str, Any], where: Path, manifest_format: str, 
         plant = run["spec"].get("plant")
         if plant not in manifest["plants"]:
             _refuse(where, f"runs[{i}].spec.plant", plant, f"one of the manifest's plants {manifest['plants']}")
+    _check_coverage(where, manifest)
+
+
+def _check_coverage(where: Path, manifest: dict[str, Any]) -> None:
+    """Every controller the layout names has runs on every plant it names, on one set of seeds per
+    plant: a run taken out of the manifest would leave a seed out of a mean in silence."""
+    seeds: dict[tuple[str, str], set[Any]] = {}
+    for run in manifest["runs"]:
+        spec = run["spec"]
+        if spec.get("controller") not in manifest["controllers"]:
+            _refuse(where, "a run's spec.controller", spec.get("controller"), f"one of {manifest['controllers']}")
+        seeds.setdefault((spec["plant"], spec["controller"]), set()).add(spec.get("seed"))
+    for plant in manifest["plants"]:
+        by_controller = {c: seeds.get((plant, c), set()) for c in manifest["controllers"]}
+        widest = max(by_controller.values(), key=len)
+        for controller, found in by_controller.items():
+            if found != widest:
+                lacking = sorted(widest - found, key=str)
+                raise ValueError(
+                    f"{where}: {controller} on {plant} has no run for seed(s) {lacking} that the other controllers "
+                    "have (a run taken out of the manifest?); rerun compare to write it again"
+                )
