@@ -57,8 +57,18 @@ def test_ctrl_c_in_evaluate_shows_what_finished_and_says_so_in_one_line(tmp_path
         (["--controller", "pi", "--executor", "local", "--address", "x:1"], "--address names a Ray cluster"),
         (["--controller", "npc", "--series"], "--series adds the time series to --json"),
         (["--controller", "npc", "--skewed-side", "south"], "--skewed-side names the side --feeder-skew weights"),
+        (["--controller", "npc", "npc"], "--controller names npc more than once"),
+        (["--controller", "npc", "--seeds", "2", "2"], "--seeds names 2 more than once"),
     ],
 )
 def test_a_flag_that_needs_another_is_refused_without_it(flags, needle, capsys):
     assert main(["evaluate", "--plant", "macro", "--seeds", "1", *flags]) == EXIT_ERROR
     assert needle in capsys.readouterr().err
+
+
+def test_a_sweep_refuses_its_own_parameter_as_an_option_and_repeated_points(capsys):
+    argv = ["sweep", "peakedness", "--controllers", "npc", "--seeds", "1", "--values", "1", "2"]
+    assert main([*argv, "--peakedness", "3"]) == EXIT_ERROR
+    assert "--peakedness is what `sweep peakedness` varies" in capsys.readouterr().err
+    assert main(["sweep", "demand_scale", "--controllers", "npc", "--seeds", "1", "--values", "1", "1"]) == EXIT_ERROR
+    assert "--values names 1.0 more than once" in capsys.readouterr().err

@@ -62,3 +62,13 @@ def test_fingerprints_separate_network_from_demand():
     assert a.fingerprint() != b.fingerprint()
     assert a.site.fingerprint() == b.site.fingerprint()
     assert a.site.fingerprint() != Scenario(site=GridSite(grid_blocks=3)).site.fingerprint()
+
+
+def test_values_no_demand_profile_holds_are_refused_and_numpy_numbers_taken():
+    import numpy as np
+
+    with pytest.raises(ValueError, match="demand_scale must be large enough for one expected trip"):
+        Scenario(demand_scale=1e-300)
+    with pytest.raises(ValueError, match=r"peakedness must be in \(0, 100\]"):
+        Scenario(peakedness=1e300)
+    assert Scenario(n_demand_intervals=np.int64(9), demand_scale=np.float64(0.8)) == Scenario()

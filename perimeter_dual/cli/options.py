@@ -144,6 +144,29 @@ def refuse_idle_flags(args: argparse.Namespace) -> None:
         raise ValueError("--series adds the time series to --json's lines: use it with --json")
     if getattr(args, "skewed_side", None) is not None and getattr(args, "feeder_skew", None) is None:
         raise ValueError("--skewed-side names the side --feeder-skew weights: use it with --feeder-skew")
+    if getattr(args, "command", None) == "sweep" and args.parameter == "peakedness" and args.peakedness is not None:
+        raise ValueError("--peakedness is what `sweep peakedness` varies: give its points with --values")
+    _refuse_repeats(args)
+
+
+#: List options whose entries must be distinct (a repeated seed or controller doubles a row).
+_DISTINCT = {
+    "seeds": "--seeds",
+    "controller": "--controller",
+    "controllers": "--controllers",
+    "plants": "--plants",
+    "values": "--values",
+    "state_designs": "--state-designs",
+    "eval_seeds": "--eval-seeds",
+}
+
+
+def _refuse_repeats(args: argparse.Namespace) -> None:
+    for dest, flag in _DISTINCT.items():
+        value = getattr(args, dest, None)
+        if isinstance(value, list) and len(set(value)) != len(value):
+            twice = sorted({v for v in value if value.count(v) > 1}, key=str)
+            raise ValueError(f"{flag} names {', '.join(map(str, twice))} more than once; name each once")
 
 
 def add_executor_options(p: argparse.ArgumentParser) -> None:

@@ -102,10 +102,16 @@ class Scenario:
         )
         _require(self.demand_duration_s > 0, "demand_duration_s", "> 0 s", self.demand_duration_s)
         _require(self.n_demand_intervals >= 1, "n_demand_intervals", ">= 1", self.n_demand_intervals)
-        _require(self.peakedness > 0, "peakedness", "> 0 (1 = flat profile)", self.peakedness)
+        _require(0 < self.peakedness <= 100, "peakedness", "in (0, 100] (1 = flat profile)", self.peakedness)
         _require(self.endogenous_trips > 0, "endogenous_trips", "> 0 veh", self.endogenous_trips)
         _require(self.exogenous_trips > 0, "exogenous_trips", "> 0 veh", self.exogenous_trips)
         _require(self.demand_scale > 0, "demand_scale", "> 0", self.demand_scale)
+        _require(
+            self.total_trips >= 1,
+            "demand_scale",
+            f"large enough for one expected trip (at least {1 / (self.endogenous_trips + self.exogenous_trips):.3g})",
+            self.demand_scale,
+        )
         _require(
             self.episode_cap_s >= self.demand_duration_s,
             "episode_cap_s",

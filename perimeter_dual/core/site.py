@@ -14,8 +14,11 @@ import dataclasses
 import hashlib
 import json
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 __all__ = [
     "FEEDER_SIDES",
@@ -59,7 +62,7 @@ def canonical_numbers(spec: Any, text_fields: tuple[str, ...], int_fields: tuple
         if f.name in text_fields:
             continue
         value = getattr(spec, f.name)
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        ok = isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)) and math.isfinite(value)
         require(ok, f.name, "a finite number", value)
     for f in dataclasses.fields(spec):
         if f.name in text_fields:
