@@ -67,7 +67,7 @@ class Entry:
     :mod:`perimeter_dual.rl.spaces` implements). ``summary``: one line for the CLI's help and the
     docs. ``libraries``: the distributions whose versions shape this entry's numbers (a run's key
     holds them). ``model_version``: a plant's ``"package.module:ATTRIBUTE"`` holding an int its
-    package bumps when the plant's dynamics change. ``extras``: the pip extras it needs.
+    package bumps when the plant's dynamics change.
     ``calibrated``: a plant that reads a calibration (the macro model); the others take none.
     ``builtin``: shipped with the package (its key holds no entry point).
     """
@@ -78,7 +78,6 @@ class Entry:
     summary: str
     libraries: tuple[str, ...] = ()
     model_version: str | None = None
-    extras: tuple[str, ...] = ()
     calibrated: bool = False
     builtin: bool = False
 
@@ -274,44 +273,44 @@ def register_plant(
 
 
 _SUMO = ("eclipse-sumo", "libsumo")
-#: The built-ins: (kind, name, entry point, summary, libraries, model version, extras).
-_BUILTINS: tuple[tuple[str, str, str | None, str, tuple[str, ...], str | None, tuple[str, ...]], ...] = (
+#: The built-ins: (kind, name, entry point, summary, libraries, model version).
+_BUILTINS: tuple[tuple[str, str, str | None, str, tuple[str, ...], str | None], ...] = (
     ("plant", "macro", "macro.builders:build_macro_plant", "the MFD/NTM model calibrated from SUMO", (),
-     "macro.plant:MODEL_VERSION", ()),
+     "macro.plant:MODEL_VERSION"),
     ("plant", "micro", "micro.builders:build_micro_plant", "SUMO, microscopic (libsumo)", _SUMO,
-     "micro.plant:MODEL_VERSION", ("sumo",)),
+     "micro.plant:MODEL_VERSION"),
     ("plant", "meso", "micro.builders:build_meso_plant", "SUMO's mesoscopic mode", _SUMO,
-     "micro.plant:MODEL_VERSION", ("sumo",)),
-    ("controller", "npc", "perimeter_dual.controllers.builders:build_npc", "no perimeter control", (), None, ()),
-    ("controller", "fixed", "perimeter_dual.controllers.builders:build_fixed", "one fixed rate", (), None, ()),
-    ("controller", "pi", "perimeter_dual.controllers.builders:build_pi", "PI feedback gating", (), None, ()),
+     "micro.plant:MODEL_VERSION"),
+    ("controller", "npc", "perimeter_dual.controllers.builders:build_npc", "no perimeter control", (), None),
+    ("controller", "fixed", "perimeter_dual.controllers.builders:build_fixed", "one fixed rate", (), None),
+    ("controller", "pi", "perimeter_dual.controllers.builders:build_pi", "PI feedback gating", (), None),
     ("controller", "pi-balanced", "perimeter_dual.controllers.builders:build_pi_balanced",
-     "PI's total split over the gates by queue balancing", (), None, ()),
+     "PI's total split over the gates by queue balancing", (), None),
     ("controller", "bang-bang", "perimeter_dual.controllers.builders:build_bang_bang",
-     "all open below the critical accumulation, all shut above", ("casadi",), None, ()),
+     "all open below the critical accumulation, all shut above", ("casadi",), None),
     ("controller", "mpc", "perimeter_dual.controllers.builders:build_mpc", "CasADi MPC on the NTM",
-     ("casadi",), None, ("mpc",)),
+     ("casadi",), None),
     ("controller", "mpc-gates", "perimeter_dual.controllers.builders:build_mpc_gates",
-     "MPC with one rate per class of gates", ("casadi",), None, ("mpc",)),
+     "MPC with one rate per class of gates", ("casadi",), None),
     ("controller", "ppo", "perimeter_dual.rl.controller:build_ppo", "a PPO policy file",
-     ("stable-baselines3", "torch"), None, ("rl",)),
-    ("state", "1d", None, "[D_p]", (), None, ()),
-    ("state", "2d", None, "[D_p, D_f]", (), None, ()),
-    ("state", "6d", None, "[D_p, D_f, n12, n22, n21, n11]", (), None, ()),
-    ("action", "homogeneous", None, "one rate for every gate", (), None, ()),
-    ("action", "balanced", None, "one total, split by queue balancing", (), None, ()),
-    ("action", "per-class", None, "one rate per class of gates", (), None, ()),
-    ("action", "per-gate", None, "one rate per gate", (), None, ()),
-    ("action", "pi-residual", None, "PI's rate corrected, split by queue balancing", (), None, ()),
-    ("action", "pi-residual-homogeneous", None, "PI's rate corrected, split as PI splits it", (), None, ()),
+     ("stable-baselines3", "torch"), None),
+    ("state", "1d", None, "[D_p]", (), None),
+    ("state", "2d", None, "[D_p, D_f]", (), None),
+    ("state", "6d", None, "[D_p, D_f, n12, n22, n21, n11]", (), None),
+    ("action", "homogeneous", None, "one rate for every gate", (), None),
+    ("action", "balanced", None, "one total, split by queue balancing", (), None),
+    ("action", "per-class", None, "one rate per class of gates", (), None),
+    ("action", "per-gate", None, "one rate per gate", (), None),
+    ("action", "pi-residual", None, "PI's rate corrected, split by queue balancing", (), None),
+    ("action", "pi-residual-homogeneous", None, "PI's rate corrected, split as PI splits it", (), None),
 )  # fmt: skip
 
 
 def _with_builtins() -> Registry:
     registry = Registry()
-    for kind, name, entry_point, summary, libraries, model_version, extras in _BUILTINS:
+    for kind, name, entry_point, summary, libraries, model_version in _BUILTINS:
         calibrated = (kind, name) == ("plant", "macro")
-        entry = Entry(kind, name, entry_point, summary, libraries, model_version, extras, calibrated, builtin=True)
+        entry = Entry(kind, name, entry_point, summary, libraries, model_version, calibrated, builtin=True)
         registry.register(entry)
     return registry
 

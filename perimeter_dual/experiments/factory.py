@@ -112,7 +112,7 @@ class RunSpec:
         except ValueError:  # not a usable calibration: key it by its bytes, if it has any
             name = self.calibration if self.calibration in CALIBRATION_NAMES else FILE_IN_KEY
             return name, _file_sha256(str(self.calibration))
-        default = _default_calibration(self.scenario_spec)
+        default = resolved if self.calibration is None else _default_calibration(self.scenario_spec)
         if default is not None and _content_sha256(resolved) == _content_sha256(default):
             return None, default.sha256
         if resolved.path is None:
