@@ -9,7 +9,7 @@ import pytest
 
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.records import EpisodeRecord, TimeSeries
-from perimeter_dual.core.store import ResultStore, atomic_write_json, strict_json
+from perimeter_dual.core.store import ResultStore, atomic_write_json, record_sha256, strict_json
 from perimeter_dual.core.types import EpisodeStatus
 from perimeter_dual.experiments.executor import run_specs
 from perimeter_dual.experiments.factory import RunSpec
@@ -73,7 +73,8 @@ def test_a_stored_record_with_a_bad_field_is_named_and_run_again(tmp_path, capsy
     store = ResultStore(tmp_path)
     [good] = run_specs([spec], store=store)
     path = store.path_for(spec.store_spec())
-    atomic_write_json(path, {"spec": spec.store_spec(), "record": {**good.to_json(), "status": "done"}})
+    bad = {**good.to_json(), "status": "done"}
+    atomic_write_json(path, {"spec": spec.store_spec(), "record": bad, "record_sha256": record_sha256(bad)})
     capsys.readouterr()
     [again] = run_specs([spec], store=store)
     err = capsys.readouterr().err

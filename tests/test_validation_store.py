@@ -1,25 +1,29 @@
 """Issue 33, rows 7-9: a store that checks what it reads, and a manifest of the right shape.
 
 A run file whose record no longer matches what the file claims (its key, its spec's seed,
-controller and scenario, the record's SHA-256 as written; or, in a file written before the
-SHA-256 was kept, a TTS that is not inside + outside) is named and rerun by ``compare``, left
-out by ``report``, never tabulated. A damaged store (a run file that is a folder, ``runs/``
-that is a file, a NaN or null TTS beside "completed", a manifest run without its key) and a
-manifest of the wrong shape are one line, never a traceback.
+controller and scenario, the record's SHA-256 as written; or, where the SHA-256 was rewritten
+with the edit, a TTS that is not inside + outside), or that has no SHA-256 at all (the second
+probe, row 1), is named and rerun by ``compare``, left out by ``report``, never tabulated. A
+damaged store (a run file that is a folder, ``runs/`` that is a file, a NaN or null TTS beside
+"completed", a manifest run without its key) and a manifest of the wrong shape are one line,
+never a traceback.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
 from perimeter_dual.cli import main
 from perimeter_dual.core import Scenario
 from perimeter_dual.core.records import EpisodeRecord
+from perimeter_dual.core.store import record_sha256
 from perimeter_dual.experiments.compare import Profile, compare, load_comparison
 
+ROOT = Path(__file__).resolve().parents[1]
 SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
 PROFILE = Profile("test", macro_seeds=(1, 2, 3), sumo_seeds=())
 
@@ -48,11 +52,14 @@ def _pi_seed_2(folder):
     raise AssertionError("no pi seed 2 run")
 
 
-def _edit(folder, field, value, *, old_format=False):
+def _edit(folder, field, value, *, sha="stale"):
+    """Edit pi seed 2's record; its SHA-256 left ``"stale"``, taken out (``"none"``) or ``"rewritten"``."""
     path, doc = _pi_seed_2(folder)
     doc["record"][field] = value
-    if old_format:  # a file written before the record's SHA-256 was kept
-        doc.pop("record_sha256", None)
+    if sha == "none":
+        doc.pop("record_sha256")
+    elif sha == "rewritten":
+        doc["record_sha256"] = record_sha256(doc["record"])
     path.write_text(json.dumps(doc))
     return path
 
@@ -65,19 +72,20 @@ def _report(folder, capsys):
 
 
 @pytest.mark.parametrize(
-    ("field", "value", "old_format", "why"),
+    ("field", "value", "sha", "why"),
     [
-        ("seed", 7, False, "record.seed is 7 but its spec says 2"),
-        ("controller", "npc", False, "record.controller is 'npc' but its spec says 'pi'"),
-        ("tts_h", 1.0, False, "record_sha256 differs"),
-        ("seed", 7, True, "record.seed is 7 but its spec says 2"),
-        ("tts_h", 1.0, True, "tts_h is 1.0, not tts_inside_h + tts_outside_h"),
-        ("tts_h", None, True, "tts_h is null/NaN; a completed episode has a finite TTS"),
-        ("key", "0" * 20, True, "record.key is '00000000000000000000', not the file's key"),
+        ("seed", 7, "stale", "record.seed is 7 but its spec says 2"),
+        ("controller", "npc", "stale", "record.controller is 'npc' but its spec says 'pi'"),
+        ("tts_h", 1.0, "stale", "record_sha256 differs"),
+        ("tts_h", 1.0, "none", "the record has no record_sha256, so it cannot be trusted"),
+        ("seed", 7, "rewritten", "record.seed is 7 but its spec says 2"),
+        ("tts_h", 1.0, "rewritten", "tts_h is 1.0, not tts_inside_h + tts_outside_h"),
+        ("tts_h", None, "rewritten", "tts_h is null/NaN; a completed episode has a finite TTS"),
+        ("key", "0" * 20, "rewritten", "record.key is '00000000000000000000', not the file's key"),
     ],
 )
-def test_a_run_file_edited_by_hand_is_named_and_left_out_never_tabulated(folder, capsys, field, value, old_format, why):
-    path = _edit(folder, field, value, old_format=old_format)
+def test_a_run_file_edited_by_hand_is_named_and_left_out_never_tabulated(folder, capsys, field, value, sha, why):
+    path = _edit(folder, field, value, sha=sha)
     capsys.readouterr()
     stored = load_comparison(folder)
     err = capsys.readouterr().err
@@ -165,3 +173,9 @@ def test_a_manifest_of_the_wrong_shape_is_refused_in_one_line(folder, capsys, ed
     code, out, err = _report(folder, capsys)
     assert code == 2 and err.count("\n") == 1 and "manifest.json" in err and why in err, err
     assert out == ""
+
+
+def test_every_committed_run_file_carries_its_record_sha256():
+    """The requirement holds everywhere: no committed store predates the record's SHA-256."""
+    runs = sorted((ROOT / "docs" / "results").rglob("runs/*.json"))
+    assert runs and all("record_sha256" in json.loads(p.read_text()) for p in runs)

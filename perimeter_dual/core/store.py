@@ -104,8 +104,8 @@ class ResultStore:
     another spec, or a record that does not match what the file claims: its key, its spec's
     plant, controller, seed and scenario, the SHA-256 of the record as written) is never skipped
     in silence: :meth:`get` names it on stderr and reports the run as missing, so it is run
-    again and the file replaced. Files written before ``record_sha256`` was kept are checked
-    for everything else. A store whose ``runs`` is a file, or a run file that is a folder, is
+    again and the file replaced. A run file without ``record_sha256`` is one of them (every
+    committed store carries it). A store whose ``runs`` is a file, or a run file that is a folder, is
     refused with a ValueError naming it (the store never deletes what it did not write).
     """
 
@@ -181,7 +181,9 @@ class ResultStore:
         if run_key(spec) != path.stem:
             raise ValueError(f"{path}: its spec has key {run_key(spec)}, not the file's (renamed or edited by hand)")
         _check_matches_spec(path, record, spec)
-        if "record_sha256" in doc and doc["record_sha256"] != record_sha256(record):
+        if "record_sha256" not in doc:
+            raise ValueError(f"{path}: the record has no record_sha256, so it cannot be trusted (written by hand?)")
+        if doc["record_sha256"] != record_sha256(record):
             raise ValueError(f"{path}: its record is not the one written (record_sha256 differs: edited by hand?)")
         return record
 
