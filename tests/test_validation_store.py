@@ -166,6 +166,13 @@ PLANT_NAMES = "a list of distinct names from ['macro', 'micro', 'meso']"
         (lambda m: m.update(plants=["micro"]), "runs[0].spec.plant is 'macro'; allowed: one of the manifest's plants"),
         (lambda m: m.update(state_designs=["7d"]), "state_designs[0] is '7d'"),
         (lambda m: m.update(runs={}), "runs is 'dict'"),
+        # the second probe, row 5: a profile is its seeds, not a free name
+        (lambda m: m.pop("profile_seeds"), "missing field(s) ['profile_seeds']"),
+        (lambda m: m.update(profile="quick"), "profile_seeds.macro is [1, 2, 3]; allowed: the 'quick' profile's macro"),
+        (lambda m: m["profile_seeds"].update(macro=[1, 2]), "runs[2].spec.seed is 3; allowed: one of the profile's"),
+        (lambda m: m["profile_seeds"]["macro"].append(4), "no run on macro has seed(s) [4] of profile_seeds.macro"),
+        (lambda m: m["profile_seeds"].update(micro=[1]), "profile_seeds is ['macro', 'micro']; allowed: an object"),
+        (lambda m: m["profile_seeds"].update(macro=[1, 1]), "profile_seeds.macro is [1, 1]; allowed: a non-empty"),
     ],
 )
 def test_a_manifest_of_the_wrong_shape_is_refused_in_one_line(folder, capsys, edit, why):

@@ -104,6 +104,10 @@ class Profile:
                 allowed = ", ".join(REGISTRY.names("plant"))
                 raise ValueError(f"Profile.state_design_plants: unknown plant {plant!r}; allowed: {allowed}")
 
+    def seeds_on(self, plant: str) -> tuple[int, ...]:
+        """The replication seeds of ``plant`` (macro's, or those of every SUMO plant)."""
+        return self.macro_seeds if plant == "macro" else self.sumo_seeds
+
 
 PROFILES = {
     # micro, not meso: at the default demand meso barely congests and no control wins there.
@@ -328,7 +332,7 @@ def compare(
         "profile": profile.name,
         "state_designs": list(designs or STATE_DESIGNS),
     }
-    write_manifest(out, specs, **layout)
+    write_manifest(out, specs, profile_seeds={p: list(profile.seeds_on(p)) for p in plants}, **layout)
     notes = _other_runs_note(store, {s.key() for s in specs})
     result = write_report(out, records, notes=notes, **layout)
     return {**result, "policies": policies, "trained": trained, "simulated": simulated}
@@ -377,18 +381,20 @@ def _comparison_specs(
         RunSpec(plant, c, seed, scenario.to_dict(), calibration, dict(opts))
         for plant in plants
         for c, opts in runs
-        for seed in (profile.macro_seeds if plant == "macro" else profile.sumo_seeds)
+        for seed in profile.seeds_on(plant)
     ]
 
 
-def write_manifest(out: Path, specs: Sequence[RunSpec], **layout: Any) -> Path:
-    """``out/manifest.json``: the comparison's layout and every run it holds (spec and key), so that
-    :func:`load_comparison` rebuilds exactly these tables, and notices a run gone stale."""
+def write_manifest(out: Path, specs: Sequence[RunSpec], *, profile_seeds: dict[str, list[int]], **layout: Any) -> Path:
+    """``out/manifest.json``: the comparison's layout, the profile's seeds on each plant and every
+    run it holds (spec and key), so that :func:`load_comparison` rebuilds exactly these tables,
+    and notices a run gone stale."""
     return atomic_write_json(
         out / MANIFEST,
         {
             "format": MANIFEST_FORMAT,
             **layout,
+            "profile_seeds": profile_seeds,
             "runs": [{"key": s.key(), "spec": s.to_dict()} for s in specs],
             "versions": versions(),
         },
@@ -427,7 +433,7 @@ def load_comparison(folder: str | Path) -> StoredComparison:
     """
     folder = Path(folder)
     manifest = read_json_object(folder / MANIFEST)
-    check_manifest(manifest, folder / MANIFEST, MANIFEST_FORMAT, STATE_DESIGNS)
+    check_manifest(manifest, folder / MANIFEST, MANIFEST_FORMAT, STATE_DESIGNS, PROFILES)
     store = ResultStore(folder / "store")
     records, stale, missing, moved = [], [], [], []
     for run in manifest["runs"]:

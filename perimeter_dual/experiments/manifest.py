@@ -9,11 +9,14 @@ file, the field, what was found and what is allowed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from perimeter_dual.core.registry import REGISTRY
+
+if TYPE_CHECKING:
+    from perimeter_dual.experiments.compare import Profile
 
 __all__ = ["LAYOUT_FIELDS", "check_manifest"]
 
@@ -38,17 +41,25 @@ def _names(where: Path, field: str, value: Any, *, known: Sequence[str] | None =
         _refuse(where, field, value, allowed)
 
 
-def check_manifest(manifest: dict[str, Any], where: Path, manifest_format: str, state_designs: Sequence[str]) -> None:
+def check_manifest(
+    manifest: dict[str, Any],
+    where: Path,
+    manifest_format: str,
+    state_designs: Sequence[str],
+    profiles: Mapping[str, Profile],
+) -> None:
     """Check a manifest's format, layout and runs; ValueError naming the first field that is wrong.
 
     The layout: ``plants`` a non-empty list of plant names, ``controllers`` a list of controller
     names, ``profile`` a name, ``state_designs`` a list from ``state_designs``. Each run: an
     object with a ``key`` (a string) and a ``spec`` (an object) whose plant is one of ``plants``
-    (a run of another plant would be in no table).
+    (a run of another plant would be in no table). ``profile_seeds``: each plant's seeds, those
+    of the profile where it is one of ``profiles`` (a comparison of other seeds is not that
+    profile's), and exactly the seeds its runs have.
     """
     if manifest.get("format") != manifest_format:
         _refuse(where, "format", manifest.get("format"), repr(manifest_format))
-    missing = [k for k in (*LAYOUT_FIELDS, "runs") if k not in manifest]
+    missing = [k for k in (*LAYOUT_FIELDS, "profile_seeds", "runs") if k not in manifest]
     if missing:
         raise ValueError(f"{where}: missing field(s) {missing}; rerun compare")
     _names(where, "plants", manifest["plants"], known=REGISTRY.names("plant"), empty=False)
@@ -67,7 +78,38 @@ def check_manifest(manifest: dict[str, Any], where: Path, manifest_format: str, 
         plant = run["spec"].get("plant")
         if plant not in manifest["plants"]:
             _refuse(where, f"runs[{i}].spec.plant", plant, f"one of the manifest's plants {manifest['plants']}")
+    _check_profile_seeds(where, manifest, profiles)
     _check_coverage(where, manifest)
+
+
+def _check_profile_seeds(where: Path, manifest: dict[str, Any], profiles: Mapping[str, Profile]) -> None:
+    """``profile_seeds`` gives each plant its list of seeds: the named profile's, if it is a known one."""
+    recorded, plants = manifest["profile_seeds"], manifest["plants"]
+    if not isinstance(recorded, dict) or sorted(recorded) != sorted(plants):
+        shown = sorted(recorded) if isinstance(recorded, dict) else recorded
+        _refuse(where, "profile_seeds", shown, f"an object of the seeds of each of the manifest's plants {plants}")
+    profile = profiles.get(manifest["profile"])
+    for plant in plants:
+        seeds = recorded[plant]
+        ints = isinstance(seeds, list) and all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
+        if not ints or not seeds or len(set(seeds)) != len(seeds):
+            _refuse(where, f"profile_seeds.{plant}", seeds, "a non-empty list of distinct integer seeds")
+        if profile is not None and seeds != list(profile.seeds_on(plant)):
+            theirs = list(profile.seeds_on(plant))
+            _refuse(where, f"profile_seeds.{plant}", seeds, f"the {profile.name!r} profile's {plant} seeds {theirs}")
+    run_seeds: dict[str, set[Any]] = {plant: set() for plant in plants}
+    for i, run in enumerate(manifest["runs"]):
+        seed, plant = run["spec"].get("seed"), run["spec"]["plant"]
+        if seed not in recorded[plant]:
+            _refuse(where, f"runs[{i}].spec.seed", seed, f"one of the profile's {plant} seeds {recorded[plant]}")
+        run_seeds[plant].add(seed)
+    for plant in plants:
+        if run_seeds[plant] != set(recorded[plant]):
+            lacking = sorted(set(recorded[plant]) - run_seeds[plant])
+            raise ValueError(
+                f"{where}: no run on {plant} has seed(s) {lacking} of profile_seeds.{plant} (runs taken out of the "
+                "manifest?); rerun compare to write it again"
+            )
 
 
 def _check_coverage(where: Path, manifest: dict[str, Any]) -> None:
