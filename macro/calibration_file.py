@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ __all__ = [
     "PLACEHOLDER",
     "ResolvedCalibration",
     "load_region_model",
+    "placeholder_region_model",
     "read_calibration",
     "resolve",
     "write_calibration",
@@ -105,14 +106,47 @@ def read_calibration(path: str | Path) -> dict[str, Any]:
     return _check_document(text, sha256, path)
 
 
+#: The fields a calibration file holds (:func:`write_calibration`'s; "ensemble" from version 2).
+_TOP_LEVEL_FIELDS = (
+    "format",
+    "format_version",
+    "network_fingerprint",
+    "scenario",
+    "region_model",
+    "ensemble",
+    "fit",
+    "versions",
+)
+
+
+class _DuplicateKey(Exception):
+    """A JSON object that names one key twice (``json`` would keep the last in silence)."""
+
+
+def _refuse_duplicate_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = value
+    return out
+
+
 def _check_document(text: str, sha256: str, path: Path | str = "") -> dict[str, Any]:
     where = f"calibration file {path}" if path else f"calibration (sha256 {sha256[:12]})"
     try:
-        doc = json.loads(text)
+        doc = json.loads(text, object_pairs_hook=_refuse_duplicate_keys)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{where}: not valid JSON (corrupted or truncated?): {exc}") from None
+    except _DuplicateKey as exc:
+        raise ValueError(
+            f"{where}: the key {exc.args[0]!r} appears twice in one object; allowed: each key once"
+        ) from None
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
         raise ValueError(f"{where}: 'format' must be {CALIBRATION_FORMAT!r}")
+    unknown = sorted(set(doc) - set(_TOP_LEVEL_FIELDS))
+    if unknown:
+        raise ValueError(f"{where}: unknown field(s) {unknown}; allowed: {list(_TOP_LEVEL_FIELDS)}")
     if doc.get("format_version") not in _READABLE_VERSIONS:
         raise ValueError(
             f"{where}: format_version {doc.get('format_version')!r} is not supported "
@@ -176,12 +210,45 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
     else:
         name_to_load = name
     if name_to_load == PLACEHOLDER:
-        return ResolvedCalibration(name, None, PLACEHOLDER, default_region_model())
+        model = placeholder_region_model(scenario)
+        scaled = model != default_region_model()  # another site's placeholder keys apart from the study's
+        return ResolvedCalibration(name, None, PLACEHOLDER + ("-site-scaled" if scaled else ""), model)
     path = calibration_path(name_to_load)
     text, sha256 = _read(path)
     doc = _document(path, text, sha256)
     model = _region_model(doc, path, scenario)
-    return ResolvedCalibration(name, path, sha256, model, _ensemble(doc, path))
+    return ResolvedCalibration(name, path, sha256, model, _ensemble(doc, path, scenario))
+
+
+#: The region storage the placeholder model was set for: the study's 5x5 grid, 20.4 km of
+#: two-lane links at 7.5 m per vehicle [veh].
+PLACEHOLDER_STORAGE_VEH = 5440.0
+#: The lanes of the feeders its entry capacity is for.
+PLACEHOLDER_FEEDER_LANES = 2
+
+
+def placeholder_region_model(scenario: Scenario) -> RegionModel:
+    """The uncalibrated placeholder (:func:`macro.ntm.default_region_model`, set for the study's
+    grid) on the scenario's site: on another site its accumulations (critical, receiving onset,
+    jam) and its trip completion scale with the site's region storage (production per lane-km
+    kept; the trip length kept), and the feeders' entry capacity with their lanes. A first
+    guess that keeps the model inside what the site's links hold; still not a calibration."""
+    model = default_region_model()
+    storage, lanes = scenario.site.region_storage_veh, scenario.site.feeder_lanes
+    if storage == PLACEHOLDER_STORAGE_VEH and lanes == PLACEHOLDER_FEEDER_LANES:
+        return model
+    factor = storage / PLACEHOLDER_STORAGE_VEH
+    return replace(
+        model,
+        mfd=model.mfd.scaled(factor, factor),
+        jam_accumulation_veh=model.jam_accumulation_veh * factor,
+        receiving_onset_veh=model.receiving_onset_veh * factor,
+        entry_capacity_veh_h=model.entry_capacity_veh_h * lanes / PLACEHOLDER_FEEDER_LANES,
+        provenance=(
+            f"{model.provenance}; scaled to this site by its region storage ({storage:g} veh: x{factor:.4g}), "
+            f"feeders of {lanes} lane(s)"
+        ),
+    )
 
 
 def _read(path: Path) -> tuple[str, str]:
@@ -224,19 +291,36 @@ def _region_model(doc: dict[str, Any], path: Path, scenario: Scenario) -> Region
             f"{scenario.site.fingerprint()} ({_describe(scenario.to_dict())}); run `perimeter-dual calibrate`"
         )
     try:
-        return RegionModel.from_dict(doc["region_model"])
+        model = RegionModel.from_dict(doc["region_model"])
     except (ValueError, TypeError) as exc:
         raise ValueError(f"calibration file {path}: invalid region_model: {exc}") from None
+    _check_storage(model, "region_model", path, scenario)
+    return model
 
 
-def _ensemble(doc: dict[str, Any], path: Path) -> tuple[RegionModel, ...]:
+def _ensemble(doc: dict[str, Any], path: Path, scenario: Scenario) -> tuple[RegionModel, ...]:
     members = []
     for k, member in enumerate(doc["ensemble"]):
         try:
             members.append(RegionModel.from_dict(member["region_model"]))
         except (ValueError, TypeError) as exc:
             raise ValueError(f"calibration file {path}: ensemble member {k}: invalid region_model: {exc}") from None
+        _check_storage(members[-1], f"ensemble[{k}].region_model", path, scenario)
     return tuple(members)
+
+
+def _check_storage(model: RegionModel, field: str, path: Path, scenario: Scenario) -> None:
+    """A jam accumulation the site's links cannot hold is no calibration of it (the plant would
+    let more vehicles in than fit)."""
+    site = scenario.site
+    for name in ("jam_accumulation_veh", "inner_jam_accumulation_veh"):
+        jam = getattr(model, name)
+        if jam is not None and jam > site.region_storage_veh:
+            raise ValueError(
+                f"calibration file {path}: {field}.{name} is {jam:g} veh; allowed: at most the site's region "
+                f"storage {site.region_storage_veh:g} veh ({site.inner_link_length_km:g} km of links at "
+                f"{site.inner_jam_density_veh_km:g} veh/km)"
+            )
 
 
 def _describe(scenario: dict[str, Any]) -> str:

@@ -187,7 +187,9 @@ def test_compare_table_i_state_designs(tmp_path):
 
     # a finished policy of another budget is not reused silently; a 1D policy is not Table II's "ppo"
     with pytest.raises(ValueError, match="episodes_budget=25"):
-        compare(tmp_path, **{**kwargs, "profile": Profile("test", (1, 2), (), ppo_episodes=50, state_designs=("1d",))})
+        compare(
+            tmp_path, **{**kwargs, "profile": Profile("test", (1, 2), (), ppo_episodes=50, state_designs=("1d", "6d"))}
+        )
     with pytest.raises(ValueError, match="has state design '1d'"):
         compare(
             tmp_path / "other",

@@ -130,14 +130,16 @@ def evaluate(args: argparse.Namespace) -> int:
 
 
 def compare(args: argparse.Namespace) -> int:
-    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare
+    from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, table_i_designs
 
     scenario = scenario_from(args)
     profile = PROFILES[args.profile]
+    plants = args.plants or available_plants(profile)
+    table_i_designs(profile, plants, args.state_designs)  # refused before the folder is made
     result = compare(
         output_folder(args.out),
         scenario=scenario,
-        plants=args.plants or available_plants(profile),
+        plants=plants,
         controllers=args.controllers or list(registry_names("controller")),
         profile=profile,
         workers=args.workers,

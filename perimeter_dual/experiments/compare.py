@@ -48,6 +48,7 @@ __all__ = [
     "ensure_ppo_policy",
     "load_comparison",
     "ppo_folder",
+    "table_i_designs",
     "write_manifest",
     "write_report",
 ]
@@ -303,11 +304,7 @@ def compare(
     out = Path(out_dir)
     store = ResultStore(out / "store")
     options = {c: dict(v) for c, v in (controller_options or {}).items()}
-    designs = tuple(profile.state_designs if state_designs is None else state_designs)
-    _check_state_designs("state_designs", designs)
-    design_plants = [p for p in plants if p in profile.state_design_plants] if designs else []
-    if not design_plants:
-        designs = ()
+    designs, design_plants = table_i_designs(profile, plants, state_designs)
 
     policies, trained = _comparison_policies(out, scenario, controllers, profile, calibration, options, designs)
     if STUDY_STATE_DESIGN in policies:
@@ -330,12 +327,38 @@ def compare(
         "plants": list(plants),
         "controllers": list(controllers),
         "profile": profile.name,
-        "state_designs": list(designs or STATE_DESIGNS),
+        "state_designs": list(designs),
     }
     write_manifest(out, specs, profile_seeds={p: list(profile.seeds_on(p)) for p in plants}, **layout)
     notes = _other_runs_note(store, {s.key() for s in specs})
     result = write_report(out, records, notes=notes, **layout)
     return {**result, "policies": policies, "trained": trained, "simulated": simulated}
+
+
+def table_i_designs(
+    profile: Profile, plants: Sequence[str], state_designs: Sequence[str] | None
+) -> tuple[tuple[str, ...], list[str]]:
+    """Table I's state designs (``state_designs``, None: the profile's) and the plants they run on.
+
+    Table I compares designs: one alone would be trained and run, then shown in no table, so it
+    is refused; so are designs given for a comparison with none of the profile's state-design
+    plants (they would be dropped). The profile's own designs are dropped there: no Table I.
+    """
+    designs = tuple(profile.state_designs if state_designs is None else state_designs)
+    _check_state_designs("state_designs", designs)
+    if len(designs) == 1:
+        raise ValueError(
+            f"state_designs (--state-designs) is {list(designs)}: Table I compares designs, so name at least two "
+            "(e.g. 1d 6d) or none (one alone would be trained and run, then shown in no table)"
+        )
+    design_plants = [p for p in plants if p in profile.state_design_plants] if designs else []
+    if designs and not design_plants and state_designs is not None:
+        raise ValueError(
+            f"state_designs (--state-designs) {list(designs)} run on the {profile.name!r} profile's state-design "
+            f"plants {list(profile.state_design_plants)}, and the comparison's plants {list(plants)} hold none: "
+            "add one of them, or name no state designs"
+        )
+    return (designs if design_plants else ()), design_plants
 
 
 def _comparison_policies(

@@ -1,0 +1,120 @@
+"""Issue 33, the second probe: the inputs it found accepted in silence, each now one clear line.
+
+Each refusal names the field and what is allowed, and nothing is written: a refused command
+leaves no folder behind.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+from macro.calibration_file import SHIPPED_CALIBRATION, read_calibration, resolve
+from macro.ntm import default_region_model
+from perimeter_dual.cli import EXIT_ERROR, main
+from perimeter_dual.core import Scenario
+from perimeter_dual.core.site import GridSite
+from perimeter_dual.experiments.factory import RunSpec
+
+
+def _one_line(capsys, *needles):
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("perimeter-dual: error: ") and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in err, err
+
+
+# Row 6: --state-designs that would be trained and run, then shown in no table, or dropped.
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["--plants", "macro", "--state-designs", "1d"], "Table I compares designs, so name at least two"),
+        (["--plants", "macro", "--controllers", "npc", "ppo", "--state-designs", "6d"], "name at least two"),
+        (["--plants", "micro", "--state-designs", "1d", "6d"], "state-design plants ['macro'], and the comparison"),
+    ],
+)
+def test_compare_refuses_state_designs_it_would_not_tabulate(tmp_path, capsys, argv, why):
+    out = tmp_path / "cmp"
+    assert main(["compare", *argv, "--out", str(out)]) == EXIT_ERROR
+    _one_line(capsys, "--state-designs", why)
+    assert not out.exists()
+
+
+def _shipped_calibration() -> dict:
+    return json.loads(SHIPPED_CALIBRATION.read_text())
+
+
+def _write_calibration(tmp_path, doc: dict | str) -> str:
+    path = tmp_path / "cal.json"
+    path.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    return str(path)
+
+
+# Row 12: a jam accumulation the site's links cannot hold.
+@pytest.mark.parametrize("member", [False, True])
+def test_a_calibration_whose_jam_lies_past_the_site_storage_is_refused(tmp_path, member):
+    doc = _shipped_calibration()
+    if member:
+        doc = {**doc, "format_version": 3, "ensemble": [{"region_model": dict(doc["region_model"])}]}
+        model, field = doc["ensemble"][0]["region_model"], "ensemble[0].region_model"
+    else:
+        model, field = doc["region_model"], "region_model"
+    model["jam_accumulation_veh"] = 6000.0
+    storage = Scenario().site.region_storage_veh
+    with pytest.raises(ValueError, match=rf"{re.escape(field)}.jam_accumulation_veh is 6000 veh; allowed: at most "):
+        resolve(_write_calibration(tmp_path, doc), Scenario())
+    model["jam_accumulation_veh"] = storage  # at the storage: held
+    resolved = resolve(_write_calibration(tmp_path, doc), Scenario())
+    assert (resolved.ensemble[0] if member else resolved.model).jam_accumulation_veh == storage
+
+
+def test_the_cli_refuses_a_calibration_past_the_site_storage_in_one_line(tmp_path, capsys):
+    doc = _shipped_calibration()
+    doc["region_model"]["jam_accumulation_veh"] = 1e6
+    path = _write_calibration(tmp_path, doc)
+    assert main(["evaluate", "--controller", "pi", "--seeds", "1", "--calibration", path]) == EXIT_ERROR
+    _one_line(capsys, path, "region_model.jam_accumulation_veh is 1e+06 veh", "region storage 5440 veh")
+
+
+# Row 13: the placeholder model on another site than the study's grid.
+@pytest.mark.parametrize("blocks", [1, 3, 8])
+def test_the_placeholder_on_another_site_is_scaled_to_its_storage(blocks):
+    site = GridSite(grid_blocks=blocks)
+    scenario = Scenario(site=site)
+    factor = site.region_storage_veh / Scenario().site.region_storage_veh
+    resolved = resolve(None, scenario)
+    model, study = resolved.model, default_region_model()
+    assert resolved.sha256 == "placeholder-site-scaled" and "scaled to this site" in model.provenance
+    assert model.jam_accumulation_veh == pytest.approx(study.jam_accumulation_veh * factor)
+    assert model.jam_accumulation_veh <= site.region_storage_veh
+    assert model.critical_accumulation_veh == pytest.approx(study.critical_accumulation_veh * factor)
+    assert model.mfd.capacity_veh_h == pytest.approx(study.mfd.capacity_veh_h * factor)
+    spec = RunSpec("macro", "npc", 1, scenario.to_dict())
+    assert spec.store_spec()["file_sha256"]["calibration"] == "placeholder-site-scaled"  # keyed apart
+
+
+def test_the_placeholder_on_the_study_grid_is_unchanged():
+    resolved = resolve("placeholder", Scenario())
+    assert resolved.sha256 == "placeholder" and resolved.model == default_region_model()
+
+
+# Row 17: unknown or repeated keys in a calibration file.
+def test_a_calibration_with_an_unknown_top_level_field_is_refused(tmp_path):
+    path = _write_calibration(tmp_path, {**_shipped_calibration(), "notes": "edited"})
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['notes'\]; allowed: \['format', 'format_version'"):
+        read_calibration(path)
+
+
+@pytest.mark.parametrize("where", ["top", "region_model"])
+def test_a_calibration_with_a_key_twice_is_refused(tmp_path, where):
+    text = json.dumps(_shipped_calibration())
+    if where == "top":
+        text = text[:-1] + ', "region_model": {}}'  # json.loads alone keeps the last one
+    else:
+        text = text.replace('"region_model": {', '"region_model": {"trip_length_km": 9.0, ', 1)
+    path = _write_calibration(tmp_path, text)
+    key = "region_model" if where == "top" else "trip_length_km"
+    with pytest.raises(ValueError, match=rf"the key '{key}' appears twice in one object; allowed: each key once"):
+        resolve(path, Scenario())
