@@ -86,8 +86,9 @@ def test_a_policy_file_that_is_not_one(tmp_path, capsys, content, needle):
 
 
 def test_a_demand_too_large_to_allocate(capsys):
+    """Refused by the scenario with its bound, before any allocation (it was a MemoryError)."""
     assert main(["evaluate", "--plant", "macro", "--controller", "npc", "--seeds", "1", "--demand-scale", "1e9"]) == 2
-    _one_line(capsys, "out of memory")
+    _one_line(capsys, "Scenario.demand_scale must be at most 9.2 on this site")
 
 
 def test_train_address_needs_the_ray_executor(tmp_path, capsys):

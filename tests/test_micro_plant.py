@@ -56,7 +56,8 @@ def test_meter_phases_release_the_count_and_fill_the_cycle(count: int) -> None:
 
 
 def test_unrepresentable_scenarios_are_refused() -> None:
-    too_many = Scenario(site=GridSite(grid_blocks=1, n_inner_od_points=17))  # 1 block: 8 directed links, 16 connectors
+    # 1 block: 8 directed links, 16 connectors (and a demand such a grid can take)
+    too_many = Scenario(site=GridSite(grid_blocks=1, n_inner_od_points=17), demand_scale=0.05)
     with pytest.raises(ValueError, match="n_inner_od_points"):
         layout(too_many)
     with pytest.raises(ValueError, match="mode"):

@@ -192,7 +192,8 @@ def test_balanced_pi_lowers_tts_and_inequality_on_a_skewed_macro_scenario() -> N
 
 def test_the_cli_takes_a_skew_and_refuses_a_bad_one(capsys: pytest.CaptureFixture[str]) -> None:
     args = ["evaluate", "--plant", "macro", "--controller", "pi-balanced", "--seeds", "1"]
-    assert main([*args, "--feeder-skew", "2", "--skewed-side", "south", "--json", "--grid-blocks", "2"]) == 0
+    small = ["--grid-blocks", "2", "--demand-scale", "0.2"]  # a demand the 2x2 grid's placeholder model serves
+    assert main([*args, "--feeder-skew", "2", "--skewed-side", "south", "--json", *small]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["scenario"]["feeder_skew"] == 2.0 and doc["feeder_fairness"]["jain"] > 0
     assert main([*args, "--feeder-skew", "200"]) == 2

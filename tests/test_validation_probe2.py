@@ -82,7 +82,7 @@ def test_the_cli_refuses_a_calibration_past_the_site_storage_in_one_line(tmp_pat
 @pytest.mark.parametrize("blocks", [1, 3, 8])
 def test_the_placeholder_on_another_site_is_scaled_to_its_storage(blocks):
     site = GridSite(grid_blocks=blocks)
-    scenario = Scenario(site=site)
+    scenario = Scenario(site=site, demand_scale=0.05)  # a demand the smallest grid can take
     factor = site.region_storage_veh / Scenario().site.region_storage_veh
     resolved = resolve(None, scenario)
     model, study = resolved.model, default_region_model()
@@ -118,3 +118,21 @@ def test_a_calibration_with_a_key_twice_is_refused(tmp_path, where):
     key = "region_model" if where == "top" else "trip_length_km"
     with pytest.raises(ValueError, match=rf"the key '{key}' appears twice in one object; allowed: each key once"):
         resolve(path, Scenario())
+
+
+# Row 15: a demand that no network of the site can hold.
+def test_a_demand_past_what_the_site_can_take_is_refused_with_the_bound():
+    with pytest.raises(ValueError, match=r"Scenario.demand_scale must be at most 9.2 on this site .* got 10000.0$"):
+        Scenario(demand_scale=1e4)
+    assert Scenario(demand_scale=9.0).total_trips == 153000.0  # 10 storages per 15 min: held
+    small = GridSite(grid_blocks=2, n_inner_od_points=10)
+    with pytest.raises(ValueError, match=r"at most 1.84 .* region's storage of 1088 veh at jam"):
+        Scenario(site=small, demand_scale=2.0)
+    long = {"n_demand_intervals": 600, "peakedness": 1.0, "demand_duration_s": 6e5, "episode_cap_s": 6e5}
+    with pytest.raises(ValueError, match=r"at most 117.6 \(3.4e\+06 expected trips; allowed: at most 2e\+06 per"):
+        Scenario(demand_scale=200.0, **long)
+
+
+def test_the_cli_refuses_a_demand_past_the_site_in_one_line(capsys):
+    assert main(["evaluate", "--controller", "npc", "--seeds", "1", "--demand-scale", "10000"]) == EXIT_ERROR
+    _one_line(capsys, "demand_scale must be at most 9.2", "storage of 5440 veh")

@@ -29,12 +29,23 @@ from perimeter_dual.core.site import require as _require
 __all__ = [
     "DEFAULT_SCENARIO",
     "FEEDER_SIDES",
+    "MAX_STORAGES_PER_15_MIN",
+    "MAX_TOTAL_TRIPS",
     "METER_POSITION",
     "VEHICLE_SPACING_AT_JAM_M",
     "GridSite",
     "Scenario",
     "canonical_float",
 ]
+
+#: The peak demand interval brings at most this many times the region's storage per 15 minutes
+#: (the study's demand interval) in expected trips: a region completes far fewer trips than it
+#: holds in 15 minutes (the study's grid: about half its storage at capacity), so ten storages is
+#: a demand no network of the site can take.
+MAX_STORAGES_PER_15_MIN = 10
+#: At most this many expected trips in one episode (about 100 x the study's demand; each trip is
+#: drawn in memory).
+MAX_TOTAL_TRIPS = 2_000_000
 
 _INT_FIELDS = ("n_demand_intervals",)
 _TEXT_FIELDS = ("name", "skewed_side", "site")
@@ -112,6 +123,7 @@ class Scenario:
             f"large enough for one expected trip (at least {1 / (self.endogenous_trips + self.exogenous_trips):.3g})",
             self.demand_scale,
         )
+        self._check_demand_fits_the_site()
         _require(
             self.episode_cap_s >= self.demand_duration_s,
             "episode_cap_s",
@@ -126,6 +138,41 @@ class Scenario:
         )
         if self.feeder_skew == 1.0:  # uniform: the side plays no part, so it takes one value
             object.__setattr__(self, "skewed_side", _ADDED_LATER["skewed_side"])
+
+    def _check_demand_fits_the_site(self) -> None:
+        """A demand no network of the site can take is refused with the largest scale allowed: the
+        peak demand interval may bring at most :data:`MAX_STORAGES_PER_15_MIN` times the region's
+        storage (at jam) per 15 minutes in expected trips, and the episode at most
+        :data:`MAX_TOTAL_TRIPS` (every trip is drawn in memory)."""
+        storage = self.site.region_storage_veh
+        per_scale = self.endogenous_trips + self.exogenous_trips
+        peak_trips_per_15_min = per_scale * self.peak_interval_share * 900.0 / self.demand_interval_s
+        peak_limit = MAX_STORAGES_PER_15_MIN * storage / peak_trips_per_15_min
+        _require(
+            self.demand_scale <= peak_limit,
+            "demand_scale",
+            f"at most {peak_limit:.4g} on this site and demand profile (its peak demand interval would bring "
+            f"{self.demand_scale * peak_trips_per_15_min:.4g} expected trips per 15 min, past "
+            f"{MAX_STORAGES_PER_15_MIN} x the region's storage of {storage:g} veh at jam: no network of this "
+            "site takes that)",
+            self.demand_scale,
+        )
+        _require(
+            self.total_trips <= MAX_TOTAL_TRIPS,
+            "demand_scale",
+            f"at most {MAX_TOTAL_TRIPS / per_scale:.4g} ({self.total_trips:.4g} expected trips; allowed: at most "
+            f"{MAX_TOTAL_TRIPS:.0e} per episode, each drawn in memory)",
+            self.demand_scale,
+        )
+
+    @property
+    def peak_interval_share(self) -> float:
+        """The share of the demand in its peak interval (the weights ``peakedness`` ** [0, 1, .., 0]
+        over their sum, taken relative to the peak so that no weight overflows)."""
+        n = self.n_demand_intervals
+        exponents = [min(k, n - 1 - k) for k in range(n)]
+        top = max(exponents)
+        return 1.0 / sum(self.peakedness ** (e - top) for e in exponents)
 
     def feeder_demand_shares(self) -> tuple[float, ...]:
         """Each feeder's share of the exogenous demand, in feeder index order (they sum to 1)."""
