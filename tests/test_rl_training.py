@@ -31,7 +31,7 @@ from perimeter_dual.rl import (
     train,
 )
 from perimeter_dual.rl.policy import PrivilegedCriticPolicy
-from perimeter_dual.rl.policy_io import METADATA_MEMBER
+from perimeter_dual.rl.policy_io import METADATA_MEMBER, METADATA_SHA256, metadata_sha256
 from perimeter_dual.rl.spaces import policy_input
 from perimeter_dual.rl.training import DEFAULT_RECIPE, Recipe, actor_parameters
 
@@ -233,6 +233,7 @@ def _forget_episodes_in_flight(checkpoint: Path) -> None:
     doc = json.loads(members[METADATA_MEMBER])
     for key in ("envs_in_flight", "running_returns", "random_generators"):
         del doc["training"]["checkpoint"][key]
+    doc[METADATA_SHA256] = metadata_sha256(doc)  # as that version would have written it
     members[METADATA_MEMBER] = json.dumps(doc).encode()
     with zipfile.ZipFile(checkpoint, "w") as archive:
         for name, data in members.items():

@@ -23,8 +23,10 @@ from perimeter_dual.cli import main
 from perimeter_dual.core import Scenario
 from perimeter_dual.rl.policy_io import (
     METADATA_MEMBER,
+    METADATA_SHA256,
     ObservationNormaliser,
     PolicyMetadata,
+    metadata_sha256,
     read_metadata,
     save_policy,
 )
@@ -104,6 +106,32 @@ def test_a_bad_number_is_refused_naming_the_file_and_field(policy, tmp_path, pat
         read_metadata(bad)
     message = str(info.value)
     assert str(bad) in message and needle in message and "\n" not in message, message
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (_put(("format",), 3), "unsupported policy metadata format 3; expected one of (1, 2)"),
+        (_put(("format",), True), "unsupported policy metadata format True"),
+        (_put(("training", "episodes"), 99), "is not the one written (metadata_sha256 differs: edited by hand?)"),
+        (_put(("training", "plant"), "micro"), "metadata_sha256 differs"),
+        (lambda doc: doc.pop(METADATA_SHA256), "has no metadata_sha256, so it cannot be trusted"),
+    ],
+)
+def test_an_unknown_format_or_an_edited_training_record_is_refused(policy, tmp_path, edit, needle):
+    """The second probe, row 16: a format this package does not write, or metadata that is not
+    what was saved (its fields still valid, so only its SHA-256 tells)."""
+    bad = _edited(policy, tmp_path, edit)
+    with pytest.raises(ValueError) as info:
+        read_metadata(bad)
+    message = str(info.value)
+    assert str(bad) in message and needle in message and "\n" not in message, message
+
+
+def test_a_policy_records_the_sha256_of_its_metadata(policy):
+    with zipfile.ZipFile(policy) as archive:
+        doc = json.loads(archive.read(METADATA_MEMBER))
+    assert doc[METADATA_SHA256] == metadata_sha256(doc) and len(doc[METADATA_SHA256]) == 64
 
 
 def test_bounds_edited_together_with_the_recorded_scenario_are_refused_by_its_fingerprint(policy, tmp_path):

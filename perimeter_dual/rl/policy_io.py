@@ -10,6 +10,7 @@ names the file and the field it refuses.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -29,15 +30,20 @@ from perimeter_dual.rl.spaces import CRITIC_FEATURES, ActionLayout, ObservationS
 
 __all__ = [
     "METADATA_MEMBER",
+    "METADATA_SHA256",
     "ObservationNormaliser",
     "PolicyMetadata",
     "atomic_write_bytes",
     "atomic_write_json",
+    "metadata_sha256",
     "read_metadata",
     "save_policy",
 ]
 
 METADATA_MEMBER = "perimeter_dual.json"
+#: The metadata's own SHA-256, written beside its fields (no policy file predates it: none is
+#: committed), so a field edited by hand is refused.
+METADATA_SHA256 = "metadata_sha256"
 #: 1: one action for every meter; 2: adds ``action`` (an :class:`ActionLayout`), written only for
 #: the per-gate designs (a homogeneous policy's file stays format 1, byte for byte).
 FORMAT_VERSION = 2
@@ -179,8 +185,9 @@ class PolicyMetadata:
     def from_dict(cls, data: dict[str, Any]) -> PolicyMetadata:
         """The metadata of a policy file, checked field by field (numbers real and finite, the
         normalisers' variances >= 0, the rate bounds those of the training scenario it records)."""
-        if data.get("format") not in _FORMATS:
-            raise ValueError(f"unsupported policy metadata format {data.get('format')!r}; expected one of {_FORMATS}")
+        fmt = data.get("format")
+        if type(fmt) is not int or fmt not in _FORMATS:  # true and 1.0 are no format
+            raise ValueError(f"unsupported policy metadata format {fmt!r}; expected one of {_FORMATS}")
         rn = _numbers("return_normaliser", data["return_normaliser"])
         if len(rn) != 3:
             _refuse("return_normaliser", data["return_normaliser"], "[mean, var, count], 3 finite numbers")
@@ -271,8 +278,10 @@ def save_policy(path: Path, model: PPO, metadata: PolicyMetadata) -> Path:
         raise ValueError(f"a policy file must end in .zip; got {path}")
     buffer = io.BytesIO()
     model.save(buffer)
+    doc = metadata.to_dict()
+    doc[METADATA_SHA256] = metadata_sha256(doc)
     with zipfile.ZipFile(buffer, mode="a") as archive:
-        archive.writestr(METADATA_MEMBER, json.dumps(metadata.to_dict(), indent=2, sort_keys=True))
+        archive.writestr(METADATA_MEMBER, json.dumps(doc, indent=2, sort_keys=True))
     atomic_write_bytes(path, buffer.getvalue())
     return path
 
@@ -294,8 +303,26 @@ def read_metadata(path: Path | str) -> PolicyMetadata:
     if not isinstance(data, dict):
         raise ValueError(f"policy file {path}: its {METADATA_MEMBER} must hold a JSON object")
     try:
-        return PolicyMetadata.from_dict(data)
+        metadata = PolicyMetadata.from_dict(data)
     except KeyError as exc:
         raise ValueError(f"policy file {path}: its metadata lacks the field {exc.args[0]!r}") from None
     except (TypeError, ValueError) as exc:
         raise ValueError(f"policy file {path}: {METADATA_MEMBER}: {exc}") from None
+    # every field checked: now whether they are the ones written (an edited budget, seed or
+    # scenario reads as another training's policy)
+    if METADATA_SHA256 not in data:
+        raise ValueError(f"policy file {path}: its {METADATA_MEMBER} has no {METADATA_SHA256}, so it cannot be trusted")
+    if data[METADATA_SHA256] != metadata_sha256(data):
+        raise ValueError(
+            f"policy file {path}: its {METADATA_MEMBER} is not the one written ({METADATA_SHA256} differs: edited "
+            "by hand?); retrain, or use the policy as it was saved"
+        )
+    return metadata
+
+
+def metadata_sha256(doc: dict[str, Any]) -> str:
+    """The SHA-256 of a policy's metadata (its canonical JSON, without the hash itself)."""
+    canonical = json.dumps(
+        {k: v for k, v in doc.items() if k != METADATA_SHA256}, sort_keys=True, separators=(",", ":")
+    )
+    return hashlib.sha256(canonical.encode()).hexdigest()
