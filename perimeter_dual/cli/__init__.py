@@ -10,6 +10,7 @@ import sys
 from collections.abc import Sequence
 
 from perimeter_dual.cli.calibrate import add_calibrate, add_calibrate_meso, calibrate, calibrate_meso
+from perimeter_dual.cli.network import add_network, network
 from perimeter_dual.cli.options import (
     EXIT_ERROR,
     EXIT_FAILED,
@@ -27,7 +28,16 @@ __all__ = ["EXIT_ERROR", "EXIT_FAILED", "EXIT_INCOMPLETE", "EXIT_INTERRUPTED", "
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="perimeter-dual", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (add_evaluate, add_compare, add_calibrate, add_calibrate_meso, add_sweep, add_train, add_report):
+    for add in (
+        add_evaluate,
+        add_compare,
+        add_calibrate,
+        add_calibrate_meso,
+        add_sweep,
+        add_train,
+        add_report,
+        add_network,
+    ):
         add(sub)
     return parser
 
@@ -67,6 +77,7 @@ _KEPT = {
     "calibrate-meso": "its finished runs are cached: the same command again runs only the rest",
     "train": "its last checkpoint is kept: the same command again goes on from there",
     "report": "nothing was changed",
+    "network": "nothing was written (a site folder is written whole or not at all)",
 }
 
 _HANDLERS = {
@@ -77,4 +88,5 @@ _HANDLERS = {
     "sweep": sweep,
     "train": train,
     "report": report,
+    "network": network,
 }

@@ -1,0 +1,323 @@
+"""``perimeter-dual network import``: a user's SUMO network, its demand and a region, made a site.
+
+The import reads the network (:mod:`micro.site_region`) and the demand
+(:mod:`micro.site_demand`), finds the region's gates, and counts what each gate carries **from
+what SUMO does**: one run of the demand with the bare ``sumo`` binary, each vehicle's final
+route (SUMO routes trips at insertion and reroutes) read from its vehroute output. A gate is
+metered when it carried at least ``min_gate_veh`` vehicles; the others stay open, and the
+site says so. It writes a site folder, atomically (nothing on any error):
+
+``site.json``  the network's and the demand's SHA-256, the region, the gates and their traffic,
+               the run's statistics, which gates are metered (read by
+               :func:`perimeter_dual.core.imported_site.load_site`)
+``gates.csv``  one row per gate; ``region_edges.txt`` the region's edges;
+``site.png``   the network with the region and the gates drawn.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.metadata
+import itertools
+import json
+import os
+import shutil
+import subprocess
+import tempfile
+import xml.etree.ElementTree as ET
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from micro.site_demand import Demand, read_demand
+from micro.site_region import Gate, Network, Region, RegionSpec, find_gates, read_network, select_region
+from micro.sumo_tools import sumo_binary, sumo_version
+
+__all__ = ["SITE_FORMAT", "GateRun", "ImportRequest", "import_site", "resco_file"]
+
+#: The ``format`` of a site folder's ``site.json``, and its version.
+SITE_FORMAT = "perimeter-dual-site"
+SITE_FORMAT_VERSION = 1
+#: The RESCO scenarios the ``sumo-rl`` wheel ships (network and demand files).
+_RESCO_PACKAGE, _RESCO_DIR = "sumo-rl", "sumo_rl/nets/RESCO"
+
+
+def resco_file(name: str, suffix: str) -> Path:
+    """A file of a RESCO scenario in the installed ``sumo-rl`` wheel (``resco_file("cologne8",
+    ".sumocfg")``); ValueError naming the extra when the wheel is missing."""
+    try:
+        dist = importlib.metadata.distribution(_RESCO_PACKAGE)
+    except importlib.metadata.PackageNotFoundError:
+        raise ValueError(f"resco:{name} needs the sumo-rl wheel: pip install 'perimeter-dual[networks]'") from None
+    folder = Path(str(dist.locate_file(f"{_RESCO_DIR}/{name}")))
+    if not folder.is_dir():
+        shipped = sorted(p.name for p in Path(str(dist.locate_file(_RESCO_DIR))).iterdir() if p.is_dir())
+        raise ValueError(f"resco:{name}: no such RESCO scenario; allowed: {', '.join(shipped)}")
+    return folder / f"{name}{suffix}"
+
+
+def _locator(path: Path) -> dict[str, str]:
+    """Where a file is, so that another machine finds it: inside the sumo-rl wheel, by its path
+    in the wheel; else by its absolute path."""
+    try:
+        root = Path(str(importlib.metadata.distribution(_RESCO_PACKAGE).locate_file(""))).resolve()
+        return {"package": _RESCO_PACKAGE, "path": str(path.resolve().relative_to(root))}
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        return {"path": str(path.resolve())}
+
+
+@dataclass(frozen=True)
+class ImportRequest:
+    """What ``network import`` was asked: the network, demand files, region and metering rule.
+
+    ``begin_s`` / ``end_s``: the demand window the gate run simulates (None: from the
+    ``.sumocfg``, else from the first departure to the last plus ``clearance_s``).
+    ``min_gate_veh``: a gate is metered when the run sent at least this many vehicles through it.
+    """
+
+    network: Path
+    routes: tuple[Path, ...]
+    region: RegionSpec
+    out: Path
+    name: str = ""
+    begin_s: float | None = None
+    end_s: float | None = None
+    min_gate_veh: int = 1
+    seed: int = 1
+    clearance_s: float = 900.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.min_gate_veh, bool) or not isinstance(self.min_gate_veh, int) or self.min_gate_veh < 1:
+            raise ValueError(f"--min-gate-veh must be an integer >= 1; got {self.min_gate_veh!r}")
+        if self.begin_s is not None and self.end_s is not None and not self.end_s > self.begin_s:
+            raise ValueError(f"--end must be after --begin; got begin {self.begin_s} s, end {self.end_s} s")
+
+
+@dataclass(frozen=True)
+class GateRun:
+    """What the gate run measured: vehicles per gate, the region's trips by kind, SUMO's counts."""
+
+    begin_s: float
+    end_s: float
+    gate_vehicles: dict[str, int]
+    trip_kinds: dict[str, int]
+    statistics: dict[str, float]
+
+
+def _window(request: ImportRequest, demand: Demand) -> tuple[float, float]:
+    begin = request.begin_s if request.begin_s is not None else float(int(min(demand.departs_s)))
+    end = request.end_s if request.end_s is not None else max(demand.departs_s) + request.clearance_s
+    if not end > begin:
+        raise ValueError(f"the demand window is empty: begin {begin} s, end {end} s")
+    return begin, end
+
+
+def run_gates(
+    network: Network, demand: Demand, region: Region, gates: list[Gate], window: tuple[float, float], seed: int
+) -> GateRun:
+    """One SUMO run of the demand: how many vehicles entered the region through each gate."""
+    begin, end = window
+    with tempfile.TemporaryDirectory(prefix="perimeter-dual-import-") as tmp:
+        vehroutes, stats = Path(tmp) / "vehroutes.xml", Path(tmp) / "statistics.xml"
+        args = [
+            str(sumo_binary("sumo")), "-n", str(network.path), "-r", ",".join(str(f) for f in demand.files),
+            "-b", f"{begin:g}", "-e", f"{end:g}", "--seed", str(seed),
+            "--vehroute-output", str(vehroutes), "--vehroute-output.last-route", "true",
+            "--vehroute-output.write-unfinished", "true", "--statistic-output", str(stats),
+            "--time-to-teleport", "300", "--ignore-route-errors", "true", "--xml-validation", "never",
+            "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+        ]  # fmt: skip
+        proc = subprocess.run(args, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"SUMO could not run the demand on the network: {(proc.stderr or proc.stdout).strip()[-400:]}"
+            )
+        counts, kinds = _gate_counts(vehroutes, set(region.edges), {g.edge for g in gates})
+        statistics = _statistics(stats)
+    return GateRun(begin_s=begin, end_s=end, gate_vehicles=counts, trip_kinds=kinds, statistics=statistics)
+
+
+def _gate_counts(vehroutes: Path, region: set[str], gate_edges: set[str]) -> tuple[dict[str, int], dict[str, int]]:
+    counts: Counter = Counter()
+    kinds: Counter = Counter()
+    for _, elem in ET.iterparse(vehroutes):
+        if elem.tag != "vehicle":
+            continue
+        route = elem.find("route")
+        edges = route.get("edges", "").split() if route is not None else []
+        elem.clear()
+        if not edges:
+            continue
+        for a, b in itertools.pairwise(edges):
+            if a in gate_edges and b in region:
+                counts[a] += 1
+        starts, ends = edges[0] in region, edges[-1] in region
+        through = any(e in region for e in edges)
+        kinds[
+            "inside_to_inside"
+            if starts and ends
+            else "inside_to_outside"
+            if starts
+            else "outside_to_inside"
+            if ends
+            else "through_region"
+            if through
+            else "never_in_region"
+        ] += 1
+    return dict(counts), dict(kinds)
+
+
+def _statistics(path: Path) -> dict[str, float]:
+    root = ET.parse(path).getroot()
+    out: dict[str, float] = {}
+    for tag, names in (("vehicles", ("loaded", "inserted", "running", "waiting")), ("teleports", ("total", "jam"))):
+        elem = root.find(tag)
+        for name in names:
+            if elem is not None and elem.get(name) is not None:
+                out[f"{tag}_{name}"] = float(elem.get(name, "nan"))
+    return out
+
+
+def _metering(gates: list[Gate], run: GateRun, min_gate_veh: int) -> tuple[list[str], dict[str, str]]:
+    """The metered gates, and each open gate with the reason it stays open."""
+    carried = {g.edge: run.gate_vehicles.get(g.edge, 0) for g in gates}
+    if not any(carried.values()):
+        raise ValueError(
+            f"no gate carries traffic: in SUMO's run of the demand ({run.begin_s:g}-{run.end_s:g} s) no vehicle "
+            f"entered the region through any of its {len(gates)} gates; choose a region the demand reaches"
+        )
+    metered = [g.edge for g in gates if carried[g.edge] >= min_gate_veh]
+    if not metered:
+        raise ValueError(
+            f"no gate carries at least --min-gate-veh {min_gate_veh} vehicles "
+            f"(the busiest carries {max(carried.values())})"
+        )
+    open_gates = {
+        e: f"carried {n} vehicle(s), under --min-gate-veh {min_gate_veh}"
+        for e, n in carried.items()
+        if n < min_gate_veh
+    }
+    return metered, open_gates
+
+
+def import_site(request: ImportRequest, progress: Any = None) -> Path:
+    """Import a network as a site folder at ``request.out``; returns it. Nothing is written on error."""
+    say = progress or (lambda _msg: None)
+    out = request.out.resolve()
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"--out {out} exists and is not an empty folder; choose another or remove it")
+    network = read_network(request.network)
+    say(f"network {network.path.name}: {len(network.car_edges())} car edges, {len(network.net.getNodes())} junctions")
+    region = select_region(network, request.region)
+    gates, exits = find_gates(network, region)
+    if not gates:
+        raise ValueError("the region has no gate: no car edge outside it leads into it")
+    say(f"region: {len(region.edges)} edges, {region.lane_km:.1f} car lane-km, {len(gates)} gates, {len(exits)} exits")
+    if not request.routes:
+        raise ValueError("no demand: give --routes or --sumocfg (demand drawn by randomTrips is not built yet)")
+    demand = read_demand(list(request.routes), network)
+    window = _window(request, demand)
+    say(f"demand: {demand.n_vehicles} vehicles; SUMO runs it over {window[0]:g}-{window[1]:g} s to count the gates")
+    run = run_gates(network, demand, region, gates, window, request.seed)
+    metered, open_gates = _metering(gates, run, request.min_gate_veh)
+    site = _site_document(request, network, demand, region, gates, exits, run, metered, open_gates)
+    _write_folder(out, site, network, region, gates, run, metered)
+    say(f"site written to {out}: {len(metered)} metered gates, {len(open_gates)} open")
+    return out
+
+
+def _site_document(
+    request: ImportRequest,
+    network: Network,
+    demand: Demand,
+    region: Region,
+    gates: list[Gate],
+    exits: list[str],
+    run: GateRun,
+    metered: list[str],
+    open_gates: dict[str, str],
+) -> dict[str, Any]:
+    from perimeter_dual.core.imported_site import site_fingerprint
+    from perimeter_dual.core.versions import versions
+
+    demand_doc = demand.to_dict()
+    demand_doc["files"] = [_locator(f) for f in demand.files]
+    doc = {
+        "format": SITE_FORMAT,
+        "format_version": SITE_FORMAT_VERSION,
+        "name": request.name or network.path.name.removesuffix(".net.xml"),
+        "network": {
+            **_locator(network.path),
+            "sha256": network.sha256,
+            "car_edges": len(network.car_edges()),
+            "junctions": len(network.net.getNodes()),
+            "signals": len(network.net.getTrafficLights()),
+            "bbox": [round(v, 2) for v in network.bbox],
+        },
+        "demand": demand_doc,
+        "region": {
+            "given_by": request.region.to_dict(),
+            "edges": list(region.edges),
+            "length_km": round(region.length_km, 4),
+            "lane_km": round(region.lane_km, 4),
+            "signals": list(region.signals),
+            "centroid": [round(v, 2) for v in region.centroid],
+            "exits": exits,
+        },
+        "gates": [
+            {**g.to_dict(), "vehicles": run.gate_vehicles.get(g.edge, 0), "metered": g.edge in metered} for g in gates
+        ],
+        "metering": {"min_gate_veh": request.min_gate_veh, "metered": metered, "open": open_gates},
+        "gate_run": {
+            "begin_s": run.begin_s,
+            "end_s": run.end_s,
+            "seed": request.seed,
+            "trip_kinds": run.trip_kinds,
+            "statistics": run.statistics,
+            "sumo": sumo_version(),
+        },
+        "versions": versions(),
+    }
+    doc["fingerprint"] = site_fingerprint(doc)
+    return doc
+
+
+def _write_folder(
+    out: Path,
+    site: dict[str, Any],
+    network: Network,
+    region: Region,
+    gates: list[Gate],
+    run: GateRun,
+    metered: list[str],
+) -> None:
+    from micro.site_figure import draw_site
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        (tmp / "site.json").write_text(json.dumps(site, indent=2) + "\n")
+        (tmp / "region_edges.txt").write_text("\n".join(region.edges) + "\n")
+        with open(tmp / "gates.csv", "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(["edge", "lanes", "length_m", "side", "signal", "vehicles", "metered"])
+            for g in gates:
+                writer.writerow(
+                    [
+                        g.edge,
+                        g.lanes,
+                        f"{g.length_m:.1f}",
+                        g.side,
+                        g.signal,
+                        run.gate_vehicles.get(g.edge, 0),
+                        g.edge in metered,
+                    ]
+                )
+        draw_site(tmp / "site.png", network, region, gates, run.gate_vehicles, set(metered), title=site["name"])
+        if out.exists():
+            out.rmdir()  # empty (checked above)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise

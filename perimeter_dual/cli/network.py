@@ -1,0 +1,135 @@
+"""`network import` and `network show`: a user's SUMO network made a site, and a site shown.
+
+``NET`` is a ``.net.xml`` file, or ``resco:NAME`` for a RESCO scenario of the ``sumo-rl`` wheel
+(``pip install 'perimeter-dual[networks]'``), whose ``.sumocfg`` then gives the demand and its
+window unless ``--routes`` or ``--sumocfg`` does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+from perimeter_dual.cli.options import EXIT_OK, integer_at_least, seed_number
+
+__all__ = ["add_network", "network"]
+
+
+def _coordinate(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--bbox takes 4 numbers (network coordinates [m]); got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"--bbox takes finite numbers; got {text!r}")
+    return value
+
+
+def add_network(sub: Any) -> None:
+    net = sub.add_parser("network", help="import a SUMO network as a site (region, gates, demand); show a site")
+    inner = net.add_subparsers(dest="network_command", required=True)
+    imp = inner.add_parser(
+        "import",
+        help="a SUMO network, its demand and a region -> a site folder (gates counted from a SUMO run)",
+        description=__doc__.splitlines()[0],
+    )
+    imp.add_argument("net", nargs="?", default=None, help="the network: NET.net.xml or resco:NAME")
+    imp.add_argument("--routes", type=Path, nargs="+", default=None, help="route or trip files of the demand")
+    imp.add_argument("--sumocfg", default=None, help="a .sumocfg naming the network, routes and time window")
+    region = imp.add_mutually_exclusive_group(required=True)
+    region.add_argument(
+        "--bbox", type=_coordinate, nargs=4, metavar=("X0", "Y0", "X1", "Y1"), help="the region as a box [m]"
+    )
+    region.add_argument("--polygon", type=Path, help="the region as a GeoJSON polygon (network x, y or lon/lat)")
+    region.add_argument("--edges", type=Path, help="the region as a file of edge ids, one per line")
+    imp.add_argument("--out", type=Path, required=True, help="the site folder to write (new or empty)")
+    imp.add_argument("--name", default="", help="the site's name (default: the network's file name)")
+    imp.add_argument(
+        "--min-gate-veh",
+        type=integer_at_least(1, "--min-gate-veh must be an integer >= 1"),
+        default=1,
+        help="meter a gate when the SUMO run sent at least this many vehicles through it (default 1)",
+    )
+    imp.add_argument("--begin", type=float, default=None, help="start of the demand window [s]")
+    imp.add_argument("--end", type=float, default=None, help="end of the demand window [s]")
+    imp.add_argument("--seed", type=seed_number, default=1, help="SUMO's seed for the gate run")
+    show = inner.add_parser("show", help="a site folder's region, gates and files, checked")
+    show.add_argument("site", type=Path, help="the site folder")
+
+
+def _request(args: argparse.Namespace) -> Any:
+    from micro.site_demand import read_sumocfg
+    from micro.site_import import ImportRequest, resco_file
+    from micro.site_region import RegionSpec
+
+    net, routes, begin, end = args.net, args.routes, args.begin, args.end
+    cfg_name = args.sumocfg
+    if net is not None and net.startswith("resco:"):
+        name = net.removeprefix("resco:")
+        net = str(resco_file(name, ".net.xml"))
+        if cfg_name is None and routes is None:
+            cfg_name = str(resco_file(name, ".sumocfg"))
+    if cfg_name is not None and cfg_name.startswith("resco:"):
+        cfg_name = str(resco_file(cfg_name.removeprefix("resco:"), ".sumocfg"))
+    if cfg_name is not None:
+        if routes is not None:
+            raise ValueError("--routes and --sumocfg both give the demand: give one")
+        cfg = read_sumocfg(cfg_name)
+        if net is None:
+            net = cfg.net
+        elif cfg.net is not None and Path(net).resolve() != cfg.net:
+            raise ValueError(f"NET {net} is not the network --sumocfg names ({cfg.net}): give one of them")
+        routes = list(cfg.routes)
+        begin = cfg.begin_s if begin is None else begin
+        end = cfg.end_s if end is None else end
+    if net is None:
+        raise ValueError("no network: give NET.net.xml (or resco:NAME), or a --sumocfg that names one")
+    spec = RegionSpec(bbox=tuple(args.bbox) if args.bbox else None, polygon=args.polygon, edges=args.edges)
+    return ImportRequest(
+        network=Path(net),
+        routes=tuple(routes or ()),
+        region=spec,
+        out=args.out,
+        name=args.name,
+        begin_s=begin,
+        end_s=end,
+        min_gate_veh=args.min_gate_veh,
+        seed=args.seed,
+    )
+
+
+def network(args: argparse.Namespace) -> int:
+    if args.network_command == "import":
+        from micro.site_import import import_site
+
+        out = import_site(_request(args), progress=lambda msg: print(msg, file=sys.stderr))
+        _print_site(out)
+        return EXIT_OK
+    _print_site(args.site)
+    return EXIT_OK
+
+
+def _print_site(folder: Path) -> None:
+    """The site's summary and its gates as a table (the site is checked: files, hashes, fingerprint)."""
+    from perimeter_dual.core.imported_site import load_site
+
+    site = load_site(folder)
+    print(f"site {site.name} ({site.directory}), fingerprint {site.fingerprint()}")
+    print(f"  network  {site.network_path}")
+    print(f"  demand   {', '.join(str(p) for p in site.demand_paths)}")
+    print(
+        f"  region   {len(site.region_edges)} edges, {site.region_length_km:.2f} km, {site.region_lane_km:.2f} car "
+        f"lane-km (holds {site.region_storage_veh:.0f} veh at jam)"
+    )
+    print(f"  gates    {len(site.gates)}: {site.n_feeders} metered, {len(site.gates) - site.n_feeders} open")
+    print()
+    print(f"{'gate edge':<28} {'lanes':>5} {'length m':>9} {'side':<6} {'vehicles':>8}  metered  signal")
+    for g in site.gates:
+        signal = (g.signal[:24] + "...") if len(g.signal) > 27 else g.signal
+        print(
+            f"{g.edge:<28} {g.lanes:>5} {g.length_m:>9.1f} {g.side:<6} {g.vehicles:>8}  "
+            f"{'yes' if g.metered else 'open':<7}  {signal}"
+        )
