@@ -15,8 +15,12 @@ from macro.calibration_file import SHIPPED_CALIBRATION, read_calibration, resolv
 from macro.ntm import default_region_model
 from perimeter_dual.cli import EXIT_ERROR, main
 from perimeter_dual.core import Scenario
+from perimeter_dual.core.registry import build_controller
 from perimeter_dual.core.site import GridSite
+from perimeter_dual.experiments.executor import run_spec
 from perimeter_dual.experiments.factory import RunSpec
+
+SMALL = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
 
 
 def _one_line(capsys, *needles):
@@ -136,3 +140,59 @@ def test_a_demand_past_what_the_site_can_take_is_refused_with_the_bound():
 def test_the_cli_refuses_a_demand_past_the_site_in_one_line(capsys):
     assert main(["evaluate", "--controller", "npc", "--seeds", "1", "--demand-scale", "10000"]) == EXIT_ERROR
     _one_line(capsys, "demand_scale must be at most 9.2", "storage of 5440 veh")
+
+
+# Row 18: a calibration given to what reads none.
+def test_a_controller_that_reads_no_calibration_refuses_one():
+    for name in ("npc", "fixed", "ppo"):
+        with pytest.raises(ValueError, match=rf"controller '{name}' reads no calibration .*; got 'shipped': pass None"):
+            build_controller(name, Scenario(), calibration="shipped")
+    assert build_controller("pi", Scenario(), calibration="shipped").name == "pi"
+
+
+def test_a_run_whose_plant_and_controller_read_no_calibration_records_none():
+    scenario = Scenario().to_dict()
+    assert RunSpec("micro", "npc", 1, scenario, "shipped").calibration is None  # SUMO and npc: nothing reads it
+    assert RunSpec("micro", "pi", 1, scenario, "shipped").calibration == "shipped"  # PI's set-point
+    assert RunSpec("macro", "npc", 1, scenario, "placeholder").calibration == "placeholder"  # the plant's model
+    record = run_spec(RunSpec("macro", "npc", 1, SMALL.to_dict(), "placeholder"), with_series=False)
+    assert record.calibration == "placeholder" and record.is_complete
+
+
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["evaluate", "--plant", "micro", "--controller", "npc", "fixed", "--seeds", "1"], "controller(s) npc, fixed"),
+        (["train", "--plant", "micro", "--episodes", "1", "--no-progress"], "plant micro takes none, nor does"),
+    ],
+)
+def test_the_cli_refuses_a_calibration_no_run_reads(tmp_path, capsys, argv, why):
+    out = ["--out", str(tmp_path / "run")] if argv[0] == "train" else []
+    assert main([*argv, *out, "--calibration", "shipped"]) == EXIT_ERROR
+    _one_line(capsys, "--calibration shipped: no run here reads it", why)
+    assert not (tmp_path / "run").exists()
+
+
+# A refused training writes nothing: no folder, no lock, no config.
+@pytest.mark.parametrize(
+    ("flags", "why"),
+    [
+        (["--stop-after", "0"], "--stop-after must be an integer >= 1"),  # refused by the config
+        (["--calibration", "no-such-calibration.json"], "no-such-calibration.json: cannot be read"),  # by the setup
+    ],
+)
+def test_a_refused_training_leaves_no_folder(tmp_path, capsys, flags, why):
+    out = tmp_path / "runs" / "ppo"
+    assert main(["train", *flags, "--no-progress", "--out", str(out)]) == EXIT_ERROR
+    _one_line(capsys, why)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_training_refused_in_its_setup_leaves_a_given_folder_as_it_was(tmp_path):
+    from perimeter_dual.rl.config import TrainConfig
+    from perimeter_dual.rl.trainer import Trainer
+
+    (tmp_path / "notes.txt").write_text("mine\n")
+    with pytest.raises(ValueError, match="cannot be read"):
+        Trainer(TrainConfig(out_dir=tmp_path, calibration=tmp_path / "missing.json")).train()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]

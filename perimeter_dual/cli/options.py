@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -176,7 +177,23 @@ def add_executor_options(p: argparse.ArgumentParser) -> None:
 
 
 def calibration_from(args: argparse.Namespace, scenario: Scenario) -> str | None:
-    """--calibration as named; None: the default (the shipped calibration where it fits the network)."""
+    """--calibration as named; None: the default (the shipped calibration where it fits the network).
+    Refused where no run of ``evaluate``, ``sweep`` or ``train`` would read it (a SUMO plant with
+    controllers that read none: it would be recorded, not used)."""
+    if args.calibration is not None and getattr(args, "command", None) in ("evaluate", "sweep", "train"):
+        from perimeter_dual.core.registry import REGISTRY
+
+        controllers = getattr(args, "controller", None) or getattr(args, "controllers", None) or []
+        readers = [c for c in controllers if REGISTRY.entry("controller", c).calibrated]
+        if args.command == "train":  # the plant trained on reads it, and a pi-residual policy's PI law
+            readers = ["pi"] if str(getattr(args, "action", "")).startswith("pi-residual") else []
+        if not REGISTRY.entry("plant", args.plant).calibrated and not readers:
+            what = f" and controller(s) {', '.join(controllers)} read none" if controllers else ""
+            what = ", nor does its action" if args.command == "train" else what
+            raise ValueError(
+                f"--calibration {args.calibration}: no run here reads it (plant {args.plant} takes none{what}); "
+                "it is for the macro plant, PI's set-point and the MPC's and bang-bang's model: leave it out"
+            )
     return args.calibration
 
 
@@ -289,6 +306,19 @@ def output_folder(path: Path, option: str = "--out") -> Path:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ValueError(f"{option} {path}: cannot be created ({exc.strerror})") from None
+    return path
+
+
+def folder_to_write(path: Path, option: str = "--out") -> Path:
+    """``path`` as a folder its command makes when it starts writing (nothing is made now, so a
+    command refused before then leaves nothing behind); one clear line when it cannot be made."""
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {path}: is a file; name a folder")
+    existing = next(p for p in (path, *path.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        raise ValueError(f"{option} {path}: cannot be created ({existing} is a file)")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{option} {path}: cannot be created ({existing} is not writable)")
     return path
 
 

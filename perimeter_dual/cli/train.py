@@ -10,7 +10,7 @@ from perimeter_dual.cli.options import (
     EXIT_OK,
     add_scenario_options,
     calibration_from,
-    output_folder,
+    folder_to_write,
     positive_float,
     registry_names,
     scenario_from,
@@ -167,10 +167,10 @@ def _train_config(args: argparse.Namespace) -> Any:
     eval_seeds = args.eval_seeds if args.eval_seeds is not None else (VALIDATION_SEEDS if fine_tuning else ())
     return TrainConfig(
         **options,
-        out_dir=output_folder(args.out_dir),
+        out_dir=folder_to_write(args.out_dir),  # the trainer makes it once the config holds
         scenario=scenario,
         recipe=recipe,
-        calibration=calibration_from(args, scenario) if args.plant == "macro" else None,
+        calibration=calibration_from(args, scenario),
         vectorisation="ray" if args.executor == "ray" else "auto",
         eval_seeds=tuple(eval_seeds),
     )

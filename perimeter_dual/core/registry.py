@@ -68,7 +68,8 @@ class Entry:
     docs. ``libraries``: the distributions whose versions shape this entry's numbers (a run's key
     holds them). ``model_version``: a plant's ``"package.module:ATTRIBUTE"`` holding an int its
     package bumps when the plant's dynamics change.
-    ``calibrated``: a plant that reads a calibration (the macro model); the others take none.
+    ``calibrated``: a plant or controller that reads a calibration (the macro model; PI's
+    set-point, the MPCs' and bang-bang's model); the others take none.
     ``builtin``: shipped with the package (its key holds no entry point).
     """
 
@@ -184,7 +185,11 @@ class Registry:
                 if point.name in self._entries[kind]:
                     continue
                 source = point.dist.name if point.dist is not None else "an installed package"
-                added.append(self.register(Entry(kind, point.name, point.value, f"from {source}")))
+                # an installed controller gets the run's calibration, as every controller did
+                calibrated = kind == "controller"
+                added.append(
+                    self.register(Entry(kind, point.name, point.value, f"from {source}", calibrated=calibrated))
+                )
         return tuple(added)
 
     def _kind(self, kind: str) -> dict[str, Entry]:
@@ -228,7 +233,13 @@ def build_controller(
     _check_scenario(scenario)
     if options is not None and not isinstance(options, dict):
         raise ValueError(f"controller {name!r}: options must be an object; got {options!r}")
-    controller = REGISTRY.entry("controller", name).load()(scenario, calibration=calibration, options=options)
+    entry = REGISTRY.entry("controller", name)
+    if calibration is not None and not entry.calibrated:
+        raise ValueError(
+            f"controller {name!r} reads no calibration (a calibration is for the macro model, PI's set-point and "
+            f"the MPC's and bang-bang's model); got {calibration!r}: pass None"
+        )
+    controller = entry.load()(scenario, calibration=calibration, options=options)
     if not all(callable(getattr(controller, method, None)) for method in ("reset", "act")):
         raise ValueError(f"controller {name!r}: its builder returned {controller!r}, not a Controller (reset, act)")
     label = getattr(controller, "name", name)
@@ -248,10 +259,13 @@ def register_controller(
     *,
     summary: str,
     libraries: tuple[str, ...] = (),
+    calibrated: bool = True,
     replace: bool = False,
 ) -> Entry:
-    """Register a controller builder (see the module docstring) in :data:`REGISTRY`."""
-    return REGISTRY.register(Entry("controller", name, entry_point, summary, libraries=libraries), replace=replace)
+    """Register a controller builder (see the module docstring) in :data:`REGISTRY`; ``calibrated``:
+    it reads the run's calibration (False: it is given none, and refuses one)."""
+    entry = Entry("controller", name, entry_point, summary, libraries=libraries, calibrated=calibrated)
+    return REGISTRY.register(entry, replace=replace)
 
 
 def register_plant(
@@ -306,10 +320,17 @@ _BUILTINS: tuple[tuple[str, str, str | None, str, tuple[str, ...], str | None], 
 )  # fmt: skip
 
 
+#: The built-ins that read the run's calibration.
+_CALIBRATED = {
+    ("plant", "macro"),
+    *(("controller", name) for name in ("pi", "pi-balanced", "bang-bang", "mpc", "mpc-gates")),
+}
+
+
 def _with_builtins() -> Registry:
     registry = Registry()
     for kind, name, entry_point, summary, libraries, model_version in _BUILTINS:
-        calibrated = (kind, name) == ("plant", "macro")
+        calibrated = (kind, name) in _CALIBRATED
         entry = Entry(kind, name, entry_point, summary, libraries, model_version, calibrated, builtin=True)
         registry.register(entry)
     return registry

@@ -56,19 +56,25 @@ def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
     """
     scenario = spec.scenario_spec
-    calibration = spec.resolved_calibration()  # once for the run: its plant and its controller
+    calibration = spec.resolved_calibration()  # once for the run: its plant and its controller, where they read it
     plant_calibration = calibration if REGISTRY.entry("plant", spec.plant).calibrated else None
     plant = build_plant(spec.plant, scenario, calibration=plant_calibration, options=spec.plant_options or None)
     try:
-        controller = build_controller(
-            spec.controller, scenario, calibration=calibration, options=spec.controller_options
-        )
+        controller = _controller(spec, calibration)
         result = run_episode(plant, controller, spec.seed)
     finally:
         plant.close()
     design = getattr(controller, "state_design", None) if spec.controller == "ppo" else None
     record = result.record(with_series=with_series)
     return replace(record, **_provenance(spec), controller=spec.controller, state_design=design)  # its registered name
+
+
+def _controller(spec: RunSpec, calibration: Any) -> Any:
+    """The spec's controller, given ``calibration`` where it reads one (PI, the MPCs, bang-bang)."""
+    reads = REGISTRY.entry("controller", spec.controller).calibrated
+    return build_controller(
+        spec.controller, spec.scenario_spec, calibration=calibration if reads else None, options=spec.controller_options
+    )
 
 
 def _provenance(spec: RunSpec) -> dict[str, Any]:
@@ -154,10 +160,7 @@ def run_specs(
             todo.append(i)
     total, done = len(specs), len(results)
     for i in todo:
-        spec = specs[i]
-        build_controller(
-            spec.controller, spec.scenario_spec, calibration=spec.calibration, options=spec.controller_options
-        )
+        _controller(specs[i], specs[i].calibration)
     if in_process is None:
         in_process = all(specs[i].plant == "macro" for i in todo)
 

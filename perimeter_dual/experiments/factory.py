@@ -62,7 +62,17 @@ class RunSpec:
             raise ValueError(f"seed must be a non-negative integer; got {self.seed!r}")
         # validated, and canonical: a scenario given as {"peakedness": 2} keys as the one with 2.0
         object.__setattr__(self, "scenario", Scenario.from_dict(self.scenario).to_dict())
+        if not self.reads_calibration:  # a calibration nothing reads: the run (and its record) has none
+            object.__setattr__(self, "calibration", None)
         object.__setattr__(self, "plant_options", _canonical_plant_options(self.plant, self.plant_options))
+
+    @property
+    def reads_calibration(self) -> bool:
+        """Whether the plant or the controller reads the run's calibration (the macro plant; PI, the
+        MPCs, bang-bang); a run of neither (SUMO with npc, fixed or a PPO policy) keeps none."""
+        return (
+            REGISTRY.entry("plant", self.plant).calibrated or REGISTRY.entry("controller", self.controller).calibrated
+        )
 
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)

@@ -40,8 +40,10 @@ from perimeter_dual.rl.checkpoint import (
     BEST_POLICY_FILE,
     BEST_STATE_FILE,
     CHECKPOINT_FILE,
+    CONFIG_FILE,
     EVAL_POLICY_FILE,
     EVALUATIONS_FILE,
+    LOCK_FILE,
     POLICY_FILE,
     WORKER_EVENTS_FILE,
     FolderLock,
@@ -188,6 +190,18 @@ _RECORD_KEYS_FREE = ("episodes_budget", "episodes", "timesteps", "checkpoint", "
 _RECORD_KEYS_FREE += ("calibration", "scenario", "vectorisation")
 
 
+def _take_back(out_dir: Path, files: set[str], folders: list[Path]) -> None:
+    """Remove ``files`` of ``out_dir`` and the ``folders`` made for it (deepest first) where they
+    are empty: what a training refused in its setup wrote (the lock, the folder's config)."""
+    for name in files:
+        (out_dir / name).unlink(missing_ok=True)
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:  # not empty (or not ours to remove): kept
+            return
+
+
 class Trainer:
     """Trains the PPO policy of one :class:`TrainConfig` into ``config.out_dir``
     (see :mod:`perimeter_dual.rl.training`)."""
@@ -200,11 +214,19 @@ class Trainer:
     def train(self) -> TrainResult:
         if self.config.torch_threads is not None:
             torch.set_num_threads(self.config.torch_threads)
-        self.config.out_dir.mkdir(parents=True, exist_ok=True)
+        out_dir = self.config.out_dir
+        made = [p for p in (out_dir, *out_dir.absolute().parents) if not p.exists()]
+        before = {name for name in (LOCK_FILE, CONFIG_FILE) if (out_dir / name).exists()}
+        out_dir.mkdir(parents=True, exist_ok=True)
         self.lock.acquire()
         try:
-            self.setup()
-            self.build_model()
+            try:
+                self.setup()
+                self.build_model()
+            except BaseException:  # refused before training: leave nothing this call wrote
+                self.lock.release()
+                _take_back(out_dir, {LOCK_FILE, CONFIG_FILE} - before, made)
+                raise
             self.learn()
             return self.save()
         finally:
