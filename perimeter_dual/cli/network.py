@@ -13,7 +13,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from perimeter_dual.cli.options import EXIT_OK, integer_at_least, seed_number
+from perimeter_dual.cli.options import (
+    EXIT_OK,
+    integer_at_least,
+    output_folder,
+    positive_float,
+    seed_number,
+    worker_count,
+)
 
 __all__ = ["add_network", "network"]
 
@@ -58,6 +65,22 @@ def add_network(sub: Any) -> None:
     imp.add_argument("--seed", type=seed_number, default=1, help="SUMO's seed for the gate run")
     show = inner.add_parser("show", help="a site folder's region, gates and files, checked")
     show.add_argument("site", type=Path, help="the site folder")
+    _add_mfd(inner)
+
+
+def _add_mfd(inner: Any) -> None:
+    mfd = inner.add_parser(
+        "mfd",
+        help="loading runs of a site's demand at several scales and seeds on SUMO -> its region's MFD "
+        "(Edie's accumulation and production per cycle, loading and unloading branches, a figure)",
+    )
+    mfd.add_argument("site", type=Path, help="the site folder (`network import` writes it)")
+    mfd.add_argument("--scales", type=positive_float("--scales"), nargs="+", default=[0.5, 1.0, 1.5, 2.0])
+    mfd.add_argument("--seeds", type=seed_number, nargs="+", default=[1, 2])
+    mfd.add_argument("--cycle", type=positive_float("--cycle"), default=96.0, help="measurement interval [s]")
+    mfd.add_argument("--workers", type=worker_count, default=2, help="SUMO runs side by side")
+    mfd.add_argument("--out", type=Path, required=True, help="folder for mfd.json and mfd.png")
+    mfd.add_argument("--cache", type=Path, default=None, help="loading-run cache (default: OUT/runs)")
 
 
 def _request(args: argparse.Namespace) -> Any:
@@ -108,7 +131,47 @@ def network(args: argparse.Namespace) -> int:
         out = import_site(_request(args), progress=lambda msg: print(msg, file=sys.stderr))
         _print_site(out)
         return EXIT_OK
+    if args.network_command == "mfd":
+        return _mfd(args)
     _print_site(args.site)
+    return EXIT_OK
+
+
+def _mfd(args: argparse.Namespace) -> int:
+    from calibration.site_mfd import measure_site_mfd, write_site_mfd
+    from perimeter_dual.core.imported_site import load_site
+
+    if len(set(args.scales)) != len(args.scales):
+        raise ValueError("--scales names a scale more than once; name each once")
+    site = load_site(args.site)
+    out = output_folder(args.out)
+    cache = output_folder(args.cache or out / "runs", "--cache")
+    mfd = measure_site_mfd(
+        site,
+        list(args.scales),
+        list(args.seeds),
+        cache=cache,
+        cycle_s=args.cycle,
+        workers=args.workers,
+        progress=lambda msg: print(msg, file=sys.stderr),
+    )
+    data, figure = write_site_mfd(mfd, out)
+    header = ("scale", "seed", "vehicles", "arrived", "teleports", "TTS h", "peak veh", "max P veh-km/h")
+    print(" ".join(f"{h:>{w}}" for h, w in zip(header, (6, 5, 8, 8, 9, 9, 8, 14))))
+    for run in mfd.runs:
+        print(
+            f"{run.scale:>6g} {run.seed:>5} {run.vehicles:>8} {run.arrived:>8} {run.teleports:>9} {run.tts_h:>9.1f} "
+            f"{max(run.accumulation_veh):>8.0f} {max(run.production_veh_km_h):>14.0f}"
+        )
+    s = mfd.summary
+    unloading = s["unloading_over_loading_production"]
+    print(
+        f"MFD of {site.name}: critical accumulation {s['critical_accumulation_veh']:.0f} veh, peak production "
+        f"{s['peak_production_veh_km_h']:.0f} veh-km/h, congested branch {'yes' if s['congested_branch'] else 'no'} "
+        f"(past critical, production falls to {s['lowest_production_past_critical_share']:.0%} of its peak); "
+        f"unloading/loading production {'n/a' if unloading is None else f'{unloading:.2f}'}"
+    )
+    print(f"wrote {data} and {figure}")
     return EXIT_OK
 
 

@@ -1,0 +1,332 @@
+"""Loading runs on an imported site: its demand scaled, one bare SUMO run, the region measured.
+
+The demand at scale ``s`` keeps every trip ``floor(s)`` times and once more with probability
+``s - floor(s)`` (thinning below 1, duplication above; a flow's rate is scaled), drawn from a
+generator seeded by the site's fingerprint, the scale and the replication seed, so that each
+(site, scale, seed) is its own reproducible draw; SUMO's own seed comes from the same triple.
+
+The region is measured by **Edie's definitions** over its edges and the internal lanes of the
+junctions whose movements lead into it, every ``cycle_s``: from SUMO's edgeData, the
+vehicle-seconds ``sampledSeconds`` (total time spent) and ``speed * sampledSeconds`` (total
+distance) of each interval give the accumulation [veh] and the production [veh-km/h]. Region
+entries (through each gate, or by departing inside) and exits (leaving it, or arriving) come
+from each vehicle's edge exit times (vehroute output), and the TTS from tripinfo (with unfinished
+trips). Nothing here runs libsumo, so loading runs go side by side in threads.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import subprocess
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from micro.sumo_tools import sumo_binary, sumo_version
+from perimeter_dual.core.imported_site import ImportedSite
+
+__all__ = ["LOADING_VERSION", "LoadingRun", "run_loading", "scaled_demand", "write_scaled_demand"]
+
+#: Bumped with any change to the scaling, the SUMO options or the measurement: cached runs are keyed by it.
+LOADING_VERSION = 1
+_COPIED = ("vType", "vTypeDistribution", "route", "routeDistribution")
+_TRIPS = ("trip", "vehicle")
+
+
+def _draw_seed(site: ImportedSite, scale: float, seed: int, what: str) -> int:
+    text = f"{site.fingerprint()}|{what}|{scale!r}|{seed}"
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
+
+
+def scaled_demand(site: ImportedSite, scale: float, seed: int) -> tuple[list[ET.Element], list[ET.Element]]:
+    """The site's demand at ``scale`` for replication ``seed``: (types and routes, vehicles sorted by
+    departure). ValueError for a scale that is not a positive finite number."""
+    if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
+        raise ValueError(f"a demand scale must be a finite number > 0; got {scale!r}")
+    rng = np.random.default_rng(_draw_seed(site, float(scale), seed, "demand"))
+    whole, fraction = math.floor(scale), scale - math.floor(scale)
+    shared: list[ET.Element] = []
+    vehicles: list[tuple[float, int, ET.Element]] = []
+    for path in site.demand_paths:
+        for elem in ET.parse(path).getroot():
+            if elem.tag in _COPIED:
+                shared.append(elem)
+            elif elem.tag in _TRIPS:
+                copies = whole + int(rng.random() < fraction)
+                for j in range(copies):
+                    copy = ET.fromstring(ET.tostring(elem))
+                    if j:
+                        copy.set("id", f"{elem.get('id')}.x{j}")
+                    vehicles.append((float(elem.get("depart", "0")), len(vehicles), copy))
+            elif elem.tag == "flow":
+                vehicles.append((float(elem.get("begin", "0")), len(vehicles), _scaled_flow(elem, scale)))
+    vehicles.sort(key=lambda v: (v[0], v[1]))
+    return shared, [v[2] for v in vehicles]
+
+
+def _scaled_flow(elem: ET.Element, scale: float) -> ET.Element:
+    flow = ET.fromstring(ET.tostring(elem))
+    if flow.get("number") is not None:
+        flow.set("number", str(round(float(flow.get("number", "0")) * scale)))
+    elif flow.get("vehsPerHour") is not None:
+        flow.set("vehsPerHour", f"{float(flow.get('vehsPerHour', '0')) * scale:g}")
+    elif flow.get("period") is not None:
+        flow.set("period", f"{float(flow.get('period', '1')) / scale:g}")
+    elif flow.get("probability") is not None:
+        flow.set("probability", f"{min(1.0, float(flow.get('probability', '0')) * scale):g}")
+    return flow
+
+
+def write_scaled_demand(site: ImportedSite, scale: float, seed: int, path: Path) -> int:
+    """Write the scaled demand as one route file; returns its vehicles (a flow counts once)."""
+    shared, vehicles = scaled_demand(site, scale, seed)
+    root = ET.Element("routes")
+    root.extend(shared + vehicles)
+    ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
+    return len(vehicles)
+
+
+@dataclass(frozen=True)
+class LoadingRun:
+    """One loading run's measurements; series are per cycle, ``time_s`` their ends [s].
+
+    ``accumulation_veh`` and ``production_veh_km_h``: Edie's over the region. ``inflow_veh_h``:
+    vehicles entering the region (through a gate or departing inside); ``outflow_veh_h``:
+    leaving it (onto an outside edge or arriving). ``gate_inflow_veh_h``: per metered gate, in
+    site order; ``gate_vehicles``: mean vehicles on each metered gate's edge (its queue and
+    moving traffic). ``trip_length_km``: mean distance a vehicle drove inside the region per visit.
+    ``accumulation_from_visits_veh``: the accumulation again, from each visit's entry and exit
+    times (independent of edgeData: a cross-check of Edie's).
+    """
+
+    scale: float
+    seed: int
+    cycle_s: float
+    time_s: list[float]
+    accumulation_veh: list[float]
+    production_veh_km_h: list[float]
+    inflow_veh_h: list[float]
+    outflow_veh_h: list[float]
+    gate_inflow_veh_h: list[list[float]]
+    gate_vehicles: list[list[float]]
+    accumulation_from_visits_veh: list[float]
+    trip_length_km: float
+    tts_h: float
+    vehicles: int
+    arrived: int
+    teleports: int
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def region_internal_edges(net: Any, region: set[str]) -> set[str]:
+    """Internal edges (junction lanes) whose movement leads into a region edge: a vehicle on one is
+    counted in the region, where it is."""
+    out: set[str] = set()
+    for edge in net.getEdges():
+        if edge.getFunction() != "internal":
+            continue
+        nxt, seen = edge, 0
+        while nxt.getFunction() == "internal" and seen < 5:
+            targets = list(nxt.getOutgoing())
+            if not targets:
+                break
+            nxt, seen = targets[0], seen + 1
+        if nxt.getID() in region:
+            out.add(edge.getID())
+    return out
+
+
+def _sumo_args(site: ImportedSite, folder: Path, scale: float, seed: int, cycle_s: float, end_s: float) -> list[str]:
+    begin = site.demand_window_s[0]
+    (folder / "edgedata.add.xml").write_text(
+        f'<additional><edgeData id="region" period="{cycle_s:g}" begin="{begin:g}" file="edgedata.xml" '
+        'withInternal="true" excludeEmpty="true"/></additional>\n'
+    )
+    return [
+        str(sumo_binary("sumo")), "-n", str(site.network_path), "-r", "demand.rou.xml", "-a", "edgedata.add.xml",
+        "-b", f"{begin:g}", "-e", f"{end_s:g}", "--seed", str(_draw_seed(site, scale, seed, "sumo") % (2**31 - 1)),
+        "--vehroute-output", "vehroutes.xml", "--vehroute-output.exit-times", "true",
+        "--vehroute-output.last-route", "true", "--vehroute-output.write-unfinished", "true",
+        "--tripinfo-output", "tripinfo.xml", "--tripinfo-output.write-unfinished", "true",
+        "--statistic-output", "statistics.xml", "--time-to-teleport", "300", "--ignore-route-errors", "true",
+        "--xml-validation", "never", "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+    ]  # fmt: skip
+
+
+def run_loading(
+    site: ImportedSite, scale: float, seed: int, *, cycle_s: float = 96.0, extra_s: float = 3 * 3600.0
+) -> LoadingRun:
+    """One loading run: the demand at ``scale``, simulated from the window's start until every
+    vehicle has left or ``extra_s`` past the window's end; RuntimeError with SUMO's message."""
+    import sumolib
+
+    if not cycle_s > 0:
+        raise ValueError(f"cycle_s must be > 0 s; got {cycle_s!r}")
+    start = time.perf_counter()
+    net = sumolib.net.readNet(str(site.network_path), withInternal=True)
+    region = set(site.region_edges)
+    counted = region | region_internal_edges(net, region)
+    with tempfile.TemporaryDirectory(prefix="perimeter-dual-loading-") as tmp:
+        folder = Path(tmp)
+        n_vehicles = write_scaled_demand(site, scale, seed, folder / "demand.rou.xml")
+        args = _sumo_args(site, folder, scale, seed, cycle_s, site.demand_window_s[1] + extra_s)
+        proc = subprocess.run(args, cwd=folder, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"SUMO failed in the loading run (scale {scale:g}, seed {seed}): {proc.stderr.strip()[-400:]}"
+            )
+        edie = _edie(folder / "edgedata.xml", counted, [g.edge for g in site.metered_gates], cycle_s)
+        flows = _region_flows(folder / "vehroutes.xml", site, net, edie["starts"], cycle_s)
+        tts_h, arrived = _tts(folder / "tripinfo.xml")
+        teleports = _teleports(folder / "statistics.xml")
+    n = _last_busy_interval(edie["accumulation"], edie["starts"], site.demand_window_s[1]) + 1
+    return LoadingRun(
+        scale=float(scale),
+        seed=seed,
+        cycle_s=cycle_s,
+        time_s=[t + cycle_s for t in edie["starts"][:n]],
+        accumulation_veh=edie["accumulation"][:n],
+        production_veh_km_h=edie["production"][:n],
+        inflow_veh_h=flows["inflow"][:n],
+        outflow_veh_h=flows["outflow"][:n],
+        gate_inflow_veh_h=flows["gates"][:n],
+        gate_vehicles=edie["gates"][:n],
+        accumulation_from_visits_veh=flows["accumulation"][:n],
+        trip_length_km=flows["trip_length_km"],
+        tts_h=tts_h,
+        vehicles=n_vehicles,
+        arrived=arrived,
+        teleports=teleports,
+        wall_s=time.perf_counter() - start,
+    )
+
+
+def _last_busy_interval(accumulation: list[float], starts: list[float], window_end_s: float) -> int:
+    """The last interval before the window's end or with vehicles in the region (the run's tail of
+    empty intervals is dropped)."""
+    busy = [k for k, (n, t) in enumerate(zip(accumulation, starts)) if n > 0 or t < window_end_s]
+    return busy[-1] if busy else len(accumulation) - 1
+
+
+def _edie(path: Path, counted: set[str], gates: list[str], cycle_s: float) -> dict[str, list]:
+    """Per interval: Edie's accumulation and production over ``counted``, vehicles on each gate."""
+    starts: list[float] = []
+    accumulation: list[float] = []
+    production: list[float] = []
+    on_gates: list[list[float]] = []
+    index = {g: k for k, g in enumerate(gates)}
+    for _, elem in ET.iterparse(path):
+        if elem.tag != "interval":
+            continue
+        time_spent = distance = 0.0
+        gate_s = [0.0] * len(gates)
+        for edge in elem.iter("edge"):
+            eid, sampled = edge.get("id", ""), float(edge.get("sampledSeconds", "0"))
+            if eid in counted:
+                time_spent += sampled
+                distance += sampled * float(edge.get("speed", "0"))
+            if eid in index:
+                gate_s[index[eid]] = sampled / cycle_s
+        period = float(elem.get("end", "0")) - float(elem.get("begin", "0"))
+        starts.append(float(elem.get("begin", "0")))
+        accumulation.append(time_spent / period)
+        production.append(distance / period * 3.6)  # veh-m/s -> veh-km/h
+        on_gates.append(gate_s)
+        elem.clear()
+    return {"starts": starts, "accumulation": accumulation, "production": production, "gates": on_gates}
+
+
+def _region_flows(path: Path, site: ImportedSite, net: Any, starts: list[float], cycle_s: float) -> dict[str, Any]:
+    """Entries and exits of the region per interval [veh/h] and the mean distance per visit [km]."""
+    region = set(site.region_edges)
+    gates = {g.edge: k for k, g in enumerate(site.metered_gates)}
+    begin = starts[0] if starts else site.demand_window_s[0]
+    n = max(len(starts), 1)
+    inflow, outflow, present_s = np.zeros(n), np.zeros(n), np.zeros(n)
+    gate_in = np.zeros((n, len(gates)))
+    length = {eid: net.getEdge(eid).getLength() for eid in region}
+    visits, driven_m = 0, 0.0
+
+    def slot(t: float) -> int:
+        return min(max(int((t - begin) // cycle_s), 0), n - 1)
+
+    for _, elem in ET.iterparse(path):
+        if elem.tag != "vehicle":
+            continue
+        route = elem.find("route")
+        if route is None or route.get("exitTimes") is None:
+            elem.clear()
+            continue
+        edges, exits = route.get("edges", "").split(), [float(t) for t in route.get("exitTimes", "").split()]
+        depart = float(elem.get("depart", "nan"))
+        elem.clear()
+        for i, (edge, t_exit) in enumerate(zip(edges, exits)):
+            inside, before = edge in region, i > 0 and edges[i - 1] in region
+            if inside and not before:
+                t_in = depart if i == 0 else exits[i - 1]
+                inflow[slot(t_in)] += 1
+                visit_start = t_in
+                visits += 1
+                if i > 0 and edges[i - 1] in gates:
+                    gate_in[slot(t_in), gates[edges[i - 1]]] += 1
+            if inside:
+                driven_m += length[edge]
+                if i == len(edges) - 1 or edges[i + 1] not in region:
+                    outflow[slot(t_exit)] += 1
+                    _add_presence(present_s, visit_start, t_exit, begin, cycle_s)
+    per_h = 3600.0 / cycle_s
+    return {
+        "inflow": list(inflow * per_h),
+        "outflow": list(outflow * per_h),
+        "gates": (gate_in * per_h).tolist(),
+        "trip_length_km": driven_m / visits / 1000.0 if visits else float("nan"),
+        "accumulation": list(present_s / cycle_s),
+    }
+
+
+def _add_presence(present_s: np.ndarray, t_in: float, t_out: float, begin: float, cycle_s: float) -> None:
+    """Add one visit's time in the region [s] to the intervals it overlaps."""
+    first = max(int((t_in - begin) // cycle_s), 0)
+    last = min(int((t_out - begin) // cycle_s), len(present_s) - 1)
+    for k in range(first, last + 1):
+        lo, hi = begin + k * cycle_s, begin + (k + 1) * cycle_s
+        present_s[k] += max(0.0, min(hi, t_out) - max(lo, t_in))
+
+
+def _tts(path: Path) -> tuple[float, int]:
+    """TTS [h] (time in the network plus waiting to enter, unfinished trips included) and arrivals."""
+    total, arrived = 0.0, 0
+    for _, elem in ET.iterparse(path):
+        if elem.tag == "tripinfo":
+            total += float(elem.get("duration", "0")) + float(elem.get("departDelay", "0"))
+            arrived += elem.get("arrival", "-1") not in ("-1", "-1.00")
+            elem.clear()
+    return total / 3600.0, arrived
+
+
+def _teleports(path: Path) -> int:
+    elem = ET.parse(path).getroot().find("teleports")
+    return int(float(elem.get("total", "0"))) if elem is not None else 0
+
+
+def run_key(site: ImportedSite, scale: float, seed: int, cycle_s: float) -> str:
+    """What a cached loading run is keyed by (hex, 16 chars)."""
+    payload = {
+        "site": site.fingerprint(),
+        "scale": float(scale),
+        "seed": seed,
+        "cycle_s": float(cycle_s),
+        "loading_version": LOADING_VERSION,
+        "sumo": sumo_version(),
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
