@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from micro.site_demand import Demand, read_demand
+from micro.site_meters import MIN_METER_GATE_M
 from micro.site_region import Gate, Network, Region, RegionSpec, find_gates, read_network, select_region
 from micro.sumo_tools import sumo_binary, sumo_version
 
@@ -187,16 +188,22 @@ def _metering(gates: list[Gate], run: GateRun, min_gate_veh: int) -> tuple[list[
             f"no gate carries traffic: in SUMO's run of the demand ({run.begin_s:g}-{run.end_s:g} s) no vehicle "
             f"entered the region through any of its {len(gates)} gates; choose a region the demand reaches"
         )
-    metered = [g.edge for g in gates if carried[g.edge] >= min_gate_veh]
+    short = {g.edge for g in gates if g.length_m < MIN_METER_GATE_M}
+    metered = [g.edge for g in gates if carried[g.edge] >= min_gate_veh and g.edge not in short]
     if not metered:
         raise ValueError(
             f"no gate carries at least --min-gate-veh {min_gate_veh} vehicles "
             f"(the busiest carries {max(carried.values())})"
         )
     open_gates = {
+        e: f"{n} vehicle(s) but {next(g.length_m for g in gates if g.edge == e):.1f} m long, too short for a meter"
+        for e, n in carried.items()
+        if e in short
+    }
+    open_gates |= {
         e: f"carried {n} vehicle(s), under --min-gate-veh {min_gate_veh}"
         for e, n in carried.items()
-        if n < min_gate_veh
+        if n < min_gate_veh and e not in short
     }
     return metered, open_gates
 

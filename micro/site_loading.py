@@ -84,11 +84,20 @@ def _scaled_flow(elem: ET.Element, scale: float) -> ET.Element:
     return flow
 
 
-def write_scaled_demand(site: ImportedSite, scale: float, seed: int, path: Path) -> int:
-    """Write the scaled demand as one route file; returns its vehicles (a flow counts once)."""
+def write_scaled_demand(
+    site: ImportedSite, scale: float, seed: int, path: Path, *, split_edges: dict[str, str] | None = None
+) -> int:
+    """Write the scaled demand as one route file; returns its vehicles (a flow counts once).
+
+    ``split_edges``: {edge: the piece added after it} of a network whose edges were split (the
+    meters'); every explicit route then drives the added piece after the edge.
+    """
     shared, vehicles = scaled_demand(site, scale, seed)
     root = ET.Element("routes")
     root.extend(shared + vehicles)
+    for route in root.iter("route") if split_edges else ():
+        edges = route.get("edges", "").split()
+        route.set("edges", " ".join(e for edge in edges for e in (edge, split_edges.get(edge)) if e))
     ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
     return len(vehicles)
 
