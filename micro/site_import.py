@@ -32,7 +32,16 @@ from typing import Any
 
 from micro.site_demand import Demand, read_demand
 from micro.site_meters import MIN_METER_GATE_M
-from micro.site_region import Gate, Network, Region, RegionSpec, find_gates, read_network, select_region
+from micro.site_region import (
+    Gate,
+    Network,
+    Region,
+    RegionSpec,
+    find_gates,
+    perimeter_signals,
+    read_network,
+    select_region,
+)
 from micro.sumo_tools import sumo_binary, sumo_version
 
 __all__ = ["SITE_FORMAT", "GateRun", "ImportRequest", "import_site", "resco_file"]
@@ -276,6 +285,7 @@ def _site_document(
             {**g.to_dict(), "vehicles": run.gate_vehicles.get(g.edge, 0), "metered": g.edge in metered} for g in gates
         ],
         "metering": {"min_gate_veh": request.min_gate_veh, "metered": metered, "open": open_gates},
+        "perimeter_signals": perimeter_signals(network, region, gates),
         "gate_run": {
             "begin_s": run.begin_s,
             "end_s": run.end_s,

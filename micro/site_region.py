@@ -28,6 +28,7 @@ __all__ = [
     "RegionSpec",
     "file_sha256",
     "find_gates",
+    "perimeter_signals",
     "read_network",
     "select_region",
 ]
@@ -332,3 +333,41 @@ def find_gates(network: Network, region: Region) -> tuple[list[Gate], list[str]]
             )
         )
     return sorted(gates, key=lambda g: g.edge), sorted(exits)
+
+
+def perimeter_signals(network: Network, region: Region, gates: list[Gate]) -> dict[str, dict[str, Any]]:
+    """For each gate that ends at an existing signal: the inbound green of its programme (the
+    share of the cycle in which some movement from the gate into the region has green), and the
+    phases that give green inbound and outbound (region -> outside) at once (a perimeter signal
+    cannot shorten those without holding the region's own exits)."""
+    inside = set(region.edges)
+    out: dict[str, dict[str, Any]] = {}
+    for gate in gates:
+        if not gate.signal:
+            continue
+        tls = network.net.getTLS(gate.signal)
+        links = tls.getConnections()
+        inbound = {i for a, b, i in links if a.getEdge().getID() == gate.edge and b.getEdge().getID() in inside}
+        outbound = {i for a, b, i in links if a.getEdge().getID() in inside and b.getEdge().getID() not in inside}
+        programs = tls.getPrograms()
+        if not programs or not inbound:
+            continue
+        program_id = sorted(programs)[0]
+        phases = programs[program_id].getPhases()
+        cycle = sum(float(p.duration) for p in phases)
+
+        def green(state: str, links_: set[int]) -> bool:
+            return any(i < len(state) and state[i] in "Gg" for i in links_)
+
+        inbound_s = sum(float(p.duration) for p in phases if green(p.state, inbound))
+        both = [k for k, p in enumerate(phases) if green(p.state, inbound) and green(p.state, outbound)]
+        out[gate.edge] = {
+            "signal": gate.signal,
+            "program": program_id,
+            "cycle_s": cycle,
+            "inbound_green_s": inbound_s,
+            "inbound_green_share": inbound_s / cycle if cycle > 0 else float("nan"),
+            "phases": len(phases),
+            "phases_inbound_and_outbound": both,
+        }
+    return out

@@ -59,6 +59,11 @@ def test_the_study_grid_imports_with_the_built_in_sites_gates(grid, tmp_path: Pa
     # every exogenous trip enters through exactly one gate
     doc = json.loads((out / "site.json").read_text())
     assert sum(g.vehicles for g in site.gates) == doc["gate_run"]["trip_kinds"]["outside_to_inside"]
+    # every feeder ends at a boundary signal: its inbound green is a share of the cycle, and with no
+    # exits from the region no phase serves inbound and outbound at once
+    signals = doc["perimeter_signals"]
+    assert sorted(signals) == [g.edge for g in site.gates]
+    assert all(0 < p["inbound_green_share"] < 1 and p["phases_inbound_and_outbound"] == [] for p in signals.values())
     assert (out / "site.png").stat().st_size > 10_000
     assert (out / "gates.csv").read_text().count("\n") == 13
 
@@ -147,7 +152,8 @@ def test_a_site_refuses_a_changed_network_or_an_edited_site_file(grid, tmp_path:
     shutil.copy(net, mine)
     out = import_site(_request(mine, routes, tmp_path / "site", bbox=box))
     assert main(["network", "show", str(out)]) == 0
-    assert "12 metered, 0 open" in capsys.readouterr().out
+    shown = capsys.readouterr().out
+    assert "12 metered, 0 open" in shown and shown.count("perimeter signal at gate") == 12
     doc = json.loads((out / "site.json").read_text())
     edited = dict(doc, metering={**doc["metering"], "metered": doc["metering"]["metered"][1:]})
     (out / "site.json").write_text(json.dumps(edited))

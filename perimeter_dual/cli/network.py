@@ -8,6 +8,7 @@ window unless ``--routes`` or ``--sumocfg`` does.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from pathlib import Path
@@ -189,6 +190,13 @@ def _print_site(folder: Path) -> None:
     )
     print(f"  gates    {len(site.gates)}: {site.n_feeders} metered, {len(site.gates) - site.n_feeders} open")
     print()
+    signals = json.loads((site.directory / "site.json").read_text())["perimeter_signals"]
+    for edge, p in signals.items():
+        both = p["phases_inbound_and_outbound"]
+        print(
+            f"  perimeter signal at gate {edge}: inbound green {p['inbound_green_s']:g} of {p['cycle_s']:g} s "
+            f"({p['inbound_green_share']:.0%}); phases green inbound and outbound at once: {both or 'none'}"
+        )
     print(f"{'gate edge':<28} {'lanes':>5} {'length m':>9} {'side':<6} {'vehicles':>8}  metered  signal")
     for g in site.gates:
         signal = (g.signal[:24] + "...") if len(g.signal) > 27 else g.signal

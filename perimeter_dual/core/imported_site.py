@@ -35,6 +35,7 @@ _KEYS = {
     "region",
     "gates",
     "metering",
+    "perimeter_signals",
     "gate_run",
     "versions",
     "fingerprint",
