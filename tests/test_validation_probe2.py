@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 
 import pytest
 
@@ -196,3 +198,38 @@ def test_a_training_refused_in_its_setup_leaves_a_given_folder_as_it_was(tmp_pat
     with pytest.raises(ValueError, match="cannot be read"):
         Trainer(TrainConfig(out_dir=tmp_path, calibration=tmp_path / "missing.json")).train()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
+# Row 19: a run's controller options checked where the run is described, not where it starts.
+@pytest.mark.parametrize(
+    ("controller", "options", "why"),
+    [
+        ("fixed", {"rate_veh_h": 1e4}, "controller 'fixed': option rate_veh_h must be in [50.0, 300.0]; got 10000.0"),
+        (
+            "mpc",
+            {"horizon": 3},
+            "'mpc' takes no option(s) ['horizon']; allowed: accumulation_correction",
+        ),
+        ("mpc", {"horizon_cycles": 10_000}, "option horizon_cycles must be <= 188, the episode's control cycles"),
+        ("pi", {"setpoint_fraction": -1}, "controller 'pi': option setpoint_fraction must be a finite number > 0.0"),
+        ("pi-balanced", {"setpoint_veh": 1e6}, "option setpoint_veh must be in (0.0, 5440.0]"),
+        ("mpc-gates", {"spillback_weight": -1}, "option spillback_weight must be a finite number >= 0.0"),
+        ("npc", {"gain": 1}, "'npc' takes no option(s) ['gain']; allowed: none"),
+        ("ppo", {}, "controller 'ppo' needs a policy file: option policy (--policy FILE)"),
+        ("ppo", {"policy": "p.zip", "state": "1d"}, "'ppo' takes no option(s) ['state']; allowed: policy"),
+    ],
+)
+def test_a_run_spec_refuses_bad_controller_options_when_it_is_made(controller, options, why):
+    with pytest.raises(ValueError) as info:
+        RunSpec("macro", controller, 1, Scenario().to_dict(), None, options)
+    assert why in str(info.value), info.value
+
+
+def test_a_run_spec_checks_options_without_importing_a_solver_or_a_policy():
+    code = (
+        "import sys; from perimeter_dual.core import Scenario; from perimeter_dual.experiments.factory import RunSpec; "
+        "RunSpec('macro', 'mpc', 1, Scenario().to_dict(), None, {'horizon_cycles': 10}); "
+        "RunSpec('micro', 'ppo', 1, Scenario().to_dict(), None, {'policy': 'moved.zip'}); "
+        "print(sorted(m for m in ('casadi', 'torch', 'libsumo') if m in sys.modules))"
+    )
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "[]\n"

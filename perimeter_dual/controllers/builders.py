@@ -27,6 +27,7 @@ __all__ = [
     "build_npc",
     "build_pi",
     "build_pi_balanced",
+    "check_options",
     "pi_gains_for",
     "real_option",
 ]
@@ -60,18 +61,23 @@ def build_npc(scenario: Scenario, *, calibration: CalibrationLike = None, option
 def build_fixed(scenario: Scenario, *, calibration: CalibrationLike = None, options: Options = None) -> FixedRate:
     """One rate for every meter in every cycle: ``rate_veh_h`` (default: the middle of the bounds),
     within the scenario's rate bounds [veh/h per meter]."""
+    return FixedRate(_fixed_rate(scenario, options))
+
+
+def _fixed_rate(scenario: Scenario, options: Options) -> float:
     middle = 0.5 * (scenario.min_rate_veh_h + scenario.max_rate_veh_h)
     o = take_options("fixed", options, {"rate_veh_h": middle})
-    rate = real_option(
+    return real_option(
         "fixed", "rate_veh_h", o["rate_veh_h"], low=scenario.min_rate_veh_h, high=scenario.max_rate_veh_h
     )
-    return FixedRate(rate)
 
 
 _PI_DEFAULTS = {"setpoint_veh": None, "setpoint_fraction": 1.0, "closed_loop_pole": 0.8}
 
 
-def _pi_gains(name: str, scenario: Scenario, calibration: CalibrationLike, options: Options) -> PIGains:
+def _pi_options(name: str, scenario: Scenario, options: Options) -> tuple[float | None, float, float]:
+    """PI's options checked: the set-point (None: the calibration's critical accumulation), its
+    fraction and the closed-loop pole."""
     o = take_options(name, options, _PI_DEFAULTS)
     storage = scenario.site.region_storage_veh
     setpoint = o["setpoint_veh"]
@@ -79,6 +85,11 @@ def _pi_gains(name: str, scenario: Scenario, calibration: CalibrationLike, optio
         setpoint = real_option(name, "setpoint_veh", setpoint, low=0.0, high=storage, low_open=True)
     fraction = real_option(name, "setpoint_fraction", o["setpoint_fraction"], low=0.0, low_open=True)
     pole = real_option(name, "closed_loop_pole", o["closed_loop_pole"], low=0.0, high=0.999999)
+    return setpoint, fraction, pole
+
+
+def _pi_gains(name: str, scenario: Scenario, calibration: CalibrationLike, options: Options) -> PIGains:
+    setpoint, fraction, pole = _pi_options(name, scenario, options)
     model = region_model_for(scenario, calibration)
     gains = pi_gains_for(scenario, model, setpoint, setpoint_fraction=fraction, closed_loop_pole=pole)
     if gains.setpoint_veh >= model.jam_accumulation_veh:
@@ -163,7 +174,31 @@ def build_mpc_gates(scenario: Scenario, *, calibration: CalibrationLike = None, 
     """The MPC with one rate per class of gates: the MPC's options and ``spillback_weight``."""
     from perimeter_dual.controllers.mpc_gates import GateClassMPC
 
+    mpc_options, weight = _mpc_gates_options(scenario, options)
+    model = region_model_for(scenario, calibration)
+    return GateClassMPC(model=model, options=mpc_options, spillback_weight=weight)
+
+
+def _mpc_gates_options(scenario: Scenario, options: Options) -> tuple[Any, float]:
     o = take_options("mpc-gates", options, {**_MPC_DEFAULTS, "spillback_weight": 1.0})
     weight = real_option("mpc-gates", "spillback_weight", o.pop("spillback_weight"), low=0.0)
-    model = region_model_for(scenario, calibration)
-    return GateClassMPC(model=model, options=_mpc_options("mpc-gates", scenario, o), spillback_weight=weight)
+    return _mpc_options("mpc-gates", scenario, o), weight
+
+
+#: Each built-in controller's options, checked as its builder checks them.
+_OPTION_CHECKS: dict[str, Any] = {
+    "npc": lambda scenario, options: take_options("npc", options, {}),
+    "fixed": _fixed_rate,
+    "pi": lambda scenario, options: _pi_options("pi", scenario, options),
+    "pi-balanced": lambda scenario, options: _pi_options("pi-balanced", scenario, options),
+    "bang-bang": lambda scenario, options: take_options("bang-bang", options, {}),
+    "mpc": lambda scenario, options: _mpc_options("mpc", scenario, take_options("mpc", options, _MPC_DEFAULTS)),
+    "mpc-gates": _mpc_gates_options,
+}
+
+
+def check_options(name: str, scenario: Scenario, options: Options) -> None:
+    """A built-in controller's options checked as its builder checks them, without building it
+    (no calibration read, no solver set up): a run refused where it is described, not where it
+    starts. What needs the calibration (PI's set-point below its jam) is checked at build."""
+    _OPTION_CHECKS[name](scenario, options)

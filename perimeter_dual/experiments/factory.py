@@ -15,7 +15,7 @@ from typing import Any
 from calibration.builders import Builders
 from macro.builders import build_batch_macro_plant, resolve_calibration
 from macro.calibration_file import CALIBRATION_NAMES, PLACEHOLDER, ResolvedCalibration
-from perimeter_dual.core.registry import REGISTRY, build_controller, build_plant
+from perimeter_dual.core.registry import REGISTRY, build_controller, build_plant, take_options
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import run_key
 from perimeter_dual.core.versions import versions
@@ -64,6 +64,7 @@ class RunSpec:
         object.__setattr__(self, "scenario", Scenario.from_dict(self.scenario).to_dict())
         if not self.reads_calibration:  # a calibration nothing reads: the run (and its record) has none
             object.__setattr__(self, "calibration", None)
+        _check_controller_options(self.controller, self.scenario_spec, self.controller_options)
         object.__setattr__(self, "plant_options", _canonical_plant_options(self.plant, self.plant_options))
 
     @property
@@ -128,6 +129,27 @@ class RunSpec:
         if resolved.path is None:
             return PLACEHOLDER, resolved.sha256
         return FILE_IN_KEY, _content_sha256(resolved)
+
+
+def _check_controller_options(controller: str, scenario: Scenario, options: Any) -> None:
+    """A built-in controller's options checked where the run is described (an added controller's
+    at build): a typo or an out-of-range value is one line now, not a failed run later. A PPO
+    policy is a file's path (read when the run starts: a manifest's run may name a moved one)."""
+    if not isinstance(options, dict):
+        raise ValueError(f"controller_options must be an object; got {options!r}")
+    if not REGISTRY.entry("controller", controller).builtin:
+        return
+    if controller != "ppo":
+        from perimeter_dual.controllers.builders import check_options
+
+        check_options(controller, scenario, options)
+        return
+    policy = take_options("ppo", options, {"policy": None})["policy"]
+    if not isinstance(policy, (str, Path)) or not str(policy):
+        raise ValueError(
+            f"controller 'ppo' needs a policy file: option policy (--policy FILE) is a policy file's path (made by "
+            f"`perimeter-dual train`); got {policy!r}"
+        )
 
 
 def _canonical_plant_options(plant: str, options: Any) -> dict[str, Any]:
