@@ -233,3 +233,25 @@ def test_a_run_spec_checks_options_without_importing_a_solver_or_a_policy():
         "print(sorted(m for m in ('casadi', 'torch', 'libsumo') if m in sys.modules))"
     )
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "[]\n"
+
+
+# Row 16, the run folder's side: a train_config.json edited so that another training may resume.
+@pytest.mark.parametrize(
+    ("edit", "why"),
+    [
+        (lambda doc: doc.update(gamma=0.5), "train_config.json is not the config written (config_sha256 differs"),
+        (lambda doc: doc.pop("config_sha256"), "train_config.json is not the config written (it has no config_sha256"),
+    ],
+)
+def test_a_run_folder_whose_config_was_edited_is_not_resumed(tmp_path, edit, why):
+    from perimeter_dual.rl.checkpoint import CONFIG_FILE, check_folder_config
+
+    record = {"gamma": 0.9, "seed": 1, "episodes": 10}
+    check_folder_config(tmp_path, record, resuming=False)
+    check_folder_config(tmp_path, {**record, "episodes": 20}, resuming=True)  # as written: a larger budget goes on
+    path = tmp_path / CONFIG_FILE
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=re.escape(why)):
+        check_folder_config(tmp_path, {**record, "gamma": 0.5}, resuming=True)

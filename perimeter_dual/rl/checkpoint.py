@@ -13,7 +13,6 @@ from __future__ import annotations
 import base64
 import fcntl
 import hashlib
-import json
 import os
 import random
 from pathlib import Path
@@ -25,6 +24,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecNormalize
 
 from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.store import read_json_object, record_sha256
 from perimeter_dual.rl.config import config_differences
 from perimeter_dual.rl.policy_io import (
     ObservationNormaliser,
@@ -41,6 +41,7 @@ __all__ = [
     "CHECKPOINT_FILE",
     "CHECKPOINT_STATE_FILE",
     "CONFIG_FILE",
+    "CONFIG_SHA256",
     "EVALUATIONS_FILE",
     "EVAL_POLICY_FILE",
     "LOCK_FILE",
@@ -108,19 +109,32 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+#: The folder's config's own SHA-256, written beside its fields: a config edited by hand (to let
+#: another training resume the folder) is refused.
+CONFIG_SHA256 = "config_sha256"
+
+
 def check_folder_config(folder: Path, record: dict[str, Any], *, resuming: bool) -> None:
     """Refuse to resume ``folder`` with a config other than the one it belongs to (budget fields
-    aside), naming every differing field; then write ``record`` as the folder's config."""
+    aside), naming every differing field, or whose config is not the one written (its
+    ``config_sha256``, absent or differing); then write ``record`` as the folder's config."""
     path = folder / CONFIG_FILE
     if resuming and path.is_file():
-        stored = json.loads(path.read_text())
+        stored = read_json_object(path)
+        written = stored.pop(CONFIG_SHA256, None)
+        if written != record_sha256(stored):
+            why = f"it has no {CONFIG_SHA256}" if written is None else f"{CONFIG_SHA256} differs: edited by hand?"
+            raise ValueError(
+                f"cannot resume {folder}: {path.name} is not the config written ({why}); use another out_dir, or "
+                "resume=False to train it anew"
+            )
         differences = config_differences(stored, record)
         if differences:
             raise ValueError(
                 f"cannot resume {folder}: it belongs to another training config ({'; '.join(differences)}); "
                 "use another out_dir, or resume=False to train it anew"
             )
-    atomic_write_json(path, record)
+    atomic_write_json(path, {**record, CONFIG_SHA256: record_sha256(record)})
 
 
 def random_generator_states() -> dict[str, Any]:
