@@ -255,3 +255,13 @@ def test_a_run_folder_whose_config_was_edited_is_not_resumed(tmp_path, edit, why
     path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=re.escape(why)):
         check_folder_config(tmp_path, {**record, "gamma": 0.5}, resuming=True)
+
+
+def test_a_comparison_without_table_i_records_no_state_designs(tmp_path):
+    """Row 6: the manifest names the designs that ran, not every design there is."""
+    from perimeter_dual.experiments.compare import Profile, compare
+
+    profile = Profile("test", macro_seeds=(1,), sumo_seeds=())
+    compare(tmp_path, scenario=SMALL, plants=["macro"], controllers=["npc"], profile=profile)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["state_designs"] == [] and manifest["profile_seeds"] == {"macro": [1]}

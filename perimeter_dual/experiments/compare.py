@@ -20,7 +20,7 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.executor import print_progress, run_specs, stored_record
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_meter_queues, plot_mfd, plot_time_series, plot_tts_per_seed
-from perimeter_dual.experiments.manifest import LAYOUT_FIELDS, check_manifest
+from perimeter_dual.experiments.manifest import LAYOUT_FIELDS, MANIFEST, MANIFEST_FORMAT, check_manifest, write_manifest
 from perimeter_dual.experiments.tables import (
     STUDY_STATE_DESIGN,
     Table,
@@ -52,10 +52,6 @@ __all__ = [
     "write_manifest",
     "write_report",
 ]
-
-#: The file in a comparison folder that lists its runs (``report`` rebuilds exactly these).
-MANIFEST = "manifest.json"
-MANIFEST_FORMAT = "perimeter-dual-compare-1"
 
 #: PPO's state designs (Table I): the registry's (reading a profile imports no torch).
 STATE_DESIGNS: tuple[str, ...] = REGISTRY.names("state")
@@ -406,22 +402,6 @@ def _comparison_specs(
         for c, opts in runs
         for seed in profile.seeds_on(plant)
     ]
-
-
-def write_manifest(out: Path, specs: Sequence[RunSpec], *, profile_seeds: dict[str, list[int]], **layout: Any) -> Path:
-    """``out/manifest.json``: the comparison's layout, the profile's seeds on each plant and every
-    run it holds (spec and key), so that :func:`load_comparison` rebuilds exactly these tables,
-    and notices a run gone stale."""
-    return atomic_write_json(
-        out / MANIFEST,
-        {
-            "format": MANIFEST_FORMAT,
-            **layout,
-            "profile_seeds": profile_seeds,
-            "runs": [{"key": s.key(), "spec": s.to_dict()} for s in specs],
-            "versions": versions(),
-        },
-    )
 
 
 def _other_runs_note(store: ResultStore, keys: set[str]) -> list[str]:

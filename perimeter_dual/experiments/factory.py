@@ -41,10 +41,12 @@ class RunSpec:
     ``scenario``: the scenario's fields. ``calibration``: the calibration of the macro model,
     the MPC and the PI set-point: "shipped", "placeholder", a file's path, or None for the
     default (:data:`macro.calibration_file.DEFAULT_CALIBRATION`: the shipped calibration where
-    it fits the scenario's network). ``controller_options``: e.g.
+    it fits the scenario's network); None where neither the plant nor the controller reads one
+    (SUMO with npc, fixed or a PPO policy), so the run records none. ``controller_options``: e.g.
     ``{"rate_veh_h": 150}`` for "fixed", ``{"horizon_cycles": 20}`` for "mpc",
     ``{"policy": "path/to/policy.zip"}`` for "ppo". ``plant_options``: ``{"meso": {...}}``
     (meso only: :class:`micro.meso.MesoParameters` fields; empty: the shipped meso calibration).
+    A built-in controller's options are checked here, as its builder checks them.
     """
 
     plant: str

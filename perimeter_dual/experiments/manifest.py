@@ -14,11 +14,18 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from perimeter_dual.core.registry import REGISTRY
+from perimeter_dual.core.store import atomic_write_json
+from perimeter_dual.core.versions import versions
 
 if TYPE_CHECKING:
     from perimeter_dual.experiments.compare import Profile
+    from perimeter_dual.experiments.factory import RunSpec
 
-__all__ = ["LAYOUT_FIELDS", "check_manifest"]
+__all__ = ["LAYOUT_FIELDS", "MANIFEST", "MANIFEST_FORMAT", "check_manifest", "write_manifest"]
+
+#: The file in a comparison folder that lists its runs (``report`` rebuilds exactly these).
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = "perimeter-dual-compare-1"
 
 #: The manifest's fields that :func:`~perimeter_dual.experiments.compare.write_report` takes.
 LAYOUT_FIELDS = ("plants", "controllers", "profile", "state_designs")
@@ -131,3 +138,19 @@ def _check_coverage(where: Path, manifest: dict[str, Any]) -> None:
                     f"{where}: {controller} on {plant} has no run for seed(s) {lacking} that the other controllers "
                     "have (a run taken out of the manifest?); rerun compare to write it again"
                 )
+
+
+def write_manifest(out: Path, specs: Sequence[RunSpec], *, profile_seeds: dict[str, list[int]], **layout: Any) -> Path:
+    """``out/manifest.json``: the comparison's layout, the profile's seeds on each plant and every
+    run it holds (spec and key), so that ``load_comparison`` rebuilds exactly these tables, and
+    notices a run gone stale."""
+    return atomic_write_json(
+        out / MANIFEST,
+        {
+            "format": MANIFEST_FORMAT,
+            **layout,
+            "profile_seeds": profile_seeds,
+            "runs": [{"key": s.key(), "spec": s.to_dict()} for s in specs],
+            "versions": versions(),
+        },
+    )
