@@ -161,13 +161,24 @@ def write_site_mfd(mfd: SiteMFD, out: Path) -> tuple[Path, Path]:
         "loading_version": LOADING_VERSION,
         "versions": versions(),
         "summary": mfd.summary,
-        "runs": [run.to_dict() for run in mfd.runs],
+        "runs": [_rounded(run.to_dict()) for run in mfd.runs],
     }
     fd, tmp = tempfile.mkstemp(prefix=".mfd-", dir=out)
     with os.fdopen(fd, "w") as fh:
-        json.dump(doc, fh, indent=1)
+        json.dump(doc, fh, separators=(",", ":"))
     os.replace(tmp, out / "mfd.json")
     return out / "mfd.json", _figure(mfd, out / "mfd.png")
+
+
+def _rounded(value: Any) -> Any:
+    """Series values to 0.001 (veh, veh-km/h, veh/h): what a figure or a fit can use."""
+    if isinstance(value, float):
+        return round(value, 3)
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _rounded(v) for k, v in value.items()}
+    return value
 
 
 def _figure(mfd: SiteMFD, path: Path) -> Path:

@@ -1,9 +1,8 @@
 """Loading runs on an imported site: its demand scaled, one bare SUMO run, the region measured.
 
-The demand at scale ``s`` keeps every trip ``floor(s)`` times and once more with probability
-``s - floor(s)`` (thinning below 1, duplication above; a flow's rate is scaled), drawn from a
-generator seeded by the site's fingerprint, the scale and the replication seed, so that each
-(site, scale, seed) is its own reproducible draw; SUMO's own seed comes from the same triple.
+The demand at a scale is the site's seeded draw (:func:`perimeter_dual.core.site_demand.site_demand`:
+thinning or duplication, each (site, scale, seed) its own draw); SUMO's own seed comes from the
+same triple.
 
 The region is measured by **Edie's definitions** over its edges and the internal lanes of the
 junctions whose movements lead into it, every ``cycle_s``: from SUMO's edgeData, the
@@ -18,7 +17,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import subprocess
 import tempfile
 import time
@@ -31,57 +29,12 @@ import numpy as np
 
 from micro.sumo_tools import sumo_binary, sumo_version
 from perimeter_dual.core.imported_site import ImportedSite
+from perimeter_dual.core.site_demand import draw_seed, site_demand
 
-__all__ = ["LOADING_VERSION", "LoadingRun", "run_loading", "scaled_demand", "write_scaled_demand"]
+__all__ = ["LOADING_VERSION", "LoadingRun", "run_loading", "write_scaled_demand"]
 
 #: Bumped with any change to the scaling, the SUMO options or the measurement: cached runs are keyed by it.
-LOADING_VERSION = 1
-_COPIED = ("vType", "vTypeDistribution", "route", "routeDistribution")
-_TRIPS = ("trip", "vehicle")
-
-
-def _draw_seed(site: ImportedSite, scale: float, seed: int, what: str) -> int:
-    text = f"{site.fingerprint()}|{what}|{scale!r}|{seed}"
-    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
-
-
-def scaled_demand(site: ImportedSite, scale: float, seed: int) -> tuple[list[ET.Element], list[ET.Element]]:
-    """The site's demand at ``scale`` for replication ``seed``: (types and routes, vehicles sorted by
-    departure). ValueError for a scale that is not a positive finite number."""
-    if not (isinstance(scale, (int, float)) and math.isfinite(scale) and scale > 0):
-        raise ValueError(f"a demand scale must be a finite number > 0; got {scale!r}")
-    rng = np.random.default_rng(_draw_seed(site, float(scale), seed, "demand"))
-    whole, fraction = math.floor(scale), scale - math.floor(scale)
-    shared: list[ET.Element] = []
-    vehicles: list[tuple[float, int, ET.Element]] = []
-    for path in site.demand_paths:
-        for elem in ET.parse(path).getroot():
-            if elem.tag in _COPIED:
-                shared.append(elem)
-            elif elem.tag in _TRIPS:
-                copies = whole + int(rng.random() < fraction)
-                for j in range(copies):
-                    copy = ET.fromstring(ET.tostring(elem))
-                    if j:
-                        copy.set("id", f"{elem.get('id')}.x{j}")
-                    vehicles.append((float(elem.get("depart", "0")), len(vehicles), copy))
-            elif elem.tag == "flow":
-                vehicles.append((float(elem.get("begin", "0")), len(vehicles), _scaled_flow(elem, scale)))
-    vehicles.sort(key=lambda v: (v[0], v[1]))
-    return shared, [v[2] for v in vehicles]
-
-
-def _scaled_flow(elem: ET.Element, scale: float) -> ET.Element:
-    flow = ET.fromstring(ET.tostring(elem))
-    if flow.get("number") is not None:
-        flow.set("number", str(round(float(flow.get("number", "0")) * scale)))
-    elif flow.get("vehsPerHour") is not None:
-        flow.set("vehsPerHour", f"{float(flow.get('vehsPerHour', '0')) * scale:g}")
-    elif flow.get("period") is not None:
-        flow.set("period", f"{float(flow.get('period', '1')) / scale:g}")
-    elif flow.get("probability") is not None:
-        flow.set("probability", f"{min(1.0, float(flow.get('probability', '0')) * scale):g}")
-    return flow
+LOADING_VERSION = 2
 
 
 def write_scaled_demand(
@@ -92,14 +45,14 @@ def write_scaled_demand(
     ``split_edges``: {edge: the piece added after it} of a network whose edges were split (the
     meters'); every explicit route then drives the added piece after the edge.
     """
-    shared, vehicles = scaled_demand(site, scale, seed)
+    demand = site_demand(site, scale, seed)
     root = ET.Element("routes")
-    root.extend(shared + vehicles)
+    root.extend(demand.shared + demand.vehicles)
     for route in root.iter("route") if split_edges else ():
         edges = route.get("edges", "").split()
         route.set("edges", " ".join(e for edge in edges for e in (edge, split_edges.get(edge)) if e))
     ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
-    return len(vehicles)
+    return len(demand.vehicles)
 
 
 @dataclass(frozen=True)
@@ -163,7 +116,7 @@ def _sumo_args(site: ImportedSite, folder: Path, scale: float, seed: int, cycle_
     )
     return [
         str(sumo_binary("sumo")), "-n", str(site.network_path), "-r", "demand.rou.xml", "-a", "edgedata.add.xml",
-        "-b", f"{begin:g}", "-e", f"{end_s:g}", "--seed", str(_draw_seed(site, scale, seed, "sumo") % (2**31 - 1)),
+        "-b", f"{begin:g}", "-e", f"{end_s:g}", "--seed", str(draw_seed(site, scale, seed, "sumo") % (2**31 - 1)),
         "--vehroute-output", "vehroutes.xml", "--vehroute-output.exit-times", "true",
         "--vehroute-output.last-route", "true", "--vehroute-output.write-unfinished", "true",
         "--tripinfo-output", "tripinfo.xml", "--tripinfo-output.write-unfinished", "true",

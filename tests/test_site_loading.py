@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 
 from micro.site_import import ImportRequest, import_site
-from micro.site_loading import run_loading, scaled_demand
+from micro.site_loading import run_loading
 from micro.site_region import RegionSpec
 from perimeter_dual.cli import main
 from perimeter_dual.core.imported_site import load_site
+from perimeter_dual.core.site_demand import site_demand, site_trips
 from tests.test_site_import import SMALL, _grid_files
 
 pytestmark = pytest.mark.micro
@@ -38,18 +39,21 @@ def _ids(vehicles) -> list[str]:
 
 
 def test_the_demand_scale_is_a_seeded_draw(site) -> None:
-    _, original = scaled_demand(site, 1.0, 1)
-    assert _ids(scaled_demand(site, 1.0, 7)[1]) == _ids(original)  # scale 1: the trips as they are
-    doubled = scaled_demand(site, 2.0, 1)[1]
+    original = site_demand(site, 1.0, 1).vehicles
+    assert _ids(site_demand(site, 1.0, 7).vehicles) == _ids(original)  # scale 1: the trips as they are
+    doubled = site_demand(site, 2.0, 1).vehicles
     assert len(doubled) == 2 * len(original) and len(set(_ids(doubled))) == len(doubled)
-    half_1, half_1_again, half_2 = (_ids(scaled_demand(site, 0.5, s)[1]) for s in (1, 1, 2))
+    half_1, half_1_again, half_2 = (_ids(site_demand(site, 0.5, s).vehicles) for s in (1, 1, 2))
     assert half_1 == half_1_again and half_1 != half_2
     expected, sigma = 0.5 * len(original), 0.5 * np.sqrt(len(original))
     assert abs(len(half_1) - expected) < 4 * sigma
-    departs = [float(v.get("depart")) for v in scaled_demand(site, 1.7, 3)[1]]
+    departs = [float(v.get("depart")) for v in site_demand(site, 1.7, 3).vehicles]
     assert departs == sorted(departs)  # SUMO reads a route file in departure order
+    trips = site_trips(site, 1.7, 3)  # the plants' form of the same draw
+    assert np.array_equal(trips.depart_s, np.asarray(departs) - site.demand_window_s[0])
+    assert trips.n_exogenous == sum(1 for v in site_demand(site, 1.7, 3).vehicles if v.get("type") == "exo")
     with pytest.raises(ValueError, match="demand scale must be a finite number > 0"):
-        scaled_demand(site, 0.0, 1)
+        site_demand(site, 0.0, 1)
 
 
 def test_edies_accumulation_matches_entries_minus_exits(site) -> None:
@@ -104,3 +108,27 @@ def test_ingolstadt21s_central_region_congests_at_twice_its_demand(tmp_path: Pat
     summary = json.loads((tmp_path / "mfd" / "mfd.json").read_text())["summary"]
     assert summary["congested_branch"], summary
     assert summary["critical_accumulation_veh"] < 0.8 * summary["peak_accumulation_veh"]
+
+
+def test_a_scenario_on_an_imported_site(site, tmp_path: Path) -> None:
+    import shutil
+
+    from perimeter_dual.core.demand import sample_trips
+    from perimeter_dual.core.scenario import Scenario
+
+    scenario = Scenario(name="imported", site=site)
+    assert scenario.demand_scale == 1.0 and scenario.total_trips == site.demand_vehicles  # its own trips
+    assert Scenario.from_dict(scenario.to_dict()) == scenario
+    trips = sample_trips(scenario.replace(demand_scale=1.5), 2)
+    assert np.array_equal(trips.depart_s, site_trips(site, 1.5, 2).depart_s)  # one demand definition
+    moved = load_site(shutil.copytree(site.directory, tmp_path / "moved"))
+    assert Scenario(name="imported", site=moved).fingerprint() == scenario.fingerprint()  # not where it lies
+    with pytest.raises(ValueError, match=r"Scenario\.peakedness shapes the grid site's generated demand"):
+        Scenario(site=site, peakedness=3.0)
+    with pytest.raises(ValueError, match="are fields of the grid site"):
+        scenario.replace(grid_blocks=3)
+    with pytest.raises(ValueError, match="episode_cap_s must be >= the site's demand window"):
+        scenario.replace(episode_cap_s=60.0)
+    edited = dict(scenario.to_dict(), site={**scenario.to_dict()["site"], "fingerprint": "0" * 16})
+    with pytest.raises(ValueError, match="is not the one this scenario was made on"):
+        Scenario.from_dict(edited)

@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.site_demand import site_trips
 
 __all__ = [
     "ENDOGENOUS",
@@ -168,8 +170,11 @@ def sample_trips(scenario: Scenario, seed: int, *, sort: bool = True) -> Trips:
     points (an endogenous trip never ends where it starts), except that an exogenous trip's
     feeder follows :meth:`Scenario.feeder_demand_shares` (uniform unless the demand is skewed).
     ``sort=False`` skips sorting by departure time (the same trips, in draw order: enough for
-    binning).
+    binning). An imported site's trips are its own, scaled by a seeded draw
+    (:func:`perimeter_dual.core.site_demand.site_trips`).
     """
+    if isinstance(scenario.site, ImportedSite):
+        return site_trips(scenario.site, scenario.demand_scale, seed)
     rng = replication_rng(scenario, seed, "trips")
     profile = DemandProfile(scenario)
     edges = profile.interval_edges_s

@@ -91,7 +91,13 @@ class ImportedSite:
     region_lane_km: float
     gates: tuple[SiteGate, ...]
     demand_window_s: tuple[float, float]
+    demand_vehicles: int
     site_fingerprint: str
+
+    @property
+    def demand_duration_s(self) -> float:
+        """Length of the demand window [s] (departures may run a little past it)."""
+        return self.demand_window_s[1] - self.demand_window_s[0]
 
     @property
     def metered_gates(self) -> tuple[SiteGate, ...]:
@@ -141,7 +147,14 @@ class ImportedSite:
         return self.site_fingerprint
 
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": "imported", "name": self.name, "fingerprint": self.site_fingerprint}
+        """What a scenario records of its site: its kind, name, fingerprint and folder (the folder
+        is where to find it again, not part of its identity)."""
+        return {
+            "kind": "imported",
+            "name": self.name,
+            "fingerprint": self.site_fingerprint,
+            "directory": str(self.directory),
+        }
 
 
 def _locate(entry: dict[str, Any], what: str, folder: Path) -> Path:
@@ -232,5 +245,6 @@ def load_site(folder: Path | str) -> ImportedSite:
         region_lane_km=float(doc["region"]["lane_km"]),
         gates=gates,
         demand_window_s=(float(doc["gate_run"]["begin_s"]), float(doc["gate_run"]["end_s"])),
+        demand_vehicles=int(doc["demand"]["vehicles"]),
         site_fingerprint=str(doc["fingerprint"]),
     )

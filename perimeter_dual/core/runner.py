@@ -11,6 +11,7 @@ import numpy as np
 
 from perimeter_dual.core.demand import EXOGENOUS, sample_trips
 from perimeter_dual.core.fairness import FeederFairness, feeder_fairness
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.records import EpisodeRecord, TimeSeries
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import BatchPlant, Controller, Observation, Plant, PlantSummary
@@ -108,8 +109,8 @@ def run_episode(
 def episode_fairness(scenario: Scenario, seed: int, series: TimeSeries, simulated_s: float) -> FeederFairness | None:
     """Who waited in an episode: its meter queues against the exogenous trips each feeder generated
     until the episode ended (the replication's trips, the same on both plants); None without cycles."""
-    if not series.meter_queue_veh:
-        return None
+    if not series.meter_queue_veh or isinstance(scenario.site, ImportedSite):
+        return None  # an imported site's trips reach their gate by SUMO's routing: no feeder per trip
     trips = sample_trips(scenario, seed, sort=False)
     exogenous = (trips.kind == EXOGENOUS) & (trips.depart_s <= simulated_s)
     per_feeder = np.bincount(trips.origin[exogenous], minlength=scenario.site.n_feeders)

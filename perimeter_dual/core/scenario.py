@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from perimeter_dual.core.imported_site import ImportedSite, load_site
 from perimeter_dual.core.site import (
     FEEDER_SIDES,
     GRID_FIELDS,
@@ -48,6 +49,18 @@ MAX_STORAGES_PER_15_MIN = 10
 MAX_TOTAL_TRIPS = 2_000_000
 
 _INT_FIELDS = ("n_demand_intervals",)
+#: Fields that shape the grid site's generated demand; an imported site's demand is its own trips.
+_GRID_DEMAND = (
+    "demand_duration_s",
+    "n_demand_intervals",
+    "peakedness",
+    "endogenous_trips",
+    "exogenous_trips",
+    "feeder_skew",
+    "skewed_side",
+)
+#: The demand scale when none is given: the grid's recovering scale, an imported site's own trips.
+_DEFAULT_SCALE = {GridSite: 0.8, ImportedSite: 1.0}
 _TEXT_FIELDS = ("name", "skewed_side", "site")
 #: Fields added after 0.2 with the value that every earlier scenario had: a scenario at that value
 #: leaves them out of :meth:`Scenario.to_dict`, so its fingerprint, its draws and the store keys of
@@ -83,7 +96,7 @@ class Scenario:
     """
 
     name: str = "study-5x5"
-    site: GridSite = field(default_factory=GridSite)
+    site: GridSite | ImportedSite = field(default_factory=GridSite)
     control_cycle_s: float = 96.0
     min_rate_veh_h: float = 50.0
     max_rate_veh_h: float = 300.0
@@ -92,14 +105,21 @@ class Scenario:
     peakedness: float = 2.0
     endogenous_trips: float = 11000.0
     exogenous_trips: float = 6000.0
-    demand_scale: float = 0.8
+    demand_scale: float | None = None
     episode_cap_s: float = 5 * 3600.0
     feeder_skew: float = 1.0
     skewed_side: str = "north"
 
     def __post_init__(self) -> None:
         _require(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
-        _require(isinstance(self.site, GridSite), "site", "a GridSite", self.site)
+        _require(
+            isinstance(self.site, (GridSite, ImportedSite)),
+            "site",
+            "a GridSite or an ImportedSite (perimeter_dual.core.imported_site.load_site)",
+            self.site,
+        )
+        if self.demand_scale is None:
+            object.__setattr__(self, "demand_scale", _DEFAULT_SCALE[type(self.site)])
         _require(self.skewed_side in FEEDER_SIDES, "skewed_side", f"one of {', '.join(FEEDER_SIDES)}", self.skewed_side)
         # canonical values: 2 and 2.0 are one scenario (equal fingerprints, equal draws)
         canonical_numbers(self, _TEXT_FIELDS, _INT_FIELDS)
@@ -111,6 +131,10 @@ class Scenario:
             f">= min_rate_veh_h ({self.min_rate_veh_h} veh/h); the lower bound is above the upper bound",
             self.max_rate_veh_h,
         )
+        _require(self.demand_scale > 0, "demand_scale", "> 0", self.demand_scale)
+        if isinstance(self.site, ImportedSite):
+            self._check_imported_site()
+            return
         _require(self.demand_duration_s > 0, "demand_duration_s", "> 0 s", self.demand_duration_s)
         _require(self.n_demand_intervals >= 1, "n_demand_intervals", ">= 1", self.n_demand_intervals)
         _require(0 < self.peakedness <= 100, "peakedness", "in (0, 100] (1 = flat profile)", self.peakedness)
@@ -138,6 +162,32 @@ class Scenario:
         )
         if self.feeder_skew == 1.0:  # uniform: the side plays no part, so it takes one value
             object.__setattr__(self, "skewed_side", _ADDED_LATER["skewed_side"])
+
+    def _check_imported_site(self) -> None:
+        """An imported site's demand is its trips scaled: the grid's demand fields keep their
+        defaults, the trips are at least one and at most :data:`MAX_TOTAL_TRIPS`, and the episode
+        cap covers the demand window."""
+        for f in dataclasses.fields(self):
+            if f.name in _GRID_DEMAND and getattr(self, f.name) != f.default:
+                raise ValueError(
+                    f"Scenario.{f.name} shapes the grid site's generated demand; an imported site's demand is its "
+                    f"own trips (scale them with demand_scale): leave {f.name} at {f.default!r}; "
+                    f"got {getattr(self, f.name)!r}"
+                )
+        trips = self.total_trips
+        _require(
+            1 <= trips <= MAX_TOTAL_TRIPS,
+            "demand_scale",
+            f"such that the site's {self.site.demand_vehicles} trips give 1 to {MAX_TOTAL_TRIPS:.0e} trips",
+            self.demand_scale,
+        )
+        window = self.site.demand_duration_s
+        _require(
+            self.episode_cap_s >= window,
+            "episode_cap_s",
+            f">= the site's demand window ({window:g} s)",
+            self.episode_cap_s,
+        )
 
     def _check_demand_fits_the_site(self) -> None:
         """A demand no network of the site can take is refused with the largest scale allowed: the
@@ -197,6 +247,9 @@ class Scenario:
 
     @property
     def total_trips(self) -> float:
+        """Expected trips of an episode [veh] (an imported site: its trips times the scale)."""
+        if isinstance(self.site, ImportedSite):
+            return self.site.demand_vehicles * self.demand_scale
         return self.total_endogenous_trips + self.total_exogenous_trips
 
     @property
@@ -208,7 +261,12 @@ class Scenario:
     def to_dict(self) -> dict[str, Any]:
         """Every field, the site's beside the settings (one flat object, as before the site had a
         type of its own), except those added after 0.2 while they hold the value every earlier
-        scenario had (so that scenario's identity is unchanged)."""
+        scenario had (so that scenario's identity is unchanged). An imported site is one object under
+        ``site``, beside the settings that apply to it."""
+        if isinstance(self.site, ImportedSite):
+            out = {"name": self.name, "site": self.site.to_dict()}
+            out.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in _NOT_IMPORTED})
+            return out
         out = {"name": self.name, **self.site.to_dict()}
         out.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("name", "site")})
         if self.feeder_skew == _ADDED_LATER["feeder_skew"]:
@@ -222,6 +280,8 @@ class Scenario:
         if not isinstance(data, dict):
             raise ValueError(f"a scenario must be a JSON object; got {type(data).__name__}")
         _check_known(data)
+        if isinstance(data.get("site"), dict):
+            return cls(**{**data, "site": _imported_site(data["site"])})
         site = GridSite(**{k: v for k, v in data.items() if k in GRID_FIELDS})
         return cls(site=site, **{k: v for k, v in data.items() if k not in GRID_FIELDS})
 
@@ -231,14 +291,39 @@ class Scenario:
         _check_known(changes)
         site_changes = {k: v for k, v in changes.items() if k in GRID_FIELDS}
         rest = {k: v for k, v in changes.items() if k not in GRID_FIELDS}
+        if site_changes and isinstance(rest.get("site", self.site), ImportedSite):
+            raise ValueError(
+                f"{sorted(site_changes)} are fields of the grid site; this scenario's site is imported "
+                "(change it with `perimeter-dual network import`)"
+            )
         if site_changes:
             rest["site"] = dataclasses.replace(rest.get("site", self.site), **site_changes)
         return dataclasses.replace(self, **rest)
 
     def fingerprint(self) -> str:
         """A content hash of every field (hex, 16 chars): identifies results and calibrations."""
-        canonical = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        identity = self.to_dict()
+        if isinstance(self.site, ImportedSite):  # where its folder lies is not what the site is
+            identity["site"] = {k: v for k, v in identity["site"].items() if k != "directory"}
+        canonical = json.dumps(identity, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(canonical.encode()).hexdigest()[:16]
+
+
+_NOT_IMPORTED = ("name", "site", *_GRID_DEMAND)
+
+
+def _imported_site(data: dict[str, Any]) -> ImportedSite:
+    """The imported site a scenario's dict names: loaded from its folder and checked to be the one
+    the dict was made on."""
+    if data.get("kind") != "imported" or not isinstance(data.get("directory"), str):
+        raise ValueError(f"Scenario.site must name an imported site's kind and folder; got {data!r}")
+    site = load_site(data["directory"])
+    if site.fingerprint() != data.get("fingerprint"):
+        raise ValueError(
+            f"Scenario.site: the site in {data['directory']} is not the one this scenario was made on "
+            f"(fingerprint {site.fingerprint()}, recorded {data.get('fingerprint')})"
+        )
+    return site
 
 
 def _known_fields() -> list[str]:
