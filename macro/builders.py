@@ -9,6 +9,7 @@ from typing import Any
 from macro.calibration_file import ResolvedCalibration, resolve
 from macro.ntm import RegionModel
 from macro.plant import BatchMacroPlant, MacroPlant
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = [
@@ -33,6 +34,12 @@ def resolve_calibration(
     fits the scenario's network). An already resolved calibration is returned as it is."""
     if isinstance(calibration, ResolvedCalibration):
         return calibration
+    if isinstance(scenario.site, ImportedSite):
+        raise ValueError(
+            f"the imported site {scenario.site.name!r} has no region model yet: a calibration of an imported site "
+            "(`calibrate --site`) is not built, so the macro plant, the MPC, bang-bang and PI without setpoint_veh "
+            "cannot run on it; its MFD is measured by `perimeter-dual network mfd`"
+        )
     return resolve(calibration, scenario)
 
 

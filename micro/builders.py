@@ -7,6 +7,8 @@ from typing import Any
 from micro.episode import MicroOptions
 from micro.meso import MesoParameters
 from micro.plant import MicroPlant
+from micro.site_plant import SiteMicroPlant
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import Scenario
 
 __all__ = ["build_meso_plant", "build_micro_plant"]
@@ -22,11 +24,14 @@ def _no_calibration(plant: str, calibration: Any) -> None:
 
 def build_micro_plant(
     scenario: Scenario, *, calibration: Any = None, options: dict[str, Any] | None = None
-) -> MicroPlant:
-    """SUMO, microscopic (takes no options). Nothing starts until ``reset``."""
+) -> MicroPlant | SiteMicroPlant:
+    """SUMO, microscopic (takes no options; on an imported site, :class:`SiteMicroPlant`). Nothing
+    starts until ``reset``."""
     _no_calibration("micro", calibration)
     if options:
         raise ValueError(f"plant 'micro' takes no plant options; got {sorted(options)}")
+    if isinstance(scenario.site, ImportedSite):
+        return SiteMicroPlant(scenario)
     return MicroPlant(scenario, mode="micro")
 
 
@@ -36,6 +41,11 @@ def build_meso_plant(
     """SUMO's mesoscopic mode; ``options`` ``{"meso": MesoParameters fields}`` (none: the shipped
     meso calibration). Nothing starts until ``reset``."""
     _no_calibration("meso", calibration)
+    if isinstance(scenario.site, ImportedSite):
+        raise ValueError(
+            f"plant 'meso' does not run on the imported site {scenario.site.name!r} yet: its meso parameters were "
+            "calibrated on the study grid; use plant 'micro'"
+        )
     options = dict(options or {})
     unknown = sorted(set(options) - {"meso"})
     if unknown:

@@ -29,23 +29,20 @@ import numpy as np
 
 from micro.sumo_tools import sumo_binary, sumo_version
 from perimeter_dual.core.imported_site import ImportedSite
-from perimeter_dual.core.site_demand import draw_seed, site_demand
+from perimeter_dual.core.site_demand import SiteDemand, draw_seed, site_demand
 
-__all__ = ["LOADING_VERSION", "LoadingRun", "run_loading", "write_scaled_demand"]
+__all__ = ["LOADING_VERSION", "LoadingRun", "run_loading", "write_routes", "write_scaled_demand"]
 
 #: Bumped with any change to the scaling, the SUMO options or the measurement: cached runs are keyed by it.
 LOADING_VERSION = 2
 
 
-def write_scaled_demand(
-    site: ImportedSite, scale: float, seed: int, path: Path, *, split_edges: dict[str, str] | None = None
-) -> int:
-    """Write the scaled demand as one route file; returns its vehicles (a flow counts once).
+def write_routes(demand: SiteDemand, path: Path, *, split_edges: dict[str, str] | None = None) -> int:
+    """Write a demand draw as one route file; returns its vehicles.
 
     ``split_edges``: {edge: the piece added after it} of a network whose edges were split (the
     meters'); every explicit route then drives the added piece after the edge.
     """
-    demand = site_demand(site, scale, seed)
     root = ET.Element("routes")
     root.extend(demand.shared + demand.vehicles)
     for route in root.iter("route") if split_edges else ():
@@ -53,6 +50,13 @@ def write_scaled_demand(
         route.set("edges", " ".join(e for edge in edges for e in (edge, split_edges.get(edge)) if e))
     ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
     return len(demand.vehicles)
+
+
+def write_scaled_demand(
+    site: ImportedSite, scale: float, seed: int, path: Path, *, split_edges: dict[str, str] | None = None
+) -> int:
+    """Write the site's demand at ``scale`` for replication ``seed`` (see :func:`write_routes`)."""
+    return write_routes(site_demand(site, scale, seed), path, split_edges=split_edges)
 
 
 @dataclass(frozen=True)

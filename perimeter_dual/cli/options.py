@@ -87,6 +87,12 @@ worker_count = integer_at_least(1, "--workers must be an integer >= 1")
 def add_scenario_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("scenario")
     g.add_argument(
+        "--site",
+        type=Path,
+        default=None,
+        help="an imported site's folder (`perimeter-dual network import`); default: the study grid",
+    )
+    g.add_argument(
         "--demand-scale",
         type=positive_float("--demand-scale"),
         default=None,
@@ -134,6 +140,11 @@ def scenario_from(args: argparse.Namespace) -> Scenario:
         changes["feeder_skew"] = args.feeder_skew
     if args.skewed_side is not None:
         changes["skewed_side"] = args.skewed_side
+    if getattr(args, "site", None) is not None:
+        from perimeter_dual.core.imported_site import load_site
+
+        site = load_site(args.site)
+        return Scenario(name=site.name, site=site).replace(**changes)
     return Scenario().replace(**changes)
 
 
@@ -147,6 +158,11 @@ def refuse_idle_flags(args: argparse.Namespace) -> None:
         raise ValueError("--skewed-side names the side --feeder-skew weights: use it with --feeder-skew")
     if getattr(args, "command", None) == "sweep" and args.parameter == "peakedness" and args.peakedness is not None:
         raise ValueError("--peakedness is what `sweep peakedness` varies: give its points with --values")
+    if getattr(args, "site", None) is not None and args.command != "evaluate":
+        raise ValueError(
+            f"--site runs only with evaluate so far: {args.command} on an imported site needs the site's calibration "
+            "(`calibrate --site`, not built yet; `network mfd` measures its MFD)"
+        )
     _refuse_repeats(args)
 
 
@@ -205,8 +221,10 @@ def controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
         if getattr(args, option, None) is not None:
             for mpc in ("mpc", "mpc-gates"):
                 opts.setdefault(mpc, {})[key] = getattr(args, option)
-    if getattr(args, "setpoint_fraction", None) is not None:
-        opts["pi"] = opts["pi-balanced"] = {"setpoint_fraction": args.setpoint_fraction}
+    for option, key in (("setpoint_fraction", "setpoint_fraction"), ("setpoint_veh", "setpoint_veh")):
+        if getattr(args, option, None) is not None:
+            for pi in ("pi", "pi-balanced"):
+                opts.setdefault(pi, {})[key] = getattr(args, option)
     if getattr(args, "policy", None) is not None:
         opts["ppo"] = {"policy": str(args.policy)}
     _refuse_unused_options(args, opts)
@@ -219,6 +237,7 @@ _OPTION_FLAGS = {
     "horizon_cycles": "--horizon",
     "accumulation_correction": "--accumulation-correction",
     "setpoint_fraction": "--setpoint-fraction",
+    "setpoint_veh": "--setpoint-veh",
     "policy": "--policy",
 }
 
@@ -250,6 +269,13 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         type=positive_float("--setpoint-fraction"),
         default=None,
         help="pi: set-point as a fraction of the critical accumulation (default 1)",
+    )
+    g.add_argument(
+        "--setpoint-veh",
+        type=positive_float("--setpoint-veh"),
+        default=None,
+        help="pi, pi-balanced: the set-point accumulation [veh] instead of the calibration's critical one "
+        "(on an imported site: from `network mfd`)",
     )
     g.add_argument("--policy", type=Path, default=None, help="ppo: a policy .zip saved by `perimeter-dual train`")
 

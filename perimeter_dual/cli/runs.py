@@ -91,7 +91,7 @@ def add_report(sub: Any) -> None:
 
 def evaluate(args: argparse.Namespace) -> int:
     from perimeter_dual.core.store import strict_json
-    from perimeter_dual.experiments.executor import run_specs
+    from perimeter_dual.experiments.executor import check_specs, run_specs
     from perimeter_dual.experiments.factory import RunSpec
 
     scenario = scenario_from(args)
@@ -102,6 +102,7 @@ def evaluate(args: argparse.Namespace) -> int:
         for c in args.controller
         for seed in args.seeds
     ]
+    check_specs(specs)  # a plant or controller that cannot be built: one line, before any episode
 
     finished: list[EpisodeRecord] = []
 

@@ -16,6 +16,7 @@ from macro.builders import CalibrationLike, region_model_for
 from perimeter_dual.controllers.bang_bang import BangBangController
 from perimeter_dual.controllers.basic import FixedRate, NoControl, PIController, PIGains, pi_gains_from_mfd
 from perimeter_dual.controllers.per_gate import QueueBalancedPI
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.registry import take_options
 from perimeter_dual.core.scenario import Scenario
 
@@ -90,6 +91,9 @@ def _pi_options(name: str, scenario: Scenario, options: Options) -> tuple[float 
 
 def _pi_gains(name: str, scenario: Scenario, calibration: CalibrationLike, options: Options) -> PIGains:
     setpoint, fraction, pole = _pi_options(name, scenario, options)
+    if setpoint is not None and isinstance(scenario.site, ImportedSite) and calibration is None:
+        # a set-point from the site's measured MFD: held below the region's storage (checked above)
+        return pi_gains_from_mfd(setpoint, scenario.control_cycle_s, setpoint_fraction=fraction, closed_loop_pole=pole)
     model = region_model_for(scenario, calibration)
     gains = pi_gains_for(scenario, model, setpoint, setpoint_fraction=fraction, closed_loop_pole=pole)
     if gains.setpoint_veh >= model.jam_accumulation_veh:

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.parallel import run_in_processes
 from perimeter_dual.core.records import EpisodeRecord
 from perimeter_dual.core.registry import REGISTRY, Entry
@@ -22,7 +23,7 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.factory import RunSpec, build_controller, build_plant
 from perimeter_dual.experiments.tables import controller_label
 
-__all__ = ["EXECUTORS", "failed_record", "print_progress", "run_spec", "run_specs", "stored_record"]
+__all__ = ["EXECUTORS", "check_specs", "failed_record", "print_progress", "run_spec", "run_specs", "stored_record"]
 
 EXECUTORS = ("local", "ray")
 
@@ -50,17 +51,40 @@ def _state_design(spec: RunSpec) -> str | None:
         return None
 
 
+def _build(spec: RunSpec) -> tuple[Any, Any]:
+    """The spec's plant (nothing started) and controller, each given the run's calibration where it
+    reads one (resolved once; an imported site has no default calibration: the builders that need
+    one say so)."""
+    scenario = spec.scenario_spec
+    site_default = isinstance(scenario.site, ImportedSite) and spec.calibration is None
+    calibration = None if site_default else spec.resolved_calibration()
+    plant_calibration = calibration if REGISTRY.entry("plant", spec.plant).calibrated else None
+    plant = build_plant(spec.plant, scenario, calibration=plant_calibration, options=spec.plant_options or None)
+    try:
+        return plant, _controller(spec, calibration)
+    except BaseException:
+        plant.close()
+        raise
+
+
+def check_specs(specs: Sequence[RunSpec]) -> None:
+    """Build the plant and controller of each distinct (plant, controller) of ``specs`` without
+    running them, so that one that cannot be built is refused (ValueError) before any episode."""
+    seen: set[tuple[str, str]] = set()
+    for spec in specs:
+        if (spec.plant, spec.controller) not in seen:
+            seen.add((spec.plant, spec.controller))
+            plant, _ = _build(spec)
+            plant.close()
+
+
 def run_spec(spec: RunSpec, *, with_series: bool = True) -> EpisodeRecord:
     """Run one episode in this process and return its record.
 
     A PPO record also carries ``state_design``, the policy's state design ("1d", "2d", "6d").
     """
-    scenario = spec.scenario_spec
-    calibration = spec.resolved_calibration()  # once for the run: its plant and its controller, where they read it
-    plant_calibration = calibration if REGISTRY.entry("plant", spec.plant).calibrated else None
-    plant = build_plant(spec.plant, scenario, calibration=plant_calibration, options=spec.plant_options or None)
+    plant, controller = _build(spec)
     try:
-        controller = _controller(spec, calibration)
         result = run_episode(plant, controller, spec.seed)
     finally:
         plant.close()
