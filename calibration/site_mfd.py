@@ -30,7 +30,7 @@ from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.versions import versions
 
-__all__ = ["CONGESTED_SHARE", "SiteMFD", "measure_site_mfd", "summarise_mfd", "write_site_mfd"]
+__all__ = ["CONGESTED_SHARE", "SiteMFD", "measure_site_mfd", "mfd_markdown", "summarise_mfd", "write_site_mfd"]
 
 #: A loading branch whose production past the critical accumulation falls below this share of its
 #: peak has a congested branch.
@@ -154,7 +154,8 @@ def summarise_mfd(site: ImportedSite, runs: tuple[LoadingRun, ...]) -> dict[str,
 
 
 def write_site_mfd(mfd: SiteMFD, out: Path) -> tuple[Path, Path]:
-    """``out/mfd.json`` (every run's series and the summary) and ``out/mfd.png``."""
+    """``out/mfd.json`` (every run's series and the summary), ``out/mfd.md`` (its tables) and
+    ``out/mfd.png``."""
     out.mkdir(parents=True, exist_ok=True)
     doc = {
         "site": {"name": mfd.site.name, "fingerprint": mfd.site.fingerprint(), "directory": str(mfd.site.directory)},
@@ -167,7 +168,46 @@ def write_site_mfd(mfd: SiteMFD, out: Path) -> tuple[Path, Path]:
     with os.fdopen(fd, "w") as fh:
         json.dump(doc, fh, separators=(",", ":"))
     os.replace(tmp, out / "mfd.json")
+    fd, tmp = tempfile.mkstemp(prefix=".mfd-", dir=out)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(mfd_markdown(mfd))
+    os.replace(tmp, out / "mfd.md")
     return out / "mfd.json", _figure(mfd, out / "mfd.png")
+
+
+def mfd_markdown(mfd: SiteMFD) -> str:
+    """The loading runs and the MFD's summary as Markdown tables (what ``mfd.md`` holds)."""
+    s = mfd.summary
+    lines = [
+        f"# MFD of {mfd.site.name} (site {mfd.site.fingerprint()})",
+        "",
+        "| demand scale | seed | vehicles | arrived | teleports | TTS [h] | peak accumulation [veh] "
+        "| max production [veh-km/h] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in mfd.runs:
+        lines.append(
+            f"| {r.scale:g} | {r.seed} | {r.vehicles} | {r.arrived} | {r.teleports} | {r.tts_h:,.1f} | "
+            f"{max(r.accumulation_veh):,.0f} | {max(r.production_veh_km_h):,.0f} |"
+        )
+    unloading = s["unloading_over_loading_production"]
+    lines += [
+        "",
+        "| critical accumulation [veh] | peak production [veh-km/h] | region storage [veh] | congested branch | "
+        "lowest production past critical | unloading / loading production |",
+        "|---|---|---|---|---|---|",
+        f"| {s['critical_accumulation_veh']:,.0f} | {s['peak_production_veh_km_h']:,.0f} "
+        f"| {s['region_storage_veh']:,.0f} | "
+        f"{'yes' if s['congested_branch'] else 'no'} | {s['lowest_production_past_critical_share']:.0%} of peak | "
+        f"{'n/a' if unloading is None else f'{unloading:.2f}'} |",
+        "",
+        f"Accumulation and production by Edie's definitions every {mfd.runs[0].cycle_s:g} s; branches split at each "
+        "run's peak accumulation (calibration/site_mfd.py). Regenerate: `perimeter-dual network mfd SITE --scales "
+        f"{' '.join(f'{x:g}' for x in sorted({r.scale for r in mfd.runs}))} --seeds "
+        f"{' '.join(str(x) for x in sorted({r.seed for r in mfd.runs}))} --out OUT`.",
+        "",
+    ]
+    return "\n".join(lines)
 
 
 def _rounded(value: Any) -> Any:

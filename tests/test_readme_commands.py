@@ -14,7 +14,7 @@ from perimeter_dual.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Options whose value is a file a command reads.
-_READS = ("--policy", "--init", "--calibration")
+_READS = ("--policy", "--init", "--calibration", "--site")
 #: Names the CLI resolves itself (not files).
 _NAMES = {"shipped", "placeholder", "default"}
 

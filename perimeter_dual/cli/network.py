@@ -65,7 +65,7 @@ def add_network(sub: Any) -> None:
     imp.add_argument("--end", type=float, default=None, help="end of the demand window [s]")
     imp.add_argument("--seed", type=seed_number, default=1, help="SUMO's seed for the gate run")
     show = inner.add_parser("show", help="a site folder's region, gates and files, checked")
-    show.add_argument("site", type=Path, help="the site folder")
+    show.add_argument("site_folder", type=Path, metavar="SITE", help="the site folder")
     _add_mfd(inner)
 
 
@@ -75,7 +75,7 @@ def _add_mfd(inner: Any) -> None:
         help="loading runs of a site's demand at several scales and seeds on SUMO -> its region's MFD "
         "(Edie's accumulation and production per cycle, loading and unloading branches, a figure)",
     )
-    mfd.add_argument("site", type=Path, help="the site folder (`network import` writes it)")
+    mfd.add_argument("site_folder", type=Path, metavar="SITE", help="the site folder (`network import` writes it)")
     mfd.add_argument("--scales", type=positive_float("--scales"), nargs="+", default=[0.5, 1.0, 1.5, 2.0])
     mfd.add_argument("--seeds", type=seed_number, nargs="+", default=[1, 2])
     mfd.add_argument("--cycle", type=positive_float("--cycle"), default=96.0, help="measurement interval [s]")
@@ -134,7 +134,7 @@ def network(args: argparse.Namespace) -> int:
         return EXIT_OK
     if args.network_command == "mfd":
         return _mfd(args)
-    _print_site(args.site)
+    _print_site(args.site_folder)
     return EXIT_OK
 
 
@@ -144,7 +144,7 @@ def _mfd(args: argparse.Namespace) -> int:
 
     if len(set(args.scales)) != len(args.scales):
         raise ValueError("--scales names a scale more than once; name each once")
-    site = load_site(args.site)
+    site = load_site(args.site_folder)
     out = output_folder(args.out)
     cache = output_folder(args.cache or out / "runs", "--cache")
     mfd = measure_site_mfd(
