@@ -17,9 +17,9 @@ from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
 from calibration.receiving import ReceivingFit, fit_hysteresis_by_simulation, fit_receiving_by_simulation, replay_loss
 from calibration.targets import heldout_fidelity, target_verdicts
-from macro.calibration_file import write_calibration
+from macro.calibration_file import placeholder_region_model, write_calibration
 from macro.mfd import mfd_from_dict
-from macro.ntm import RegionModel, default_region_model
+from macro.ntm import RegionModel
 from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
@@ -34,12 +34,13 @@ __all__ = [
 ]
 
 
-def build_region_model(best: FitResult, samples: MFDSamples, provenance: str) -> RegionModel:
-    """The fitted MFD and trip length, with the default model's receiving parameters (fitted next)."""
+def build_region_model(best: FitResult, samples: MFDSamples, provenance: str, scenario: Scenario) -> RegionModel:
+    """The fitted MFD and trip length, with the placeholder's receiving parameters on the scenario's
+    site (fitted next; on another grid they start from its storage, not the study grid's)."""
     trip_length = samples.trip_length_km
     if not (math.isfinite(trip_length) and trip_length > 0):
         raise ValueError("the loading runs measured no positive production: cannot estimate the trip length")
-    return replace(default_region_model(), mfd=best.mfd, trip_length_km=trip_length, provenance=provenance)
+    return replace(placeholder_region_model(scenario), mfd=best.mfd, trip_length_km=trip_length, provenance=provenance)
 
 
 def check_calibratable(plan: LoadingPlan) -> None:
@@ -97,7 +98,7 @@ def calibrate(
     train = samples.select(~np.isin(samples.group, heldout))
     all_runs = [*runs, *loading(None, jobs=pi_loading_jobs(scenario, plan, best.critical_accumulation_veh))]
     fit_seeds = [s for s in plan.seeds if s not in plan.heldout_seeds]
-    shape = build_region_model(best, train, provenance="")
+    shape = build_region_model(best, train, provenance="", scenario=scenario)
     receiving, structures = _fit_receiving_structures(
         shape, all_runs, fit_seeds, plan.heldout_seeds, builders, receiving_evaluations, hysteresis
     )

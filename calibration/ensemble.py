@@ -20,7 +20,8 @@ from calibration.builders import Builders
 from calibration.fit import FORMS, MFDSamples
 from calibration.receiving import fit_receiving_by_simulation
 from calibration.targets import heldout_fidelity
-from macro.ntm import RegionModel, default_region_model
+from macro.calibration_file import placeholder_region_model
+from macro.ntm import RegionModel
 from perimeter_dual.core.demand import replication_rng
 from perimeter_dual.core.scenario import Scenario
 
@@ -61,12 +62,12 @@ def _resample(samples: MFDSamples, drawn: Sequence[int]) -> MFDSamples:
     return samples.select(index)
 
 
-def _member_shape(form: str, samples: MFDSamples) -> RegionModel:
+def _member_shape(form: str, samples: MFDSamples, scenario: Scenario) -> RegionModel:
     mfd = FORMS[form](samples.accumulation_veh, samples.completion_veh_h)
     trip_length = samples.trip_length_km
     if not (math.isfinite(trip_length) and trip_length > 0):
         raise ValueError("the resample measured no positive production")
-    return replace(default_region_model(), mfd=mfd, trip_length_km=trip_length, provenance="")
+    return replace(placeholder_region_model(scenario), mfd=mfd, trip_length_km=trip_length, provenance="")
 
 
 def fit_ensemble(
@@ -98,7 +99,7 @@ def fit_ensemble(
             int(s) for s in replication_rng(scenario, k, "calibration-ensemble").choice(fit_seeds, len(fit_seeds))
         )
         try:
-            shape = _member_shape(form, _resample(samples, drawn))
+            shape = _member_shape(form, _resample(samples, drawn), scenario)
         except ValueError:
             continue
         if start is not None:
