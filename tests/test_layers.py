@@ -68,8 +68,7 @@ def test_only_the_registered_builders_build_plants():
     from perimeter_dual.core.registry import REGISTRY
 
     builders = {
-        ROOT / (entry.entry_point.partition(":")[0].replace(".", "/") + ".py")
-        for entry in REGISTRY.entries("plant")
+        ROOT / (entry.entry_point.partition(":")[0].replace(".", "/") + ".py") for entry in REGISTRY.entries("plant")
     }
     macro_plant = ROOT / "macro" / "plant.py"
     found = [
