@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PLANT_CLASSES = {"MacroPlant", "BatchMacroPlant", "MicroPlant"}
+PLANT_CLASSES = {"MacroPlant", "BatchMacroPlant", "MicroPlant", "SiteMicroPlant"}
 _CORE, _CONTROLLERS, _RL = "perimeter_dual.core", "perimeter_dual.controllers", "perimeter_dual.rl"
 _EXPERIMENTS, _CLI = "perimeter_dual.experiments", "perimeter_dual.cli"
 #: Every layer above each package (DESIGN.md's order: core; macro and micro; controllers;
