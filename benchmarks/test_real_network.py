@@ -72,3 +72,53 @@ def test_real_networks_import_and_their_mfds(profile: str, write_result, tmp_pat
         assert r["mfd"]["critical_accumulation_veh"] <= r["mfd"]["peak_accumulation_veh"], name
     ingolstadt = results["ingolstadt21"]["mfd"]
     assert ingolstadt["congested_branch"], ingolstadt
+
+
+def test_the_site_plant_costs_little_more_than_bare_sumo(profile: str, write_result, tmp_path: Path) -> None:
+    """The SUMO plant on ingolstadt21's central region (no control, demand x1, seed 1; full: x2)
+    against the bare ``sumo`` binary on the same files, the meters' green held by an additional
+    programme: wall time ratio at most 1.10."""
+    import subprocess
+
+    from micro.episode import MicroOptions
+    from micro.site_import import ImportRequest, import_site, resco_file
+    from micro.site_plant import SiteMicroPlant
+    from micro.site_region import RegionSpec
+    from micro.sumo_tools import sumo_binary
+    from perimeter_dual.core.imported_site import load_site
+    from perimeter_dual.core.scenario import Scenario
+
+    request = ImportRequest(
+        network=resco_file("ingolstadt21", ".net.xml"), routes=(resco_file("ingolstadt21", ".rou.xml"),),
+        region=RegionSpec(bbox=NETWORKS["ingolstadt21"]["bbox"]), out=tmp_path / "site", begin_s=57600.0, end_s=61200.0,
+    )  # fmt: skip
+    site = load_site(import_site(request))
+    scenario = Scenario(name="ingolstadt21", site=site, demand_scale=1.0 if profile == "quick" else 2.0)
+    plant = SiteMicroPlant(scenario, options=MicroOptions(keep_files=True, cache_dir=tmp_path / "cache"))
+    start = time.perf_counter()
+    obs = plant.reset(1)
+    while not obs.over:
+        obs = plant.step(None)
+    plant.close()
+    plant_s = time.perf_counter() - start
+    args, folder = plant.sumo_args, Path(plant.sumo_args[plant.sumo_args.index("-r") + 1]).parent
+    npc = folder / "npc_meters.add.xml"
+    programmes = "".join(
+        f'<tlLogic id="{m}" type="static" programID="npc" offset="0">'
+        f'<phase duration="3600" state="{"G" * len(links)}"/></tlLogic>'
+        for m, links in zip(plant.metered_network.meters, plant.metered_network.car_lanes)
+    )
+    npc.write_text(f"<additional>{programmes}</additional>\n")
+    at = args.index("-a") + 1
+    args[at] = f"{args[at]},{npc}"
+    end = site.demand_window_s[0] + plant.summary().simulated_s
+    start = time.perf_counter()
+    proc = subprocess.run(
+        [str(sumo_binary("sumo")), *args, "-e", f"{end:g}"], capture_output=True, text=True, check=False
+    )
+    bare_s = time.perf_counter() - start
+    assert proc.returncode == 0, proc.stderr[-500:]
+    ratio = plant_s / bare_s
+    numbers = {"plant_wall_s": plant_s, "bare_sumo_wall_s": bare_s, "ratio": ratio, "scale": scenario.demand_scale}
+    write_result("real_network_plant_cost", {**numbers, "tts_h": plant.summary().tts_h})
+    assert ratio <= 1.10, (plant_s, bare_s)

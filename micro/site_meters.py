@@ -31,19 +31,22 @@ __all__ = ["METER_SUFFIX", "MIN_METER_GATE_M", "MeteredNetwork", "build_metered_
 METER_SUFFIX = ".meter"
 #: A gate shorter than this cannot be split for a meter [m] (both pieces would be too short).
 MIN_METER_GATE_M = 10.0
-_LAYOUT_VERSION = "1"
+_LAYOUT_VERSION = "2"
 
 
 @dataclass(frozen=True)
 class MeteredNetwork:
     """The site's network with its meters: ``meters`` (signal ids, in metered-gate order),
     ``released_edges`` (each gate's downstream piece) and ``car_lanes`` (per meter, for each of
-    its signal links the car-lane index it controls, or -1 for a lane cars may not use)."""
+    its signal links the car-lane index it controls, or -1 for a lane cars may not use);
+    ``counted_edges``: the region's edges and the junction lanes that lead into it (where the
+    plant counts the accumulation), read from the network once and cached with it."""
 
     net: Path
     meters: tuple[str, ...]
     released_edges: tuple[str, ...]
     car_lanes: tuple[tuple[int, ...], ...]
+    counted_edges: tuple[str, ...]
 
 
 def _cache_key(site: ImportedSite) -> str:
@@ -68,17 +71,20 @@ def _splits(site: ImportedSite) -> tuple[str, list[str]]:
     return "\n".join(lines) + "\n", meters
 
 
-def _car_lanes(net_path: Path, meters: list[str]) -> tuple[tuple[int, ...], ...]:
+def _layout(net_path: Path, meters: list[str], region: set[str]) -> dict[str, list]:
+    """Per meter, its links' car-lane indices; and the edges the accumulation counts."""
     import sumolib
 
-    net = sumolib.net.readNet(str(net_path), withPrograms=True)
-    out = []
+    from micro.site_loading import region_internal_edges
+
+    net = sumolib.net.readNet(str(net_path), withPrograms=True, withInternal=True)
+    car_lanes = []
     for meter in meters:
         connections = net.getTLS(meter).getConnections()
         car = sorted({lane.getIndex() for lane, _out, _index in connections if lane.allows("passenger")})
         links = {index: car.index(lane.getIndex()) if lane.getIndex() in car else -1 for lane, _o, index in connections}
-        out.append(tuple(links[i] for i in range(max(links) + 1)))
-    return tuple(out)
+        car_lanes.append([links[i] for i in range(max(links) + 1)])
+    return {"car_lanes": car_lanes, "counted_edges": sorted(region | region_internal_edges(net, region))}
 
 
 def build_metered_network(site: ImportedSite, *, cache_dir: Path | None = None) -> MeteredNetwork:
@@ -88,13 +94,15 @@ def build_metered_network(site: ImportedSite, *, cache_dir: Path | None = None) 
     net_path = directory / "metered.net.xml"
     splits, meters = _splits(site)
     released = tuple(f"{g.edge}{METER_SUFFIX}" for g in site.metered_gates)
-    if not net_path.is_file():
+    if not (directory / "layout.json").is_file():
         root.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix="build-site-", dir=root))
         try:
             (tmp / "splits.edg.xml").write_text(splits)
             args = ["-s", str(site.network_path), "-e", "splits.edg.xml", "--tls.set", ",".join(meters)]
             run_tool("netconvert", [*args, "-o", "metered.net.xml", "--no-warnings", "true"], cwd=tmp)
+            layout = _layout(tmp / "metered.net.xml", meters, set(site.region_edges))
+            (tmp / "layout.json").write_text(json.dumps(layout))
             try:
                 os.replace(tmp, directory)
             except OSError:  # another process built it first: use theirs
@@ -102,8 +110,13 @@ def build_metered_network(site: ImportedSite, *, cache_dir: Path | None = None) 
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
+    layout = json.loads((directory / "layout.json").read_text())
     return MeteredNetwork(
-        net=net_path, meters=tuple(meters), released_edges=released, car_lanes=_car_lanes(net_path, meters)
+        net=net_path,
+        meters=tuple(meters),
+        released_edges=released,
+        car_lanes=tuple(tuple(links) for links in layout["car_lanes"]),
+        counted_edges=tuple(layout["counted_edges"]),
     )
 
 

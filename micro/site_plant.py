@@ -29,7 +29,7 @@ import numpy as np
 from micro.episode import MicroOptions, episode_directory
 from micro.meters import meter_phases, npc_phases, release_counts
 from micro.plant import _ACTIVE
-from micro.site_loading import region_internal_edges, write_routes
+from micro.site_loading import write_routes
 from micro.site_meters import METER_SUFFIX, MeteredNetwork, build_metered_network, meter_link_states
 from micro.sumo_tools import sumo_binary
 from perimeter_dual.core.demand import OD_CLASSES
@@ -75,7 +75,7 @@ class SiteMicroPlant:
         self._demand = site_demand(site, s.demand_scale, seed)
         self._network = build_metered_network(site, cache_dir=self.options.cache_dir)
         self._dir = episode_directory("micro", keep=self.options.keep_files)
-        args = self._write_files(seed)
+        args = self._sumo_args = self._write_files(seed)
         try:
             libsumo.start([str(sumo_binary("sumo")), *args])
         except Exception as exc:  # libsumo's own error type on a bad input
@@ -126,12 +126,9 @@ class SiteMicroPlant:
 
     def _subscribe(self) -> None:
         import libsumo
-        import sumolib
 
         site = self.scenario.site
-        net = sumolib.net.readNet(str(self._network.net), withInternal=True)
-        region = set(site.region_edges)
-        self._counted = sorted(region | region_internal_edges(net, region))
+        self._counted = list(self._network.counted_edges)
         for edge in self._counted:
             libsumo.edge.subscribe(edge, (_VEHICLES, _SPEED))
         self._gate_edges = [g.edge for g in site.metered_gates]
@@ -374,6 +371,11 @@ class SiteMicroPlant:
     @property
     def metered_network(self) -> MeteredNetwork:
         return self._network
+
+    @property
+    def sumo_args(self) -> list[str]:
+        """The arguments the last episode started SUMO with (its files kept with ``keep_files``)."""
+        return list(self._sumo_args)
 
     def __enter__(self) -> SiteMicroPlant:
         return self
