@@ -74,17 +74,54 @@ def test_real_networks_import_and_their_mfds(profile: str, write_result, tmp_pat
     assert ingolstadt["congested_branch"], ingolstadt
 
 
-def test_the_site_plant_costs_little_more_than_bare_sumo(profile: str, write_result, tmp_path: Path) -> None:
-    """The SUMO plant on ingolstadt21's central region (no control, demand x1, seed 1; full: x2)
-    against the bare ``sumo`` binary on the same files, the meters' green held by an additional
-    programme: wall time ratio at most 1.10."""
+def _plant_run(scenario, folder: Path) -> tuple[float, float, object]:
+    """One no-control episode of the site's plant: wall and CPU seconds (SUMO runs in-process)."""
+    from micro.episode import MicroOptions
+    from micro.site_plant import SiteMicroPlant
+
+    plant = SiteMicroPlant(scenario, options=MicroOptions(keep_files=True, cache_dir=folder / "cache"))
+    wall, cpu = time.perf_counter(), time.process_time()
+    obs = plant.reset(1)
+    while not obs.over:
+        obs = plant.step(None)
+    plant.close()
+    return time.perf_counter() - wall, time.process_time() - cpu, plant
+
+
+def _bare_run(plant, site) -> tuple[float, float]:
+    """The bare ``sumo`` binary on the plant's files, its meters held green by an additional
+    programme: wall and CPU seconds (the child's)."""
+    import resource
     import subprocess
 
-    from micro.episode import MicroOptions
-    from micro.site_import import ImportRequest, import_site, resco_file
-    from micro.site_plant import SiteMicroPlant
-    from micro.site_region import RegionSpec
     from micro.sumo_tools import sumo_binary
+
+    args = plant.sumo_args
+    npc = Path(args[args.index("-r") + 1]).parent / "npc_meters.add.xml"
+    programmes = "".join(
+        f'<tlLogic id="{m}" type="static" programID="npc" offset="0">'
+        f'<phase duration="3600" state="{"G" * len(links)}"/></tlLogic>'
+        for m, links in zip(plant.metered_network.meters, plant.metered_network.car_lanes)
+    )
+    npc.write_text(f"<additional>{programmes}</additional>\n")
+    args[args.index("-a") + 1] += f",{npc}"
+    end = site.demand_window_s[0] + plant.summary().simulated_s
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    wall = time.perf_counter()
+    proc = subprocess.run([str(sumo_binary("sumo")), *args, "-e", f"{end:g}"], capture_output=True, text=True)
+    wall = time.perf_counter() - wall
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    assert proc.returncode == 0, proc.stderr[-500:]
+    return wall, (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+
+
+def test_the_site_plant_costs_little_more_than_bare_sumo(profile: str, write_result, tmp_path: Path) -> None:
+    """The SUMO plant on ingolstadt21's central region (no control, seed 1; demand x1, full: x2)
+    against the bare ``sumo`` binary on the same files, each twice, interleaved: the CPU-time
+    ratio of the fastest runs at most 1.10 (wall time is recorded too; it varies more on a
+    shared machine)."""
+    from micro.site_import import ImportRequest, import_site, resco_file
+    from micro.site_region import RegionSpec
     from perimeter_dual.core.imported_site import load_site
     from perimeter_dual.core.scenario import Scenario
 
@@ -94,31 +131,20 @@ def test_the_site_plant_costs_little_more_than_bare_sumo(profile: str, write_res
     )  # fmt: skip
     site = load_site(import_site(request))
     scenario = Scenario(name="ingolstadt21", site=site, demand_scale=1.0 if profile == "quick" else 2.0)
-    plant = SiteMicroPlant(scenario, options=MicroOptions(keep_files=True, cache_dir=tmp_path / "cache"))
-    start = time.perf_counter()
-    obs = plant.reset(1)
-    while not obs.over:
-        obs = plant.step(None)
-    plant.close()
-    plant_s = time.perf_counter() - start
-    args, folder = plant.sumo_args, Path(plant.sumo_args[plant.sumo_args.index("-r") + 1]).parent
-    npc = folder / "npc_meters.add.xml"
-    programmes = "".join(
-        f'<tlLogic id="{m}" type="static" programID="npc" offset="0">'
-        f'<phase duration="3600" state="{"G" * len(links)}"/></tlLogic>'
-        for m, links in zip(plant.metered_network.meters, plant.metered_network.car_lanes)
-    )
-    npc.write_text(f"<additional>{programmes}</additional>\n")
-    at = args.index("-a") + 1
-    args[at] = f"{args[at]},{npc}"
-    end = site.demand_window_s[0] + plant.summary().simulated_s
-    start = time.perf_counter()
-    proc = subprocess.run(
-        [str(sumo_binary("sumo")), *args, "-e", f"{end:g}"], capture_output=True, text=True, check=False
-    )
-    bare_s = time.perf_counter() - start
-    assert proc.returncode == 0, proc.stderr[-500:]
-    ratio = plant_s / bare_s
-    numbers = {"plant_wall_s": plant_s, "bare_sumo_wall_s": bare_s, "ratio": ratio, "scale": scenario.demand_scale}
-    write_result("real_network_plant_cost", {**numbers, "tts_h": plant.summary().tts_h})
-    assert ratio <= 1.10, (plant_s, bare_s)
+    plant_runs, bare_runs = [], []
+    for _ in range(2):
+        wall, cpu, plant = _plant_run(scenario, tmp_path)
+        plant_runs.append((wall, cpu))
+        bare_runs.append(_bare_run(plant, site))
+    numbers = {
+        "plant_wall_s": [w for w, _ in plant_runs],
+        "plant_cpu_s": [c for _, c in plant_runs],
+        "bare_sumo_wall_s": [w for w, _ in bare_runs],
+        "bare_sumo_cpu_s": [c for _, c in bare_runs],
+        "cpu_ratio": min(c for _, c in plant_runs) / min(c for _, c in bare_runs),
+        "wall_ratio": min(w for w, _ in plant_runs) / min(w for w, _ in bare_runs),
+        "demand_scale": scenario.demand_scale,
+        "tts_h": plant.summary().tts_h,
+    }
+    write_result("real_network_plant_cost", numbers)
+    assert numbers["cpu_ratio"] <= 1.10, numbers
