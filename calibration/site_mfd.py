@@ -53,10 +53,17 @@ def _cached(cache: Path, site: ImportedSite, scale: float, seed: int, cycle_s: f
 
 
 def _load_run(path: Path) -> LoadingRun | None:
+    """A cached run (None: none, or one of another loading version); ValueError naming a file
+    that is not one."""
     if not path.is_file():
         return None
-    data = json.loads(path.read_text())
-    return LoadingRun(**data["run"]) if data.get("loading_version") == LOADING_VERSION else None
+    try:
+        data = json.loads(path.read_text())
+        if data.get("loading_version") != LOADING_VERSION:
+            return None
+        return LoadingRun(**data["run"])
+    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError, TypeError, KeyError) as exc:
+        raise ValueError(f"loading-run cache {path} is not a loading run ({type(exc).__name__}); remove it") from None
 
 
 def _store_run(path: Path, site: ImportedSite, run: LoadingRun) -> None:
@@ -79,6 +86,10 @@ def measure_site_mfd(
 ) -> SiteMFD:
     """Every (scale, seed) loading run (cached ones read, the rest run ``workers`` at a time)."""
     say = progress or (lambda _msg: None)
+    from perimeter_dual.core.scenario import Scenario
+
+    for scale in scales:  # the demand caps an imported scenario holds (a scale no region takes is refused)
+        Scenario(site=site, demand_scale=scale, control_cycle_s=cycle_s)
     cache.mkdir(parents=True, exist_ok=True)
     jobs = [(scale, seed) for scale in scales for seed in seeds]
     done: dict[tuple[float, int], LoadingRun] = {}

@@ -8,6 +8,7 @@ here runs SUMO or writes a file.
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from collections import Counter
 from dataclasses import dataclass, field
@@ -16,6 +17,7 @@ from typing import Any
 
 from micro.site_region import Network
 from perimeter_dual.core.imported_site import file_sha256
+from perimeter_dual.core.site_demand import expanded_flow
 
 __all__ = ["Demand", "read_demand", "read_sumocfg"]
 
@@ -85,6 +87,12 @@ class Demand:
     @property
     def n_vehicles(self) -> int:
         return len(self.departs_s)
+
+    def in_window(self, begin_s: float, end_s: float) -> tuple[int, int]:
+        """Vehicles departing in [begin, end], and the most in any 15 minutes of it (from begin)."""
+        departs = [d for d in self.departs_s if begin_s <= d <= end_s]
+        bins = Counter(int((d - begin_s) // 900.0) for d in departs)
+        return len(departs), max(bins.values(), default=0)
 
     def to_dict(self) -> dict[str, Any]:
         classes = Counter(self.vtypes.values())
@@ -164,7 +172,7 @@ def _read_element(
     elif tag == "flow":
         where = f"flow {elem.get('id')!r} in {path.name}"
         _check_edges([elem.get("from", ""), elem.get("to", ""), *elem.get("via", "").split()], where, network, missing)
-        departs = _flow_departs(elem, where)
+        departs = [float(v.get("depart", "0")) for v in expanded_flow(elem, where)]
         demand.departs_s += departs
         demand.kinds["flow"] += len(departs)
     elif tag in _UNUSED:
@@ -173,25 +181,9 @@ def _read_element(
 
 def _depart(text: str, where: str) -> float:
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
-        raise ValueError(f"{where}: depart={text!r}; the package reads numeric departure times [s]") from None
-
-
-def _flow_departs(elem: ET.Element, where: str) -> list[float]:
-    """The departures of a flow with ``number`` or ``period`` / ``vehsPerHour`` (evenly spaced)."""
-    begin = float(elem.get("begin", "0"))
-    end = float(elem.get("end", str(begin + 3600.0)))
-    if elem.get("number") is not None:
-        n = int(float(elem.get("number", "0")))
-        step = (end - begin) / n if n else 0.0
-        return [begin + k * step for k in range(n)]
-    period = elem.get("period")
-    if period is None and elem.get("vehsPerHour") is not None:
-        period = str(3600.0 / float(elem.get("vehsPerHour", "1")))
-    if period is None or period.startswith("exp("):
-        raise ValueError(
-            f"{where}: the package reads flows with number, period or vehsPerHour; got {dict(elem.attrib)}"
-        )
-    n = int((end - begin) / float(period))
-    return [begin + k * float(period) for k in range(n)]
+        value = math.nan
+    if not math.isfinite(value):
+        raise ValueError(f"{where}: depart={text!r}; the package reads finite numeric departure times [s]")
+    return value

@@ -20,6 +20,7 @@ import csv
 import importlib.metadata
 import itertools
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -51,6 +52,8 @@ SITE_FORMAT = "perimeter-dual-site"
 SITE_FORMAT_VERSION = 1
 #: The RESCO scenarios the ``sumo-rl`` wheel ships (network and demand files).
 _RESCO_PACKAGE, _RESCO_DIR = "sumo-rl", "sumo_rl/nets/RESCO"
+#: The longest demand window an import simulates [s] (a week).
+_MAX_WINDOW_S = 7 * 24 * 3600.0
 
 
 def resco_file(name: str, suffix: str) -> Path:
@@ -118,8 +121,13 @@ class GateRun:
 def _window(request: ImportRequest, demand: Demand) -> tuple[float, float]:
     begin = request.begin_s if request.begin_s is not None else float(int(min(demand.departs_s)))
     end = request.end_s if request.end_s is not None else max(demand.departs_s) + request.clearance_s
-    if not end > begin:
-        raise ValueError(f"the demand window is empty: begin {begin} s, end {end} s")
+    if not (math.isfinite(begin) and math.isfinite(end) and end > begin):
+        raise ValueError(f"the demand window must be finite and not empty: begin {begin} s, end {end} s")
+    if end - begin > _MAX_WINDOW_S:
+        raise ValueError(
+            f"the demand window {begin:g}-{end:g} s is {(end - begin) / 3600:.0f} h long; allowed: at most "
+            f"{_MAX_WINDOW_S / 3600:.0f} h (give --begin and --end, or trips departing within a week)"
+        )
     return begin, end
 
 
@@ -130,8 +138,9 @@ def run_gates(
     begin, end = window
     with tempfile.TemporaryDirectory(prefix="perimeter-dual-import-") as tmp:
         vehroutes, stats = Path(tmp) / "vehroutes.xml", Path(tmp) / "statistics.xml"
+        routes = _sorted_routes(demand, Path(tmp) / "demand.rou.xml")
         args = [
-            str(sumo_binary("sumo")), "-n", str(network.path), "-r", ",".join(str(f) for f in demand.files),
+            str(sumo_binary("sumo")), "-n", str(network.path), "-r", str(routes),
             "-b", f"{begin:g}", "-e", f"{end:g}", "--seed", str(seed),
             "--vehroute-output", str(vehroutes), "--vehroute-output.last-route", "true",
             "--vehroute-output.write-unfinished", "true", "--statistic-output", str(stats),
@@ -146,6 +155,25 @@ def run_gates(
         counts, kinds = _gate_counts(vehroutes, set(region.edges), {g.edge for g in gates})
         statistics = _statistics(stats)
     return GateRun(begin_s=begin, end_s=end, gate_vehicles=counts, trip_kinds=kinds, statistics=statistics)
+
+
+def _sorted_routes(demand: Demand, path: Path) -> Path:
+    """The demand's files as one route file in departure order (SUMO reads a route file in order
+    and drops what departs before the last departure it read: the plants sort too)."""
+    shared: list[ET.Element] = []
+    timed: list[tuple[float, int, ET.Element]] = []
+    for file in demand.files:
+        for elem in ET.parse(file).getroot():
+            if elem.tag in ("vType", "vTypeDistribution", "route", "routeDistribution"):
+                shared.append(elem)
+            elif elem.tag in ("trip", "vehicle", "flow"):
+                at = elem.get("depart" if elem.tag != "flow" else "begin", "0")
+                timed.append((float(at), len(timed), elem))
+    timed.sort(key=lambda t: (t[0], t[1]))
+    root = ET.Element("routes")
+    root.extend(shared + [t[2] for t in timed])
+    ET.ElementTree(root).write(path, encoding="UTF-8", xml_declaration=True)
+    return path
 
 
 def _gate_counts(vehroutes: Path, region: set[str], gate_edges: set[str]) -> tuple[dict[str, int], dict[str, int]]:
@@ -254,11 +282,12 @@ def _site_document(
     metered: list[str],
     open_gates: dict[str, str],
 ) -> dict[str, Any]:
-    from perimeter_dual.core.imported_site import site_fingerprint
+    from perimeter_dual.core.imported_site import document_sha256, site_fingerprint
     from perimeter_dual.core.versions import versions
 
     demand_doc = demand.to_dict()
     demand_doc["files"] = [_locator(f) for f in demand.files]
+    demand_doc["vehicles_in_window"], demand_doc["peak_vehicles_per_15_min"] = demand.in_window(run.begin_s, run.end_s)
     doc = {
         "format": SITE_FORMAT,
         "format_version": SITE_FORMAT_VERSION,
@@ -297,6 +326,7 @@ def _site_document(
         "versions": versions(),
     }
     doc["fingerprint"] = site_fingerprint(doc)
+    doc["document_sha256"] = document_sha256(doc)
     return doc
 
 

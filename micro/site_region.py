@@ -64,7 +64,12 @@ def read_network(path: Path | str) -> Network:
         raise ValueError(f"network {path} is not a SUMO network: it is not XML ({exc})") from exc
     if root != "net":
         raise ValueError(f"network {path} is not a SUMO network: its root element is <{root}>, a network's is <net>")
-    net = sumolib.net.readNet(str(path), withPrograms=True)
+    try:
+        net = sumolib.net.readNet(str(path), withPrograms=True)
+    except Exception as exc:  # sumolib raises what its parser meets (KeyError on a bare <net/>, ...)
+        raise ValueError(
+            f"network {path} is not a SUMO network sumolib can read ({type(exc).__name__}: {exc})"
+        ) from None
     (x0, y0), (x1, y1) = net.getBBoxXY()
     network = Network(path=path, sha256=file_sha256(path), net=net, bbox=(x0, y0, x1, y1))
     if not network.car_edges():
@@ -115,7 +120,8 @@ class Region:
 
 
 def _point_in_polygon(x: float, y: float, ring: list[tuple[float, float]]) -> bool:
-    """Ray casting: whether (x, y) lies inside the closed ring (its boundary counts as inside)."""
+    """Ray casting: whether (x, y) lies inside the closed ring (a point on the boundary may fall
+    either way; a box is tested exactly by :func:`select_region`)."""
     inside = False
     n = len(ring)
     for k in range(n):
@@ -143,10 +149,29 @@ def _polygon_rings(path: Path, network: Network) -> list[list[tuple[float, float
         polygons = [coords] if kind == "Polygon" else coords if kind == "MultiPolygon" else None
         if polygons is None:
             raise ValueError(f"--polygon {path}: a geometry of type {kind!r}; allowed: Polygon, MultiPolygon")
-        rings += [[(float(p[0]), float(p[1])) for p in polygon[0]] for polygon in polygons]
-    if not rings or any(len(r) < 3 for r in rings):
-        raise ValueError(f"--polygon {path}: a polygon needs at least 3 points")
+        rings += [_ring(polygon, path) for polygon in polygons]
+    if not rings:
+        raise ValueError(f"--polygon {path}: no Polygon or MultiPolygon geometry found")
     return [_to_network_xy(ring, network, path) for ring in rings]
+
+
+def _ring(polygon: Any, path: Path) -> list[tuple[float, float]]:
+    """A polygon's outer ring as finite (x, y) points; ValueError for holes, too few points or a
+    point that is not two finite numbers."""
+    if not isinstance(polygon, list) or not polygon:
+        raise ValueError(f"--polygon {path}: a polygon's coordinates must be a list of rings; got {polygon!r:.60}")
+    if len(polygon) > 1:
+        raise ValueError(f"--polygon {path}: a polygon with holes is not read; give its outer ring only")
+    ring = []
+    for point in polygon[0] if isinstance(polygon[0], list) else [polygon[0]]:
+        ok = isinstance(point, list) and len(point) >= 2
+        ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in point[:2])
+        if not ok:
+            raise ValueError(f"--polygon {path}: a point must be two finite numbers [x, y]; got {point!r:.60}")
+        ring.append((float(point[0]), float(point[1])))
+    if len(ring) < 3:
+        raise ValueError(f"--polygon {path}: a polygon needs at least 3 points; got {len(ring)}")
+    return ring
 
 
 def _geometries(data: Any) -> list[dict[str, Any]]:
@@ -212,6 +237,8 @@ def select_region(network: Network, spec: RegionSpec) -> Region:
 
         def inside(node: Any) -> bool:
             x, y = node.getCoord()[:2]
+            if spec.bbox is not None:  # a box holds its boundary
+                return bx0 <= x <= bx1 and by0 <= y <= by1
             return any(_point_in_polygon(x, y, ring) for ring in rings)
 
         ids = [e.getID() for e in network.car_edges() if inside(e.getFromNode()) and inside(e.getToNode())]

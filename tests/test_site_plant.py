@@ -89,6 +89,6 @@ def test_a_full_size_episode_of_ingolstadt21(tmp_path: Path) -> None:
             obs = plant.step(None)
             peak = max(peak, obs.accumulation_veh)
         summary = plant.summary()
-    assert summary.status == "completed" and summary.trips_completed == 4283
+    assert summary.status == "completed" and summary.trips_completed == scenario.site.demand_vehicles >= 4280
     assert summary.tts_h == pytest.approx(summary.extra["tts_integral_h"], rel=0.02)
     assert 100 < peak < scenario.site.region_storage_veh

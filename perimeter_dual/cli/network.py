@@ -36,6 +36,16 @@ def _coordinate(text: str) -> float:
     return value
 
 
+def bounded_at_least_1s(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 1.0):
+        raise argparse.ArgumentTypeError(f"--cycle must be a number >= 1 s (SUMO's step); got {text!r}")
+    return value
+
+
 def add_network(sub: Any) -> None:
     net = sub.add_parser("network", help="import a SUMO network as a site (region, gates, demand); show a site")
     inner = net.add_subparsers(dest="network_command", required=True)
@@ -78,7 +88,12 @@ def _add_mfd(inner: Any) -> None:
     mfd.add_argument("site_folder", type=Path, metavar="SITE", help="the site folder (`network import` writes it)")
     mfd.add_argument("--scales", type=positive_float("--scales"), nargs="+", default=[0.5, 1.0, 1.5, 2.0])
     mfd.add_argument("--seeds", type=seed_number, nargs="+", default=[1, 2])
-    mfd.add_argument("--cycle", type=positive_float("--cycle"), default=96.0, help="measurement interval [s]")
+    mfd.add_argument(
+        "--cycle",
+        type=bounded_at_least_1s,
+        default=96.0,
+        help="measurement interval [s], at least SUMO's 1 s step",
+    )
     mfd.add_argument("--workers", type=worker_count, default=2, help="SUMO runs side by side")
     mfd.add_argument("--out", type=Path, required=True, help="folder for mfd.json and mfd.png")
     mfd.add_argument("--cache", type=Path, default=None, help="loading-run cache (default: OUT/runs)")

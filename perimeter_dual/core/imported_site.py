@@ -21,7 +21,15 @@ from typing import Any
 
 from perimeter_dual.core.site import METER_POSITION, VEHICLE_SPACING_AT_JAM_M
 
-__all__ = ["SITE_FILE", "ImportedSite", "SiteGate", "file_sha256", "load_site", "site_fingerprint"]
+__all__ = [
+    "SITE_FILE",
+    "ImportedSite",
+    "SiteGate",
+    "document_sha256",
+    "file_sha256",
+    "load_site",
+    "site_fingerprint",
+]
 
 #: The file of a site folder that describes it.
 SITE_FILE = "site.json"
@@ -39,6 +47,7 @@ _KEYS = {
     "gate_run",
     "versions",
     "fingerprint",
+    "document_sha256",
 }
 
 
@@ -58,10 +67,18 @@ def site_fingerprint(doc: dict[str, Any]) -> str:
         "format_version": doc["format_version"],
         "network": doc["network"]["sha256"],
         "demand": sorted(doc["demand"]["sha256"]),
+        "window_s": [doc["gate_run"]["begin_s"], doc["gate_run"]["end_s"]],
         "region": sorted(doc["region"]["edges"]),
         "metered": list(doc["metering"]["metered"]),
     }
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def document_sha256(doc: dict[str, Any]) -> str:
+    """The SHA-256 of a site document's canonical JSON without its own ``document_sha256``: any
+    edit of any field (a lane count, a length, a demand count) changes it."""
+    body = {k: v for k, v in doc.items() if k != "document_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -92,6 +109,7 @@ class ImportedSite:
     gates: tuple[SiteGate, ...]
     demand_window_s: tuple[float, float]
     demand_vehicles: int
+    demand_peak_per_15_min: int
     site_fingerprint: str
 
     @property
@@ -204,10 +222,10 @@ def _read_document(folder: Path) -> dict[str, Any]:
         raise ValueError(
             f"site {folder}: {SITE_FILE} lacks {missing} / has unknown {unknown}; allowed keys: {sorted(_KEYS)}"
         )
-    if site_fingerprint(doc) != doc["fingerprint"]:
+    if doc["document_sha256"] != document_sha256(doc) or site_fingerprint(doc) != doc["fingerprint"]:
         raise ValueError(
-            f"site {folder}: {SITE_FILE} was edited (its region, gates or files no longer give its fingerprint "
-            f"{doc['fingerprint']}); import the network again"
+            f"site {folder}: {SITE_FILE} was edited since import (its content no longer gives its recorded "
+            "SHA-256); import the network again"
         )
     return doc
 
@@ -216,6 +234,17 @@ def load_site(folder: Path | str) -> ImportedSite:
     """The site in ``folder``, checked (see the module's docstring); ValueError in one line."""
     folder = Path(folder).resolve()
     doc = _read_document(folder)
+    try:
+        return _site_of(doc, folder)
+    except (KeyError, TypeError, ValueError) as exc:
+        if isinstance(exc, ValueError) and str(exc).startswith("site "):
+            raise
+        raise ValueError(
+            f"site {folder}: {SITE_FILE} is not a site this package wrote ({exc!r}); import it again"
+        ) from None
+
+
+def _site_of(doc: dict[str, Any], folder: Path) -> ImportedSite:
     network = _check_file(doc["network"], doc["network"]["sha256"], "network", folder)
     demand = tuple(
         _check_file(entry, sha, "demand file", folder)
@@ -245,6 +274,7 @@ def load_site(folder: Path | str) -> ImportedSite:
         region_lane_km=float(doc["region"]["lane_km"]),
         gates=gates,
         demand_window_s=(float(doc["gate_run"]["begin_s"]), float(doc["gate_run"]["end_s"])),
-        demand_vehicles=int(doc["demand"]["vehicles"]),
+        demand_vehicles=int(doc["demand"]["vehicles_in_window"]),
+        demand_peak_per_15_min=int(doc["demand"]["peak_vehicles_per_15_min"]),
         site_fingerprint=str(doc["fingerprint"]),
     )

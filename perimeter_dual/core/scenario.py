@@ -174,6 +174,24 @@ class Scenario:
                     f"own trips (scale them with demand_scale): leave {f.name} at {f.default!r}; "
                     f"got {getattr(self, f.name)!r}"
                 )
+        if self.name == "study-5x5":  # the grid's default name: an imported site goes by its own
+            object.__setattr__(self, "name", self.site.name)
+        _require(
+            self.control_cycle_s >= 1.0,
+            "control_cycle_s",
+            ">= 1 s (SUMO's step) on an imported site",
+            self.control_cycle_s,
+        )
+        peak = self.site.demand_peak_per_15_min * self.demand_scale
+        limit = MAX_STORAGES_PER_15_MIN * self.site.region_storage_veh
+        _require(
+            peak <= limit,
+            "demand_scale",
+            f"at most {limit / max(self.site.demand_peak_per_15_min, 1):.4g} on this site (its busiest 15 "
+            f"minutes would bring {peak:.4g} trips, past {MAX_STORAGES_PER_15_MIN} x the region's storage of "
+            f"{self.site.region_storage_veh:.0f} veh)",
+            self.demand_scale,
+        )
         trips = self.total_trips
         _require(
             1 <= trips <= MAX_TOTAL_TRIPS,
@@ -280,7 +298,15 @@ class Scenario:
         if not isinstance(data, dict):
             raise ValueError(f"a scenario must be a JSON object; got {type(data).__name__}")
         _check_known(data)
-        if isinstance(data.get("site"), dict):
+        if "site" in data:
+            if not isinstance(data["site"], dict):
+                raise ValueError(
+                    "Scenario.site must be an imported site's object (kind, name, fingerprint, folder); "
+                    f"got {data['site']!r:.80}"
+                )
+            grid = sorted(set(data) & set(GRID_FIELDS))
+            if grid:
+                raise ValueError(f"{grid} are fields of the grid site; this scenario's site is imported")
             return cls(**{**data, "site": _imported_site(data["site"])})
         site = GridSite(**{k: v for k, v in data.items() if k in GRID_FIELDS})
         return cls(site=site, **{k: v for k, v in data.items() if k not in GRID_FIELDS})

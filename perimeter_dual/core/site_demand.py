@@ -25,7 +25,7 @@ import numpy as np
 
 from perimeter_dual.core.imported_site import ImportedSite
 
-__all__ = ["SiteDemand", "draw_seed", "site_demand", "site_trips"]
+__all__ = ["SiteDemand", "draw_seed", "expanded_flow", "site_demand", "site_trips"]
 
 _COPIED = ("vType", "vTypeDistribution", "route", "routeDistribution")
 #: OD classes of :data:`perimeter_dual.core.demand.OD_CLASSES`: 1 outside the region, 2 inside it.
@@ -64,19 +64,39 @@ def _read(site: ImportedSite) -> tuple[tuple[ET.Element, ...], tuple[ET.Element,
             elif elem.tag in ("trip", "vehicle"):
                 vehicles.append(elem)
             elif elem.tag == "flow":
-                vehicles += _expanded_flow(elem)
+                vehicles += expanded_flow(elem)
     return tuple(shared), tuple(vehicles), routes
 
 
-def _expanded_flow(flow: ET.Element) -> list[ET.Element]:
-    begin = float(flow.get("begin", "0"))
-    end = float(flow.get("end", str(begin + 3600.0)))
-    if flow.get("number") is not None:
-        n = int(float(flow.get("number", "0")))
-        period = (end - begin) / n if n else 0.0
-    else:
-        period = float(flow.get("period") or 3600.0 / float(flow.get("vehsPerHour", "0") or "inf"))
-        n = math.floor((end - begin) / period + 1e-9) if period > 0 else 0
+def _flow_number(flow: ET.Element, where: str) -> tuple[float, float, int]:
+    """A flow's begin [s], spacing [s] and vehicles (``number``, ``period`` or ``vehsPerHour``);
+    ValueError naming the flow for a form the package does not read or a rate of zero."""
+    try:
+        begin = float(flow.get("begin", "0"))
+        end = float(flow.get("end", str(begin + 3600.0)))
+        if flow.get("number") is not None:
+            n = int(float(flow.get("number", "0")))
+            return begin, (end - begin) / n if n > 0 else 0.0, max(n, 0)
+        if flow.get("period") is not None and not flow.get("period", "").startswith("exp("):
+            period = float(flow.get("period", "0"))
+        elif flow.get("vehsPerHour") is not None:
+            rate = float(flow.get("vehsPerHour", "0"))
+            period = 3600.0 / rate if rate > 0 else 0.0
+        else:
+            period = 0.0
+    except ValueError:
+        raise ValueError(f"{where}: begin, end, number, period and vehsPerHour must be numbers [s, veh/h]") from None
+    if not (math.isfinite(begin) and math.isfinite(end) and end >= begin and math.isfinite(period) and period > 0):
+        raise ValueError(
+            f"{where}: the package reads flows with a finite begin <= end and a number, a period > 0 s or a "
+            f"vehsPerHour > 0; got {dict(flow.attrib)}"
+        )
+    return begin, period, math.floor((end - begin) / period + 1e-9)
+
+
+def expanded_flow(flow: ET.Element, where: str = "") -> list[ET.Element]:
+    """A flow's vehicles, evenly spaced (one counting rule for the import and the plants)."""
+    begin, period, n = _flow_number(flow, where or f"flow {flow.get('id')!r}")
     tag = "vehicle" if flow.find("route") is not None or flow.get("route") else "trip"
     out = []
     for k in range(n):
@@ -109,10 +129,10 @@ def site_demand(site: ImportedSite, scale: float, seed: int) -> SiteDemand:
     whole, fraction = math.floor(scale), scale - math.floor(scale)
     keep = whole + (rng.random(len(originals)) < fraction)
     region = set(site.region_edges)
-    begin = site.demand_window_s[0]
+    begin, window_end = site.demand_window_s
     drawn: list[tuple[float, int, ET.Element, int]] = []
     for elem, copies in zip(originals, keep):
-        if float(elem.get("depart", "0")) < begin:  # before the window: SUMO never loads it
+        if not begin <= float(elem.get("depart", "0")) <= window_end:  # outside the window: not the site's demand
             continue
         start, end = _ends(elem, routes)
         code = _OD_CODE[(start in region, end in region)]

@@ -92,6 +92,9 @@ class RunSpec:
         calibration named otherwise ("shipped", its file's path, "placeholder") that resolves to the
         default's content keys as the default: one calibration, one key."""
         spec = self.to_dict()
+        site = spec["scenario"].get("site")
+        if isinstance(site, dict):  # an imported site: by its fingerprint, not the folder it lies in
+            spec["scenario"] = {**spec["scenario"], "site": {k: v for k, v in site.items() if k != "directory"}}
         spec["calibration"], calibration_sha256 = self._calibration_in_key()
         hashes = {"calibration": calibration_sha256}
         policy = self.controller_options.get("policy")

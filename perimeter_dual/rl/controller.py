@@ -9,6 +9,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.policies import BasePolicy
 
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.registry import take_options
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
@@ -157,6 +158,11 @@ def build_ppo(scenario: Scenario, *, calibration: Any = None, options: dict[str,
     train``). The policy carries its own scales and, for pi-residual designs, its PI law: the
     run's calibration does not enter it."""
     policy = take_options("ppo", options, {"policy": None})["policy"]
+    if isinstance(scenario.site, ImportedSite):
+        raise ValueError(
+            f"controller 'ppo' does not run on the imported site {scenario.site.name!r} yet: a policy is trained on "
+            "its site's macro model, and an imported site has no calibration yet"
+        )
     if policy is None:
         raise ValueError("controller 'ppo' needs a policy file: --policy FILE (made by `perimeter-dual train`)")
     if not isinstance(policy, (str, Path)) or not Path(policy).is_file():
