@@ -77,7 +77,8 @@ _KEPT = {
     "calibrate-meso": "its finished runs are cached: the same command again runs only the rest",
     "train": "its last checkpoint is kept: the same command again goes on from there",
     "report": "nothing was changed",
-    "network": "nothing was written (a site folder is written whole or not at all)",
+    "network": "an import writes its site folder whole or not at all; mfd keeps its finished loading runs: "
+    "the same command again runs only the rest",
 }
 
 _HANDLERS = {

@@ -275,7 +275,7 @@ def add_controller_options(p: argparse.ArgumentParser) -> None:
         type=positive_float("--setpoint-veh"),
         default=None,
         help="pi, pi-balanced: the set-point accumulation [veh] instead of the calibration's critical one "
-        "(on an imported site: from `network mfd`)",
+        "(on an imported site: from `network mfd`); --setpoint-fraction multiplies it",
     )
     g.add_argument("--policy", type=Path, default=None, help="ppo: a policy .zip saved by `perimeter-dual train`")
 
