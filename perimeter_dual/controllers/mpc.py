@@ -94,6 +94,9 @@ __all__ = ["MPCController"]
 
 #: IPOPT return statuses that count as a usable solution.
 _SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+#: IPOPT's status when CasADi's own Ctrl-C handler, active inside the solve, stopped it (the
+#: signal then never reaches Python's handler: it is raised here instead).
+_INTERRUPTED = "User_Requested_Stop"
 
 
 @contextlib.contextmanager
@@ -401,6 +404,8 @@ class MPCController:
                 sol = opti.solve_limited()
             stats = opti.stats()
             status = str(stats.get("return_status", "unknown"))
+            if status == _INTERRUPTED:
+                raise KeyboardInterrupt
             iterations = int(stats.get("iter_count", -1))
             u_opt = np.asarray(sol.value(self._u), dtype=float).reshape(n_rates, o.horizon_cycles)
             x_opt = np.asarray(sol.value(self._x_scaled), dtype=float).reshape(len(state), n_nodes)
