@@ -26,14 +26,23 @@ def test_a_disk_error_is_one_line_naming_the_path(monkeypatch, capsys):
     assert err == "perimeter-dual: error: /results/compare/runs/x.json: No space left on device\n"
 
 
+def _as_from_a_terminal() -> None:
+    """The child takes Ctrl-C as a command typed at a terminal does, whatever it inherits: a process
+    started with SIGINT ignored keeps it ignored, and Python then installs no handler. In the full
+    lane this test's child lost the signal in three CI dry runs (alone it never did); which earlier
+    test leaves the worker so is not yet found."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_ctrl_c_in_evaluate_shows_what_finished_and_says_so_in_one_line(tmp_path):
     """A real SIGINT to a real `perimeter-dual evaluate` (2,000 PI episodes on macro: far more than
-    can finish before the signal). With the MPC, a SIGINT that lands inside CasADi's solve is at
-    times lost (under investigation, see the MPC's ``_INTERRUPTED``); PI keeps this test about
-    evaluate's own stop."""
+    can finish before the signal)."""
     argv = [sys.executable, "-m", "perimeter_dual.cli", "evaluate", "--plant", "macro", "--controller", "pi"]
     argv += ["--seeds", *map(str, range(1, 2001)), "--demand-scale", "0.5"]
-    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    proc = subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, preexec_fn=_as_from_a_terminal
+    )
     lines = []
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline:  # wait for the first finished episode
