@@ -50,6 +50,36 @@ _TELEPORT_KINDS = ("jam", "yield", "wrongLane")
 _ACTIVE: list[str] = []  # the plant that holds this process's libsumo simulation
 
 
+def sumo_teleports() -> dict[str, int]:
+    """The running simulation's teleports so far, by kind (SUMO's cumulative ``stats.*``)."""
+    import libsumo
+
+    return {
+        kind: int(float(libsumo.simulation.getParameter("", f"stats.teleports.{kind}") or 0))
+        for kind in _TELEPORT_KINDS
+    }
+
+
+def release_failed_sumo() -> None:
+    """Release this process's libsumo simulation after SUMO failed (it may already be gone)."""
+    import libsumo
+
+    try:
+        libsumo.close()
+    except Exception:  # already gone; the original error is what matters
+        pass
+    finally:
+        _ACTIVE.clear()
+
+
+def set_programme(tls: str, phases: list[tuple[float, str]]) -> None:
+    """Give signal ``tls`` one static programme of (duration [s], state) phases from now on."""
+    import libsumo
+
+    logic = libsumo.trafficlight.Logic("ctl", 0, 0, [libsumo.trafficlight.Phase(d, st) for d, st in phases])
+    libsumo.trafficlight.setProgramLogic(tls, logic)
+
+
 class MicroPlant:
     """The study's testbed in SUMO, stepped one control cycle at a time.
 
@@ -281,10 +311,7 @@ class MicroPlant:
         return obs
 
     def _set_programme(self, tls: str, phases: list[tuple[float, str]]) -> None:
-        import libsumo
-
-        logic = libsumo.trafficlight.Logic("ctl", 0, 0, [libsumo.trafficlight.Phase(d, st) for d, st in phases])
-        libsumo.trafficlight.setProgramLogic(tls, logic)
+        set_programme(tls, phases)
 
     def _observe(self, *, trips_completed: float, production: float) -> Observation:
         import libsumo
@@ -326,24 +353,12 @@ class MicroPlant:
 
     # -- accounting -----------------------------------------------------------------------
     def _teleports(self) -> dict[str, int]:
-        import libsumo
-
-        return {
-            kind: int(float(libsumo.simulation.getParameter("", f"stats.teleports.{kind}") or 0))
-            for kind in _TELEPORT_KINDS
-        }
+        return sumo_teleports()
 
     def _fail(self, exc: BaseException) -> None:
         """SUMO failed: release it and record the failure (summary status "failed")."""
-        import libsumo
-
         self._running = False
-        try:
-            libsumo.close()
-        except Exception:  # already gone; the original error is what matters
-            pass
-        finally:
-            _ACTIVE.clear()
+        release_failed_sumo()
         self.status = EpisodeStatus.FAILED
         self._final = PlantSummary(
             tts_h=float("nan"),

@@ -28,7 +28,7 @@ import numpy as np
 
 from micro.episode import MicroOptions, episode_directory
 from micro.meters import meter_phases, npc_phases, release_counts
-from micro.plant import _ACTIVE
+from micro.plant import _ACTIVE, release_failed_sumo, set_programme, sumo_teleports
 from micro.site_loading import write_routes
 from micro.site_meters import METER_SUFFIX, MeteredNetwork, build_metered_network, meter_link_states
 from micro.sumo_tools import sumo_binary
@@ -41,7 +41,6 @@ from perimeter_dual.core.types import EpisodeStatus, Observation, PlantSummary, 
 __all__ = ["SiteMicroPlant"]
 
 _VEHICLES, _SPEED = 16, 17  # libsumo.constants.LAST_STEP_VEHICLE_NUMBER, LAST_STEP_MEAN_SPEED
-_TELEPORT_KINDS = ("jam", "yield", "wrongLane")
 
 
 class SiteMicroPlant:
@@ -200,10 +199,7 @@ class SiteMicroPlant:
 
     @staticmethod
     def _set_programme(tls: str, phases: list[tuple[float, str]]) -> None:
-        import libsumo
-
-        logic = libsumo.trafficlight.Logic("ctl", 0, 0, [libsumo.trafficlight.Phase(d, st) for d, st in phases])
-        libsumo.trafficlight.setProgramLogic(tls, logic)
+        set_programme(tls, phases)
 
     def _observe(self, *, completed: float) -> Observation:
         import libsumo
@@ -255,23 +251,11 @@ class SiteMicroPlant:
 
     # -- accounting -----------------------------------------------------------------------
     def _teleports(self) -> dict[str, int]:
-        import libsumo
-
-        return {
-            kind: int(float(libsumo.simulation.getParameter("", f"stats.teleports.{kind}") or 0))
-            for kind in _TELEPORT_KINDS
-        }
+        return sumo_teleports()
 
     def _fail(self, exc: BaseException) -> None:
-        import libsumo
-
         self._running = False
-        try:
-            libsumo.close()
-        except Exception:  # already gone; the original error is what matters
-            pass
-        finally:
-            _ACTIVE.clear()
+        release_failed_sumo()
         self.status = EpisodeStatus.FAILED
         self._final = self._summary(EpisodeStatus.FAILED, float("nan"), float("nan"), message=f"SUMO failed: {exc}")
 

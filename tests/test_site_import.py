@@ -37,6 +37,13 @@ def _grid_files(scenario: Scenario, folder: Path) -> tuple[Path, Path, tuple[flo
     return net.net, files.routes, (-50.0, -50.0, side + 50.0, side + 50.0)
 
 
+def small_site(folder: Path):
+    """The small grid's files and the site imported from them (the fixture of the site tests)."""
+    net, routes, box = _grid_files(SMALL, folder)
+    request = ImportRequest(network=net, routes=(routes,), region=RegionSpec(bbox=box), out=folder / "site")
+    return net, routes, box, load_site(import_site(request))
+
+
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, tuple[float, float, float, float]]:
     return _grid_files(SMALL, tmp_path_factory.mktemp("grid"))

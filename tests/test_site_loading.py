@@ -14,13 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from micro.site_import import ImportRequest, import_site
 from micro.site_loading import run_loading
-from micro.site_region import RegionSpec
 from perimeter_dual.cli import main
 from perimeter_dual.core.imported_site import load_site
 from perimeter_dual.core.site_demand import site_demand, site_trips
-from tests.test_site_import import SMALL, _grid_files
+from tests.test_site_import import small_site
 
 pytestmark = pytest.mark.micro
 
@@ -28,10 +26,7 @@ pytestmark = pytest.mark.micro
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory):
     folder = tmp_path_factory.mktemp("loading")
-    net, routes, box = _grid_files(SMALL, folder)
-    return load_site(
-        import_site(ImportRequest(network=net, routes=(routes,), region=RegionSpec(bbox=box), out=folder / "site"))
-    )
+    return small_site(folder)[3]
 
 
 def _ids(vehicles) -> list[str]:

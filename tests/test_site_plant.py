@@ -11,14 +11,12 @@ import numpy as np
 import pytest
 
 from micro.builders import build_micro_plant
-from micro.site_import import ImportRequest, import_site
 from micro.site_plant import SiteMicroPlant
-from micro.site_region import RegionSpec
 from perimeter_dual.cli import main
 from perimeter_dual.core.checker import check_plant
 from perimeter_dual.core.imported_site import load_site
 from perimeter_dual.core.scenario import Scenario
-from tests.test_site_import import SMALL, _grid_files
+from tests.test_site_import import small_site
 
 pytestmark = pytest.mark.micro
 
@@ -26,10 +24,7 @@ pytestmark = pytest.mark.micro
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory):
     folder = tmp_path_factory.mktemp("plant")
-    net, routes, box = _grid_files(SMALL, folder)
-    return load_site(
-        import_site(ImportRequest(network=net, routes=(routes,), region=RegionSpec(bbox=box), out=folder / "site"))
-    )
+    return small_site(folder)[3]
 
 
 def test_the_plant_keeps_the_plant_contract(site) -> None:

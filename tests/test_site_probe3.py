@@ -15,7 +15,7 @@ from perimeter_dual.core.imported_site import load_site
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.site_demand import site_trips
 from perimeter_dual.experiments.factory import RunSpec
-from tests.test_site_import import SMALL, _grid_files
+from tests.test_site_import import SMALL, small_site
 
 pytestmark = pytest.mark.micro
 
@@ -23,11 +23,7 @@ pytestmark = pytest.mark.micro
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory: pytest.TempPathFactory):
     folder = tmp_path_factory.mktemp("probe3")
-    net, routes, box = _grid_files(SMALL, folder)
-    site = load_site(
-        import_site(ImportRequest(network=net, routes=(routes,), region=RegionSpec(bbox=box), out=folder / "site"))
-    )
-    return net, routes, box, site
+    return small_site(folder)
 
 
 def _one_line(capsys, argv: list[str], needle: str) -> None:
