@@ -6,9 +6,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from macro.calibration_file import ResolvedCalibration, resolve
+from macro.calibration_file import CALIBRATION_NAMES, ResolvedCalibration, SiteTrips, resolve
 from macro.ntm import RegionModel
 from macro.plant import BatchMacroPlant, MacroPlant
+from macro.site_plant import SiteBatchMacroPlant, SiteMacroPlant
 from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import Scenario
 
@@ -34,11 +35,11 @@ def resolve_calibration(
     fits the scenario's network). An already resolved calibration is returned as it is."""
     if isinstance(calibration, ResolvedCalibration):
         return calibration
-    if isinstance(scenario.site, ImportedSite):
+    if isinstance(scenario.site, ImportedSite) and (calibration is None or str(calibration) in CALIBRATION_NAMES):
         raise ValueError(
-            f"the imported site {scenario.site.name!r} has no region model yet: a calibration of an imported site "
-            "(`calibrate --site`) is not built, so the macro plant, the MPC, bang-bang and PI without setpoint_veh "
-            "cannot run on it; its MFD is measured by `perimeter-dual network mfd`"
+            f"the imported site {scenario.site.name!r} needs its own calibration file (--calibration FILE, made by "
+            f"`perimeter-dual calibrate --site {scenario.site.directory}`); {calibration or 'default'!r} names the "
+            "study grid's"
         )
     return resolve(calibration, scenario)
 
@@ -57,9 +58,27 @@ def build_macro_plant(
     """The macro plant on ``calibration``'s region model (takes no options)."""
     if options:
         raise ValueError(f"plant 'macro' takes no plant options; got {sorted(options)}")
+    if isinstance(scenario.site, ImportedSite):
+        model, trips = _site_calibration(scenario, calibration)
+        return SiteMacroPlant(scenario, model, trips.table, trips.outside)
     return MacroPlant(scenario, region_model_for(scenario, calibration))
 
 
 def build_batch_macro_plant(scenario: Scenario, calibration: CalibrationLike = None) -> BatchMacroPlant:
     """An empty batched macro plant with ``calibration``'s region model."""
+    if isinstance(scenario.site, ImportedSite):
+        model, trips = _site_calibration(scenario, calibration)
+        return SiteBatchMacroPlant(scenario, model, trips.table, trips.outside)
     return BatchMacroPlant(scenario, region_model_for(scenario, calibration))
+
+
+def _site_calibration(scenario: Scenario, calibration: CalibrationLike) -> tuple[RegionModel, SiteTrips]:
+    """An imported site's region model and trips: a region model alone is not enough there."""
+    if isinstance(calibration, RegionModel):
+        raise ValueError(
+            "the macro plant of an imported site needs its calibration (its trip table), not a region model"
+        )
+    resolved = resolve_calibration(calibration, scenario)
+    if resolved.site_trips is None:
+        raise ValueError(f"calibration {resolved.name} holds no trip table of site {scenario.site.name!r}")
+    return resolved.model, resolved.site_trips

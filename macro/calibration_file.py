@@ -26,7 +26,9 @@ from typing import Any
 
 from macro.calibration_schema import check_region_model, check_scenario_fingerprint
 from macro.ntm import RegionModel, default_region_model
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.site_trips import OutsideFactor, SiteTripTable
 from perimeter_dual.core.store import atomic_write_bytes
 
 __all__ = [
@@ -35,6 +37,7 @@ __all__ = [
     "DEFAULT_CALIBRATION",
     "PLACEHOLDER",
     "ResolvedCalibration",
+    "SiteTrips",
     "load_region_model",
     "placeholder_region_model",
     "read_calibration",
@@ -60,8 +63,10 @@ CALIBRATION_FORMAT = "perimeter-dual-calibration"
 #: resamples of the fitting seeds). A version-1 file is read as one without an ensemble.
 #: 3: a region model may hold a ``hysteresis`` (its unloading branch, :class:`macro.ntm.Hysteresis`);
 #: a version-1 or -2 file holds none and is read as it was written.
-CALIBRATION_FORMAT_VERSION = 3
-_READABLE_VERSIONS = (1, 2, 3)
+#: 4: a calibration of an imported site holds ``site_trips``: its trip table and outside factor
+#: (:mod:`perimeter_dual.core.site_trips`); a grid's holds none, as before.
+CALIBRATION_FORMAT_VERSION = 4
+_READABLE_VERSIONS = (1, 2, 3, 4)
 
 
 def write_calibration(
@@ -72,10 +77,14 @@ def write_calibration(
     fit: dict[str, Any],
     versions: dict[str, str],
     ensemble: list[dict[str, Any]] | None = None,
+    site_trips: SiteTrips | None = None,
 ) -> Path:
     """Write a calibration file atomically (temporary file, then rename). ``ensemble``: one
-    ``{"region_model": ..., ...}`` per member (:class:`calibration.ensemble.EnsembleMember`)."""
+    ``{"region_model": ..., ...}`` per member (:class:`calibration.ensemble.EnsembleMember`).
+    ``site_trips``: an imported site's trip table and outside factor (required there)."""
     path = Path(path)
+    if isinstance(scenario.site, ImportedSite) and site_trips is None:
+        raise ValueError("a calibration of an imported site needs its site_trips (trip table and outside factor)")
     doc = {
         "format": CALIBRATION_FORMAT,
         "format_version": CALIBRATION_FORMAT_VERSION,
@@ -86,6 +95,8 @@ def write_calibration(
         "fit": fit,
         "versions": versions,
     }
+    if site_trips is not None:
+        doc["site_trips"] = site_trips.to_dict()
     atomic_write_bytes(path, (json.dumps(doc, indent=2, sort_keys=True) + "\n").encode())
     return path
 
@@ -116,6 +127,7 @@ _TOP_LEVEL_FIELDS = (
     "ensemble",
     "fit",
     "versions",
+    "site_trips",
 )
 
 
@@ -181,6 +193,7 @@ class ResolvedCalibration:
     sha256: str
     model: RegionModel
     ensemble: tuple[RegionModel, ...] = ()
+    site_trips: SiteTrips | None = None
 
     def ensemble_models(self) -> tuple[RegionModel, ...]:
         """The calibration's ensemble; ValueError saying how to get one when it has none."""
@@ -217,7 +230,8 @@ def resolve(name: str | Path | None, scenario: Scenario) -> ResolvedCalibration:
     text, sha256 = _read(path)
     doc = _document(path, text, sha256)
     model = _region_model(doc, path, scenario)
-    return ResolvedCalibration(name, path, sha256, model, _ensemble(doc, path, scenario))
+    trips = _site_trips(doc, path, scenario)
+    return ResolvedCalibration(name, path, sha256, model, _ensemble(doc, path, scenario), trips)
 
 
 #: The region storage the placeholder model was set for: the study's 5x5 grid, 20.4 km of
@@ -298,6 +312,46 @@ def _region_model(doc: dict[str, Any], path: Path, scenario: Scenario) -> Region
     return model
 
 
+@dataclass(frozen=True)
+class SiteTrips:
+    """What an imported site's calibration adds to its region model: how its trips meet the region
+    (the trip table) and the factor on their outside times by demand scale."""
+
+    table: SiteTripTable
+    outside: OutsideFactor
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"trip_table": self.table.to_dict(), "outside_factor": self.outside.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: Any) -> SiteTrips:
+        if not isinstance(data, dict) or set(data) != {"trip_table", "outside_factor"}:
+            raise ValueError("'site_trips' must be an object of trip_table and outside_factor")
+        return cls(SiteTripTable.from_dict(data["trip_table"]), OutsideFactor.from_dict(data["outside_factor"]))
+
+
+def _site_trips(doc: dict[str, Any], path: Path, scenario: Scenario) -> SiteTrips | None:
+    """The file's site trips, checked against the scenario's site (None on the grid)."""
+    imported = isinstance(scenario.site, ImportedSite)
+    if doc.get("site_trips") is None:
+        if imported:
+            raise ValueError(
+                f"calibration file {path}: holds no site_trips, so it is no calibration of an imported site"
+            )
+        return None
+    if not imported:
+        raise ValueError(f"calibration file {path}: holds site_trips (an imported site's); this scenario is the grid")
+    try:
+        trips = SiteTrips.from_dict(doc["site_trips"])
+        trips.table.check_site(scenario.site, f"calibration file {path}")
+    except ValueError as exc:
+        message = str(exc)
+        raise ValueError(
+            message if message.startswith("calibration file") else f"calibration file {path}: {message}"
+        ) from None
+    return trips
+
+
 def _ensemble(doc: dict[str, Any], path: Path, scenario: Scenario) -> tuple[RegionModel, ...]:
     members = []
     for k, member in enumerate(doc["ensemble"]):
@@ -324,5 +378,8 @@ def _check_storage(model: RegionModel, field: str, path: Path, scenario: Scenari
 
 
 def _describe(scenario: dict[str, Any]) -> str:
+    site = scenario.get("site")
+    if isinstance(site, dict):
+        return f"imported site {site.get('name')!r}"
     keys = ("grid_blocks", "link_length_m", "lanes_per_link", "n_inner_od_points")
     return ", ".join(f"{k}={scenario.get(k)}" for k in keys)

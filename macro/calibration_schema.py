@@ -154,6 +154,14 @@ def check_scenario_fingerprint(doc: dict[str, Any]) -> None:
     fingerprint = doc["network_fingerprint"]
     if not isinstance(fingerprint, str):
         _refuse("network_fingerprint", fingerprint, "a string (the scenario's network fingerprint)")
+    site = doc["scenario"].get("site") if isinstance(doc["scenario"], dict) else None
+    if isinstance(site, dict):  # an imported site: named by its fingerprint (its folder may have moved)
+        if site.get("fingerprint") != fingerprint:
+            raise ValueError(
+                f"network_fingerprint is {fingerprint!r}, but the file's scenario names site fingerprint "
+                f"{site.get('fingerprint')!r}; allowed: the fingerprint of the site it was fitted on"
+            )
+        return
     try:
         scenario = Scenario.from_dict(doc["scenario"])
     except (TypeError, ValueError) as exc:

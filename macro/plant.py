@@ -194,33 +194,58 @@ class BatchMacroPlant:
         return self.cycle >= self.scenario.n_control_cycles
 
     def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation:
-        if self._seeds is None:
-            raise RuntimeError("reset() the plant before step()")
-        if self.truncated:
-            raise RuntimeError(f"the episode reached its cap ({self.scenario.episode_cap_s} s); reset() first")
-        s, b, m = self.scenario, self.batch_size, self.scenario.site.n_feeders
-        model = self._step_model
-        entry_capacity = np.broadcast_to(np.asarray(model.entry_capacity_veh_h, dtype=float)[..., None], (b, m))
-        if metering_rate_veh_h is None:
-            effective = entry_capacity.copy()
-        else:
-            rate, _ = validate_action(metering_rate_veh_h, s)
-            if rate.ndim > 2 or (rate.ndim == 2 and rate.shape[0] not in (1, b)):
-                raise ValueError(f"metering_rate_veh_h must have shape ({m},) or ({b}, {m}); got {rate.shape}")
-            raw = np.broadcast_to(np.asarray(metering_rate_veh_h, dtype=float), (b, m))
-            rate = np.broadcast_to(rate, (b, m))
-            self.clipped_actions += np.count_nonzero(
-                (raw < s.min_rate_veh_h - 1e-9) | (raw > s.max_rate_veh_h + 1e-9), axis=1
-            )
-            effective = np.minimum(rate, entry_capacity)
-        factor = 1.0 if self._scatter is None else self._scatter[:, self.cycle]
-        dt = self.options.substep_s
-        completed_cycle = np.zeros(b)
-        production_cycle = np.zeros(b)
+        self._check_steppable()
+        effective = self._effective_rates(metering_rate_veh_h)
         if self.cycle < self.n_demand_cycles:
             endo, exo = self._endo[self.cycle], self._exo[self.cycle]
         else:
             endo, exo = self._no_endo, self._no_exo
+        completed_cycle, production = self._advance_region(effective, endo, exo)
+        self.generated += (endo + exo.sum(axis=1)) * self.substeps_per_cycle
+        self.completed += completed_cycle
+        self.cycle += 1
+        self._mark_finished(self.remaining_veh)
+        return self._observe(completed_cycle, production)
+
+    def _check_steppable(self) -> None:
+        if self._seeds is None:
+            raise RuntimeError("reset() the plant before step()")
+        if self.truncated:
+            raise RuntimeError(f"the episode reached its cap ({self.scenario.episode_cap_s} s); reset() first")
+
+    def _mark_finished(self, remaining: np.ndarray) -> None:
+        """Episodes past their demand with less than half a vehicle left finish now."""
+        newly = (~self.finished) & (self.cycle >= self.n_demand_cycles) & (remaining < REMAINING_TOLERANCE_VEH)
+        self.finish_time_s[newly] = self.time_s
+        self.finished |= newly
+
+    def _effective_rates(self, metering_rate_veh_h: np.ndarray | None) -> np.ndarray:
+        """Each episode's meter rates (B, M) after the bounds and the feeders' entry capacity
+        (None: every feeder at its entry capacity); counts the clipped ones."""
+        s, b, m = self.scenario, self.batch_size, self.scenario.site.n_feeders
+        entry_capacity = np.broadcast_to(
+            np.asarray(self._step_model.entry_capacity_veh_h, dtype=float)[..., None], (b, m)
+        )
+        if metering_rate_veh_h is None:
+            return entry_capacity.copy()
+        rate, _ = validate_action(metering_rate_veh_h, s)
+        if rate.ndim > 2 or (rate.ndim == 2 and rate.shape[0] not in (1, b)):
+            raise ValueError(f"metering_rate_veh_h must have shape ({m},) or ({b}, {m}); got {rate.shape}")
+        raw = np.broadcast_to(np.asarray(metering_rate_veh_h, dtype=float), (b, m))
+        rate = np.broadcast_to(rate, (b, m))
+        low, high = s.rate_bounds_veh_h()
+        self.clipped_actions += np.count_nonzero((raw < low - 1e-9) | (raw > high + 1e-9), axis=1)
+        return np.minimum(rate, entry_capacity)
+
+    def _advance_region(
+        self, effective: np.ndarray, endo: np.ndarray, exo: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """One control cycle of the NTM in sub-steps (arrivals per sub-step ``endo`` (B,) and
+        ``exo`` (B, M)); returns the trips completed and the mean production of each episode."""
+        b, model = self.batch_size, self._step_model
+        factor = 1.0 if self._scatter is None else self._scatter[:, self.cycle]
+        completed_cycle = np.zeros(b)
+        production_cycle = np.zeros(b)
         # a finished episode stays as it finished while the rest of the batch runs on
         active = ~self.finished
         factor = factor * active
@@ -232,7 +257,7 @@ class BatchMacroPlant:
                 endo,
                 exo,
                 effective,
-                dt,
+                self.options.substep_s,
                 model,
                 completion_factor=factor,
                 peak_accumulation_veh=self.peak_accumulation if self._carries_peak else None,
@@ -242,19 +267,12 @@ class BatchMacroPlant:
             self.inner_backlog = np.where(active, np.maximum(out.inner_backlog_veh, 0.0), self.inner_backlog)
             if self._carries_peak:  # the model's own update (a fading memory relaxes it)
                 self.peak_accumulation = np.where(active, out.peak_accumulation_veh, self.peak_accumulation)
-            self.generated += endo + exo.sum(axis=1)
-            self.completed += out.completed_veh
             completed_cycle += out.completed_veh
             # G(N) from the transition itself: the MFD is evaluated once per sub-step
             production_cycle += out.trip_completion_veh_h * model.trip_length_km
             self.tts_inside_h += np.where(active, out.vehicle_hours_inside, 0.0)
             self.tts_outside_h += np.where(active, out.vehicle_hours_outside, 0.0)
-        self.cycle += 1
-        remaining = self.remaining_veh
-        newly = (~self.finished) & (self.cycle >= self.n_demand_cycles) & (remaining < REMAINING_TOLERANCE_VEH)
-        self.finish_time_s[newly] = self.time_s
-        self.finished |= newly
-        return self._observe(completed_cycle, production_cycle / self.substeps_per_cycle)
+        return completed_cycle, production_cycle / self.substeps_per_cycle
 
     def _observe(self, completed_cycle: np.ndarray, production: np.ndarray) -> Observation:
         s = self.scenario

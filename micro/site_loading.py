@@ -29,9 +29,17 @@ import numpy as np
 
 from micro.sumo_tools import sumo_binary, sumo_version
 from perimeter_dual.core.imported_site import ImportedSite
-from perimeter_dual.core.site_demand import SiteDemand, draw_seed, site_demand
+from perimeter_dual.core.site_demand import SiteDemand, draw_seed, site_demand, site_vehicle_ids
+from perimeter_dual.core.site_trips import DEPARTS_INSIDE, NEVER_ENTERS, OPEN_GATE, SiteTripTable
 
-__all__ = ["LOADING_VERSION", "LoadingRun", "run_loading", "write_routes", "write_scaled_demand"]
+__all__ = [
+    "LOADING_VERSION",
+    "LoadingRun",
+    "measure_trip_table",
+    "run_loading",
+    "write_routes",
+    "write_scaled_demand",
+]
 
 #: Bumped with any change to the scaling, the SUMO options or the measurement: cached runs are keyed by it.
 LOADING_VERSION = 2
@@ -175,6 +183,62 @@ def run_loading(
         teleports=teleports,
         wall_s=time.perf_counter() - start,
     )
+
+
+def measure_trip_table(site: ImportedSite, seed: int, *, extra_s: float = 3 * 3600.0) -> SiteTripTable:
+    """The site's trip table (:class:`perimeter_dual.core.site_trips.SiteTripTable`) from one bare
+    SUMO run of its own demand (scale 1: every vehicle once, under its own id), replication ``seed``."""
+    with tempfile.TemporaryDirectory(prefix="perimeter-dual-trips-") as tmp:
+        folder = Path(tmp)
+        draw = site_demand(site, 1.0, seed)
+        write_routes(draw, folder / "demand.rou.xml")
+        args = _sumo_args(site, folder, 1.0, seed, 3600.0, site.demand_window_s[1] + extra_s)
+        proc = subprocess.run(args, cwd=folder, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise RuntimeError(f"SUMO failed in the trip-table run (seed {seed}): {proc.stderr.strip()[-400:]}")
+        scheduled = {
+            elem.get("id", ""): site.demand_window_s[0] + float(t) for elem, t in zip(draw.vehicles, draw.depart_s)
+        }
+        rows = _trip_rows(folder / "vehroutes.xml", site, scheduled)
+    ids = site_vehicle_ids(site)
+    entry = np.full(len(ids), NEVER_ENTERS, dtype=np.int64)
+    approach, after = np.zeros(len(ids)), np.zeros(len(ids))
+    for k, vid in enumerate(ids):
+        if vid in rows:
+            entry[k], approach[k], after[k] = rows[vid]
+    return SiteTripTable(vehicle_ids=ids, entry=entry, approach_s=approach, after_s=after, seed=seed)
+
+
+def _trip_rows(path: Path, site: ImportedSite, scheduled: dict[str, float]) -> dict[str, tuple[int, float, float]]:
+    """Per vehicle of a vehroute output: (entry code, approach [s], after [s]) of its first region visit."""
+    region = set(site.region_edges)
+    gates = {g.edge: k for k, g in enumerate(site.metered_gates)}
+    rows: dict[str, tuple[int, float, float]] = {}
+    for _, elem in ET.iterparse(path):
+        if elem.tag != "vehicle":
+            continue
+        route, vid = elem.find("route"), elem.get("id", "")
+        if route is None or route.get("exitTimes") is None or vid not in scheduled:
+            elem.clear()
+            continue
+        exits = [float(t) for t in route.get("exitTimes", "").split()]
+        edges = route.get("edges", "").split()[: len(exits)]
+        depart = float(elem.get("depart", "nan"))
+        elem.clear()
+        if not exits:
+            continue
+        start = scheduled[vid]
+        first = next((i for i, e in enumerate(edges) if e in region), None)
+        if first is None:
+            rows[vid] = (NEVER_ENTERS, max(exits[-1] - start, 0.0), 0.0)
+            continue
+        last = first
+        while last + 1 < len(edges) and edges[last + 1] in region:
+            last += 1
+        entered = depart if first == 0 else exits[first - 1]
+        code = DEPARTS_INSIDE if first == 0 else gates.get(edges[first - 1], OPEN_GATE)
+        rows[vid] = (code, max(entered - start, 0.0), max(exits[-1] - exits[last], 0.0))
+    return rows
 
 
 def _last_busy_interval(accumulation: list[float], starts: list[float], window_end_s: float) -> int:

@@ -82,7 +82,7 @@ def test_a_model_with_hysteresis_round_trips_and_one_without_writes_as_before(tm
     assert "memory_s" not in model.to_dict()["hysteresis"]  # a file without one reads as it was written
     assert "hysteresis" not in SHIPPED.to_dict()
     path = write_calibration(tmp_path / "cal.json", Scenario(), model, fit={}, versions={})
-    assert json.loads(path.read_text())["format_version"] == CALIBRATION_FORMAT_VERSION == 3
+    assert json.loads(path.read_text())["format_version"] == CALIBRATION_FORMAT_VERSION == 4
     assert load_region_model(path, Scenario()) == model
     bad = model.to_dict()
     bad["hysteresis"] = {**HYSTERESIS.to_dict(), "depth": 1.0}

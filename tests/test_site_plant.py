@@ -61,11 +61,11 @@ def test_evaluate_runs_on_a_site_and_refuses_what_needs_its_calibration(site, ca
     assert all(r["status"] == "completed" for r in lines)
     assert lines[0]["scenario"]["site"]["fingerprint"] == site.fingerprint()
     for argv, needle in (
-        ([*base, "--controller", "pi"], "has no region model yet"),
-        ([*base[:5], "--plant", "macro", "--controller", "npc"], "has no region model yet"),
+        ([*base, "--controller", "pi"], "needs its own calibration file"),
+        ([*base[:5], "--plant", "macro", "--controller", "npc"], "needs its own calibration file"),
         ([*base[:5], "--plant", "meso", "--controller", "npc"], "does not run on the imported site"),
         ([*base, "--controller", "npc", "--peakedness", "3"], "shapes the grid site's generated demand"),
-        (["compare", "--site", str(site.directory)], "--site runs only with evaluate so far"),
+        (["compare", "--site", str(site.directory)], "--site runs with evaluate and calibrate so far"),
     ):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()

@@ -23,13 +23,19 @@ from perimeter_dual.cli.options import (
 )
 
 if TYPE_CHECKING:
-    pass
+    from perimeter_dual.core.scenario import Scenario
 
 
 def add_calibrate(sub: Any) -> None:
     cal = sub.add_parser("calibrate", help="loading runs on SUMO -> fitted MFD/NTM -> a calibration file")
     cal.add_argument("--mode", choices=("micro", "meso", "macro"), default="micro", help="plant of the loading runs")
-    cal.add_argument("--scales", type=positive_float("--scales"), nargs="+", default=[0.6, 0.8, 1.0])
+    cal.add_argument(
+        "--scales",
+        type=positive_float("--scales"),
+        nargs="+",
+        default=None,
+        help="demand scales of the loading runs (default 0.6 0.8 1; with --site 0.5 1 1.5 2)",
+    )
     cal.add_argument("--seeds", type=seed_number, nargs="+", default=[1, 2, 3])
     cal.add_argument("--heldout-seeds", type=seed_number, nargs="+", default=[3], help="seeds kept out of the fit")
     cal.add_argument(
@@ -100,8 +106,10 @@ def calibrate(args: argparse.Namespace) -> int:
     from perimeter_dual.experiments.factory import BUILDERS
 
     scenario = scenario_from(args)
+    if args.site is not None:
+        return _calibrate_site(args, scenario)
     plan = LoadingPlan(
-        scales=tuple(args.scales),
+        scales=tuple(args.scales or (0.6, 0.8, 1.0)),
         seeds=tuple(args.seeds),
         fixed_rates_veh_h=tuple(args.rates),
         heldout_seeds=tuple(args.heldout_seeds),
@@ -148,6 +156,44 @@ def calibrate(args: argparse.Namespace) -> int:
         atomic_write_json(out.with_name(out.stem + "-validation.json"), validation)
         print("\nValidation on the held-out seeds (the sim-to-sim gap):\n")
         print(validation_markdown(validation))
+    return EXIT_OK
+
+
+#: calibrate's options that a site's calibration does not read, with the value that leaves them unsaid.
+_GRID_ONLY = {
+    "mode": ("--mode", "micro"),
+    "rates": ("--rates", [150.0]),
+    "figures": ("--figures", None),
+    "timeout": ("--timeout", None),
+    "no_validate": ("--no-validate", False),
+    "receiving_evaluations": ("--receiving-evaluations", 300),
+    "hysteresis": ("--hysteresis", None),
+    "ensemble_members": ("--ensemble-members", 8),
+}
+
+
+def _calibrate_site(args: argparse.Namespace, scenario: Scenario) -> int:
+    """`calibrate --site`: loading runs, the MFD, the trip table and the outside factor of an
+    imported site (:func:`calibration.site_calibrate.calibrate_site`)."""
+    from calibration.site_calibrate import SitePlan, calibrate_site, site_fit_markdown
+
+    for attr, (flag, unsaid) in _GRID_ONLY.items():
+        if getattr(args, attr) != unsaid:
+            raise ValueError(
+                f"{flag} is an option of the grid's calibration; `calibrate --site` takes --scales, --seeds, "
+                "--heldout-seeds, --workers, --out and --cache"
+            )
+    plan = SitePlan(
+        scales=tuple(args.scales or SitePlan().scales),
+        seeds=tuple(args.seeds),
+        heldout_seeds=tuple(args.heldout_seeds),
+        cycle_s=scenario.control_cycle_s,
+    )
+    out = output_file(args.out)
+    cache = cache_folder(args.cache, out)
+    result = calibrate_site(scenario, plan, out=out, cache=cache, workers=args.workers, progress=print)
+    print(f"calibration of site {scenario.site.name} written to {result['path']}")
+    print(site_fit_markdown(result["fit"]))
     return EXIT_OK
 
 

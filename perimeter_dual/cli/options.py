@@ -158,10 +158,9 @@ def refuse_idle_flags(args: argparse.Namespace) -> None:
         raise ValueError("--skewed-side names the side --feeder-skew weights: use it with --feeder-skew")
     if getattr(args, "command", None) == "sweep" and args.parameter == "peakedness" and args.peakedness is not None:
         raise ValueError("--peakedness is what `sweep peakedness` varies: give its points with --values")
-    if getattr(args, "site", None) is not None and args.command != "evaluate":
+    if getattr(args, "site", None) is not None and args.command not in ("evaluate", "calibrate"):
         raise ValueError(
-            f"--site runs only with evaluate so far: {args.command} on an imported site needs the site's calibration "
-            "(`calibrate --site`, not built yet; `network mfd` measures its MFD)"
+            f"--site runs with evaluate and calibrate so far: {args.command} on an imported site is not built yet"
         )
     _refuse_repeats(args)
 

@@ -37,5 +37,5 @@ class BangBangController:
     def act(self, observation: Observation) -> np.ndarray:
         s = self.scenario
         n = np.asarray(observation.accumulation_veh, dtype=float)
-        rate = np.where(n < self.threshold_veh, s.max_rate_veh_h, s.min_rate_veh_h)
-        return np.repeat(np.asarray(rate)[..., None], s.site.n_feeders, axis=-1)
+        low, high = s.rate_bounds_veh_h()  # each gate's own (equal on the grid)
+        return np.where((n < self.threshold_veh)[..., None], high, low)

@@ -31,7 +31,8 @@ class NoControl:
 
 
 class FixedRate:
-    """The same metering rate [veh/h per meter] in every cycle."""
+    """The same metering rate [veh/h per meter] in every cycle (on an imported site, the mean
+    gate's: each gate gets it times its weight, :attr:`site.meter_weights`)."""
 
     name = "fixed"
 
@@ -48,7 +49,7 @@ class FixedRate:
 
     def act(self, observation: Observation) -> np.ndarray:
         shape = np.shape(observation.feeder_queue_veh)
-        return np.full(shape, self.rate_veh_h)
+        return np.broadcast_to(self.rate_veh_h * np.asarray(self.scenario.site.meter_weights), shape).copy()
 
 
 @dataclass(frozen=True)
@@ -107,8 +108,9 @@ def pi_gains_from_mfd(
 class PIController:
     """Feedback gating (Keyvan-Ekbatani et al. 2012) on the total inflow [veh/h].
 
-    q_in(k) = q_in(k-1) - K_P [N(k) - N(k-1)] + K_I [N_hat - N(k)], split evenly over the
-    meters and clipped to [min, max] per meter. Anti-windup: q_in(k-1) is the *bounded* total
+    q_in(k) = q_in(k-1) - K_P [N(k) - N(k-1)] + K_I [N_hat - N(k)], split over the meters by
+    their weights (:attr:`site.meter_weights`: evenly on the grid, by each gate's traffic on an
+    imported site) and so within each meter's bounds. Anti-windup: q_in(k-1) is the *bounded* total
     actually commanded, so the integral never runs away while the rate sits at a bound.
     The first cycle commands the upper bound.
     """
@@ -127,7 +129,8 @@ class PIController:
         s, g = self.scenario, self.gains
         n = np.asarray(observation.accumulation_veh, dtype=float)
         m = s.site.n_feeders
-        low, high = m * s.min_rate_veh_h, m * s.max_rate_veh_h
+        weights = np.asarray(s.site.meter_weights, dtype=float)
+        low, high = weights.sum() * s.min_rate_veh_h, weights.sum() * s.max_rate_veh_h
         if self._previous_total_veh_h is None:
             total = np.full(n.shape, high)
         else:
@@ -139,4 +142,6 @@ class PIController:
         total = np.clip(total, low, high)
         self._previous_total_veh_h = total
         self._previous_accumulation = n
-        return np.repeat(np.asarray(total / m)[..., None], m, axis=-1)
+        if np.all(weights == 1.0):  # even: the grid's split, to the last digit
+            return np.repeat(np.asarray(total / m)[..., None], m, axis=-1)
+        return np.asarray(total)[..., None] * (weights / weights.sum())

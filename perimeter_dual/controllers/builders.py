@@ -147,6 +147,14 @@ def build_bang_bang(
     return BangBangController(model=region_model_for(scenario, calibration))
 
 
+def _refuse_imported_site(name: str, scenario: Scenario) -> None:
+    if isinstance(scenario.site, ImportedSite):
+        raise ValueError(
+            f"controller {name!r} does not run on the imported site {scenario.site.name!r} yet: its prediction "
+            "reads the grid's demand profile, not a site's trip table"
+        )
+
+
 _MPC_DEFAULTS = {"horizon_cycles": 20, "accumulation_correction": 0.0}
 
 
@@ -170,6 +178,7 @@ def build_mpc(scenario: Scenario, *, calibration: CalibrationLike = None, option
     ``accumulation_correction`` (offset-free prediction, see :mod:`perimeter_dual.controllers.mpc`)."""
     from perimeter_dual.controllers.mpc import MPCController
 
+    _refuse_imported_site("mpc", scenario)
     mpc_options = _mpc_options("mpc", scenario, take_options("mpc", options, _MPC_DEFAULTS))
     return MPCController(model=region_model_for(scenario, calibration), options=mpc_options)
 
@@ -178,6 +187,7 @@ def build_mpc_gates(scenario: Scenario, *, calibration: CalibrationLike = None, 
     """The MPC with one rate per class of gates: the MPC's options and ``spillback_weight``."""
     from perimeter_dual.controllers.mpc_gates import GateClassMPC
 
+    _refuse_imported_site("mpc-gates", scenario)
     mpc_options, weight = _mpc_gates_options(scenario, options)
     model = region_model_for(scenario, calibration)
     return GateClassMPC(model=model, options=mpc_options, spillback_weight=weight)

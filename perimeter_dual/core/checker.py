@@ -91,8 +91,8 @@ def _action(plant: Plant, cycle: int) -> np.ndarray | None:
     if cycle == 0:
         return None
     if cycle == 1:
-        return np.full(s.site.n_feeders, s.max_rate_veh_h + 50.0)
-    return np.full(s.site.n_feeders, 0.5 * (s.min_rate_veh_h + s.max_rate_veh_h))
+        return s.rate_bounds_veh_h()[1] + 50.0
+    return 0.5 * sum(s.rate_bounds_veh_h())
 
 
 def _run(plant: Plant, seed: int, *, cycles: int, departs: np.ndarray) -> list[Observation]:
@@ -139,7 +139,9 @@ def _check_accounting(
     present = obs.trips_generated_veh - obs.trips_finished_veh
     backlog = summary.extra.get("inner_backlog_veh")
     if backlog is not None:  # the plant counts its own backlog: conservation is exact
-        held = obs.accumulation_veh + obs.feeder_queue_total_veh + backlog
+        # a plant whose trips also drive outside the region counts them too (an imported site's macro plant)
+        travelling = summary.extra.get("outside_travelling_veh", 0.0)
+        held = obs.accumulation_veh + obs.feeder_queue_total_veh + backlog + travelling
         _require(
             abs(present - held) <= _COUNT_TOLERANCE_VEH * max(1.0, obs.trips_generated_veh),
             f"{where}: {obs.trips_generated_veh:.6f} generated - {obs.trips_finished_veh:.6f} finished = "

@@ -22,6 +22,7 @@ from typing import Any
 from perimeter_dual.core.site import METER_POSITION, VEHICLE_SPACING_AT_JAM_M
 
 __all__ = [
+    "MIN_METER_WEIGHT",
     "SITE_FILE",
     "ImportedSite",
     "SiteGate",
@@ -31,6 +32,9 @@ __all__ = [
     "site_fingerprint",
 ]
 
+#: The smallest weight a metered gate's rate bounds take, as a share of the mean gate's traffic (a
+#: gate that carried almost nothing in the import's run still gets a usable meter).
+MIN_METER_WEIGHT = 0.1
 #: The file of a site folder that describes it.
 SITE_FILE = "site.json"
 _FORMAT, _FORMAT_VERSION = "perimeter-dual-site", 1
@@ -134,6 +138,20 @@ class ImportedSite:
     def feeder_sides(self) -> tuple[str, ...]:
         """The side of the region each metered gate enters from, in gate order."""
         return tuple(g.side for g in self.metered_gates)
+
+    @property
+    def meter_weights(self) -> tuple[float, ...]:
+        """Each metered gate's share of the metered traffic, relative to the mean gate (mean 1): the
+        vehicles the import's SUMO run sent through it, floored at :data:`MIN_METER_WEIGHT` of the
+        mean gate's. A gate's rate bounds are the scenario's times its weight, and a total inflow is
+        split by them: a gate that carries four times the mean traffic may pass four times the rate."""
+        counts = [float(g.vehicles) for g in self.metered_gates]
+        mean = sum(counts) / len(counts)
+        if mean <= 0:
+            return (1.0,) * len(counts)
+        floored = [max(c, MIN_METER_WEIGHT * mean) for c in counts]
+        scale = len(floored) / sum(floored)
+        return tuple(c * scale for c in floored)
 
     @property
     def inner_link_length_km(self) -> float:

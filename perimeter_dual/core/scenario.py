@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from perimeter_dual.core.imported_site import ImportedSite, load_site
 from perimeter_dual.core.site import (
     FEEDER_SIDES,
@@ -61,6 +63,10 @@ _GRID_DEMAND = (
 )
 #: The demand scale when none is given: the grid's recovering scale, an imported site's own trips.
 _DEFAULT_SCALE = {GridSite: 0.8, ImportedSite: 1.0}
+#: The upper rate bound of the mean meter when none is given [veh/h]: the study's 300 on the grid; on
+#: an imported site 600 (each gate's bound is its weight times this, and a real gate's traffic varies
+#: more over the window than the grid's does).
+_DEFAULT_MAX_RATE = {GridSite: 300.0, ImportedSite: 600.0}
 _TEXT_FIELDS = ("name", "skewed_side", "site")
 #: Fields added after 0.2 with the value that every earlier scenario had: a scenario at that value
 #: leaves them out of :meth:`Scenario.to_dict`, so its fingerprint, its draws and the store keys of
@@ -76,7 +82,9 @@ class Scenario:
         ``site``: the network, its region and its gates (:class:`GridSite`: the study's grid).
     Control
         ``control_cycle_s``: the control step T [s]. ``min_rate_veh_h`` / ``max_rate_veh_h``:
-        bounds of the metering rate of one meter [veh/h].
+        bounds of the metering rate of one meter [veh/h] (None: 300 on the grid, 600 on an
+        imported site); on an imported site they are the mean gate's, and each gate's bounds are
+        them times its weight (:meth:`rate_bounds_veh_h`).
     Demand
         ``demand_duration_s``: length of the demand profile [s], split into
         ``n_demand_intervals`` equal intervals with weights ``peakedness`` ** [0, 1, .., 4, .., 0].
@@ -99,7 +107,7 @@ class Scenario:
     site: GridSite | ImportedSite = field(default_factory=GridSite)
     control_cycle_s: float = 96.0
     min_rate_veh_h: float = 50.0
-    max_rate_veh_h: float = 300.0
+    max_rate_veh_h: float | None = None
     demand_duration_s: float = 135 * 60.0
     n_demand_intervals: int = 9
     peakedness: float = 2.0
@@ -120,6 +128,8 @@ class Scenario:
         )
         if self.demand_scale is None:
             object.__setattr__(self, "demand_scale", _DEFAULT_SCALE[type(self.site)])
+        if self.max_rate_veh_h is None and type(self.site) in _DEFAULT_MAX_RATE:
+            object.__setattr__(self, "max_rate_veh_h", _DEFAULT_MAX_RATE[type(self.site)])
         _require(self.skewed_side in FEEDER_SIDES, "skewed_side", f"one of {', '.join(FEEDER_SIDES)}", self.skewed_side)
         # canonical values: 2 and 2.0 are one scenario (equal fingerprints, equal draws)
         canonical_numbers(self, _TEXT_FIELDS, _INT_FIELDS)
@@ -249,6 +259,12 @@ class Scenario:
         return tuple(w / total for w in weights)
 
     # -- derived demand and control ---------------------------------------------------
+    def rate_bounds_veh_h(self) -> tuple[np.ndarray, np.ndarray]:
+        """The lower and upper metering rate of each meter [veh/h], in gate order: the scenario's
+        bounds times each gate's weight (:attr:`site.meter_weights`: 1 on the grid)."""
+        weights = np.asarray(self.site.meter_weights, dtype=float)
+        return self.min_rate_veh_h * weights, self.max_rate_veh_h * weights
+
     @property
     def demand_interval_s(self) -> float:
         return self.demand_duration_s / self.n_demand_intervals

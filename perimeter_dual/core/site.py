@@ -136,6 +136,12 @@ class GridSite:
         return 4 * self.intersections_per_side
 
     @property
+    def meter_weights(self) -> tuple[float, ...]:
+        """Each gate's weight in the rate bounds and in a split of the total inflow: 1 for every
+        gate of the grid (its feeders are alike)."""
+        return (1.0,) * self.n_feeders
+
+    @property
     def feeder_lanes(self) -> int:
         """Lanes of each gate's feeder link (what a meter's green releases per lane)."""
         return self.lanes_per_link

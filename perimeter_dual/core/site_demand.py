@@ -19,13 +19,13 @@ import functools
 import hashlib
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from perimeter_dual.core.imported_site import ImportedSite
 
-__all__ = ["SiteDemand", "draw_seed", "expanded_flow", "site_demand", "site_trips"]
+__all__ = ["SiteDemand", "draw_seed", "expanded_flow", "site_demand", "site_trips", "site_vehicle_ids"]
 
 _COPIED = ("vType", "vTypeDistribution", "route", "routeDistribution")
 #: OD classes of :data:`perimeter_dual.core.demand.OD_CLASSES`: 1 outside the region, 2 inside it.
@@ -41,12 +41,15 @@ def draw_seed(site: ImportedSite, scale: float, seed: int, stream: str) -> int:
 @dataclass(frozen=True)
 class SiteDemand:
     """One replication's vehicles: the XML elements SUMO reads (types and routes, then vehicles in
-    departure order) and, per vehicle, its departure [s after the window's start] and OD class."""
+    departure order) and, per vehicle, its departure [s after the window's start], its OD class and
+    ``source``, the index of the site's vehicle it copies (in the order the site's files list them,
+    flows expanded: :func:`site_vehicle_ids`)."""
 
     shared: tuple[ET.Element, ...]
     vehicles: tuple[ET.Element, ...]
     depart_s: np.ndarray
     od_class: np.ndarray
+    source: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
 
 @functools.lru_cache(maxsize=4)
@@ -130,8 +133,8 @@ def site_demand(site: ImportedSite, scale: float, seed: int) -> SiteDemand:
     keep = whole + (rng.random(len(originals)) < fraction)
     region = set(site.region_edges)
     begin, window_end = site.demand_window_s
-    drawn: list[tuple[float, int, ET.Element, int]] = []
-    for elem, copies in zip(originals, keep):
+    drawn: list[tuple[float, int, ET.Element, int, int]] = []
+    for k, (elem, copies) in enumerate(zip(originals, keep)):
         if not begin <= float(elem.get("depart", "0")) <= window_end:  # outside the window: not the site's demand
             continue
         start, end = _ends(elem, routes)
@@ -140,14 +143,20 @@ def site_demand(site: ImportedSite, scale: float, seed: int) -> SiteDemand:
             vehicle = copy.deepcopy(elem)
             if j:
                 vehicle.set("id", f"{elem.get('id')}.x{j}")
-            drawn.append((float(elem.get("depart", "0")), len(drawn), vehicle, code))
+            drawn.append((float(elem.get("depart", "0")), len(drawn), vehicle, code, k))
     drawn.sort(key=lambda d: (d[0], d[1]))
     return SiteDemand(
         shared=shared,
         vehicles=tuple(d[2] for d in drawn),
         depart_s=np.array([d[0] - begin for d in drawn], dtype=float),
         od_class=np.array([d[3] for d in drawn], dtype=np.int8),
+        source=np.array([d[4] for d in drawn], dtype=np.int64),
     )
+
+
+def site_vehicle_ids(site: ImportedSite) -> tuple[str, ...]:
+    """The ids of the site's vehicles (flows expanded), in the order :attr:`SiteDemand.source` indexes."""
+    return tuple(elem.get("id", "") for elem in _read(site)[1])
 
 
 def site_trips(site: ImportedSite, scale: float, seed: int):

@@ -234,6 +234,6 @@ def validate_action(
             "metering_rate_veh_h must be finite (use None for no perimeter control); "
             f"got {rate[~np.isfinite(rate)][:3].tolist()}"
         )
-    low, high = scenario.min_rate_veh_h, scenario.max_rate_veh_h
+    low, high = scenario.rate_bounds_veh_h()
     outside = (rate < low - 1e-9) | (rate > high + 1e-9)
     return np.clip(rate, low, high), int(np.count_nonzero(outside))

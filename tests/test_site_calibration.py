@@ -1,0 +1,147 @@
+"""The calibration of an imported site and the macro plant on it (issue 34): `calibrate --site` fits
+the region's MFD, measures its trip table and fits the outside factor from SUMO loading runs; the
+file is refused on another site and on the grid; the site's macro plant keeps the Plant contract,
+counts the same trips as SUMO and predicts the held-out seeds' TTS without control; the meters'
+bounds and PI's split follow each gate's traffic."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from calibration.site_calibrate import SitePlan, calibrate_site
+from macro.builders import build_macro_plant
+from macro.calibration_file import resolve
+from macro.site_plant import SiteMacroPlant
+from micro.site_import import ImportRequest, import_site
+from micro.site_region import RegionSpec
+from perimeter_dual.cli import main
+from perimeter_dual.controllers.basic import PIController, pi_gains_from_mfd
+from perimeter_dual.core.checker import check_plant
+from perimeter_dual.core.imported_site import load_site
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.site_trips import DEPARTS_INSIDE, NEVER_ENTERS, OPEN_GATE
+from perimeter_dual.core.types import Observation
+from tests.test_site_import import small_site
+
+pytestmark = pytest.mark.micro
+PLAN = SitePlan(scales=(0.5, 1.0), seeds=(1, 2), heldout_seeds=(2,))
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory):
+    folder = tmp_path_factory.mktemp("sitecal")
+    net, routes, box, site = small_site(folder)
+    scenario = Scenario(site=site)
+    result = calibrate_site(scenario, PLAN, out=folder / "cal.json", cache=folder / "cache")
+    return SimpleNamespace(folder=folder, net=net, routes=routes, box=box, site=site, result=result)
+
+
+def test_the_calibration_fits_the_region_and_maps_every_trip(calibrated) -> None:
+    site, result = calibrated.site, calibrated.result
+    doc = json.loads(Path(result["path"]).read_text())
+    assert doc["network_fingerprint"] == site.fingerprint() and doc["format_version"] == 4
+    fit = result["fit"]
+    assert fit["chosen_form"] in {f["form"] for f in fit["forms"]}
+    model = result["model"]
+    assert 0 < model.critical_accumulation_veh < site.region_storage_veh
+    assert model.jam_accumulation_veh == pytest.approx(site.region_storage_veh)
+    table = resolve(result["path"], Scenario(site=site)).site_trips.table
+    assert len(table.vehicle_ids) == site.demand_vehicles
+    # on the grid every trip ends inside: each enters by a metered gate or departs inside, and
+    # the gates' entries are the import run's counts
+    assert set(np.unique(table.entry).tolist()) <= {DEPARTS_INSIDE, *range(site.n_feeders)}
+    assert OPEN_GATE not in table.entry and NEVER_ENTERS not in table.entry
+    assert np.count_nonzero(table.entry >= 0) == sum(g.vehicles for g in site.metered_gates)
+    assert fit["trip_entries"]["metered_gate"] + fit["trip_entries"]["departs_inside"] == site.demand_vehicles
+
+
+def test_the_site_macro_plant_keeps_the_contract_and_predicts_the_heldout_seed(calibrated) -> None:
+    site, result = calibrated.site, calibrated.result
+    scenario = Scenario(site=site)
+    plant = build_macro_plant(scenario, calibration=result["path"])
+    assert isinstance(plant, SiteMacroPlant)
+    check_plant(plant)
+    plant.reset(2)
+    obs = plant.step(None)
+    while not (obs.done or obs.truncated):
+        obs = plant.step(None)
+    summary = plant.summary()
+    assert summary.status == "completed" and summary.trips_generated == site.demand_vehicles
+    assert summary.trips_completed == pytest.approx(site.demand_vehicles, abs=0.5)
+    for row in result["fit"]["heldout"]:
+        assert abs(row["relative_error"]) < 0.10, row
+
+
+def test_a_calibration_of_another_site_or_of_the_grid_is_refused(calibrated, tmp_path: Path) -> None:
+    c = calibrated
+    net, routes, box, site, result = c.net, c.routes, c.box, c.site, c.result
+    x0, y0, x1, y1 = box
+    smaller = (x0, y0, 0.5 * (x0 + x1), y1)
+    other = load_site(
+        import_site(ImportRequest(network=net, routes=(routes,), region=RegionSpec(bbox=smaller), out=tmp_path / "o"))
+    )
+    with pytest.raises(ValueError, match="was fitted on network"):
+        build_macro_plant(Scenario(site=other), calibration=result["path"])
+    with pytest.raises(ValueError, match="was fitted on network .*imported site 'region'"):
+        resolve(result["path"], Scenario())
+    with pytest.raises(ValueError, match="needs its own calibration file"):
+        build_macro_plant(Scenario(site=site), calibration="shipped")
+
+
+def test_the_cli_calibrates_a_site_and_runs_its_macro_plant(calibrated, capsys) -> None:
+    folder, site = calibrated.folder, calibrated.site
+    out = folder / "cli.json"
+    argv = ["calibrate", "--site", str(site.directory), "--scales", "0.5", "1", "--seeds", "1", "2"]
+    argv += ["--heldout-seeds", "2", "--out", str(out), "--cache", str(folder / "cache")]
+    assert main(argv) == 0  # every run cached by the fixture
+    assert "held-out seed" in capsys.readouterr().out
+    base = ["evaluate", "--site", str(site.directory), "--plant", "macro", "--calibration", str(out), "--seeds", "1"]
+    assert main([*base, "--controller", "npc", "pi", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [r["status"] for r in rows] == ["completed", "completed"]
+    assert rows[0]["trips_generated"] == site.demand_vehicles
+    for bad, needle in (
+        ([*argv, "--mode", "meso"], "--mode is an option of the grid's calibration"),
+        ([*base, "--controller", "mpc"], "does not run on the imported site"),
+    ):
+        assert main(bad) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+
+
+def test_the_meters_bounds_and_pis_split_follow_each_gates_traffic(calibrated) -> None:
+    site = calibrated.site
+    scenario = Scenario(site=site)
+    weights = np.asarray(site.meter_weights)
+    assert weights.mean() == pytest.approx(1.0)
+    counts = np.array([g.vehicles for g in site.metered_gates], dtype=float)
+    busy, quiet = int(np.argmax(counts)), int(np.argmin(counts))
+    assert weights[busy] > weights[quiet] >= 0.1 * weights.mean() - 1e-12
+    low, high = scenario.rate_bounds_veh_h()
+    assert np.allclose(low, scenario.min_rate_veh_h * weights) and np.allclose(high, 600.0 * weights)
+    grid_low, grid_high = Scenario().rate_bounds_veh_h()
+    assert np.all(grid_low == 50.0) and np.all(grid_high == 300.0) and grid_low.size == 24
+    pi = PIController(pi_gains_from_mfd(50.0, scenario.control_cycle_s))
+    pi.reset(scenario)
+    m = site.n_feeders
+    obs = Observation(
+        time_s=0.0,
+        accumulation_veh=10.0,
+        inner_density_veh_km=0.0,
+        feeder_density_veh_km=0.0,
+        feeder_queue_veh=np.zeros(m),
+        trips_completed_veh=0.0,
+        production_veh_km_h=0.0,
+        future_demand_veh=np.zeros(4),
+        trips_generated_veh=0.0,
+        trips_finished_veh=0.0,
+        done=False,
+        truncated=False,
+    )
+    rates = pi.act(obs)
+    assert np.allclose(rates, high)  # the first cycle commands every gate's upper bound
