@@ -4,9 +4,11 @@ macro plant, the MPC and PI read (``perimeter-dual calibrate --site``).
 1. Loading runs on SUMO at several demand scales and seeds (:func:`calibration.site_mfd.measure_site_mfd`,
    cached and resumable): Edie's accumulation and production of the region every cycle, and the
    trips leaving it (its trip completion).
-2. The MFD: every form of :mod:`calibration.fit` fitted to (accumulation, completion) of the fitting
-   seeds' runs and scored on the held-out seeds'; the lowest held-out RMSE is chosen. The trip
-   length is production over completion.
+2. The MFD: each form of :data:`SITE_FORMS` fitted to (accumulation, completion) on the
+   loading branch of the fitting seeds' runs (each run up to its peak accumulation) and scored on
+   the held-out seeds' loading branch; the lowest held-out RMSE is chosen. The unloading branch
+   (a gridlocked network drains far below it) is reported, not fitted: the region model has none,
+   and the outside factor (5.) takes up what it costs. The trip length is production over completion.
 3. The region's receiving side, measured and not fitted: jam at the region's storage, the receiving
    capacity falling from half of it; a feeder's entry capacity the most any metered gate passed in
    a cycle of the runs, the inner origins' half as much again as the most that entered other ways.
@@ -40,8 +42,11 @@ from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.site_trips import OutsideFactor, SiteTripTable
 from perimeter_dual.core.versions import versions
 
-__all__ = ["SitePlan", "calibrate_site", "site_fit_markdown"]
+__all__ = ["SITE_FORMS", "SitePlan", "calibrate_site", "site_fit_markdown"]
 
+#: The MFD forms a site's calibration fits: the parametric ones (a piecewise-linear MFD fitted to a
+#: loading branch alone leaves its knots past the data free, and one such knot at zero gridlocks the plant).
+SITE_FORMS = ("cubic", "trapezoid")
 #: The outside factors the bisection searches between.
 _FACTOR_RANGE = (0.2, 20.0)
 
@@ -49,11 +54,12 @@ _FACTOR_RANGE = (0.2, 20.0)
 @dataclass(frozen=True)
 class SitePlan:
     """The loading runs of a site's calibration: every scale with every seed, ``heldout_seeds``
-    kept out of every fit. The quick plan runs 4 scales x 3 seeds."""
+    kept out of every fit. The default (quick) plan runs 4 scales x 4 seeds: on ingolstadt21's central
+    region about 10 minutes on 2 cores."""
 
     scales: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0)
-    seeds: tuple[int, ...] = (1, 2, 3)
-    heldout_seeds: tuple[int, ...] = (3,)
+    seeds: tuple[int, ...] = (1, 2, 3, 4)
+    heldout_seeds: tuple[int, ...] = (4,)
     cycle_s: float = 96.0
 
     def __post_init__(self) -> None:
@@ -84,6 +90,7 @@ class _Fit:
     chosen_form: str
     mfd_summary: dict[str, Any]
     outside_factor: dict[str, list[float]]
+    outside_factor_at_bound: list[float]
     heldout: list[dict[str, Any]] = field(default_factory=list)
     loading_runs: list[dict[str, Any]] = field(default_factory=list)
     trip_entries: dict[str, int] = field(default_factory=dict)
@@ -191,8 +198,9 @@ def calibrate_site(
     )
     runs = mfd.runs
     samples = _samples(runs)
+    samples = samples.select(~samples.unloading)
     heldout_groups = sorted({g for g in samples.group.tolist() if int(g.split("/")[1]) in plan.heldout_seeds})
-    results = fit_all(samples, heldout_groups)
+    results = fit_all(samples, heldout_groups, forms=SITE_FORMS)
     best = choose_model(results)
     train = samples.select(~np.isin(samples.group, heldout_groups))
     calibrated = scenario.replace(control_cycle_s=plan.cycle_s)
@@ -211,6 +219,9 @@ def calibrate_site(
         chosen_form=best.form,
         mfd_summary={k: v for k, v in summarise_mfd(site, runs).items() if not k.endswith("_bins")},
         outside_factor=outside.to_dict(),
+        outside_factor_at_bound=[
+            scale for scale, f in zip(plan.scales, factors) if min(abs(math.log(f / b)) for b in _FACTOR_RANGE) < 1e-3
+        ],
         heldout=_heldout(calibrated, model, table, outside, runs, plan),
         loading_runs=[
             {"scale": r.scale, "seed": r.seed, "tts_h": r.tts_h, "teleports": r.teleports, "vehicles": r.vehicles}
@@ -288,9 +299,11 @@ def site_fit_markdown(fit: dict[str, Any]) -> str:
         "|---|---|---|---|---|---|",
     ]
     factors = dict(zip(fit["outside_factor"]["scales"], fit["outside_factor"]["factors"]))
+    bound = set(fit.get("outside_factor_at_bound", []))
     for row in fit["heldout"]:
         lines.append(
-            f"| {row['scale']:g} | {factors[row['scale']]:.3f} | {row['seed']} | {row['sumo_tts_h']:,.1f} "
+            f"| {row['scale']:g} | {factors[row['scale']]:.3f}{' (at its bound)' if row['scale'] in bound else ''} "
+            f"| {row['seed']} | {row['sumo_tts_h']:,.1f} "
             f"| {row['macro_tts_h']:,.1f} | {100 * row['relative_error']:+.1f}% |"
         )
     return "\n".join(lines) + "\n"

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from micro.site_meters import MeteredNetwork, build_metered_network
 from micro.sumo_tools import sumo_binary, sumo_version
 from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.site_demand import SiteDemand, draw_seed, site_demand, site_vehicle_ids
@@ -42,7 +43,9 @@ __all__ = [
 ]
 
 #: Bumped with any change to the scaling, the SUMO options or the measurement: cached runs are keyed by it.
-LOADING_VERSION = 2
+#: 3: the runs drive the metered network (every meter green all the time: the plant's network without
+#: control), not the network as imported.
+LOADING_VERSION = 3
 
 
 def write_routes(demand: SiteDemand, path: Path, *, split_edges: dict[str, str] | None = None) -> int:
@@ -120,14 +123,38 @@ def region_internal_edges(net: Any, region: set[str]) -> set[str]:
     return out
 
 
-def _sumo_args(site: ImportedSite, folder: Path, scale: float, seed: int, cycle_s: float, end_s: float) -> list[str]:
+def _open_meters(network: MeteredNetwork, cycle_s: float) -> str:
+    """Every meter's programme green on all its links (the plant without control)."""
+    logics = [
+        f'  <tlLogic id="{meter}" type="static" programID="pd_open" offset="0">'
+        f'<phase duration="{cycle_s:g}" state="{"G" * len(links)}"/></tlLogic>'
+        for meter, links in zip(network.meters, network.car_lanes)
+    ]
+    return "<additional>\n" + "\n".join(logics) + "\n</additional>\n"
+
+
+def _write_inputs(site: ImportedSite, folder: Path, demand: SiteDemand, cycle_s: float) -> MeteredNetwork:
+    """The metered network (built once, cached), its open meters, the region's edgeData and the
+    demand draw with every route through the meters' pieces."""
+    network = build_metered_network(site)
     begin = site.demand_window_s[0]
     (folder / "edgedata.add.xml").write_text(
         f'<additional><edgeData id="region" period="{cycle_s:g}" begin="{begin:g}" file="edgedata.xml" '
         'withInternal="true" excludeEmpty="true"/></additional>\n'
     )
+    (folder / "meters.add.xml").write_text(_open_meters(network, cycle_s))
+    split = {g.edge: released for g, released in zip(site.metered_gates, network.released_edges)}
+    write_routes(demand, folder / "demand.rou.xml", split_edges=split)
+    return network
+
+
+def _sumo_args(
+    site: ImportedSite, network: MeteredNetwork, scale: float, seed: int, cycle_s: float, end_s: float
+) -> list[str]:
+    begin = site.demand_window_s[0]
     return [
-        str(sumo_binary("sumo")), "-n", str(site.network_path), "-r", "demand.rou.xml", "-a", "edgedata.add.xml",
+        str(sumo_binary("sumo")), "-n", str(network.net), "-r", "demand.rou.xml",
+        "-a", "edgedata.add.xml,meters.add.xml",
         "-b", f"{begin:g}", "-e", f"{end_s:g}", "--seed", str(draw_seed(site, scale, seed, "sumo") % (2**31 - 1)),
         "--vehroute-output", "vehroutes.xml", "--vehroute-output.exit-times", "true",
         "--vehroute-output.last-route", "true", "--vehroute-output.write-unfinished", "true",
@@ -147,20 +174,20 @@ def run_loading(
     if not cycle_s > 0:
         raise ValueError(f"cycle_s must be > 0 s; got {cycle_s!r}")
     start = time.perf_counter()
-    net = sumolib.net.readNet(str(site.network_path), withInternal=True)
-    region = set(site.region_edges)
-    counted = region | region_internal_edges(net, region)
     with tempfile.TemporaryDirectory(prefix="perimeter-dual-loading-") as tmp:
         folder = Path(tmp)
-        n_vehicles = write_scaled_demand(site, scale, seed, folder / "demand.rou.xml")
-        args = _sumo_args(site, folder, scale, seed, cycle_s, site.demand_window_s[1] + extra_s)
+        demand = site_demand(site, scale, seed)
+        network = _write_inputs(site, folder, demand, cycle_s)
+        net = sumolib.net.readNet(str(network.net))
+        args = _sumo_args(site, network, scale, seed, cycle_s, site.demand_window_s[1] + extra_s)
         proc = subprocess.run(args, cwd=folder, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(
                 f"SUMO failed in the loading run (scale {scale:g}, seed {seed}): {proc.stderr.strip()[-400:]}"
             )
-        edie = _edie(folder / "edgedata.xml", counted, [g.edge for g in site.metered_gates], cycle_s)
-        flows = _region_flows(folder / "vehroutes.xml", site, net, edie["starts"], cycle_s)
+        gates = [g.edge for g in site.metered_gates]
+        edie = _edie(folder / "edgedata.xml", set(network.counted_edges), gates, cycle_s)
+        flows = _region_flows(folder / "vehroutes.xml", site, network, net, edie["starts"], cycle_s)
         tts_h, arrived = _tts(folder / "tripinfo.xml")
         teleports = _teleports(folder / "statistics.xml")
     n = _last_busy_interval(edie["accumulation"], edie["starts"], site.demand_window_s[1]) + 1
@@ -178,7 +205,7 @@ def run_loading(
         accumulation_from_visits_veh=flows["accumulation"][:n],
         trip_length_km=flows["trip_length_km"],
         tts_h=tts_h,
-        vehicles=n_vehicles,
+        vehicles=len(demand.vehicles),
         arrived=arrived,
         teleports=teleports,
         wall_s=time.perf_counter() - start,
@@ -191,15 +218,15 @@ def measure_trip_table(site: ImportedSite, seed: int, *, extra_s: float = 3 * 36
     with tempfile.TemporaryDirectory(prefix="perimeter-dual-trips-") as tmp:
         folder = Path(tmp)
         draw = site_demand(site, 1.0, seed)
-        write_routes(draw, folder / "demand.rou.xml")
-        args = _sumo_args(site, folder, 1.0, seed, 3600.0, site.demand_window_s[1] + extra_s)
+        network = _write_inputs(site, folder, draw, 3600.0)
+        args = _sumo_args(site, network, 1.0, seed, 3600.0, site.demand_window_s[1] + extra_s)
         proc = subprocess.run(args, cwd=folder, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(f"SUMO failed in the trip-table run (seed {seed}): {proc.stderr.strip()[-400:]}")
         scheduled = {
             elem.get("id", ""): site.demand_window_s[0] + float(t) for elem, t in zip(draw.vehicles, draw.depart_s)
         }
-        rows = _trip_rows(folder / "vehroutes.xml", site, scheduled)
+        rows = _trip_rows(folder / "vehroutes.xml", site, network, scheduled)
     ids = site_vehicle_ids(site)
     entry = np.full(len(ids), NEVER_ENTERS, dtype=np.int64)
     approach, after = np.zeros(len(ids)), np.zeros(len(ids))
@@ -209,10 +236,12 @@ def measure_trip_table(site: ImportedSite, seed: int, *, extra_s: float = 3 * 36
     return SiteTripTable(vehicle_ids=ids, entry=entry, approach_s=approach, after_s=after, seed=seed)
 
 
-def _trip_rows(path: Path, site: ImportedSite, scheduled: dict[str, float]) -> dict[str, tuple[int, float, float]]:
+def _trip_rows(
+    path: Path, site: ImportedSite, network: MeteredNetwork, scheduled: dict[str, float]
+) -> dict[str, tuple[int, float, float]]:
     """Per vehicle of a vehroute output: (entry code, approach [s], after [s]) of its first region visit."""
     region = set(site.region_edges)
-    gates = {g.edge: k for k, g in enumerate(site.metered_gates)}
+    gates = {edge: k for k, edge in enumerate(network.released_edges)}
     rows: dict[str, tuple[int, float, float]] = {}
     for _, elem in ET.iterparse(path):
         if elem.tag != "vehicle":
@@ -276,10 +305,12 @@ def _edie(path: Path, counted: set[str], gates: list[str], cycle_s: float) -> di
     return {"starts": starts, "accumulation": accumulation, "production": production, "gates": on_gates}
 
 
-def _region_flows(path: Path, site: ImportedSite, net: Any, starts: list[float], cycle_s: float) -> dict[str, Any]:
+def _region_flows(
+    path: Path, site: ImportedSite, network: MeteredNetwork, net: Any, starts: list[float], cycle_s: float
+) -> dict[str, Any]:
     """Entries and exits of the region per interval [veh/h] and the mean distance per visit [km]."""
     region = set(site.region_edges)
-    gates = {g.edge: k for k, g in enumerate(site.metered_gates)}
+    gates = {edge: k for k, edge in enumerate(network.released_edges)}  # a metered gate enters by its meter's piece
     begin = starts[0] if starts else site.demand_window_s[0]
     n = max(len(starts), 1)
     inflow, outflow, present_s = np.zeros(n), np.zeros(n), np.zeros(n)

@@ -36,8 +36,10 @@ def add_calibrate(sub: Any) -> None:
         default=None,
         help="demand scales of the loading runs (default 0.6 0.8 1; with --site 0.5 1 1.5 2)",
     )
-    cal.add_argument("--seeds", type=seed_number, nargs="+", default=[1, 2, 3])
-    cal.add_argument("--heldout-seeds", type=seed_number, nargs="+", default=[3], help="seeds kept out of the fit")
+    cal.add_argument("--seeds", type=seed_number, nargs="+", default=None, help="default 1 2 3; with --site 1 2 3 4")
+    cal.add_argument(
+        "--heldout-seeds", type=seed_number, nargs="+", default=None, help="kept out of the fit (default: the last)"
+    )
     cal.add_argument(
         "--rates", type=positive_float("--rates"), nargs="*", default=[150.0], help="fixed-rate runs [veh/h]"
     )
@@ -110,9 +112,9 @@ def calibrate(args: argparse.Namespace) -> int:
         return _calibrate_site(args, scenario)
     plan = LoadingPlan(
         scales=tuple(args.scales or (0.6, 0.8, 1.0)),
-        seeds=tuple(args.seeds),
+        seeds=tuple(args.seeds or (1, 2, 3)),
         fixed_rates_veh_h=tuple(args.rates),
-        heldout_seeds=tuple(args.heldout_seeds),
+        heldout_seeds=tuple(args.heldout_seeds or (3,)),
         mode=args.mode,
     )
     check_calibratable(plan)
@@ -146,7 +148,7 @@ def calibrate(args: argparse.Namespace) -> int:
             scenario,
             result["path"],
             builders=BUILDERS,
-            seeds=args.heldout_seeds,
+            seeds=list(plan.heldout_seeds),
             mode=args.mode,
             cache_dir=cache,
             workers=args.workers,
@@ -183,10 +185,11 @@ def _calibrate_site(args: argparse.Namespace, scenario: Scenario) -> int:
                 f"{flag} is an option of the grid's calibration; `calibrate --site` takes --scales, --seeds, "
                 "--heldout-seeds, --workers, --out and --cache"
             )
+    seeds = tuple(args.seeds or SitePlan().seeds)
     plan = SitePlan(
         scales=tuple(args.scales or SitePlan().scales),
-        seeds=tuple(args.seeds),
-        heldout_seeds=tuple(args.heldout_seeds),
+        seeds=seeds,
+        heldout_seeds=tuple(args.heldout_seeds or seeds[-1:]),
         cycle_s=scenario.control_cycle_s,
     )
     out = output_file(args.out)

@@ -158,9 +158,10 @@ def refuse_idle_flags(args: argparse.Namespace) -> None:
         raise ValueError("--skewed-side names the side --feeder-skew weights: use it with --feeder-skew")
     if getattr(args, "command", None) == "sweep" and args.parameter == "peakedness" and args.peakedness is not None:
         raise ValueError("--peakedness is what `sweep peakedness` varies: give its points with --values")
-    if getattr(args, "site", None) is not None and args.command not in ("evaluate", "calibrate"):
+    if getattr(args, "site", None) is not None and args.command not in ("evaluate", "calibrate", "compare"):
         raise ValueError(
-            f"--site runs with evaluate and calibrate so far: {args.command} on an imported site is not built yet"
+            f"--site runs with evaluate, calibrate and compare so far: {args.command} on an imported site is not "
+            "built yet"
         )
     _refuse_repeats(args)
 

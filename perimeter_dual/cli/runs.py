@@ -136,23 +136,52 @@ def compare(args: argparse.Namespace) -> int:
     scenario = scenario_from(args)
     profile = PROFILES[args.profile]
     plants = args.plants or available_plants(profile)
-    table_i_designs(profile, plants, args.state_designs)  # refused before the folder is made
+    controllers = args.controllers or list(registry_names("controller"))
+    state_designs = args.state_designs
+    if args.site is not None:
+        plants, controllers, state_designs = _site_comparison(args, profile)
+    table_i_designs(profile, plants, state_designs)  # refused before the folder is made
     result = compare(
         output_folder(args.out),
         scenario=scenario,
         plants=plants,
-        controllers=args.controllers or list(registry_names("controller")),
+        controllers=controllers,
         profile=profile,
         workers=args.workers,
         calibration=calibration_from(args, scenario),
         controller_options=controller_options(args),
         executor=args.executor,
         address=args.address,
-        state_designs=args.state_designs,
+        state_designs=state_designs,
     )
     print(result["summary"])
     print(f"tables and figures in {args.out}", file=sys.stderr)
     return EXIT_OK
+
+
+#: The controllers a comparison on an imported site runs when none are named: those that run there
+#: (the MPCs read the grid's demand profile; PPO is trained on the grid's macro plant).
+SITE_CONTROLLERS = ("npc", "fixed", "pi", "pi-balanced", "bang-bang")
+
+
+def _site_comparison(args: argparse.Namespace, profile: Any) -> tuple[list[str], list[str], list[str]]:
+    """The plants, controllers and state designs of `compare --site` (macro and micro, the
+    controllers that run on a site, no Table I); a plant, controller or design named that does not
+    run there is refused in one line."""
+    if args.state_designs:
+        raise ValueError("--state-designs trains PPO, which does not run on an imported site yet")
+    plants = args.plants or [p for p in ("macro", "micro") if p == "macro" or p in profile.sumo_plants]
+    for plant in plants:
+        if plant not in ("macro", "micro"):
+            raise ValueError(f"--plants {plant}: on an imported site, compare runs macro and micro")
+    controllers = args.controllers or list(SITE_CONTROLLERS)
+    for controller in controllers:
+        if controller not in SITE_CONTROLLERS:
+            raise ValueError(
+                f"--controllers {controller}: does not run on an imported site yet; allowed: "
+                f"{', '.join(SITE_CONTROLLERS)}"
+            )
+    return list(plants), list(controllers), []
 
 
 def sweep(args: argparse.Namespace) -> int:
