@@ -161,12 +161,33 @@ def test_compare_runs_on_a_site_at_both_levels_and_refuses_what_does_not_run_the
     runs = {(r["plant"], r["controller"]) for r in records if r["status"] == "completed"}
     assert runs == {(p, c) for p in ("macro", "micro") for c in ("npc", "pi")}
     assert all(r["scenario"]["site"]["fingerprint"] == site.fingerprint() for r in records)
+    # its stored runs read back (a record names the site's folder, its key does not)
+    assert main(["report", str(folder / "cmp")]) == 0
+    capsys.readouterr()
     for extra, needle in (
         (["--controllers", "mpc"], "--controllers mpc: does not run on an imported site yet"),
         (["--plants", "meso"], "--plants meso: on an imported site, compare runs macro and micro"),
         (["--state-designs", "1d"], "--state-designs trains PPO"),
     ):
         assert main([*base, *extra, "--out", str(folder / "refused")]) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not (folder / "refused").exists()
+
+
+def test_sweep_runs_on_a_site_and_refuses_what_does_not_run_there(calibrated, capsys) -> None:
+    folder, site = calibrated.folder, calibrated.site
+    base = ["sweep", "demand_scale", "--site", str(site.directory), "--calibration", calibrated.result["path"]]
+    base += ["--plant", "macro", "--seeds", "1"]
+    assert main([*base, "--values", "0.5", "1", "--controllers", "npc", "pi", "--out", str(folder / "sw")]) == 0
+    doc = json.loads((folder / "sw" / "sweep_demand_scale_macro.json").read_text())
+    assert sorted(doc["points"]) == ["npc", "pi"] and all(len(p) == 2 for p in doc["points"].values())
+    capsys.readouterr()
+    for argv, needle in (
+        ([*base, "--controllers", "mpc"], "controller 'mpc' does not run on the imported site"),
+        (["sweep", "peakedness", *base[2:]], "peakedness shapes the grid site's generated demand"),
+    ):
+        assert main([*argv, "--out", str(folder / "refused")]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
     assert not (folder / "refused").exists()

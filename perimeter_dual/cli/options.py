@@ -148,6 +148,10 @@ def scenario_from(args: argparse.Namespace) -> Scenario:
     return Scenario().replace(**changes)
 
 
+#: The commands that run on an imported site (train and report do not yet).
+_SITE_COMMANDS = ("evaluate", "calibrate", "compare", "sweep")
+
+
 def refuse_idle_flags(args: argparse.Namespace) -> None:
     """A flag that only means something beside another is refused without it, not ignored."""
     if getattr(args, "address", None) is not None and getattr(args, "executor", "ray") != "ray":
@@ -158,10 +162,10 @@ def refuse_idle_flags(args: argparse.Namespace) -> None:
         raise ValueError("--skewed-side names the side --feeder-skew weights: use it with --feeder-skew")
     if getattr(args, "command", None) == "sweep" and args.parameter == "peakedness" and args.peakedness is not None:
         raise ValueError("--peakedness is what `sweep peakedness` varies: give its points with --values")
-    if getattr(args, "site", None) is not None and args.command not in ("evaluate", "calibrate", "compare"):
+    if getattr(args, "site", None) is not None and args.command not in _SITE_COMMANDS:
         raise ValueError(
-            f"--site runs with evaluate, calibrate and compare so far: {args.command} on an imported site is not "
-            "built yet"
+            f"--site runs with evaluate, calibrate, compare and sweep so far: {args.command} on an imported site "
+            "is not built yet"
         )
     _refuse_repeats(args)
 

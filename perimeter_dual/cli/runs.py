@@ -17,6 +17,7 @@ from perimeter_dual.cli.options import (
     calibration_from,
     controller_options,
     episodes_exit_status,
+    folder_to_write,
     output_folder,
     positive_float,
     print_table,
@@ -189,7 +190,7 @@ def sweep(args: argparse.Namespace) -> int:
 
     scenario = scenario_from(args)
     result = sweep(
-        output_folder(args.out),
+        folder_to_write(args.out),
         scenario=scenario,
         plant=args.plant,
         parameter=args.parameter,

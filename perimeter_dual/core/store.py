@@ -92,6 +92,15 @@ def record_sha256(record: dict[str, Any]) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
+def scenario_in_key(scenario: dict[str, Any]) -> dict[str, Any]:
+    """A scenario's dict as a run is keyed by it: an imported site by its fingerprint, not the
+    folder it lies in (a site folder moved or copied keeps its runs)."""
+    site = scenario.get("site")
+    if not isinstance(site, dict) or "directory" not in site:
+        return scenario
+    return {**scenario, "site": {k: v for k, v in site.items() if k != "directory"}}
+
+
 #: The record fields that repeat the spec's (a run file whose record says another seed, another
 #: controller or another scenario than its spec is another run's record, or edited by hand).
 _SPEC_FIELDS = ("plant", "controller", "seed", "scenario")
@@ -194,7 +203,10 @@ def _check_matches_spec(path: Path, record: dict[str, Any], spec: dict[str, Any]
     if isinstance(key, str) and key != path.stem:
         raise ValueError(f"{path}: record.key is {key!r}, not the file's key (another run's record?)")
     for name in _SPEC_FIELDS:
-        if name in record and name in spec and record[name] != spec[name]:
+        if name not in record or name not in spec:
+            continue
+        said = scenario_in_key(record[name]) if name == "scenario" and isinstance(record[name], dict) else record[name]
+        if said != spec[name]:
             raise ValueError(
                 f"{path}: record.{name} is {record[name]!r} but its spec says {spec[name]!r} (edited by hand?)"
             )

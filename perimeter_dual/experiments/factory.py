@@ -17,7 +17,7 @@ from macro.builders import build_batch_macro_plant, resolve_calibration
 from macro.calibration_file import CALIBRATION_NAMES, PLACEHOLDER, ResolvedCalibration
 from perimeter_dual.core.registry import REGISTRY, build_controller, build_plant, take_options
 from perimeter_dual.core.scenario import Scenario
-from perimeter_dual.core.store import run_key
+from perimeter_dual.core.store import run_key, scenario_in_key
 from perimeter_dual.core.versions import versions
 
 __all__ = [
@@ -92,9 +92,7 @@ class RunSpec:
         calibration named otherwise ("shipped", its file's path, "placeholder") that resolves to the
         default's content keys as the default: one calibration, one key."""
         spec = self.to_dict()
-        site = spec["scenario"].get("site")
-        if isinstance(site, dict):  # an imported site: by its fingerprint, not the folder it lies in
-            spec["scenario"] = {**spec["scenario"], "site": {k: v for k, v in site.items() if k != "directory"}}
+        spec["scenario"] = scenario_in_key(spec["scenario"])
         spec["calibration"], calibration_sha256 = self._calibration_in_key()
         hashes = {"calibration": calibration_sha256}
         policy = self.controller_options.get("policy")

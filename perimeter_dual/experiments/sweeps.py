@@ -10,7 +10,7 @@ from typing import Any
 
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import ResultStore, atomic_write_json
-from perimeter_dual.experiments.executor import print_progress, run_specs
+from perimeter_dual.experiments.executor import check_specs, print_progress, run_specs
 from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_generalisation
 from perimeter_dual.experiments.tables import to_csv, to_markdown
@@ -64,9 +64,6 @@ def sweep(
     if parameter not in SWEEP_PARAMETERS:
         raise ValueError(f"parameter must be one of {sorted(SWEEP_PARAMETERS)}; got {parameter!r}")
     values = tuple(SWEEP_PARAMETERS[parameter] if values is None else values)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    _refuse_another_base(out / f"sweep_{parameter}_{plant}.json", scenario)  # before any run
     specs, where = [], []
     for value in values:
         if parameter == "demand_scale":
@@ -78,6 +75,10 @@ def sweep(
                 options = dict((controller_options or {}).get(c, {}))
                 specs.append(RunSpec(plant, c, int(seed), variant.to_dict(), calibration, options))
                 where.append(value)
+    check_specs(specs)  # a plant or controller that cannot be built (e.g. the MPC on a site): one line
+    out = Path(out_dir)
+    _refuse_another_base(out / f"sweep_{parameter}_{plant}.json", scenario)  # before any run
+    out.mkdir(parents=True, exist_ok=True)
     records = run_specs(
         specs,
         workers=workers,
