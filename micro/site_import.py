@@ -87,6 +87,8 @@ class ImportRequest:
     ``begin_s`` / ``end_s``: the demand window the gate run simulates (None: from the
     ``.sumocfg``, else from the first departure to the last plus ``clearance_s``).
     ``min_gate_veh``: a gate is metered when the run sent at least this many vehicles through it.
+    ``signals``: files of signal programmes (``<tlLogic>``) that replace the network's own programmes
+    of those signals in every run (the gate run, the loading runs, the plants).
     """
 
     network: Path
@@ -99,6 +101,7 @@ class ImportRequest:
     min_gate_veh: int = 1
     seed: int = 1
     clearance_s: float = 900.0
+    signals: tuple[Path, ...] = ()
 
     def __post_init__(self) -> None:
         if isinstance(self.min_gate_veh, bool) or not isinstance(self.min_gate_veh, int) or self.min_gate_veh < 1:
@@ -131,10 +134,51 @@ def _window(request: ImportRequest, demand: Demand) -> tuple[float, float]:
     return begin, end
 
 
+def read_signals(paths: tuple[Path, ...], network: Network) -> dict[str, tuple[str, list[tuple[float, str]]]]:
+    """The signal programmes the files give, checked against the network: signal id -> its
+    programID and its phases' durations [s] and states (the last file's, where several give one).
+    ValueError in one line for a file that is missing, not XML, holds no ``<tlLogic>``, or names a
+    signal the network lacks."""
+    known = {tls.getID() for tls in network.net.getTrafficLights()}
+    programmes: dict[str, tuple[str, list[tuple[float, str]]]] = {}
+    for path in paths:
+        if not Path(path).is_file():
+            raise ValueError(f"--signals {path}: no such file")
+        try:
+            root = ET.parse(path).getroot()
+        except ET.ParseError as exc:
+            raise ValueError(f"--signals {path} is not XML: {exc}") from None
+        logics = [e for e in root.iter("tlLogic")]
+        if root.tag not in ("additional", "tlLogics") or not logics:
+            raise ValueError(f"--signals {path}: holds no <tlLogic> in an <additional> or <tlLogics> file")
+        for logic in logics:
+            tls, programme = logic.get("id", ""), logic.get("programID", "")
+            if tls not in known:
+                raise ValueError(
+                    f"--signals {path}: <tlLogic id={tls!r}> names a signal the network lacks "
+                    f"({len(known)} signals, e.g. {', '.join(sorted(known)[:3]) or 'none'})"
+                )
+            if not programme:
+                raise ValueError(f"--signals {path}: <tlLogic id={tls!r}> has no programID")
+            try:
+                phases = [(float(p.get("duration", "")), p.get("state", "")) for p in logic.iter("phase")]
+            except ValueError:
+                raise ValueError(f"--signals {path}: a phase of <tlLogic id={tls!r}> has no duration [s]") from None
+            programmes[tls] = (programme, phases)
+    return programmes
+
+
 def run_gates(
-    network: Network, demand: Demand, region: Region, gates: list[Gate], window: tuple[float, float], seed: int
+    network: Network,
+    demand: Demand,
+    region: Region,
+    gates: list[Gate],
+    window: tuple[float, float],
+    seed: int,
+    signals: tuple[Path, ...] = (),
 ) -> GateRun:
-    """One SUMO run of the demand: how many vehicles entered the region through each gate."""
+    """One SUMO run of the demand (with ``signals``' programmes): how many vehicles entered the
+    region through each gate."""
     begin, end = window
     with tempfile.TemporaryDirectory(prefix="perimeter-dual-import-") as tmp:
         vehroutes, stats = Path(tmp) / "vehroutes.xml", Path(tmp) / "statistics.xml"
@@ -147,6 +191,8 @@ def run_gates(
             "--time-to-teleport", "300", "--ignore-route-errors", "true", "--xml-validation", "never",
             "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
         ]  # fmt: skip
+        if signals:  # loaded last, each programme is the one its signal runs
+            args += ["-a", ",".join(str(Path(p).resolve()) for p in signals)]
         proc = subprocess.run(args, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(
@@ -261,11 +307,14 @@ def import_site(request: ImportRequest, progress: Any = None) -> Path:
     if not request.routes:
         raise ValueError("no demand: give --routes or --sumocfg (demand drawn by randomTrips is not built yet)")
     demand = read_demand(list(request.routes), network)
+    programmes = read_signals(request.signals, network)
     window = _window(request, demand)
     say(f"demand: {demand.n_vehicles} vehicles; SUMO runs it over {window[0]:g}-{window[1]:g} s to count the gates")
-    run = run_gates(network, demand, region, gates, window, request.seed)
+    run = run_gates(network, demand, region, gates, window, request.seed, request.signals)
     metered, open_gates = _metering(gates, run, request.min_gate_veh)
-    site = _site_document(request, network, demand, region, gates, exits, run, metered, open_gates)
+    site = _site_document(request, network, demand, region, gates, exits, run, metered, open_gates, programmes)
+    if request.signals:
+        site = _with_signals(site, request.signals, programmes)
     _write_folder(out, site, network, region, gates, run, metered)
     say(f"site written to {out}: {len(metered)} metered gates, {len(open_gates)} open")
     return out
@@ -281,6 +330,7 @@ def _site_document(
     run: GateRun,
     metered: list[str],
     open_gates: dict[str, str],
+    programmes: dict[str, tuple[str, list[tuple[float, str]]]],
 ) -> dict[str, Any]:
     from perimeter_dual.core.imported_site import document_sha256, site_fingerprint
     from perimeter_dual.core.versions import versions
@@ -314,7 +364,7 @@ def _site_document(
             {**g.to_dict(), "vehicles": run.gate_vehicles.get(g.edge, 0), "metered": g.edge in metered} for g in gates
         ],
         "metering": {"min_gate_veh": request.min_gate_veh, "metered": metered, "open": open_gates},
-        "perimeter_signals": perimeter_signals(network, region, gates),
+        "perimeter_signals": perimeter_signals(network, region, gates, programmes),
         "gate_run": {
             "begin_s": run.begin_s,
             "end_s": run.end_s,
@@ -324,6 +374,23 @@ def _site_document(
             "sumo": sumo_version(),
         },
         "versions": versions(),
+    }
+    doc["fingerprint"] = site_fingerprint(doc)
+    doc["document_sha256"] = document_sha256(doc)
+    return doc
+
+
+def _with_signals(
+    site: dict[str, Any], paths: tuple[Path, ...], programmes: dict[str, tuple[str, list[tuple[float, str]]]]
+) -> dict[str, Any]:
+    """The site document with its signal programmes' files (located and hashed) and programmes."""
+    from perimeter_dual.core.imported_site import document_sha256, file_sha256, site_fingerprint
+
+    doc = {k: v for k, v in site.items() if k not in ("fingerprint", "document_sha256")}
+    doc["signals"] = {
+        "files": [_locator(Path(p)) for p in paths],
+        "sha256": [file_sha256(Path(p)) for p in paths],
+        "programmes": {tls: programmes[tls][0] for tls in sorted(programmes)},
     }
     doc["fingerprint"] = site_fingerprint(doc)
     doc["document_sha256"] = document_sha256(doc)

@@ -5,7 +5,9 @@ Each metered gate is split at :data:`~perimeter_dual.core.site.METER_POSITION` o
 that start or end on it are unchanged, and holds the meter's queue (which spills back onto the
 edges upstream, as a real queue does); the downstream piece is ``<gate>.meter``. The meter's
 signal has one link per lane of the gate; lanes a car may not use (a sidewalk, a bike lane)
-stay green. The network's own signals and programmes are kept as they are.
+stay green. The network's own signals and programmes are kept as they are, but for the signal
+programmes the site was imported with (``network import --signals``), merged in by netconvert:
+each is then the programme its signal runs.
 
 The metered network is cached by the site's fingerprint, the layout version and SUMO's version,
 and written atomically, as :mod:`micro.network` does for the study grid.
@@ -100,6 +102,8 @@ def build_metered_network(site: ImportedSite, *, cache_dir: Path | None = None) 
         try:
             (tmp / "splits.edg.xml").write_text(splits)
             args = ["-s", str(site.network_path), "-e", "splits.edg.xml", "--tls.set", ",".join(meters)]
+            if site.signal_paths:  # the site's programmes, merged into the network: each the one its signal runs
+                args += ["-i", ",".join(str(p) for p in site.signal_paths)]
             run_tool("netconvert", [*args, "-o", "metered.net.xml", "--no-warnings", "true"], cwd=tmp)
             layout = _layout(tmp / "metered.net.xml", meters, set(site.region_edges))
             (tmp / "layout.json").write_text(json.dumps(layout))

@@ -362,11 +362,18 @@ def find_gates(network: Network, region: Region) -> tuple[list[Gate], list[str]]
     return sorted(gates, key=lambda g: g.edge), sorted(exits)
 
 
-def perimeter_signals(network: Network, region: Region, gates: list[Gate]) -> dict[str, dict[str, Any]]:
+def perimeter_signals(
+    network: Network,
+    region: Region,
+    gates: list[Gate],
+    loaded: dict[str, tuple[str, list[tuple[float, str]]]] | None = None,
+) -> dict[str, dict[str, Any]]:
     """For each gate that ends at an existing signal: the inbound green of its programme (the
     share of the cycle in which some movement from the gate into the region has green), and the
     phases that give green inbound and outbound (region -> outside) at once (a perimeter signal
-    cannot shorten those without holding the region's own exits)."""
+    cannot shorten those without holding the region's own exits). ``loaded``: programmes given
+    at import (signal id -> programID and its phases' durations [s] and states), which replace
+    the network's own."""
     inside = set(region.edges)
     out: dict[str, dict[str, Any]] = {}
     for gate in gates:
@@ -377,17 +384,22 @@ def perimeter_signals(network: Network, region: Region, gates: list[Gate]) -> di
         inbound = {i for a, b, i in links if a.getEdge().getID() == gate.edge and b.getEdge().getID() in inside}
         outbound = {i for a, b, i in links if a.getEdge().getID() in inside and b.getEdge().getID() not in inside}
         programs = tls.getPrograms()
-        if not programs or not inbound:
+        if gate.signal in (loaded or {}):
+            program_id, phases = loaded[gate.signal]
+        elif programs:
+            program_id = sorted(programs)[0]
+            phases = [(float(p.duration), p.state) for p in programs[program_id].getPhases()]
+        else:
             continue
-        program_id = sorted(programs)[0]
-        phases = programs[program_id].getPhases()
-        cycle = sum(float(p.duration) for p in phases)
+        if not inbound:
+            continue
+        cycle = sum(duration for duration, _ in phases)
 
         def green(state: str, links_: set[int]) -> bool:
             return any(i < len(state) and state[i] in "Gg" for i in links_)
 
-        inbound_s = sum(float(p.duration) for p in phases if green(p.state, inbound))
-        both = [k for k, p in enumerate(phases) if green(p.state, inbound) and green(p.state, outbound)]
+        inbound_s = sum(duration for duration, state in phases if green(state, inbound))
+        both = [k for k, (_, state) in enumerate(phases) if green(state, inbound) and green(state, outbound)]
         out[gate.edge] = {
             "signal": gate.signal,
             "program": program_id,

@@ -153,6 +153,36 @@ def test_bad_input_gets_one_line_and_writes_nothing(grid, tmp_path: Path, capsys
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
 
 
+def test_signal_programmes_given_at_import_run_in_every_run(grid, tmp_path: Path, capsys) -> None:
+    """The grid's own programmes (split-phase plans, meters never red) live in an additional file,
+    not in its network: imported with --signals, they are the ones the site's metered network runs."""
+    import sumolib
+
+    from micro.site_meters import build_metered_network
+
+    net, routes, box = grid
+    signals = net.parent / "signals.add.xml"
+    base = ["network", "import", str(net), "--routes", str(routes), "--bbox", *map(str, box)]
+    assert main([*base, "--signals", str(signals), "--out", str(tmp_path / "site")]) == 0
+    capsys.readouterr()
+    site = load_site(tmp_path / "site")
+    doc = json.loads((tmp_path / "site" / "site.json").read_text())
+    programmes = doc["signals"]["programmes"]
+    assert set(programmes.values()) == {"fixed", "npc"} and site.signal_paths == (signals.resolve(),)
+    # the perimeter signals are described by the programmes given, not the network's own
+    assert {p["program"] for p in doc["perimeter_signals"].values()} == {"fixed"}
+    plain = load_site(import_site(_request(net, routes, tmp_path / "plain", bbox=box)))
+    assert plain.signal_paths == () and plain.fingerprint() != site.fingerprint()
+    metered = sumolib.net.readNet(str(build_metered_network(site, cache_dir=tmp_path / "cache").net), withPrograms=True)
+    intersection = next(tls for tls, programme in programmes.items() if programme == "fixed")
+    assert "fixed" in metered.getTLS(intersection).getPrograms()
+    bad = tmp_path / "bad.add.xml"
+    bad.write_text('<additional><tlLogic id="nowhere" programID="x" type="static"/></additional>\n')
+    _refused(capsys, [*base, "--signals", str(bad), "--out", str(tmp_path / "b")], "names a signal the network lacks")
+    _refused(capsys, [*base, "--signals", str(routes), "--out", str(tmp_path / "b")], "holds no <tlLogic>")
+    assert not (tmp_path / "b").exists()
+
+
 def test_a_site_refuses_a_changed_network_or_an_edited_site_file(grid, tmp_path: Path, capsys) -> None:
     net, routes, box = grid
     mine = tmp_path / "region.net.xml"

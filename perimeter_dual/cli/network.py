@@ -74,6 +74,13 @@ def add_network(sub: Any) -> None:
     imp.add_argument("--begin", type=float, default=None, help="start of the demand window [s]")
     imp.add_argument("--end", type=float, default=None, help="end of the demand window [s]")
     imp.add_argument("--seed", type=seed_number, default=1, help="SUMO's seed for the gate run")
+    imp.add_argument(
+        "--signals",
+        type=Path,
+        nargs="+",
+        default=(),
+        help="signal programmes (SUMO additional files of <tlLogic>) that replace the network's own in every run",
+    )
     show = inner.add_parser("show", help="a site folder's region, gates and files, checked")
     show.add_argument("site_folder", type=Path, metavar="SITE", help="the site folder")
     _add_mfd(inner)
@@ -137,6 +144,7 @@ def _request(args: argparse.Namespace) -> Any:
         end_s=end,
         min_gate_veh=args.min_gate_veh,
         seed=args.seed,
+        signals=tuple(args.signals),
     )
 
 
@@ -204,6 +212,8 @@ def _print_site(folder: Path) -> None:
         f"lane-km (holds {site.region_storage_veh:.0f} veh at jam)"
     )
     print(f"  gates    {len(site.gates)}: {site.n_feeders} metered, {len(site.gates) - site.n_feeders} open")
+    if site.signal_paths:
+        print(f"  signals  programmes from {', '.join(str(p) for p in site.signal_paths)} (replace the network's own)")
     print()
     signals = json.loads((site.directory / "site.json").read_text())["perimeter_signals"]
     for edge, p in signals.items():

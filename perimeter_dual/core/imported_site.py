@@ -53,6 +53,9 @@ _KEYS = {
     "fingerprint",
     "document_sha256",
 }
+#: Keys a site file holds only where the import was given them (``signals``: the signal programmes
+#: that replace the network's own).
+_OPTIONAL_KEYS = {"signals"}
 
 
 def file_sha256(path: Path) -> str:
@@ -66,7 +69,8 @@ def file_sha256(path: Path) -> str:
 
 def site_fingerprint(doc: dict[str, Any]) -> str:
     """A hash of what makes a site (hex, 16 chars): the network's and the demand's bytes, the
-    region's edges and the metered gates. A calibration is made for one fingerprint."""
+    region's edges, the metered gates and the signal programmes given. A calibration is made for
+    one fingerprint."""
     identity = {
         "format_version": doc["format_version"],
         "network": doc["network"]["sha256"],
@@ -75,6 +79,8 @@ def site_fingerprint(doc: dict[str, Any]) -> str:
         "region": sorted(doc["region"]["edges"]),
         "metered": list(doc["metering"]["metered"]),
     }
+    if "signals" in doc:  # absent from a site imported without them: its fingerprint stays what it was
+        identity["signals"] = list(doc["signals"]["sha256"])
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -115,6 +121,7 @@ class ImportedSite:
     demand_vehicles: int
     demand_peak_per_15_min: int
     site_fingerprint: str
+    signal_paths: tuple[Path, ...] = ()
 
     @property
     def demand_duration_s(self) -> float:
@@ -235,7 +242,7 @@ def _read_document(folder: Path) -> dict[str, Any]:
         raise ValueError(
             f"site {folder}: format_version {doc.get('format_version')!r}; this package reads {_FORMAT_VERSION}"
         )
-    missing, unknown = sorted(_KEYS - set(doc)), sorted(set(doc) - _KEYS)
+    missing, unknown = sorted(_KEYS - set(doc)), sorted(set(doc) - _KEYS - _OPTIONAL_KEYS)
     if missing or unknown:
         raise ValueError(
             f"site {folder}: {SITE_FILE} lacks {missing} / has unknown {unknown}; allowed keys: {sorted(_KEYS)}"
@@ -268,6 +275,11 @@ def _site_of(doc: dict[str, Any], folder: Path) -> ImportedSite:
         _check_file(entry, sha, "demand file", folder)
         for entry, sha in zip(doc["demand"]["files"], doc["demand"]["sha256"])
     )
+    signals = doc.get("signals", {"files": [], "sha256": []})
+    signal_paths = tuple(
+        _check_file(entry, sha, "signal programme file", folder)
+        for entry, sha in zip(signals["files"], signals["sha256"])
+    )
     gates = tuple(
         SiteGate(
             edge=g["edge"],
@@ -295,4 +307,5 @@ def _site_of(doc: dict[str, Any], folder: Path) -> ImportedSite:
         demand_vehicles=int(doc["demand"]["vehicles_in_window"]),
         demand_peak_per_15_min=int(doc["demand"]["peak_vehicles_per_15_min"]),
         site_fingerprint=str(doc["fingerprint"]),
+        signal_paths=signal_paths,
     )
