@@ -9,11 +9,16 @@ macro plant, the MPC and PI read (``perimeter-dual calibrate --site``).
    the held-out seeds' loading branch; the lowest held-out RMSE is chosen. The unloading branch
    (a gridlocked network drains far below it) is reported, not fitted: the region model has none,
    and the outside factor (5.) takes up what it costs. The trip length is production over completion.
-3. The region's receiving side, measured and not fitted: jam at the region's storage, the receiving
-   capacity falling from half of it; a feeder's entry capacity the most any metered gate passed in
-   a cycle of the runs, the inner origins' half as much again as the most that entered other ways.
-4. The trip table: one uncontrolled SUMO run at the site's own demand
+3. The trip table: one uncontrolled SUMO run at the site's own demand
    (:func:`micro.site_loading.measure_trip_table`).
+4. The region's receiving side: a feeder's entry capacity is the most any metered gate passed in
+   a cycle of the runs, the inner origins' half as much again as the most that entered other ways.
+   The jam accumulation (where the region accepts no more) and the onset of its receiving limit
+   are chosen among candidates (the runs' peak accumulation times 1 to 2, and the region's lane
+   storage; the onset at the critical accumulation or half the jam) by how closely the macro plant
+   without control follows the fitting seeds' mean accumulation, cycle by cycle, at every scale
+   (the outside factor at 1). A real network gridlocks at intersections long before its lanes are
+   full: on ingolstadt21 the region never held more than a third of its storage.
 5. The outside factor at each scale: the factor on the trips' outside times for which the macro
    plant without control gives the fitting seeds' mean TTS (bisection; the plant's TTS rises with it).
 6. Held out: the macro plant without control against each held-out seed's SUMO TTS.
@@ -49,17 +54,22 @@ __all__ = ["SITE_FORMS", "SitePlan", "calibrate_site", "site_fit_markdown"]
 SITE_FORMS = ("cubic", "trapezoid")
 #: The outside factors the bisection searches between.
 _FACTOR_RANGE = (0.2, 20.0)
+#: The jam accumulations the receiving side is chosen among, as multiples of the runs' peak
+#: accumulation (the region's lane storage is a candidate too).
+_JAM_MULTIPLES = (1.0, 1.1, 1.25, 1.5, 2.0)
 
 
 @dataclass(frozen=True)
 class SitePlan:
     """The loading runs of a site's calibration: every scale with every seed, ``heldout_seeds``
-    kept out of every fit. The default (quick) plan runs 4 scales x 4 seeds: on ingolstadt21's central
-    region about 10 minutes on 2 cores."""
+    kept out of every fit. The default (quick) plan runs 4 scales x 8 seeds, 7 fitted and 1 held out:
+    SUMO's TTS at a congesting demand varies by about 20 % between seeds, so the outside factor is
+    fitted to the mean of several. Its seeds (101-108) are not the seeds an evaluation runs (1-10 by
+    default), so every seed `compare` runs is held out of the calibration."""
 
     scales: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0)
-    seeds: tuple[int, ...] = (1, 2, 3, 4)
-    heldout_seeds: tuple[int, ...] = (4,)
+    seeds: tuple[int, ...] = tuple(range(101, 109))
+    heldout_seeds: tuple[int, ...] = (108,)
     cycle_s: float = 96.0
 
     def __post_init__(self) -> None:
@@ -92,6 +102,7 @@ class _Fit:
     outside_factor: dict[str, list[float]]
     outside_factor_at_bound: list[float]
     heldout: list[dict[str, Any]] = field(default_factory=list)
+    receiving: list[dict[str, Any]] = field(default_factory=list)
     loading_runs: list[dict[str, Any]] = field(default_factory=list)
     trip_entries: dict[str, int] = field(default_factory=dict)
 
@@ -131,6 +142,63 @@ def _region_model(best: Any, train: MFDSamples, runs: Sequence[LoadingRun], scen
         inner_entry_capacity_veh_h=max(1.5 * max(other, default=0.0), 1000.0),
         provenance="",
     )
+
+
+def _receiving_candidates(model: RegionModel, runs: Sequence[LoadingRun], storage_veh: float) -> list[RegionModel]:
+    """The region model with each candidate jam accumulation and receiving onset (see step 4)."""
+    peak = max(max(r.accumulation_veh) for r in runs)
+    jams = sorted({min(storage_veh, q * peak) for q in _JAM_MULTIPLES} | {storage_veh})
+    critical = model.critical_accumulation_veh
+    candidates = []
+    for jam in jams:
+        for onset in sorted({critical, 0.5 * jam}):
+            if 0 < onset < jam:
+                candidates.append(
+                    RegionModel(**{**model.__dict__, "jam_accumulation_veh": jam, "receiving_onset_veh": onset})
+                )
+    return candidates
+
+
+def _accumulation_rmse(
+    scenario: Scenario, model: RegionModel, table: SiteTripTable, runs: Sequence[LoadingRun], seeds: Sequence[int]
+) -> float:
+    """RMSE [veh] of the macro plant's mean accumulation without control (outside factor 1) against
+    the runs' mean, cycle by cycle (the shorter padded with zeros), over every scale of ``runs``."""
+    errors = []
+    for scale in sorted({r.scale for r in runs}):
+        sumo = [np.asarray(r.accumulation_veh) for r in runs if r.scale == scale]
+        plant = SiteBatchMacroPlant(scenario.replace(demand_scale=scale), model, table, OutsideFactor((scale,), (1.0,)))
+        obs, macro = plant.reset(list(seeds)), []
+        for _ in range(scenario.replace(demand_scale=scale).n_control_cycles):
+            if bool(np.all(obs.done | obs.truncated)):
+                break
+            obs = plant.step(None)
+            macro.append(float(np.mean(obs.accumulation_veh)))
+        length = max(len(macro), *(len(x) for x in sumo))
+        mean = np.mean([np.pad(x, (0, length - len(x))) for x in sumo], axis=0)
+        errors.append(np.pad(np.asarray(macro), (0, length - len(macro))) - mean)
+    return float(np.sqrt(np.mean(np.concatenate(errors) ** 2)))
+
+
+def _receiving_side(
+    scenario: Scenario, model: RegionModel, table: SiteTripTable, runs: Sequence[LoadingRun], seeds: Sequence[int]
+) -> tuple[RegionModel, list[dict[str, Any]]]:
+    """The candidate receiving side whose accumulation follows the runs' best, and every candidate's score."""
+    scored = [
+        (_accumulation_rmse(scenario, m, table, runs, seeds), m)
+        for m in _receiving_candidates(model, runs, scenario.site.region_storage_veh)
+    ]
+    best = min(scored, key=lambda pair: pair[0])[1]
+    rows = [
+        {
+            "jam_accumulation_veh": m.jam_accumulation_veh,
+            "receiving_onset_veh": m.receiving_onset_veh,
+            "accumulation_rmse_veh": rmse,
+            "chosen": m is best,
+        }
+        for rmse, m in scored
+    ]
+    return best, rows
 
 
 def _npc_tts(
@@ -204,8 +272,12 @@ def calibrate_site(
     best = choose_model(results)
     train = samples.select(~np.isin(samples.group, heldout_groups))
     calibrated = scenario.replace(control_cycle_s=plan.cycle_s)
-    model = _region_model(best, train, [r for r in runs if r.seed in plan.fit_seeds], calibrated)
+    fitting = [r for r in runs if r.seed in plan.fit_seeds]
     table = _trip_table(calibrated, plan.fit_seeds[0], cache, say)
+    model, receiving = _receiving_side(
+        calibrated, _region_model(best, train, fitting, calibrated), table, fitting, plan.fit_seeds
+    )
+    say(f"receiving side: jam {model.jam_accumulation_veh:,.0f} veh, onset {model.receiving_onset_veh:,.0f} veh")
     factors = []
     for scale in plan.scales:
         target = float(np.mean([r.tts_h for r in runs if r.scale == scale and r.seed in plan.fit_seeds]))
@@ -223,6 +295,7 @@ def calibrate_site(
             scale for scale, f in zip(plan.scales, factors) if min(abs(math.log(f / b)) for b in _FACTOR_RANGE) < 1e-3
         ],
         heldout=_heldout(calibrated, model, table, outside, runs, plan),
+        receiving=receiving,
         loading_runs=[
             {"scale": r.scale, "seed": r.seed, "tts_h": r.tts_h, "teleports": r.teleports, "vehicles": r.vehicles}
             for r in runs
@@ -276,8 +349,8 @@ def _provenance(plan: SitePlan, form: str) -> str:
     return (
         f"calibrated on an imported site from SUMO loading runs (scales {list(plan.scales)}, seeds "
         f"{list(plan.seeds)}, held out {list(plan.heldout_seeds)}); MFD form {form} chosen by held-out RMSE; "
-        "receiving side from the region's storage and the runs' gate flows (not fitted); outside factor by the "
-        "macro plant's TTS without control"
+        "entry capacities from the runs' gate flows; jam and receiving onset chosen by the accumulation's RMSE "
+        "without control; outside factor by the macro plant's TTS without control"
     )
 
 
@@ -293,6 +366,14 @@ def site_fit_markdown(fit: dict[str, Any]) -> str:
             f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
             f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
         )
+    if fit.get("receiving"):
+        lines += ["", "| jam [veh] | receiving onset [veh] | accumulation RMSE [veh] |", "|---|---|---|"]
+        for row in fit["receiving"]:
+            chosen = " (chosen)" if row["chosen"] else ""
+            lines.append(
+                f"| {row['jam_accumulation_veh']:,.0f}{chosen} | {row['receiving_onset_veh']:,.0f} "
+                f"| {row['accumulation_rmse_veh']:,.0f} |"
+            )
     lines += [
         "",
         "| demand scale | outside factor | held-out seed | SUMO TTS [h] | macro TTS [h] | error |",

@@ -49,7 +49,13 @@ def test_the_calibration_fits_the_region_and_maps_every_trip(calibrated) -> None
     assert fit["chosen_form"] in {f["form"] for f in fit["forms"]}
     model = result["model"]
     assert 0 < model.critical_accumulation_veh < site.region_storage_veh
-    assert model.jam_accumulation_veh == pytest.approx(site.region_storage_veh)
+    # the receiving side: the candidate whose accumulation follows SUMO's best, between the runs'
+    # peak and the region's lane storage
+    receiving = fit["receiving"]
+    [chosen] = [row for row in receiving if row["chosen"]]
+    assert chosen["accumulation_rmse_veh"] == min(row["accumulation_rmse_veh"] for row in receiving)
+    assert model.jam_accumulation_veh == chosen["jam_accumulation_veh"] <= site.region_storage_veh
+    assert any(row["jam_accumulation_veh"] == pytest.approx(site.region_storage_veh) for row in receiving)
     table = resolve(result["path"], Scenario(site=site)).site_trips.table
     assert len(table.vehicle_ids) == site.demand_vehicles
     # on the grid every trip ends inside: each enters by a metered gate or departs inside, and

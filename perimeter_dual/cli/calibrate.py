@@ -36,7 +36,13 @@ def add_calibrate(sub: Any) -> None:
         default=None,
         help="demand scales of the loading runs (default 0.6 0.8 1; with --site 0.5 1 1.5 2)",
     )
-    cal.add_argument("--seeds", type=seed_number, nargs="+", default=None, help="default 1 2 3; with --site 1 2 3 4")
+    cal.add_argument(
+        "--seeds",
+        type=seed_number,
+        nargs="+",
+        default=None,
+        help="default 1 2 3; with --site 101-108 (not the seeds an evaluation runs)",
+    )
     cal.add_argument(
         "--heldout-seeds", type=seed_number, nargs="+", default=None, help="kept out of the fit (default: the last)"
     )
