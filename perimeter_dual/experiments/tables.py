@@ -201,7 +201,8 @@ def paired_table(
 
 
 def fidelity_table(records: Sequence[EpisodeRecord], plants: Sequence[str], controllers: Sequence[str]) -> Table:
-    """Macro vs micro: mean TTS per controller and plant, each plant's ranking, and agreement."""
+    """Macro vs micro: mean TTS per controller and plant, the macro model's error against each
+    SUMO plant (mean TTS over the seeds both ran), each plant's ranking, and agreement."""
     by = group_tts(records)
     present = [p for p in plants if any((p, c) in by for c in controllers)]
     means = {(p, c): _mean(list(by[(p, c)].values())) for p in present for c in controllers if (p, c) in by}
@@ -209,7 +210,13 @@ def fidelity_table(records: Sequence[EpisodeRecord], plants: Sequence[str], cont
     for p in present:
         ordered = sorted((c for c in controllers if (p, c) in means), key=lambda c: means[(p, c)])
         ranks[p] = {c: i + 1 for i, c in enumerate(ordered)}
-    header = ["controller", *[f"{p} TTS [h]" for p in present], *[f"{p} rank" for p in present]]
+    against = [p for p in present if p != "macro"] if "macro" in present else []
+    header = [
+        "controller",
+        *[f"{p} TTS [h]" for p in present],
+        *[f"macro vs {p} [%] (same seeds)" for p in against],
+        *[f"{p} rank" for p in present],
+    ]
     rows = []
     for c in controllers:
         if not any((p, c) in means for p in present):
@@ -217,14 +224,26 @@ def fidelity_table(records: Sequence[EpisodeRecord], plants: Sequence[str], cont
         rows.append(
             [c]
             + [f"{means[(p, c)]:.0f}" if (p, c) in means else "-" for p in present]
+            + [_macro_error(by, c, p) for p in against]
             + [str(ranks[p].get(c, "-")) for p in present]
         )
     if len(present) >= 2:
         common = [c for c in controllers if all(c in ranks[p] for p in present)]
         orders = {p: sorted(common, key=lambda c, p=p: ranks[p][c]) for p in present}
         agree = len({tuple(o) for o in orders.values()}) == 1
-        rows.append(["ranking agrees", *[""] * len(present), *[("yes" if agree else "no")] * len(present)])
+        blank = [""] * (len(present) + len(against))
+        rows.append(["ranking agrees", *blank, *[("yes" if agree else "no")] * len(present)])
     return header, rows
+
+
+def _macro_error(by: dict, controller: str, plant: str) -> str:
+    """The macro model's mean TTS against ``plant``'s over the seeds both completed [%], or "-"."""
+    macro, other = by.get(("macro", controller), {}), by.get((plant, controller), {})
+    seeds = sorted(set(macro) & set(other))
+    if not seeds:
+        return "-"
+    reference = _mean([other[s] for s in seeds])
+    return f"{100.0 * (_mean([macro[s] for s in seeds]) / reference - 1.0):+.1f}" if reference > 0 else "-"
 
 
 def trajectory_pairs(
