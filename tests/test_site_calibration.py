@@ -26,6 +26,7 @@ from perimeter_dual.core.imported_site import load_site
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.site_trips import DEPARTS_INSIDE, NEVER_ENTERS, OPEN_GATE
 from perimeter_dual.core.types import Observation
+from perimeter_dual.rl.controller import PPOController
 from tests.test_site_import import small_site
 
 pytestmark = pytest.mark.micro
@@ -197,3 +198,41 @@ def test_sweep_runs_on_a_site_and_refuses_what_does_not_run_there(calibrated, ca
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], err
     assert not (folder / "refused").exists()
+
+
+def test_ppo_trains_on_a_sites_macro_plant_and_runs_on_its_sumo_plant(calibrated, capsys) -> None:
+    """`train --site` trains on the site's macro plant (2D by default there), the policy runs on the
+    site's SUMO plant with each gate's rate times its weight, and is refused on another site; a
+    design that reads what a site lacks is refused in one line."""
+    folder, site = calibrated.folder, calibrated.site
+    cal = calibrated.result["path"]
+    policy_dir = folder / "ppo"
+    base = ["train", "--site", str(site.directory), "--calibration", cal, "--plant", "macro", "--no-progress"]
+    assert main([*base, "--episodes", "50", "--out", str(policy_dir)]) == 0
+    capsys.readouterr()
+    policy = policy_dir / "policy.zip"
+    argv = ["evaluate", "--site", str(site.directory), "--plant", "micro", "--controller", "ppo", "--policy"]
+    assert main([*argv, str(policy), "--seeds", "1", "--json"]) == 0
+    [record] = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert record["status"] == "completed" and record["controller_info"]["state"] == "2d"
+    # one action, each gate's rate that action's rate times the gate's weight, within its bounds
+    scenario = Scenario(site=site)
+    controller = PPOController.from_file(policy)
+    controller.reset(scenario)
+    plant = build_macro_plant(scenario, calibration=cal)
+    obs = plant.reset(1)
+    low, high = scenario.rate_bounds_veh_h()
+    for _ in range(20):
+        rates = controller.act(obs)
+        assert np.allclose(rates / np.asarray(site.meter_weights), rates[0] / site.meter_weights[0])
+        assert np.all((rates >= low - 1e-9) & (rates <= high + 1e-9))
+        obs = plant.step(rates)
+    for bad, needle in (
+        ([*base, "--state", "6d", "--out", str(folder / "bad")], "--state 6d reads the grid's OD demand profile"),
+        ([*base, "--state", "2d", "--action", "per-gate", "--out", str(folder / "bad")], "--action 'per-gate'"),
+        (["evaluate", "--plant", "macro", "--controller", "ppo", "--policy", str(policy)], "trained on imported site"),
+    ):
+        assert main(bad) == 2, bad
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not (folder / "bad").exists()

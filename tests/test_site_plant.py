@@ -65,7 +65,7 @@ def test_evaluate_runs_on_a_site_and_refuses_what_needs_its_calibration(site, ca
         ([*base[:5], "--plant", "macro", "--controller", "npc"], "needs its own calibration file"),
         ([*base[:5], "--plant", "meso", "--controller", "npc"], "does not run on the imported site"),
         ([*base, "--controller", "npc", "--peakedness", "3"], "shapes the grid site's generated demand"),
-        (["train", "--out", "x", "--site", str(site.directory)], "compare and sweep so far: train"),
+        (["calibrate-meso", "--out", "x.json", "--site", str(site.directory)], "calibrate-meso takes no site"),
     ):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()

@@ -148,8 +148,8 @@ def scenario_from(args: argparse.Namespace) -> Scenario:
     return Scenario().replace(**changes)
 
 
-#: The commands that run on an imported site (train and report do not yet).
-_SITE_COMMANDS = ("evaluate", "calibrate", "compare", "sweep")
+#: The commands that take --site (report reads a comparison's sites from its runs).
+_SITE_COMMANDS = ("evaluate", "calibrate", "compare", "sweep", "train")
 
 
 def refuse_idle_flags(args: argparse.Namespace) -> None:
@@ -164,8 +164,7 @@ def refuse_idle_flags(args: argparse.Namespace) -> None:
         raise ValueError("--peakedness is what `sweep peakedness` varies: give its points with --values")
     if getattr(args, "site", None) is not None and args.command not in _SITE_COMMANDS:
         raise ValueError(
-            f"--site runs with evaluate, calibrate, compare and sweep so far: {args.command} on an imported site "
-            "is not built yet"
+            f"--site runs with evaluate, calibrate, compare, sweep and train: {args.command} takes no site"
         )
     _refuse_repeats(args)
 

@@ -32,7 +32,12 @@ def add_train(sub: Any) -> None:
         help="train PPO (stable-baselines3) on a plant (macro: the calibrated model by default); saves DIR/policy.zip",
     )
     tr.add_argument("--plant", choices=registry_names("plant"), default="macro")
-    tr.add_argument("--state", choices=registry_names("state"), default="6d", help="state design of the study")
+    tr.add_argument(
+        "--state",
+        choices=registry_names("state"),
+        default=None,
+        help="state design of the study (default 6d; on an imported site, which has no OD demand profile, 2d)",
+    )
     tr.add_argument(
         "--episodes", type=int, default=None, help="training episodes in total (default: 2400, twice the study's 1200)"
     )
@@ -164,6 +169,8 @@ def _train_config(args: argparse.Namespace) -> Any:
     base = DEFAULT_RECIPE if not fine_tuning else (MESO_FINE_TUNING if args.plant == "meso" else MICRO_FINE_TUNING)
     recipe = base.replace(**{k: v for k, v in given.items() if k in {f.name for f in fields(Recipe)}})
     scenario = scenario_from(args)
+    if args.state is None:
+        options["state"] = "2d" if args.site is not None else "6d"
     eval_seeds = args.eval_seeds if args.eval_seeds is not None else (VALIDATION_SEEDS if fine_tuning else ())
     return TrainConfig(
         **options,

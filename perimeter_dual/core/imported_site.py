@@ -191,12 +191,17 @@ class ImportedSite:
 
     def to_dict(self) -> dict[str, Any]:
         """What a scenario records of its site: its kind, name, fingerprint and folder (the folder
-        is where to find it again, not part of its identity)."""
+        is where to find it again, not part of its identity; relative to the working folder where
+        it lies under it, so that results committed with a repository find their site in any clone)."""
+        try:
+            folder = self.directory.relative_to(Path.cwd())
+        except ValueError:
+            folder = self.directory
         return {
             "kind": "imported",
             "name": self.name,
             "fingerprint": self.site_fingerprint,
-            "directory": str(self.directory),
+            "directory": str(folder),
         }
 
 

@@ -276,7 +276,10 @@ class Scenario:
 
     @property
     def total_exogenous_trips(self) -> float:
-        """Expected exogenous trips (feeders -> inside) at this demand scale [veh]."""
+        """Expected exogenous trips (feeders -> inside) at this demand scale [veh] (an imported
+        site: the vehicles its metered gates carried in the import's run, times the scale)."""
+        if isinstance(self.site, ImportedSite):
+            return sum(g.vehicles for g in self.site.metered_gates) * self.demand_scale
         return self.exogenous_trips * self.demand_scale
 
     @property

@@ -17,10 +17,11 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import DEFAULT_SCENARIO, Scenario
 from perimeter_dual.rl.env import validate_replication_seeds
 from perimeter_dual.rl.plants import training_plants
-from perimeter_dual.rl.policy_io import read_metadata
+from perimeter_dual.rl.policy_io import check_policy_site, read_metadata
 from perimeter_dual.rl.randomise import RANDOMISE
 from perimeter_dual.rl.spaces import ACTIONS, PI_RESIDUAL_ACTIONS, STATE_DESIGNS
 
@@ -337,6 +338,7 @@ class TrainConfig:
             raise _refuse("ray_address", lambda n: f"{n('ray_address')} must be a string; got {self.ray_address!r}")
         self._check_pairs()
         self._check_residual()
+        self._check_site()
         self._check_init_policy()
         self._check_budget()
 
@@ -385,6 +387,31 @@ class TrainConfig:
                 ),
             )
 
+    def _check_site(self) -> None:
+        """On an imported site: a state and an action that mean the same there (no OD demand
+        profile: not the 6D design; one rate for every gate, each times its weight), no randomisation."""
+        if not isinstance(self.scenario.site, ImportedSite):
+            return
+        name = self.scenario.site.name
+        if self.state == "6d":
+            raise _refuse(
+                "state",
+                lambda n: f"{n('state')} 6d reads the grid's OD demand profile; on imported site {name!r}: 1d or 2d",
+            )
+        if self.action != "homogeneous":
+            raise _refuse(
+                "action",
+                lambda n: f"{n('action')} {self.action!r} does not run on imported site {name!r} yet: homogeneous",
+            )
+        if self.randomise != "none":
+            raise _refuse(
+                "randomise",
+                lambda n: (
+                    f"{n('randomise')} draws the grid's demand or a calibration's ensemble: "
+                    f"none on imported site {name!r}"
+                ),
+            )
+
     def _check_residual(self) -> None:
         """``residual_veh_h`` belongs to a pi-residual action and is a finite number > 0."""
         reach = self.residual_veh_h
@@ -423,6 +450,11 @@ class TrainConfig:
                 "init_policy",
                 lambda n: f"{n('init_policy')} {path} has action {kind!r}; {n('action')} is {self.action!r}",
             )
+        try:
+            check_policy_site(path, self.scenario)
+        except ValueError as exc:
+            reason = str(exc).removeprefix("--policy ")
+            raise _refuse("init_policy", lambda n: f"{n('init_policy')} {reason}") from None
 
     def _check_budget(self) -> None:
         """One PPO update must fit in the budget: the rollout of every env (n_envs x

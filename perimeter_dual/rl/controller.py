@@ -9,16 +9,16 @@ import numpy as np
 import torch
 from stable_baselines3.common.policies import BasePolicy
 
-from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.registry import take_options
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
-from perimeter_dual.rl.policy_io import ObservationNormaliser, read_metadata
+from perimeter_dual.rl.policy_io import ObservationNormaliser, check_policy_site, read_metadata
 from perimeter_dual.rl.spaces import (
     ActionLayout,
     ObservationScales,
     PIFeedback,
     action_to_rate,
+    gate_rates,
     policy_input,
     state_dimension,
 )
@@ -131,7 +131,7 @@ class PPOController:
         )
         if self.layout is None:
             rate = np.asarray(self.rate_for_states(inputs))
-            return np.broadcast_to(rate[..., None], np.shape(observation.feeder_queue_veh)).copy()
+            return np.broadcast_to(gate_rates(rate, s), np.shape(observation.feeder_queue_veh)).copy()
         action = self.actions_for_inputs(inputs)
         action = action[0] if inputs.ndim == 1 else action
         return self.layout.rates(action, observation, s, self.min_rate_veh_h, self.max_rate_veh_h, feedback)
@@ -158,13 +158,9 @@ def build_ppo(scenario: Scenario, *, calibration: Any = None, options: dict[str,
     train``). The policy carries its own scales and, for pi-residual designs, its PI law: the
     run's calibration does not enter it."""
     policy = take_options("ppo", options, {"policy": None})["policy"]
-    if isinstance(scenario.site, ImportedSite):
-        raise ValueError(
-            f"controller 'ppo' does not run on the imported site {scenario.site.name!r} yet: a policy is trained on "
-            "its site's macro model, and an imported site has no calibration yet"
-        )
     if policy is None:
         raise ValueError("controller 'ppo' needs a policy file: --policy FILE (made by `perimeter-dual train`)")
     if not isinstance(policy, (str, Path)) or not Path(policy).is_file():
         raise ValueError(f"--policy {policy}: no such file")
+    check_policy_site(Path(policy), scenario)
     return PPOController.from_file(policy)

@@ -24,6 +24,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.running_mean_std import RunningMeanStd
 from stable_baselines3.common.vec_env import VecNormalize
 
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.rl.spaces import CRITIC_FEATURES, ActionLayout, ObservationScales, actor_dimension
@@ -35,6 +36,7 @@ __all__ = [
     "PolicyMetadata",
     "atomic_write_bytes",
     "atomic_write_json",
+    "check_policy_site",
     "metadata_sha256",
     "read_metadata",
     "save_policy",
@@ -326,3 +328,15 @@ def metadata_sha256(doc: dict[str, Any]) -> str:
         {k: v for k, v in doc.items() if k != METADATA_SHA256}, sort_keys=True, separators=(",", ":")
     )
     return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def check_policy_site(policy: Path, scenario: Scenario) -> None:
+    """A policy runs on the site it was trained on (its states are scaled by that site's region and
+    gates): one trained on the grid is refused on an imported site, and the other way round."""
+    recorded = (read_metadata(policy).training.get("scenario") or {}).get("site")
+    trained_on = recorded.get("fingerprint") if isinstance(recorded, dict) else None
+    here = scenario.site.fingerprint() if isinstance(scenario.site, ImportedSite) else None
+    if trained_on != here:
+        where = "the study grid" if trained_on is None else f"imported site {recorded.get('name')!r} ({trained_on})"
+        runs = "the study grid" if here is None else f"imported site {scenario.site.name!r} ({here})"
+        raise ValueError(f"--policy {policy}: trained on {where}; this run is on {runs}: train a policy on its site")

@@ -69,6 +69,7 @@ import numpy as np
 from perimeter_dual.controllers.basic import PIController, PIGains
 from perimeter_dual.controllers.per_gate import gate_classes, split_class_rates
 from perimeter_dual.core.demand import OD_CLASSES, DemandProfile
+from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.registry import REGISTRY
 from perimeter_dual.core.scenario import VEHICLE_SPACING_AT_JAM_M, Scenario
 from perimeter_dual.core.types import Observation
@@ -87,6 +88,7 @@ __all__ = [
     "action_to_rate_veh_h",
     "actor_dimension",
     "critic_features",
+    "gate_rates",
     "policy_input",
     "rate_to_action",
     "reward_from_completed",
@@ -231,7 +233,7 @@ class ActionLayout:
             return split_class_rates(rate, (np.asarray(self.classes[0]),), observation, scenario)
         class_rate = action_to_rate(action, low_veh_h, high_veh_h)
         if self.kind == "homogeneous":
-            return np.repeat(class_rate[..., :1], scenario.site.n_feeders, axis=-1)
+            return gate_rates(class_rate[..., 0], scenario)
         classes = tuple(np.asarray(c) for c in self.classes)
         return split_class_rates(class_rate, classes, observation, scenario)
 
@@ -348,6 +350,18 @@ class ObservationScales:
 
     @classmethod
     def for_scenario(cls, scenario: Scenario) -> ObservationScales:
+        """The scales of ``scenario``; on an imported site, which has no OD demand profile, D_f by
+        its metered gates' trips and the reward by its busiest 15 minutes of departures per cycle
+        (its n_ij are not scaled: the 6D design does not run there)."""
+        if isinstance(scenario.site, ImportedSite):
+            site = scenario.site
+            peak_per_cycle = site.demand_peak_per_15_min * scenario.demand_scale * scenario.control_cycle_s / 900.0
+            return cls(
+                inner_density_veh_km=site.inner_jam_density_veh_km,
+                feeder_density_veh_km=max(scenario.total_exogenous_trips, 1.0) / site.feeder_link_length_km,
+                future_demand_veh=(0.0, 0.0, 0.0, 0.0),
+                reward_veh=max(peak_per_cycle, 1.0),
+            )
         peak = DemandProfile(scenario).peak_future_demand()
         return cls(
             inner_density_veh_km=scenario.site.inner_jam_density_veh_km,
@@ -427,6 +441,14 @@ def policy_input(
     if critic_state:
         parts.append(critic_features(observation, scenario))
     return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+
+
+def gate_rates(rate_veh_h: np.ndarray | float, scenario: Scenario) -> np.ndarray:
+    """One rate for every meter, shape (..., n_feeders): ``rate_veh_h`` (shape (...)) times each
+    gate's weight (:attr:`site.meter_weights`: 1 on the grid, so every gate gets the rate; by its
+    traffic on an imported site, as the gates' bounds are)."""
+    weights = np.asarray(scenario.site.meter_weights, dtype=float)
+    return np.asarray(rate_veh_h, dtype=float)[..., None] * weights
 
 
 def action_to_rate_veh_h(action: np.ndarray | float, scenario: Scenario) -> np.ndarray:
