@@ -14,6 +14,8 @@ import re
 import shutil
 from pathlib import Path
 
+import pytest
+
 from perimeter_dual.cli import main
 from perimeter_dual.experiments.compare import load_comparison
 
@@ -22,16 +24,21 @@ RESULTS = ROOT / "docs" / "results" / "quick"
 REGENERATE = "regenerate them with the command in docs/results/README.md"
 
 
-def test_committed_tables_are_what_report_writes_from_the_committed_runs(tmp_path, capsys):
-    stored = load_comparison(RESULTS)
+#: The committed comparison folders: the study grid's, and an imported site's (docs/sites.md).
+COMPARISONS = (RESULTS, ROOT / "docs" / "results" / "sites" / "ingolstadt21-central" / "compare-x2")
+
+
+@pytest.mark.parametrize("folder", COMPARISONS, ids=lambda p: p.name)
+def test_committed_tables_are_what_report_writes_from_the_committed_runs(folder, tmp_path, capsys):
+    stored = load_comparison(folder)
     assert stored.left_out == 0, f"stored runs are stale or missing ({REGENERATE}): {stored.notes}"
-    copy = tmp_path / "quick"
-    shutil.copytree(RESULTS, copy, ignore=shutil.ignore_patterns("tables", "figures", "summary.md"))
+    copy = tmp_path / folder.name
+    shutil.copytree(folder, copy, ignore=shutil.ignore_patterns("tables", "figures", "summary.md"))
     assert main(["report", str(copy)]) == 0
-    committed = sorted(p.name for p in (RESULTS / "tables").iterdir())
+    committed = sorted(p.name for p in (folder / "tables").iterdir())
     assert committed == sorted(p.name for p in (copy / "tables").iterdir())
     for name in committed:
-        assert (copy / "tables" / name).read_text() == (RESULTS / "tables" / name).read_text(), name
+        assert (copy / "tables" / name).read_text() == (folder / "tables" / name).read_text(), name
 
 
 def test_the_readme_headline_table_is_the_committed_fidelity_table():

@@ -22,3 +22,26 @@ def test_the_committed_site_loads_and_its_tables_are_its_runs() -> None:
     mfd = SiteMFD(site=site, runs=tuple(LoadingRun(**r) for r in doc["runs"]), summary=doc["summary"])
     assert (SITE / "mfd" / "mfd.md").read_text() == mfd_markdown(mfd)
     assert doc["summary"]["congested_branch"] is True
+
+
+def _blocks(page: str, tag: str) -> list[tuple[str, str]]:
+    """The ``<!-- tag: PATH -->`` ... ``<!-- /tag -->`` blocks of a page: (PATH, the text between)."""
+    import re
+
+    return re.findall(rf"<!-- {tag}: (\S+) -->\n(.*?)<!-- /{tag} -->", page, flags=re.S)
+
+
+def test_the_sites_page_shows_the_committed_calibration_and_tables() -> None:
+    """docs/sites.md's generated blocks are what the committed files give: the calibration's fit as
+    `calibrate` prints it, and the comparison's tables verbatim (no number typed by hand)."""
+    from calibration.site_calibrate import site_fit_markdown
+
+    docs = SITE.parents[2]
+    page = (docs / "sites.md").read_text()
+    fits, tables = _blocks(page, "site-fit"), _blocks(page, "table")
+    assert fits and tables
+    for path, block in fits:
+        fit = json.loads((docs / path).read_text())["fit"]
+        assert block.strip() == site_fit_markdown(fit).strip(), path
+    for path, block in tables:
+        assert block.strip() == (docs / path).read_text().strip(), path
