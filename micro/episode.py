@@ -21,6 +21,7 @@ __all__ = [
     "MODES",
     "EpisodeFiles",
     "MicroOptions",
+    "behaviour_args",
     "episode_directory",
     "remove_orphaned_episode_directories",
     "write_episode_files",
@@ -158,6 +159,25 @@ def _write_detectors(
     path.write_text("\n".join(lines) + "\n")
 
 
+def behaviour_args(options: MicroOptions) -> list[str]:
+    """The SUMO options of the grid's drivers: routing's random factor, impatience and rerouting
+    (every vehicle every ``rerouting_period_s``); what an imported copy of the grid is given
+    (``network import --sumo-args``) to drive as the grid's plant does."""
+    args = [
+        "--weights.random-factor", f"{options.routing_random_factor:g}",
+        "--time-to-impatience", f"{options.time_to_impatience_s:g}",
+    ]  # fmt: skip
+    if options.rerouting_period_s > 0:
+        args += [
+            "--device.rerouting.probability", "1",
+            "--device.rerouting.period", f"{options.rerouting_period_s:g}",
+            "--device.rerouting.pre-period", "0",
+            "--device.rerouting.adaptation-interval", "10",
+            "--device.rerouting.adaptation-steps", "18",
+        ]  # fmt: skip
+    return args
+
+
 def _sumo_args(
     scenario: Scenario, options: MicroOptions, mode: str, network: NetworkFiles, directory: Path, seed: int
 ) -> list[str]:
@@ -172,9 +192,8 @@ def _sumo_args(
         "--begin", "0",
         "--step-length", f"{options.step_length_s:g}",
         "--seed", str(_routing_seed(scenario, seed)),
-        "--weights.random-factor", f"{options.routing_random_factor:g}",
         "--time-to-teleport", f"{teleport_s:g}" if teleport_s > 0 else "-1",
-        "--time-to-impatience", f"{options.time_to_impatience_s:g}",
+        *behaviour_args(options),
         "--tripinfo-output", str(directory / "tripinfo.xml"),
         "--tripinfo-output.write-unfinished", "true",
         "--summary-output", str(directory / "summary.xml"),
@@ -182,14 +201,6 @@ def _sumo_args(
         "--no-warnings", "true",
         "--duration-log.disable", "true",
     ]  # fmt: skip
-    if options.rerouting_period_s > 0:
-        args += [
-            "--device.rerouting.probability", "1",
-            "--device.rerouting.period", f"{options.rerouting_period_s:g}",
-            "--device.rerouting.pre-period", "0",
-            "--device.rerouting.adaptation-interval", "10",
-            "--device.rerouting.adaptation-steps", "18",
-        ]  # fmt: skip
     if meso is not None:
         args += ["--mesosim", "true", "--meso-junction-control", "true", *meso.sumo_args()]
     return args

@@ -88,7 +88,8 @@ class ImportRequest:
     ``.sumocfg``, else from the first departure to the last plus ``clearance_s``).
     ``min_gate_veh``: a gate is metered when the run sent at least this many vehicles through it.
     ``signals``: files of signal programmes (``<tlLogic>``) that replace the network's own programmes
-    of those signals in every run (the gate run, the loading runs, the plants).
+    of those signals in every run (the gate run, the loading runs, the plants). ``sumo_args``: SUMO
+    options every run of the site is given too (routing, rerouting, driver behaviour).
     """
 
     network: Path
@@ -102,8 +103,12 @@ class ImportRequest:
     seed: int = 1
     clearance_s: float = 900.0
     signals: tuple[Path, ...] = ()
+    sumo_args: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        from perimeter_dual.core.imported_site import check_sumo_args
+
+        check_sumo_args(list(self.sumo_args))
         if isinstance(self.min_gate_veh, bool) or not isinstance(self.min_gate_veh, int) or self.min_gate_veh < 1:
             raise ValueError(f"--min-gate-veh must be an integer >= 1; got {self.min_gate_veh!r}")
         if self.begin_s is not None and self.end_s is not None and not self.end_s > self.begin_s:
@@ -176,6 +181,7 @@ def run_gates(
     window: tuple[float, float],
     seed: int,
     signals: tuple[Path, ...] = (),
+    sumo_args: tuple[str, ...] = (),
 ) -> GateRun:
     """One SUMO run of the demand (with ``signals``' programmes): how many vehicles entered the
     region through each gate."""
@@ -193,6 +199,7 @@ def run_gates(
         ]  # fmt: skip
         if signals:  # loaded last, each programme is the one its signal runs
             args += ["-a", ",".join(str(Path(p).resolve()) for p in signals)]
+        args += list(sumo_args)
         proc = subprocess.run(args, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             raise RuntimeError(
@@ -310,11 +317,11 @@ def import_site(request: ImportRequest, progress: Any = None) -> Path:
     programmes = read_signals(request.signals, network)
     window = _window(request, demand)
     say(f"demand: {demand.n_vehicles} vehicles; SUMO runs it over {window[0]:g}-{window[1]:g} s to count the gates")
-    run = run_gates(network, demand, region, gates, window, request.seed, request.signals)
+    run = run_gates(network, demand, region, gates, window, request.seed, request.signals, request.sumo_args)
     metered, open_gates = _metering(gates, run, request.min_gate_veh)
     site = _site_document(request, network, demand, region, gates, exits, run, metered, open_gates, programmes)
-    if request.signals:
-        site = _with_signals(site, request.signals, programmes)
+    if request.signals or request.sumo_args:
+        site = _with_options(site, request, programmes)
     _write_folder(out, site, network, region, gates, run, metered)
     say(f"site written to {out}: {len(metered)} metered gates, {len(open_gates)} open")
     return out
@@ -380,18 +387,23 @@ def _site_document(
     return doc
 
 
-def _with_signals(
-    site: dict[str, Any], paths: tuple[Path, ...], programmes: dict[str, tuple[str, list[tuple[float, str]]]]
+def _with_options(
+    site: dict[str, Any], request: ImportRequest, programmes: dict[str, tuple[str, list[tuple[float, str]]]]
 ) -> dict[str, Any]:
-    """The site document with its signal programmes' files (located and hashed) and programmes."""
+    """The site document with what the import was given beside the network and demand: its signal
+    programmes' files (located and hashed) and programmes, its own SUMO options."""
     from perimeter_dual.core.imported_site import document_sha256, file_sha256, site_fingerprint
 
     doc = {k: v for k, v in site.items() if k not in ("fingerprint", "document_sha256")}
-    doc["signals"] = {
-        "files": [_locator(Path(p)) for p in paths],
-        "sha256": [file_sha256(Path(p)) for p in paths],
-        "programmes": {tls: programmes[tls][0] for tls in sorted(programmes)},
-    }
+    paths = request.signals
+    if paths:
+        doc["signals"] = {
+            "files": [_locator(Path(p)) for p in paths],
+            "sha256": [file_sha256(Path(p)) for p in paths],
+            "programmes": {tls: programmes[tls][0] for tls in sorted(programmes)},
+        }
+    if request.sumo_args:
+        doc["sumo_args"] = list(request.sumo_args)
     doc["fingerprint"] = site_fingerprint(doc)
     doc["document_sha256"] = document_sha256(doc)
     return doc

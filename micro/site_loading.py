@@ -161,6 +161,7 @@ def _sumo_args(
         "--tripinfo-output", "tripinfo.xml", "--tripinfo-output.write-unfinished", "true",
         "--statistic-output", "statistics.xml", "--time-to-teleport", "300", "--ignore-route-errors", "true",
         "--xml-validation", "never", "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+        *site.sumo_args,
     ]  # fmt: skip
 
 

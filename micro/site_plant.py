@@ -120,7 +120,7 @@ class SiteMicroPlant:
             "--tripinfo-output", str(self._dir / "tripinfo.xml"), "--tripinfo-output.write-unfinished", "true",
             "--summary-output", str(self._dir / "summary.xml"), "--step-length", f"{o.step_length_s:g}",
             "--time-to-teleport", f"{o.time_to_teleport_s:g}", "--xml-validation", "never",
-            "--no-step-log", "true", "--no-warnings", "true",
+            "--no-step-log", "true", "--no-warnings", "true", *s.site.sumo_args,
         ]  # fmt: skip
 
     def _subscribe(self) -> None:

@@ -17,6 +17,7 @@ import pytest
 from micro.episode import MicroOptions, write_episode_files
 from micro.network import build_network
 from micro.site_import import ImportRequest, import_site, resco_file
+from micro.site_plant import SiteMicroPlant
 from micro.site_region import RegionSpec
 from perimeter_dual.cli import main
 from perimeter_dual.core.imported_site import load_site
@@ -176,6 +177,20 @@ def test_signal_programmes_given_at_import_run_in_every_run(grid, tmp_path: Path
     metered = sumolib.net.readNet(str(build_metered_network(site, cache_dir=tmp_path / "cache").net), withPrograms=True)
     intersection = next(tls for tls, programme in programmes.items() if programme == "fixed")
     assert "fixed" in metered.getTLS(intersection).getPrograms()
+    # the site's own SUMO options go into every run; those the package sets are refused
+    rerouting = "--device.rerouting.probability 1 --device.rerouting.period 120"
+    assert main([*base, "--sumo-args", rerouting, "--out", str(tmp_path / "rerouting")]) == 0
+    capsys.readouterr()
+    rerouted = load_site(tmp_path / "rerouting")
+    assert rerouted.sumo_args == tuple(rerouting.split()) and rerouted.fingerprint() != plain.fingerprint()
+    plant = SiteMicroPlant(Scenario(site=rerouted))
+    try:
+        plant.reset(1)
+        assert plant.sumo_args[-4:] == rerouting.split()
+    finally:
+        plant.close()
+    for taken in ("--seed 3", "--time-to-teleport=10", "-e 100"):
+        _refused(capsys, [*base, f"--sumo-args={taken}", "--out", str(tmp_path / "b")], "the package sets it")
     bad = tmp_path / "bad.add.xml"
     bad.write_text('<additional><tlLogic id="nowhere" programID="x" type="static"/></additional>\n')
     _refused(capsys, [*base, "--signals", str(bad), "--out", str(tmp_path / "b")], "names a signal the network lacks")

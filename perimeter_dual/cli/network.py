@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
@@ -81,6 +82,13 @@ def add_network(sub: Any) -> None:
         default=(),
         help="signal programmes (SUMO additional files of <tlLogic>) that replace the network's own in every run",
     )
+    imp.add_argument(
+        "--sumo-args",
+        default="",
+        metavar="'OPTIONS'",
+        help="SUMO options every run of the site is given, as one string (e.g. "
+        "--sumo-args='--device.rerouting.probability 1 --device.rerouting.period 120'); not those the package sets",
+    )
     show = inner.add_parser("show", help="a site folder's region, gates and files, checked")
     show.add_argument("site_folder", type=Path, metavar="SITE", help="the site folder")
     _add_mfd(inner)
@@ -145,6 +153,7 @@ def _request(args: argparse.Namespace) -> Any:
         min_gate_veh=args.min_gate_veh,
         seed=args.seed,
         signals=tuple(args.signals),
+        sumo_args=tuple(shlex.split(args.sumo_args)),
     )
 
 
@@ -212,6 +221,8 @@ def _print_site(folder: Path) -> None:
         f"lane-km (holds {site.region_storage_veh:.0f} veh at jam)"
     )
     print(f"  gates    {len(site.gates)}: {site.n_feeders} metered, {len(site.gates) - site.n_feeders} open")
+    if site.sumo_args:
+        print(f"  sumo     {' '.join(site.sumo_args)} (in every run)")
     if site.signal_paths:
         print(f"  signals  programmes from {', '.join(str(p) for p in site.signal_paths)} (replace the network's own)")
     print()

@@ -23,9 +23,11 @@ from perimeter_dual.core.site import METER_POSITION, VEHICLE_SPACING_AT_JAM_M
 
 __all__ = [
     "MIN_METER_WEIGHT",
+    "PACKAGE_SUMO_OPTIONS",
     "SITE_FILE",
     "ImportedSite",
     "SiteGate",
+    "check_sumo_args",
     "document_sha256",
     "file_sha256",
     "load_site",
@@ -55,7 +57,33 @@ _KEYS = {
 }
 #: Keys a site file holds only where the import was given them (``signals``: the signal programmes
 #: that replace the network's own).
-_OPTIONAL_KEYS = {"signals"}
+_OPTIONAL_KEYS = {"signals", "sumo_args"}
+#: SUMO options the package's runs set themselves (network, demand, window, seed, outputs, the step
+#: and the teleport rule): a site's own SUMO options may not name them.
+PACKAGE_SUMO_OPTIONS = frozenset(
+    {
+        "-c", "--configuration-file", "-n", "--net-file", "-r", "--route-files", "-a", "--additional-files",
+        "-b", "--begin", "-e", "--end", "--seed", "--random", "--step-length", "--time-to-teleport",
+        "--mesosim", "--tripinfo-output", "--vehroute-output", "--summary-output", "--statistic-output",
+        "--edgedata-output", "--fcd-output", "--save-state.times", "--load-state",
+    }
+)  # fmt: skip
+
+
+def check_sumo_args(args: Any) -> tuple[str, ...]:
+    """A site's own SUMO options (e.g. routing and rerouting: ``--device.rerouting.probability 1``),
+    checked: a list of strings, options starting with ``-``, none that the package sets itself
+    (:data:`PACKAGE_SUMO_OPTIONS`); ValueError in one line."""
+    if not isinstance(args, (list, tuple)) or not all(isinstance(a, str) and a for a in args):
+        raise ValueError(f"--sumo-args must be SUMO options as strings; got {args!r}")
+    if args and not args[0].startswith("-"):
+        raise ValueError(f"--sumo-args must start with an option (-x or --name); got {args[0]!r}")
+    taken = sorted({a.split("=", 1)[0] for a in args if a.startswith("-")} & PACKAGE_SUMO_OPTIONS)
+    if taken:
+        raise ValueError(
+            f"--sumo-args {' '.join(taken)}: the package sets it in every run of a site; allowed: other SUMO options"
+        )
+    return tuple(args)
 
 
 def file_sha256(path: Path) -> str:
@@ -81,6 +109,8 @@ def site_fingerprint(doc: dict[str, Any]) -> str:
     }
     if "signals" in doc:  # absent from a site imported without them: its fingerprint stays what it was
         identity["signals"] = list(doc["signals"]["sha256"])
+    if "sumo_args" in doc:
+        identity["sumo_args"] = list(doc["sumo_args"])
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -122,6 +152,7 @@ class ImportedSite:
     demand_peak_per_15_min: int
     site_fingerprint: str
     signal_paths: tuple[Path, ...] = ()
+    sumo_args: tuple[str, ...] = ()
 
     @property
     def demand_duration_s(self) -> float:
@@ -313,4 +344,5 @@ def _site_of(doc: dict[str, Any], folder: Path) -> ImportedSite:
         demand_peak_per_15_min=int(doc["demand"]["peak_vehicles_per_15_min"]),
         site_fingerprint=str(doc["fingerprint"]),
         signal_paths=signal_paths,
+        sumo_args=check_sumo_args(doc.get("sumo_args", [])),
     )
