@@ -25,7 +25,13 @@ REGENERATE = "regenerate them with the command in docs/results/README.md"
 
 
 #: The committed comparison folders: the study grid's, and an imported site's (docs/sites.md).
-COMPARISONS = (RESULTS, ROOT / "docs" / "results" / "sites" / "ingolstadt21-central" / "compare-x2")
+SITES = ROOT / "docs" / "results" / "sites"
+COMPARISONS = (
+    RESULTS,
+    SITES / "ingolstadt21-central" / "compare-x2",
+    SITES / "cologne8-central" / "compare-x3",
+    SITES / "cologne8-central" / "compare-x3-setpoint251",
+)
 
 
 @pytest.mark.parametrize("folder", COMPARISONS, ids=lambda p: p.name)

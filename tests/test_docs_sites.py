@@ -1,11 +1,14 @@
-"""The committed imported site (docs/results/sites/ingolstadt21-central) loads on any machine with
-the sumo-rl wheel (its files are found by their path in the wheel and their hashes hold), and its
-MFD tables are what `network mfd` writes from its committed runs (no number typed by hand)."""
+"""The committed imported sites (docs/results/sites/: ingolstadt21's and cologne8's centres) load on
+any machine with the sumo-rl wheel (their files are found by their path in the wheel and their
+hashes hold), and their MFD tables are what `network mfd` writes from their committed runs (no
+number typed by hand)."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+
+import pytest
 
 from calibration.site_mfd import SiteMFD, mfd_markdown
 from micro.site_loading import LoadingRun
@@ -14,13 +17,16 @@ from perimeter_dual.core.imported_site import load_site
 SITE = Path(__file__).resolve().parents[1] / "docs" / "results" / "sites" / "ingolstadt21-central"
 
 
-def test_the_committed_site_loads_and_its_tables_are_its_runs() -> None:
-    site = load_site(SITE)
-    assert site.name == "ingolstadt21" and site.n_feeders == 20
-    doc = json.loads((SITE / "mfd" / "mfd.json").read_text())
+@pytest.mark.parametrize(
+    ("folder", "name", "metered"), [(SITE, "ingolstadt21", 20), (SITE.parent / "cologne8-central", "cologne8", 6)]
+)
+def test_the_committed_site_loads_and_its_tables_are_its_runs(folder: Path, name: str, metered: int) -> None:
+    site = load_site(folder)
+    assert site.name == name and site.n_feeders == metered
+    doc = json.loads((folder / "mfd" / "mfd.json").read_text())
     assert doc["site"]["fingerprint"] == site.fingerprint()
     mfd = SiteMFD(site=site, runs=tuple(LoadingRun(**r) for r in doc["runs"]), summary=doc["summary"])
-    assert (SITE / "mfd" / "mfd.md").read_text() == mfd_markdown(mfd)
+    assert (folder / "mfd" / "mfd.md").read_text() == mfd_markdown(mfd)
     assert doc["summary"]["congested_branch"] is True
 
 
