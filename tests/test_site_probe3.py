@@ -146,7 +146,7 @@ def test_a_scenario_on_a_site_refuses_what_it_cannot_run(grid, tmp_path: Path, c
     base = ["evaluate", "--site", str(site.directory), "--plant", "micro", "--seeds", "1"]
     _one_line(
         capsys,
-        [*base, "--controller", "ppo", "--policy", str(site.directory / "site.json")],
+        [*base, "--controller", "mpc"],
         "does not run on the imported site",
     )
 
