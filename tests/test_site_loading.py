@@ -99,7 +99,9 @@ def test_ingolstadt21s_central_region_congests_at_twice_its_demand(tmp_path: Pat
     out = tmp_path / "site"
     box = ["--bbox", "212300", "451600", "213500", "452800"]
     assert main(["network", "import", "resco:ingolstadt21", *box, "--out", str(out)]) == 0
-    assert main(["network", "mfd", str(out), "--scales", "1", "2", "--seeds", "1", "--out", str(tmp_path / "mfd")]) == 0
+    # two seeds: on the metered network seed 1 alone keeps 91 % of the peak production past critical
+    mfd = ["network", "mfd", str(out), "--scales", "1", "2", "--seeds", "1", "2", "--out", str(tmp_path / "mfd")]
+    assert main(mfd) == 0
     summary = json.loads((tmp_path / "mfd" / "mfd.json").read_text())["summary"]
     assert summary["congested_branch"], summary
     assert summary["critical_accumulation_veh"] < 0.8 * summary["peak_accumulation_veh"]
