@@ -13,7 +13,7 @@ import numpy as np
 
 from calibration.builders import Builders
 from calibration.ensemble import EnsembleMember, fit_ensemble
-from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all
+from calibration.fit import FORMS, FitResult, MFDSamples, choose_model, fit_all, forms_table_lines
 from calibration.loading import LoadingPlan, pi_loading_jobs, run_loading, samples_from_runs
 from calibration.receiving import ReceivingFit, fit_hysteresis_by_simulation, fit_receiving_by_simulation, replay_loss
 from calibration.targets import heldout_fidelity, target_verdicts
@@ -309,16 +309,7 @@ def plot_calibration(
 
 def fit_markdown(fit: dict[str, Any], mode: str) -> str:
     """The calibration file's fit as a Markdown table: every MFD form, the chosen one marked."""
-    lines = [
-        "| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |",
-        "|---|---|---|---|---|---|",
-    ]
-    for f in fit["forms"]:
-        chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
-        lines.append(
-            f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
-            f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
-        )
+    lines = forms_table_lines(fit)
     lines.append(
         f"{mode} production peaks at N = {fit['peak_production_accumulation_veh']:.0f} veh; "
         f"trip length {fit['trip_length_km']:.3f} km"

@@ -9,13 +9,24 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import least_squares
 
 from macro.mfd import MFD, CubicMFD, PiecewiseLinearMFD, TrapezoidMFD
 
-__all__ = ["FORMS", "FitResult", "MFDSamples", "choose_model", "fit_all", "fit_cubic", "fit_piecewise", "fit_trapezoid"]
+__all__ = [
+    "FORMS",
+    "FitResult",
+    "MFDSamples",
+    "choose_model",
+    "fit_all",
+    "fit_cubic",
+    "fit_piecewise",
+    "fit_trapezoid",
+    "forms_table_lines",
+]
 
 
 @dataclass(frozen=True)
@@ -236,3 +247,19 @@ def fit_all(
 def choose_model(results: Sequence[FitResult]) -> FitResult:
     """The form with the lowest held-out RMSE."""
     return min(results, key=lambda r: r.heldout_rmse_veh_h)
+
+
+def forms_table_lines(fit: dict[str, Any]) -> list[str]:
+    """A calibration fit's MFD forms as Markdown table lines (``fit["forms"]``, each a
+    :meth:`FitResult.to_dict`), the chosen one (``fit["chosen_form"]``) marked."""
+    lines = [
+        "| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for f in fit["forms"]:
+        chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
+        lines.append(
+            f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
+            f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
+        )
+    return lines

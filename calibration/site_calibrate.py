@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.fit import MFDSamples, choose_model, fit_all
+from calibration.fit import MFDSamples, choose_model, fit_all, forms_table_lines
 from calibration.site_mfd import measure_site_mfd, summarise_mfd
 from macro.calibration_file import SiteTrips, write_calibration
 from macro.ntm import RegionModel
@@ -356,16 +356,7 @@ def _provenance(plan: SitePlan, form: str) -> str:
 
 def site_fit_markdown(fit: dict[str, Any]) -> str:
     """The site calibration's fit as Markdown: the MFD forms and the held-out TTS errors."""
-    lines = [
-        "| form | R2 | RMSE [veh/h] | held-out RMSE [veh/h] | N_crit [veh] | capacity [veh/h] |",
-        "|---|---|---|---|---|---|",
-    ]
-    for f in fit["forms"]:
-        chosen = " (chosen)" if f["form"] == fit["chosen_form"] else ""
-        lines.append(
-            f"| {f['form']}{chosen} | {f['r2']:.3f} | {f['rmse_veh_h']:.0f} | {f['heldout_rmse_veh_h']:.0f} "
-            f"| {f['critical_accumulation_veh']:.0f} | {f['capacity_veh_h']:.0f} |"
-        )
+    lines = forms_table_lines(fit)
     if fit.get("receiving"):
         lines += ["", "| jam [veh] | receiving onset [veh] | accumulation RMSE [veh] |", "|---|---|---|"]
         for row in fit["receiving"]:
