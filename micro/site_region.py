@@ -171,7 +171,63 @@ def _ring(polygon: Any, path: Path) -> list[tuple[float, float]]:
         ring.append((float(point[0]), float(point[1])))
     if len(ring) < 3:
         raise ValueError(f"--polygon {path}: a polygon needs at least 3 points; got {len(ring)}")
+    crossing = _first_crossing(ring)
+    if crossing is not None:
+        first, second = (f"{k} ([{a[0]:g}, {a[1]:g}] to [{b[0]:g}, {b[1]:g}])" for k, a, b in crossing)
+        raise ValueError(
+            f"--polygon {path}: the ring crosses itself: its edge {first} meets its edge {second}; "
+            "allowed: a simple ring, whose edges meet only their neighbours at their shared points"
+        )
     return ring
+
+
+def _orientation(a: tuple[float, float], b: tuple[float, float], c: tuple[float, float]) -> int:
+    """The sign of the turn a -> b -> c: 1 left, -1 right, 0 collinear."""
+    cross = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    return (cross > 0) - (cross < 0)
+
+
+def _on_segment(a: tuple[float, float], b: tuple[float, float], p: tuple[float, float]) -> bool:
+    """Whether p, collinear with a and b, lies on the closed segment a-b."""
+    return min(a[0], b[0]) <= p[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= p[1] <= max(a[1], b[1])
+
+
+Point = tuple[float, float]
+
+
+def _segments_meet(p1: Point, p2: Point, q1: Point, q2: Point) -> bool:
+    """Whether the closed segments p1-p2 and q1-q2 have a point in common."""
+    o1, o2 = _orientation(p1, p2, q1), _orientation(p1, p2, q2)
+    o3, o4 = _orientation(q1, q2, p1), _orientation(q1, q2, p2)
+    if o1 != o2 and o3 != o4 and 0 not in (o1, o2, o3, o4):
+        return True
+    touching = ((o1, p1, p2, q1), (o2, p1, p2, q2), (o3, q1, q2, p1), (o4, q1, q2, p2))
+    return any(o == 0 and _on_segment(a, b, c) for o, a, b, c in touching)
+
+
+def _first_crossing(ring: list[Point]) -> tuple[tuple[int, Point, Point], tuple[int, Point, Point]] | None:
+    """The first pair of the ring's edges (edge k: from point k to point k + 1 of the ring as given,
+    the last closing the ring) that meet anywhere but at the point two neighbours share, or that
+    fold back onto each other, each as (k, its start, its end); None for a simple ring. A repeated
+    closing point and a point repeated at once are no edges."""
+    kept = [k for k in range(len(ring)) if k == 0 or ring[k] != ring[k - 1]]
+    if len(kept) > 1 and ring[kept[-1]] == ring[kept[0]]:
+        kept.pop()
+    n = len(kept)
+    if n < 3:
+        return None
+    edges = [(ring[kept[k]], ring[kept[(k + 1) % n]]) for k in range(n)]
+    boxes = [(min(a[0], b[0]), max(a[0], b[0]), min(a[1], b[1]), max(a[1], b[1])) for a, b in edges]
+    for i in range(n):
+        (a, b), c = edges[i], edges[(i + 1) % n][1]
+        if _orientation(a, b, c) == 0 and (b[0] - a[0]) * (c[0] - b[0]) + (b[1] - a[1]) * (c[1] - b[1]) < 0:
+            return (kept[i], a, b), (kept[(i + 1) % n], b, c)  # the next edge folds back along this one
+        x0, x1, y0, y1 = boxes[i]
+        for j in range(i + 2, n - 1 if i == 0 else n):  # edge 0 and edge n - 1 share point 0
+            u0, u1, v0, v1 = boxes[j]
+            if u0 <= x1 and x0 <= u1 and v0 <= y1 and y0 <= v1 and _segments_meet(a, b, *edges[j]):
+                return (kept[i], a, b), (kept[j], *edges[j])
+    return None
 
 
 def _geometries(data: Any) -> list[dict[str, Any]]:

@@ -1,0 +1,62 @@
+"""Issue 33, the fourth probe: what was still accepted in silence, or said unclearly.
+
+Each refusal is one line naming the field or file and what is allowed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from micro.site_region import _first_crossing
+from perimeter_dual.cli import EXIT_ERROR, main
+
+
+def _one_line(capsys, *needles: str) -> str:
+    """The one error line of a refused command (progress lines before it aside)."""
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("perimeter-dual:")]
+    assert len(errors) == 1 and errors[0].startswith("perimeter-dual: error: ") and "Traceback" not in err, err
+    for needle in needles:
+        assert needle in errors[0], err
+    return errors[0]
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory: pytest.TempPathFactory):
+    """The small grid's network, one replication's trips and a box around its region."""
+    pytest.importorskip("libsumo")
+    from tests.test_site_import import SMALL, _grid_files
+
+    return _grid_files(SMALL, tmp_path_factory.mktemp("probe4"))
+
+
+# Item 1: a self-intersecting polygon was read by the even-odd rule.
+@pytest.mark.parametrize(
+    ("ring", "crossing"),
+    [
+        ([(0, 0), (1, 1), (1, 0), (0, 1), (0, 0)], (0, 2)),  # a bow tie
+        ([(0, 0), (2, 0), (1, 0), (1, 1)], (0, 1)),  # an edge folding back along the one before
+        ([(0, 0), (2, 0), (2, 2), (1, 0), (0, 2), (0, 0)], (0, 2)),  # a point on another edge
+        ([(0, 0), (1, 0), (1, 1), (0, 1), (0, 0)], None),  # a square, closed
+        ([(0, 0), (1, 0), (1, 0), (1, 1), (0, 1)], None),  # a point repeated, the ring left open
+    ],
+)
+def test_a_ring_that_crosses_itself_is_found(ring, crossing) -> None:
+    found = _first_crossing([(float(x), float(y)) for x, y in ring])
+    assert (found and (found[0][0], found[1][0])) == crossing or (found is None and crossing is None)
+
+
+@pytest.mark.micro
+def test_network_import_refuses_a_polygon_that_crosses_itself(grid, tmp_path: Path, capsys) -> None:
+    net, routes, (x0, y0, x1, y1) = grid
+    polygon = tmp_path / "bow.geojson"
+    bow_tie = [[x0, y0], [x1, y1], [x1, y0], [x0, y1], [x0, y0]]
+    polygon.write_text(json.dumps({"type": "Polygon", "coordinates": [bow_tie]}))
+    out = tmp_path / "site"
+    argv = ["network", "import", str(net), "--routes", str(routes), "--polygon", str(polygon), "--out", str(out)]
+    assert main(argv) == EXIT_ERROR
+    _one_line(capsys, "--polygon", "crosses itself", f"edge 0 ([{x0:g}, {y0:g}] to [{x1:g}, {y1:g}])", "edge 2")
+    assert not out.exists()
