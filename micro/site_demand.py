@@ -56,16 +56,44 @@ def read_sumocfg(path: Path | str) -> SumoConfig:
                     return elem.get("value")
         return None
 
+    def seconds(*names: str) -> float | None:
+        text = value(*names)
+        try:
+            return None if text is None else _finite(text)
+        except ValueError:
+            raise ValueError(
+                f"--sumocfg {path}: <{names[0]} value={text!r}>; allowed: a finite number of seconds"
+            ) from None
+
+    scale = value("scale")
+    if scale is not None and _number_or_none(scale) != 1.0:  # SUMO's default scale, 1, changes nothing
+        raise ValueError(
+            f"--sumocfg {path}: <scale value={scale!r}> is not read by network import; "
+            "remove it and give the scale to the runs as --demand-scale"
+        )
     net = value("net-file", "n")
     routes = value("route-files", "r") or ""
-    begin, end = value("begin", "b"), value("end", "e")
     return SumoConfig(
         path=path,
         net=(path.parent / net).resolve() if net else None,
         routes=tuple((path.parent / r.strip()).resolve() for r in routes.split(",") if r.strip()),
-        begin_s=float(begin) if begin is not None else None,
-        end_s=float(end) if end is not None else None,
+        begin_s=seconds("begin", "b"),
+        end_s=seconds("end", "e"),
     )
+
+
+def _finite(text: str) -> float:
+    number = float(text)
+    if not math.isfinite(number):
+        raise ValueError(text)
+    return number
+
+
+def _number_or_none(text: str) -> float | None:
+    try:
+        return float(text)
+    except ValueError:
+        return None
 
 
 @dataclass

@@ -60,3 +60,40 @@ def test_network_import_refuses_a_polygon_that_crosses_itself(grid, tmp_path: Pa
     assert main(argv) == EXIT_ERROR
     _one_line(capsys, "--polygon", "crosses itself", f"edge 0 ([{x0:g}, {y0:g}] to [{x1:g}, {y1:g}])", "edge 2")
     assert not out.exists()
+
+
+# Item 2: a .sumocfg's <scale> was dropped in silence (the import reads its routes as they are).
+@pytest.mark.micro
+@pytest.mark.parametrize(
+    ("setting", "needle"),
+    [
+        ('<scale value="2"/>', "<scale value='2'> is not read by network import"),
+        ('<scale value="lots"/>', "give the scale to the runs as --demand-scale"),
+        ('<begin value="noon"/>', "<begin value='noon'>; allowed: a finite number of seconds"),
+        ('<end value="inf"/>', "<end value='inf'>; allowed: a finite number of seconds"),
+    ],
+)
+def test_network_import_refuses_a_sumocfg_setting_it_would_not_honour(grid, tmp_path, capsys, setting, needle):
+    net, routes, box = grid
+    cfg = tmp_path / "run.sumocfg"
+    cfg.write_text(
+        f'<configuration><input><net-file value="{net}"/><route-files value="{routes}"/></input>'
+        f"<time>{setting}</time></configuration>\n"
+    )
+    out = tmp_path / "site"
+    argv = ["network", "import", "--sumocfg", str(cfg), "--bbox", *map(str, box), "--out", str(out)]
+    assert main(argv) == EXIT_ERROR
+    _one_line(capsys, f"--sumocfg {cfg}", needle)
+    assert not out.exists()
+
+
+@pytest.mark.micro
+def test_a_sumocfg_whose_scale_is_one_imports(grid, tmp_path) -> None:
+    from micro.site_demand import read_sumocfg
+
+    net, routes, _ = grid
+    cfg = tmp_path / "run.sumocfg"
+    cfg.write_text(
+        f'<configuration><net-file value="{net}"/><route-files value="{routes}"/><scale value="1.0"/></configuration>'
+    )
+    assert read_sumocfg(cfg).routes == (routes.resolve(),)
