@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from micro.site_region import _first_crossing
-from perimeter_dual.cli import EXIT_ERROR, main
+from perimeter_dual.cli import EXIT_ERROR, EXIT_INCOMPLETE, EXIT_OK, main
 
 
 def _one_line(capsys, *needles: str) -> str:
@@ -97,3 +97,23 @@ def test_a_sumocfg_whose_scale_is_one_imports(grid, tmp_path) -> None:
         f'<configuration><net-file value="{net}"/><route-files value="{routes}"/><scale value="1.0"/></configuration>'
     )
     assert read_sumocfg(cfg).routes == (routes.resolve(),)
+
+
+# Item 3: a sweep whose points did not complete printed "nan (0 of 1 complete)" and exited 0. The
+# 3x3-block grid under the 5x5 grid's demand jams: its episodes end at the cap (truncated), a
+# result, not a bad input, so the sweep says so and exits as evaluate does (3: truncated or stalled).
+def test_a_sweep_with_incomplete_points_says_so_and_exits_non_zero(tmp_path, capsys) -> None:
+    out = tmp_path / "sweep"
+    argv = ["sweep", "peakedness", "--grid-blocks", "3", "--values", "1", "--seeds", "1", "--controllers", "npc"]
+    assert main([*argv, "--plant", "macro", "--out", str(out)]) == EXIT_INCOMPLETE
+    captured = capsys.readouterr()
+    assert "| 1 | none (0 of 1 complete) |" in captured.out and "nan" not in captured.out
+    notes = [line for line in captured.err.splitlines() if line.startswith("perimeter-dual:")]
+    assert notes == [
+        "perimeter-dual: 1 of 1 episodes did not complete (1 truncated; their TTS enters no mean); "
+        "complete per point: npc at peakedness 1: 0 of 1"
+    ]
+    assert "npc at peakedness 1: 0 of 1" in (out / "sweep_peakedness_macro.md").read_text()
+    # the same sweep at a demand the small grid carries: every episode completes, exit 0, no note
+    assert main([*argv, "--demand-scale", "0.3", "--out", str(tmp_path / "light")]) == EXIT_OK
+    assert "did not complete" not in capsys.readouterr().err

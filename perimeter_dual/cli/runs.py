@@ -205,7 +205,9 @@ def sweep(args: argparse.Namespace) -> int:
     )
     print(result["markdown"])
     print(f"figure: {result['figure']}", file=sys.stderr)
-    return EXIT_OK
+    if result["incomplete"]:  # exit 1 (one failed) or 3 (truncated or stalled), as evaluate
+        print(f"perimeter-dual: {result['incomplete']}", file=sys.stderr)
+    return episodes_exit_status(result["records"])
 
 
 def report(args: argparse.Namespace) -> int:

@@ -147,5 +147,8 @@ def plot_generalisation(
     ax.set_ylabel("mean TTS [veh h]")
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend()
+    if points:
+        ax.legend()
+    else:  # no point with a completed episode: say so on the figure, not with an empty legend
+        ax.text(0.5, 0.5, "no point with a completed episode", ha="center", va="center", transform=ax.transAxes)
     return save_figure(fig, path)

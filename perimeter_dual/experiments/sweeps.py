@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-import math
+from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -15,7 +15,7 @@ from perimeter_dual.experiments.factory import RunSpec
 from perimeter_dual.experiments.figures import plot_generalisation
 from perimeter_dual.experiments.tables import to_csv, to_markdown
 
-__all__ = ["SWEEP_PARAMETERS", "sweep"]
+__all__ = ["SWEEP_PARAMETERS", "incomplete_note", "sweep"]
 
 #: The study's generalisation tests: demand factor 0.8..1.2 step 0.1 (times the scenario's own
 #: demand scale: 1.0 = the base scenario), peakedness 1.0..3.0 step 0.5.
@@ -93,22 +93,42 @@ def sweep(
     for value in values:
         row: list[Any] = [f"{value:g}"]
         for c in controllers:
-            y = dict(points.get(c, [])).get(value, math.nan)
+            y = dict(points.get(c, [])).get(value)
             complete, ran = counts[(c, value)]
-            row.append(f"{y:.0f}" + (f" ({complete} of {ran} complete)" if complete < ran else ""))
+            mean = "none" if y is None else f"{y:.0f}"
+            row.append(mean + (f" ({complete} of {ran} complete)" if complete < ran else ""))
         rows.append(row)
     table = (header, rows)
     name = f"sweep_{parameter}_{plant}"
     base = {"base_scenario": scenario.to_dict(), "base_scenario_fingerprint": scenario.fingerprint()}
     title = f"Mean TTS [h] vs {_LABELS[parameter]}, {plant} plant, seeds {list(seeds)}"
     md = to_markdown(table, f"{title}; base scenario {scenario.name} ({scenario.fingerprint()})")
+    incomplete = incomplete_note(records, counts, parameter)
+    if incomplete:
+        md += f"\n{incomplete}\n"
     (out / f"{name}.md").write_text(md)
     (out / f"{name}.csv").write_text(to_csv(table))
     figure = plot_generalisation(points, _LABELS[parameter], f"{plant} plant", out / f"{name}.png")
     made_by = {"calibration": calibration, "seeds": list(seeds), "controllers": list(controllers)}
     document = {"parameter": parameter, "plant": plant, **base, **made_by, "points": points}
     atomic_write_json(out / f"{name}.json", document)
-    return {"markdown": md, "figure": str(figure), "points": points, "records": records}
+    return {"markdown": md, "figure": str(figure), "points": points, "records": records, "incomplete": incomplete}
+
+
+def incomplete_note(
+    records: Sequence[Any], counts: dict[tuple[str, float], tuple[int, int]], parameter: str
+) -> str | None:
+    """One line naming the sweep's points where an episode did not complete (and how those
+    ended); None when every episode completed."""
+    short = [f"{c} at {parameter} {v:g}: {done} of {ran}" for (c, v), (done, ran) in counts.items() if done < ran]
+    if not short:
+        return None
+    ended = Counter(str(r.status) for r in records if not r.is_complete)
+    how = ", ".join(f"{n} {status}" for status, n in sorted(ended.items()))
+    return (
+        f"{sum(ended.values())} of {len(records)} episodes did not complete ({how}; their TTS enters no mean); "
+        f"complete per point: {'; '.join(short)}"
+    )
 
 
 def _refuse_another_base(path: Path, scenario: Scenario) -> None:
