@@ -117,3 +117,34 @@ def test_a_sweep_with_incomplete_points_says_so_and_exits_non_zero(tmp_path, cap
     # the same sweep at a demand the small grid carries: every episode completes, exit 0, no note
     assert main([*argv, "--demand-scale", "0.3", "--out", str(tmp_path / "light")]) == EXIT_OK
     assert "did not complete" not in capsys.readouterr().err
+
+
+# Item 4: a manifest listing a run twice fed it twice to every table (the fairness table too).
+@pytest.mark.parametrize(
+    ("edit", "why"),
+    [
+        (lambda runs: runs.append(dict(runs[1])), "runs[4] has the key of runs[1] (macro/npc/seed 2)"),
+        (lambda runs: runs.append({**runs[2], "key": "0" * 64}), "runs[4] has the spec of runs[2] (macro/pi/seed 1)"),
+    ],
+)
+def test_report_refuses_a_manifest_that_lists_a_run_twice(tmp_path, capsys, edit, why) -> None:
+    from perimeter_dual.core import Scenario
+    from perimeter_dual.experiments.compare import Profile, compare
+
+    out = tmp_path / "cmp"
+    small = Scenario(demand_scale=0.5, demand_duration_s=2700.0, episode_cap_s=7200.0)
+    profile = Profile("test", macro_seeds=(1, 2), sumo_seeds=())
+    compare(out, scenario=small, plants=["macro"], controllers=["npc", "pi"], profile=profile)
+    assert main(["report", str(out)]) == EXIT_OK
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert [(r["spec"]["controller"], r["spec"]["seed"]) for r in manifest["runs"]] == [
+        ("npc", 1),
+        ("npc", 2),
+        ("pi", 1),
+        ("pi", 2),
+    ]
+    edit(manifest["runs"])
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    capsys.readouterr()
+    assert main(["report", str(out)]) == EXIT_ERROR
+    _one_line(capsys, f"{out / 'manifest.json'}: ", why, "allowed: each run listed once")

@@ -9,6 +9,7 @@ file, the field, what was found and what is allowed.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -60,7 +61,8 @@ def check_manifest(
     The layout: ``plants`` a non-empty list of plant names, ``controllers`` a list of controller
     names, ``profile`` a name, ``state_designs`` a list from ``state_designs``. Each run: an
     object with a ``key`` (a string) and a ``spec`` (an object) whose plant is one of ``plants``
-    (a run of another plant would be in no table). ``profile_seeds``: each plant's seeds, those
+    (a run of another plant would be in no table), no two with one key or one spec (a run listed
+    twice would count twice in every table). ``profile_seeds``: each plant's seeds, those
     of the profile where it is one of ``profiles`` (a comparison of other seeds is not that
     profile's), and exactly the seeds its runs have.
     """
@@ -78,6 +80,7 @@ def check_manifest(
     if not isinstance(runs, list) or not runs:
         shown = type(runs).__name__ if not isinstance(runs, list) else runs
         _refuse(where, "runs", shown, "a non-empty list of {'key': ..., 'spec': {...}} objects")
+    first_of: dict[str, int] = {}
     for i, run in enumerate(runs):
         if not isinstance(run, dict) or not isinstance(run.get("key"), str) or not isinstance(run.get("spec"), dict):
             shown = sorted(run) if isinstance(run, dict) else run
@@ -85,6 +88,14 @@ def check_manifest(
         plant = run["spec"].get("plant")
         if plant not in manifest["plants"]:
             _refuse(where, f"runs[{i}].spec.plant", plant, f"one of the manifest's plants {manifest['plants']}")
+        for what, identity in (("key", run["key"]), ("spec", json.dumps(run["spec"], sort_keys=True))):
+            j = first_of.setdefault(f"{what}:{identity}", i)
+            if j != i:  # the run would enter every table twice
+                spec = run["spec"]
+                raise ValueError(
+                    f"{where}: runs[{i}] has the {what} of runs[{j}] ({spec.get('plant')}/{spec.get('controller')}/"
+                    f"seed {spec.get('seed')}); allowed: each run listed once (rerun compare to write it again)"
+                )
     _check_profile_seeds(where, manifest, profiles)
     _check_coverage(where, manifest)
 
