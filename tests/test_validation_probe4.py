@@ -148,3 +148,32 @@ def test_report_refuses_a_manifest_that_lists_a_run_twice(tmp_path, capsys, edit
     capsys.readouterr()
     assert main(["report", str(out)]) == EXIT_ERROR
     _one_line(capsys, f"{out / 'manifest.json'}: ", why, "allowed: each run listed once")
+
+
+# Item 5: a resume with a budget below what the folder had trained rewrote train_config.json to
+# the smaller budget beside a policy trained for longer.
+def test_a_resume_with_a_budget_below_the_trained_episodes_is_refused_and_writes_nothing(tmp_path) -> None:
+    pytest.importorskip("stable_baselines3")
+    from perimeter_dual.cli.train import _train_flags
+    from perimeter_dual.rl.checkpoint import CONFIG_FILE, POLICY_FILE
+    from perimeter_dual.rl.config import TrainConfigError
+    from tests.test_train_resume import _train
+
+    out = tmp_path / "run"
+    done = _train(out, 8)
+    assert done.complete and done.episodes == 8
+    before = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+    with pytest.raises(TrainConfigError, match=r"^episodes 4 is below what .* has already trained \(8 episodes, ") as e:
+        _train(out, 4)
+    assert "for a budget of 8); allowed: episodes >= 8 to go on with it (another out_dir trains anew)" in str(e.value)
+    assert e.value.render(_train_flags()).startswith("--episodes 4 is below")
+    assert "another --out trains anew" in e.value.render(_train_flags())
+    after = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+    assert after == before and json.loads(before[CONFIG_FILE])["episodes"] == 8 and POLICY_FILE in before
+    assert _train(out, 8).episodes == 8  # the budget it trained: still resumes (nothing to learn)
+    # a run stopped before its budget goes on with a smaller one that is not below what it trained
+    stopped = _train(tmp_path / "pieces", 12, stop_after_episodes=4)
+    assert not stopped.complete and stopped.episodes == 4
+    with pytest.raises(TrainConfigError, match=r"episodes 3 is below .*\(4 episodes, for a budget of 12\)"):
+        _train(tmp_path / "pieces", 3)
+    assert _train(tmp_path / "pieces", 8).episodes == 8

@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.store import read_json_object, record_sha256
-from perimeter_dual.rl.config import config_differences
+from perimeter_dual.rl.config import TrainConfigError, config_differences
 from perimeter_dual.rl.policy_io import (
     ObservationNormaliser,
     PolicyMetadata,
@@ -49,6 +49,7 @@ __all__ = [
     "WORKER_EVENTS_FILE",
     "FolderLock",
     "PolicySnapshot",
+    "check_budget",
     "check_folder_config",
     "file_sha256",
     "random_generator_states",
@@ -135,6 +136,24 @@ def check_folder_config(folder: Path, record: dict[str, Any], *, resuming: bool)
                 "use another out_dir, or resume=False to train it anew"
             )
     atomic_write_json(path, {**record, CONFIG_SHA256: record_sha256(record)})
+
+
+def check_budget(folder: Path, checkpoint: PolicyMetadata, episodes: int) -> None:
+    """Refuse to resume ``folder`` with a budget of ``episodes`` below what its checkpoint has
+    trained: below both its episodes and the budget it was trained for (a run's last update may
+    pass its budget: a budget of 10 in batches of 4 trains 12), the folder's config would say a
+    budget its policy was not trained by."""
+    trained, budget = int(checkpoint.training["checkpoint"]["episodes"]), checkpoint.training.get("episodes_budget")
+    floor = trained if budget is None else min(trained, int(budget))
+    if episodes < floor:
+        raise TrainConfigError(
+            "episodes",
+            lambda n: (
+                f"{n('episodes')} {episodes} is below what {folder} has already trained ({trained} episodes, "
+                f"for a budget of {budget}); allowed: {n('episodes')} >= {floor} to go on with it (another "
+                f"{n('out_dir')} trains anew)"
+            ),
+        )
 
 
 def random_generator_states() -> dict[str, Any]:

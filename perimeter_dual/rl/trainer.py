@@ -49,6 +49,7 @@ from perimeter_dual.rl.checkpoint import (
     FolderLock,
     PolicySnapshot,
     behind,
+    check_budget,
     check_folder_config,
     file_sha256,
     load_return_normaliser,
@@ -243,6 +244,8 @@ class Trainer:
         self.init_metadata = read_metadata(config.init_policy) if config.init_policy is not None else None
         self.source = PPO.load(config.init_policy, device="cpu") if config.init_policy is not None else None
         self.recipe = self._effective_recipe()
+        if self.resumed:  # before the folder's config is written
+            check_budget(config.out_dir, read_metadata(self.checkpoint_path), self.recipe.episodes)
         # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
         # source's scales, a resumed one its checkpoint's.
         if self.resumed:
