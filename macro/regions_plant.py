@@ -1,0 +1,355 @@
+"""The multi-region macro plant: B episodes of a :class:`~macro.regions.RegionNetwork` stepped at
+once by :func:`macro.regions.regions_substep`, one control cycle per :meth:`step`.
+
+A controller sets, each cycle, the rate of every outer gate [veh/h] and the control u in [0, 1]
+of every boundary between regions (the share of the transfer demand let through). The demand is
+a :class:`RegionDemand`: piecewise-linear OD flows [veh/h], from each region's inner origins to
+each destination region and through each outer gate to each destination region; an optional
+lognormal factor per cycle and OD pair is drawn from the episode's seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from macro.plant import REMAINING_TOLERANCE_VEH
+from macro.regions import RegionNetwork, regions_substep
+from perimeter_dual.core.types import EpisodeStatus
+
+__all__ = ["RegionDemand", "RegionsObservation", "RegionsPlant", "RegionsSummary"]
+
+
+@dataclass(frozen=True)
+class RegionDemand:
+    """OD flows of a multi-region network, piecewise linear in time.
+
+    ``times_s``: the knots [s], increasing, from 0. ``inner_veh_h``: shape (knots, k, k), the
+    flow generated inside region i bound for region j [veh/h]. ``gate_veh_h``: shape (knots, G,
+    k), the flow arriving at outer gate g bound for region j [veh/h] (G = 0: no outer gates).
+    After the last knot nothing is generated. ``noise_sigma``: standard deviation of a
+    multiplicative lognormal factor (mean 1) per control cycle and OD flow; 0: the flows as given.
+    """
+
+    times_s: np.ndarray
+    inner_veh_h: np.ndarray
+    gate_veh_h: np.ndarray
+    noise_sigma: float = 0.0
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.times_s, dtype=float)
+        inner = np.asarray(self.inner_veh_h, dtype=float)
+        gate = np.asarray(self.gate_veh_h, dtype=float)
+        if t.ndim != 1 or t.size < 2 or t[0] != 0 or not np.all(np.diff(t) > 0) or not np.all(np.isfinite(t)):
+            raise ValueError(f"RegionDemand.times_s must be finite, increasing, from 0, at least 2 knots; got {t}")
+        if inner.ndim != 3 or inner.shape[0] != t.size or inner.shape[1] != inner.shape[2]:
+            raise ValueError(f"RegionDemand.inner_veh_h must have shape ({t.size}, k, k); got {inner.shape}")
+        if gate.ndim != 3 or gate.shape[0] != t.size or gate.shape[2] != inner.shape[1]:
+            raise ValueError(
+                f"RegionDemand.gate_veh_h must have shape ({t.size}, G, {inner.shape[1]}); got {gate.shape}"
+            )
+        for name, values in (("inner_veh_h", inner), ("gate_veh_h", gate)):
+            if not (np.all(np.isfinite(values)) and np.all(values >= 0)):
+                raise ValueError(f"RegionDemand.{name} must be finite and >= 0 [veh/h]")
+        sigma = self.noise_sigma
+        if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not (math.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"RegionDemand.noise_sigma must be a finite number >= 0; got {sigma!r}")
+        object.__setattr__(self, "times_s", t)
+        object.__setattr__(self, "inner_veh_h", inner)
+        object.__setattr__(self, "gate_veh_h", gate)
+
+    @property
+    def end_s(self) -> float:
+        return float(self.times_s[-1])
+
+    def flows_veh_h(self, time_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The (k, k) inner and (G, k) gate flows at ``time_s`` [veh/h] (0 after the last knot)."""
+        if time_s >= self.end_s:
+            return np.zeros_like(self.inner_veh_h[0]), np.zeros_like(self.gate_veh_h[0])
+        weight = np.interp(time_s, self.times_s, np.arange(self.times_s.size))
+        low = int(min(math.floor(weight), self.times_s.size - 2))
+        w = weight - low
+        inner = (1 - w) * self.inner_veh_h[low] + w * self.inner_veh_h[low + 1]
+        gate = (1 - w) * self.gate_veh_h[low] + w * self.gate_veh_h[low + 1]
+        return inner, gate
+
+    def total_veh(self) -> float:
+        """The expected number of trips [veh] (trapezoidal over the knots)."""
+        hours = np.diff(self.times_s) / 3600.0
+        per_knot = self.inner_veh_h.sum(axis=(1, 2)) + self.gate_veh_h.sum(axis=(1, 2))
+        return float(np.sum(0.5 * (per_knot[1:] + per_knot[:-1]) * hours))
+
+
+@dataclass(frozen=True)
+class RegionsObservation:
+    """What a multi-region controller sees at the start of a cycle (leading axis: the batch).
+
+    ``accumulation_veh``: (B, k, k) n_ij. ``region_accumulation_veh``: (B, k) N_i.
+    ``gate_queue_veh``: (B, G). ``inner_backlog_veh``: (B, k). Over the last cycle, per region:
+    ``entered_veh`` (B, k) from inner origins and outer gates, ``transfer_in_veh`` and
+    ``transfer_out_veh`` (B, k) across boundaries, ``completed_veh`` (B, k); ``transfer_veh``
+    (B, n_boundaries). ``trips_generated_veh`` / ``trips_completed_veh``: cumulative (B,).
+    ``inner_backlog_od_veh`` (B, k, k) and ``gate_queue_od_veh`` (B, G, k): the backlogs and
+    gate queues by destination.
+    """
+
+    time_s: float
+    accumulation_veh: np.ndarray
+    region_accumulation_veh: np.ndarray
+    gate_queue_veh: np.ndarray
+    inner_backlog_veh: np.ndarray
+    entered_veh: np.ndarray
+    transfer_in_veh: np.ndarray
+    transfer_out_veh: np.ndarray
+    transfer_veh: np.ndarray
+    completed_veh: np.ndarray
+    trips_generated_veh: np.ndarray
+    trips_completed_veh: np.ndarray
+    done: np.ndarray
+    truncated: np.ndarray
+    inner_backlog_od_veh: np.ndarray
+    gate_queue_od_veh: np.ndarray
+
+
+@dataclass(frozen=True)
+class RegionsSummary:
+    """One episode's accounting: TTS [veh h] in all, inside each region and outside (gate queues
+    and backlogs); trips; the :class:`~perimeter_dual.core.types.EpisodeStatus`."""
+
+    tts_h: float
+    tts_inside_h: tuple[float, ...]
+    tts_outside_h: float
+    trips_generated: float
+    trips_completed: float
+    simulated_s: float
+    status: EpisodeStatus
+
+
+class RegionsPlant:
+    """B episodes of ``network`` under ``demand``, on one clock.
+
+    ``initial_accumulation_veh``: (k, k) n_ij at time 0. ``cycle_s``: the control cycle [s],
+    a whole number of ``substep_s``. ``max_duration_s``: the episode cap (truncated past it).
+    ``u_bounds``: the range each boundary control is clipped to.
+    """
+
+    fidelity = "macro"
+
+    def __init__(
+        self,
+        network: RegionNetwork,
+        demand: RegionDemand,
+        *,
+        initial_accumulation_veh: Any = None,
+        cycle_s: float = 60.0,
+        substep_s: float = 60.0,
+        max_duration_s: float = 6 * 3600.0,
+        u_bounds: tuple[float, float] = (0.0, 1.0),
+    ):
+        k, n_gates = network.k, len(network.gate_regions)
+        if demand.inner_veh_h.shape[1] != k or demand.gate_veh_h.shape[1] != n_gates:
+            raise ValueError(
+                f"RegionsPlant: the demand is for {demand.inner_veh_h.shape[1]} regions and "
+                f"{demand.gate_veh_h.shape[1]} gates; the network has {k} and {n_gates}"
+            )
+        n0 = np.zeros((k, k)) if initial_accumulation_veh is None else np.asarray(initial_accumulation_veh, float)
+        if n0.shape != (k, k) or not (np.all(np.isfinite(n0)) and np.all(n0 >= 0)):
+            raise ValueError(f"RegionsPlant.initial_accumulation_veh must be ({k}, {k}), finite, >= 0")
+        ratio = cycle_s / substep_s
+        if not (substep_s > 0 and cycle_s > 0 and abs(ratio - round(ratio)) < 1e-9):
+            raise ValueError(f"RegionsPlant: cycle_s ({cycle_s}) must be a whole number of substep_s ({substep_s})")
+        low, high = u_bounds
+        if not 0 <= low <= high <= 1:
+            raise ValueError(f"RegionsPlant.u_bounds must satisfy 0 <= low <= high <= 1; got {u_bounds}")
+        self.network, self.demand = network, demand
+        self.initial_accumulation_veh = n0
+        self.cycle_s, self.substep_s, self.max_duration_s = float(cycle_s), float(substep_s), float(max_duration_s)
+        self.substeps = round(ratio)
+        self.u_bounds = (float(low), float(high))
+        self.open_gate_veh_h = np.array([network.regions[r].entry_capacity_veh_h for r in network.gate_regions])
+
+    # -- episode -----------------------------------------------------------------------------
+    def reset(self, seeds: Any) -> RegionsObservation:
+        """One episode per seed (the seed draws the demand noise only)."""
+        seeds = [int(s) for s in np.atleast_1d(seeds)]
+        b, k, g = len(seeds), self.network.k, len(self.network.gate_regions)
+        self.seeds = seeds
+        self._rngs = [np.random.default_rng([20130101, s]) for s in seeds]
+        self.n = np.broadcast_to(self.initial_accumulation_veh, (b, k, k)).copy()
+        self.queue = np.zeros((b, g, k))
+        self.backlog = np.zeros((b, k, k))
+        self.peaks = self.n.sum(axis=2)
+        self.time_s = 0.0
+        self.generated = self.n.sum(axis=(1, 2))
+        self.completed = np.zeros(b)
+        self.tts_inside = np.zeros((b, k))
+        self.tts_outside = np.zeros(b)
+        self.finished = np.zeros(b, dtype=bool)
+        self.finish_time_s = np.zeros(b)
+        zeros = np.zeros((b, k))
+        return self._observation(zeros, zeros, zeros, zeros, np.zeros((b, len(self.network.boundaries))))
+
+    @property
+    def truncated(self) -> bool:
+        return self.time_s >= self.max_duration_s - 1e-9
+
+    def step(self, gate_rate_veh_h: Any = None, boundary_control: Any = None) -> RegionsObservation:
+        """One control cycle. ``gate_rate_veh_h``: (B, G) or (G,) [veh/h], None: gates open.
+        ``boundary_control``: (B, n_boundaries) or (n_boundaries,) in ``u_bounds``, None: 1."""
+        rates, u = self._controls(gate_rate_veh_h, boundary_control)
+        b, k = self.n.shape[:2]
+        flows = {name: np.zeros((b, k)) for name in ("entered", "in", "out", "completed")}
+        moved = np.zeros((b, len(self.network.boundaries)))
+        active = ~self.finished
+        for _ in range(self.substeps):
+            before = self.n.sum(axis=2)
+            step, arrivals = self._substep(rates, u)
+            self._accumulate(step, arrivals, before, flows, moved, active)
+            self.time_s += self.substep_s
+        remaining = self.n.sum(axis=(1, 2)) + self.queue.sum(axis=(1, 2)) + self.backlog.sum(axis=(1, 2))
+        newly = ~self.finished & (self.time_s >= self.demand.end_s) & (remaining < REMAINING_TOLERANCE_VEH)
+        self.finish_time_s[newly] = self.time_s
+        self.finished |= newly
+        return self._observation(flows["entered"], flows["in"], flows["out"], flows["completed"], moved)
+
+    def _controls(self, gate_rate_veh_h: Any, boundary_control: Any) -> tuple[np.ndarray, np.ndarray]:
+        b, nb, g = self.n.shape[0], len(self.network.boundaries), len(self.network.gate_regions)
+        if gate_rate_veh_h is None:
+            rates = np.broadcast_to(self.open_gate_veh_h, (b, g))
+        else:
+            rates = np.broadcast_to(np.asarray(gate_rate_veh_h, dtype=float), (b, g))
+            if not np.all(np.isfinite(rates)) or np.any(rates < 0):
+                raise ValueError("gate_rate_veh_h must be finite and >= 0 [veh/h] (None: gates open)")
+        if boundary_control is None:
+            u = np.ones((b, nb))
+        else:
+            u = np.broadcast_to(np.asarray(boundary_control, dtype=float), (b, nb))
+            if not np.all(np.isfinite(u)):
+                raise ValueError("boundary_control must be finite (None: every boundary open)")
+            u = np.clip(u, *self.u_bounds)
+        return rates, u
+
+    def _substep(self, rates: np.ndarray, u: np.ndarray) -> tuple[Any, np.ndarray]:
+        net, k = self.network, self.network.k
+        dt_h = self.substep_s / 3600.0
+        inner_flow, gate_flow = self.demand.flows_veh_h(self.time_s + 0.5 * self.substep_s)
+        noise = self._noise(inner_flow.shape, gate_flow.shape)
+        endo = inner_flow[None] * dt_h * noise[0]
+        exo = gate_flow[None] * dt_h * noise[1]
+        gates = [list(net.gates_of(i)) for i in range(k)]
+        step = regions_substep(
+            [[self.n[:, i, j] for j in range(k)] for i in range(k)],
+            [[self.queue[:, gates[i], j] for j in range(k)] if gates[i] else [] for i in range(k)],
+            [[self.backlog[:, i, j] for j in range(k)] for i in range(k)],
+            [[endo[:, i, j] for j in range(k)] for i in range(k)],
+            [[exo[:, gates[i], j] for j in range(k)] if gates[i] else [] for i in range(k)],
+            [rates[:, gates[i]] if gates[i] else None for i in range(k)],
+            [u[:, bnd] for bnd in range(len(net.boundaries))],
+            self.substep_s,
+            net,
+            peak_accumulation_veh=[self.peaks[:, i] for i in range(k)],
+        )
+        return step, np.broadcast_to(endo.sum(axis=(1, 2)) + exo.sum(axis=(1, 2)), (self.n.shape[0],))
+
+    def _noise(self, inner_shape: tuple[int, ...], gate_shape: tuple[int, ...]) -> tuple[Any, Any]:
+        sigma = self.demand.noise_sigma
+        if sigma == 0:
+            return 1.0, 1.0
+        if abs(self.time_s % self.cycle_s) < 1e-9:  # one factor per control cycle
+            mu = -0.5 * sigma**2
+            self._cycle_noise = (
+                np.stack([r.lognormal(mu, sigma, inner_shape) for r in self._rngs]),
+                np.stack([r.lognormal(mu, sigma, gate_shape) for r in self._rngs]),
+            )
+        return self._cycle_noise
+
+    def _accumulate(
+        self,
+        step: Any,
+        arrivals: np.ndarray,
+        before: np.ndarray,
+        flows: dict[str, np.ndarray],
+        moved: np.ndarray,
+        active: np.ndarray,
+    ) -> None:
+        """Take the sub-step's state for the episodes still running and add up its flows."""
+        net, k = self.network, self.network.k
+        keep = active[:, None]
+        n_next = np.stack([np.stack(row, axis=1) for row in step.accumulation_veh], axis=1)
+        self.n = np.where(keep[..., None], n_next, self.n)
+        backlog = np.stack([np.stack(row, axis=1) for row in step.inner_backlog_veh], axis=1)
+        self.backlog = np.where(keep[..., None], backlog, self.backlog)
+        for i in range(k):
+            gates = list(net.gates_of(i))
+            if gates:
+                self.queue[:, gates, :] = np.where(
+                    keep[..., None], np.stack(step.gate_queue_veh[i], axis=2), self.queue[:, gates, :]
+                )
+        self.peaks = np.where(keep, np.stack(step.peak_accumulation_veh, axis=1), self.peaks)
+        completed = np.stack(step.completed_veh, axis=1) * keep
+        flows["completed"] += completed
+        transfer = np.stack([np.broadcast_to(t, active.shape) for t in step.transfer_veh], axis=1) * keep
+        moved += transfer
+        for bnd, (i, h) in enumerate(net.boundaries):
+            flows["out"][:, i] += transfer[:, bnd]
+            flows["in"][:, h] += transfer[:, bnd]
+        for i in range(k):
+            entered = step.inner_entered_veh[i] + (
+                0.0 if step.gate_inflow_veh[i] is None else step.gate_inflow_veh[i].sum(axis=-1)
+            )
+            flows["entered"][:, i] += entered * active
+        self.generated += arrivals * active
+        self.completed += completed.sum(axis=1)
+        dt_h = self.substep_s / 3600.0
+        inside = 0.5 * (before + n_next.sum(axis=2)) * dt_h
+        self.tts_inside += inside * keep
+        self.tts_outside += step.vehicle_hours_outside * active
+
+    def _observation(self, entered, t_in, t_out, completed, moved) -> RegionsObservation:
+        return RegionsObservation(
+            time_s=self.time_s,
+            accumulation_veh=self.n.copy(),
+            region_accumulation_veh=self.n.sum(axis=2),
+            gate_queue_veh=self.queue.sum(axis=2),
+            inner_backlog_veh=self.backlog.sum(axis=2),
+            entered_veh=entered,
+            transfer_in_veh=t_in,
+            transfer_out_veh=t_out,
+            transfer_veh=moved,
+            completed_veh=completed,
+            trips_generated_veh=self.generated.copy(),
+            trips_completed_veh=self.completed.copy(),
+            done=self.finished.copy(),
+            truncated=~self.finished & self.truncated,
+            inner_backlog_od_veh=self.backlog.copy(),
+            gate_queue_od_veh=self.queue.copy(),
+        )
+
+    def summaries(self) -> list[RegionsSummary]:
+        """Each episode's accounting so far."""
+        out = []
+        for e in range(self.n.shape[0]):
+            status = (
+                EpisodeStatus.COMPLETED
+                if self.finished[e]
+                else (EpisodeStatus.TRUNCATED if self.truncated else EpisodeStatus.RUNNING)
+            )
+            inside = tuple(float(v) for v in self.tts_inside[e])
+            out.append(
+                RegionsSummary(
+                    tts_h=float(sum(inside) + self.tts_outside[e]),
+                    tts_inside_h=inside,
+                    tts_outside_h=float(self.tts_outside[e]),
+                    trips_generated=float(self.generated[e]),
+                    trips_completed=float(self.completed[e]),
+                    simulated_s=float(self.finish_time_s[e]) if self.finished[e] else self.time_s,
+                    status=status,
+                )
+            )
+        return out
+
+    def close(self) -> None:
+        """Nothing to release (numpy only)."""
