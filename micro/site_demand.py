@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from micro.site_region import Network
+from micro.site_region import Network, not_xml
 from perimeter_dual.core.imported_site import file_sha256
 from perimeter_dual.core.site_demand import expanded_flow
 
@@ -43,7 +43,7 @@ def read_sumocfg(path: Path | str) -> SumoConfig:
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
-        raise ValueError(f"--sumocfg {path} is not XML: {exc}") from exc
+        raise not_xml("--sumocfg", path, exc) from None
     if root.tag not in ("configuration", "sumoConfiguration"):
         raise ValueError(
             f"--sumocfg {path}: its root element is <{root.tag}>, a SUMO configuration's is <configuration>"
@@ -171,7 +171,7 @@ def _read_file(path: Path, network: Network, demand: Demand, routes: dict[str, l
                 if elem.tag in ("trip", "vehicle", "flow", "person"):
                     elem.clear()
     except ET.ParseError as exc:
-        raise ValueError(f"--routes {path} is not XML: {exc}") from exc
+        raise not_xml("--routes", path, exc) from None
 
 
 def _check_edges(edges: list[str], where: str, network: Network, missing: list[str]) -> None:

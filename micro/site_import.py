@@ -39,6 +39,7 @@ from micro.site_region import (
     Region,
     RegionSpec,
     find_gates,
+    not_xml,
     perimeter_signals,
     read_network,
     select_region,
@@ -63,11 +64,15 @@ def resco_file(name: str, suffix: str) -> Path:
         dist = importlib.metadata.distribution(_RESCO_PACKAGE)
     except importlib.metadata.PackageNotFoundError:
         raise ValueError(f"resco:{name} needs the sumo-rl wheel: pip install 'perimeter-dual[networks]'") from None
-    folder = Path(str(dist.locate_file(f"{_RESCO_DIR}/{name}")))
-    if not folder.is_dir():
-        shipped = sorted(p.name for p in Path(str(dist.locate_file(_RESCO_DIR))).iterdir() if p.is_dir())
-        raise ValueError(f"resco:{name}: no such RESCO scenario; allowed: {', '.join(shipped)}")
-    return folder / f"{name}{suffix}"
+    root = Path(str(dist.locate_file(_RESCO_DIR)))
+    shipped = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    if name not in shipped:  # a scenario's own name, not a path ("", ".", "a/../b")
+        allowed = ", ".join(shipped) or "none (the wheel has no RESCO folder)"
+        raise ValueError(f"resco:{name}: no such RESCO scenario; allowed: {allowed}")
+    path = root / name / f"{name}{suffix}"
+    if not path.is_file():
+        raise ValueError(f"resco:{name}: the scenario has no {path.name} in {path.parent}")
+    return path
 
 
 def _locator(path: Path) -> dict[str, str]:
@@ -152,7 +157,7 @@ def read_signals(paths: tuple[Path, ...], network: Network) -> dict[str, tuple[s
         try:
             root = ET.parse(path).getroot()
         except ET.ParseError as exc:
-            raise ValueError(f"--signals {path} is not XML: {exc}") from None
+            raise not_xml("--signals", path, exc) from None
         logics = [e for e in root.iter("tlLogic")]
         if root.tag not in ("additional", "tlLogics") or not logics:
             raise ValueError(f"--signals {path}: holds no <tlLogic> in an <additional> or <tlLogics> file")

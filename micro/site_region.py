@@ -28,6 +28,8 @@ __all__ = [
     "RegionSpec",
     "file_sha256",
     "find_gates",
+    "gzipped",
+    "not_xml",
     "perimeter_signals",
     "read_network",
     "select_region",
@@ -51,6 +53,20 @@ class Network:
         return [e for e in self.net.getEdges() if e.getFunction() != "internal" and e.allows(CAR_CLASS)]
 
 
+def gzipped(path: Path | str) -> bool:
+    """Whether the file at ``path`` is gzip-compressed (its first two bytes)."""
+    with open(path, "rb") as handle:
+        return handle.read(2) == b"\x1f\x8b"
+
+
+def not_xml(what: str, path: Path | str, exc: Exception) -> ValueError:
+    """The one line for a file ``what`` names that did not parse as XML: a gzipped one is said so
+    (SUMO reads ``.gz`` files, the import reads plain XML)."""
+    if gzipped(path):
+        return ValueError(f"{what} {path} is gzipped: decompress it first (gunzip -k {Path(path).name}); allowed: XML")
+    return ValueError(f"{what} {path} is not XML: {exc}")
+
+
 def read_network(path: Path | str) -> Network:
     """The SUMO network in ``path``; ValueError if it is missing or not a SUMO ``.net.xml``."""
     import sumolib
@@ -61,6 +77,8 @@ def read_network(path: Path | str) -> Network:
     try:
         root = next(ET.iterparse(path, events=("start",)))[1].tag
     except (ET.ParseError, StopIteration) as exc:
+        if gzipped(path):
+            raise not_xml("network", path, exc) from None
         raise ValueError(f"network {path} is not a SUMO network: it is not XML ({exc})") from exc
     if root != "net":
         raise ValueError(f"network {path} is not a SUMO network: its root element is <{root}>, a network's is <net>")

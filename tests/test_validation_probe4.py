@@ -6,6 +6,7 @@ Each refusal is one line naming the field or file and what is allowed.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -177,3 +178,55 @@ def test_a_resume_with_a_budget_below_the_trained_episodes_is_refused_and_writes
     with pytest.raises(TrainConfigError, match=r"episodes 3 is below .*\(4 episodes, for a budget of 12\)"):
         _train(tmp_path / "pieces", 3)
     assert _train(tmp_path / "pieces", 8).episodes == 8
+
+
+# Item 6: errors that did not say what was wrong.
+def test_bbox_reads_negative_numbers_in_any_float_form(capsys) -> None:
+    from perimeter_dual.cli import build_parser
+
+    base = ["network", "import", "n.net.xml", "--out", "o"]
+    args = build_parser().parse_args([*base, "--bbox", "-1e3", "-2.5E2", "-.5", "1", "--begin", "-1e2"])
+    assert args.bbox == [-1000.0, -250.0, -0.5, 1.0] and args.begin == -100.0
+    for argv, needle in (
+        (["--bbox", "-1e999", "0", "1", "1"], "argument --bbox: --bbox takes finite numbers; got '-1e999'"),
+        (["--bbox", "-inf", "0", "1", "1"], "--bbox takes finite numbers; got '-inf'"),
+        (
+            ["--bbox", "0", "0", "1", "1", "--end", "nan"],
+            "argument --end: --end takes a finite number of seconds; got 'nan'",
+        ),
+    ):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args([*base, *argv])
+        assert capsys.readouterr().err.splitlines()[-1].endswith(needle)
+
+
+@pytest.mark.micro
+def test_a_gzipped_file_is_said_to_be_gzipped(grid, tmp_path: Path, capsys) -> None:
+    import gzip
+
+    net, routes, box = grid
+    packed = tmp_path / "trips.rou.xml.gz"
+    packed.write_bytes(gzip.compress(routes.read_bytes()))
+    net_gz = tmp_path / "grid.net.xml.gz"
+    net_gz.write_bytes(gzip.compress(net.read_bytes()))
+    base = ["--bbox", *map(str, box), "--out", str(tmp_path / "site")]
+    assert main(["network", "import", str(net), "--routes", str(packed), *base]) == EXIT_ERROR
+    _one_line(capsys, f"--routes {packed} is gzipped: decompress it first (gunzip -k trips.rou.xml.gz)")
+    assert main(["network", "import", str(net_gz), "--routes", str(routes), *base]) == EXIT_ERROR
+    _one_line(capsys, f"network {net_gz} is gzipped: decompress it first")
+    plain = tmp_path / "plain.rou.xml"
+    plain.write_text("<routes><trip")
+    assert main(["network", "import", str(net), "--routes", str(plain), *base]) == EXIT_ERROR
+    _one_line(capsys, f"--routes {plain} is not XML: ")
+
+
+def test_an_unknown_resco_name_lists_the_known_ones() -> None:
+    pytest.importorskip("sumo_rl")
+    from micro.site_import import resco_file
+
+    assert resco_file("cologne8", ".net.xml").is_file()
+    for name in ("", ".", "..", "cologne8/../cologne1", "nowhere"):
+        with pytest.raises(ValueError, match=rf"^resco:{re.escape(name)}: no such RESCO scenario; allowed: .*cologne8"):
+            resco_file(name, ".net.xml")
+    with pytest.raises(ValueError, match=r"^resco:arterial4x4: the scenario has no arterial4x4.rou.xml in "):
+        resco_file("arterial4x4", ".rou.xml")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import shlex
 import sys
 from pathlib import Path
@@ -35,6 +36,24 @@ def _coordinate(text: str) -> float:
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"--bbox takes finite numbers; got {text!r}")
     return value
+
+
+def _seconds(flag: str) -> Any:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{flag} takes a finite number of seconds; got {text!r}")
+        return value
+
+    return parse
+
+
+#: A number with a minus sign, as ``float`` reads it (argparse's own pattern, ``-1`` or ``-0.5``,
+#: takes ``-1e3`` or ``-inf`` for an option: ``--bbox -1e3 0 1 1`` would say "expected 4 arguments").
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
 
 
 def bounded_at_least_1s(text: str) -> float:
@@ -72,8 +91,8 @@ def add_network(sub: Any) -> None:
         default=1,
         help="meter a gate when the SUMO run sent at least this many vehicles through it (default 1)",
     )
-    imp.add_argument("--begin", type=float, default=None, help="start of the demand window [s]")
-    imp.add_argument("--end", type=float, default=None, help="end of the demand window [s]")
+    imp.add_argument("--begin", type=_seconds("--begin"), default=None, help="start of the demand window [s]")
+    imp.add_argument("--end", type=_seconds("--end"), default=None, help="end of the demand window [s]")
     imp.add_argument("--seed", type=seed_number, default=1, help="SUMO's seed for the gate run")
     imp.add_argument(
         "--signals",
@@ -89,6 +108,7 @@ def add_network(sub: Any) -> None:
         help="SUMO options every run of the site is given, as one string (e.g. "
         "--sumo-args='--device.rerouting.probability 1 --device.rerouting.period 120'); not those the package sets",
     )
+    imp._negative_number_matcher = _NEGATIVE_NUMBER  # -1e3 is a coordinate, not an option (no option looks so)
     show = inner.add_parser("show", help="a site folder's region, gates and files, checked")
     show.add_argument("site_folder", type=Path, metavar="SITE", help="the site folder")
     _add_mfd(inner)
