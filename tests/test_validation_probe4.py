@@ -230,3 +230,25 @@ def test_an_unknown_resco_name_lists_the_known_ones() -> None:
             resco_file(name, ".net.xml")
     with pytest.raises(ValueError, match=r"^resco:arterial4x4: the scenario has no arterial4x4.rou.xml in "):
         resco_file("arterial4x4", ".rou.xml")
+
+
+# Item 7: an imported site's draw took any seed ("1" and 1 the same draw; -1 and 1.5 draws of their own).
+@pytest.mark.micro
+def test_an_imported_sites_trips_take_a_non_negative_integer_seed_only(grid, tmp_path) -> None:
+    import numpy as np
+
+    from micro.site_import import ImportRequest, import_site
+    from micro.site_region import RegionSpec
+    from perimeter_dual.core import Scenario
+    from perimeter_dual.core.demand import sample_trips
+    from perimeter_dual.core.imported_site import load_site
+
+    net, routes, box = grid
+    site = load_site(import_site(ImportRequest(net, (routes,), RegionSpec(bbox=box), tmp_path / "site")))
+    scenario = Scenario(name=site.name, site=site)
+    for seed in (-1, 1.5, "1", True, None):
+        with pytest.raises(ValueError, match=rf"^seed must be a non-negative integer; got {re.escape(repr(seed))}$"):
+            sample_trips(scenario, seed)  # type: ignore[arg-type]
+    one, numpy_one = sample_trips(scenario, 1), sample_trips(scenario, np.int64(1))
+    assert np.array_equal(one.depart_s, numpy_one.depart_s) and len(one.depart_s) == site.demand_vehicles
+    assert sample_trips(scenario, 0).depart_s.size > 0

@@ -33,8 +33,12 @@ _OD_CODE = {(False, False): 0, (False, True): 1, (True, False): 2, (True, True):
 
 
 def draw_seed(site: ImportedSite, scale: float, seed: int, stream: str) -> int:
-    """A 64-bit seed for one stream of draws of (site, scale, seed)."""
-    text = f"{site.fingerprint()}|{stream}|{float(scale)!r}|{seed}"
+    """A 64-bit seed for one stream of draws of (site, scale, seed); ValueError for a seed that is
+    not a non-negative integer (``"1"``, ``1.5``, ``True`` or ``-1`` would each be a draw of its own,
+    or the draw of another seed, in silence), as on the grid."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer; got {seed!r}")
+    text = f"{site.fingerprint()}|{stream}|{float(scale)!r}|{int(seed)}"
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "little")
 
 
