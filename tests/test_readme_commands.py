@@ -1,6 +1,7 @@
-"""Every ``perimeter-dual`` command the README shows parses as written, and every file it reads is
-shipped, committed, or written by a command above it (the README reads top to bottom on a fresh
-clone)."""
+"""Every ``perimeter-dual`` command the README and ``docs/commands.md`` show parses as written, and
+every file it reads is shipped, committed, or written by a command above it (the README, then
+``docs/commands.md``, read top to bottom on a fresh clone). ``tests/test_readme_run.py`` runs them
+(slow lane)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import pytest
 from perimeter_dual.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The pages whose commands are checked, in reading order.
+PAGES = ("README.md", "docs/commands.md")
 #: Options whose value is a file a command reads.
 _READS = ("--policy", "--init", "--calibration", "--site")
 #: Names the CLI resolves itself (not files).
@@ -20,8 +23,9 @@ _NAMES = {"shipped", "placeholder", "default"}
 
 
 def readme_commands(text: str | None = None) -> list[list[str]]:
-    """The README's ``perimeter-dual`` commands in order, as argv lists (comments dropped)."""
-    text = (ROOT / "README.md").read_text() if text is None else text
+    """The ``perimeter-dual`` commands of :data:`PAGES` (or of ``text``) in order, as argv lists
+    (comments dropped)."""
+    text = "\n".join((ROOT / page).read_text() for page in PAGES) if text is None else text
     commands = []
     for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.splitlines():
@@ -48,9 +52,9 @@ def _written_by(argv: list[str]) -> set[str]:
 
 
 def test_the_readme_has_commands_and_the_first_is_the_main_job():
+    assert readme_commands((ROOT / "README.md").read_text())[0] == ["compare"]
     commands = readme_commands()
     assert len(commands) >= 15
-    assert commands[0] == ["compare"]
 
 
 @pytest.mark.parametrize("argv", readme_commands(), ids=lambda a: " ".join(a)[:60])
@@ -91,9 +95,13 @@ def test_the_checks_can_fail():
         build_parser().parse_args(["evaluate", "--plant", "aimsun"])
 
 
-def test_the_readme_python_runs_as_written(capsys):
-    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
-    assert blocks, "the README shows the Python API"
-    for block in blocks:
-        exec(compile(block, "README.md", "exec"), {})
+def test_the_docs_python_runs_as_written(capsys):
+    blocks = [
+        (page, block)
+        for page in PAGES
+        for block in re.findall(r"```python\n(.*?)```", (ROOT / page).read_text(), flags=re.S)
+    ]
+    assert blocks, "the docs show the Python API"
+    for page, block in blocks:
+        exec(compile(block, page, "exec"), {})
     assert "completed" in capsys.readouterr().out
