@@ -200,20 +200,48 @@ class RegionsPlant:
         """One control cycle. ``gate_rate_veh_h``: (B, G) or (G,) [veh/h], None: gates open.
         ``boundary_control``: (B, n_boundaries) or (n_boundaries,) in ``u_bounds``, None: 1."""
         rates, u = self._controls(gate_rate_veh_h, boundary_control)
-        b, k = self.n.shape[:2]
-        flows = {name: np.zeros((b, k)) for name in ("entered", "in", "out", "completed")}
-        moved = np.zeros((b, len(self.network.boundaries)))
+        net, k = self.network, self.network.k
+        gates = [list(net.gates_of(i)) for i in range(k)]
+        rate_lists = [rates[:, gates[i]] if gates[i] else None for i in range(k)]
+        u_lists = [u[:, bnd] for bnd in range(len(net.boundaries))]
+        state = self._lists(gates)
+        flows = _CycleFlows(self.n.shape[0], k, len(net.boundaries))
         active = ~self.finished
+        mask = None if np.all(active) else active
         for _ in range(self.substeps):
-            before = self.n.sum(axis=2)
-            step, arrivals = self._substep(rates, u)
-            self._accumulate(step, arrivals, before, flows, moved, active)
+            step, arrivals = self._substep(state, rate_lists, u_lists)
+            state = flows.add(step, arrivals, state, mask, net, self.substep_s / 3600.0)
             self.time_s += self.substep_s
+        self._arrays(state, gates)
+        self.generated += flows.generated
+        self.completed += flows.completed.sum(axis=1)
+        self.tts_inside += flows.tts_inside
+        self.tts_outside += flows.tts_outside
         remaining = self.n.sum(axis=(1, 2)) + self.queue.sum(axis=(1, 2)) + self.backlog.sum(axis=(1, 2))
         newly = ~self.finished & (self.time_s >= self.demand.end_s) & (remaining < REMAINING_TOLERANCE_VEH)
         self.finish_time_s[newly] = self.time_s
         self.finished |= newly
-        return self._observation(flows["entered"], flows["in"], flows["out"], flows["completed"], moved)
+        return self._observation(flows.entered, flows.transfer_in, flows.transfer_out, flows.completed, flows.moved)
+
+    def _lists(self, gates: list[list[int]]) -> dict[str, Any]:
+        """The state as :func:`~macro.regions.regions_substep` takes it (lists of (B,) arrays)."""
+        k = self.network.k
+        return {
+            "n": [[self.n[:, i, j] for j in range(k)] for i in range(k)],
+            "queue": [[self.queue[:, gates[i], j] for j in range(k)] if gates[i] else [] for i in range(k)],
+            "backlog": [[self.backlog[:, i, j] for j in range(k)] for i in range(k)],
+            "peaks": [self.peaks[:, i] for i in range(k)],
+        }
+
+    def _arrays(self, state: dict[str, Any], gates: list[list[int]]) -> None:
+        """Back from lists to the (B, k, k), (B, G, k) and (B, k) arrays."""
+        k = self.network.k
+        self.n = np.stack([np.stack(row, axis=1) for row in state["n"]], axis=1)
+        self.backlog = np.stack([np.stack(row, axis=1) for row in state["backlog"]], axis=1)
+        for i in range(k):
+            if gates[i]:
+                self.queue[:, gates[i], :] = np.stack(state["queue"][i], axis=2)
+        self.peaks = np.stack(state["peaks"], axis=1)
 
     def _controls(self, gate_rate_veh_h: Any, boundary_control: Any) -> tuple[np.ndarray, np.ndarray]:
         b, nb, g = self.n.shape[0], len(self.network.boundaries), len(self.network.gate_regions)
@@ -232,27 +260,26 @@ class RegionsPlant:
             u = np.clip(u, *self.u_bounds)
         return rates, u
 
-    def _substep(self, rates: np.ndarray, u: np.ndarray) -> tuple[Any, np.ndarray]:
+    def _substep(self, state: dict[str, Any], rates: list[Any], u: list[Any]) -> tuple[Any, np.ndarray]:
         net, k = self.network, self.network.k
         dt_h = self.substep_s / 3600.0
         inner_flow, gate_flow = self.demand.flows_veh_h(self.time_s + 0.5 * self.substep_s)
         noise = self._noise(inner_flow.shape, gate_flow.shape)
-        endo = inner_flow[None] * dt_h * noise[0]
-        exo = gate_flow[None] * dt_h * noise[1]
-        gates = [list(net.gates_of(i)) for i in range(k)]
+        endo = np.broadcast_to(inner_flow[None] * dt_h * noise[0], (self.n.shape[0], k, k))
+        exo = np.broadcast_to(gate_flow[None] * dt_h * noise[1], (self.n.shape[0], *gate_flow.shape))
         step = regions_substep(
-            [[self.n[:, i, j] for j in range(k)] for i in range(k)],
-            [[self.queue[:, gates[i], j] for j in range(k)] if gates[i] else [] for i in range(k)],
-            [[self.backlog[:, i, j] for j in range(k)] for i in range(k)],
+            state["n"],
+            state["queue"],
+            state["backlog"],
             [[endo[:, i, j] for j in range(k)] for i in range(k)],
-            [[exo[:, gates[i], j] for j in range(k)] if gates[i] else [] for i in range(k)],
-            [rates[:, gates[i]] if gates[i] else None for i in range(k)],
-            [u[:, bnd] for bnd in range(len(net.boundaries))],
+            [[exo[:, list(net.gates_of(i)), j] for j in range(k)] if net.gates_of(i) else [] for i in range(k)],
+            rates,
+            u,
             self.substep_s,
             net,
-            peak_accumulation_veh=[self.peaks[:, i] for i in range(k)],
+            peak_accumulation_veh=state["peaks"],
         )
-        return step, np.broadcast_to(endo.sum(axis=(1, 2)) + exo.sum(axis=(1, 2)), (self.n.shape[0],))
+        return step, endo.sum(axis=(1, 2)) + exo.sum(axis=(1, 2))
 
     def _noise(self, inner_shape: tuple[int, ...], gate_shape: tuple[int, ...]) -> tuple[Any, Any]:
         sigma = self.demand.noise_sigma
@@ -265,48 +292,6 @@ class RegionsPlant:
                 np.stack([r.lognormal(mu, sigma, gate_shape) for r in self._rngs]),
             )
         return self._cycle_noise
-
-    def _accumulate(
-        self,
-        step: Any,
-        arrivals: np.ndarray,
-        before: np.ndarray,
-        flows: dict[str, np.ndarray],
-        moved: np.ndarray,
-        active: np.ndarray,
-    ) -> None:
-        """Take the sub-step's state for the episodes still running and add up its flows."""
-        net, k = self.network, self.network.k
-        keep = active[:, None]
-        n_next = np.stack([np.stack(row, axis=1) for row in step.accumulation_veh], axis=1)
-        self.n = np.where(keep[..., None], n_next, self.n)
-        backlog = np.stack([np.stack(row, axis=1) for row in step.inner_backlog_veh], axis=1)
-        self.backlog = np.where(keep[..., None], backlog, self.backlog)
-        for i in range(k):
-            gates = list(net.gates_of(i))
-            if gates:
-                self.queue[:, gates, :] = np.where(
-                    keep[..., None], np.stack(step.gate_queue_veh[i], axis=2), self.queue[:, gates, :]
-                )
-        self.peaks = np.where(keep, np.stack(step.peak_accumulation_veh, axis=1), self.peaks)
-        completed = np.stack(step.completed_veh, axis=1) * keep
-        flows["completed"] += completed
-        transfer = np.stack([np.broadcast_to(t, active.shape) for t in step.transfer_veh], axis=1) * keep
-        moved += transfer
-        for bnd, (i, h) in enumerate(net.boundaries):
-            flows["out"][:, i] += transfer[:, bnd]
-            flows["in"][:, h] += transfer[:, bnd]
-        for i in range(k):
-            entered = step.inner_entered_veh[i] + (
-                0.0 if step.gate_inflow_veh[i] is None else step.gate_inflow_veh[i].sum(axis=-1)
-            )
-            flows["entered"][:, i] += entered * active
-        self.generated += arrivals * active
-        self.completed += completed.sum(axis=1)
-        dt_h = self.substep_s / 3600.0
-        inside = 0.5 * (before + n_next.sum(axis=2)) * dt_h
-        self.tts_inside += inside * keep
-        self.tts_outside += step.vehicle_hours_outside * active
 
     def _observation(self, entered, t_in, t_out, completed, moved) -> RegionsObservation:
         return RegionsObservation(
@@ -353,3 +338,50 @@ class RegionsPlant:
 
     def close(self) -> None:
         """Nothing to release (numpy only)."""
+
+
+def _keep(mask: np.ndarray | None, new: Any, old: Any) -> Any:
+    """``new`` for the episodes still running (all when ``mask`` is None), ``old`` for the rest."""
+    if mask is None:
+        return new
+    return np.where(mask if np.ndim(new) == 1 else mask[:, None], new, old)
+
+
+class _CycleFlows:
+    """What one control cycle moved, summed over its sub-steps, per episode (B, ...)."""
+
+    def __init__(self, batch: int, k: int, n_boundaries: int):
+        self.entered, self.transfer_in, self.transfer_out = (np.zeros((batch, k)) for _ in range(3))
+        self.completed, self.tts_inside = np.zeros((batch, k)), np.zeros((batch, k))
+        self.moved = np.zeros((batch, n_boundaries))
+        self.generated, self.tts_outside = np.zeros(batch), np.zeros(batch)
+
+    def add(
+        self, step: Any, arrivals: np.ndarray, state: dict[str, Any], mask: np.ndarray | None, net: Any, dt_h: float
+    ) -> dict[str, Any]:
+        """Add the sub-step's flows (of the running episodes) and return the next state."""
+        on = 1.0 if mask is None else mask.astype(float)
+        for i in range(net.k):
+            gate_in = 0.0 if step.gate_inflow_veh[i] is None else step.gate_inflow_veh[i].sum(axis=-1)
+            self.entered[:, i] += (step.inner_entered_veh[i] + gate_in) * on
+            self.completed[:, i] += step.completed_veh[i] * on
+            before, after = sum(state["n"][i]), sum(step.accumulation_veh[i])
+            self.tts_inside[:, i] += 0.5 * (before + after) * dt_h * on
+        for bnd, (i, h) in enumerate(net.boundaries):
+            moved = step.transfer_veh[bnd] * on
+            self.moved[:, bnd] += moved
+            self.transfer_out[:, i] += moved
+            self.transfer_in[:, h] += moved
+        self.generated += arrivals * on
+        self.tts_outside += step.vehicle_hours_outside * on
+        return {
+            "n": [[_keep(mask, a, b) for a, b in zip(new, old)] for new, old in zip(step.accumulation_veh, state["n"])],
+            "queue": [
+                [_keep(mask, a, b) for a, b in zip(new, old)] for new, old in zip(step.gate_queue_veh, state["queue"])
+            ],
+            "backlog": [
+                [_keep(mask, a, b) for a, b in zip(new, old)]
+                for new, old in zip(step.inner_backlog_veh, state["backlog"])
+            ],
+            "peaks": [_keep(mask, a, b) for a, b in zip(step.peak_accumulation_veh, state["peaks"])],
+        }

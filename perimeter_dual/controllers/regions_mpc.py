@@ -8,7 +8,10 @@ solves again next cycle (receding horizon), warm-started from the last plan shif
 The objective is the horizon's total time spent (``objective="tts"``), or, as in Geroliminis,
 Haddad and Ramezani (2013), the trips that complete in it (``"completions"``, maximised). The
 problem is one IPOPT NLP over the controls alone (single shooting): SX expressions of
-``horizon_cycles`` x sub-steps transitions, built once per plant.
+``horizon_cycles`` x sub-steps transitions, built once per plant, solved with a limited-memory
+(L-BFGS) Hessian: the exact Hessian of the single-shooting problem took 7x as long per solve at
+horizon 20 with four regions (337 ms against 46 ms here), for the same plans on the 2013
+known answer (``benchmarks/test_regions_speed.py`` times it).
 """
 
 from __future__ import annotations
@@ -121,7 +124,13 @@ class RegionsMPC:
         if o.change_penalty > 0 and horizon > 1:
             objective = objective + o.change_penalty * ca.sumsqr(ca.diff(controls, 1, 1))
         nlp = {"x": ca.vec(controls), "p": ca.vertcat(n0, backlog0, queue0, ca.vec(endo), ca.vec(exo)), "f": objective}
-        ipopt = {"print_level": 0, "sb": "yes", "max_iter": o.max_iter, "tol": o.tolerance}
+        ipopt = {  # L-BFGS: see the module docstring
+            "print_level": 0,
+            "sb": "yes",
+            "max_iter": o.max_iter,
+            "tol": o.tolerance,
+            "hessian_approximation": "limited-memory",
+        }
         self._solver = ca.nlpsol("regions_mpc", "ipopt", nlp, {"print_time": False, "ipopt": ipopt})
         low = [plant.u_bounds[0]] * self.n_boundaries + [0.0] * self.n_gates
         high = [plant.u_bounds[1]] * self.n_boundaries + [1.0] * self.n_gates
