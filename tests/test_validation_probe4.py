@@ -252,3 +252,37 @@ def test_an_imported_sites_trips_take_a_non_negative_integer_seed_only(grid, tmp
     one, numpy_one = sample_trips(scenario, 1), sample_trips(scenario, np.int64(1))
     assert np.array_equal(one.depart_s, numpy_one.depart_s) and len(one.depart_s) == site.demand_vehicles
     assert sample_trips(scenario, 0).depart_s.size > 0
+
+
+# Item 8: compare took a --calibration that none of its runs read (evaluate, sweep and train refuse it).
+@pytest.mark.parametrize(
+    ("argv", "why"),
+    [
+        (["--plants", "micro", "--controllers", "npc", "fixed"], "plant micro takes none and controller(s) npc, fixed"),
+        (["--plants", "micro", "meso", "--controllers", "npc"], "plants micro, meso take none"),
+        (
+            ["--plants", "micro", "--controllers", "npc", "ppo", "--policy", "p.zip"],
+            "ppo runs the --policy given (no training)",
+        ),
+    ],
+)
+def test_compare_refuses_a_calibration_no_run_reads(tmp_path, capsys, argv, why) -> None:
+    out = tmp_path / "cmp"
+    assert main(["compare", *argv, "--calibration", "shipped", "--out", str(out)]) == EXIT_ERROR
+    _one_line(capsys, "--calibration shipped: no run here reads it (", why, "leave it out")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("plants", "controllers", "trains_ppo"),
+    [(["micro"], ["npc", "pi"], False), (["macro"], ["npc"], False), (["micro"], ["npc", "ppo"], True)],
+)
+def test_compare_takes_a_calibration_one_of_its_runs_reads(plants, controllers, trains_ppo) -> None:
+    import argparse
+
+    from perimeter_dual.cli.options import calibration_from
+    from perimeter_dual.core import Scenario
+
+    args = argparse.Namespace(command="compare", calibration="shipped", plants=plants, controllers=controllers)
+    chosen = calibration_from(args, Scenario(), plants=plants, controllers=controllers, trains_ppo=trains_ppo)
+    assert chosen == "shipped"

@@ -195,25 +195,40 @@ def add_executor_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray instance)")
 
 
-def calibration_from(args: argparse.Namespace, scenario: Scenario) -> str | None:
+def calibration_from(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    *,
+    plants: Sequence[str] = (),
+    controllers: Sequence[str] = (),
+    trains_ppo: bool = False,
+) -> str | None:
     """--calibration as named; None: the default (the shipped calibration where it fits the network).
-    Refused where no run of ``evaluate``, ``sweep`` or ``train`` would read it (a SUMO plant with
-    controllers that read none: it would be recorded, not used)."""
-    if args.calibration is not None and getattr(args, "command", None) in ("evaluate", "sweep", "train"):
-        from perimeter_dual.core.registry import REGISTRY
+    Refused where no run of ``evaluate``, ``sweep``, ``train`` or ``compare`` would read it (SUMO
+    plants with controllers that read none: it would be recorded, not used). ``compare`` gives
+    its ``plants``, its ``controllers`` and whether it trains PPO on macro (``trains_ppo``: that
+    training reads it)."""
+    command = getattr(args, "command", None)
+    if args.calibration is None or command not in ("evaluate", "sweep", "train", "compare"):
+        return args.calibration
+    from perimeter_dual.core.registry import REGISTRY
 
+    if command != "compare":
         controllers = getattr(args, "controller", None) or getattr(args, "controllers", None) or []
-        readers = [c for c in controllers if REGISTRY.entry("controller", c).calibrated]
-        if args.command == "train":  # the plant trained on reads it, and a pi-residual policy's PI law
-            readers = ["pi"] if str(getattr(args, "action", "")).startswith("pi-residual") else []
-        if not REGISTRY.entry("plant", args.plant).calibrated and not readers:
-            what = f" and controller(s) {', '.join(controllers)} read none" if controllers else ""
-            what = ", nor does its action" if args.command == "train" else what
-            raise ValueError(
-                f"--calibration {args.calibration}: no run here reads it (plant {args.plant} takes none{what}); "
-                "it is for the macro plant, PI's set-point and the MPC's and bang-bang's model: leave it out"
-            )
-    return args.calibration
+    readers = [c for c in controllers if REGISTRY.entry("controller", c).calibrated]
+    if command == "train":  # the plant trained on reads it, and a pi-residual policy's PI law
+        readers = ["pi"] if str(getattr(args, "action", "")).startswith("pi-residual") else []
+    plants = list(plants) if command == "compare" else [args.plant]
+    if trains_ppo or readers or any(REGISTRY.entry("plant", p).calibrated for p in plants):
+        return args.calibration
+    takes = f"plant {plants[0]} takes none" if len(plants) == 1 else f"plants {', '.join(plants)} take none"
+    what = f" and controller(s) {', '.join(controllers)} read none" if controllers else ""
+    what = ", nor does its action" if command == "train" else what
+    what += ", and ppo runs the --policy given (no training)" if command == "compare" and "ppo" in controllers else ""
+    raise ValueError(
+        f"--calibration {args.calibration}: no run here reads it ({takes}{what}); "
+        "it is for the macro plant, PI's set-point and the MPC's and bang-bang's model: leave it out"
+    )
 
 
 def controller_options(args: argparse.Namespace) -> dict[str, dict[str, Any]]:

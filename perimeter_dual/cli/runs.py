@@ -141,7 +141,10 @@ def compare(args: argparse.Namespace) -> int:
     state_designs = args.state_designs
     if args.site is not None:
         plants, controllers, state_designs = _site_comparison(args, profile)
-    table_i_designs(profile, plants, state_designs)  # refused before the folder is made
+    designs, _ = table_i_designs(profile, plants, state_designs)  # refused before the folder is made
+    options = controller_options(args)
+    trains_ppo = bool(designs) or ("ppo" in controllers and "policy" not in options.get("ppo", {}))
+    calibration = calibration_from(args, scenario, plants=plants, controllers=controllers, trains_ppo=trains_ppo)
     result = compare(
         output_folder(args.out),
         scenario=scenario,
@@ -149,8 +152,8 @@ def compare(args: argparse.Namespace) -> int:
         controllers=controllers,
         profile=profile,
         workers=args.workers,
-        calibration=calibration_from(args, scenario),
-        controller_options=controller_options(args),
+        calibration=calibration,
+        controller_options=options,
         executor=args.executor,
         address=args.address,
         state_designs=state_designs,
