@@ -249,3 +249,16 @@ def test_the_2013_known_answer_mpc_below_greedy_below_no_control():
     assert greedy.tts_h < 0.5 * npc.tts_h
     assert mpc_controller.failures == 0
     assert np.median(mpc_controller.solve_times_s) < 0.5
+
+
+def test_the_known_answer_command_writes_its_table_json_and_figure(tmp_path, capsys):
+    from perimeter_dual.cli import main
+
+    out = tmp_path / "ka"
+    assert (
+        main(["regions", "known-answer", "--out", str(out), "--seeds", "1", "2", "--controllers", "npc", "greedy"]) == 0
+    )
+    assert {p.name for p in out.iterdir()} == {"known_answer.json", "known_answer.md", "accumulation.png"}
+    printed = capsys.readouterr().out
+    assert "| greedy |" in printed and "greedy - npc" in printed
+    assert main(["regions", "known-answer", "--out", str(out), "--seeds", "1", "1"]) == 2

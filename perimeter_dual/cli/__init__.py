@@ -19,6 +19,7 @@ from perimeter_dual.cli.options import (
     EXIT_OK,
     refuse_idle_flags,
 )
+from perimeter_dual.cli.regions import add_regions, regions
 from perimeter_dual.cli.runs import add_compare, add_evaluate, add_report, add_sweep, compare, evaluate, report, sweep
 from perimeter_dual.cli.train import add_train, train
 
@@ -37,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         add_train,
         add_report,
         add_network,
+        add_regions,
     ):
         add(sub)
     return parser
@@ -79,6 +81,7 @@ _KEPT = {
     "report": "nothing was changed",
     "network": "an import writes its site folder whole or not at all; mfd keeps its finished loading runs: "
     "the same command again runs only the rest",
+    "regions": "nothing was written (the known answer writes its files when every run has ended)",
 }
 
 _HANDLERS = {
@@ -90,4 +93,5 @@ _HANDLERS = {
     "train": train,
     "report": report,
     "network": network,
+    "regions": regions,
 }

@@ -27,7 +27,13 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 
-__all__ = ["KNOWN_ANSWER_CONTROLLERS", "known_answer_markdown", "run_known_answer"]
+__all__ = [
+    "KNOWN_ANSWER_CONTROLLERS",
+    "KNOWN_ANSWER_VERSION",
+    "known_answer_batch",
+    "known_answer_markdown",
+    "run_known_answer",
+]
 
 #: The controllers of the known answer, by the name its tables use.
 KNOWN_ANSWER_CONTROLLERS = {
@@ -41,7 +47,9 @@ KNOWN_ANSWER_CONTROLLERS = {
 KNOWN_ANSWER_VERSION = 1
 
 
-def _episode(name: str, seeds: Sequence[int], noise_sigma: float) -> tuple[list[Any], np.ndarray, dict[str, Any]]:
+def known_answer_batch(
+    name: str, seeds: Sequence[int], noise_sigma: float
+) -> tuple[list[Any], np.ndarray, dict[str, Any]]:
     """One batch of episodes (one per seed): summaries, each region's accumulation per cycle of
     the first seed, and the controller's own figures (solve times)."""
     plant = two_region_2013_plant(noise_sigma)
@@ -85,7 +93,7 @@ def run_known_answer(
     runs, traces = {}, {}
     for name in controllers:
         start = time.perf_counter()
-        summaries, trace, info = _episode(name, seeds, noise_sigma)
+        summaries, trace, info = known_answer_batch(name, seeds, noise_sigma)
         runs[name] = {
             "tts_h": {str(s): m.tts_h for s, m in zip(seeds, summaries)},
             "tts_inside_h": {str(s): list(m.tts_inside_h) for s, m in zip(seeds, summaries)},
@@ -138,7 +146,9 @@ def known_answer_markdown(doc: dict[str, Any]) -> str:
         "| controller | mean TTS [veh h] | region 1 / region 2 inside [veh h] | completed | median solve [ms] |",
         "|---|---:|---:|---:|---:|",
     ]
-    for name, run in doc["runs"].items():
+    names = [n for n in KNOWN_ANSWER_CONTROLLERS if n in doc["runs"]]  # the JSON's keys are sorted
+    for name in names:
+        run = doc["runs"][name]
         tts = list(run["tts_h"].values())
         inside = np.mean(np.array(list(run["tts_inside_h"].values())), axis=0)
         done = sum(v == "completed" for v in run["status"].values())
@@ -148,7 +158,9 @@ def known_answer_markdown(doc: dict[str, Any]) -> str:
         )
     lines += ["", "| paired difference | mean [veh h] | 95 % interval | relative | lower / higher | verdict |"]
     lines.append("|---|---:|---|---:|---:|---|")
-    for label, d in doc["paired"].items():
+    labels = [f"{n} - {ref}" for ref in ("greedy", "npc") for n in names if f"{n} - {ref}" in doc["paired"]]
+    for label in labels:
+        d = doc["paired"][label]
         if d is None:
             continue
         low, high = d["ci95_h"]
@@ -156,7 +168,7 @@ def known_answer_markdown(doc: dict[str, Any]) -> str:
             f"| {label} | {d['mean_h']:+,.0f} | [{low:+,.0f}, {high:+,.0f}] | {100 * d['relative']:+.1f} % "
             f"| {d['lower']} / {d['higher']} | {d['verdict']} |"
         )
-    incomplete = [n for n, r in doc["runs"].items() if any(v != "completed" for v in r["status"].values())]
+    incomplete = [n for n in names if any(v != "completed" for v in doc["runs"][n]["status"].values())]
     if incomplete:
         lines += ["", f"Not completed (TTS a lower bound, the episode cap reached): {', '.join(incomplete)}."]
     return "\n".join(lines) + "\n"
