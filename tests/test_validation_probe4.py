@@ -286,3 +286,31 @@ def test_compare_takes_a_calibration_one_of_its_runs_reads(plants, controllers, 
     args = argparse.Namespace(command="compare", calibration="shipped", plants=plants, controllers=controllers)
     chosen = calibration_from(args, Scenario(), plants=plants, controllers=controllers, trains_ppo=trains_ppo)
     assert chosen == "shipped"
+
+
+# Item 9: a pi-residual policy trained on SUMO recorded calibration None, though its PI law reads one.
+@pytest.mark.micro
+def test_a_pi_residual_training_on_sumo_records_the_calibration_its_pi_law_read(tmp_path) -> None:
+    pytest.importorskip("stable_baselines3")
+    from perimeter_dual.controllers.builders import pi_gains_for
+    from perimeter_dual.rl import read_metadata, train
+    from perimeter_dual.rl.checkpoint import CONFIG_FILE
+    from tests.test_rl_micro import TINY, TINY_RECIPE
+
+    run = {**TINY, "n_envs": 1, "plant": "micro", "recipe": TINY_RECIPE.replace(episodes=1)}
+    result = train(out_dir=tmp_path / "run", action="pi-residual-homogeneous", calibration="placeholder", **run)
+    metadata = read_metadata(result.policy_path)
+    assert metadata.action is not None and metadata.action.pi_gains == pi_gains_for(TINY["scenario"], "placeholder")
+    training = metadata.training
+    assert (training["calibration"], training["calibration_sha256"]) == ("placeholder", "placeholder-site-scaled")
+    assert training["region_model_fingerprint"] is not None
+    assert json.loads((tmp_path / "run" / CONFIG_FILE).read_text())["calibration"] == "placeholder-site-scaled"
+    # fine-tuned on SUMO, a policy keeps its source's PI law: it records its source's calibration
+    source = train(out_dir=tmp_path / "macro", action="pi-residual-homogeneous", **{**run, "plant": "macro"})
+    tuned = train(out_dir=tmp_path / "tuned", init_policy=source.policy_path, action="pi-residual-homogeneous", **run)
+    ours, theirs = read_metadata(tuned.policy_path).training, read_metadata(source.policy_path).training
+    for key in ("calibration", "calibration_sha256", "region_model_fingerprint"):
+        assert ours[key] == theirs[key] is not None, key
+    # a homogeneous policy on SUMO reads no calibration, and records none
+    plain = train(out_dir=tmp_path / "plain", action="homogeneous", **run)
+    assert read_metadata(plain.policy_path).training["calibration"] is None

@@ -275,6 +275,7 @@ class Trainer:
         """What the actions set (None: one rate for every meter): a resumed run's checkpoint's, a
         fine-tuned policy's source's (whose kind TrainConfig checked), else the config's on its scenario."""
         config = self.config
+        self.law_calibration = self.calibration  # what the record names (a SUMO plant's PI law: below)
         if self.resumed:
             saved = read_metadata(self.checkpoint_path).action
             kind = "homogeneous" if saved is None else saved.kind
@@ -290,8 +291,9 @@ class Trainer:
             return None
         if config.action not in PI_RESIDUAL_ACTIONS:
             return ActionLayout.for_scenario(config.action, config.scenario)
-        # pi-residual: the PI law of the calibration (on SUMO plants, the default one), as `pi` builds it
-        gains = pi_gains_for(config.scenario, self.calibration or config.calibration)
+        # pi-residual: the PI law of the calibration (on SUMO plants: the one named, or the default), as `pi` builds it
+        self.law_calibration = self.calibration or resolve_calibration(config.calibration, config.scenario)
+        gains = pi_gains_for(config.scenario, self.law_calibration)
         reach = PI_RESIDUAL_VEH_H if config.residual_veh_h is None else float(config.residual_veh_h)
         return ActionLayout.for_scenario(config.action, config.scenario, gains, reach)
 
@@ -320,7 +322,7 @@ class Trainer:
     def _training_record(self) -> dict[str, Any]:
         """What the policy file records of its training (its keys unchanged since version 0.1:
         a policy's file, and so the keys of the results stored for it, depend on them)."""
-        config, r, cal = self.config, self.recipe, self.calibration
+        config, r = self.config, self.recipe
         pool = config.training_seeds
         return {
             "plant": config.plant,
@@ -346,9 +348,7 @@ class Trainer:
             "seed": config.seed,
             "init_policy": None if config.init_policy is None else str(config.init_policy),
             "vectorisation": config.resolved_vectorisation,
-            "calibration": None if cal is None else cal.name,
-            "calibration_sha256": None if cal is None else cal.sha256,
-            "region_model_fingerprint": None if cal is None else region_model_fingerprint(cal.model),
+            **self._calibration_record(),
             "randomise": self.randomisation.record(),
             "versions": versions(),
             # written only for the per-gate designs: a homogeneous run's record is unchanged
@@ -356,6 +356,17 @@ class Trainer:
             # written only for a pi-residual reach other than the default: earlier records are unchanged
             **self._reach_record(),
         }
+
+    def _calibration_record(self) -> dict[str, Any]:
+        """The calibration the run reads: the macro plant's, or on a SUMO plant its pi-residual PI
+        law's (a resumed or fine-tuned run's law is its checkpoint's or its source's, as they record it)."""
+        keys, cal = ("calibration", "calibration_sha256", "region_model_fingerprint"), self.law_calibration
+        law_of = read_metadata(self.checkpoint_path) if self.resumed else self.init_metadata
+        if cal is None and self.layout is not None and self.layout.kind in PI_RESIDUAL_ACTIONS and law_of is not None:
+            return {key: law_of.training.get(key) for key in keys}
+        if cal is None:
+            return dict.fromkeys(keys)
+        return dict(zip(keys, (cal.name, cal.sha256, region_model_fingerprint(cal.model)), strict=True))
 
     def _reach_record(self) -> dict[str, float]:
         layout = self.layout
@@ -366,8 +377,7 @@ class Trainer:
     def _folder_record(self) -> dict[str, Any]:
         """The config the folder belongs to (``train_config.json``): files by content, not by path."""
         record = self.config.record()
-        cal = self.calibration
-        record["calibration"] = None if cal is None else cal.sha256
+        record["calibration"] = self.training["calibration_sha256"]
         record["region_model_fingerprint"] = self.training["region_model_fingerprint"]
         init = self.config.init_policy
         record["init_policy"] = None if init is None else file_sha256(init)
