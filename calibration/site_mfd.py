@@ -138,9 +138,11 @@ def _binned(points: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return np.asarray(centres), np.asarray(means)
 
 
-def summarise_mfd(site: ImportedSite, runs: tuple[LoadingRun, ...]) -> dict[str, Any]:
+def summarise_mfd(site: ImportedSite, runs: tuple[LoadingRun, ...], storage_veh: float | None = None) -> dict[str, Any]:
     """Critical accumulation, peak production, whether the region congests, and the unloading
-    branch's production relative to the loading branch's at the same accumulation."""
+    branch's production relative to the loading branch's at the same accumulation.
+    ``storage_veh``: the region's storage at jam (default the site's region's; a region of a
+    partition passes its own)."""
     loading, unloading = _branches(runs)
     edges = np.linspace(0.0, max(float(loading[:, 0].max()), 1.0) * (1 + 1e-9), _BINS + 1)
     centres, means = _binned(loading, edges)
@@ -155,7 +157,7 @@ def summarise_mfd(site: ImportedSite, runs: tuple[LoadingRun, ...]) -> dict[str,
         "critical_accumulation_veh": float(centres[k_crit]),
         "peak_production_veh_km_h": float(means[k_crit]),
         "peak_accumulation_veh": float(loading[:, 0].max()),
-        "region_storage_veh": site.region_storage_veh,
+        "region_storage_veh": site.region_storage_veh if storage_veh is None else storage_veh,
         "lowest_production_past_critical_share": lowest_past,
         "congested_branch": lowest_past < CONGESTED_SHARE,
         "unloading_over_loading_production": float(np.mean([u / m for m, u in shared])) if shared else None,

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from micro.site_region import Gate, Network, Region
 from perimeter_dual.core.plotting import pyplot, save_figure
 
-__all__ = ["draw_site"]
+__all__ = ["draw_partition", "draw_site"]
 
 
 def draw_site(
@@ -48,5 +49,34 @@ def draw_site(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(f"{title}: region and gates (labels: vehicles through each gate in the gate run)", fontsize=9)
+    ax.legend(loc="best", fontsize=8)
+    return save_figure(fig, path)
+
+
+def draw_partition(path: Path, network: Network, partition: Any, *, title: str) -> Path:
+    """The network's car edges in grey, each region's in its own colour, the boundary edges between
+    regions thick and the outer gates in red."""
+    from matplotlib.collections import LineCollection
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8, 8))
+    shapes = {e.getID(): [p[:2] for p in e.getShape()] for e in network.car_edges()}
+    ax.add_collection(LineCollection(list(shapes.values()), colors="0.8", linewidths=0.5))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for r, region in enumerate(partition.regions):
+        colour = colours[r % len(colours)]
+        ax.add_collection(LineCollection([shapes[e] for e in region.edges], colors=colour, linewidths=1.1))
+        ax.plot([], [], color=colour, label=f"{region.name}: {len(region.edges)} edges, {region.lane_km:.1f} lane-km")
+    crossing = sorted({e for _, _, edges in partition.boundaries for e in edges})
+    ax.add_collection(LineCollection([shapes[e] for e in crossing], colors="k", linewidths=2.2))
+    outer = sorted({g for gates in partition.outer_gates for g in gates})
+    ax.add_collection(LineCollection([shapes[e] for e in outer if e in shapes], colors="tab:red", linewidths=2.2))
+    ax.plot([], [], color="k", linewidth=2.2, label=f"boundary edges between regions ({len(crossing)})")
+    ax.plot([], [], color="tab:red", linewidth=2.2, label=f"outer gates ({len(outer)})")
+    ax.autoscale()
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"{title}: regions, their boundaries and the outer gates", fontsize=9)
     ax.legend(loc="best", fontsize=8)
     return save_figure(fig, path)

@@ -21,6 +21,8 @@ import subprocess
 import tempfile
 import time
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +40,7 @@ __all__ = [
     "LoadingRun",
     "measure_trip_table",
     "run_loading",
+    "run_loading_partition",
     "write_routes",
     "write_scaled_demand",
 ]
@@ -170,6 +173,53 @@ def run_loading(
 ) -> LoadingRun:
     """One loading run: the demand at ``scale``, simulated from the window's start until every
     vehicle has left or ``extra_s`` past the window's end; RuntimeError with SUMO's message."""
+    with _simulated(site, scale, seed, cycle_s, extra_s) as run:
+        gates = [g.edge for g in site.metered_gates]
+        edie = _edie(run.folder / "edgedata.xml", [set(run.network.counted_edges)], gates, cycle_s)
+        region = set(site.region_edges)
+        flows = _region_flows(run.folder / "vehroutes.xml", region, list(run.network.released_edges), run, edie)
+        return _loading_run(run, edie, 0, flows, site)
+
+
+def run_loading_partition(
+    site: ImportedSite, partition: Any, scale: float, seed: int, *, cycle_s: float = 96.0, extra_s: float = 3 * 3600.0
+) -> list[LoadingRun]:
+    """One loading run of :func:`run_loading`, measured in each region of ``partition`` (a
+    :class:`micro.site_partition.SitePartition`): one :class:`LoadingRun` per region, whose gates
+    are the edges that enter it (the boundaries from the other regions, then its outer gates) and
+    whose ``gate_vehicles`` are empty."""
+    with _simulated(site, scale, seed, cycle_s, extra_s) as run:
+        regions = [set(r.edges) for r in partition.regions]
+        counted = [r | region_internal_edges(run.net, r) for r in regions]
+        edie = _edie(run.folder / "edgedata.xml", counted, [], cycle_s)
+        released = dict(zip((g.edge for g in site.metered_gates), run.network.released_edges))
+        runs = []
+        for r, region in enumerate(regions):
+            entries = [e for i, h, edges in partition.boundaries if h == r for e in edges]
+            entries += [released.get(g, g) for g in partition.outer_gates[r]]
+            flows = _region_flows(run.folder / "vehroutes.xml", region, entries, run, edie)
+            runs.append(_loading_run(run, edie, r, flows, site))
+        return runs
+
+
+@dataclass
+class _Simulated:
+    """A finished loading run's folder and what made it."""
+
+    folder: Path
+    network: MeteredNetwork
+    net: Any
+    vehicles: int
+    begin_s: float
+    scale: float
+    seed: int
+    cycle_s: float
+    start: float
+
+
+@contextmanager
+def _simulated(site: ImportedSite, scale: float, seed: int, cycle_s: float, extra_s: float) -> Iterator[_Simulated]:
+    """Run SUMO on the scaled demand in a temporary folder and hand its outputs over."""
     import sumolib
 
     if not cycle_s > 0:
@@ -186,19 +236,25 @@ def run_loading(
             raise RuntimeError(
                 f"SUMO failed in the loading run (scale {scale:g}, seed {seed}): {proc.stderr.strip()[-400:]}"
             )
-        gates = [g.edge for g in site.metered_gates]
-        edie = _edie(folder / "edgedata.xml", set(network.counted_edges), gates, cycle_s)
-        flows = _region_flows(folder / "vehroutes.xml", site, network, net, edie["starts"], cycle_s)
-        tts_h, arrived = _tts(folder / "tripinfo.xml")
-        teleports = _teleports(folder / "statistics.xml")
-    n = _last_busy_interval(edie["accumulation"], edie["starts"], site.demand_window_s[1]) + 1
+        yield _Simulated(
+            folder, network, net, len(demand.vehicles), site.demand_window_s[0], scale, seed, cycle_s, start
+        )
+
+
+def _loading_run(
+    run: _Simulated, edie: dict[str, list], r: int, flows: dict[str, Any], site: ImportedSite
+) -> LoadingRun:
+    """Region ``r``'s :class:`LoadingRun` from the run's measurements."""
+    tts_h, arrived = _tts(run.folder / "tripinfo.xml")
+    accumulation = edie["accumulation"][r]
+    n = _last_busy_interval(accumulation, edie["starts"], site.demand_window_s[1]) + 1
     return LoadingRun(
-        scale=float(scale),
-        seed=seed,
-        cycle_s=cycle_s,
-        time_s=[t + cycle_s for t in edie["starts"][:n]],
-        accumulation_veh=edie["accumulation"][:n],
-        production_veh_km_h=edie["production"][:n],
+        scale=float(run.scale),
+        seed=run.seed,
+        cycle_s=run.cycle_s,
+        time_s=[t + run.cycle_s for t in edie["starts"][:n]],
+        accumulation_veh=accumulation[:n],
+        production_veh_km_h=edie["production"][r][:n],
         inflow_veh_h=flows["inflow"][:n],
         outflow_veh_h=flows["outflow"][:n],
         gate_inflow_veh_h=flows["gates"][:n],
@@ -206,10 +262,10 @@ def run_loading(
         accumulation_from_visits_veh=flows["accumulation"][:n],
         trip_length_km=flows["trip_length_km"],
         tts_h=tts_h,
-        vehicles=len(demand.vehicles),
+        vehicles=run.vehicles,
         arrived=arrived,
-        teleports=teleports,
-        wall_s=time.perf_counter() - start,
+        teleports=_teleports(run.folder / "statistics.xml"),
+        wall_s=time.perf_counter() - run.start,
     )
 
 
@@ -278,41 +334,45 @@ def _last_busy_interval(accumulation: list[float], starts: list[float], window_e
     return busy[-1] if busy else len(accumulation) - 1
 
 
-def _edie(path: Path, counted: set[str], gates: list[str], cycle_s: float) -> dict[str, list]:
-    """Per interval: Edie's accumulation and production over ``counted``, vehicles on each gate."""
+def _edie(path: Path, counted: list[set[str]], gates: list[str], cycle_s: float) -> dict[str, list]:
+    """Per interval: Edie's accumulation and production over each set of ``counted`` edges (one
+    list per set), and the vehicles on each gate."""
     starts: list[float] = []
-    accumulation: list[float] = []
-    production: list[float] = []
+    accumulation: list[list[float]] = [[] for _ in counted]
+    production: list[list[float]] = [[] for _ in counted]
     on_gates: list[list[float]] = []
     index = {g: k for k, g in enumerate(gates)}
     for _, elem in ET.iterparse(path):
         if elem.tag != "interval":
             continue
-        time_spent = distance = 0.0
+        time_spent, distance = [0.0] * len(counted), [0.0] * len(counted)
         gate_s = [0.0] * len(gates)
         for edge in elem.iter("edge"):
             eid, sampled = edge.get("id", ""), float(edge.get("sampledSeconds", "0"))
-            if eid in counted:
-                time_spent += sampled
-                distance += sampled * float(edge.get("speed", "0"))
+            for r, edges in enumerate(counted):
+                if eid in edges:
+                    time_spent[r] += sampled
+                    distance[r] += sampled * float(edge.get("speed", "0"))
             if eid in index:
                 gate_s[index[eid]] = sampled / cycle_s
         period = float(elem.get("end", "0")) - float(elem.get("begin", "0"))
         starts.append(float(elem.get("begin", "0")))
-        accumulation.append(time_spent / period)
-        production.append(distance / period * 3.6)  # veh-m/s -> veh-km/h
+        for r in range(len(counted)):
+            accumulation[r].append(time_spent[r] / period)
+            production[r].append(distance[r] / period * 3.6)  # veh-m/s -> veh-km/h
         on_gates.append(gate_s)
         elem.clear()
     return {"starts": starts, "accumulation": accumulation, "production": production, "gates": on_gates}
 
 
 def _region_flows(
-    path: Path, site: ImportedSite, network: MeteredNetwork, net: Any, starts: list[float], cycle_s: float
+    path: Path, region: set[str], entries: list[str], run: _Simulated, edie: dict[str, list]
 ) -> dict[str, Any]:
-    """Entries and exits of the region per interval [veh/h] and the mean distance per visit [km]."""
-    region = set(site.region_edges)
-    gates = {edge: k for k, edge in enumerate(network.released_edges)}  # a metered gate enters by its meter's piece
-    begin = starts[0] if starts else site.demand_window_s[0]
+    """Entries and exits of ``region`` per interval [veh/h] (per edge of ``entries``: a metered
+    gate enters by its meter's piece) and the mean distance per visit [km]."""
+    starts, cycle_s, net = edie["starts"], run.cycle_s, run.net
+    gates = {edge: k for k, edge in enumerate(entries)}
+    begin = starts[0] if starts else run.begin_s
     n = max(len(starts), 1)
     inflow, outflow, present_s = np.zeros(n), np.zeros(n), np.zeros(n)
     gate_in = np.zeros((n, len(gates)))

@@ -81,7 +81,8 @@ _KEPT = {
     "report": "nothing was changed",
     "network": "an import writes its site folder whole or not at all; mfd keeps its finished loading runs: "
     "the same command again runs only the rest",
-    "regions": "nothing was written (the known answer writes its files when every run has ended)",
+    "regions": "known-answer and partition write their files whole or not at all; mfd keeps its finished "
+    "loading runs: the same command again runs only the rest",
 }
 
 _HANDLERS = {

@@ -1,14 +1,28 @@
-"""`regions`: several regions. ``regions known-answer`` runs the 2013 two-region system
-(Geroliminis, Haddad and Ramezani) under no control, the greedy feedback, multi-region PI and
-the multi-region MPC and writes its table, JSON and figure."""
+"""`regions`: several regions.
+
+``regions known-answer`` runs the 2013 two-region system (Geroliminis, Haddad and Ramezani)
+under no control, the greedy feedback, multi-region PI and the multi-region MPC and writes its
+table, JSON and figure. ``regions partition SITE`` splits an imported site's region into
+regions (``--region NAME=SPEC``, SPEC one of ``bbox:X0,Y0,X1,Y1``, ``polygon:FILE.geojson``,
+``edges:FILE`` or ``rest``) and writes ``partition.json`` and its figure; ``regions mfd SITE
+--partition DIR`` measures every region's MFD from SUMO loading runs."""
 
 from __future__ import annotations
 
+import argparse
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
-from perimeter_dual.cli.options import EXIT_OK, non_negative_float, output_folder, seed_number
+from perimeter_dual.cli.options import (
+    EXIT_OK,
+    non_negative_float,
+    output_folder,
+    positive_float,
+    seed_number,
+    worker_count,
+)
 
 __all__ = ["add_regions", "regions"]
 
@@ -31,9 +45,109 @@ def add_regions(sub: Any) -> None:
         help="lognormal demand factor per cycle and OD flow (0: the paper's deterministic demand)",
     )
     ka.add_argument("--controllers", nargs="+", choices=list(KNOWN_ANSWER_CONTROLLERS), default=None)
+    part = inner.add_parser("partition", help="split an imported site's region into regions; partition.json")
+    part.add_argument("site_folder", type=Path, help="a site folder written by `network import`")
+    part.add_argument(
+        "--region",
+        dest="regions",
+        action="append",
+        type=region_argument,
+        required=True,
+        metavar="NAME=SPEC",
+        help="a region: NAME=bbox:X0,Y0,X1,Y1 | NAME=polygon:FILE | NAME=edges:FILE | NAME=rest (repeat, in order)",
+    )
+    part.add_argument("--out", type=Path, required=True, help="folder for partition.json and partition.png")
+    mfd = inner.add_parser("mfd", help="every region's MFD from SUMO loading runs (cached: an interrupted run resumes)")
+    mfd.add_argument("site_folder", type=Path)
+    mfd.add_argument("--partition", type=Path, required=True, help="a folder or file written by `regions partition`")
+    mfd.add_argument("--scales", type=positive_float("--scales"), nargs="+", default=[0.5, 1.0, 1.5, 2.0])
+    mfd.add_argument("--seeds", type=seed_number, nargs="+", default=[101, 102])
+    mfd.add_argument("--cycle", type=positive_float("--cycle"), default=96.0, help="measurement interval [s]")
+    mfd.add_argument("--workers", type=worker_count, default=2)
+    mfd.add_argument("--out", type=Path, required=True, help="folder for regions_mfd.{json,md,png} and the run cache")
+
+
+def region_argument(text: str) -> tuple[str, Any]:
+    """``NAME=SPEC`` as (name, a RegionSpec or "rest"); one line naming what is allowed."""
+    from micro.site_partition import REST
+    from micro.site_region import RegionSpec
+
+    allowed = "NAME=bbox:X0,Y0,X1,Y1, NAME=polygon:FILE, NAME=edges:FILE or NAME=rest"
+    name, sep, spec = text.partition("=")
+    if not sep or not name.strip():
+        raise argparse.ArgumentTypeError(f"--region takes {allowed}; got {text!r}")
+    if spec == REST:
+        return name, REST
+    kind, sep, value = spec.partition(":")
+    if kind == "bbox" and sep:
+        try:
+            box = tuple(float(v) for v in value.split(","))
+        except ValueError:
+            box = ()
+        if len(box) != 4 or not all(math.isfinite(v) for v in box):
+            raise argparse.ArgumentTypeError(f"--region {name}=bbox: takes 4 finite numbers X0,Y0,X1,Y1; got {value!r}")
+        try:
+            return name, RegionSpec(bbox=box)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    if kind in ("polygon", "edges") and sep and value:
+        return name, RegionSpec(**{kind: Path(value)})
+    raise argparse.ArgumentTypeError(f"--region takes {allowed}; got {text!r}")
 
 
 def regions(args: Any) -> int:
+    handler = {"known-answer": _known_answer, "partition": _partition, "mfd": _mfd}[args.regions_command]
+    return handler(args)
+
+
+def _partition(args: Any) -> int:
+    import json
+
+    from micro.site_figure import draw_partition
+    from micro.site_partition import partition_site
+    from micro.site_region import read_network
+    from perimeter_dual.core.imported_site import load_site
+    from perimeter_dual.core.store import atomic_write_json
+
+    site = load_site(args.site_folder)
+    partition = partition_site(site, args.regions)
+    out = output_folder(args.out)
+    atomic_write_json(out / "partition.json", partition.to_dict())
+    draw_partition(out / "partition.png", read_network(site.network_path), partition, title=site.name)
+    for region, gates in zip(partition.regions, partition.outer_gates):
+        into = sum(len(e) for _, h, e in partition.boundaries if h == partition.regions.index(region))
+        print(
+            f"{region.name}: {len(region.edges)} edges, {region.lane_km:.1f} car lane-km, "
+            f"{len(gates)} outer gates, {into} boundary edges into it"
+        )
+    print(json.dumps({"partition": partition.fingerprint(), "out": str(out)}))
+    return EXIT_OK
+
+
+def _mfd(args: Any) -> int:
+    from calibration.regions_mfd import measure_regions_mfd, write_regions_mfd
+    from micro.site_partition import read_partition
+    from perimeter_dual.core.imported_site import load_site
+
+    site = load_site(args.site_folder)
+    partition = read_partition(args.partition, site)
+    out = output_folder(args.out)
+    mfd = measure_regions_mfd(
+        site,
+        partition,
+        args.scales,
+        args.seeds,
+        cache=out / "runs",
+        cycle_s=args.cycle,
+        workers=args.workers,
+        progress=lambda msg: print(f"regions mfd: {msg}", file=sys.stderr),
+    )
+    paths = write_regions_mfd(mfd, out)
+    sys.stdout.write(paths[1].read_text())
+    return EXIT_OK
+
+
+def _known_answer(args: Any) -> int:
     from perimeter_dual.experiments.regions import KNOWN_ANSWER_CONTROLLERS, run_known_answer
 
     out = output_folder(args.out)

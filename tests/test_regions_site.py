@@ -1,0 +1,146 @@
+"""Regions of an imported site (issue 35): the study grid (3 x 3 blocks, imported through the
+same path as any network) split into its centre and its periphery, the partition's checks on
+bad input, and each region measured in the same SUMO loading run (their accumulations add up
+to the site region's)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from micro.site_import import ImportRequest, import_site
+from micro.site_loading import run_loading, run_loading_partition
+from micro.site_partition import REST, SitePartition, partition_site, read_partition
+from micro.site_region import RegionSpec, read_network
+from perimeter_dual.cli import main
+from perimeter_dual.core.imported_site import load_site
+from perimeter_dual.core.scenario import Scenario
+from perimeter_dual.core.site import GridSite
+from tests.test_site_import import _grid_files
+
+pytestmark = pytest.mark.micro
+
+GRID = Scenario(name="regions-test", site=GridSite(grid_blocks=3, n_inner_od_points=10), demand_scale=0.1)
+L = GRID.site.link_length_m
+CENTRE = RegionSpec(bbox=(L - 50.0, L - 50.0, 2 * L + 50.0, 2 * L + 50.0))
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory: pytest.TempPathFactory):
+    folder = tmp_path_factory.mktemp("regions")
+    net, routes, box = _grid_files(GRID, folder)
+    return load_site(
+        import_site(ImportRequest(network=net, routes=(routes,), region=RegionSpec(bbox=box), out=folder / "site"))
+    )
+
+
+def test_the_grid_splits_into_centre_and_periphery(site) -> None:
+    partition = partition_site(site, [("centre", CENTRE), ("periphery", REST)])
+    centre, periphery = partition.regions
+    assert set(centre.edges) | set(periphery.edges) == set(site.region_edges)
+    assert not set(centre.edges) & set(periphery.edges)
+    # the centre block's 4 junctions: 8 links between them and their inner OD points' connectors
+    assert len(centre.edges) >= 8 and len(periphery.edges) > len(centre.edges)
+    assert [(i, h) for i, h, _ in partition.boundaries] == [(0, 1), (1, 0)]
+    # every link from a centre junction to a periphery junction crosses: 8 each way on 3 x 3 blocks
+    assert all(len(edges) == 8 for _, _, edges in partition.boundaries)
+    assert partition.outer_gates[0] == () and set(partition.outer_gates[1]) == {g.edge for g in site.gates}
+    assert partition.next_region == ((0, 1), (0, 1))
+    again = SitePartition.from_dict(json.loads(json.dumps(partition.to_dict())), site)
+    assert again == partition and again.fingerprint() == partition.fingerprint()
+
+
+def test_an_edited_partition_or_one_of_another_site_is_refused(site, tmp_path: Path) -> None:
+    doc = partition_site(site, [("centre", CENTRE), ("periphery", REST)]).to_dict()
+    edited = json.loads(json.dumps(doc))
+    edited["regions"][0]["edges"].pop()
+    with pytest.raises(ValueError, match="edited"):
+        SitePartition.from_dict(edited, site)
+    other = {**doc, "site_fingerprint": "0" * 64}
+    with pytest.raises(ValueError, match="another site"):
+        SitePartition.from_dict(other, site)
+    with pytest.raises(ValueError, match="no such partition"):
+        read_partition(tmp_path / "missing.json", site)
+
+
+def _corner_edges(site, corner: tuple[float, float]) -> list[str]:
+    net = read_network(site.network_path).net
+    near = []
+    for eid in site.region_edges:
+        edge = net.getEdge(eid)
+        ends = [n.getCoord()[:2] for n in (edge.getFromNode(), edge.getToNode())]
+        if all(abs(x - corner[0]) <= L + 1 and abs(y - corner[1]) <= 45 for x, y in ends):
+            near.append(eid)
+    return near
+
+
+@pytest.mark.parametrize(
+    ("regions", "message"),
+    [
+        ([("centre", CENTRE)], "at least 2 regions"),
+        ([("a", REST), ("b", REST)], "only one region can be the rest"),
+        ([("centre", CENTRE), ("again", CENTRE), ("periphery", REST)], "overlap"),
+        ([("centre", CENTRE), ("centre", REST)], "distinct"),
+        ([("centre", CENTRE), ("east", RegionSpec(bbox=(2 * L + 60, -60, 3 * L + 60, 3 * L + 60)))], "in no region"),
+        ([("nowhere", RegionSpec(bbox=(L + 60, L + 60, L + 100, L + 100))), ("rest", REST)], "holds no"),
+    ],
+)
+def test_a_bad_partition_is_refused_in_one_line(site, regions, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        partition_site(site, regions)
+
+
+def test_a_region_that_is_not_connected_is_refused(site, tmp_path: Path) -> None:
+    pieces = _corner_edges(site, (0.0, 0.0)) + _corner_edges(site, (3 * L, 3 * L))
+    listed = tmp_path / "corners.txt"
+    listed.write_text("\n".join(pieces) + "\n")
+    with pytest.raises(ValueError, match="not connected"):
+        partition_site(site, [("corners", RegionSpec(edges=listed)), ("rest", REST)])
+
+
+def test_more_regions_than_the_site_holds_are_refused(site) -> None:
+    too_many = [(f"r{i}", CENTRE) for i in range(len(site.region_edges) // 4 + 1)]
+    with pytest.raises(ValueError, match="need at least 4 edges each"):
+        partition_site(site, too_many)
+
+
+def test_the_regions_accumulations_add_up_to_the_sites_in_one_loading_run(site) -> None:
+    partition = partition_site(site, [("centre", CENTRE), ("periphery", REST)])
+    whole = run_loading(site, 1.0, 1)
+    centre, periphery = run_loading_partition(site, partition, 1.0, 1)
+    n = min(len(whole.accumulation_veh), len(centre.accumulation_veh), len(periphery.accumulation_veh))
+    total = np.asarray(centre.accumulation_veh[:n]) + np.asarray(periphery.accumulation_veh[:n])
+    assert np.allclose(total, whole.accumulation_veh[:n], rtol=1e-9, atol=1e-9)
+    assert max(centre.accumulation_veh) > 0 and max(periphery.accumulation_veh) > 0
+    # each region's Edie accumulation against its visits' own count (independent of edgeData)
+    for run in (centre, periphery):
+        assert np.mean(run.accumulation_from_visits_veh) == pytest.approx(np.mean(run.accumulation_veh), rel=0.1)
+    # the centre's entries are the periphery's boundary crossings into it (no outer gate feeds it)
+    assert sum(centre.inflow_veh_h) > 0 and sum(centre.inflow_veh_h) == pytest.approx(
+        sum(centre.outflow_veh_h), rel=0.02
+    )
+
+
+def test_the_partition_and_mfd_commands(site, tmp_path: Path, capsys) -> None:
+    box = ",".join(f"{v:g}" for v in CENTRE.bbox)
+    part = tmp_path / "partition"
+    args = ["regions", "partition", str(site.directory), "--region", f"centre=bbox:{box}", "--region", "periphery=rest"]
+    assert main([*args, "--out", str(part)]) == 0
+    assert (part / "partition.json").is_file() and (part / "partition.png").is_file()
+    assert "centre:" in capsys.readouterr().out
+    out = tmp_path / "mfd"
+    mfd = ["regions", "mfd", str(site.directory), "--partition", str(part), "--scales", "1", "--seeds", "1"]
+    assert main([*mfd, "--out", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "| centre |" in table and "| periphery |" in table
+    assert {p.name for p in out.iterdir()} >= {"regions_mfd.json", "regions_mfd.md", "regions_mfd.png", "runs"}
+    assert main([*mfd, "--out", str(out)]) == 0  # cached: nothing runs again
+    assert "1 cached, 0 to run" in capsys.readouterr().err
+    for bad in ("centre=bbox:1,2,3", "centre", "centre=circle:5"):
+        with pytest.raises(SystemExit) as stop:
+            main([*args[:3], "--region", bad, "--out", str(part)])
+        assert stop.value.code == 2
+        assert "--region" in capsys.readouterr().err
