@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from calibration.site_mfd import summarise_mfd
-from micro.site_loading import LOADING_VERSION, LoadingRun, run_loading_partition
+from micro.partition_loading import PartitionRun, run_loading_partition
+from micro.site_loading import LOADING_VERSION, LoadingRun
 from micro.site_partition import SitePartition
 from micro.sumo_tools import sumo_version
 from perimeter_dual.core.imported_site import ImportedSite
@@ -37,12 +38,14 @@ __all__ = ["RegionsMFD", "measure_regions_mfd", "regions_mfd_markdown", "write_r
 
 @dataclass(frozen=True)
 class RegionsMFD:
-    """Per region of ``partition``: its loading runs (in (scale, seed) order) and their summary."""
+    """Per region of ``partition``: its loading runs (in (scale, seed) order) and their summary;
+    ``loading``: the partition's runs themselves (trips included), by (scale, seed)."""
 
     site: ImportedSite
     partition: SitePartition
     runs: tuple[tuple[LoadingRun, ...], ...]
     summaries: tuple[dict[str, Any], ...]
+    loading: dict[tuple[float, int], PartitionRun]
 
 
 def _key(partition: SitePartition, scale: float, seed: int, cycle_s: float) -> str:
@@ -57,19 +60,18 @@ def _key(partition: SitePartition, scale: float, seed: int, cycle_s: float) -> s
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _cached(path: Path, k: int) -> list[LoadingRun] | None:
+def _cached(path: Path, k: int) -> PartitionRun | None:
+    """A cached run (None: none); ValueError naming a file that is not one of this partition."""
     if not path.is_file():
         return None
     try:
-        doc = json.loads(path.read_text())
-        runs = [LoadingRun(**r) for r in doc["runs"]]
-    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError) as exc:
-        raise ValueError(
-            f"loading-run cache {path} is not a partition's loading run ({type(exc).__name__}); remove it"
-        ) from None
-    if len(runs) != k:
-        raise ValueError(f"loading-run cache {path} holds {len(runs)} regions, the partition {k}; remove it")
-    return runs
+        run = PartitionRun.from_dict(json.loads(path.read_text())["run"])
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError, KeyError, ValueError) as exc:
+        kind = type(exc).__name__
+        raise ValueError(f"loading-run cache {path} is not a partition's loading run ({kind}); remove it") from None
+    if len(run.regions) != k:
+        raise ValueError(f"loading-run cache {path} holds {len(run.regions)} regions, the partition {k}; remove it")
+    return run
 
 
 def measure_regions_mfd(
@@ -105,18 +107,18 @@ def measure_regions_mfd(
         }
         for n, future in enumerate(as_completed(futures), 1):
             job = futures[future]
-            runs = future.result()
-            doc = {"partition": partition.fingerprint(), "versions": versions(), "runs": [r.to_dict() for r in runs]}
+            run = future.result()
+            doc = {"partition": partition.fingerprint(), "versions": versions(), "run": run.to_dict()}
             atomic_write_json(cache / f"partition-loading-{_key(partition, *job, cycle_s)}.json", doc)
-            done[job] = runs
-            peaks = ", ".join(f"{max(r.accumulation_veh):.0f}" for r in runs)
+            done[job] = run
+            peaks = ", ".join(f"{max(r.accumulation_veh):.0f}" for r in run.regions)
             wall = time.perf_counter() - start
             say(f"[{n}/{len(todo)}] scale {job[0]:g} seed {job[1]}: peaks {peaks} veh ({wall:.0f} s)")
-    per_region = tuple(tuple(done[job][r] for job in jobs) for r in range(partition.k))
+    per_region = tuple(tuple(done[job].regions[r] for job in jobs) for r in range(partition.k))
     summaries = tuple(
         summarise_mfd(site, runs, storage_veh=region.storage_veh) for runs, region in zip(per_region, partition.regions)
     )
-    return RegionsMFD(site, partition, per_region, summaries)
+    return RegionsMFD(site, partition, per_region, summaries, {job: done[job] for job in jobs})
 
 
 def regions_mfd_markdown(mfd: RegionsMFD) -> str:

@@ -40,7 +40,6 @@ __all__ = [
     "LoadingRun",
     "measure_trip_table",
     "run_loading",
-    "run_loading_partition",
     "write_routes",
     "write_scaled_demand",
 ]
@@ -179,27 +178,6 @@ def run_loading(
         region = set(site.region_edges)
         flows = _region_flows(run.folder / "vehroutes.xml", region, list(run.network.released_edges), run, edie)
         return _loading_run(run, edie, 0, flows, site)
-
-
-def run_loading_partition(
-    site: ImportedSite, partition: Any, scale: float, seed: int, *, cycle_s: float = 96.0, extra_s: float = 3 * 3600.0
-) -> list[LoadingRun]:
-    """One loading run of :func:`run_loading`, measured in each region of ``partition`` (a
-    :class:`micro.site_partition.SitePartition`): one :class:`LoadingRun` per region, whose gates
-    are the edges that enter it (the boundaries from the other regions, then its outer gates) and
-    whose ``gate_vehicles`` are empty."""
-    with _simulated(site, scale, seed, cycle_s, extra_s) as run:
-        regions = [set(r.edges) for r in partition.regions]
-        counted = [r | region_internal_edges(run.net, r) for r in regions]
-        edie = _edie(run.folder / "edgedata.xml", counted, [], cycle_s)
-        released = dict(zip((g.edge for g in site.metered_gates), run.network.released_edges))
-        runs = []
-        for r, region in enumerate(regions):
-            entries = [e for i, h, edges in partition.boundaries if h == r for e in edges]
-            entries += [released.get(g, g) for g in partition.outer_gates[r]]
-            flows = _region_flows(run.folder / "vehroutes.xml", region, entries, run, edie)
-            runs.append(_loading_run(run, edie, r, flows, site))
-        return runs
 
 
 @dataclass

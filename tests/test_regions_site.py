@@ -11,8 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from micro.partition_loading import run_loading_partition
 from micro.site_import import ImportRequest, import_site
-from micro.site_loading import run_loading, run_loading_partition
+from micro.site_loading import run_loading
 from micro.site_partition import REST, SitePartition, partition_site, read_partition
 from micro.site_region import RegionSpec, read_network
 from perimeter_dual.cli import main
@@ -110,7 +111,8 @@ def test_more_regions_than_the_site_holds_are_refused(site) -> None:
 def test_the_regions_accumulations_add_up_to_the_sites_in_one_loading_run(site) -> None:
     partition = partition_site(site, [("centre", CENTRE), ("periphery", REST)])
     whole = run_loading(site, 1.0, 1)
-    centre, periphery = run_loading_partition(site, partition, 1.0, 1)
+    both = run_loading_partition(site, partition, 1.0, 1)
+    centre, periphery = both.regions
     n = min(len(whole.accumulation_veh), len(centre.accumulation_veh), len(periphery.accumulation_veh))
     total = np.asarray(centre.accumulation_veh[:n]) + np.asarray(periphery.accumulation_veh[:n])
     assert np.allclose(total, whole.accumulation_veh[:n], rtol=1e-9, atol=1e-9)
@@ -118,6 +120,9 @@ def test_the_regions_accumulations_add_up_to_the_sites_in_one_loading_run(site) 
     # each region's Edie accumulation against its visits' own count (independent of edgeData)
     for run in (centre, periphery):
         assert np.mean(run.accumulation_from_visits_veh) == pytest.approx(np.mean(run.accumulation_veh), rel=0.1)
+    # every trip enters the periphery first (the centre has no outer gate); some end in the centre
+    assert both.trips and all(t.origin == 1 or t.gate == -1 for t in both.trips)
+    assert {t.destination for t in both.trips} == {0, 1}
     # the centre's entries are the periphery's boundary crossings into it (no outer gate feeds it)
     assert sum(centre.inflow_veh_h) > 0 and sum(centre.inflow_veh_h) == pytest.approx(
         sum(centre.outflow_veh_h), rel=0.02
