@@ -47,8 +47,10 @@ __all__ = [
     "Registry",
     "build_controller",
     "build_plant",
+    "check_state_design",
     "register_controller",
     "register_plant",
+    "register_state_design",
     "take_options",
 ]
 
@@ -284,6 +286,31 @@ def register_plant(
         "plant", name, entry_point, summary, libraries=libraries, model_version=model_version, calibrated=calibrated
     )
     return REGISTRY.register(entry, replace=replace)
+
+
+def register_state_design(
+    name: str, entry_point: str | Any, *, summary: str, libraries: tuple[str, ...] = (), replace: bool = False
+) -> Entry:
+    """Register a PPO state design in :data:`REGISTRY`: ``"package.module:attribute"`` (imported on
+    first use) or the object itself, with ``dimension`` (an int >= 1) and ``features(observation,
+    scales)`` (see :mod:`perimeter_dual.rl.state_designs`); ``train(state=name)`` then trains on it
+    and a policy saved with it runs wherever the name is registered."""
+    if entry_point is None:
+        raise ValueError(f"state design {name!r} needs its object or 'package.module:attribute'; got None")
+    if not isinstance(entry_point, str):
+        check_state_design(name, entry_point)
+    entry = Entry("state", name, entry_point, summary, libraries=libraries)
+    return REGISTRY.register(entry, replace=replace)
+
+
+def check_state_design(name: str, design: Any) -> None:
+    """ValueError unless ``design`` has what a state design supplies: ``dimension`` (an int >= 1)
+    and ``features``."""
+    dimension = getattr(design, "dimension", None)
+    if isinstance(dimension, bool) or not isinstance(dimension, int) or dimension < 1:
+        raise ValueError(f"state design {name!r}: dimension must be an int >= 1; got {dimension!r}")
+    if not callable(getattr(design, "features", None)):
+        raise ValueError(f"state design {name!r}: {design!r} has no features(observation, scales)")
 
 
 _SUMO = ("eclipse-sumo", "libsumo")

@@ -38,6 +38,7 @@ from perimeter_dual.rl.spaces import (
     state_dimension,
     state_vector,
 )
+from perimeter_dual.rl.state_designs import StateDesign, StudyState, state_design
 from perimeter_dual.rl.training import (
     DEFAULT_RECIPE,
     DEFAULT_TRAINING_SEEDS,
@@ -77,6 +78,8 @@ __all__ = [
     "PolicyShape",
     "PrivilegedCriticPolicy",
     "Recipe",
+    "StateDesign",
+    "StudyState",
     "TrainConfig",
     "TrainConfigError",
     "TrainResult",
@@ -99,6 +102,7 @@ __all__ = [
     "register_envs",
     "reward_from_completed",
     "save_policy",
+    "state_design",
     "state_dimension",
     "state_vector",
     "train",

@@ -23,7 +23,8 @@ from perimeter_dual.rl.env import validate_replication_seeds
 from perimeter_dual.rl.plants import training_plants
 from perimeter_dual.rl.policy_io import check_policy_site, read_metadata
 from perimeter_dual.rl.randomise import RANDOMISE
-from perimeter_dual.rl.spaces import ACTIONS, PI_RESIDUAL_ACTIONS, STATE_DESIGNS
+from perimeter_dual.rl.spaces import ACTIONS, PI_RESIDUAL_ACTIONS
+from perimeter_dual.rl.state_designs import state_design, state_design_names
 
 __all__ = [
     "BUDGET_FIELDS",
@@ -319,7 +320,7 @@ class TrainConfig:
     def __post_init__(self) -> None:
         self._normalise()
         _check_choice("plant", self.plant, training_plants())
-        _check_choice("state", self.state, STATE_DESIGNS)
+        _check_choice("state", self.state, state_design_names())
         _check_choice("action", self.action, ACTIONS)
         _check_choice("randomise", self.randomise, RANDOMISE)
         _check_choice("vectorisation", self.vectorisation, VECTORISATIONS)
@@ -393,10 +394,12 @@ class TrainConfig:
         if not isinstance(self.scenario.site, ImportedSite):
             return
         name = self.scenario.site.name
-        if self.state == "6d":
+        if getattr(state_design(self.state), "reads_od_demand", False):
             raise _refuse(
                 "state",
-                lambda n: f"{n('state')} 6d reads the grid's OD demand profile; on imported site {name!r}: 1d or 2d",
+                lambda n: (
+                    f"{n('state')} {self.state} reads the grid's OD demand profile; on imported site {name!r}: 1d or 2d"
+                ),
             )
         if self.action != "homogeneous":
             raise _refuse(

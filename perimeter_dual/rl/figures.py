@@ -21,7 +21,7 @@ from perimeter_dual.core.demand import DemandProfile
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.types import Observation
 from perimeter_dual.rl.controller import PPOController
-from perimeter_dual.rl.spaces import state_vector
+from perimeter_dual.rl.spaces import STATE_DESIGNS, state_vector
 
 __all__ = ["PolicyShape", "check_1d_shape", "plot_learning_curves", "plot_policy", "policy_rates_veh_h"]
 
@@ -132,8 +132,13 @@ def plot_policy(
     ``scenario``: gives the demand profile (6D levels) and the rate bounds drawn as guides.
     ``max_inner_density_veh_km``: right end of the D_p axis. ``feeder_density_levels_veh_km``:
     the D_f of each 2D curve. ``feeder_density_veh_km``: the fixed D_f of the 6D curves (the
-    study uses the mean over a run). Returns the path written.
+    study uses the mean over a run). Returns the path written. A registered state design other
+    than the study's is refused (its axes are its own).
     """
+    if controller.state_design not in STATE_DESIGNS:
+        raise ValueError(
+            f"plot_policy draws the study's state designs ({', '.join(STATE_DESIGNS)}); got {controller.state_design!r}"
+        )
     import matplotlib
 
     matplotlib.use("Agg")

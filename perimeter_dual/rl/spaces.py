@@ -3,7 +3,9 @@
 Written once for the gymnasium env, the batched VecEnv and the :class:`PPOController`, so a
 policy sees the same numbers in training and in evaluation, on either plant.
 
-State designs (Li et al., ITSC 2023, Eqs. 4-6):
+State designs (Li et al., ITSC 2023, Eqs. 4-6), each a
+:class:`~perimeter_dual.rl.state_designs.StateDesign` the registry names (one call,
+``register_state_design``, adds another: see :mod:`perimeter_dual.rl.state_designs`):
 
 - ``"1d"``: [D_p]
 - ``"2d"``: [D_p, D_f]
@@ -73,6 +75,7 @@ from perimeter_dual.core.imported_site import ImportedSite
 from perimeter_dual.core.registry import REGISTRY
 from perimeter_dual.core.scenario import VEHICLE_SPACING_AT_JAM_M, Scenario
 from perimeter_dual.core.types import Observation
+from perimeter_dual.rl.state_designs import BUILTIN_STATE_DESIGNS, state_design
 
 __all__ = [
     "ACTIONS",
@@ -99,12 +102,11 @@ __all__ = [
 #: Lane length one stopped vehicle occupies [m] (jam density = 1000 / 7.5 veh/km per lane): the
 #: scenario's, which also sizes the feeders' storage.
 JAM_SPACING_M = VEHICLE_SPACING_AT_JAM_M
-#: The state designs of the study (Table I), as the registry names them.
-STATE_DESIGNS: tuple[str, ...] = REGISTRY.names("state")
+#: The state designs of the study (Table I), as the registry names them (those registered at run
+#: time: :func:`~perimeter_dual.rl.state_designs.state_design_names`).
+STATE_DESIGNS: tuple[str, ...] = tuple(BUILTIN_STATE_DESIGNS)
 #: What the critic sees besides the state in training (see the module docstring).
 CRITIC_FEATURES: tuple[str, ...] = ("time", "inner_backlog", "feeder_queue")
-#: Where n12, n22, n21, n11 sit in the OD_CLASSES order of Observation.future_demand_veh.
-_FUTURE_DEMAND_ORDER = tuple(OD_CLASSES.index(code) for code in ("12", "22", "21", "11"))
 
 
 #: What a policy's actions set (see :class:`ActionLayout`), as the registry names them.
@@ -315,10 +317,8 @@ def actor_dimension(design: str, layout: ActionLayout | None = None) -> int:
 
 
 def state_dimension(design: str) -> int:
-    """Number of state variables of a design ("1d" -> 1, "2d" -> 2, "6d" -> 6)."""
-    if design not in STATE_DESIGNS:
-        raise ValueError(f"state design must be one of {STATE_DESIGNS}; got {design!r}")
-    return int(design[0])
+    """Number of state variables of a registered design ("1d" -> 1, "2d" -> 2, "6d" -> 6)."""
+    return state_design(design).dimension
 
 
 @dataclass(frozen=True)
@@ -395,18 +395,17 @@ class ObservationScales:
 
 
 def state_vector(observation: Observation, design: str, scales: ObservationScales) -> np.ndarray:
-    """The scaled state of one observation (shape (d,)) or of a batch (shape (B, d)), float32 in [0, 1]."""
-    d = state_dimension(design)
-    inner = np.asarray(observation.inner_density_veh_km, dtype=float) / scales.inner_density_veh_km
-    columns = [inner]
-    if d >= 2:
-        columns.append(np.asarray(observation.feeder_density_veh_km, dtype=float) / scales.feeder_density_veh_km)
-    if d == 6:
-        demand = np.asarray(observation.future_demand_veh, dtype=float)
-        scale = np.asarray(scales.future_demand_veh, dtype=float)
-        scaled = np.divide(demand, scale, out=np.zeros_like(demand), where=scale > 0)
-        columns.extend(scaled[..., j] for j in _FUTURE_DEMAND_ORDER)
-    return np.clip(np.stack(columns, axis=-1), 0.0, 1.0).astype(np.float32)
+    """The scaled state of one observation (shape (d,)) or of a batch (shape (B, d)), float32 in
+    [0, 1]: the registered design's features, clipped to the observation space's bounds."""
+    chosen = state_design(design)
+    values = np.asarray(chosen.features(observation, scales), dtype=float)
+    batch = np.shape(observation.inner_density_veh_km)
+    if values.shape != (*batch, chosen.dimension):
+        raise ValueError(
+            f"state design {design!r}: features gave shape {values.shape}, not {(*batch, chosen.dimension)} "
+            f"(the observation's batch shape {batch}, then its dimension)"
+        )
+    return np.clip(values, 0.0, 1.0).astype(np.float32)
 
 
 def critic_features(observation: Observation, scenario: Scenario) -> np.ndarray:

@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from macro.builders import resolve_calibration
 from perimeter_dual.controllers.builders import pi_gains_for
+from perimeter_dual.core.registry import REGISTRY, Entry
 from perimeter_dual.core.scenario import Scenario
 from perimeter_dual.core.versions import versions
 from perimeter_dual.rl.callbacks import (
@@ -121,7 +122,8 @@ def region_model_fingerprint(region_model: Any) -> str:
 
 @dataclass(frozen=True)
 class _EnvFactory:
-    """Picklable env constructor for worker processes."""
+    """Picklable env constructor for worker processes (``registered``: the state designs registered
+    in this process, restored in the worker)."""
 
     factory_plant: str
     scenario: Scenario
@@ -131,8 +133,12 @@ class _EnvFactory:
     calibration: Any = None
     critic_state: bool = False
     action: str | ActionLayout = "homogeneous"
+    registered: tuple[Entry, ...] = field(
+        default_factory=lambda: tuple(e for e in REGISTRY.added() if e.kind == "state")
+    )
 
     def __call__(self) -> Monitor:
+        REGISTRY.restore(self.registered)
         env = PerimeterEnv(
             plant_factory(self.factory_plant, self.scenario, self.calibration),
             state=self.state,
