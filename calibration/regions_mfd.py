@@ -33,7 +33,16 @@ from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 
-__all__ = ["RegionsMFD", "measure_regions_mfd", "regions_mfd_markdown", "write_regions_mfd"]
+#: Bumped with any change to what a partition's loading run records (2: its trips too).
+PARTITION_LOADING_VERSION = 2
+
+__all__ = [
+    "PARTITION_LOADING_VERSION",
+    "RegionsMFD",
+    "measure_regions_mfd",
+    "regions_mfd_markdown",
+    "write_regions_mfd",
+]
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,7 @@ def _key(partition: SitePartition, scale: float, seed: int, cycle_s: float) -> s
         "seed": int(seed),
         "cycle_s": float(cycle_s),
         "loading_version": LOADING_VERSION,
+        "partition_loading_version": PARTITION_LOADING_VERSION,
         "sumo": sumo_version(),
     }
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]

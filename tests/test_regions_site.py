@@ -137,15 +137,45 @@ def test_the_partition_and_mfd_commands(site, tmp_path: Path, capsys) -> None:
     assert (part / "partition.json").is_file() and (part / "partition.png").is_file()
     assert "centre:" in capsys.readouterr().out
     out = tmp_path / "mfd"
-    mfd = ["regions", "mfd", str(site.directory), "--partition", str(part), "--scales", "1", "--seeds", "1"]
+    mfd = ["regions", "mfd", str(site.directory), "--partition", str(part), "--scales", "1", "--seeds", "1", "2"]
     assert main([*mfd, "--out", str(out)]) == 0
     table = capsys.readouterr().out
     assert "| centre |" in table and "| periphery |" in table
-    assert {p.name for p in out.iterdir()} >= {"regions_mfd.json", "regions_mfd.md", "regions_mfd.png", "runs"}
+    written = {"regions_mfd.json", "regions_mfd.md", "regions_mfd.png", "regions_calibration.json", "runs"}
+    assert {p.name for p in out.iterdir()} >= written
     assert main([*mfd, "--out", str(out)]) == 0  # cached: nothing runs again
-    assert "1 cached, 0 to run" in capsys.readouterr().err
+    assert "2 cached, 0 to run" in capsys.readouterr().err
+    _check_calibration(site, part, out / "regions_calibration.json")
+    compare = ["regions", "compare", str(site.directory), "--partition", str(part), "--seeds", "1", "2"]
+    calibration = ["--calibration", str(out / "regions_calibration.json")]
+    controllers = ["--controllers", "npc", "pi-outer", "greedy", "pi-regions"]
+    assert main([*compare, *calibration, *controllers, "--out", str(tmp_path / "cmp")]) == 0
+    assert "| pi-regions - pi-outer |" in capsys.readouterr().out
+    other = tmp_path / "other.json"
+    doc = json.loads((out / "regions_calibration.json").read_text())
+    other.write_text(json.dumps({**doc, "partition_fingerprint": "f" * 64}))
+    assert main([*compare, "--calibration", str(other), "--out", str(tmp_path / "cmp2")]) == 2
+    assert "another partition" in capsys.readouterr().err
     for bad in ("centre=bbox:1,2,3", "centre", "centre=circle:5"):
         with pytest.raises(SystemExit) as stop:
             main([*args[:3], "--region", bad, "--out", str(part)])
         assert stop.value.code == 2
         assert "--region" in capsys.readouterr().err
+
+
+def _check_calibration(site, part: Path, path: Path) -> None:
+    """The calibrated network is the partition's: its regions' storages as jam accumulations,
+    its boundaries and routes, every trip of the scale-1 runs in its demand."""
+    from calibration.regions_calibrate import RegionsCalibration
+
+    partition = read_partition(part, site)
+    doc = json.loads(path.read_text())
+    calibration = RegionsCalibration.from_dict(doc, partition.fingerprint())
+    net = calibration.network
+    assert net.names == ("centre", "periphery")
+    assert [m.jam_accumulation_veh for m in net.regions] == pytest.approx([r.storage_veh for r in partition.regions])
+    assert net.boundaries == ((0, 1), (1, 0)) and net.next_region == partition.next_region
+    assert len(net.gate_regions) == len(partition.outer_gates[1]) and set(net.gate_regions) == {1}
+    assert 0.8 * site.demand_vehicles <= calibration.demand.total_veh() <= 1.05 * site.demand_vehicles
+    with pytest.raises(ValueError, match="another partition"):
+        RegionsCalibration.from_dict(doc, "0" * 64)

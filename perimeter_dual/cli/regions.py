@@ -64,7 +64,21 @@ def add_regions(sub: Any) -> None:
     mfd.add_argument("--seeds", type=seed_number, nargs="+", default=[101, 102])
     mfd.add_argument("--cycle", type=positive_float("--cycle"), default=96.0, help="measurement interval [s]")
     mfd.add_argument("--workers", type=worker_count, default=2)
-    mfd.add_argument("--out", type=Path, required=True, help="folder for regions_mfd.{json,md,png} and the run cache")
+    mfd.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="folder for regions_mfd.{json,md,png}, regions_calibration.json (with 2+ seeds and scale 1) and the cache",
+    )
+    cmp_ = inner.add_parser("compare", help="multi-region controllers on a partition's calibrated macro plant")
+    cmp_.add_argument("site_folder", type=Path)
+    cmp_.add_argument("--partition", type=Path, required=True)
+    cmp_.add_argument("--calibration", type=Path, required=True, help="regions_calibration.json of `regions mfd`")
+    cmp_.add_argument("--seeds", type=seed_number, nargs="+", default=list(range(1, 11)))
+    cmp_.add_argument("--noise-sigma", type=non_negative_float("--noise-sigma"), default=0.1)
+    cmp_.add_argument("--demand-scale", type=positive_float("--demand-scale"), default=1.0)
+    cmp_.add_argument("--controllers", nargs="+", default=None, help="default: every one")
+    cmp_.add_argument("--out", type=Path, required=True, help="folder for comparison.{json,md} and accumulation.png")
 
 
 def region_argument(text: str) -> tuple[str, Any]:
@@ -96,7 +110,8 @@ def region_argument(text: str) -> tuple[str, Any]:
 
 
 def regions(args: Any) -> int:
-    handler = {"known-answer": _known_answer, "partition": _partition, "mfd": _mfd}[args.regions_command]
+    handlers = {"known-answer": _known_answer, "partition": _partition, "mfd": _mfd, "compare": _compare}
+    handler = handlers[args.regions_command]
     return handler(args)
 
 
@@ -144,6 +159,46 @@ def _mfd(args: Any) -> int:
     )
     paths = write_regions_mfd(mfd, out)
     sys.stdout.write(paths[1].read_text())
+    seeds = sorted(set(args.seeds))
+    if len(seeds) >= 2 and 1.0 in [float(s) for s in args.scales]:
+        from calibration.regions_calibrate import calibrate_regions
+        from perimeter_dual.core.store import atomic_write_json
+
+        calibration = calibrate_regions(mfd)
+        atomic_write_json(out / "regions_calibration.json", calibration.to_dict())
+        print(f"regions mfd: calibration written to {out / 'regions_calibration.json'}", file=sys.stderr)
+    else:
+        print("regions mfd: no calibration (it needs 2 or more seeds and scale 1 among the scales)", file=sys.stderr)
+    return EXIT_OK
+
+
+def _compare(args: Any) -> int:
+    import json
+
+    from calibration.regions_calibrate import RegionsCalibration
+    from micro.site_partition import read_partition
+    from perimeter_dual.core.imported_site import load_site
+    from perimeter_dual.experiments.regions_compare import SITE_REGIONS_CONTROLLERS, run_regions_comparison
+
+    site = load_site(args.site_folder)
+    partition = read_partition(args.partition, site)
+    try:
+        doc = json.loads(args.calibration.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--calibration {args.calibration}: cannot be read as JSON ({exc})") from None
+    calibration = RegionsCalibration.from_dict(doc, partition.fingerprint())
+    out = output_folder(args.out)
+    controllers = args.controllers or list(SITE_REGIONS_CONTROLLERS)
+    run_regions_comparison(
+        calibration,
+        out,
+        seeds=args.seeds,
+        noise_sigma=args.noise_sigma,
+        demand_scale=args.demand_scale,
+        controllers=controllers,
+        title=f"{site.name}, regions {', '.join(r.name for r in partition.regions)}",
+    )
+    sys.stdout.write((out / "comparison.md").read_text())
     return EXIT_OK
 
 

@@ -23,6 +23,7 @@ __all__ = [
     "REGIONS_CONTROLLERS",
     "GreedyRegions",
     "NoControlRegions",
+    "OuterPI",
     "RegionsPI",
     "RegionsPIGains",
     "run_regions_episode",
@@ -146,8 +147,43 @@ class RegionsPI:
         return self._control[:, nb:] * self.plant.open_gate_veh_h, u
 
 
+class OuterPI:
+    """The single-region PI on the outer perimeter: one loop on the whole site's accumulation
+    (the sum over its regions) against the sum of the regions' critical accumulations (times
+    ``setpoint_fraction``), every outer gate at the same share of its capacity, every boundary
+    between regions open (at the upper bound of u): what a one-region controller does on a
+    multi-region network."""
+
+    name = "pi-outer"
+
+    def __init__(self, gains: RegionsPIGains | None = None):
+        self.gains = gains if gains is not None else RegionsPIGains()
+
+    def reset(self, plant: RegionsPlant) -> None:
+        self.plant = plant
+        self.setpoint = self.gains.setpoint_fraction * float(np.sum(_critical(plant.network)))
+        self._previous: np.ndarray | None = None
+
+    def act(self, observation: RegionsObservation) -> Action:
+        error = (observation.region_accumulation_veh.sum(axis=1) - self.setpoint) / self.setpoint
+        if self._previous is None:
+            self._share, self._previous = np.ones_like(error), error
+        g = self.gains
+        self._share = np.clip(self._share - g.proportional * (error - self._previous) - g.integral * error, 0.0, 1.0)
+        self._previous = error
+        u = np.full((error.size, len(self.plant.network.boundaries)), self.plant.u_bounds[1])
+        if not self.plant.network.gate_regions:
+            return None, u
+        return self._share[:, None] * self.plant.open_gate_veh_h, u
+
+
 #: The multi-region controllers by name (the MPC: :mod:`perimeter_dual.controllers.regions_mpc`).
-REGIONS_CONTROLLERS = {"npc": NoControlRegions, "greedy": GreedyRegions, "pi-regions": RegionsPI}
+REGIONS_CONTROLLERS = {
+    "npc": NoControlRegions,
+    "greedy": GreedyRegions,
+    "pi-outer": OuterPI,
+    "pi-regions": RegionsPI,
+}
 
 
 def run_regions_episode(plant: RegionsPlant, controller: Any, seeds: Any) -> list[Any]:

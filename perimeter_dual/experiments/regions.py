@@ -32,6 +32,8 @@ __all__ = [
     "KNOWN_ANSWER_VERSION",
     "known_answer_batch",
     "known_answer_markdown",
+    "paired_against",
+    "regions_batch",
     "run_known_answer",
 ]
 
@@ -50,10 +52,14 @@ KNOWN_ANSWER_VERSION = 1
 def known_answer_batch(
     name: str, seeds: Sequence[int], noise_sigma: float
 ) -> tuple[list[Any], np.ndarray, dict[str, Any]]:
-    """One batch of episodes (one per seed): summaries, each region's accumulation per cycle of
-    the first seed, and the controller's own figures (solve times)."""
-    plant = two_region_2013_plant(noise_sigma)
-    controller = KNOWN_ANSWER_CONTROLLERS[name]()
+    """One batch of the known answer's episodes (one per seed), see :func:`regions_batch`."""
+    return regions_batch(two_region_2013_plant(noise_sigma), KNOWN_ANSWER_CONTROLLERS[name](), seeds)
+
+
+def regions_batch(plant: Any, controller: Any, seeds: Sequence[int]) -> tuple[list[Any], np.ndarray, dict[str, Any]]:
+    """One batch of episodes of ``plant`` (one per seed) under ``controller``: the summaries,
+    each region's accumulation per cycle of the first seed, and the controller's own figures
+    (an MPC's solve times)."""
     observation = plant.reset(list(seeds))
     controller.reset(plant)
     trace = [observation.region_accumulation_veh[0].copy()]
@@ -110,7 +116,7 @@ def run_known_answer(
         "seeds": [int(s) for s in seeds],
         "noise_sigma": float(noise_sigma),
         "runs": runs,
-        "paired": _paired(runs),
+        "paired": paired_against(runs),
         "versions": versions(),
     }
     atomic_write_json(out / "known_answer.json", doc)
@@ -123,10 +129,11 @@ def _tts(run: dict[str, Any]) -> dict[int, float]:
     return {int(s): v for s, v in run["tts_h"].items()}
 
 
-def _paired(runs: dict[str, Any]) -> dict[str, Any]:
-    """Every controller against the greedy feedback and against no control (where they ran)."""
+def paired_against(runs: dict[str, Any], references: Sequence[str] = ("greedy", "npc")) -> dict[str, Any]:
+    """Every controller against each reference that ran (the greedy feedback and no control by
+    default), paired by seed: ``"name - reference"`` to its :class:`PairedDifference` dict."""
     out = {}
-    for reference in ("greedy", "npc"):
+    for reference in references:
         if reference not in runs:
             continue
         for name, run in runs.items():

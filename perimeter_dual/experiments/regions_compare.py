@@ -1,0 +1,149 @@
+"""Controllers compared on a site partition's calibrated multi-region macro plant (issue 35):
+no control, the single-region PI on the outer perimeter, the greedy feedback, multi-region PI
+and the multi-region MPC, paired over seeds (a seeded lognormal demand factor per cycle and OD
+flow), against the single-region PI. ``perimeter-dual regions compare`` writes
+``comparison.json``, ``comparison.md`` and ``accumulation.png``.
+
+The macro plant counts time inside the regions and at the outer gates, not on the site's roads
+outside the regions (a single site region's calibration adds those with its trip table; a
+partition's does not yet), so its TTS is below SUMO's for the same demand.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.regions_calibrate import RegionsCalibration
+from perimeter_dual.controllers.regions import GreedyRegions, NoControlRegions, OuterPI, RegionsPI
+from perimeter_dual.controllers.regions_mpc import RegionsMPC, RegionsMPCOptions
+from perimeter_dual.core.plotting import pyplot, save_figure
+from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
+from perimeter_dual.core.versions import versions
+from perimeter_dual.experiments.regions import paired_against, regions_batch
+
+__all__ = ["SITE_REGIONS_CONTROLLERS", "comparison_markdown", "run_regions_comparison"]
+
+SITE_REGIONS_CONTROLLERS = {
+    "npc": NoControlRegions,
+    "pi-outer": OuterPI,
+    "greedy": GreedyRegions,
+    "pi-regions": RegionsPI,
+    "mpc-regions": lambda: RegionsMPC(RegionsMPCOptions(objective="tts", horizon_cycles=10)),
+}
+_REFERENCES = ("pi-outer", "npc")
+
+
+def _check(controllers: Sequence[str], seeds: Sequence[int], noise_sigma: float, demand_scale: float) -> None:
+    unknown = [c for c in controllers if c not in SITE_REGIONS_CONTROLLERS]
+    if unknown or not controllers:
+        raise ValueError(f"regions compare: controllers must be among {list(SITE_REGIONS_CONTROLLERS)}; got {unknown}")
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"regions compare: seeds must be distinct; got {list(seeds)}")
+    for name, value in (("noise_sigma", noise_sigma), ("demand_scale", demand_scale)):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+            raise ValueError(f"regions compare: {name} must be a finite number >= 0; got {value!r}")
+
+
+def run_regions_comparison(
+    calibration: RegionsCalibration,
+    out: str | Path,
+    *,
+    seeds: Sequence[int] = tuple(range(1, 11)),
+    noise_sigma: float = 0.1,
+    demand_scale: float = 1.0,
+    controllers: Sequence[str] = tuple(SITE_REGIONS_CONTROLLERS),
+    title: str = "",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Every controller on the calibrated plant at ``demand_scale``, one batch of ``seeds``."""
+    _check(controllers, seeds, noise_sigma, demand_scale)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs, traces = {}, {}
+    for name in controllers:
+        start = time.perf_counter()
+        plant = calibration.plant(demand_scale=demand_scale, noise_sigma=noise_sigma)
+        summaries, trace, info = regions_batch(plant, SITE_REGIONS_CONTROLLERS[name](), seeds)
+        runs[name] = {
+            "tts_h": {str(s): m.tts_h for s, m in zip(seeds, summaries)},
+            "tts_inside_h": {str(s): list(m.tts_inside_h) for s, m in zip(seeds, summaries)},
+            "tts_outside_h": {str(s): m.tts_outside_h for s, m in zip(seeds, summaries)},
+            "status": {str(s): m.status.value for s, m in zip(seeds, summaries)},
+            "wall_s": time.perf_counter() - start,
+            **info,
+        }
+        traces[name] = trace
+        if progress:
+            print(f"regions compare: {name} done in {runs[name]['wall_s']:.1f} s", file=sys.stderr)
+    doc = {
+        "title": title,
+        "partition_fingerprint": calibration.partition_fingerprint,
+        "regions": list(calibration.network.names),
+        "seeds": [int(s) for s in seeds],
+        "noise_sigma": float(noise_sigma),
+        "demand_scale": float(demand_scale),
+        "runs": runs,
+        "paired": paired_against(runs, _REFERENCES),
+        "versions": versions(),
+    }
+    atomic_write_json(out / "comparison.json", doc)
+    atomic_write_bytes(out / "comparison.md", comparison_markdown(doc).encode())
+    _figure(traces, calibration, out / "accumulation.png")
+    return doc
+
+
+def comparison_markdown(doc: dict[str, Any]) -> str:
+    """Mean TTS per controller (inside each region, at the gates) and the paired differences."""
+    names = [n for n in SITE_REGIONS_CONTROLLERS if n in doc["runs"]]
+    regions = doc["regions"]
+    seeds = doc["seeds"]
+    lines = [
+        f"{doc['title'] or 'Regions'}: macro plant, demand x{doc['demand_scale']:g}, seeds {seeds[0]}-{seeds[-1]} "
+        f"({len(seeds)}), demand noise sigma {doc['noise_sigma']:g}.",
+        "",
+        f"| controller | mean TTS [veh h] | inside {' / '.join(regions)} [veh h] | at the gates [veh h] | completed |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for name in names:
+        run = doc["runs"][name]
+        inside = np.mean(np.array(list(run["tts_inside_h"].values())), axis=0)
+        done = sum(v == "completed" for v in run["status"].values())
+        lines.append(
+            f"| {name} | {np.mean(list(run['tts_h'].values())):,.1f} | {' / '.join(f'{v:,.1f}' for v in inside)} "
+            f"| {np.mean(list(run['tts_outside_h'].values())):,.1f} | {done} of {len(seeds)} |"
+        )
+    lines += ["", "| paired difference | mean [veh h] | 95 % interval | relative | lower / higher | verdict |"]
+    lines.append("|---|---:|---|---:|---:|---|")
+    for label in [f"{n} - {r}" for r in _REFERENCES for n in names if f"{n} - {r}" in doc["paired"]]:
+        d = doc["paired"][label]
+        if d is None:
+            continue
+        low, high = d["ci95_h"]
+        lines.append(
+            f"| {label} | {d['mean_h']:+,.1f} | [{low:+,.1f}, {high:+,.1f}] | {100 * d['relative']:+.1f} % "
+            f"| {d['lower']} / {d['higher']} | {d['verdict']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _figure(traces: dict[str, np.ndarray], calibration: RegionsCalibration, path: Path) -> None:
+    plt = pyplot()
+    net = calibration.network
+    fig, axes = plt.subplots(1, net.k, figsize=(5 * net.k, 3.8))
+    for name, trace in traces.items():
+        for r, ax in enumerate(np.atleast_1d(axes)):
+            ax.plot(np.arange(len(trace)) * calibration.cycle_s / 60.0, trace[:, r], label=name)
+    for r, ax in enumerate(np.atleast_1d(axes)):
+        ax.axhline(net.regions[r].critical_accumulation_veh, color="grey", lw=0.6, ls="--")
+        ax.set_title(net.names[r])
+        ax.set_xlabel("time [min]")
+    np.atleast_1d(axes)[0].set_ylabel("accumulation [veh] (first seed)")
+    np.atleast_1d(axes)[-1].legend(fontsize=8)
+    save_figure(fig, path)
