@@ -134,8 +134,8 @@ def _region_edges(network: Network, site: ImportedSite, name: str, spec: RegionS
     return chosen
 
 
-def _pieces(network: Network, edges: set[str]) -> list[int]:
-    """Sizes (in edges) of the connected pieces of ``edges`` in the road graph, largest first."""
+def _components(network: Network, edges: set[str]) -> dict[str, str]:
+    """Each edge's connected piece of ``edges`` in the road graph (a representative node id)."""
     parent: dict[str, str] = {}
 
     def find(x: str) -> str:
@@ -148,11 +148,21 @@ def _pieces(network: Network, edges: set[str]) -> list[int]:
         edge = network.net.getEdge(eid)
         a, b = find(edge.getFromNode().getID()), find(edge.getToNode().getID())
         parent[a] = b
-    sizes: dict[str, int] = {}
-    for eid in edges:
-        root = find(network.net.getEdge(eid).getFromNode().getID())
-        sizes[root] = sizes.get(root, 0) + 1
-    return sorted(sizes.values(), reverse=True)
+    return {eid: find(network.net.getEdge(eid).getFromNode().getID()) for eid in edges}
+
+
+def _pieces(network: Network, edges: set[str], site_piece: dict[str, str]) -> list[int]:
+    """Sizes (in edges) of the pieces of ``edges`` that break a connected piece of the site's
+    region apart (a piece the site's region has on its own is not one), largest first; one
+    entry when the region is connected."""
+    pieces: dict[str, list[str]] = {}
+    for eid, root in _components(network, edges).items():
+        pieces.setdefault(root, []).append(eid)
+    by_site: dict[str, list[int]] = {}
+    for members in pieces.values():
+        by_site.setdefault(site_piece[members[0]], []).append(len(members))
+    split = [sizes for sizes in by_site.values() if len(sizes) > 1]
+    return sorted(split[0], reverse=True) if split else [len(edges)]
 
 
 def _check_regions(site: ImportedSite, names: list[str], chosen: list[set[str]], network: Network) -> None:
@@ -177,14 +187,16 @@ def _check_regions(site: ImportedSite, names: list[str], chosen: list[set[str]],
             f"{len(left)} of the site's region edges are in no region (e.g. {sorted(left)[0]}): give regions that "
             f"cover the site's region, or name one region {REST!r}"
         )
+    site_piece = _components(network, set(site.region_edges))
     for name, edges in zip(names, chosen):
         if len(edges) < MIN_EDGES_PER_REGION:
             raise ValueError(f"region {name!r} holds {len(edges)} edge(s); a region needs {MIN_EDGES_PER_REGION}")
-        pieces = _pieces(network, edges)
+        pieces = _pieces(network, edges, site_piece)
         if len(pieces) > 1:
             raise ValueError(
-                f"region {name!r} is not connected: its {len(edges)} edges fall in {len(pieces)} pieces "
-                f"(of {', '.join(map(str, pieces[:5]))} edges)"
+                f"region {name!r} is not connected: {len(pieces)} of its pieces lie in one connected piece of the "
+                f"site's region (of {', '.join(map(str, pieces[:5]))} edges); move the boundary so that each "
+                "region is one piece"
             )
 
 
