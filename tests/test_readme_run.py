@@ -8,12 +8,14 @@ it does not) and why the command still means what it says. A command that cannot
 runs parsing-only (``tests/test_readme_commands.py`` parses it) and :data:`PARSE_ONLY` says why;
 what it would have written, where a command below reads it, is a committed file named there.
 
-A command passes when it exits 0 and writes what it names (``--out``; a training's policy). About
-5.5 minutes on this machine's two cores, shared (the test prints each command's time with ``-s``).
+A command passes when it exits 0 and writes what it names (``--out``; a training's policy, after at
+least one PPO update). 375 s here on two cores that other work shared (load about 5); ``-s``
+prints each command's time.
 """
 
 from __future__ import annotations
 
+import json
 import shlex
 import shutil
 import subprocess
@@ -75,12 +77,14 @@ BUDGETS: dict[str, Budget] = {
         "the macro policy on meso, one seed, a tenth of the demand", _opts(("--seeds", "1"), SMALL_DEMAND)
     ),
     "train --plant micro --init runs/ppo-macro/policy.zip --out runs/ppo-micro": Budget(
-        "fine-tuning on SUMO, one batch of 4 episodes, the best kept on one seed, a tenth of the demand",
-        _opts(("--episodes", "4"), ("--eval-seeds", "4"), SMALL_DEMAND),
+        "fine-tuning on SUMO, the best kept on one seed, a tenth of the demand, 8 episodes: its episodes end "
+        "sooner there than the rollout of 4 assumes, and the budget would stop that rollout before its update",
+        _opts(("--episodes", "8"), ("--eval-seeds", "4"), SMALL_DEMAND),
     ),
     "train --plant meso --init runs/ppo-macro/policy.zip --eval-seeds 11 12 13 --out runs/ppo-meso": Budget(
-        "fine-tuning on meso, one batch of 8 episodes, the best kept on one seed, a tenth of the demand",
-        _opts(("--episodes", "8"), ("--eval-seeds", "11"), SMALL_DEMAND),
+        "fine-tuning on meso, the best kept on one seed, a tenth of the demand, 12 episodes (8 stop the "
+        "first rollout before its update, as on SUMO above)",
+        _opts(("--episodes", "12"), ("--eval-seeds", "11"), SMALL_DEMAND),
     ),
     "evaluate --plant micro --controller pi pi-balanced mpc-gates --feeder-skew 3 --seeds 1 2 3": Budget(
         "the three controllers on SUMO with skewed feeders, one seed, a tenth of the demand",
@@ -157,6 +161,11 @@ def _written(argv: list[str]) -> list[str]:
     return [f"{out}/policy.zip"] if argv[0] == "train" else [out]
 
 
+def _updates(folder: Path) -> int:
+    """The PPO updates a training folder's checkpoint records."""
+    return int(json.loads((folder / "checkpoint.json").read_text())["updates"])
+
+
 def _copy_working_folder(to: Path) -> None:
     listed = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True).stdout
     for name in filter(None, listed.decode().split("\0")):
@@ -201,6 +210,8 @@ def test_every_docs_command_runs(tmp_path):
         done = subprocess.run([*_cli(), *run], cwd=tmp_path, capture_output=True, text=True)
         times.append(f"{time.perf_counter() - start:6.1f} s  perimeter-dual {shlex.join(run)}")
         missing = [path for path in _written(run) if not (tmp_path / path).exists()]
+        if run[0] == "train" and not missing and _updates(tmp_path / run[run.index("--out") + 1]) == 0:
+            missing.append("a PPO update")
         if done.returncode != 0 or missing:
             failures.append(f"`perimeter-dual {shlex.join(run)}` exit {done.returncode}, missing {missing}: "
                             f"{done.stderr[-1500:]}")  # fmt: skip
