@@ -117,15 +117,8 @@ from perimeter_dual.rl.config import (
     TrainConfigError,
 )
 from perimeter_dual.rl.evaluation import batch_tts_h, micro_tts_h
-from perimeter_dual.rl.trainer import (
-    Trainer,
-    TrainResult,
-    _EnvFactory,
-    fine_tune,
-    make_venv,
-    region_model_fingerprint,
-    train,
-)
+from perimeter_dual.rl.trainer import Trainer, TrainResult, fine_tune, region_model_fingerprint, train
+from perimeter_dual.rl.venvs import _EnvFactory, make_venv
 
 __all__ = [
     "BEST_POLICY_FILE",
