@@ -314,3 +314,19 @@ def test_a_pi_residual_training_on_sumo_records_the_calibration_its_pi_law_read(
     # a homogeneous policy on SUMO reads no calibration, and records none
     plain = train(out_dir=tmp_path / "plain", action="homogeneous", **run)
     assert read_metadata(plain.policy_path).training["calibration"] is None
+
+
+@pytest.mark.slow  # about a minute: a macro policy, then 4 SUMO episodes at a tenth of the demand
+@pytest.mark.micro
+def test_a_training_that_made_no_update_says_so_and_exits_incomplete(tmp_path: Path, capsys) -> None:
+    """Fine-tuning on SUMO at a tenth of the demand: its 4 episodes end before the first rollout
+    fills, so no PPO update is made; train said "0 updates" and exited 0."""
+    source = tmp_path / "macro"
+    assert main(["train", "--plant", "macro", "--episodes", "25", "--out", str(source), "--no-progress"]) == EXIT_OK
+    capsys.readouterr()
+    micro = ["train", "--plant", "micro", "--init", str(source / "policy.zip"), "--episodes", "4"]
+    status = main([*micro, "--demand-scale", "0.1", "--out", str(tmp_path / "micro"), "--no-progress"])
+    out = capsys.readouterr()
+    assert "0 updates" in out.out  # the case itself (shorter episodes: the rollout never fills)
+    assert status == EXIT_INCOMPLETE
+    assert "made no PPO update" in out.err and "raise --episodes" in out.err

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from perimeter_dual.cli.options import (
+    EXIT_INCOMPLETE,
     EXIT_OK,
     add_scenario_options,
     calibration_from,
@@ -199,10 +201,17 @@ def train(args: argparse.Namespace) -> int:
             f"partial: {result.episodes} of {result.budget_episodes} episodes; the same command again goes on "
             "(with a larger --stop-after, or without it to finish)"
         )
+    if result.updates == 0:
+        print(
+            f"perimeter-dual: train made no PPO update: its {result.episodes} episodes ended before the first "
+            "rollout filled (this plant's episodes are shorter than the budget assumes); the policy saved is the "
+            "initial one: raise --episodes",
+            file=sys.stderr,
+        )
     if result.best_evaluation is not None:
         best = result.best_evaluation
         print(
             f"best on seeds {best['seeds']}: {result.best_policy_path} (after {best['episodes']} episodes, "
             f"mean TTS {best['mean_tts_h']:.1f} h)"
         )
-    return EXIT_OK
+    return EXIT_INCOMPLETE if result.updates == 0 else EXIT_OK
