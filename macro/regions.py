@@ -191,13 +191,15 @@ def _region_entries(
     total_backlog = _sum(backlog)
     inner_accepted = accepted if model.receiving_structure == "shared" else model.inner_receiving_fraction(n_now, ops)
     entered = ops.minimum(total_backlog, inner_accepted * (model.inner_entry_capacity_veh_h * dt_h))
-    inner = [entered * _share(b, total_backlog, ops) for b in backlog]
+    # each destination's share, never more than waits for it: a share computed in floating point
+    # may pass a hair more than waits, and a negative remainder would grow (exact with one destination)
+    inner = [ops.minimum(entered * _share(b, total_backlog, ops), b) for b in backlog]
     if gate_rate_veh_h is None:
         return inner, []
     total_waiting = _sum(waiting)
     gate_share = ops.per_meter(accepted * (model.entry_capacity_veh_h * dt_h))
     inflow = ops.minimum(total_waiting, ops.minimum(gate_rate_veh_h * dt_h, gate_share))
-    return inner, [inflow * _share(w, total_waiting, ops) for w in waiting]
+    return inner, [ops.minimum(inflow * _share(w, total_waiting, ops), w) for w in waiting]
 
 
 def _sum(values: Sequence[Any]) -> Any:

@@ -262,3 +262,24 @@ def test_the_known_answer_command_writes_its_table_json_and_figure(tmp_path, cap
     printed = capsys.readouterr().out
     assert "| greedy |" in printed and "greedy - npc" in printed
     assert main(["regions", "known-answer", "--out", str(out), "--seeds", "1", "1"]) == 2
+
+
+def test_a_gate_that_lets_everything_through_never_leaves_a_negative_queue():
+    """Split by destination in floating point, a gate's inflow could pass a hair more than waits
+    for one destination; the negative remainder then doubled every sub-step (the study grid's
+    greedy run reached -2e48 veh at a gate)."""
+    plant = _three_regions(noise=0.0)
+    net = plant.network
+    rng = np.random.default_rng(11)
+    batch = 20000
+    queue = [
+        [rng.uniform(0, 3, (batch, len(net.gates_of(i)))) for _ in range(3)] if net.gates_of(i) else []
+        for i in range(3)
+    ]
+    zero = [[np.zeros(batch) for _ in range(3)] for _ in range(3)]
+    arrivals = [[np.zeros_like(q) for q in row] for row in queue]
+    rates = [np.full((batch, len(net.gates_of(i))), 1e9) if net.gates_of(i) else None for i in range(3)]
+    step = regions_substep(zero, queue, zero, zero, arrivals, rates, [np.ones(batch)] * 4, 12.0, net)
+    for row in step.gate_queue_veh:
+        for q in row:
+            assert np.all(q >= 0.0)

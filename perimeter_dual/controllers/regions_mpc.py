@@ -207,8 +207,8 @@ class RegionsMPC:
             start = time.perf_counter()
             solution = self._solver(x0=self._start(e), p=self._parameters(observation, e), lbx=self._lbx, ubx=self._ubx)
             self.solve_times_s.append(time.perf_counter() - start)
-            if self._solver.stats()["success"]:
-                self._plans[e] = np.asarray(solution["x"]).reshape(-1)
+            if self._solver.stats()["success"]:  # IPOPT may end a hair outside its bounds
+                self._plans[e] = np.clip(np.asarray(solution["x"]).reshape(-1), self._lbx, self._ubx)
             else:
                 self.failures += 1
                 self._plans[e] = self._start(e)

@@ -46,7 +46,7 @@ KNOWN_ANSWER_CONTROLLERS = {
     "mpc-tts": lambda: RegionsMPC(RegionsMPCOptions(objective="tts")),
 }
 #: Bump with any change that moves the known answer's numbers (the model, the controllers).
-KNOWN_ANSWER_VERSION = 1
+KNOWN_ANSWER_VERSION = 2
 
 
 def known_answer_batch(
