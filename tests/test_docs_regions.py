@@ -55,3 +55,43 @@ def test_the_committed_mpc_runs_are_what_the_code_gives():
     stored = doc["runs"]["mpc-completions"]["tts_h"]
     for seed, summary in zip(doc["seeds"][:2], summaries):
         assert summary.tts_h == pytest.approx(stored[str(seed)], rel=5e-3), seed
+
+
+REGIONS = DOCS / "results" / "regions"
+COMPARISONS = [REGIONS / "ingolstadt21-central-2" / "compare-x2", REGIONS / "study-grid" / "compare"]
+
+
+@pytest.mark.parametrize("folder", COMPARISONS, ids=lambda p: p.parent.name)
+def test_a_committed_regions_comparison_table_is_its_json(folder: Path):
+    from perimeter_dual.experiments.regions_compare import comparison_markdown
+
+    doc = json.loads((folder / "comparison.json").read_text())
+    table = (folder / "comparison.md").read_text()
+    assert table == comparison_markdown(doc)
+    for name, run in doc["runs"].items():  # a run that did not complete says so in the table
+        if any(v != "completed" for v in run["status"].values()):
+            assert "Not completed" in table and name in table.split("Not completed")[1]
+
+
+def test_ingolstadt21s_regions_are_its_committed_site_and_their_tables_its_runs():
+    """The partition belongs to the committed site, the calibration to the partition, and the
+    MFD table is what `regions mfd` writes from the committed runs (no number typed by hand)."""
+    from calibration.regions_calibrate import RegionsCalibration
+    from calibration.regions_mfd import RegionsMFD, regions_mfd_markdown
+    from calibration.site_mfd import summarise_mfd
+    from micro.site_loading import LoadingRun
+    from micro.site_partition import read_partition
+    from perimeter_dual.core.imported_site import load_site
+
+    folder = REGIONS / "ingolstadt21-central-2"
+    site = load_site(DOCS / "results" / "sites" / "ingolstadt21-central")
+    partition = read_partition(folder / "partition", site)
+    doc = json.loads((folder / "mfd" / "regions_mfd.json").read_text())
+    assert doc["partition"]["fingerprint"] == partition.fingerprint()
+    runs = tuple(tuple(LoadingRun(**r) for r in region["runs"]) for region in doc["regions"])
+    summaries = tuple(summarise_mfd(site, r, storage_veh=g.storage_veh) for r, g in zip(runs, partition.regions))
+    mfd = RegionsMFD(site, partition, runs, summaries, {})
+    assert (folder / "mfd" / "regions_mfd.md").read_text() == regions_mfd_markdown(mfd)
+    assert all(s["congested_branch"] for s in summaries)
+    calibration = json.loads((folder / "mfd" / "regions_calibration.json").read_text())
+    RegionsCalibration.from_dict(calibration, partition.fingerprint())

@@ -130,6 +130,9 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
             f"| {label} | {d['mean_h']:+,.1f} | [{low:+,.1f}, {high:+,.1f}] | {100 * d['relative']:+.1f} % "
             f"| {d['lower']} / {d['higher']} | {d['verdict']} |"
         )
+    incomplete = [n for n in names if any(v != "completed" for v in doc["runs"][n]["status"].values())]
+    if incomplete:
+        lines += ["", f"Not completed (TTS a lower bound, the episode cap reached): {', '.join(incomplete)}."]
     return "\n".join(lines) + "\n"
 
 
