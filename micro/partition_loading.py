@@ -11,7 +11,7 @@ outer gate, or departing inside), and the region it was in last: the partition's
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -112,7 +112,3 @@ def _region_trips(path: Path, regions: list[set[str]], gates: dict[str, int]) ->
         gate = gates.get(edges[first - 1], DEPARTED_INSIDE) if first > 0 else DEPARTED_INSIDE
         trips.append(RegionTrip(entered, origin, gate, visited[-1][1]))
     return trips
-
-
-def partition_trips_dict(trips: tuple[RegionTrip, ...]) -> list[dict[str, Any]]:
-    return [asdict(t) for t in trips]

@@ -193,6 +193,9 @@ class _Simulated:
     seed: int
     cycle_s: float
     start: float
+    tts_h: float  # the whole network's, from tripinfo (read once per run)
+    arrived: int
+    teleports: int
 
 
 @contextmanager
@@ -214,16 +217,16 @@ def _simulated(site: ImportedSite, scale: float, seed: int, cycle_s: float, extr
             raise RuntimeError(
                 f"SUMO failed in the loading run (scale {scale:g}, seed {seed}): {proc.stderr.strip()[-400:]}"
             )
-        yield _Simulated(
-            folder, network, net, len(demand.vehicles), site.demand_window_s[0], scale, seed, cycle_s, start
-        )
+        tts_h, arrived = _tts(folder / "tripinfo.xml")
+        teleports = _teleports(folder / "statistics.xml")
+        vehicles, begin = len(demand.vehicles), site.demand_window_s[0]
+        yield _Simulated(folder, network, net, vehicles, begin, scale, seed, cycle_s, start, tts_h, arrived, teleports)
 
 
 def _loading_run(
     run: _Simulated, edie: dict[str, list], r: int, flows: dict[str, Any], site: ImportedSite
 ) -> LoadingRun:
     """Region ``r``'s :class:`LoadingRun` from the run's measurements."""
-    tts_h, arrived = _tts(run.folder / "tripinfo.xml")
     accumulation = edie["accumulation"][r]
     n = _last_busy_interval(accumulation, edie["starts"], site.demand_window_s[1]) + 1
     return LoadingRun(
@@ -239,10 +242,10 @@ def _loading_run(
         gate_vehicles=edie["gates"][:n],
         accumulation_from_visits_veh=flows["accumulation"][:n],
         trip_length_km=flows["trip_length_km"],
-        tts_h=tts_h,
+        tts_h=run.tts_h,
         vehicles=run.vehicles,
-        arrived=arrived,
-        teleports=_teleports(run.folder / "statistics.xml"),
+        arrived=run.arrived,
+        teleports=run.teleports,
         wall_s=time.perf_counter() - run.start,
     )
 

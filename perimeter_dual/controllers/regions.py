@@ -11,6 +11,7 @@ n_boundaries) controls u in [0, 1], either None for "open".
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -186,11 +187,18 @@ REGIONS_CONTROLLERS = {
 }
 
 
-def run_regions_episode(plant: RegionsPlant, controller: Any, seeds: Any) -> list[Any]:
-    """Run ``controller`` on ``plant`` for one episode per seed until every episode has ended;
-    returns the plant's summaries."""
+def run_regions_episode(
+    plant: RegionsPlant, controller: Any, seeds: Any, observe: Callable[[RegionsObservation], None] | None = None
+) -> list[Any]:
+    """Run ``controller`` on ``plant`` for one episode per seed until every episode has ended
+    (the multi-region episode loop); ``observe`` sees every observation, the first included.
+    Returns the plant's summaries."""
     observation = plant.reset(seeds)
     controller.reset(plant)
+    if observe is not None:
+        observe(observation)
     while not (np.all(observation.done) or np.any(observation.truncated)):
         observation = plant.step(*controller.act(observation))
+        if observe is not None:
+            observe(observation)
     return plant.summaries()

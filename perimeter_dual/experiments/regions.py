@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from macro.regions_2013 import two_region_2013_plant
-from perimeter_dual.controllers.regions import GreedyRegions, NoControlRegions, RegionsPI
+from perimeter_dual.controllers.regions import GreedyRegions, NoControlRegions, RegionsPI, run_regions_episode
 from perimeter_dual.controllers.regions_mpc import RegionsMPC, RegionsMPCOptions
 from perimeter_dual.core.paired import paired_difference
 from perimeter_dual.core.plotting import pyplot, save_figure
@@ -30,11 +30,14 @@ from perimeter_dual.core.versions import versions
 __all__ = [
     "KNOWN_ANSWER_CONTROLLERS",
     "KNOWN_ANSWER_VERSION",
+    "incomplete_lines",
     "known_answer_batch",
     "known_answer_markdown",
     "paired_against",
+    "paired_table_lines",
     "regions_batch",
     "run_known_answer",
+    "run_record",
 ]
 
 #: The controllers of the known answer, by the name its tables use.
@@ -60,12 +63,10 @@ def regions_batch(plant: Any, controller: Any, seeds: Sequence[int]) -> tuple[li
     """One batch of episodes of ``plant`` (one per seed) under ``controller``: the summaries,
     each region's accumulation per cycle of the first seed, and the controller's own figures
     (an MPC's solve times)."""
-    observation = plant.reset(list(seeds))
-    controller.reset(plant)
-    trace = [observation.region_accumulation_veh[0].copy()]
-    while not (np.all(observation.done) or np.any(observation.truncated)):
-        observation = plant.step(*controller.act(observation))
-        trace.append(observation.region_accumulation_veh[0].copy())
+    trace: list[np.ndarray] = []
+    summaries = run_regions_episode(
+        plant, controller, list(seeds), observe=lambda obs: trace.append(obs.region_accumulation_veh[0].copy())
+    )
     info: dict[str, Any] = {}
     if isinstance(controller, RegionsMPC):
         info = {
@@ -73,7 +74,7 @@ def regions_batch(plant: Any, controller: Any, seeds: Sequence[int]) -> tuple[li
             "median_solve_ms": 1000 * float(np.median(controller.solve_times_s)),
             "failed_solves": controller.failures,
         }
-    return plant.summaries(), np.array(trace), info
+    return summaries, np.array(trace), info
 
 
 def run_known_answer(
@@ -100,13 +101,7 @@ def run_known_answer(
     for name in controllers:
         start = time.perf_counter()
         summaries, trace, info = known_answer_batch(name, seeds, noise_sigma)
-        runs[name] = {
-            "tts_h": {str(s): m.tts_h for s, m in zip(seeds, summaries)},
-            "tts_inside_h": {str(s): list(m.tts_inside_h) for s, m in zip(seeds, summaries)},
-            "status": {str(s): m.status.value for s, m in zip(seeds, summaries)},
-            "wall_s": time.perf_counter() - start,
-            **info,
-        }
+        runs[name] = run_record(seeds, summaries, time.perf_counter() - start, info)
         traces[name] = trace
         if progress:
             print(f"regions known-answer: {name} done in {runs[name]['wall_s']:.1f} s", file=sys.stderr)
@@ -123,6 +118,46 @@ def run_known_answer(
     atomic_write_bytes(out / "known_answer.md", known_answer_markdown(doc).encode())
     _figure(traces, out / "accumulation.png")
     return doc
+
+
+def run_record(
+    seeds: Sequence[int], summaries: Sequence[Any], wall_s: float, info: dict[str, Any], *, outside: bool = False
+) -> dict[str, Any]:
+    """What a table holds of one controller's batch: TTS in all and inside each region (and at the
+    gates, with ``outside``) and the status, by seed; its wall time and the controller's figures."""
+    record: dict[str, Any] = {
+        "tts_h": {str(s): m.tts_h for s, m in zip(seeds, summaries)},
+        "tts_inside_h": {str(s): list(m.tts_inside_h) for s, m in zip(seeds, summaries)},
+    }
+    if outside:
+        record["tts_outside_h"] = {str(s): m.tts_outside_h for s, m in zip(seeds, summaries)}
+    record["status"] = {str(s): m.status.value for s, m in zip(seeds, summaries)}
+    return {**record, "wall_s": wall_s, **info}
+
+
+def paired_table_lines(paired: dict[str, Any], labels: Sequence[str], *, decimals: int) -> list[str]:
+    """The paired-difference table of the ``labels`` that ``paired`` holds (None entries left out)."""
+    lines = ["", "| paired difference | mean [veh h] | 95 % interval | relative | lower / higher | verdict |"]
+    lines.append("|---|---:|---|---:|---:|---|")
+    for label in labels:
+        d = paired.get(label)
+        if d is None:
+            continue
+        low, high = d["ci95_h"]
+        f = f"+,.{decimals}f"
+        lines.append(
+            f"| {label} | {d['mean_h']:{f}} | [{low:{f}}, {high:{f}}] | {100 * d['relative']:+.1f} % "
+            f"| {d['lower']} / {d['higher']} | {d['verdict']} |"
+        )
+    return lines
+
+
+def incomplete_lines(runs: dict[str, Any], names: Sequence[str]) -> list[str]:
+    """A line naming the controllers with an episode that did not complete (none: no line)."""
+    incomplete = [n for n in names if any(v != "completed" for v in runs[n]["status"].values())]
+    if not incomplete:
+        return []
+    return ["", f"Not completed (TTS a lower bound, the episode cap reached): {', '.join(incomplete)}."]
 
 
 def _tts(run: dict[str, Any]) -> dict[int, float]:
@@ -163,21 +198,9 @@ def known_answer_markdown(doc: dict[str, Any]) -> str:
         lines.append(
             f"| {name} | {np.mean(tts):,.0f} | {inside[0]:,.0f} / {inside[1]:,.0f} | {done} of {len(tts)} | {solve} |"
         )
-    lines += ["", "| paired difference | mean [veh h] | 95 % interval | relative | lower / higher | verdict |"]
-    lines.append("|---|---:|---|---:|---:|---|")
-    labels = [f"{n} - {ref}" for ref in ("greedy", "npc") for n in names if f"{n} - {ref}" in doc["paired"]]
-    for label in labels:
-        d = doc["paired"][label]
-        if d is None:
-            continue
-        low, high = d["ci95_h"]
-        lines.append(
-            f"| {label} | {d['mean_h']:+,.0f} | [{low:+,.0f}, {high:+,.0f}] | {100 * d['relative']:+.1f} % "
-            f"| {d['lower']} / {d['higher']} | {d['verdict']} |"
-        )
-    incomplete = [n for n in names if any(v != "completed" for v in doc["runs"][n]["status"].values())]
-    if incomplete:
-        lines += ["", f"Not completed (TTS a lower bound, the episode cap reached): {', '.join(incomplete)}."]
+    labels = [f"{n} - {ref}" for ref in ("greedy", "npc") for n in names]
+    lines += paired_table_lines(doc["paired"], labels, decimals=0)
+    lines += incomplete_lines(doc["runs"], names)
     return "\n".join(lines) + "\n"
 
 

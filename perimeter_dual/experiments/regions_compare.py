@@ -26,7 +26,13 @@ from perimeter_dual.controllers.regions_mpc import RegionsMPC, RegionsMPCOptions
 from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
-from perimeter_dual.experiments.regions import paired_against, regions_batch
+from perimeter_dual.experiments.regions import (
+    incomplete_lines,
+    paired_against,
+    paired_table_lines,
+    regions_batch,
+    run_record,
+)
 
 __all__ = ["SITE_REGIONS_CONTROLLERS", "comparison_markdown", "run_regions_comparison"]
 
@@ -71,14 +77,7 @@ def run_regions_comparison(
         start = time.perf_counter()
         plant = calibration.plant(demand_scale=demand_scale, noise_sigma=noise_sigma)
         summaries, trace, info = regions_batch(plant, SITE_REGIONS_CONTROLLERS[name](), seeds)
-        runs[name] = {
-            "tts_h": {str(s): m.tts_h for s, m in zip(seeds, summaries)},
-            "tts_inside_h": {str(s): list(m.tts_inside_h) for s, m in zip(seeds, summaries)},
-            "tts_outside_h": {str(s): m.tts_outside_h for s, m in zip(seeds, summaries)},
-            "status": {str(s): m.status.value for s, m in zip(seeds, summaries)},
-            "wall_s": time.perf_counter() - start,
-            **info,
-        }
+        runs[name] = run_record(seeds, summaries, time.perf_counter() - start, info, outside=True)
         traces[name] = trace
         if progress:
             print(f"regions compare: {name} done in {runs[name]['wall_s']:.1f} s", file=sys.stderr)
@@ -119,20 +118,9 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
             f"| {name} | {np.mean(list(run['tts_h'].values())):,.1f} | {' / '.join(f'{v:,.1f}' for v in inside)} "
             f"| {np.mean(list(run['tts_outside_h'].values())):,.1f} | {done} of {len(seeds)} |"
         )
-    lines += ["", "| paired difference | mean [veh h] | 95 % interval | relative | lower / higher | verdict |"]
-    lines.append("|---|---:|---|---:|---:|---|")
-    for label in [f"{n} - {r}" for r in _REFERENCES for n in names if f"{n} - {r}" in doc["paired"]]:
-        d = doc["paired"][label]
-        if d is None:
-            continue
-        low, high = d["ci95_h"]
-        lines.append(
-            f"| {label} | {d['mean_h']:+,.1f} | [{low:+,.1f}, {high:+,.1f}] | {100 * d['relative']:+.1f} % "
-            f"| {d['lower']} / {d['higher']} | {d['verdict']} |"
-        )
-    incomplete = [n for n in names if any(v != "completed" for v in doc["runs"][n]["status"].values())]
-    if incomplete:
-        lines += ["", f"Not completed (TTS a lower bound, the episode cap reached): {', '.join(incomplete)}."]
+    labels = [f"{n} - {r}" for r in _REFERENCES for n in names]
+    lines += paired_table_lines(doc["paired"], labels, decimals=1)
+    lines += incomplete_lines(doc["runs"], names)
     return "\n".join(lines) + "\n"
 
 
