@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; exit status 0 on success, 2 (one line on stderr) on bad input, and
-    for evaluate 1 when an episode failed or 3 when one was truncated or stalled."""
+    for evaluate, compare and sweep 1 when an episode failed or 3 when one was truncated or
+    stalled (compare and sweep write their tables first, which say which)."""
     from perimeter_dual.core.registry import REGISTRY
 
     REGISTRY.load_installed()  # plants and controllers other installed packages declare

@@ -160,7 +160,25 @@ def compare(args: argparse.Namespace) -> int:
     )
     print(result["summary"])
     print(f"tables and figures in {args.out}", file=sys.stderr)
-    return EXIT_OK
+    records = result["records"]
+    incomplete = incomplete_runs_note(records)
+    if incomplete:  # the tables are written and say which; the exit says so too: 1 (failed) or 3, as evaluate
+        print(f"perimeter-dual: {incomplete}", file=sys.stderr)
+    return episodes_exit_status(records)
+
+
+def incomplete_runs_note(records: list[EpisodeRecord]) -> str | None:
+    """One line counting a comparison's runs that did not complete, by how they ended; None when all did."""
+    from collections import Counter
+
+    ended = Counter(str(r.status) for r in records if not r.is_complete)
+    if not ended:
+        return None
+    how = ", ".join(f"{n} {status}" for status, n in sorted(ended.items()))
+    return (
+        f"{sum(ended.values())} of {len(records)} runs did not complete ({how}); the tables name them and "
+        "their TTS enters no mean"
+    )
 
 
 #: The controllers a comparison on an imported site runs when none are named: those that run there

@@ -1,0 +1,38 @@
+"""Issue 33, the fifth probe: leftovers still accepted in silence after the fourth.
+
+Each refusal is one line naming the field or file and what is allowed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from perimeter_dual.cli import EXIT_INCOMPLETE, EXIT_OK, main
+
+
+def _notes(err: str) -> list[str]:
+    return [line for line in err.splitlines() if line.startswith("perimeter-dual:")]
+
+
+# Item 1: a comparison whose runs did not complete wrote tables that said so, and exited 0.
+def test_a_comparison_with_runs_that_did_not_complete_writes_its_tables_and_exits_incomplete(
+    tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "cmp"
+    # the 3x3-block grid under the 5x5 grid's demand jams: every episode ends at the cap (truncated)
+    argv = ["compare", "--plants", "macro", "--controllers", "npc", "--state-designs", "--grid-blocks", "3"]
+    assert main([*argv, "--out", str(out)]) == EXIT_INCOMPLETE
+    captured = capsys.readouterr()
+    assert "10 episode(s) truncated at the episode cap" in captured.out
+    assert (out / "tables" / "tts_macro.md").is_file() and (out / "summary.md").is_file()
+    assert _notes(captured.err) == [
+        "perimeter-dual: 10 of 10 runs did not complete (10 truncated); the tables name them and their TTS "
+        "enters no mean"
+    ]
+    # the same command again finds every run stored, and says the same
+    assert main([*argv, "--out", str(out)]) == EXIT_INCOMPLETE
+    assert len(_notes(capsys.readouterr().err)) == 1
+    # a comparison whose runs all complete exits 0 with no such line
+    light = ["compare", "--plants", "macro", "--controllers", "npc", "--state-designs", "--demand-scale", "0.3"]
+    assert main([*light, "--out", str(tmp_path / "light")]) == EXIT_OK
+    assert "did not complete" not in capsys.readouterr().err
