@@ -31,7 +31,8 @@ def test_the_default_scenario_keeps_its_identity():
     """Golden values from before the split: every stored key and calibration stays valid."""
     assert DEFAULT_SCENARIO.fingerprint() == "d7cb8cde57bea8c4"
     assert DEFAULT_SCENARIO.site.fingerprint() == "e6ccd27c48a0a04e"
-    assert Scenario().replace(grid_blocks=2).fingerprint() == "20e6c6febad181a4"
+    # a smaller grid is named for its grid since issue 33 (it was "study-5x5": 20e6c6febad181a4)
+    assert Scenario().replace(grid_blocks=2).fingerprint() == "eb5ee96926ed18cd"
     assert Scenario(feeder_skew=3).fingerprint() == "43825aa4b1b110f7"
     assert set(GRID_FIELDS) <= set(DEFAULT_SCENARIO.to_dict())
 

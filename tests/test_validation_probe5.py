@@ -36,3 +36,29 @@ def test_a_comparison_with_runs_that_did_not_complete_writes_its_tables_and_exit
     light = ["compare", "--plants", "macro", "--controllers", "npc", "--state-designs", "--demand-scale", "0.3"]
     assert main([*light, "--out", str(tmp_path / "light")]) == EXIT_OK
     assert "did not complete" not in capsys.readouterr().err
+
+
+# Item 2: a scenario's name stayed "study-5x5" on any grid (Scenario().replace(grid_blocks=3).name).
+def test_a_scenarios_name_follows_its_grid_and_the_default_keeps_its_identity() -> None:
+    from perimeter_dual.core import Scenario
+    from perimeter_dual.core.site import GridSite
+
+    assert Scenario().name == "study-5x5" and Scenario().fingerprint() == "d7cb8cde57bea8c4"  # keys unchanged
+    smaller = Scenario().replace(grid_blocks=3)
+    assert smaller.name == "study-3x3" == Scenario(site=GridSite(grid_blocks=3)).name
+    assert smaller == Scenario(site=GridSite(grid_blocks=3)) and Scenario.from_dict(smaller.to_dict()) == smaller
+    assert smaller.replace(grid_blocks=5) == Scenario()  # back to the study's grid, and its name
+    assert smaller.replace(demand_scale=1.0).name == "study-3x3"
+    named = Scenario(name="mine").replace(grid_blocks=3)
+    assert named.name == "mine"  # a name given is kept
+    assert "base scenario study-3x3" in _sweep_title(smaller)
+
+
+def _sweep_title(scenario) -> str:
+    import tempfile
+
+    from perimeter_dual.experiments.sweeps import sweep
+
+    with tempfile.TemporaryDirectory() as out:
+        kwargs = {"plant": "macro", "parameter": "peakedness", "values": [1.0], "controllers": ["npc"], "seeds": [1]}
+        return sweep(out, scenario=scenario.replace(demand_scale=0.3), **kwargs)["markdown"]

@@ -101,9 +101,13 @@ class Scenario:
         skew only moves trips between feeders.
     Episode
         ``episode_cap_s``: simulated time after which an episode is truncated [s].
+    Name
+        ``name``: a label (part of the fingerprint). None: the site's, ``study-NxN`` on the grid
+        (N = ``grid_blocks``: ``study-5x5``, the study's) and an imported site's own name;
+        :meth:`replace` keeps a name given and renames one that was the site's.
     """
 
-    name: str = "study-5x5"
+    name: str = None  # type: ignore[assignment]  # None: the site's name (a str once built)
     site: GridSite | ImportedSite = field(default_factory=GridSite)
     control_cycle_s: float = 96.0
     min_rate_veh_h: float = 50.0
@@ -119,13 +123,15 @@ class Scenario:
     skewed_side: str = "north"
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
         _require(
             isinstance(self.site, (GridSite, ImportedSite)),
             "site",
             "a GridSite or an ImportedSite (perimeter_dual.core.imported_site.load_site)",
             self.site,
         )
+        if self.name is None:
+            object.__setattr__(self, "name", self.site.name)
+        _require(isinstance(self.name, str) and bool(self.name), "name", "a non-empty string", self.name)
         if self.demand_scale is None:
             object.__setattr__(self, "demand_scale", _DEFAULT_SCALE[type(self.site)])
         if self.max_rate_veh_h is None and type(self.site) in _DEFAULT_MAX_RATE:
@@ -343,6 +349,8 @@ class Scenario:
             )
         if site_changes:
             rest["site"] = dataclasses.replace(rest.get("site", self.site), **site_changes)
+        if "name" not in rest and self.name == self.site.name:  # the site's name follows the site
+            rest["name"] = None
         return dataclasses.replace(self, **rest)
 
     def fingerprint(self) -> str:

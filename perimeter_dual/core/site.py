@@ -131,6 +131,12 @@ class GridSite:
 
     # -- what every site has ------------------------------------------------------------
     @property
+    def name(self) -> str:
+        """The grid's name, a scenario's when it is given none: ``study-NxN`` (N blocks per side;
+        the study's ``study-5x5``)."""
+        return f"study-{self.grid_blocks}x{self.grid_blocks}"
+
+    @property
     def n_feeders(self) -> int:
         """Gates: feeder links, one inbound stub per boundary intersection side (corners have two)."""
         return 4 * self.intersections_per_side
