@@ -40,7 +40,7 @@ from pathlib import Path
 from micro.sumo_tools import cache_root, run_tool, sumo_version
 from perimeter_dual.core.scenario import FEEDER_SIDES, METER_POSITION, Scenario
 
-__all__ = ["NetworkFiles", "NetworkLayout", "SignalTiming", "build_network", "layout"]
+__all__ = ["NetworkFiles", "NetworkLayout", "SignalTiming", "build_network", "check_representable", "layout"]
 
 #: Bumped whenever the generated network changes for the same scenario.
 LAYOUT_VERSION = "9"
@@ -134,11 +134,19 @@ class _NetworkXML:
     exits: Movements = field(default_factory=dict)
 
 
-def layout(scenario: Scenario) -> NetworkLayout:
-    """The plain-XML network of a scenario; ValueError if the scenario cannot be represented."""
+def check_representable(scenario: Scenario) -> None:
+    """ValueError (one line) where the grid of ``scenario`` cannot be built as a SUMO network:
+    what :func:`layout` refuses, found without writing it (a SUMO plant checks it when built)."""
     n = scenario.site.intersections_per_side
     if n < 2:
         raise ValueError(f"Scenario.grid_blocks must be >= 1 for a grid; got {scenario.site.grid_blocks}")
+    _host_od_points(scenario, _directed_links(n))
+
+
+def layout(scenario: Scenario) -> NetworkLayout:
+    """The plain-XML network of a scenario; ValueError if the scenario cannot be represented."""
+    check_representable(scenario)
+    n = scenario.site.intersections_per_side
     links = _directed_links(n)
     hosted = _host_od_points(scenario, links)
     xml = _NetworkXML()
@@ -195,9 +203,13 @@ def _host_od_points(scenario: Scenario, links: list[Link]) -> dict[int, list[int
     )
     per_link_max = 2
     if n_od > per_link_max * len(links):
+        blocks = scenario.site.grid_blocks
+        fits = next(b for b in range(blocks + 1, 10**6) if per_link_max * 4 * (b + 1) * b >= n_od)
         raise ValueError(
-            f"Scenario.n_inner_od_points = {n_od} cannot be represented: a {n}x{n} grid has {len(links)} "
-            f"directed links and hosts at most {per_link_max} OD connectors per link ({per_link_max * len(links)})"
+            f"Scenario.grid_blocks = {blocks} is too small for the SUMO grid's {n_od} inner OD points "
+            f"(n_inner_od_points): its {n}x{n} intersections have {len(links)} directed links, each hosting at "
+            f"most {per_link_max} OD connectors ({per_link_max * len(links)}); allowed: grid_blocks >= {fits} "
+            f"(or n_inner_od_points <= {per_link_max * len(links)}) on the SUMO plants; the macro plant takes any grid"
         )
     # OD point p sits on link order[p % L], slot p // L (0: first, 1: second connector).
     order = _spread_order(len(links))

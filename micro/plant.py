@@ -25,7 +25,7 @@ import numpy as np
 
 from micro.episode import MODES, EpisodeFiles, MicroOptions, episode_directory, write_episode_files
 from micro.meters import meter_phases, npc_phases, release_counts
-from micro.network import build_network
+from micro.network import build_network, check_representable
 from micro.sumo_tools import sumo_binary
 from perimeter_dual.core.demand import ENDOGENOUS, EXOGENOUS, DemandProfile, sample_trips
 from perimeter_dual.core.scenario import Scenario
@@ -109,6 +109,7 @@ class MicroPlant:
         self.mode = mode
         self.fidelity = mode
         self.options = options or MicroOptions()
+        check_representable(scenario)  # a grid SUMO cannot be given: refused here, not as a failed episode
         if (
             self.options.meter_green_s
             * math.ceil(scenario.max_rate_veh_h * scenario.control_cycle_s / 3600.0 / scenario.site.feeder_lanes + 1)

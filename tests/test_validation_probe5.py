@@ -7,7 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from perimeter_dual.cli import EXIT_INCOMPLETE, EXIT_OK, main
+import pytest
+
+from perimeter_dual.cli import EXIT_ERROR, EXIT_INCOMPLETE, EXIT_OK, main
 
 
 def _notes(err: str) -> list[str]:
@@ -62,3 +64,36 @@ def _sweep_title(scenario) -> str:
     with tempfile.TemporaryDirectory() as out:
         kwargs = {"plant": "macro", "parameter": "peakedness", "values": [1.0], "controllers": ["npc"], "seeds": [1]}
         return sweep(out, scenario=scenario.replace(demand_scale=0.3), **kwargs)["markdown"]
+
+
+# Item 3: a grid too small for SUMO's OD connectors ran as a failed episode (evaluate) or as
+# failed runs in a comparison's tables; it is refused up front, with the smallest grid that fits.
+@pytest.mark.parametrize(
+    ("argv", "blocks"),
+    [
+        (["evaluate", "--plant", "micro", "--controller", "npc", "--seeds", "1"], "2"),
+        (["evaluate", "--plant", "meso", "--controller", "npc", "--seeds", "1"], "3"),
+        (["compare", "--plants", "macro", "micro", "--controllers", "npc", "--state-designs"], "2"),
+    ],
+)
+def test_a_grid_too_small_for_sumo_is_refused_before_any_episode(tmp_path: Path, capsys, argv, blocks) -> None:
+    pytest.importorskip("libsumo")
+    out = tmp_path / "cmp"
+    extra = ["--out", str(out)] if argv[0] == "compare" else []
+    assert main([*argv, "--grid-blocks", blocks, *extra]) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err and "[1/" not in err, err
+    assert err.startswith(f"perimeter-dual: error: Scenario.grid_blocks = {blocks} is too small for the SUMO grid's ")
+    assert "allowed: grid_blocks >= 4 (or n_inner_od_points <= " in err and "the macro plant takes any grid" in err
+    assert not out.exists()
+
+
+def test_the_smallest_grid_sumo_takes_builds() -> None:
+    from micro.network import check_representable, layout
+    from perimeter_dual.core import Scenario
+    from perimeter_dual.core.site import GridSite
+
+    assert len(layout(Scenario().replace(grid_blocks=4)).od_in_edges) == 100  # 80 directed links, 2 per link
+    check_representable(Scenario(site=GridSite(grid_blocks=2, n_inner_od_points=48)))  # 24 links: the bound
+    with pytest.raises(ValueError, match=r"grid_blocks >= 3 \(or n_inner_od_points <= 48\)"):
+        check_representable(Scenario(site=GridSite(grid_blocks=2, n_inner_od_points=49)))

@@ -133,6 +133,8 @@ def evaluate(args: argparse.Namespace) -> int:
 
 def compare(args: argparse.Namespace) -> int:
     from perimeter_dual.experiments.compare import PROFILES, available_plants, compare, table_i_designs
+    from perimeter_dual.experiments.executor import check_specs
+    from perimeter_dual.experiments.factory import RunSpec
 
     scenario = scenario_from(args)
     profile = PROFILES[args.profile]
@@ -145,6 +147,9 @@ def compare(args: argparse.Namespace) -> int:
     options = controller_options(args)
     trains_ppo = bool(designs) or ("ppo" in controllers and "policy" not in options.get("ppo", {}))
     calibration = calibration_from(args, scenario, plants=plants, controllers=controllers, trains_ppo=trains_ppo)
+    # a plant that cannot be built on this scenario (a grid too small for SUMO): one line, before
+    # any training or episode, and before the folder is made
+    check_specs([RunSpec(plant, "npc", 1, scenario.to_dict(), calibration) for plant in plants])
     result = compare(
         output_folder(args.out),
         scenario=scenario,
