@@ -97,3 +97,39 @@ def test_the_smallest_grid_sumo_takes_builds() -> None:
     check_representable(Scenario(site=GridSite(grid_blocks=2, n_inner_od_points=48)))  # 24 links: the bound
     with pytest.raises(ValueError, match=r"grid_blocks >= 3 \(or n_inner_od_points <= 48\)"):
         check_representable(Scenario(site=GridSite(grid_blocks=2, n_inner_od_points=49)))
+
+
+# Item 4: a resume with --stop-after below what the folder had trained returned the policy trained
+# past it, labelled partial, exit 0. A stop is the first update past it: the folder's checkpoint is
+# the stop of every count from the one after its last update's rollout began to what it trained.
+def test_a_stop_below_what_the_folder_has_trained_is_refused_and_writes_nothing(tmp_path: Path) -> None:
+    pytest.importorskip("stable_baselines3")
+    import json
+
+    from perimeter_dual.cli.train import _train_flags
+    from perimeter_dual.rl.config import TrainConfigError
+    from tests.test_train_resume import _train
+
+    out = tmp_path / "run"
+    first = _train(out, 12, stop_after_episodes=5)
+    state = json.loads((out / "checkpoint.json").read_text())
+    lowest = state["stops_after_from"]
+    assert not first.complete and lowest <= 5 < first.episodes == state["episodes"]
+    before = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+    assert _train(out, 12, stop_after_episodes=5).episodes == first.episodes  # the same command again
+    assert _train(out, 12, stop_after_episodes=lowest).episodes == first.episodes  # the same stop
+    with pytest.raises(TrainConfigError, match=rf"^stop_after_episodes {lowest - 1} is below what ") as e:
+        _train(out, 12, stop_after_episodes=lowest - 1)
+    assert f"({first.episodes} episodes: the stop of stop_after_episodes {lowest} to {first.episodes}); " in str(
+        e.value
+    )
+    assert f"allowed: stop_after_episodes >= {lowest}, or none to go on to the budget" in str(e.value)
+    assert e.value.render(_train_flags()).startswith(f"--stop-after {lowest - 1} is below what {out}")
+    after = {p.name: p.read_bytes() for p in sorted(out.iterdir()) if p.is_file()}
+    assert after == before
+    # a finished folder: its last checkpoint is no stop's, so any stop below what it trained is refused
+    done = _train(out, 12)
+    assert done.complete
+    with pytest.raises(TrainConfigError, match=rf"\({done.episodes} episodes\); allowed: stop_after_episodes >= "):
+        _train(out, 12, stop_after_episodes=5)
+    assert _train(out, 12, stop_after_episodes=done.episodes).episodes == done.episodes

@@ -59,7 +59,8 @@ def add_train(sub: Any) -> None:
         default=None,
         metavar="N",
         help="run in pieces: stop at the first update after N episodes in total and save the partial policy; "
-        "the same command again (with a larger N, or without it) goes on to --episodes",
+        "the same command again (with a larger N, or without it) goes on to --episodes; an N whose stop the "
+        "folder has trained past is refused",
     )
     tr.add_argument(
         "--eval-seeds",

@@ -88,6 +88,10 @@ class RunProgress:
     rollouts: int = 0
     #: set when this call stops at stop_after_episodes: the timesteps of its last update
     stopped_at_timesteps: int | None = None
+    #: the episode count when this call's current rollout began, and when the one before it began
+    #: (the rollout of the last update; None before this call's second rollout)
+    rollout_from_episodes: int | None = None
+    update_from_episodes: int | None = None
 
     @property
     def wall_s_total(self) -> float:
@@ -115,6 +119,7 @@ class EpisodeBudget(BaseCallback):
     def _on_rollout_start(self) -> None:
         p = self.progress
         p.rollouts += 1
+        p.update_from_episodes, p.rollout_from_episodes = p.rollout_from_episodes, p.episodes_done
         if p.after_update and p.stopping:
             # A stop between updates (checkpointed by Checkpoint): the next step ends this call, and
             # neither it nor what it finishes counts (the resumed run takes that step again).
@@ -267,19 +272,23 @@ class Checkpoint(BaseCallback):
     def _on_rollout_start(self) -> None:
         p = self.progress
         if p.after_update and (p.stopping or updates_done(self.model) % self.config.checkpoint_every_updates == 0):
-            self.write()
+            self.write(after_update=True)
 
     def _on_step(self) -> bool:
         return True
 
-    def write(self) -> None:
+    def write(self, *, after_update: bool = False) -> None:
+        """The checkpoint; ``after_update``: written right after an update, where a stop at any
+        episode count past the one its rollout began at (``stops_after_from`` and up) stops."""
         model, p = self.model, self.progress
+        update_from = p.update_from_episodes if after_update else None
         state: dict[str, Any] = {
             "episodes": p.episodes_done,
             "timesteps": int(model.num_timesteps),
             "updates": updates_done(model),
             "wall_s_total": p.wall_s_total,
             "seed_generator_state": None,
+            "stops_after_from": None if update_from is None else update_from + 1,
         }
         env = model.get_env()
         in_flight: Any = None

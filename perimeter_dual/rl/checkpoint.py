@@ -51,6 +51,7 @@ __all__ = [
     "PolicySnapshot",
     "check_budget",
     "check_folder_config",
+    "check_stop",
     "file_sha256",
     "random_generator_states",
     "resume_seed",
@@ -154,6 +155,30 @@ def check_budget(folder: Path, checkpoint: PolicyMetadata, episodes: int) -> Non
                 f"{n('out_dir')} trains anew)"
             ),
         )
+
+
+def check_stop(folder: Path, checkpoint: PolicyMetadata, stop_after: int | None) -> None:
+    """Refuse to resume ``folder`` with a stop below what its checkpoint has trained, unless the
+    checkpoint is where that stop stops (the first update past it: a stop at any count past the
+    one its last update's rollout began at); such a call would return a policy trained past it."""
+    state = checkpoint.training["checkpoint"]
+    trained, floor = int(state["episodes"]), state.get("stops_after_from")  # None: a checkpoint of no stop
+    if stop_after is None or stop_after >= trained or (floor is not None and stop_after >= int(floor)):
+        return
+    lowest = trained if floor is None else int(floor)
+    raise TrainConfigError(
+        "stop_after_episodes",
+        lambda n: (
+            f"{n('stop_after_episodes')} {stop_after} is below what {folder} has already trained ({trained} "
+            + (
+                "episodes"
+                if floor is None
+                else f"episodes: the stop of {n('stop_after_episodes')} {lowest} to {trained}"
+            )
+            + f"); allowed: {n('stop_after_episodes')} >= {lowest}, or none to go on to the budget (another "
+            f"{n('out_dir')} trains anew)"
+        ),
+    )
 
 
 def random_generator_states() -> dict[str, Any]:

@@ -49,6 +49,7 @@ from perimeter_dual.rl.checkpoint import (
     behind,
     check_budget,
     check_folder_config,
+    check_stop,
     file_sha256,
     load_return_normaliser,
     resume_seed,
@@ -178,7 +179,9 @@ class Trainer:
         self.source = PPO.load(config.init_policy, device="cpu") if config.init_policy is not None else None
         self.recipe = self._effective_recipe()
         if self.resumed:  # before the folder's config is written
-            check_budget(config.out_dir, read_metadata(self.checkpoint_path), self.recipe.episodes)
+            saved = read_metadata(self.checkpoint_path)
+            check_budget(config.out_dir, saved, self.recipe.episodes)
+            check_stop(config.out_dir, saved, config.stop_after_episodes)
         # The states keep the meaning they had for the policy: a fine-tuned policy keeps its
         # source's scales, a resumed one its checkpoint's.
         if self.resumed:
