@@ -33,6 +33,35 @@ class SumoConfig:
     routes: tuple[Path, ...]
     begin_s: float | None
     end_s: float | None
+    #: settings that change nothing the site's runs simulate (outputs, reports, GUI, TraCI, the
+    #: seed: each run draws its own), not read; as ``<name value='...'>``
+    ignored: tuple[str, ...] = ()
+
+
+#: What network import reads of a .sumocfg (``scale`` only at 1, SUMO's default).
+_READ = frozenset({"net-file", "n", "route-files", "r", "begin", "b", "end", "e", "scale"})
+#: Sections whose settings change nothing a run simulates (each run draws its own seed).
+_IDLE_SECTIONS = frozenset({"output", "report", "gui_only", "communication", "random_number"})
+#: The same settings where a .sumocfg lists them outside their sections.
+_IDLE_NAMES = frozenset(
+    {"verbose", "print-options", "no-warnings", "W", "no-step-log", "step-log.period", "duration-log.disable",
+     "duration-log.statistics", "log", "l", "message-log", "error-log", "xml-validation", "xml-validation.net",
+     "xml-validation.routes", "remote-port", "num-clients", "seed", "random", "gui-settings-file", "start",
+     "quit-on-end", "delay", "window-size", "window-pos", "precision", "precision.geo", "human-readable-time",
+     "write-license", "output-prefix", "configuration-file", "c", "save-configuration", "save-template"}
+)  # fmt: skip
+
+
+def _settings(root: ET.Element) -> list[tuple[str, str, str]]:
+    """(section, name, value) of every setting of a configuration (section "" where it stands alone)."""
+    out = []
+    for child in root:
+        if child.get("value") is not None:
+            out.append(("", child.tag, child.get("value", "")))
+        for elem in child:
+            if elem.get("value") is not None:
+                out.append((child.tag, elem.tag, elem.get("value", "")))
+    return out
 
 
 def read_sumocfg(path: Path | str) -> SumoConfig:
@@ -71,6 +100,18 @@ def read_sumocfg(path: Path | str) -> SumoConfig:
             f"--sumocfg {path}: <scale value={scale!r}> is not read by network import; "
             "remove it and give the scale to the runs as --demand-scale"
         )
+    unread, idle = [], []
+    for section, name, text in _settings(root):
+        if name in _READ:
+            continue
+        idle_setting = section in _IDLE_SECTIONS or name in _IDLE_NAMES or "output" in name
+        (idle if idle_setting else unread).append(f"<{name} value={text!r}>")
+    if unread:
+        raise ValueError(
+            f"--sumocfg {path}: {', '.join(unread)} not carried over by network import (it reads the network, the "
+            "route files, begin and end); give SUMO options with --sumo-args and signal programmes with --signals, "
+            "or remove them"
+        )
     net = value("net-file", "n")
     routes = value("route-files", "r") or ""
     return SumoConfig(
@@ -79,6 +120,7 @@ def read_sumocfg(path: Path | str) -> SumoConfig:
         routes=tuple((path.parent / r.strip()).resolve() for r in routes.split(",") if r.strip()),
         begin_s=seconds("begin", "b"),
         end_s=seconds("end", "e"),
+        ignored=tuple(idle),
     )
 
 

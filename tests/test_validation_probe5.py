@@ -133,3 +133,71 @@ def test_a_stop_below_what_the_folder_has_trained_is_refused_and_writes_nothing(
     with pytest.raises(TrainConfigError, match=rf"\({done.episodes} episodes\); allowed: stop_after_episodes >= "):
         _train(out, 12, stop_after_episodes=5)
     assert _train(out, 12, stop_after_episodes=done.episodes).episodes == done.episodes
+
+
+# Item 5: a .sumocfg's settings other than its network, routes, begin, end and scale were dropped in
+# silence (additional files, step length, teleport time, routing...): those a run would simulate
+# differently without are refused, named; those that change nothing a run simulates are named once.
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory: pytest.TempPathFactory):
+    pytest.importorskip("libsumo")
+    from tests.test_site_import import SMALL, _grid_files
+
+    return _grid_files(SMALL, tmp_path_factory.mktemp("probe5"))
+
+
+def _sumocfg(folder: Path, net: Path, routes: Path, extra: str) -> Path:
+    cfg = folder / "run.sumocfg"
+    cfg.write_text(
+        f'<configuration><input><net-file value="{net}"/><route-files value="{routes}"/></input>{extra}'
+        "</configuration>\n"
+    )
+    return cfg
+
+
+@pytest.mark.micro
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (
+            '<input><additional-files value="detectors.add.xml"/></input>',
+            "<additional-files value='detectors.add.xml'>",
+        ),
+        (
+            '<time><step-length value="0.5"/></time><processing><time-to-teleport value="-1"/></processing>',
+            "<step-length value='0.5'>, <time-to-teleport value='-1'>",
+        ),
+        ('<routing-algorithm value="astar"/>', "<routing-algorithm value='astar'>"),  # outside any section
+    ],
+)
+def test_network_import_refuses_sumocfg_settings_it_does_not_carry_over(grid, tmp_path, capsys, extra, named):
+    net, routes, box = grid
+    cfg = _sumocfg(tmp_path, net, routes, extra)
+    out = tmp_path / "site"
+    argv = ["network", "import", "--sumocfg", str(cfg), "--bbox", *map(str, box), "--out", str(out)]
+    assert main(argv) == EXIT_ERROR
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"perimeter-dual: error: --sumocfg {cfg}: {named} not carried over by network import")
+    assert "give SUMO options with --sumo-args and signal programmes with --signals, or remove them" in err
+    assert not out.exists()
+
+
+@pytest.mark.micro
+def test_sumocfg_settings_that_change_no_run_are_named_not_refused(grid, tmp_path) -> None:
+    from micro.site_demand import read_sumocfg
+
+    net, routes, _ = grid
+    extra = (
+        '<output><summary-output value="s.xml"/></output><report><verbose value="true"/></report>'
+        '<random_number><seed value="42"/></random_number><tripinfo-output value="t.xml"/>'
+    )
+    cfg = read_sumocfg(_sumocfg(tmp_path, net, routes, extra))
+    assert cfg.routes == (routes.resolve(),)
+    assert cfg.ignored == (
+        "<summary-output value='s.xml'>",
+        "<verbose value='true'>",
+        "<seed value='42'>",
+        "<tripinfo-output value='t.xml'>",
+    )
+    assert read_sumocfg(_sumocfg(tmp_path, net, routes, "")).ignored == ()

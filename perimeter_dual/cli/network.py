@@ -152,6 +152,12 @@ def _request(args: argparse.Namespace) -> Any:
         if routes is not None:
             raise ValueError("--routes and --sumocfg both give the demand: give one")
         cfg = read_sumocfg(cfg_name)
+        if cfg.ignored:
+            print(
+                f"perimeter-dual: --sumocfg {cfg.path}: not read (outputs, reports, GUI, TraCI and the seed change "
+                f"nothing the site's runs simulate; each run draws its own seed): {', '.join(cfg.ignored)}",
+                file=sys.stderr,
+            )
         if net is None:
             net = cfg.net
         elif cfg.net is not None and Path(net).resolve() != cfg.net:
