@@ -18,6 +18,7 @@ import numpy as np
 
 from macro.plant import REMAINING_TOLERANCE_VEH
 from macro.regions import RegionNetwork, regions_substep
+from perimeter_dual.core.regions_types import RegionsObservation, RegionsSummary
 from perimeter_dual.core.types import EpisodeStatus
 
 __all__ = ["RegionDemand", "RegionsObservation", "RegionsPlant", "RegionsSummary"]
@@ -81,51 +82,6 @@ class RegionDemand:
         hours = np.diff(self.times_s) / 3600.0
         per_knot = self.inner_veh_h.sum(axis=(1, 2)) + self.gate_veh_h.sum(axis=(1, 2))
         return float(np.sum(0.5 * (per_knot[1:] + per_knot[:-1]) * hours))
-
-
-@dataclass(frozen=True)
-class RegionsObservation:
-    """What a multi-region controller sees at the start of a cycle (leading axis: the batch).
-
-    ``accumulation_veh``: (B, k, k) n_ij. ``region_accumulation_veh``: (B, k) N_i.
-    ``gate_queue_veh``: (B, G). ``inner_backlog_veh``: (B, k). Over the last cycle, per region:
-    ``entered_veh`` (B, k) from inner origins and outer gates, ``transfer_in_veh`` and
-    ``transfer_out_veh`` (B, k) across boundaries, ``completed_veh`` (B, k); ``transfer_veh``
-    (B, n_boundaries). ``trips_generated_veh`` / ``trips_completed_veh``: cumulative (B,).
-    ``inner_backlog_od_veh`` (B, k, k) and ``gate_queue_od_veh`` (B, G, k): the backlogs and
-    gate queues by destination.
-    """
-
-    time_s: float
-    accumulation_veh: np.ndarray
-    region_accumulation_veh: np.ndarray
-    gate_queue_veh: np.ndarray
-    inner_backlog_veh: np.ndarray
-    entered_veh: np.ndarray
-    transfer_in_veh: np.ndarray
-    transfer_out_veh: np.ndarray
-    transfer_veh: np.ndarray
-    completed_veh: np.ndarray
-    trips_generated_veh: np.ndarray
-    trips_completed_veh: np.ndarray
-    done: np.ndarray
-    truncated: np.ndarray
-    inner_backlog_od_veh: np.ndarray
-    gate_queue_od_veh: np.ndarray
-
-
-@dataclass(frozen=True)
-class RegionsSummary:
-    """One episode's accounting: TTS [veh h] in all, inside each region and outside (gate queues
-    and backlogs); trips; the :class:`~perimeter_dual.core.types.EpisodeStatus`."""
-
-    tts_h: float
-    tts_inside_h: tuple[float, ...]
-    tts_outside_h: float
-    trips_generated: float
-    trips_completed: float
-    simulated_s: float
-    status: EpisodeStatus
 
 
 class RegionsPlant:

@@ -72,7 +72,7 @@ class SiteMicroPlant:
             raise RuntimeError("libsumo runs one simulation per process and another plant holds it; close it first")
         site, s = self.scenario.site, self.scenario
         self._demand = site_demand(site, s.demand_scale, seed)
-        self._network = build_metered_network(site, cache_dir=self.options.cache_dir)
+        self._network = self._build_network()
         self._dir = episode_directory("micro", keep=self.options.keep_files)
         args = self._sumo_args = self._write_files(seed)
         try:
@@ -93,16 +93,23 @@ class SiteMicroPlant:
         self._wall_start = time.perf_counter()
         return self._observe(completed=0.0)
 
+    def _build_network(self) -> MeteredNetwork:
+        return build_metered_network(self.scenario.site, cache_dir=self.options.cache_dir)
+
     def _write_files(self, seed: int) -> list[str]:
         """The routes, the meters' loops and the region's edgeData; returns SUMO's arguments."""
         assert self._dir is not None
         s, net = self.scenario, self._network
         split = {g.edge: f"{g.edge}{METER_SUFFIX}" for g in s.site.metered_gates}
+        split |= {e: f"{e}{METER_SUFFIX}" for e in net.boundary_edges}
         write_routes(self._demand, self._dir / "routes.rou.xml", split_edges=split)
         period = f"{s.control_cycle_s:g}"
+        meters = [("pd_rel", net.released_edges, net.car_lanes)]
+        meters.append(("pd_brel", net.boundary_released_edges, net.boundary_car_lanes))
         loops = [
-            f'  <inductionLoop id="pd_rel{k}_{lane}" lane="{edge}_{lane}" pos="0.5" period="{period}" file="NUL"/>'
-            for k, (edge, links) in enumerate(zip(net.released_edges, net.car_lanes))
+            f'  <inductionLoop id="{prefix}{k}_{lane}" lane="{edge}_{lane}" pos="0.5" period="{period}" file="NUL"/>'
+            for prefix, released, car_lanes in meters
+            for k, (edge, links) in enumerate(zip(released, car_lanes))
             for lane in range(len(links))
             if links[lane] >= 0
         ]
@@ -149,7 +156,6 @@ class SiteMicroPlant:
     # -- stepping -------------------------------------------------------------------------
     def step(self, metering_rate_veh_h: np.ndarray | None) -> Observation:
         """Apply the metering rates [veh/h] for one control cycle (None: no perimeter control)."""
-        import libsumo
 
         if not self._running:
             raise RuntimeError(
@@ -159,7 +165,16 @@ class SiteMicroPlant:
         rate, clipped = validate_action(metering_rate_veh_h, s)
         self._clipped += clipped
         self._program_meters(rate)
-        t_end = self._t + s.control_cycle_s
+        completed, released = self._advance()
+        if rate is not None:
+            self._released += released
+        return self._end_if_over(self._observe(completed=float(completed)), completed)
+
+    def _advance(self) -> tuple[int, np.ndarray]:
+        """Simulate one control cycle; the trips completed in it and each gate meter's releases."""
+        import libsumo
+
+        t_end = self._t + self.scenario.control_cycle_s
         try:
             libsumo.simulationStep(self._begin_s + t_end)
         except Exception as exc:  # SUMO's own error
@@ -170,13 +185,11 @@ class SiteMicroPlant:
             [sum(libsumo.inductionloop.getLastIntervalVehicleNumber(d) for d in dets) for dets in self._loops],
             dtype=float,
         )
-        if rate is not None:
-            self._released += released
         arrived = int(libsumo.simulation.getParameter("", "stats.vehicles.inserted")) - int(
             libsumo.simulation.getParameter("", "stats.vehicles.running")
         )
         completed, self._arrived = arrived - self._arrived, arrived
-        return self._end_if_over(self._observe(completed=float(completed)), completed)
+        return completed, released
 
     def _program_meters(self, rate: np.ndarray | None) -> None:
         s, net = self.scenario, self._network
@@ -235,19 +248,25 @@ class SiteMicroPlant:
         )
 
     def _end_if_over(self, obs: Observation, completed: int) -> Observation:
-        present = obs.trips_generated_veh - obs.trips_finished_veh
+        if self._cut_short(obs.trips_generated_veh - obs.trips_finished_veh, completed, obs.done):
+            obs = dataclasses.replace(obs, truncated=True)
+        return obs
+
+    def _cut_short(self, present: float, completed: int, done: bool) -> bool:
+        """Account the cycle and end the episode when it is over; True when it was cut short
+        (stalled or at the episode cap), False when it completed or goes on."""
         self._tts_integral_s += 0.5 * (self._present_prev + present) * self.scenario.control_cycle_s
         self._present_prev = present
         self._idle_cycles = self._idle_cycles + 1 if (completed == 0 and present > 0) else 0
-        if obs.done:
+        if done:
             self._finish(EpisodeStatus.COMPLETED)
         elif self._idle_cycles >= self.options.stall_cycles:
             self._finish(EpisodeStatus.STALLED)
-            obs = dataclasses.replace(obs, truncated=True)
+            return True
         elif self._t >= self.scenario.episode_cap_s - 1e-9:
             self._finish(EpisodeStatus.TRUNCATED)
-            obs = dataclasses.replace(obs, truncated=True)
-        return obs
+            return True
+        return False
 
     # -- accounting -----------------------------------------------------------------------
     def _teleports(self) -> dict[str, int]:

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from perimeter_dual.cli.options import (
+    EXIT_INCOMPLETE,
     EXIT_OK,
     non_negative_float,
     output_folder,
@@ -70,7 +71,9 @@ def add_regions(sub: Any) -> None:
         required=True,
         help="folder for regions_mfd.{json,md,png}, regions_calibration.json (with 2+ seeds and scale 1) and the cache",
     )
-    cmp_ = inner.add_parser("compare", help="multi-region controllers on a partition's calibrated macro plant")
+    cmp_ = inner.add_parser(
+        "compare", help="multi-region controllers on a partition's calibrated macro plant, or on SUMO (--plant micro)"
+    )
     cmp_.add_argument("site_folder", type=Path)
     cmp_.add_argument("--partition", type=Path, required=True)
     cmp_.add_argument("--calibration", type=Path, required=True, help="regions_calibration.json of `regions mfd`")
@@ -78,6 +81,14 @@ def add_regions(sub: Any) -> None:
     cmp_.add_argument("--noise-sigma", type=non_negative_float("--noise-sigma"), default=0.1)
     cmp_.add_argument("--demand-scale", type=positive_float("--demand-scale"), default=1.0)
     cmp_.add_argument("--controllers", nargs="+", default=None, help="default: every one")
+    cmp_.add_argument(
+        "--plant",
+        choices=("macro", "micro"),
+        default="macro",
+        help="macro: the calibrated model (seconds); micro: SUMO with meters on every boundary, one episode per "
+        "controller and seed, resumable (--noise-sigma is the macro plant's only)",
+    )
+    cmp_.add_argument("--workers", type=worker_count, default=2, help="SUMO episodes at once (--plant micro)")
     cmp_.add_argument("--out", type=Path, required=True, help="folder for comparison.{json,md} and accumulation.png")
 
 
@@ -189,6 +200,9 @@ def _compare(args: Any) -> int:
     calibration = RegionsCalibration.from_dict(doc, partition.fingerprint())
     out = output_folder(args.out)
     controllers = args.controllers or list(SITE_REGIONS_CONTROLLERS)
+    title = f"{site.name}, regions {', '.join(r.name for r in partition.regions)}"
+    if args.plant == "micro":
+        return _compare_micro(args, site, partition, calibration, out, controllers, title)
     run_regions_comparison(
         calibration,
         out,
@@ -196,9 +210,24 @@ def _compare(args: Any) -> int:
         noise_sigma=args.noise_sigma,
         demand_scale=args.demand_scale,
         controllers=controllers,
-        title=f"{site.name}, regions {', '.join(r.name for r in partition.regions)}",
+        title=title,
     )
     sys.stdout.write((out / "comparison.md").read_text())
+    return EXIT_OK
+
+
+def _compare_micro(args: Any, site: Any, partition: Any, calibration: Any, out: Path, controllers, title: str) -> int:
+    from perimeter_dual.experiments.regions_micro import run_regions_micro_comparison
+
+    doc = run_regions_micro_comparison(
+        site, partition, calibration, out, seeds=args.seeds, demand_scale=args.demand_scale,
+        controllers=controllers, workers=args.workers, title=title,
+    )  # fmt: skip
+    sys.stdout.write((out / "comparison.md").read_text())
+    failed = sum(len(run["failed"]) for run in doc["runs"].values())
+    if failed:
+        print(f"regions compare: {failed} SUMO episode(s) failed (see comparison.md); rerun to retry", file=sys.stderr)
+        return EXIT_INCOMPLETE
     return EXIT_OK
 
 

@@ -34,7 +34,13 @@ from perimeter_dual.experiments.regions import (
     run_record,
 )
 
-__all__ = ["SITE_REGIONS_CONTROLLERS", "comparison_markdown", "run_regions_comparison"]
+__all__ = [
+    "SITE_REGIONS_CONTROLLERS",
+    "check_comparison",
+    "comparison_markdown",
+    "draw_accumulation",
+    "run_regions_comparison",
+]
 
 SITE_REGIONS_CONTROLLERS = {
     "npc": NoControlRegions,
@@ -46,7 +52,7 @@ SITE_REGIONS_CONTROLLERS = {
 _REFERENCES = ("pi-outer", "npc")
 
 
-def _check(controllers: Sequence[str], seeds: Sequence[int], noise_sigma: float, demand_scale: float) -> None:
+def check_comparison(controllers: Sequence[str], seeds: Sequence[int], noise_sigma: float, demand_scale: float) -> None:
     unknown = [c for c in controllers if c not in SITE_REGIONS_CONTROLLERS]
     if unknown or not controllers:
         raise ValueError(f"regions compare: controllers must be among {list(SITE_REGIONS_CONTROLLERS)}; got {unknown}")
@@ -68,8 +74,9 @@ def run_regions_comparison(
     title: str = "",
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Every controller on the calibrated plant at ``demand_scale``, one batch of ``seeds``."""
-    _check(controllers, seeds, noise_sigma, demand_scale)
+    """Every controller on the calibrated plant at ``demand_scale``, one batch of ``seeds``
+    (on SUMO: :func:`perimeter_dual.experiments.regions_micro.run_regions_micro_comparison`)."""
+    check_comparison(controllers, seeds, noise_sigma, demand_scale)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs, traces = {}, {}
@@ -94,7 +101,7 @@ def run_regions_comparison(
     }
     atomic_write_json(out / "comparison.json", doc)
     atomic_write_bytes(out / "comparison.md", comparison_markdown(doc).encode())
-    _figure(traces, calibration, out / "accumulation.png")
+    draw_accumulation(traces, calibration, out / "accumulation.png")
     return doc
 
 
@@ -103,28 +110,43 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
     names = [n for n in SITE_REGIONS_CONTROLLERS if n in doc["runs"]]
     regions = doc["regions"]
     seeds = doc["seeds"]
+    micro = doc.get("plant") == "micro"
+    where = "SUMO (micro plant, meters on every boundary)" if micro else "macro plant"
+    noise = "" if micro else f", demand noise sigma {doc['noise_sigma']:g}"
+    outside = "outside the regions" if micro else "at the gates"
     lines = [
-        f"{doc['title'] or 'Regions'}: macro plant, demand x{doc['demand_scale']:g}, seeds {seeds[0]}-{seeds[-1]} "
-        f"({len(seeds)}), demand noise sigma {doc['noise_sigma']:g}.",
+        f"{doc['title'] or 'Regions'}: {where}, demand x{doc['demand_scale']:g}, seeds {seeds[0]}-{seeds[-1]} "
+        f"({len(seeds)}){noise}.",
         "",
-        f"| controller | mean TTS [veh h] | inside {' / '.join(regions)} [veh h] | at the gates [veh h] | completed |",
-        "|---|---:|---:|---:|---:|",
+        f"| controller | mean TTS [veh h] | inside {' / '.join(regions)} [veh h] | {outside} [veh h] | completed |"
+        + (" teleports |" if micro else ""),
+        "|---|---:|---:|---:|---:|" + ("---:|" if micro else ""),
     ]
     for name in names:
-        run = doc["runs"][name]
-        inside = np.mean(np.array(list(run["tts_inside_h"].values())), axis=0)
-        done = sum(v == "completed" for v in run["status"].values())
-        lines.append(
-            f"| {name} | {np.mean(list(run['tts_h'].values())):,.1f} | {' / '.join(f'{v:,.1f}' for v in inside)} "
-            f"| {np.mean(list(run['tts_outside_h'].values())):,.1f} | {done} of {len(seeds)} |"
-        )
+        lines.append(_controller_row(name, doc["runs"][name], len(seeds), micro))
     labels = [f"{n} - {r}" for r in _REFERENCES for n in names]
     lines += paired_table_lines(doc["paired"], labels, decimals=1)
     lines += incomplete_lines(doc["runs"], names)
+    failed = [f"{n} (seeds {', '.join(doc['runs'][n]['failed'])})" for n in names if doc["runs"][n].get("failed")]
+    if failed:
+        lines += ["", f"Failed on SUMO (left out of the means and the pairs): {'; '.join(failed)}."]
     return "\n".join(lines) + "\n"
 
 
-def _figure(traces: dict[str, np.ndarray], calibration: RegionsCalibration, path: Path) -> None:
+def _controller_row(name: str, run: dict[str, Any], n_seeds: int, micro: bool) -> str:
+    """One controller's means over its seeds (a failed SUMO episode left out, and counted)."""
+    done = sum(v == "completed" for v in run["status"].values())
+    if not run["tts_h"]:
+        return f"| {name} | - | - | - | {done} of {n_seeds} |" + (" - |" if micro else "")
+    inside = np.mean(np.array(list(run["tts_inside_h"].values())), axis=0)
+    row = (
+        f"| {name} | {np.mean(list(run['tts_h'].values())):,.1f} | {' / '.join(f'{v:,.1f}' for v in inside)} "
+        f"| {np.mean(list(run['tts_outside_h'].values())):,.1f} | {done} of {n_seeds} |"
+    )
+    return row + (f" {np.mean(list(run['teleports'].values())):,.0f} |" if micro else "")
+
+
+def draw_accumulation(traces: dict[str, np.ndarray], calibration: RegionsCalibration, path: Path) -> None:
     plt = pyplot()
     net = calibration.network
     fig, axes = plt.subplots(1, net.k, figsize=(5 * net.k, 3.8))
