@@ -194,3 +194,37 @@ def test_a_pi_set_point_past_the_calibrations_jam_is_refused(capsys):
         build_controller("pi", Scenario(), options={"setpoint_fraction": 3.0})
     assert main(["evaluate", "--plant", "macro", "--controller", "pi-balanced", "--setpoint-fraction", "50"]) == 2
     assert "past the calibration's jam" in capsys.readouterr().err
+
+
+class _HoldBoundaries:
+    """Every boundary at its lower bound, the gates open."""
+
+    def reset(self, plant):
+        self.plant = plant
+
+    def act(self, observation):
+        return None, np.full((1, len(self.plant.network.boundaries)), self.plant.u_bounds[0])
+
+
+def test_a_multi_region_controller_registered_in_one_call_runs_and_unknown_ones_are_refused():
+    from macro.regions_2013 import two_region_2013_plant
+    from perimeter_dual.controllers.regions import run_regions_episode
+    from perimeter_dual.core.registry import build_regions_controller, register_regions_controller
+    from perimeter_dual.experiments.regions_compare import check_comparison, site_regions_controllers
+
+    assert site_regions_controllers() == ("npc", "pi-outer", "greedy", "pi-regions", "mpc-regions")
+    register_regions_controller("hold", _HoldBoundaries, summary="every boundary at its lower bound")
+    try:
+        assert site_regions_controllers()[-1] == "hold"
+        check_comparison(["hold", "pi-outer"], [1, 2], 0.1, 1.0)
+        held, opened = (
+            run_regions_episode(two_region_2013_plant(0.0), build_regions_controller(name), [1])[0]
+            for name in ("hold", "npc")
+        )
+        assert held.tts_h != opened.tts_h
+    finally:
+        REGISTRY.unregister("regions-controller", "hold")
+    with pytest.raises(ValueError, match="unknown regions-controller 'hold'; allowed: npc, pi-outer"):
+        build_regions_controller("hold")
+    with pytest.raises(ValueError, match=r"controllers must be among \['npc'"):
+        check_comparison(["hold"], [1], 0.1, 1.0)

@@ -189,7 +189,7 @@ def _compare(args: Any) -> int:
     from calibration.regions_calibrate import RegionsCalibration
     from micro.site_partition import read_partition
     from perimeter_dual.core.imported_site import load_site
-    from perimeter_dual.experiments.regions_compare import SITE_REGIONS_CONTROLLERS, run_regions_comparison
+    from perimeter_dual.experiments.regions_compare import run_regions_comparison, site_regions_controllers
 
     site = load_site(args.site_folder)
     partition = read_partition(args.partition, site)
@@ -199,7 +199,7 @@ def _compare(args: Any) -> int:
         raise ValueError(f"--calibration {args.calibration}: cannot be read as JSON ({exc})") from None
     calibration = RegionsCalibration.from_dict(doc, partition.fingerprint())
     out = output_folder(args.out)
-    controllers = args.controllers or list(SITE_REGIONS_CONTROLLERS)
+    controllers = args.controllers or list(site_regions_controllers())
     title = f"{site.name}, regions {', '.join(r.name for r in partition.regions)}"
     if args.plant == "micro":
         return _compare_micro(args, site, partition, calibration, out, controllers, title)

@@ -27,7 +27,7 @@ from macro.ops import casadi_ops
 from macro.regions import regions_substep
 from macro.regions_plant import RegionsObservation, RegionsPlant
 
-__all__ = ["RegionsMPC", "RegionsMPCOptions"]
+__all__ = ["RegionsMPC", "RegionsMPCOptions", "build_mpc_regions"]
 
 _OBJECTIVES = ("tts", "completions")
 
@@ -216,3 +216,8 @@ class RegionsMPC:
         u = first[:, : self.n_boundaries]
         rates = first[:, self.n_boundaries :] * self.plant.open_gate_veh_h if self.n_gates else None
         return rates, u
+
+
+def build_mpc_regions() -> RegionsMPC:
+    """The registry's ``mpc-regions``: the MPC on TTS, 10 control cycles ahead."""
+    return RegionsMPC(RegionsMPCOptions(objective="tts", horizon_cycles=10))

@@ -17,7 +17,10 @@ declares it as an entry point (:data:`ENTRY_POINT_GROUPS`; the CLI reads them at
 A builder is called as
 
 - plant: ``builder(scenario, *, calibration, options) -> Plant`` (nothing starts until ``reset``);
-- controller: ``builder(scenario, *, calibration, options) -> Controller``,
+- controller: ``builder(scenario, *, calibration, options) -> Controller``;
+- regions-controller (several regions, :mod:`perimeter_dual.controllers.regions`): ``builder()``
+  -> an object with ``reset(plant)`` and ``act(observation)``, on the macro and the micro
+  multi-region plants alike (:func:`register_regions_controller`),
 
 where ``calibration`` is what :mod:`macro.calibration_file` resolves (a name, a file, a resolved
 calibration or a region model; None: the default) and ``options`` a dict the builder checks,
@@ -47,15 +50,19 @@ __all__ = [
     "Registry",
     "build_controller",
     "build_plant",
+    "build_regions_controller",
     "check_state_design",
     "register_controller",
     "register_plant",
+    "register_regions_controller",
     "register_state_design",
     "take_options",
 ]
 
-#: What the registry holds: plants, controllers, PPO's state designs and its action designs.
-KINDS: tuple[str, ...] = ("plant", "controller", "state", "action")
+#: What the registry holds: plants, controllers, PPO's state designs and its action designs, and
+#: the controllers of several regions.
+KINDS: tuple[str, ...] = ("plant", "controller", "state", "action", "regions-controller")
+_BUILT = ("plant", "controller", "regions-controller")
 #: The entry-point groups where other distributions declare plants and controllers.
 ENTRY_POINT_GROUPS = {"plant": "perimeter_dual.plants", "controller": "perimeter_dual.controllers"}
 
@@ -93,9 +100,7 @@ class Entry:
             raise ValueError(
                 f"{self.kind} {self.name!r}: entry point must be 'package.module:attribute'; got {self.entry_point!r}"
             )
-        if self.kind in ("plant", "controller") and not (
-            isinstance(self.entry_point, str) or callable(self.entry_point)
-        ):
+        if self.kind in _BUILT and not (isinstance(self.entry_point, str) or callable(self.entry_point)):
             raise ValueError(
                 f"{self.kind} {self.name!r} needs a builder: 'package.module:attribute' or a callable; "
                 f"got {self.entry_point!r}"
@@ -303,6 +308,26 @@ def register_state_design(
     return REGISTRY.register(entry, replace=replace)
 
 
+def register_regions_controller(
+    name: str,
+    entry_point: str | Callable[..., Any],
+    *,
+    summary: str,
+    libraries: tuple[str, ...] = (),
+    replace: bool = False,
+) -> Entry:
+    """Register a multi-region controller in :data:`REGISTRY`: ``builder()`` returns an object with
+    ``reset(plant)`` and ``act(observation) -> (gate_rate_veh_h, boundary_control)`` (see
+    :mod:`perimeter_dual.controllers.regions`); ``regions compare`` then runs it on both plants."""
+    return REGISTRY.register(Entry("regions-controller", name, entry_point, summary, libraries), replace=replace)
+
+
+def build_regions_controller(name: str) -> Any:
+    """A new multi-region controller of registered ``name``; one line naming the registered ones
+    for another."""
+    return REGISTRY.entry("regions-controller", name).load()()
+
+
 def check_state_design(name: str, design: Any) -> None:
     """ValueError unless ``design`` has what a state design supplies: ``dimension`` (an int >= 1)
     and ``features``."""
@@ -344,6 +369,16 @@ _BUILTINS: tuple[tuple[str, str, str | None, str, tuple[str, ...], str | None], 
     ("action", "per-gate", None, "one rate per gate", (), None),
     ("action", "pi-residual", None, "PI's rate corrected, split by queue balancing", (), None),
     ("action", "pi-residual-homogeneous", None, "PI's rate corrected, split as PI splits it", (), None),
+    ("regions-controller", "npc", "perimeter_dual.controllers.regions:NoControlRegions",
+     "every outer gate and boundary open", (), None),
+    ("regions-controller", "pi-outer", "perimeter_dual.controllers.regions:OuterPI",
+     "single-region PI on the outer perimeter, the boundaries open", (), None),
+    ("regions-controller", "greedy", "perimeter_dual.controllers.regions:GreedyRegions",
+     "the greedy feedback of Geroliminis, Haddad and Ramezani (2013)", (), None),
+    ("regions-controller", "pi-regions", "perimeter_dual.controllers.regions:RegionsPI",
+     "one PI loop per boundary and per outer gate", (), None),
+    ("regions-controller", "mpc-regions", "perimeter_dual.controllers.regions_mpc:build_mpc_regions",
+     "multi-region MPC on the calibrated model (TTS, 10 cycles ahead)", ("casadi",), None),
 )  # fmt: skip
 
 

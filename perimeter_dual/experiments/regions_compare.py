@@ -21,9 +21,8 @@ from typing import Any
 import numpy as np
 
 from calibration.regions_calibrate import RegionsCalibration
-from perimeter_dual.controllers.regions import GreedyRegions, NoControlRegions, OuterPI, RegionsPI
-from perimeter_dual.controllers.regions_mpc import RegionsMPC, RegionsMPCOptions
 from perimeter_dual.core.plotting import pyplot, save_figure
+from perimeter_dual.core.registry import REGISTRY, build_regions_controller
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.regions import (
@@ -35,27 +34,29 @@ from perimeter_dual.experiments.regions import (
 )
 
 __all__ = [
-    "SITE_REGIONS_CONTROLLERS",
     "check_comparison",
     "comparison_markdown",
     "draw_accumulation",
     "run_regions_comparison",
+    "site_regions_controllers",
 ]
 
-SITE_REGIONS_CONTROLLERS = {
-    "npc": NoControlRegions,
-    "pi-outer": OuterPI,
-    "greedy": GreedyRegions,
-    "pi-regions": RegionsPI,
-    "mpc-regions": lambda: RegionsMPC(RegionsMPCOptions(objective="tts", horizon_cycles=10)),
-}
+
+def site_regions_controllers() -> tuple[str, ...]:
+    """The registered multi-region controllers (:data:`~perimeter_dual.core.registry.REGISTRY`'s
+    ``regions-controller`` entries), in registration order: the built-ins npc, pi-outer, greedy,
+    pi-regions and mpc-regions, then any added."""
+    return REGISTRY.names("regions-controller")
+
+
 _REFERENCES = ("pi-outer", "npc")
 
 
 def check_comparison(controllers: Sequence[str], seeds: Sequence[int], noise_sigma: float, demand_scale: float) -> None:
-    unknown = [c for c in controllers if c not in SITE_REGIONS_CONTROLLERS]
+    known = site_regions_controllers()
+    unknown = [c for c in controllers if c not in known]
     if unknown or not controllers:
-        raise ValueError(f"regions compare: controllers must be among {list(SITE_REGIONS_CONTROLLERS)}; got {unknown}")
+        raise ValueError(f"regions compare: controllers must be among {list(known)}; got {unknown}")
     if not seeds or len(set(seeds)) != len(seeds):
         raise ValueError(f"regions compare: seeds must be distinct; got {list(seeds)}")
     for name, value in (("noise_sigma", noise_sigma), ("demand_scale", demand_scale)):
@@ -70,12 +71,13 @@ def run_regions_comparison(
     seeds: Sequence[int] = tuple(range(1, 11)),
     noise_sigma: float = 0.1,
     demand_scale: float = 1.0,
-    controllers: Sequence[str] = tuple(SITE_REGIONS_CONTROLLERS),
+    controllers: Sequence[str] | None = None,
     title: str = "",
     progress: bool = True,
 ) -> dict[str, Any]:
     """Every controller on the calibrated plant at ``demand_scale``, one batch of ``seeds``
     (on SUMO: :func:`perimeter_dual.experiments.regions_micro.run_regions_micro_comparison`)."""
+    controllers = site_regions_controllers() if controllers is None else tuple(controllers)
     check_comparison(controllers, seeds, noise_sigma, demand_scale)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -83,7 +85,7 @@ def run_regions_comparison(
     for name in controllers:
         start = time.perf_counter()
         plant = calibration.plant(demand_scale=demand_scale, noise_sigma=noise_sigma)
-        summaries, trace, info = regions_batch(plant, SITE_REGIONS_CONTROLLERS[name](), seeds)
+        summaries, trace, info = regions_batch(plant, build_regions_controller(name), seeds)
         runs[name] = run_record(seeds, summaries, time.perf_counter() - start, info, outside=True)
         traces[name] = trace
         if progress:
@@ -107,7 +109,8 @@ def run_regions_comparison(
 
 def comparison_markdown(doc: dict[str, Any]) -> str:
     """Mean TTS per controller (inside each region, at the gates) and the paired differences."""
-    names = [n for n in SITE_REGIONS_CONTROLLERS if n in doc["runs"]]
+    order = site_regions_controllers()
+    names = [n for n in order if n in doc["runs"]] + [n for n in doc["runs"] if n not in order]
     regions = doc["regions"]
     seeds = doc["seeds"]
     micro = doc.get("plant") == "micro"

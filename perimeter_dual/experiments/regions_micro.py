@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 
 from perimeter_dual.core.parallel import run_in_processes
+from perimeter_dual.core.registry import REGISTRY, build_regions_controller
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.regions import paired_against
 from perimeter_dual.experiments.regions_compare import (
-    SITE_REGIONS_CONTROLLERS,
     check_comparison,
     comparison_markdown,
     draw_accumulation,
@@ -54,6 +54,9 @@ def _run_key(job: dict[str, Any]) -> str:
         "plant_version": MICRO_REGIONS_VERSION,
         "versions": {k: v for k, v in versions().items() if k in ("perimeter_dual", "sumo", "casadi")},
     }
+    added = REGISTRY.entry("regions-controller", job["controller"]).key_entry_point
+    if added is not None:  # a controller registered at run time: its builder made the run
+        payload["entry_point"] = added
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
 
@@ -67,7 +70,8 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
     site, calibration, scale = job["site"], job["calibration"], job["demand_scale"]
     scenario = Scenario(name=site.name, site=site, demand_scale=scale, control_cycle_s=calibration.cycle_s)
     plant = RegionsMicroPlant(scenario, job["partition"], calibration.plant(demand_scale=scale))
-    controller = SITE_REGIONS_CONTROLLERS[job["controller"]]()
+    REGISTRY.restore(job["registered"])  # what the parent registered after import
+    controller = build_regions_controller(job["controller"])
     trace: list[list[float]] = []
     start = time.perf_counter()
     try:
@@ -184,6 +188,7 @@ def run_regions_micro_comparison(
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     base = {"site": site, "partition": partition, "calibration": calibration, "demand_scale": float(demand_scale)}
+    base["registered"] = REGISTRY.added()
     jobs = [{**base, "controller": c, "seed": int(s)} for c in controllers for s in seeds]
     for job in jobs:
         job["key"] = _run_key(job)
