@@ -70,7 +70,7 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
     site, calibration, scale = job["site"], job["calibration"], job["demand_scale"]
     scenario = Scenario(name=site.name, site=site, demand_scale=scale, control_cycle_s=calibration.cycle_s)
     plant = RegionsMicroPlant(scenario, job["partition"], calibration.plant(demand_scale=scale))
-    REGISTRY.restore(job["registered"])  # what the parent registered after import
+    REGISTRY.restore(job.get("registered", ()))  # what the parent registered after import
     controller = build_regions_controller(job["controller"])
     trace: list[list[float]] = []
     start = time.perf_counter()
