@@ -151,6 +151,18 @@ def test_the_partition_and_mfd_commands(site, tmp_path: Path, capsys) -> None:
     controllers = ["--controllers", "npc", "pi-outer", "greedy", "pi-regions"]
     assert main([*compare, *calibration, *controllers, "--out", str(tmp_path / "cmp")]) == 0
     assert "| pi-regions - pi-outer |" in capsys.readouterr().out
+    train = ["regions", "train", str(site.directory), "--partition", str(part), *calibration, "--seed", "2"]
+    assert main([*train, "--timesteps", "256", "--envs", "4", "--out", str(tmp_path / "ppo")]) == 0
+    policy = ["--policy", str(tmp_path / "ppo" / "policy.zip")]
+    assert (
+        main(
+            [*compare, *calibration, *policy, "--controllers", "pi-outer", "ppo-regions", "--out", str(tmp_path / "p")]
+        )
+        == 0
+    )
+    assert "| ppo-regions - pi-outer |" in capsys.readouterr().out
+    assert main([*compare, *calibration, "--controllers", "ppo-regions", "--out", str(tmp_path / "p")]) == 2
+    assert "ppo-regions needs a policy" in capsys.readouterr().err
     other = tmp_path / "other.json"
     doc = json.loads((out / "regions_calibration.json").read_text())
     other.write_text(json.dumps({**doc, "partition_fingerprint": "f" * 64}))

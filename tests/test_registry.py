@@ -212,7 +212,7 @@ def test_a_multi_region_controller_registered_in_one_call_runs_and_unknown_ones_
     from perimeter_dual.core.registry import build_regions_controller, register_regions_controller
     from perimeter_dual.experiments.regions_compare import check_comparison, site_regions_controllers
 
-    assert site_regions_controllers() == ("npc", "pi-outer", "greedy", "pi-regions", "mpc-regions")
+    assert site_regions_controllers() == ("npc", "pi-outer", "greedy", "pi-regions", "mpc-regions", "ppo-regions")
     register_regions_controller("hold", _HoldBoundaries, summary="every boundary at its lower bound")
     try:
         assert site_regions_controllers()[-1] == "hold"

@@ -18,6 +18,7 @@ from typing import Any
 from perimeter_dual.cli.options import (
     EXIT_INCOMPLETE,
     EXIT_OK,
+    integer_at_least,
     non_negative_float,
     output_folder,
     positive_float,
@@ -89,6 +90,24 @@ def add_regions(sub: Any) -> None:
         "controller and seed, resumable (--noise-sigma is the macro plant's only)",
     )
     cmp_.add_argument("--workers", type=worker_count, default=2, help="SUMO episodes at once (--plant micro)")
+    cmp_.add_argument("--policy", type=Path, default=None, help="a policy of `regions train`: adds ppo-regions")
+    train = inner.add_parser("train", help="PPO with one action per boundary, on a partition's calibrated macro plant")
+    train.add_argument("site_folder", type=Path)
+    train.add_argument("--partition", type=Path, required=True)
+    train.add_argument("--calibration", type=Path, required=True, help="regions_calibration.json of `regions mfd`")
+    train.add_argument("--demand-scale", type=positive_float("--demand-scale"), default=1.0)
+    train.add_argument("--noise-sigma", type=non_negative_float("--noise-sigma"), default=0.1)
+    train.add_argument(
+        "--timesteps",
+        type=integer_at_least(1, "--timesteps must be an integer >= 1"),
+        default=200_000,
+        help="control cycles in all",
+    )
+    train.add_argument(
+        "--envs", type=integer_at_least(1, "--envs must be an integer >= 1"), default=16, help="episodes per batch"
+    )
+    train.add_argument("--seed", type=seed_number, default=1)
+    train.add_argument("--out", type=Path, required=True, help="folder for policy.zip and training.json")
     cmp_.add_argument("--out", type=Path, required=True, help="folder for comparison.{json,md} and accumulation.png")
 
 
@@ -121,7 +140,9 @@ def region_argument(text: str) -> tuple[str, Any]:
 
 
 def regions(args: Any) -> int:
-    handlers = {"known-answer": _known_answer, "partition": _partition, "mfd": _mfd, "compare": _compare}
+    handlers = {
+        "known-answer": _known_answer, "partition": _partition, "mfd": _mfd, "compare": _compare, "train": _train,
+    }  # fmt: skip
     handler = handlers[args.regions_command]
     return handler(args)
 
@@ -183,13 +204,13 @@ def _mfd(args: Any) -> int:
     return EXIT_OK
 
 
-def _compare(args: Any) -> int:
+def _site_calibration(args: Any) -> tuple[Any, Any, Any]:
+    """The site, its partition and the partition's calibration the arguments name."""
     import json
 
     from calibration.regions_calibrate import RegionsCalibration
     from micro.site_partition import read_partition
     from perimeter_dual.core.imported_site import load_site
-    from perimeter_dual.experiments.regions_compare import run_regions_comparison, site_regions_controllers
 
     site = load_site(args.site_folder)
     partition = read_partition(args.partition, site)
@@ -197,31 +218,50 @@ def _compare(args: Any) -> int:
         doc = json.loads(args.calibration.read_text())
     except (OSError, json.JSONDecodeError) as exc:
         raise ValueError(f"--calibration {args.calibration}: cannot be read as JSON ({exc})") from None
-    calibration = RegionsCalibration.from_dict(doc, partition.fingerprint())
+    return site, partition, RegionsCalibration.from_dict(doc, partition.fingerprint())
+
+
+def _compare(args: Any) -> int:
+    from perimeter_dual.experiments.regions_compare import default_controllers, run_regions_comparison
+
+    site, partition, calibration = _site_calibration(args)
     out = output_folder(args.out)
-    controllers = args.controllers or list(site_regions_controllers())
+    options = {"ppo-regions": {"policy": args.policy}} if args.policy is not None else {}
+    controllers = args.controllers or list(default_controllers(options))
     title = f"{site.name}, regions {', '.join(r.name for r in partition.regions)}"
     if args.plant == "micro":
-        return _compare_micro(args, site, partition, calibration, out, controllers, title)
+        return _compare_micro(args, site, partition, calibration, out, controllers, options, title)
     run_regions_comparison(
-        calibration,
-        out,
-        seeds=args.seeds,
-        noise_sigma=args.noise_sigma,
-        demand_scale=args.demand_scale,
-        controllers=controllers,
-        title=title,
-    )
+        calibration, out, seeds=args.seeds, noise_sigma=args.noise_sigma, demand_scale=args.demand_scale,
+        controllers=controllers, options=options, title=title,
+    )  # fmt: skip
     sys.stdout.write((out / "comparison.md").read_text())
     return EXIT_OK
 
 
-def _compare_micro(args: Any, site: Any, partition: Any, calibration: Any, out: Path, controllers, title: str) -> int:
+def _train(args: Any) -> int:
+    from perimeter_dual.rl.regions_ppo import RegionsTraining, train_regions_ppo
+
+    _, _, calibration = _site_calibration(args)
+    config = RegionsTraining(
+        timesteps=args.timesteps, n_envs=args.envs, demand_scale=args.demand_scale, noise_sigma=args.noise_sigma,
+        seed=args.seed,
+    )  # fmt: skip
+    out = output_folder(args.out)
+    print(f"regions train: {config.timesteps:,} control cycles over {config.n_envs} episodes at once", file=sys.stderr)
+    policy = train_regions_ppo(calibration, out, config)
+    print(f"regions train: wrote {policy} and {out / 'training.json'}")
+    return EXIT_OK
+
+
+def _compare_micro(
+    args: Any, site: Any, partition: Any, calibration: Any, out: Path, controllers, options, title: str
+) -> int:
     from perimeter_dual.experiments.regions_micro import run_regions_micro_comparison
 
     doc = run_regions_micro_comparison(
         site, partition, calibration, out, seeds=args.seeds, demand_scale=args.demand_scale,
-        controllers=controllers, workers=args.workers, title=title,
+        controllers=controllers, options=options, workers=args.workers, title=title,
     )  # fmt: skip
     sys.stdout.write((out / "comparison.md").read_text())
     failed = sum(len(run["failed"]) for run in doc["runs"].values())

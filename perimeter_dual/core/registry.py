@@ -322,10 +322,17 @@ def register_regions_controller(
     return REGISTRY.register(Entry("regions-controller", name, entry_point, summary, libraries), replace=replace)
 
 
-def build_regions_controller(name: str) -> Any:
-    """A new multi-region controller of registered ``name``; one line naming the registered ones
-    for another."""
-    return REGISTRY.entry("regions-controller", name).load()()
+def build_regions_controller(name: str, options: Mapping[str, Any] | None = None) -> Any:
+    """A new multi-region controller of registered ``name``, its builder given ``options`` as
+    keywords (``ppo-regions``: ``policy``); one line naming the registered ones for another
+    name, and one for options its builder does not take."""
+    builder = REGISTRY.entry("regions-controller", name).load()
+    try:
+        return builder(**dict(options or {}))
+    except TypeError as exc:
+        if options and "argument" in str(exc):
+            raise ValueError(f"regions-controller {name!r} takes no option(s) {sorted(options)}") from None
+        raise
 
 
 def check_state_design(name: str, design: Any) -> None:
@@ -379,6 +386,8 @@ _BUILTINS: tuple[tuple[str, str, str | None, str, tuple[str, ...], str | None], 
      "one PI loop per boundary and per outer gate", (), None),
     ("regions-controller", "mpc-regions", "perimeter_dual.controllers.regions_mpc:build_mpc_regions",
      "multi-region MPC on the calibrated model (TTS, 10 cycles ahead)", ("casadi",), None),
+    ("regions-controller", "ppo-regions", "perimeter_dual.rl.regions_ppo:build_ppo_regions",
+     "a multi-region PPO policy (regions train), one action per boundary", ("stable-baselines3", "torch"), None),
 )  # fmt: skip
 
 

@@ -34,8 +34,11 @@ from perimeter_dual.experiments.regions import (
 )
 
 __all__ = [
+    "NEEDS_OPTIONS",
     "check_comparison",
+    "check_policy_partition",
     "comparison_markdown",
+    "default_controllers",
     "draw_accumulation",
     "run_regions_comparison",
     "site_regions_controllers",
@@ -45,11 +48,36 @@ __all__ = [
 def site_regions_controllers() -> tuple[str, ...]:
     """The registered multi-region controllers (:data:`~perimeter_dual.core.registry.REGISTRY`'s
     ``regions-controller`` entries), in registration order: the built-ins npc, pi-outer, greedy,
-    pi-regions and mpc-regions, then any added."""
+    pi-regions, mpc-regions and ppo-regions, then any added."""
     return REGISTRY.names("regions-controller")
 
 
+#: Controllers that need an option to be built (ppo-regions: its policy file).
+NEEDS_OPTIONS = ("ppo-regions",)
+
+
+def default_controllers(options: dict[str, Any] | None = None) -> tuple[str, ...]:
+    """Every registered controller that can be built: those of :data:`NEEDS_OPTIONS` only when
+    ``options`` names theirs."""
+    options = options or {}
+    return tuple(n for n in site_regions_controllers() if n not in NEEDS_OPTIONS or n in options)
+
+
 _REFERENCES = ("pi-outer", "npc")
+
+
+def check_policy_partition(options: dict[str, dict[str, Any]], partition_fingerprint: str) -> None:
+    """A PPO policy of ``options`` must have been trained on this partition: one line if not."""
+    policy = options.get("ppo-regions", {}).get("policy")
+    if policy is not None:
+        from perimeter_dual.rl.regions_ppo import policy_partition
+
+        trained = policy_partition(policy)
+        if trained != partition_fingerprint:
+            raise ValueError(
+                f"--policy {policy}: trained on another partition ({trained[:12]}); this one is "
+                f"{partition_fingerprint[:12]}"
+            )
 
 
 def check_comparison(controllers: Sequence[str], seeds: Sequence[int], noise_sigma: float, demand_scale: float) -> None:
@@ -72,20 +100,24 @@ def run_regions_comparison(
     noise_sigma: float = 0.1,
     demand_scale: float = 1.0,
     controllers: Sequence[str] | None = None,
+    options: dict[str, dict[str, Any]] | None = None,
     title: str = "",
     progress: bool = True,
 ) -> dict[str, Any]:
     """Every controller on the calibrated plant at ``demand_scale``, one batch of ``seeds``
-    (on SUMO: :func:`perimeter_dual.experiments.regions_micro.run_regions_micro_comparison`)."""
-    controllers = site_regions_controllers() if controllers is None else tuple(controllers)
+    (on SUMO: :func:`perimeter_dual.experiments.regions_micro.run_regions_micro_comparison`).
+    ``options``: per controller, its builder's options (``{"ppo-regions": {"policy": FILE}}``)."""
+    options = options or {}
+    controllers = default_controllers(options) if controllers is None else tuple(controllers)
     check_comparison(controllers, seeds, noise_sigma, demand_scale)
+    check_policy_partition(options, calibration.partition_fingerprint)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs, traces = {}, {}
     for name in controllers:
         start = time.perf_counter()
         plant = calibration.plant(demand_scale=demand_scale, noise_sigma=noise_sigma)
-        summaries, trace, info = regions_batch(plant, build_regions_controller(name), seeds)
+        summaries, trace, info = regions_batch(plant, build_regions_controller(name, options.get(name)), seeds)
         runs[name] = run_record(seeds, summaries, time.perf_counter() - start, info, outside=True)
         traces[name] = trace
         if progress:

@@ -32,6 +32,7 @@ from perimeter_dual.core.versions import versions
 from perimeter_dual.experiments.regions import paired_against
 from perimeter_dual.experiments.regions_compare import (
     check_comparison,
+    check_policy_partition,
     comparison_markdown,
     draw_accumulation,
 )
@@ -54,6 +55,11 @@ def _run_key(job: dict[str, Any]) -> str:
         "plant_version": MICRO_REGIONS_VERSION,
         "versions": {k: v for k, v in versions().items() if k in ("perimeter_dual", "sumo", "casadi")},
     }
+    if job.get("options"):  # a policy by its bytes, any other option as given
+        payload["options"] = {
+            k: hashlib.sha256(Path(v).read_bytes()).hexdigest() if k == "policy" else v
+            for k, v in job["options"].items()
+        }
     added = REGISTRY.entry("regions-controller", job["controller"]).key_entry_point
     if added is not None:  # a controller registered at run time: its builder made the run
         payload["entry_point"] = added
@@ -71,7 +77,7 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
     scenario = Scenario(name=site.name, site=site, demand_scale=scale, control_cycle_s=calibration.cycle_s)
     plant = RegionsMicroPlant(scenario, job["partition"], calibration.plant(demand_scale=scale))
     REGISTRY.restore(job.get("registered", ()))  # what the parent registered after import
-    controller = build_regions_controller(job["controller"])
+    controller = build_regions_controller(job["controller"], job.get("options"))
     trace: list[list[float]] = []
     start = time.perf_counter()
     try:
@@ -176,20 +182,24 @@ def run_regions_micro_comparison(
     seeds: Sequence[int] = tuple(range(1, 11)),
     demand_scale: float = 1.0,
     controllers: Sequence[str] = ("pi-outer", "greedy", "pi-regions", "mpc-regions"),
+    options: dict[str, dict[str, Any]] | None = None,
     workers: int = 2,
     title: str = "",
     progress: bool = True,
 ) -> dict[str, Any]:
     """The ``controllers`` on SUMO, one episode per seed each, into ``out`` (resumable; see the
-    module docstring). ``calibration``: the partition's, the controllers' model."""
+    module docstring). ``calibration``: the partition's, the controllers' model; ``options``: per
+    controller, its builder's options (``{"ppo-regions": {"policy": FILE}}``)."""
+    options = options or {}
     check_comparison(controllers, seeds, 0.0, demand_scale)
+    check_policy_partition(options, partition.fingerprint())
     if demand_scale <= 0:
         raise ValueError(f"regions compare: demand_scale must be > 0 on SUMO; got {demand_scale!r}")
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     base = {"site": site, "partition": partition, "calibration": calibration, "demand_scale": float(demand_scale)}
     base["registered"] = REGISTRY.added()
-    jobs = [{**base, "controller": c, "seed": int(s)} for c in controllers for s in seeds]
+    jobs = [{**base, "controller": c, "seed": int(s), "options": options.get(c)} for c in controllers for s in seeds]
     for job in jobs:
         job["key"] = _run_key(job)
     records = _records(jobs, out / "runs", workers, progress)
