@@ -24,8 +24,8 @@ queues (vehicles on a gate's upstream piece and those waiting to enter there) an
 backlogs (vehicles waiting to enter inside a region), both by destination too. Flows over a
 cycle (entries, transfers across each boundary, exits) come from each vehicle's progress along
 its route: every region it passed in the cycle, however short its visit (a trip that departs
-and arrives within one cycle is not seen). TTS is SUMO's tripinfo, its share inside each region the region's vehicle-seconds from
-edgeData.
+and arrives within one cycle is not seen). TTS is SUMO's tripinfo, its share inside each region
+the region's vehicle-seconds from edgeData.
 """
 
 from __future__ import annotations

@@ -351,3 +351,14 @@ def test_cli_mpc_options_reach_both_mpcs() -> None:
     assert options["mpc"] == options["mpc-gates"] == {"horizon_cycles": 8, "accumulation_correction": 0.5}
     mpc = build_controller("mpc-gates", DEFAULT_SCENARIO, options=options["mpc-gates"], calibration="placeholder")
     assert (mpc.options.horizon_cycles, mpc.options.accumulation_correction) == (8, 0.5)
+
+
+def test_runs_that_acted_alike_are_equal_not_higher():
+    from perimeter_dual.core.paired import paired_difference
+
+    b = {s: 584.2 + s for s in range(1, 11)}
+    noise = {s: v + 1e-10 for s, v in b.items()}  # floating-point noise between identical runs
+    same = paired_difference(noise, b)
+    assert same.verdict == "equal" and same.lower == same.higher == 0 and same.mean_h == 0.0
+    moved = paired_difference({s: v + (0.5 if s % 2 else 1.5) for s, v in b.items()}, b)
+    assert moved.verdict == "higher" and moved.higher == 10

@@ -12,6 +12,10 @@ import statistics
 from dataclasses import dataclass
 from typing import Any
 
+#: A per-seed difference within this share of the reference's magnitude is a tie (floating-point
+#: noise between runs that acted alike), counted as zero.
+TIE_RELATIVE = 1e-9
+
 
 def _mean(values: list[float]) -> float:
     return sum(values) / len(values) if values else math.nan
@@ -22,7 +26,9 @@ class PairedDifference:
     """``a - b`` paired by seed over the seeds both have [h]: the mean, its 95 % confidence
     interval (Student t over the seeds; NaN with fewer than two), the seeds, and on how many
     ``a`` was lower / higher. ``verdict``: "lower" when the whole interval is below zero,
-    "higher" when it is above, else "not resolved"."""
+    "higher" when it is above, "equal" when every seed's difference is nil (within
+    :data:`TIE_RELATIVE` of the reference: two controllers that acted alike), else "not
+    resolved"."""
 
     mean_h: float
     low_h: float
@@ -34,6 +40,8 @@ class PairedDifference:
 
     @property
     def verdict(self) -> str:
+        if self.lower == self.higher == 0:
+            return "equal"
         if self.high_h < 0:
             return "lower"
         if self.low_h > 0:
@@ -60,6 +68,7 @@ def paired_difference(a: dict[int, float], b: dict[int, float]) -> PairedDiffere
     if not seeds:
         return None
     diff = [a[s] - b[s] for s in seeds]
+    diff = [0.0 if abs(d) <= TIE_RELATIVE * max(abs(b[s]), 1.0) else d for d, s in zip(diff, seeds)]
     mean = _mean(diff)
     half = math.nan
     if len(diff) >= 2:
