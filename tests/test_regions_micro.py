@@ -200,3 +200,26 @@ def test_a_model_of_another_partition_or_two_seeds_are_refused(case) -> None:
             plant.step([-1.0] * len(model.network.gate_regions), None)
     finally:
         plant.close()
+
+
+@pytest.mark.micro
+@pytest.mark.slow
+def test_the_partitioner_on_a_loading_runs_densities_beats_the_hand_drawn_split(case, tmp_path, capsys) -> None:
+    from micro.site_partition import read_partition
+    from micro.site_partitioner import edge_densities, find_regions, partition_quality
+    from perimeter_dual.cli import main
+
+    site, partition, _, _ = case
+    densities = edge_densities(site, SCALE, 101)
+    assert set(densities) == set(site.region_edges) and max(densities.values()) > 0
+    found = find_regions(site, densities, 2)
+    given = partition_quality(densities, [r.edges for r in partition.regions])
+    assert partition_quality(densities, found)["within_variance_share"] < given["within_variance_share"]
+    out = tmp_path / "found"
+    assert (
+        main(["regions", "partition", str(site.directory), "--find", "2", "--scale", f"{SCALE:g}", "--out", str(out)])
+        == 0
+    )
+    assert "within-region share of the density variance" in capsys.readouterr().out
+    written = read_partition(out, site)
+    assert [set(r.edges) for r in written.regions] == [set(r) for r in found]

@@ -191,3 +191,38 @@ def _check_calibration(site, part: Path, path: Path) -> None:
     assert 0.8 * site.demand_vehicles <= calibration.demand.total_veh() <= 1.05 * site.demand_vehicles
     with pytest.raises(ValueError, match="another partition"):
         RegionsCalibration.from_dict(doc, "0" * 64)
+
+
+def test_the_partitioner_finds_connected_regions_of_low_density_variance(site, tmp_path: Path) -> None:
+    """A density field dense west of the grid's middle and light east of it: the normalized cut
+    finds the two halves (connected, accepted as a partition), and refuses what cannot be."""
+    from micro.site_partitioner import find_regions, partition_quality
+
+    network = read_network(site.network_path).net
+    middle = 1.5 * L
+
+    def density(edge: str) -> float:
+        x = sum(network.getEdge(edge).getFromNode().getCoord()[:1] + network.getEdge(edge).getToNode().getCoord()[:1])
+        return 40.0 if x / 2 < middle else 5.0
+
+    densities = {e: density(e) for e in site.region_edges}
+    found = find_regions(site, densities, 2, seed=1)
+    assert found == find_regions(site, densities, 2, seed=1)  # seeded
+    assert sorted(e for r in found for e in r) == sorted(site.region_edges)
+    quality = partition_quality(densities, found)
+    assert quality["within_variance_share"] < 0.3  # one region per half, up to the edges on the middle line
+    assert quality["regions"][0]["mean_density_veh_km_lane"] > quality["regions"][1]["mean_density_veh_km_lane"]
+    partition = partition_site(site, [(f"r{i}", _edges_spec(tmp_path, edges, i)) for i, edges in enumerate(found)])
+    assert partition.k == 2
+    with pytest.raises(ValueError, match="at least 2 regions"):
+        find_regions(site, densities, 1)
+    with pytest.raises(ValueError, match="need at least 4 edges each"):
+        find_regions(site, densities, len(site.region_edges))
+    with pytest.raises(ValueError, match="no density for"):
+        find_regions(site, {}, 2)
+
+
+def _edges_spec(folder: Path, edges: list[str], index: int) -> RegionSpec:
+    path = folder / f"r{index}.txt"
+    path.write_text("\n".join(edges) + "\n")
+    return RegionSpec(edges=path)

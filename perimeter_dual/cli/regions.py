@@ -54,10 +54,18 @@ def add_regions(sub: Any) -> None:
         dest="regions",
         action="append",
         type=region_argument,
-        required=True,
         metavar="NAME=SPEC",
         help="a region: NAME=bbox:X0,Y0,X1,Y1 | NAME=polygon:FILE | NAME=edges:FILE | NAME=rest (repeat, in order)",
     )
+    part.add_argument(
+        "--find",
+        type=integer_at_least(2, "--find takes a number of regions >= 2"),
+        default=None,
+        metavar="K",
+        help="find K regions from a loading run's densities (normalized cut) instead of giving them",
+    )
+    part.add_argument("--scale", type=positive_float("--scale"), default=1.0, help="--find: the loading run's demand")
+    part.add_argument("--seed", type=seed_number, default=101, help="--find: the loading run's seed")
     part.add_argument("--out", type=Path, required=True, help="folder for partition.json and partition.png")
     mfd = inner.add_parser("mfd", help="every region's MFD from SUMO loading runs (cached: an interrupted run resumes)")
     mfd.add_argument("site_folder", type=Path)
@@ -157,8 +165,11 @@ def _partition(args: Any) -> int:
     from perimeter_dual.core.store import atomic_write_json
 
     site = load_site(args.site_folder)
-    partition = partition_site(site, args.regions)
+    if (args.find is None) == (not args.regions):
+        raise ValueError("regions partition takes --region NAME=SPEC (repeated) or --find K, one of the two")
     out = output_folder(args.out)
+    regions = args.regions or _found_regions(site, args, out)
+    partition = partition_site(site, regions)
     atomic_write_json(out / "partition.json", partition.to_dict())
     draw_partition(out / "partition.png", read_network(site.network_path), partition, title=site.name)
     for region, gates in zip(partition.regions, partition.outer_gates):
@@ -169,6 +180,25 @@ def _partition(args: Any) -> int:
         )
     print(json.dumps({"partition": partition.fingerprint(), "out": str(out)}))
     return EXIT_OK
+
+
+def _found_regions(site: Any, args: Any, out: Path) -> list[tuple[str, Any]]:
+    """--find K: the regions the normalized cut finds, written as edge lists (region-1 ... in
+    order of mean density) with their quality in found.json."""
+    from micro.site_partitioner import edge_densities, find_regions, partition_quality
+    from micro.site_region import RegionSpec
+    from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
+
+    print(f"regions partition: a loading run at x{args.scale:g} (seed {args.seed}) for the densities", file=sys.stderr)
+    densities = edge_densities(site, args.scale, args.seed)
+    found = find_regions(site, densities, args.find)
+    quality = partition_quality(densities, found)
+    names = [f"region-{r + 1}" for r in range(len(found))]
+    for name, edges in zip(names, found):
+        atomic_write_bytes(out / f"{name}.edges.txt", ("\n".join(edges) + "\n").encode())
+    atomic_write_json(out / "found.json", {"scale": args.scale, "seed": args.seed, "quality": quality})
+    print(f"regions partition: within-region share of the density variance {quality['within_variance_share']:.2f}")
+    return [(name, RegionSpec(edges=out / f"{name}.edges.txt")) for name in names]
 
 
 def _mfd(args: Any) -> int:
