@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from perimeter_dual.cli.options import (
+    EXIT_FAILED,
     EXIT_INCOMPLETE,
     EXIT_OK,
     integer_at_least,
@@ -294,11 +295,16 @@ def _compare_micro(
         controllers=controllers, options=options, workers=args.workers, title=title,
     )  # fmt: skip
     sys.stdout.write((out / "comparison.md").read_text())
-    failed = sum(len(run["failed"]) for run in doc["runs"].values())
-    if failed:
-        print(f"regions compare: {failed} SUMO episode(s) failed (see comparison.md); rerun to retry", file=sys.stderr)
-        return EXIT_INCOMPLETE
-    return EXIT_OK
+    statuses = [v for run in doc["runs"].values() for v in run["status"].values()]
+    failed = statuses.count("failed")
+    cut = sum(v not in ("completed", "failed") for v in statuses)
+    if failed or cut:
+        print(
+            f"regions compare: {failed + cut} of {len(statuses)} SUMO episodes did not complete ({failed} failed, "
+            f"{cut} truncated or stalled; comparison.md names them); a rerun retries the failed ones",
+            file=sys.stderr,
+        )
+    return EXIT_FAILED if failed else (EXIT_INCOMPLETE if cut else EXIT_OK)
 
 
 def _known_answer(args: Any) -> int:
