@@ -95,3 +95,29 @@ def test_ingolstadt21s_regions_are_its_committed_site_and_their_tables_its_runs(
     assert all(s["congested_branch"] for s in summaries)
     calibration = json.loads((folder / "mfd" / "regions_calibration.json").read_text())
     RegionsCalibration.from_dict(calibration, partition.fingerprint())
+
+
+@pytest.mark.slow  # about 5 s: 10 macro episodes of 24 gates through the policy
+def test_the_committed_multi_region_policy_gives_its_committed_row():
+    """ppo-regions in ingolstadt21's macro comparison is the committed policy (its SHA-256 the one
+    its training recorded) on the committed calibration, to the digit."""
+    import hashlib
+
+    from calibration.regions_calibrate import RegionsCalibration
+    from perimeter_dual.controllers.regions import run_regions_episode
+    from perimeter_dual.core.registry import build_regions_controller
+
+    folder = REGIONS / "ingolstadt21-central-2"
+    policy = folder / "ppo-x2" / "policy.zip"
+    training = json.loads((folder / "ppo-x2" / "training.json").read_text())
+    assert hashlib.sha256(policy.read_bytes()).hexdigest() == training["policy_sha256"]
+    doc = json.loads((folder / "compare-x2" / "comparison.json").read_text())
+    calibration = json.loads((folder / "mfd" / "regions_calibration.json").read_text())
+    calibration = RegionsCalibration.from_dict(calibration, doc["partition_fingerprint"])
+    assert training["partition_fingerprint"] == doc["partition_fingerprint"]
+    assert training["training"]["demand_scale"] == doc["demand_scale"]
+    plant = calibration.plant(demand_scale=doc["demand_scale"], noise_sigma=doc["noise_sigma"])
+    controller = build_regions_controller("ppo-regions", {"policy": policy})
+    summaries = run_regions_episode(plant, controller, doc["seeds"])
+    stored = doc["runs"]["ppo-regions"]["tts_h"]
+    assert [s.tts_h for s in summaries] == pytest.approx([stored[str(s)] for s in doc["seeds"]], rel=1e-9)
