@@ -58,10 +58,14 @@ def test_the_committed_mpc_runs_are_what_the_code_gives():
 
 
 REGIONS = DOCS / "results" / "regions"
-COMPARISONS = [REGIONS / "ingolstadt21-central-2" / "compare-x2", REGIONS / "study-grid" / "compare"]
+COMPARISONS = [
+    REGIONS / "ingolstadt21-central-2" / "compare-x2",
+    REGIONS / "ingolstadt21-central-2" / "compare-micro-x2",
+    REGIONS / "study-grid" / "compare",
+]
 
 
-@pytest.mark.parametrize("folder", COMPARISONS, ids=lambda p: p.parent.name)
+@pytest.mark.parametrize("folder", COMPARISONS, ids=lambda p: f"{p.parent.name}-{p.name}")
 def test_a_committed_regions_comparison_table_is_its_json(folder: Path):
     from perimeter_dual.experiments.regions_compare import comparison_markdown
 
@@ -121,3 +125,14 @@ def test_the_committed_multi_region_policy_gives_its_committed_row():
     summaries = run_regions_episode(plant, controller, doc["seeds"])
     stored = doc["runs"]["ppo-regions"]["tts_h"]
     assert [s.tts_h for s in summaries] == pytest.approx([stored[str(s)] for s in doc["seeds"]], rel=1e-9)
+
+
+def test_the_sumo_claims_on_ingolstadt21s_regions_hold_in_the_committed_runs():
+    """What docs/regions.md says of the SUMO comparison: the MPC lower than the single-region PI on
+    every seed with its interval below zero, the feedback controllers not resolved."""
+    doc = json.loads((REGIONS / "ingolstadt21-central-2" / "compare-micro-x2" / "comparison.json").read_text())
+    assert doc["plant"] == "micro" and doc["seeds"] == list(range(1, 11))
+    paired = doc["paired"]
+    assert paired["mpc-regions - pi-outer"]["verdict"] == "lower" and paired["mpc-regions - pi-outer"]["lower"] == 10
+    assert paired["pi-regions - pi-outer"]["verdict"] == paired["greedy - pi-outer"]["verdict"] == "not resolved"
+    assert all(v == "completed" for run in doc["runs"].values() for v in run["status"].values())
