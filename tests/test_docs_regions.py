@@ -136,3 +136,13 @@ def test_the_sumo_claims_on_ingolstadt21s_regions_hold_in_the_committed_runs():
     assert paired["mpc-regions - pi-outer"]["verdict"] == "lower" and paired["mpc-regions - pi-outer"]["lower"] == 10
     assert paired["pi-regions - pi-outer"]["verdict"] == paired["greedy - pi-outer"]["verdict"] == "not resolved"
     assert all(v == "completed" for run in doc["runs"].values() for v in run["status"].values())
+
+
+def test_the_readme_and_the_page_quote_the_committed_sumo_result():
+    doc = json.loads((REGIONS / "ingolstadt21-central-2" / "compare-micro-x2" / "comparison.json").read_text())
+    mpc = doc["paired"]["mpc-regions - pi-outer"]
+    low, high = mpc["ci95_h"]
+    quoted = [f"{-100 * mpc['relative']:.0f} % below", f"[{low:,.0f}, {high:,.0f}] veh h"]
+    for page in (DOCS.parent / "README.md", DOCS / "regions.md"):
+        text = " ".join(page.read_text().split())
+        assert all(q in text for q in quoted), (page.name, quoted)
