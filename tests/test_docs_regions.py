@@ -62,6 +62,8 @@ COMPARISONS = [
     REGIONS / "ingolstadt21-central-2" / "compare-x2",
     REGIONS / "ingolstadt21-central-2" / "compare-micro-x2",
     REGIONS / "study-grid" / "compare",
+    REGIONS / "study-grid" / "compare-x1",
+    REGIONS / "study-grid" / "compare-micro-x1",
 ]
 
 
@@ -146,3 +148,15 @@ def test_the_readme_and_the_page_quote_the_committed_sumo_result():
     for page in (DOCS.parent / "README.md", DOCS / "regions.md"):
         text = " ".join(page.read_text().split())
         assert all(q in text for q in quoted), (page.name, quoted)
+
+
+def test_the_sumo_claims_on_the_study_grids_regions_hold_in_the_committed_runs():
+    """docs/regions.md: on the grid both multi-region controllers are higher than the single-region
+    PI on every seed; the macro model at x1 has every controller but pi-regions tie."""
+    doc = json.loads((REGIONS / "study-grid" / "compare-micro-x1" / "comparison.json").read_text())
+    for name in ("pi-regions", "mpc-regions"):
+        assert doc["paired"][f"{name} - pi-outer"]["verdict"] == "higher"
+        assert doc["paired"][f"{name} - pi-outer"]["higher"] == 10
+    macro = json.loads((REGIONS / "study-grid" / "compare-x1" / "comparison.json").read_text())
+    for name in ("npc", "greedy", "mpc-regions"):
+        assert abs(macro["paired"][f"{name} - pi-outer"]["relative"]) < 1e-4, name
