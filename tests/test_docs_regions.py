@@ -131,12 +131,14 @@ def test_the_committed_multi_region_policy_gives_its_committed_row():
 
 def test_the_sumo_claims_on_ingolstadt21s_regions_hold_in_the_committed_runs():
     """What docs/regions.md says of the SUMO comparison: the MPC lower than the single-region PI on
-    every seed with its interval below zero, the feedback controllers not resolved."""
+    every seed with its interval below zero, PPO lower on 9 of 10, the feedback controllers not
+    resolved."""
     doc = json.loads((REGIONS / "ingolstadt21-central-2" / "compare-micro-x2" / "comparison.json").read_text())
     assert doc["plant"] == "micro" and doc["seeds"] == list(range(1, 11))
     paired = doc["paired"]
     assert paired["mpc-regions - pi-outer"]["verdict"] == "lower" and paired["mpc-regions - pi-outer"]["lower"] == 10
     assert paired["pi-regions - pi-outer"]["verdict"] == paired["greedy - pi-outer"]["verdict"] == "not resolved"
+    assert paired["ppo-regions - pi-outer"]["verdict"] == "lower" and paired["ppo-regions - pi-outer"]["lower"] == 9
     assert all(v == "completed" for run in doc["runs"].values() for v in run["status"].values())
 
 
