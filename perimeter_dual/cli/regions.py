@@ -81,6 +81,10 @@ def add_regions(sub: Any) -> None:
         required=True,
         help="folder for regions_mfd.{json,md,png}, regions_calibration.json (with 2+ seeds and scale 1) and the cache",
     )
+    _add_compare_and_train(inner)
+
+
+def _add_compare_and_train(inner: Any) -> None:
     cmp_ = inner.add_parser(
         "compare", help="multi-region controllers on a partition's calibrated macro plant, or on SUMO (--plant micro)"
     )
