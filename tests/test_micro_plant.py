@@ -89,6 +89,18 @@ def test_network_is_cached_and_has_split_phase_signals(tmp_path: object) -> None
     assert programmes.count('programID="fixed"') == SMALL.site.n_intersections
 
 
+def test_two_builds_of_one_scenario_give_byte_equal_networks(tmp_path: Path) -> None:
+    """A site imported from the grid is keyed by its network's SHA-256, which seeds its draws:
+    netconvert's generation time must not reach the file."""
+    import time
+
+    a = build_network(SMALL, cache_dir=tmp_path / "a")
+    time.sleep(1.1)
+    b = build_network(SMALL, cache_dir=tmp_path / "b")
+    assert a.net.read_bytes() == b.net.read_bytes()
+    assert b"generated on" not in a.net.read_bytes()[:400]
+
+
 def test_plant_protocol_and_episode_accounting() -> None:
     plant = MicroPlant(SMALL)
     assert isinstance(plant, Plant)
