@@ -10,10 +10,15 @@ Geroliminis 2012).
    adjacent when they share a junction, weighted exp(-(d_a - d_b)^2 / (2 s^2)) with s the
    densities' standard deviation; the k eigenvectors of the normalized Laplacian's smallest
    eigenvalues, each row scaled to unit length, clustered by seeded k-means (k-means++ start,
-   the best of several). Each cluster keeps its largest connected piece; smaller pieces join the
-   neighbouring region they share most junctions with, until every region is one piece and holds
-   at least :data:`~micro.site_partition.MIN_EDGES_PER_REGION` edges.
-3. **Quality** (:func:`partition_quality`): the share of the densities' variance left within
+   the best of several); a second start clusters the densities alone. Each cluster keeps its
+   largest connected piece; smaller pieces join the neighbouring region they share most
+   junctions with, until every region is one piece and holds at least
+   :data:`~micro.site_partition.MIN_EDGES_PER_REGION` edges.
+3. **Boundary adjustment** (as Ji and Geroliminis adjust their cut): an edge on a boundary moves
+   to the neighbouring region when that lowers the sum of within-region squared deviations and
+   leaves its own region connected and large enough, the largest gain first, until no move
+   gains. Of the two starts the one with the lower within-region variance is kept.
+4. **Quality** (:func:`partition_quality`): the share of the densities' variance left within
    the regions (sum over regions of its edges' squared deviations from the region's mean, over
    the total's; 0 is homogeneous regions, 1 no better than one region) and each region's mean
    density and spread.
@@ -119,6 +124,53 @@ def _kmeans(points: np.ndarray, k: int, rng: np.random.Generator, rounds: int = 
     return labels, float(((points - c[labels]) ** 2).sum())
 
 
+def _best_kmeans(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
+    """The labels of the best of :data:`_KMEANS_STARTS` k-means runs."""
+    return min((_kmeans(points, k, rng) for _ in range(_KMEANS_STARTS)), key=lambda r: r[1])[0]
+
+
+def _within_sse(labels: np.ndarray, density: np.ndarray, k: int) -> float:
+    """The sum over regions of the squared deviations of its edges' densities from its mean."""
+    return float(
+        sum(((density[labels == r] - density[labels == r].mean()) ** 2).sum() for r in range(k) if np.any(labels == r))
+    )
+
+
+def _move_gains(
+    labels: np.ndarray, density: np.ndarray, near: dict[int, dict[int, int]], k: int
+) -> list[tuple[float, int, int]]:
+    """Every move of a boundary edge to a neighbouring region that lowers the within-region sum
+    of squares, as (gain, edge, region), the largest gain first."""
+    size = np.bincount(labels, minlength=k)
+    mean = np.array([density[labels == r].mean() if size[r] else 0.0 for r in range(k)])
+    moves = []
+    for a, nbrs in near.items():
+        here = int(labels[a])
+        if size[here] <= MIN_EDGES_PER_REGION:
+            continue
+        leave = size[here] / (size[here] - 1) * (density[a] - mean[here]) ** 2
+        for there in {int(labels[b]) for b in nbrs} - {here}:
+            gain = leave - size[there] / (size[there] + 1) * (density[a] - mean[there]) ** 2
+            if gain > 1e-12 * (1.0 + leave):
+                moves.append((float(gain), a, there))
+    return sorted(moves, key=lambda m: (-m[0], m[1], m[2]))
+
+
+def _adjust(labels: np.ndarray, density: np.ndarray, near: dict[int, dict[int, int]], k: int) -> np.ndarray:
+    """Boundary adjustment: move one boundary edge at a time to the neighbouring region with the
+    largest gain in within-region sum of squares, its own region left connected, until none gains."""
+    labels = labels.copy()
+    for _ in range(20 * len(labels)):
+        for _, a, there in _move_gains(labels, density, near, k):
+            rest = [i for i in range(len(labels)) if labels[i] == labels[a] and i != a]
+            if len(_pieces(rest, near)) == 1:
+                labels[a] = there
+                break
+        else:
+            break
+    return labels
+
+
 def _pieces(members: list[int], near: dict[int, dict[int, int]]) -> list[list[int]]:
     """The connected pieces of ``members``, largest first."""
     left, pieces = set(members), []
@@ -174,10 +226,12 @@ def find_regions(site: ImportedSite, densities: Mapping[str, float], k: int, *, 
         )
     density = np.array([densities[e] for e in edges], dtype=float)
     near = _adjacency(site, edges)
-    points = _spectral(near, density, k)
     rng = np.random.default_rng([35, seed])
-    labels, _ = min((_kmeans(points, k, rng) for _ in range(_KMEANS_STARTS)), key=lambda r: r[1])
-    labels = _repair(labels, near, k)
+    starts = [_spectral(near, density, k), density[:, None]]
+    labels = min(
+        (_adjust(_repair(_best_kmeans(points, k, rng), near, k), density, near, k) for points in starts),
+        key=lambda lab: _within_sse(lab, density, k),
+    )
     regions = [[edges[i] for i in range(len(edges)) if labels[i] == r] for r in range(k)]
     regions = [r for r in regions if r]
     if len(regions) < k:

@@ -214,7 +214,9 @@ def test_the_partitioner_on_a_loading_runs_densities_beats_the_hand_drawn_split(
     assert set(densities) == set(site.region_edges) and max(densities.values()) > 0
     found = find_regions(site, densities, 2)
     given = partition_quality(densities, [r.edges for r in partition.regions])
-    assert partition_quality(densities, found)["within_variance_share"] < given["within_variance_share"]
+    # the found regions explain far more of the density variance than the hand-drawn split (seeds
+    # 101-103 here: 0.53-0.67 of it left within against 0.99)
+    assert partition_quality(densities, found)["within_variance_share"] <= 0.8 * given["within_variance_share"]
     out = tmp_path / "found"
     assert (
         main(["regions", "partition", str(site.directory), "--find", "2", "--scale", f"{SCALE:g}", "--out", str(out)])
