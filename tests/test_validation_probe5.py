@@ -34,6 +34,11 @@ def test_a_comparison_with_runs_that_did_not_complete_writes_its_tables_and_exit
     # the same command again finds every run stored, and says the same
     assert main([*argv, "--out", str(out)]) == EXIT_INCOMPLETE
     assert len(_notes(capsys.readouterr().err)) == 1
+    # `report` from the stored runs exits as `compare` does, and every cut-short run says how it ended
+    assert main(["report", str(out)]) == EXIT_INCOMPLETE
+    summary = capsys.readouterr().out
+    assert ": ;" not in summary and "macro/npc/seed 1: " in summary
+    assert "h simulated" in summary and "trips unfinished" in summary
     # a comparison whose runs all complete exits 0 with no such line
     light = ["compare", "--plants", "macro", "--controllers", "npc", "--state-designs", "--demand-scale", "0.3"]
     assert main([*light, "--out", str(tmp_path / "light")]) == EXIT_OK

@@ -10,7 +10,6 @@ from typing import TYPE_CHECKING, Any
 
 from perimeter_dual.cli.options import (
     EXIT_FAILED,
-    EXIT_OK,
     add_controller_options,
     add_executor_options,
     add_scenario_options,
@@ -250,4 +249,6 @@ def report(args: argparse.Namespace) -> int:
     print(result["summary"])
     for note in stored.notes:
         print(f"perimeter-dual: {note}", file=sys.stderr)
-    return EXIT_FAILED if stored.left_out else EXIT_OK
+    if stored.left_out:
+        return EXIT_FAILED
+    return episodes_exit_status(stored.records)  # as `compare`: 1 with a failed run, 3 with a cut-short one

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -249,9 +250,20 @@ def _status_notes(records: Sequence[EpisodeRecord]) -> list[str]:
     ):
         hit = [r for r in records if r.status == status]
         if hit:
-            runs = "; ".join(f"{r.plant}/{controller_label(r)}/seed {r.seed}: {r.message[:200]}" for r in hit)
+            runs = "; ".join(f"{r.plant}/{controller_label(r)}/seed {r.seed}: {_how_it_ended(r)}" for r in hit)
             out.append(f"**{len(hit)} episode(s) {what}**: {runs}\n")
     return out
+
+
+def _how_it_ended(record: EpisodeRecord) -> str:
+    """The plant's message, or what the record says when the plant gave none: the simulated time
+    and the trips left."""
+    if record.message:
+        return record.message[:200]
+    left = record.trips_generated - record.trips_completed
+    done = f"{record.simulated_s / 3600.0:.2f} h simulated" if math.isfinite(record.simulated_s) else "no end time kept"
+    trips = f", {left:,.0f} of {record.trips_generated:,.0f} trips unfinished" if math.isfinite(left) else ""
+    return done + trips
 
 
 def _given_policy_state(options: dict[str, Any]) -> None:
