@@ -140,6 +140,7 @@ class RegionsPlant:
         self.peaks = self.n.sum(axis=2)
         self.time_s = 0.0
         self.generated = self.n.sum(axis=(1, 2))
+        self.gate_arrived = np.zeros((b, g))
         self.completed = np.zeros(b)
         self.tts_inside = np.zeros((b, k))
         self.tts_outside = np.zeros(b)
@@ -161,15 +162,16 @@ class RegionsPlant:
         rate_lists = [rates[:, gates[i]] if gates[i] else None for i in range(k)]
         u_lists = [u[:, bnd] for bnd in range(len(net.boundaries))]
         state = self._lists(gates)
-        flows = _CycleFlows(self.n.shape[0], k, len(net.boundaries))
+        flows = _CycleFlows(self.n.shape[0], k, len(net.boundaries), len(net.gate_regions))
         active = ~self.finished
         mask = None if np.all(active) else active
         for _ in range(self.substeps):
-            step, arrivals = self._substep(state, rate_lists, u_lists)
-            state = flows.add(step, arrivals, state, mask, net, self.substep_s / 3600.0)
+            step, arrivals, gate_arrivals = self._substep(state, rate_lists, u_lists)
+            state = flows.add(step, arrivals, gate_arrivals, state, mask, net, self.substep_s / 3600.0)
             self.time_s += self.substep_s
         self._arrays(state, gates)
         self.generated += flows.generated
+        self.gate_arrived += flows.gate_arrived
         self.completed += flows.completed.sum(axis=1)
         self.tts_inside += flows.tts_inside
         self.tts_outside += flows.tts_outside
@@ -216,7 +218,9 @@ class RegionsPlant:
             u = np.clip(u, *self.u_bounds)
         return rates, u
 
-    def _substep(self, state: dict[str, Any], rates: list[Any], u: list[Any]) -> tuple[Any, np.ndarray]:
+    def _substep(self, state: dict[str, Any], rates: list[Any], u: list[Any]) -> tuple[Any, np.ndarray, np.ndarray]:
+        """One sub-step of the transition: its result, the vehicles generated (B,) and those that
+        reached each outer gate (B, G)."""
         net, k = self.network, self.network.k
         dt_h = self.substep_s / 3600.0
         inner_flow, gate_flow = self.demand.flows_veh_h(self.time_s + 0.5 * self.substep_s)
@@ -235,7 +239,7 @@ class RegionsPlant:
             net,
             peak_accumulation_veh=state["peaks"],
         )
-        return step, endo.sum(axis=(1, 2)) + exo.sum(axis=(1, 2))
+        return step, endo.sum(axis=(1, 2)) + exo.sum(axis=(1, 2)), exo.sum(axis=2)
 
     def _noise(self, inner_shape: tuple[int, ...], gate_shape: tuple[int, ...]) -> tuple[Any, Any]:
         sigma = self.demand.noise_sigma
@@ -267,6 +271,8 @@ class RegionsPlant:
             truncated=~self.finished & self.truncated,
             inner_backlog_od_veh=self.backlog.copy(),
             gate_queue_od_veh=self.queue.copy(),
+            gate_arrived_veh=self.gate_arrived.copy(),
+            boundary_queue_veh=np.full((self.n.shape[0], len(self.network.boundaries)), np.nan),
         )
 
     def summaries(self) -> list[RegionsSummary]:
@@ -306,14 +312,22 @@ def _keep(mask: np.ndarray | None, new: Any, old: Any) -> Any:
 class _CycleFlows:
     """What one control cycle moved, summed over its sub-steps, per episode (B, ...)."""
 
-    def __init__(self, batch: int, k: int, n_boundaries: int):
+    def __init__(self, batch: int, k: int, n_boundaries: int, n_gates: int):
         self.entered, self.transfer_in, self.transfer_out = (np.zeros((batch, k)) for _ in range(3))
         self.completed, self.tts_inside = np.zeros((batch, k)), np.zeros((batch, k))
         self.moved = np.zeros((batch, n_boundaries))
         self.generated, self.tts_outside = np.zeros(batch), np.zeros(batch)
+        self.gate_arrived = np.zeros((batch, n_gates))
 
     def add(
-        self, step: Any, arrivals: np.ndarray, state: dict[str, Any], mask: np.ndarray | None, net: Any, dt_h: float
+        self,
+        step: Any,
+        arrivals: np.ndarray,
+        gate_arrivals: np.ndarray,
+        state: dict[str, Any],
+        mask: np.ndarray | None,
+        net: Any,
+        dt_h: float,
     ) -> dict[str, Any]:
         """Add the sub-step's flows (of the running episodes) and return the next state."""
         on = 1.0 if mask is None else mask.astype(float)
@@ -329,6 +343,7 @@ class _CycleFlows:
             self.transfer_out[:, i] += moved
             self.transfer_in[:, h] += moved
         self.generated += arrivals * on
+        self.gate_arrived += gate_arrivals * (on if mask is None else on[:, None])
         self.tts_outside += step.vehicle_hours_outside * on
         return {
             "n": [[_keep(mask, a, b) for a, b in zip(new, old)] for new, old in zip(step.accumulation_veh, state["n"])],

@@ -23,8 +23,9 @@ the region each is bound for (the last region on its route, read once per vehicl
 queues (vehicles on a gate's upstream piece and those waiting to enter there) and the inner
 backlogs (vehicles waiting to enter inside a region), both by destination too. Flows over a
 cycle (entries, transfers across each boundary, exits) come from each vehicle's progress along
-its route: every region it passed in the cycle, however short its visit (a trip that departs
-and arrives within one cycle is not seen). TTS is SUMO's tripinfo, its share inside each region
+its route: every region it passed in the cycle, however short its visit, and every outer gate
+it reached (a trip that departs and arrives within one cycle is not seen). The vehicles
+standing at a boundary are those halted on its boundary edges. TTS is SUMO's tripinfo, its share inside each region
 the region's vehicle-seconds from edgeData.
 """
 
@@ -108,7 +109,8 @@ class RegionsMicroPlant(SiteMicroPlant):
         self.seeds = seeds
         self._destination = {}
         self._progress: dict[str, int] = {}
-        self._routes: dict[str, tuple[int, ...]] = {}
+        self._routes: dict[str, tuple[tuple[int, ...], tuple[int, ...]]] = {}
+        self._gate_arrived = np.zeros(len(outer_gate_order(self.partition)))
         obs = super().reset(seeds[0])
         return obs  # type: ignore[return-value]
 
@@ -143,6 +145,7 @@ class RegionsMicroPlant(SiteMicroPlant):
             e: r for r, edges in enumerate(self._region_edges) for e in edges if not e.startswith(":")
         }
         self._boundary_index = {(i, h): b for b, (i, h, _) in enumerate(part.boundaries)}
+        self._gate_index = {edge: g for g, edge in enumerate(self._outer_gates)}
 
     # -- stepping ------------------------------------------------------------------------------
     def step(self, gate_rate_veh_h: Any = None, boundary_control: Any = None) -> RegionsObservation:  # type: ignore[override]
@@ -257,7 +260,18 @@ class RegionsMicroPlant(SiteMicroPlant):
             truncated=np.array([False]),
             inner_backlog_od_veh=backlog_od[None],
             gate_queue_od_veh=queue_od[None],
+            gate_arrived_veh=self._gate_arrived.copy()[None],
+            boundary_queue_veh=self._boundary_queues()[None],
         )
+
+    def _boundary_queues(self) -> np.ndarray:
+        """(n_boundaries,): the vehicles halted on each boundary's metered edges."""
+        import libsumo
+
+        queues = np.zeros(len(self.partition.boundaries))
+        for edge, b in zip(self._network.boundary_edges, self._boundary_of_meter):
+            queues[b] += libsumo.edge.getLastStepHaltingNumber(edge)
+        return queues
 
     def _backlogs(self) -> np.ndarray:
         """(k, k): vehicles waiting to enter on a region's edges, by destination."""
@@ -290,7 +304,7 @@ class RegionsMicroPlant(SiteMicroPlant):
             self._passed(v, self._progress.get(v, -1), index, out)
         for v, before in self._progress.items():
             if v not in progress:  # arrived (or left the network) in the cycle: to its route's end
-                regions = self._route_regions(v)
+                regions = self._route_regions(v)[0]
                 self._passed(v, before, len(regions) - 1, out)
                 if regions and regions[-1] != _NOWHERE:
                     out["left"][regions[-1]] += 1
@@ -298,8 +312,9 @@ class RegionsMicroPlant(SiteMicroPlant):
         self._progress = progress
         return out
 
-    def _route_regions(self, vehicle: str) -> tuple[int, ...]:
-        """The region of each edge of ``vehicle``'s route (-1 outside the regions), read once."""
+    def _route_regions(self, vehicle: str) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The region of each edge of ``vehicle``'s route (-1 outside the regions) and the outer
+        gate each edge is (-1: none), read once."""
         import libsumo
 
         found = self._routes.get(vehicle)
@@ -307,14 +322,19 @@ class RegionsMicroPlant(SiteMicroPlant):
             try:
                 route = libsumo.vehicle.getRoute(vehicle)
             except Exception:  # gone before it was read: nothing to account
-                return ()
-            found = self._routes[vehicle] = tuple(self._region_of_route_edge.get(e, _NOWHERE) for e in route)
+                return (), ()
+            found = self._routes[vehicle] = (
+                tuple(self._region_of_route_edge.get(e, _NOWHERE) for e in route),
+                tuple(self._gate_index.get(e, _NOWHERE) for e in route),
+            )
         return found
 
     def _passed(self, vehicle: str, before: int, now: int, out: dict[str, np.ndarray]) -> None:
         """Account the route positions ``before`` + 1 .. ``now`` (``before`` -1: it departed)."""
-        regions = self._route_regions(vehicle)
+        regions, gates = self._route_regions(vehicle)
         for position in range(before + 1, min(now, len(regions) - 1) + 1):
+            if gates[position] != _NOWHERE:
+                self._gate_arrived[gates[position]] += 1
             here = regions[position]
             there = regions[position - 1] if position > 0 else _NOWHERE
             if here == there:

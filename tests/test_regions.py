@@ -283,3 +283,57 @@ def test_a_gate_that_lets_everything_through_never_leaves_a_negative_queue():
     for row in step.gate_queue_veh:
         for q in row:
             assert np.all(q >= 0.0)
+
+
+def test_every_vehicle_from_outside_reaches_a_gate_and_the_gates_waiting_is_the_plants():
+    """With no demand inside the regions, every trip generated reached an outer gate; the gates'
+    waiting of the interface figures is the plant's time at the gates (cycle-end queues against
+    its sub-steps), and a held boundary shows its u."""
+    from perimeter_dual.experiments.regions_interfaces import InterfaceLog
+
+    base = _three_regions(noise=0.0)
+    demand = RegionDemand(base.demand.times_s, 0.0 * base.demand.inner_veh_h, 3.0 * base.demand.gate_veh_h)
+    plant = RegionsPlant(base.network, demand, cycle_s=60.0, substep_s=12.0, max_duration_s=5 * 3600.0)
+    log = InterfaceLog(plant.u_bounds)
+    observations = []
+
+    def observe(obs):
+        observations.append(obs)
+        log.observe(obs)
+
+    class HalfOnTheFirstBoundary:
+        def reset(self, plant):
+            pass
+
+        def act(self, observation):
+            return None, [0.5, 1.0, 1.0, 1.0]
+
+    (summary,) = run_regions_episode(plant, HalfOnTheFirstBoundary(), [1], observe=observe, acted=log.act)
+    assert summary.status.value == "completed"
+    final = observations[-1]
+    assert final.gate_arrived_veh.sum() == pytest.approx(summary.trips_generated, rel=1e-9)
+    assert np.isnan(final.boundary_queue_veh).all()
+    (figures,) = log.episodes()
+    gates = figures["gates"]
+    assert sum(gates["waiting_veh_h"]) == pytest.approx(summary.tts_outside_h, rel=0.02)
+    assert sum(gates["arrived_veh"]) == pytest.approx(summary.trips_generated, rel=1e-9)
+    assert figures["gate_delay_min"] == pytest.approx(60 * summary.tts_outside_h / summary.trips_generated, rel=0.02)
+    assert 0.0 <= figures["gate_gini"] <= 1.0 and 0.25 <= figures["gate_jain"] <= 1.0
+    assert figures["boundaries"]["waiting_veh_h"] == [None] * 4
+    assert figures["boundaries"]["mean_u"] == pytest.approx([0.5, 1.0, 1.0, 1.0])
+    assert sum(figures["boundaries"]["moved_veh"]) == pytest.approx(
+        float(sum(o.transfer_veh.sum() for o in observations))
+    )
+
+
+def test_the_checker_catches_a_gate_that_forgets_who_reached_it():
+    class Forgetful(RegionsPlant):
+        def step(self, *args):
+            obs = super().step(*args)
+            self.gate_arrived[:] = 0.0
+            return obs
+
+    plant = _three_regions()
+    forgetful = Forgetful(plant.network, plant.demand, cycle_s=60.0, substep_s=12.0, u_bounds=(0.1, 1.0))
+    with pytest.raises(PlantContractError, match="reached an outer gate went down"):
+        check_regions_plant(lambda: forgetful, lambda obs, c: (None, None))

@@ -103,6 +103,14 @@ def _by_vehicle(plant: RegionsMicroPlant) -> np.ndarray:
     return n
 
 
+def _departure_edges(plant: RegionsMicroPlant) -> list[tuple[str, float, float]]:
+    """Each vehicle's departure edge, departure and arrival [s], from SUMO's tripinfo output."""
+    import xml.etree.ElementTree as ET
+
+    trips = ET.parse(plant._dir / "tripinfo.xml").getroot().iter("tripinfo")
+    return [(t.get("departLane", "").rsplit("_", 1)[0], float(t.get("depart")), float(t.get("arrival"))) for t in trips]
+
+
 @pytest.mark.micro
 @pytest.mark.slow
 def test_each_regions_measurement_holds_vehicle_by_vehicle_and_against_edgedata(case) -> None:
@@ -114,9 +122,20 @@ def test_each_regions_measurement_holds_vehicle_by_vehicle_and_against_edgedata(
             if len(seen) % 4 == 0 and plant.status is EpisodeStatus.RUNNING:
                 assert np.array_equal(seen[-1].accumulation_veh[0], _by_vehicle(plant))
         (summary,) = plant.summaries()
+        departed = _departure_edges(plant)
     finally:
         plant.close()
     assert summary.status is EpisodeStatus.COMPLETED and summary.trips_completed == summary.trips_generated
+    # every entry into a region is a departure on a region's edge or a pass through an outer gate
+    # (of the vehicles on the road at some cycle's end: a trip that begins and ends between two
+    # is in no count of the plant)
+    inside = {e for region in case[1].regions for e in region.edges}
+    ends = [case[0].demand_window_s[0] + o.time_s for o in seen]
+    seen_departed = [e for e, t0, t1 in departed if any(t0 <= t < t1 for t in ends)]
+    entered = sum(o.entered_veh[0].sum() for o in seen)
+    assert seen[-1].gate_arrived_veh[0].sum() + sum(e in inside for e in seen_departed) == entered
+    assert len(seen_departed) > 0.95 * len(departed)
+    assert all(np.all(b.gate_arrived_veh <= a.gate_arrived_veh) for b, a in itertools.pairwise(seen))
     n = np.array([o.region_accumulation_veh[0] for o in seen])
     # vehicle-hours in each region: the cycle-end samples (trapezoid) against edgeData's (every
     # step): within 10 % (the samples fall at one phase of the grid's signal cycle)
@@ -139,6 +158,8 @@ def test_boundary_meters_hold_transfers_back(case) -> None:
     held, held_summary = _episode(case, _Fixed(0.1))
     moved = [sum(o.transfer_veh[0].sum() for o in run[:40]) for run in (open_, held)]
     assert moved[1] < 0.9 * moved[0]  # the first hour: u = 0.1 (green 10 s of 96) passes less than open
+    halted = [max(o.boundary_queue_veh[0].sum() for o in run[:40]) for run in (open_, held)]
+    assert halted[1] > halted[0]  # and more stand at the boundary meters
     assert held_summary.tts_h > open_summary.tts_h
 
 
@@ -161,6 +182,9 @@ def test_the_micro_comparison_runs_every_controller_stores_each_episode_and_resu
     assert doc["plant"] == "micro" and set(doc["runs"]) == {"pi-outer", "greedy", "pi-regions", "mpc-regions"}
     assert all(v == "completed" for run in doc["runs"].values() for v in run["status"].values())
     assert doc["runs"]["mpc-regions"]["median_solve_ms"] > 0
+    figures = doc["runs"]["greedy"]["interfaces"]["1"]  # each run keeps its gates' and boundaries' figures
+    assert sum(figures["gates"]["arrived_veh"]) > 0 and len(figures["boundaries"]["mean_u"]) == len(doc["boundaries"])
+    assert "At the outer gates" in out.out and "halted at its meters" in out.out
     # a rerun reads every episode back; an edited key reruns that one alone
     assert main(args) == 0
     assert "8 stored, 0 to run" in capsys.readouterr().err

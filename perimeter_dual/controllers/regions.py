@@ -188,17 +188,26 @@ REGIONS_CONTROLLERS = {
 
 
 def run_regions_episode(
-    plant: RegionsPlant, controller: Any, seeds: Any, observe: Callable[[RegionsObservation], None] | None = None
+    plant: RegionsPlant,
+    controller: Any,
+    seeds: Any,
+    observe: Callable[[RegionsObservation], None] | None = None,
+    *,
+    acted: Callable[[Any, Any], None] | None = None,
 ) -> list[Any]:
     """Run ``controller`` on ``plant`` for one episode per seed until every episode has ended
-    (the multi-region episode loop); ``observe`` sees every observation, the first included.
+    (the multi-region episode loop); ``observe`` sees every observation, the first included,
+    ``acted`` every action (gate rates, boundary control) before the plant takes it.
     Returns the plant's summaries."""
     observation = plant.reset(seeds)
     controller.reset(plant)
     if observe is not None:
         observe(observation)
     while not (np.all(observation.done) or np.any(observation.truncated)):
-        observation = plant.step(*controller.act(observation))
+        action = controller.act(observation)
+        if acted is not None:
+            acted(*action)
+        observation = plant.step(*action)
         if observe is not None:
             observe(observation)
     return plant.summaries()

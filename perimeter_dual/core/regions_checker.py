@@ -52,7 +52,8 @@ def _run(plant: Any, act: Callable[[Any, int], tuple[Any, Any]], seeds: tuple[in
 
 def _check_cycle(before: Any, after: Any, cycle: int) -> None:
     """Per region: N(t+1) - N(t) = entered + transferred in - out - completed; network-wide:
-    generated = inside + at the gates + in the backlogs + completed; nothing negative."""
+    generated = inside + at the gates + in the backlogs + completed; the vehicles that reached each
+    outer gate never fewer than before nor than its queue; nothing negative."""
     change = after.region_accumulation_veh - before.region_accumulation_veh
     flows = after.entered_veh + after.transfer_in_veh - after.transfer_out_veh - after.completed_veh
     gap = np.abs(change - flows)
@@ -70,6 +71,16 @@ def _check_cycle(before: Any, after: Any, cycle: int) -> None:
     _require(
         bool(np.all(lost <= _TOLERANCE_VEH * (1.0 + after.trips_generated_veh))),
         f"cycle {cycle}: trips generated != present + completed (largest gap {float(np.max(lost)):.3g} veh)",
+    )
+    reached = np.asarray(after.gate_arrived_veh) - np.asarray(before.gate_arrived_veh)
+    _require(
+        bool(np.all(reached >= -_TOLERANCE_VEH)),
+        f"cycle {cycle}: the vehicles that reached an outer gate went down ({float(np.min(reached)):.3g} veh)",
+    )
+    short = np.asarray(after.gate_queue_veh) - np.asarray(after.gate_arrived_veh)
+    _require(
+        bool(np.all(short <= _TOLERANCE_VEH * (1.0 + np.asarray(after.gate_arrived_veh)))),
+        f"cycle {cycle}: an outer gate queues more vehicles than reached it (by {float(np.max(short)):.3g} veh)",
     )
     for name in ("accumulation_veh", "gate_queue_veh", "inner_backlog_veh", "transfer_veh", "completed_veh"):
         values = np.asarray(getattr(after, name))

@@ -24,7 +24,10 @@ class RegionsObservation:
     ``transfer_out_veh`` (B, k) across boundaries, ``completed_veh`` (B, k); ``transfer_veh``
     (B, n_boundaries). ``trips_generated_veh`` / ``trips_completed_veh``: cumulative (B,).
     ``inner_backlog_od_veh`` (B, k, k) and ``gate_queue_od_veh`` (B, G, k): the backlogs and
-    gate queues by destination.
+    gate queues by destination. ``gate_arrived_veh`` (B, G): cumulative, the vehicles that have
+    reached each outer gate (joined its queue). ``boundary_queue_veh`` (B, n_boundaries): the
+    vehicles standing at each boundary's meters (on SUMO: halted on its boundary edges); NaN on
+    the macro plant, whose model holds a vehicle kept back at a boundary in its region's n_ij.
     """
 
     time_s: float
@@ -43,6 +46,8 @@ class RegionsObservation:
     truncated: np.ndarray
     inner_backlog_od_veh: np.ndarray
     gate_queue_od_veh: np.ndarray
+    gate_arrived_veh: np.ndarray
+    boundary_queue_veh: np.ndarray
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from perimeter_dual.core.paired import paired_difference
 from perimeter_dual.core.plotting import pyplot, save_figure
 from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 from perimeter_dual.core.versions import versions
+from perimeter_dual.experiments.regions_interfaces import InterfaceLog
 
 __all__ = [
     "KNOWN_ANSWER_CONTROLLERS",
@@ -62,14 +63,19 @@ def known_answer_batch(
 def regions_batch(plant: Any, controller: Any, seeds: Sequence[int]) -> tuple[list[Any], np.ndarray, dict[str, Any]]:
     """One batch of episodes of ``plant`` (one per seed) under ``controller``: the summaries,
     each region's accumulation per cycle of the first seed, and the controller's own figures
-    (an MPC's solve times)."""
+    (an MPC's solve times) with, under ``interfaces``, each episode's gate and boundary figures
+    (:class:`~perimeter_dual.experiments.regions_interfaces.InterfaceLog`)."""
     trace: list[np.ndarray] = []
-    summaries = run_regions_episode(
-        plant, controller, list(seeds), observe=lambda obs: trace.append(obs.region_accumulation_veh[0].copy())
-    )
-    info: dict[str, Any] = {}
+    log = InterfaceLog(plant.u_bounds)
+
+    def observe(obs: Any) -> None:
+        trace.append(obs.region_accumulation_veh[0].copy())
+        log.observe(obs)
+
+    summaries = run_regions_episode(plant, controller, list(seeds), observe=observe, acted=log.act)
+    info: dict[str, Any] = {"interfaces": {str(s): e for s, e in zip(seeds, log.episodes())}}
     if isinstance(controller, RegionsMPC):
-        info = {
+        info |= {
             "solves": len(controller.solve_times_s),
             "median_solve_ms": 1000 * float(np.median(controller.solve_times_s)),
             "failed_solves": controller.failures,

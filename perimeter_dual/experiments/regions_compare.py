@@ -32,6 +32,7 @@ from perimeter_dual.experiments.regions import (
     regions_batch,
     run_record,
 )
+from perimeter_dual.experiments.regions_interfaces import interface_table_lines
 
 __all__ = [
     "NEEDS_OPTIONS",
@@ -126,6 +127,7 @@ def run_regions_comparison(
         "title": title,
         "partition_fingerprint": calibration.partition_fingerprint,
         "regions": list(calibration.network.names),
+        "boundaries": [[int(i), int(h)] for i, h in calibration.network.boundaries],
         "seeds": [int(s) for s in seeds],
         "noise_sigma": float(noise_sigma),
         "demand_scale": float(demand_scale),
@@ -165,6 +167,7 @@ def comparison_markdown(doc: dict[str, Any]) -> str:
     failed = [f"{n} (seeds {', '.join(doc['runs'][n]['failed'])})" for n in names if doc["runs"][n].get("failed")]
     if failed:
         lines += ["", f"Failed on SUMO (left out of the means and the pairs): {'; '.join(failed)}."]
+    lines += interface_table_lines(doc, names)
     return "\n".join(lines) + "\n"
 
 

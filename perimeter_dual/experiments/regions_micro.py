@@ -36,11 +36,12 @@ from perimeter_dual.experiments.regions_compare import (
     comparison_markdown,
     draw_accumulation,
 )
+from perimeter_dual.experiments.regions_interfaces import InterfaceLog
 
 __all__ = ["MICRO_REGIONS_VERSION", "run_regions_micro_comparison"]
 
 #: Bump with any change of the micro plant or its controllers' wiring that moves a stored run.
-MICRO_REGIONS_VERSION = 1
+MICRO_REGIONS_VERSION = 2  # 2: each run keeps its gates' and boundaries' figures
 _REFERENCES = ("pi-outer", "npc")
 
 
@@ -79,11 +80,15 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
     REGISTRY.restore(job.get("registered", ()))  # what the parent registered after import
     controller = build_regions_controller(job["controller"], job.get("options"))
     trace: list[list[float]] = []
+    log = InterfaceLog(plant.u_bounds)
+
+    def observe(obs: Any) -> None:
+        trace.append(obs.region_accumulation_veh[0].tolist())
+        log.observe(obs)
+
     start = time.perf_counter()
     try:
-        (summary,) = run_regions_episode(
-            plant, controller, [job["seed"]], observe=lambda o: trace.append(o.region_accumulation_veh[0].tolist())
-        )
+        (summary,) = run_regions_episode(plant, controller, [job["seed"]], observe=observe, acted=log.act)
     finally:
         plant.close()
     record = {
@@ -97,6 +102,7 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
         "extra": dict(summary.extra),
         "wall_s": time.perf_counter() - start,
         "accumulation_veh": trace,
+        "interfaces": log.episodes()[0],
     }
     if isinstance(controller, RegionsMPC):
         record["median_solve_ms"] = 1000 * float(np.median(controller.solve_times_s))
@@ -165,6 +171,7 @@ def _runs(records: dict[tuple[str, int], Any], controllers: Sequence[str], seeds
             "teleports": {str(s): r["extra"].get("teleports", 0.0) for s, r in ok.items()},
             "wall_s": float(sum(r.get("wall_s", 0.0) for r in ok.values())),
             "failed": {str(s): r["message"] for s, r in rec.items() if r.get("status") == "failed"},
+            "interfaces": {str(s): r["interfaces"] for s, r in ok.items() if "interfaces" in r},
         }
         solves = [r["median_solve_ms"] for r in ok.values() if "median_solve_ms" in r]
         if solves:
@@ -209,6 +216,7 @@ def run_regions_micro_comparison(
         "plant": "micro",
         "partition_fingerprint": partition.fingerprint(),
         "regions": [r.name for r in partition.regions],
+        "boundaries": [[int(i), int(h)] for i, h, _ in partition.boundaries],
         "seeds": [int(s) for s in seeds],
         "noise_sigma": 0.0,
         "demand_scale": float(demand_scale),
