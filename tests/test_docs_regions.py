@@ -165,3 +165,27 @@ def test_the_sumo_claims_on_the_study_grids_regions_hold_in_the_committed_runs()
     macro = json.loads((REGIONS / "study-grid" / "compare-x1" / "comparison.json").read_text())
     for name in ("npc", "greedy", "mpc-regions"):
         assert abs(macro["paired"][f"{name} - pi-outer"]["relative"]) < 1e-4, name
+
+
+def test_who_waits_on_ingolstadt21s_macro_comparison_is_what_the_page_says():
+    """docs/regions.md: the controllers that beat pi-outer hold fewer vehicle-hours at the gates;
+    the MPC's worst gate waits longest, PPO's least of those that meter; pi-regions holds the
+    south-to-north boundary hardest."""
+    doc = json.loads((REGIONS / "ingolstadt21-central-2" / "compare-x2" / "comparison.json").read_text())
+
+    def mean(name, what):
+        figures = doc["runs"][name]["interfaces"].values()
+        values = [what(f) for f in figures]
+        return sum(values) / len(values)
+
+    waiting = {n: mean(n, lambda f: sum(f["gates"]["waiting_veh_h"])) for n in doc["runs"]}
+    worst = {n: mean(n, lambda f: max(d for d in f["gates"]["mean_delay_min"] if d is not None)) for n in doc["runs"]}
+    for name in ("greedy", "mpc-regions", "ppo-regions"):
+        assert doc["paired"][f"{name} - pi-outer"]["verdict"] == "lower" and waiting[name] < waiting["pi-outer"]
+    assert max(worst, key=worst.get) == "mpc-regions"
+    assert min((n for n in worst if n != "npc"), key=worst.get) == "ppo-regions"
+    u = {n: mean(n, lambda f: f["boundaries"]["mean_u"][0]) for n in doc["runs"]}
+    assert min(u, key=u.get) == "pi-regions" and doc["boundaries"][0] == [0, 1]
+    assert round(mean("mpc-regions", lambda f: f["gate_delay_min"]), 1) == 8.8
+    assert round(mean("pi-outer", lambda f: f["gate_delay_min"])) == 16
+    assert round(worst["mpc-regions"]) == 41 and round(worst["ppo-regions"]) == 18
