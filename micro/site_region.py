@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -275,7 +276,9 @@ def _to_network_xy(ring: list[tuple[float, float]], network: Network, path: Path
 def _edge_list(path: Path, network: Network) -> list[str]:
     if not path.is_file():
         raise ValueError(f"--edges {path}: no such file")
-    ids = [line.split("#")[0].strip() for line in path.read_text().splitlines()]
+    # "#" starts a comment at a line's start or after a space: SUMO's ids hold none, but "#" is
+    # common inside them (netconvert's "-136436468#0" for an OSM way cut into pieces)
+    ids = [re.split(r"(?:^|\s)#", line, maxsplit=1)[0].strip() for line in path.read_text().splitlines()]
     ids = [i for i in ids if i]
     unknown = [i for i in ids if not network.net.hasEdge(i)]
     if unknown:

@@ -268,3 +268,19 @@ def test_cologne8_imports_with_its_sumocfg(tmp_path: Path) -> None:
     site = load_site(out)
     assert site.demand_window_s == (25200.0, 28800.0)
     assert site.n_feeders >= 4 and site.region_storage_veh > 500
+
+
+def test_an_edge_list_keeps_a_hash_inside_an_id_and_drops_comments(grid, tmp_path: Path) -> None:
+    """netconvert names the pieces of a cut OSM way "-136436468#0": "#" starts a comment only at a
+    line's start or after a space."""
+    from micro.site_region import _edge_list, read_network
+
+    net, _, _ = grid
+    network = read_network(net)
+    first = sorted(e.getID() for e in network.net.getEdges())[0]
+    listed = tmp_path / "edges.txt"
+    listed.write_text(f"# a comment\n{first}  # the first edge\n\n")
+    assert _edge_list(listed, network) == [first]
+    listed.write_text(f"{first}#0\n")
+    with pytest.raises(ValueError, match=f"lacks \\(first: '{first}#0'\\)"):
+        _edge_list(listed, network)
