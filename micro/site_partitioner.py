@@ -10,14 +10,15 @@ Geroliminis 2012).
    adjacent when they share a junction, weighted exp(-(d_a - d_b)^2 / (2 s^2)) with s the
    densities' standard deviation; the k eigenvectors of the normalized Laplacian's smallest
    eigenvalues, each row scaled to unit length, clustered by seeded k-means (k-means++ start,
-   the best of several); a second start clusters the densities alone. Each cluster keeps its
-   largest connected piece; smaller pieces join the neighbouring region they share most
-   junctions with, until every region is one piece and holds at least
-   :data:`~micro.site_partition.MIN_EDGES_PER_REGION` edges.
+   several seeds); two more starts cluster the densities alone and the edges' midpoints (compact
+   regions). Each cluster keeps its largest connected piece; smaller pieces join the
+   neighbouring region they share most junctions with, until every region is one piece and
+   holds at least :data:`~micro.site_partition.MIN_EDGES_PER_REGION` edges.
 3. **Boundary adjustment** (as Ji and Geroliminis adjust their cut): an edge on a boundary moves
    to the neighbouring region when that lowers the sum of within-region squared deviations and
    leaves its own region connected and large enough, the largest gain first, until no move
-   gains. Of the two starts the one with the lower within-region variance is kept.
+   gains. Of every start (three kinds, :data:`_KMEANS_STARTS` seeds each) the one with the lowest
+   within-region variance is kept.
 4. **Quality** (:func:`partition_quality`): the share of the densities' variance left within
    the regions (sum over regions of its edges' squared deviations from the region's mean, over
    the total's; 0 is homogeneous regions, 1 no better than one region) and each region's mean
@@ -38,7 +39,7 @@ import numpy as np
 from micro.site_partition import MIN_EDGES_PER_REGION
 from perimeter_dual.core.imported_site import ImportedSite
 
-__all__ = ["edge_densities", "find_regions", "partition_quality"]
+__all__ = ["cuts_markdown", "edge_densities", "find_regions", "partition_quality"]
 
 _KMEANS_STARTS = 10
 
@@ -72,14 +73,17 @@ def edge_densities(site: ImportedSite, scale: float, seed: int, *, cycle_s: floa
     }
 
 
-def _adjacency(site: ImportedSite, edges: Sequence[str]) -> dict[int, dict[int, int]]:
-    """Edge index to its neighbours (edges sharing a junction) and how many junctions they share."""
+def _road_graph(site: ImportedSite, edges: Sequence[str]) -> tuple[dict[int, dict[int, int]], np.ndarray]:
+    """Edge index to its neighbours (edges sharing a junction) and how many junctions they share;
+    each edge's midpoint (the mean of its shape's points) [m, network x / y]."""
     from micro.site_region import read_network
 
     net = read_network(site.network_path).net
     by_node: dict[str, list[int]] = {}
+    middles = np.zeros((len(edges), 2))
     for i, eid in enumerate(edges):
         edge = net.getEdge(eid)
+        middles[i] = np.mean(np.asarray(edge.getShape(), dtype=float), axis=0)
         for node in {edge.getFromNode().getID(), edge.getToNode().getID()}:
             by_node.setdefault(node, []).append(i)
     near: dict[int, dict[int, int]] = {i: {} for i in range(len(edges))}
@@ -88,7 +92,7 @@ def _adjacency(site: ImportedSite, edges: Sequence[str]) -> dict[int, dict[int, 
             for b in members:
                 if a != b:
                     near[a][b] = near[a].get(b, 0) + 1
-    return near
+    return near, middles
 
 
 def _spectral(near: dict[int, dict[int, int]], density: np.ndarray, k: int) -> np.ndarray:
@@ -122,11 +126,6 @@ def _kmeans(points: np.ndarray, k: int, rng: np.random.Generator, rounds: int = 
             break
         c = new
     return labels, float(((points - c[labels]) ** 2).sum())
-
-
-def _best_kmeans(points: np.ndarray, k: int, rng: np.random.Generator) -> np.ndarray:
-    """The labels of the best of :data:`_KMEANS_STARTS` k-means runs."""
-    return min((_kmeans(points, k, rng) for _ in range(_KMEANS_STARTS)), key=lambda r: r[1])[0]
 
 
 def _within_sse(labels: np.ndarray, density: np.ndarray, k: int) -> float:
@@ -225,13 +224,15 @@ def find_regions(site: ImportedSite, densities: Mapping[str, float], k: int, *, 
             f"no density for {len(missing)} of the site's edges (first {missing[0]!r}): measure them again"
         )
     density = np.array([densities[e] for e in edges], dtype=float)
-    near = _adjacency(site, edges)
+    near, middles = _road_graph(site, edges)
     rng = np.random.default_rng([35, seed])
-    starts = [_spectral(near, density, k), density[:, None]]
-    labels = min(
-        (_adjust(_repair(_best_kmeans(points, k, rng), near, k), density, near, k) for points in starts),
-        key=lambda lab: _within_sse(lab, density, k),
+    starts = [_spectral(near, density, k), density[:, None], (middles - middles.mean(axis=0)) / middles.std()]
+    candidates = (
+        _adjust(_repair(_kmeans(points, k, rng)[0], near, k), density, near, k)
+        for points in starts
+        for _ in range(_KMEANS_STARTS)
     )
+    labels = min(candidates, key=lambda lab: _within_sse(lab, density, k))
     regions = [[edges[i] for i in range(len(edges)) if labels[i] == r] for r in range(k)]
     regions = [r for r in regions if r]
     if len(regions) < k:
@@ -249,3 +250,23 @@ def partition_quality(densities: Mapping[str, float], regions: Sequence[Sequence
         within += float(((d - d.mean()) ** 2).sum())
         per.append({"edges": len(r), "mean_density_veh_km_lane": float(d.mean()), "std_veh_km_lane": float(d.std())})
     return {"within_variance_share": within / total if total > 0 else 0.0, "regions": per}
+
+
+def cuts_markdown(doc: Mapping[str, Any]) -> str:
+    """A table of partitions' qualities on one loading run's densities: ``doc`` as
+    ``benchmarks/test_regions_partitioner.py`` writes it (the hand-drawn split and each cut)."""
+    lines = [
+        f"Densities of one loading run at x{doc['scale']:g} (seed {doc['seed']}), site {doc['site']}.",
+        "",
+        "| partition | regions | edges per region | within-region share of the variance | boundary edges |",
+        "|---|---:|---|---:|---:|",
+    ]
+    rows = [("hand-drawn", doc["hand_drawn"])] + [(f"found, k = {k}", cut) for k, cut in doc["cuts"].items()]
+    for name, entry in rows:
+        quality = entry["quality"]
+        sizes = " / ".join(str(r["edges"]) for r in quality["regions"])
+        lines.append(
+            f"| {name} | {len(quality['regions'])} | {sizes} | {quality['within_variance_share']:.2f} "
+            f"| {entry['boundary_edges']} |"
+        )
+    return "\n".join(lines) + "\n"

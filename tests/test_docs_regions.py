@@ -189,3 +189,15 @@ def test_who_waits_on_ingolstadt21s_macro_comparison_is_what_the_page_says():
     assert round(mean("mpc-regions", lambda f: f["gate_delay_min"]), 1) == 8.8
     assert round(mean("pi-outer", lambda f: f["gate_delay_min"])) == 16
     assert round(worst["mpc-regions"]) == 41 and round(worst["ppo-regions"]) == 18
+
+
+def test_the_partitioners_cuts_of_ingolstadt21_are_their_json_and_what_the_page_says():
+    from micro.site_partitioner import cuts_markdown
+
+    folder = REGIONS / "ingolstadt21-found"
+    doc = json.loads((folder / "regions_partitioner.json").read_text())
+    assert (folder / "regions_partitioner.md").read_text() == cuts_markdown(doc)
+    hand, two = doc["hand_drawn"], doc["cuts"]["2"]
+    assert two["quality"]["within_variance_share"] < hand["quality"]["within_variance_share"]
+    assert two["boundary_edges"] == 13 and hand["boundary_edges"] == 28
+    assert round(doc["cuts"]["3"]["quality"]["within_variance_share"], 2) == 0.53

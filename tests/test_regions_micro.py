@@ -239,7 +239,7 @@ def test_the_partitioner_on_a_loading_runs_densities_beats_the_hand_drawn_split(
     found = find_regions(site, densities, 2)
     given = partition_quality(densities, [r.edges for r in partition.regions])
     # the found regions explain far more of the density variance than the hand-drawn split (seeds
-    # 101-103 here: 0.53-0.67 of it left within against 0.99)
+    # 101-103 here: 0.53-0.56 of it left within against 0.99)
     assert partition_quality(densities, found)["within_variance_share"] <= 0.8 * given["within_variance_share"]
     out = tmp_path / "found"
     assert (
