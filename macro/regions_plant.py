@@ -273,6 +273,7 @@ class RegionsPlant:
             gate_queue_od_veh=self.queue.copy(),
             gate_arrived_veh=self.gate_arrived.copy(),
             boundary_queue_veh=np.full((self.n.shape[0], len(self.network.boundaries)), np.nan),
+            outside_veh=np.zeros(self.n.shape[0]),
         )
 
     def summaries(self) -> list[RegionsSummary]:

@@ -238,9 +238,13 @@ class RegionsMicroPlant(SiteMicroPlant):
             for v in (*results.get(edge, {}).get(_IDS, ()), *libsumo.edge.getPendingVehicles(edge)):
                 queue_od[g, self._destination_of(v, r)] += 1
         backlog_od = self._backlogs()
+        # every vehicle SUMO holds: driving (teleporting ones too) or waiting to enter
+        on_road = float(libsumo.vehicle.getIDCount() + len(libsumo.simulation.getPendingVehicles()))
         flows = self._cycle_flows()
         departs, t = self._demand.depart_s, self._t
-        generated = float(np.searchsorted(departs, t, side="right"))
+        # the departures SUMO has processed: those of its steps up to t - one step (one due later
+        # in the last step is inserted in the next; the network-wide balance counts it then)
+        generated = float(np.searchsorted(departs, t - self.options.step_length_s + 1e-9, side="right"))
         total = len(departs)
         self._max_accumulation = max(self._max_accumulation, float(n.sum()))
         return RegionsObservation(
@@ -262,6 +266,7 @@ class RegionsMicroPlant(SiteMicroPlant):
             gate_queue_od_veh=queue_od[None],
             gate_arrived_veh=self._gate_arrived.copy()[None],
             boundary_queue_veh=self._boundary_queues()[None],
+            outside_veh=np.array([on_road - n.sum() - queue_od.sum() - backlog_od.sum()]),
         )
 
     def _boundary_queues(self) -> np.ndarray:

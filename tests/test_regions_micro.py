@@ -249,3 +249,13 @@ def test_the_partitioner_on_a_loading_runs_densities_beats_the_hand_drawn_split(
     assert "within-region share of the density variance" in capsys.readouterr().out
     written = read_partition(out, site)
     assert [set(r.edges) for r in written.regions] == [set(r) for r in found]
+
+
+@pytest.mark.micro
+@pytest.mark.slow
+def test_the_plant_checker_passes_on_the_multi_region_micro_plant(case) -> None:
+    """Vehicles conserved per region every cycle, every vehicle SUMO was given in a region, at a
+    gate, waiting, outside or arrived; the same seed the same episode; a NaN control refused."""
+    from perimeter_dual.core.regions_checker import check_regions_plant
+
+    check_regions_plant(lambda: _plant(case), lambda obs, cycle: (None, np.full((1, 2), 0.5)), seeds=(1,))

@@ -38,6 +38,20 @@ def check_regions_plant(
 
 
 def _run(plant: Any, act: Callable[[Any, int], tuple[Any, Any]], seeds: tuple[int, ...]) -> list[Any]:
+    try:
+        return _trajectory(plant, act, seeds)
+    finally:
+        _close(plant)
+
+
+def _close(plant: Any) -> None:
+    """Release what the plant holds (a SUMO run: one per process); numpy plants hold nothing."""
+    close = getattr(plant, "close", None)
+    if callable(close):
+        close()
+
+
+def _trajectory(plant: Any, act: Callable[[Any, int], tuple[Any, Any]], seeds: tuple[int, ...]) -> list[Any]:
     observation = plant.reset(list(seeds))
     trajectory = [observation]
     cycle = 0
@@ -52,8 +66,9 @@ def _run(plant: Any, act: Callable[[Any, int], tuple[Any, Any]], seeds: tuple[in
 
 def _check_cycle(before: Any, after: Any, cycle: int) -> None:
     """Per region: N(t+1) - N(t) = entered + transferred in - out - completed; network-wide:
-    generated = inside + at the gates + in the backlogs + completed; the vehicles that reached each
-    outer gate never fewer than before nor than its queue; nothing negative."""
+    generated = inside + at the gates + in the backlogs + outside the regions + completed; the
+    vehicles that reached each outer gate never fewer than before nor than its queue; nothing
+    negative."""
     change = after.region_accumulation_veh - before.region_accumulation_veh
     flows = after.entered_veh + after.transfer_in_veh - after.transfer_out_veh - after.completed_veh
     gap = np.abs(change - flows)
@@ -66,6 +81,7 @@ def _check_cycle(before: Any, after: Any, cycle: int) -> None:
         after.region_accumulation_veh.sum(axis=1)
         + after.gate_queue_veh.sum(axis=1)
         + after.inner_backlog_veh.sum(axis=1)
+        + after.outside_veh
     )
     lost = np.abs(after.trips_generated_veh - present - after.trips_completed_veh)
     _require(
@@ -82,7 +98,8 @@ def _check_cycle(before: Any, after: Any, cycle: int) -> None:
         bool(np.all(short <= _TOLERANCE_VEH * (1.0 + np.asarray(after.gate_arrived_veh)))),
         f"cycle {cycle}: an outer gate queues more vehicles than reached it (by {float(np.max(short)):.3g} veh)",
     )
-    for name in ("accumulation_veh", "gate_queue_veh", "inner_backlog_veh", "transfer_veh", "completed_veh"):
+    names = ("accumulation_veh", "gate_queue_veh", "inner_backlog_veh", "outside_veh", "transfer_veh", "completed_veh")
+    for name in names:
         values = np.asarray(getattr(after, name))
         _require(bool(np.all(values >= -_TOLERANCE_VEH)), f"cycle {cycle}: {name} went negative ({values.min():.3g})")
 
@@ -95,6 +112,8 @@ def _check_nan_refused(plant: Any, seeds: tuple[int, ...]) -> None:
         plant.step(*action)
     except ValueError:
         return
+    finally:
+        _close(plant)
     raise PlantContractError("a NaN control was accepted")
 
 

@@ -28,6 +28,8 @@ class RegionsObservation:
     reached each outer gate (joined its queue). ``boundary_queue_veh`` (B, n_boundaries): the
     vehicles standing at each boundary's meters (on SUMO: halted on its boundary edges); NaN on
     the macro plant, whose model holds a vehicle kept back at a boundary in its region's n_ij.
+    ``outside_veh`` (B,): the vehicles on the road but in no region, gate queue or backlog (on SUMO
+    those driving outside the regions or waiting to enter there; 0 on the macro plant).
     """
 
     time_s: float
@@ -48,6 +50,7 @@ class RegionsObservation:
     gate_queue_od_veh: np.ndarray
     gate_arrived_veh: np.ndarray
     boundary_queue_veh: np.ndarray
+    outside_veh: np.ndarray
 
 
 @dataclass(frozen=True)
