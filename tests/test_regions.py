@@ -337,3 +337,25 @@ def test_the_checker_catches_a_gate_that_forgets_who_reached_it():
     forgetful = Forgetful(plant.network, plant.demand, cycle_s=60.0, substep_s=12.0, u_bounds=(0.1, 1.0))
     with pytest.raises(PlantContractError, match="reached an outer gate went down"):
         check_regions_plant(lambda: forgetful, lambda obs, c: (None, None))
+
+
+def test_gates_that_hold_no_one_wait_alike():
+    """A float's residue in a queue (1e-12 veh) is no delay: Gini 0 and Jain 1, not the indices
+    of noise."""
+    from types import SimpleNamespace
+
+    from perimeter_dual.experiments.regions_interfaces import InterfaceLog
+
+    def obs(t, queue):
+        return SimpleNamespace(
+            time_s=t, gate_queue_veh=np.array([queue]), boundary_queue_veh=np.array([[np.nan]]),
+            transfer_veh=np.array([[1.0]]), gate_arrived_veh=np.array([[10.0, 20.0, 30.0]]), done=np.array([False]),
+        )  # fmt: skip
+
+    log = InterfaceLog((0.0, 1.0))
+    log.observe(obs(0.0, [0.0, 0.0, 0.0]))
+    log.act(None, None)
+    log.observe(obs(60.0, [1e-12, 3e-12, 0.0]))
+    (figures,) = log.episodes()
+    assert figures["gate_gini"] == 0.0 and figures["gate_jain"] == 1.0
+    assert figures["boundaries"]["mean_u"] == [1.0] and figures["boundaries"]["waiting_veh_h"] == [None]

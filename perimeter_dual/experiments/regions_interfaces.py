@@ -5,7 +5,8 @@ Per **outer gate**: its waiting [veh h] (the queue at the end of each cycle, tra
 cycles from an empty queue, as :mod:`perimeter_dual.core.fairness` does for the study's
 feeders), its peak queue [veh], the vehicles that reached it, and their mean delay [min per
 vehicle] = waiting / vehicles. Across the gates that some vehicle reached: the Gini and Jain
-indices of those delays (0 and 1 when every gate waits alike).
+indices of those delays (0 and 1 when every gate waits alike; a delay under
+:data:`NO_DELAY_MIN` counts as none).
 
 Per **boundary** between regions: the vehicles moved across it, its mean control u over the
 cycles the episode ran (on SUMO the green share of its meters), and on SUMO the vehicles halted
@@ -86,8 +87,8 @@ class InterfaceLog:
                 "mean_delay_min": _listed(delay),
             },
             "gate_delay_min": 60.0 * float(waiting.sum()) / total if total > 0 else None,
-            "gate_gini": gini_index(delay[reached]) if reached.any() else None,
-            "gate_jain": jain_index(delay[reached]) if reached.any() else None,
+            "gate_gini": gini_index(_waited(delay[reached])) if reached.any() else None,
+            "gate_jain": jain_index(_waited(delay[reached])) if reached.any() else None,
             "boundaries": {
                 "moved_veh": _listed(self.moved[e]),
                 "mean_u": _listed(self.u_sum[e] / max(self.cycles[e], 1.0)),
@@ -95,6 +96,15 @@ class InterfaceLog:
                 "peak_queue_veh": _listed(self.boundary_peak[e]),
             },
         }
+
+
+#: A mean delay below this [min per vehicle] (0.06 s) counts as none in the fairness indices: a
+#: solver's or a float's residue, not a queue.
+NO_DELAY_MIN = 1e-3
+
+
+def _waited(delay_min: np.ndarray) -> np.ndarray:
+    return np.where(delay_min < NO_DELAY_MIN, 0.0, delay_min)
 
 
 def _mean(values: Sequence[float | None]) -> float:
