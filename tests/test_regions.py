@@ -289,7 +289,7 @@ def test_every_vehicle_from_outside_reaches_a_gate_and_the_gates_waiting_is_the_
     """With no demand inside the regions, every trip generated reached an outer gate; the gates'
     waiting of the interface figures is the plant's time at the gates (cycle-end queues against
     its sub-steps), and a held boundary shows its u."""
-    from perimeter_dual.experiments.regions_interfaces import InterfaceLog
+    from perimeter_dual.experiments.regions_interfaces import InterfaceLog, gate_fairness
 
     base = _three_regions(noise=0.0)
     demand = RegionDemand(base.demand.times_s, 0.0 * base.demand.inner_veh_h, 3.0 * base.demand.gate_veh_h)
@@ -318,7 +318,8 @@ def test_every_vehicle_from_outside_reaches_a_gate_and_the_gates_waiting_is_the_
     assert sum(gates["waiting_veh_h"]) == pytest.approx(summary.tts_outside_h, rel=0.02)
     assert sum(gates["arrived_veh"]) == pytest.approx(summary.trips_generated, rel=1e-9)
     assert figures["gate_delay_min"] == pytest.approx(60 * summary.tts_outside_h / summary.trips_generated, rel=0.02)
-    assert 0.0 <= figures["gate_gini"] <= 1.0 and 0.25 <= figures["gate_jain"] <= 1.0
+    gini, jain = gate_fairness(figures)
+    assert 0.0 <= gini <= 1.0 and 0.25 <= jain <= 1.0
     assert figures["boundaries"]["waiting_veh_h"] == [None] * 4
     assert figures["boundaries"]["mean_u"] == pytest.approx([0.5, 1.0, 1.0, 1.0])
     assert sum(figures["boundaries"]["moved_veh"]) == pytest.approx(
@@ -344,7 +345,7 @@ def test_gates_that_hold_no_one_wait_alike():
     of noise."""
     from types import SimpleNamespace
 
-    from perimeter_dual.experiments.regions_interfaces import InterfaceLog
+    from perimeter_dual.experiments.regions_interfaces import InterfaceLog, gate_fairness
 
     def obs(t, queue):
         return SimpleNamespace(
@@ -357,5 +358,5 @@ def test_gates_that_hold_no_one_wait_alike():
     log.act(None, None)
     log.observe(obs(60.0, [1e-12, 3e-12, 0.0]))
     (figures,) = log.episodes()
-    assert figures["gate_gini"] == 0.0 and figures["gate_jain"] == 1.0
+    assert gate_fairness(figures) == (0.0, 1.0)
     assert figures["boundaries"]["mean_u"] == [1.0] and figures["boundaries"]["waiting_veh_h"] == [None]

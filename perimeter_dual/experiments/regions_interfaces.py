@@ -29,7 +29,7 @@ import numpy as np
 
 from perimeter_dual.core.fairness import gini_index, jain_index
 
-__all__ = ["InterfaceLog", "interface_table_lines"]
+__all__ = ["InterfaceLog", "gate_fairness", "interface_table_lines"]
 
 
 def _listed(values: np.ndarray) -> list[float | None]:
@@ -87,8 +87,6 @@ class InterfaceLog:
                 "mean_delay_min": _listed(delay),
             },
             "gate_delay_min": 60.0 * float(waiting.sum()) / total if total > 0 else None,
-            "gate_gini": gini_index(_waited(delay[reached])) if reached.any() else None,
-            "gate_jain": jain_index(_waited(delay[reached])) if reached.any() else None,
             "boundaries": {
                 "moved_veh": _listed(self.moved[e]),
                 "mean_u": _listed(self.u_sum[e] / max(self.cycles[e], 1.0)),
@@ -107,8 +105,17 @@ def _waited(delay_min: np.ndarray) -> np.ndarray:
     return np.where(delay_min < NO_DELAY_MIN, 0.0, delay_min)
 
 
+def gate_fairness(figures: dict[str, Any]) -> tuple[float, float]:
+    """The Gini and Jain indices of one episode's gate delays (its :meth:`InterfaceLog.episodes`
+    entry; the gates no vehicle reached left out; NaN when none was reached)."""
+    delays = np.array([d for d in figures["gates"]["mean_delay_min"] if d is not None], dtype=float)
+    if delays.size == 0:
+        return math.nan, math.nan
+    return gini_index(_waited(delays)), jain_index(_waited(delays))
+
+
 def _mean(values: Sequence[float | None]) -> float:
-    kept = [v for v in values if v is not None]
+    kept = [v for v in values if v is not None and math.isfinite(v)]
     return float(np.mean(kept)) if kept else math.nan
 
 
@@ -123,8 +130,8 @@ def _gate_row(name: str, per_seed: list[dict[str, Any]]) -> str:
         _cell(_mean([sum(v for v in g["waiting_veh_h"] if v is not None) for g in gates]), ",.1f"),
         _cell(_mean([p["gate_delay_min"] for p in per_seed]), ".2f"),
         _cell(_mean(worst), ".2f"),
-        _cell(_mean([p["gate_gini"] for p in per_seed]), ".2f"),
-        _cell(_mean([p["gate_jain"] for p in per_seed]), ".2f"),
+        _cell(_mean([gate_fairness(p)[0] for p in per_seed]), ".2f"),
+        _cell(_mean([gate_fairness(p)[1] for p in per_seed]), ".2f"),
         _cell(_mean([max((v for v in g["peak_queue_veh"] if v is not None), default=None) for g in gates]), ",.0f"),
     ]
     return f"| {name} | " + " | ".join(cells) + " |"
