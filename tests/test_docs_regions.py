@@ -201,3 +201,20 @@ def test_the_partitioners_cuts_of_ingolstadt21_are_their_json_and_what_the_page_
     assert two["quality"]["within_variance_share"] < hand["quality"]["within_variance_share"]
     assert two["boundary_edges"] == 13 and hand["boundary_edges"] == 28
     assert round(doc["cuts"]["3"]["quality"]["within_variance_share"], 2) == 0.53
+
+
+@pytest.mark.parametrize("site", ["ingolstadt21-central-2", "study-grid"])
+def test_the_held_out_targets_are_what_the_committed_calibration_gives(site):
+    """Each committed partition's held-out table: its macro plant rerun against the committed
+    loading runs of the held-out seed."""
+    from calibration.regions_calibrate import RegionsCalibration
+    from calibration.regions_heldout import heldout_markdown, heldout_targets
+    from micro.site_loading import LoadingRun
+
+    folder = REGIONS / site / "mfd"
+    doc = json.loads((folder / "regions_mfd.json").read_text())
+    runs = [[LoadingRun(**r) for r in region["runs"]] for region in doc["regions"]]
+    calibration = json.loads((folder / "regions_calibration.json").read_text())
+    calibration = RegionsCalibration.from_dict(calibration, doc["partition"]["fingerprint"])
+    again = heldout_targets([r["name"] for r in doc["regions"]], runs, calibration)
+    assert (folder / "regions_heldout.md").read_text() == heldout_markdown(again)

@@ -142,7 +142,8 @@ def test_the_partition_and_mfd_commands(site, tmp_path: Path, capsys) -> None:
     table = capsys.readouterr().out
     assert "| centre |" in table and "| periphery |" in table
     written = {"regions_mfd.json", "regions_mfd.md", "regions_mfd.png", "regions_calibration.json", "runs"}
-    assert {p.name for p in out.iterdir()} >= written
+    assert {p.name for p in out.iterdir()} >= written | {"regions_heldout.json", "regions_heldout.md"}
+    assert "Held-out loading runs (seed 2" in table and "| 1 | centre |" in table  # the held-out targets
     assert main([*mfd, "--out", str(out)]) == 0  # cached: nothing runs again
     assert "2 cached, 0 to run" in capsys.readouterr().err
     _check_calibration(site, part, out / "regions_calibration.json")

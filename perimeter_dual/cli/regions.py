@@ -229,11 +229,13 @@ def _mfd(args: Any) -> int:
     seeds = sorted(set(args.seeds))
     if len(seeds) >= 2 and 1.0 in [float(s) for s in args.scales]:
         from calibration.regions_calibrate import calibrate_regions
+        from calibration.regions_heldout import write_heldout
         from perimeter_dual.core.store import atomic_write_json
 
         calibration = calibrate_regions(mfd)
         atomic_write_json(out / "regions_calibration.json", calibration.to_dict())
         print(f"regions mfd: calibration written to {out / 'regions_calibration.json'}", file=sys.stderr)
+        sys.stdout.write("\n" + write_heldout(mfd, calibration, out))
     else:
         print("regions mfd: no calibration (it needs 2 or more seeds and scale 1 among the scales)", file=sys.stderr)
     return EXIT_OK
