@@ -218,3 +218,15 @@ def test_the_held_out_targets_are_what_the_committed_calibration_gives(site):
     calibration = RegionsCalibration.from_dict(calibration, doc["partition"]["fingerprint"])
     again = heldout_targets([r["name"] for r in doc["regions"]], runs, calibration)
     assert (folder / "regions_heldout.md").read_text() == heldout_markdown(again)
+
+
+def test_what_the_page_says_of_ingolstadt21s_held_out_targets():
+    rows = json.loads((REGIONS / "ingolstadt21-central-2" / "mfd" / "regions_heldout.json").read_text())["rows"]
+    at = {(r["scale"], r["region"]): r for r in rows}
+    for scale in (0.5, 1.0):
+        for region in ("south", "north"):
+            assert abs(at[scale, region]["inside_error"]) <= 0.10
+            assert -0.37 <= round(at[scale, region]["peak_error"], 2) <= -0.09
+    assert round(at[1.5, "south"]["inside_error"], 2) == -0.76
+    assert all(at[2.0, r]["inside_veh_h"]["sumo"] < at[1.5, r]["inside_veh_h"]["sumo"] for r in ("south", "north"))
+    assert all(at[2.0, r]["inside_error"] > 1.0 for r in ("south", "north"))
