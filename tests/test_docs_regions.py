@@ -160,8 +160,12 @@ def test_the_sumo_claims_on_the_study_grids_regions_hold_in_the_committed_runs()
     for name in ("pi-regions", "mpc-regions"):
         assert doc["paired"][f"{name} - pi-outer"]["verdict"] == "higher"
         assert doc["paired"][f"{name} - pi-outer"]["higher"] == 10
-    assert doc["paired"]["mpc-regions - npc"]["verdict"] == "not resolved"
+    assert (
+        doc["paired"]["mpc-regions - npc"]["verdict"] == doc["paired"]["pi-regions - npc"]["verdict"] == "not resolved"
+    )
     assert doc["paired"]["pi-outer - npc"]["verdict"] == "lower" and doc["paired"]["pi-outer - npc"]["lower"] == 10
+    assert round(100 * doc["paired"]["pi-outer - npc"]["relative"]) == -45
+    assert round(100 * doc["paired"]["npc - pi-outer"]["relative"]) == 83
     macro = json.loads((REGIONS / "study-grid" / "compare-x1" / "comparison.json").read_text())
     for name in ("npc", "greedy", "mpc-regions"):
         assert abs(macro["paired"][f"{name} - pi-outer"]["relative"]) < 1e-4, name
