@@ -13,11 +13,13 @@ held out is the MFD's fit, not the demand.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from calibration.regions_calibrate import RegionsCalibration
+from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
 
 __all__ = ["heldout_markdown", "heldout_targets", "write_heldout"]
 
@@ -101,10 +103,6 @@ def heldout_markdown(doc: dict[str, Any]) -> str:
 def write_heldout(mfd: Any, calibration: RegionsCalibration, out: Any) -> str:
     """``out/regions_heldout.json`` and ``.md`` for a :class:`~calibration.regions_mfd.RegionsMFD`
     and its calibration; returns the table."""
-    from pathlib import Path
-
-    from perimeter_dual.core.store import atomic_write_bytes, atomic_write_json
-
     doc = heldout_targets([r.name for r in mfd.partition.regions], mfd.runs, calibration)
     table = heldout_markdown(doc)
     atomic_write_json(Path(out) / "regions_heldout.json", doc)

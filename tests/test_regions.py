@@ -129,15 +129,24 @@ def test_vehicles_are_conserved_in_every_region_at_every_cycle(controller):
     check_regions_plant(make, act)
 
 
-def test_the_checker_catches_a_lost_vehicle():
-    class Leaky(RegionsPlant):
+def _broken_three_regions(after_step):
+    """The three regions' plant with ``after_step(plant)`` applied after every step."""
+
+    class Broken(RegionsPlant):
         def step(self, *args):
             obs = super().step(*args)
-            self.n[:, 1, 1] *= 0.999  # vehicles vanish from the centre
+            after_step(self)
             return obs
 
     plant = _three_regions()
-    leaky = Leaky(plant.network, plant.demand, cycle_s=60.0, substep_s=12.0, u_bounds=(0.1, 1.0))
+    return Broken(plant.network, plant.demand, cycle_s=60.0, substep_s=12.0, u_bounds=(0.1, 1.0))
+
+
+def test_the_checker_catches_a_lost_vehicle():
+    def leak(plant):
+        plant.n[:, 1, 1] *= 0.999  # vehicles vanish from the centre
+
+    leaky = _broken_three_regions(leak)
     with pytest.raises(PlantContractError, match="not conserved"):
         check_regions_plant(lambda: leaky, lambda obs, c: (None, None))
 
@@ -328,14 +337,10 @@ def test_every_vehicle_from_outside_reaches_a_gate_and_the_gates_waiting_is_the_
 
 
 def test_the_checker_catches_a_gate_that_forgets_who_reached_it():
-    class Forgetful(RegionsPlant):
-        def step(self, *args):
-            obs = super().step(*args)
-            self.gate_arrived[:] = 0.0
-            return obs
+    def forget(plant):
+        plant.gate_arrived[:] = 0.0
 
-    plant = _three_regions()
-    forgetful = Forgetful(plant.network, plant.demand, cycle_s=60.0, substep_s=12.0, u_bounds=(0.1, 1.0))
+    forgetful = _broken_three_regions(forget)
     with pytest.raises(PlantContractError, match="reached an outer gate went down"):
         check_regions_plant(lambda: forgetful, lambda obs, c: (None, None))
 
@@ -351,6 +356,7 @@ def test_gates_that_hold_no_one_wait_alike():
         return SimpleNamespace(
             time_s=t, gate_queue_veh=np.array([queue]), boundary_queue_veh=np.array([[np.nan]]),
             transfer_veh=np.array([[1.0]]), gate_arrived_veh=np.array([[10.0, 20.0, 30.0]]), done=np.array([False]),
+            region_accumulation_veh=np.array([[0.0]]),
         )  # fmt: skip
 
     log = InterfaceLog((0.0, 1.0))

@@ -65,14 +65,8 @@ def regions_batch(plant: Any, controller: Any, seeds: Sequence[int]) -> tuple[li
     each region's accumulation per cycle of the first seed, and the controller's own figures
     (an MPC's solve times) with, under ``interfaces``, each episode's gate and boundary figures
     (:class:`~perimeter_dual.experiments.regions_interfaces.InterfaceLog`)."""
-    trace: list[np.ndarray] = []
     log = InterfaceLog(plant.u_bounds)
-
-    def observe(obs: Any) -> None:
-        trace.append(obs.region_accumulation_veh[0].copy())
-        log.observe(obs)
-
-    summaries = run_regions_episode(plant, controller, list(seeds), observe=observe, acted=log.act)
+    summaries = run_regions_episode(plant, controller, list(seeds), observe=log.observe, acted=log.act)
     info: dict[str, Any] = {"interfaces": {str(s): e for s, e in zip(seeds, log.episodes())}}
     if isinstance(controller, RegionsMPC):
         info |= {
@@ -80,7 +74,7 @@ def regions_batch(plant: Any, controller: Any, seeds: Sequence[int]) -> tuple[li
             "median_solve_ms": 1000 * float(np.median(controller.solve_times_s)),
             "failed_solves": controller.failures,
         }
-    return summaries, np.array(trace), info
+    return summaries, np.array(log.first_accumulation), info
 
 
 def run_known_answer(

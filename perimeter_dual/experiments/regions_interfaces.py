@@ -38,14 +38,18 @@ def _listed(values: np.ndarray) -> list[float | None]:
 
 
 class InterfaceLog:
-    """Collects one batch of episodes' gate and boundary figures (see the module docstring):
-    pass :meth:`observe` and :meth:`act` to :func:`~perimeter_dual.controllers.regions.run_regions_episode`."""
+    """Collects one batch of episodes' gate and boundary figures (see the module docstring) and,
+    in ``first_accumulation``, each region's accumulation per cycle of the batch's first episode
+    (the comparisons' figure): pass :meth:`observe` and :meth:`act` to
+    :func:`~perimeter_dual.controllers.regions.run_regions_episode`."""
 
     def __init__(self, u_bounds: Sequence[float]) -> None:
         self.u_bounds = (float(u_bounds[0]), float(u_bounds[1]))
         self._last: Any = None
+        self.first_accumulation: list[np.ndarray] = []
 
     def observe(self, obs: Any) -> None:
+        self.first_accumulation.append(np.array(obs.region_accumulation_veh[0], dtype=float))
         q, bq = np.asarray(obs.gate_queue_veh, float), np.asarray(obs.boundary_queue_veh, float)
         if self._last is None:
             self.waiting, self.peak = np.zeros_like(q), q.copy()

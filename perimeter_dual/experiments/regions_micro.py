@@ -79,16 +79,10 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
     plant = RegionsMicroPlant(scenario, job["partition"], calibration.plant(demand_scale=scale))
     REGISTRY.restore(job.get("registered", ()))  # what the parent registered after import
     controller = build_regions_controller(job["controller"], job.get("options"))
-    trace: list[list[float]] = []
     log = InterfaceLog(plant.u_bounds)
-
-    def observe(obs: Any) -> None:
-        trace.append(obs.region_accumulation_veh[0].tolist())
-        log.observe(obs)
-
     start = time.perf_counter()
     try:
-        (summary,) = run_regions_episode(plant, controller, [job["seed"]], observe=observe, acted=log.act)
+        (summary,) = run_regions_episode(plant, controller, [job["seed"]], observe=log.observe, acted=log.act)
     finally:
         plant.close()
     record = {
@@ -101,7 +95,7 @@ def _episode(job: dict[str, Any]) -> dict[str, Any]:
         "simulated_s": summary.simulated_s,
         "extra": dict(summary.extra),
         "wall_s": time.perf_counter() - start,
-        "accumulation_veh": trace,
+        "accumulation_veh": [a.tolist() for a in log.first_accumulation],
         "interfaces": log.episodes()[0],
     }
     if isinstance(controller, RegionsMPC):
